@@ -1,0 +1,710 @@
+"""Exact wrapping of a generator as a multi-integrator agent (DESIGN 2.2).
+
+A linear SISO plant ``ẋ = A x + B u + E d``, ``y = C x`` with a known constant
+disturbance ``d`` is extended by ``q ≥ 0`` input integrators
+(``u^(q) = v``; ``q = 1`` is the load-reference motor ``u̇ = v``). The extended
+system ``(A_e, B_e, E_e, C_e)`` with state ``x_e = (x, u, u̇, …, u^(q−1))`` has
+relative degree ``r = ρ + q``, where ``ρ`` is the plant's relative degree, the
+smallest ``k`` with ``C A^(k−1) B ≠ 0``.
+
+Coordinates
+-----------
+With ``ξ_1 = C_e x_e`` and, for ``2 ≤ k ≤ r``,
+
+.. math::
+
+    \\xi_k = C_e A_e^{k-1} x_e + C_e A_e^{k-2} E_e\\, d ,
+
+one has ``ξ̇_k = ξ_(k+1)`` for ``k < r`` and
+
+.. math::
+
+    \\dot\\xi_r = C_e A_e^r x_e + C_e A_e^{r-1} E_e\\, d + C_e A_e^{r-1} B_e\\, v .
+
+Derivation: since ``d`` is constant, ``d/dt (C_e A_e^(k−1) x_e) =
+C_e A_e^k x_e + C_e A_e^(k−1) E_e d + C_e A_e^(k−1) B_e v`` and
+``C_e A_e^(k−1) B_e = 0`` for ``k < r``. The disturbance term entering at step
+``k`` is a constant, so it does not propagate to later derivatives: each
+``ξ_k`` carries exactly one ``d`` term and **no** condition on ``E`` (such as
+``C A^(k−1) E = 0``) is needed. The feedback
+
+.. math::
+
+    v = \\frac{\\nu - C_e A_e^r x_e - C_e A_e^{r-1} E_e\\, d}{C_e A_e^{r-1} B_e}
+
+gives ``ξ^(r) = ν`` exactly, with ``ξ_1 = P``. The remaining ``n_x − ρ`` plant
+states are the zero dynamics; their eigenvalues are the transmission zeros of
+the plant from ``u`` to ``P`` (integrators add poles, not zeros). A plant whose
+zeros are not in the open left half plane is refused with :class:`ModelError`.
+
+:func:`wrap` does this for one :class:`~dispatch.plant.Plant` (zeros by
+python-control); :func:`wrap_batch` does it for a whole
+:class:`~dispatch.plant.PlantBatch` with stacked numpy arrays.
+"""
+
+from __future__ import annotations
+
+import operator
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import control
+import numpy as np
+import scipy.linalg
+
+from dispatch.errors import ModelError
+from dispatch.plant import Plant, PlantBatch
+
+__all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch"]
+
+#: Relative tolerance for a Markov parameter ``C A^(k−1) B`` to count as non-zero.
+MARKOV_RTOL = 1e-12
+
+#: A transmission zero with real part at or above this (1/s) is refused: the
+#: zero dynamics would be unstable or only marginally stable.
+ZERO_REAL_MAX = -1e-9
+
+_FIELD = "plant.model"
+
+
+def _frozen(array: np.ndarray, dtype: type = float) -> np.ndarray:
+    """Read-only copy, so that the frozen dataclasses below stay immutable."""
+    out = np.array(array, dtype=dtype)
+    out.setflags(write=False)
+    return out
+
+
+def _check_integrators(input_integrators: int) -> int:
+    try:
+        q = operator.index(input_integrators)
+    except TypeError:
+        raise ModelError(
+            f"input_integrators must be a non-negative integer, got {input_integrators!r}",
+            field="agent.input_integrators",
+        ) from None
+    if q < 0:
+        raise ModelError(
+            f"input_integrators must be a non-negative integer, got {q}",
+            field="agent.input_integrators",
+        )
+    return q
+
+
+def _integrator_names(q: int) -> list[str]:
+    """Names of the integrator states: ``u``, ``u_dot``, ``u_dot2``, …"""
+    return [("u", "u_dot")[j] if j < 2 else f"u_dot{j}" for j in range(q)]
+
+
+def _format_zero(z: complex) -> str:
+    """A zero as ``+0.5`` or ``-0.1+2j`` (1/s), signs shown so RHP zeros stand out."""
+    z = complex(z)
+    if abs(z.imag) <= 1e-12 * max(1.0, abs(z)):
+        return f"{z.real:+.6g}"
+    return f"{z.real:+.6g}{z.imag:+.6g}j"
+
+
+def _unstable_zero_error(zeros: np.ndarray, name: str | None) -> ModelError:
+    """The refusal for zeros at or right of the imaginary axis, saying where and why."""
+    bad = [z for z in zeros if z.real >= ZERO_REAL_MAX]
+    where = ", ".join(f"{_format_zero(z)} 1/s" for z in bad)
+    plural = "s" if len(bad) > 1 else ""
+    if any(z.real > 1e-9 for z in bad):
+        reason = (
+            f"non-minimum-phase: transmission zero{plural} at {where}; the zero dynamics "
+            "are unstable, so exact linearization would destabilise the unit"
+        )
+    else:
+        reason = (
+            f"marginal zero dynamics: transmission zero{plural} at {where} (on the "
+            "imaginary axis); the zero dynamics are not asymptotically stable, so exact "
+            "linearization would leave an undamped internal mode"
+        )
+    return ModelError(reason, field=_FIELD, generator=name)
+
+
+def _no_relative_degree_error(n_x: int, name: str | None) -> ModelError:
+    return ModelError(
+        "zero high-frequency gain: C·A^(k−1)·B = 0 for every k = 1.."
+        f"{n_x}, so the load reference u does not reach the output P and no "
+        "relative degree exists; the unit cannot be wrapped as a multi-integrator agent",
+        field=_FIELD,
+        generator=name,
+    )
+
+
+def _markov_nonzero(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Which Markov parameters ``C A^(k−1) B`` (k = 1..n_x) count as non-zero.
+
+    Works on stacks: ``A (N, n, n)``, ``B, C (N, n)``; returns ``(N, n)`` booleans.
+    The test ``|C A^(k−1) B| > rtol·‖C‖‖A‖^(k−1)‖B‖`` is scale-free, so MW-sized
+    tables and per-unit models are judged alike; an exact zero (``B = 0``, ``C = 0``)
+    always fails it.
+    """
+    n = A.shape[-1]
+    norm_a = np.linalg.norm(A, axis=(-2, -1))  # Frobenius ≥ spectral: a safe bound
+    norm_b = np.linalg.norm(B, axis=-1)
+    norm_c = np.linalg.norm(C, axis=-1)
+    out = np.zeros((*A.shape[:-2], n), dtype=bool)
+    row = C.copy()  # C A^(k−1), built by repeated products
+    for k in range(n):
+        markov = np.einsum("...i,...i->...", row, B)
+        out[..., k] = np.abs(markov) > MARKOV_RTOL * norm_c * norm_a**k * norm_b
+        row = np.einsum("...i,...ij->...j", row, A)
+    return out
+
+
+def _relative_degree(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Relative degree of each unit of a stack, or 0 where none exists (≤ n_x)."""
+    nonzero = _markov_nonzero(A, B, C)
+    first = np.argmax(nonzero, axis=-1) + 1
+    return np.where(nonzero.any(axis=-1), first, 0)
+
+
+def _extend(
+    A: np.ndarray, B: np.ndarray, E: np.ndarray, C: np.ndarray, q: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Append a chain of ``q`` input integrators (stack-aware).
+
+    ``x_e = (x, u, u̇, …, u^(q−1))``: ``ẋ = A x + B u + E d``, each integrator
+    state feeds the next, and the new input ``v`` drives the last one.
+    """
+    if q == 0:
+        return A, B, E, C
+    lead = A.shape[:-2]
+    n = A.shape[-1]
+    ne = n + q
+    A_e = np.zeros((*lead, ne, ne))
+    A_e[..., :n, :n] = A
+    A_e[..., :n, n] = B
+    for j in range(q - 1):  # loop over the chain (q is small), not over units
+        A_e[..., n + j, n + j + 1] = 1.0
+    B_e = np.zeros((*lead, ne))
+    B_e[..., ne - 1] = 1.0
+    pad = np.zeros((*lead, q))
+    E_e = np.concatenate([E, pad], axis=-1)
+    C_e = np.concatenate([C, pad], axis=-1)
+    return A_e, B_e, E_e, C_e
+
+
+def _zero_dynamics_batch(A: np.ndarray, B: np.ndarray, C: np.ndarray, rho: int) -> np.ndarray:
+    """Eigenvalues of the zero dynamics of a stack of plants of relative degree ``rho``.
+
+    Under the output-zeroing feedback ``u = −C A^ρ x / (C A^(ρ−1) B)`` the closed
+    loop ``A_cl = A − B C A^ρ / (C A^(ρ−1) B)`` leaves ``ker [C; CA; …; CA^(ρ−1)]``
+    invariant, and its restriction to that subspace is the zero dynamics. The
+    kernel basis comes from a batched QR, so the ρ closed-loop eigenvalues at the
+    origin never have to be told apart from genuine zeros near the origin.
+    Returns ``(N, n_x − ρ)`` complex values, sorted (real part, then imaginary).
+    """
+    n = A.shape[-1]
+    rows = [C]
+    for _ in range(rho):
+        rows.append(np.einsum("...i,...ij->...j", rows[-1], A))
+    T_rho = np.stack(rows[:rho], axis=-2)  # (N, ρ, n)
+    c_a_rho = rows[rho]  # C A^ρ
+    hf = np.einsum("...i,...i->...", rows[rho - 1], B)
+    A_cl = A - np.einsum("...i,...j->...ij", B, c_a_rho) / hf[..., None, None]
+    if n == rho:
+        return np.zeros((*A.shape[:-2], 0), dtype=complex)
+    # Complete QR of T_ρᵀ: the last n − ρ columns of Q are an orthonormal basis
+    # of ker T_ρ (T_ρ has full row rank when ρ exists); three times faster than
+    # a stacked SVD for 10^6 small matrices.
+    q_full, _ = np.linalg.qr(np.swapaxes(T_rho, -1, -2), mode="complete")
+    basis = np.swapaxes(q_full[..., :, rho:], -1, -2)  # (N, n − ρ, n), orthonormal rows
+    Z = basis @ A_cl @ np.swapaxes(basis, -1, -2)  # stacked matmul beats a 3-operand einsum
+    return np.sort(np.linalg.eigvals(Z).astype(complex), axis=-1)
+
+
+# --------------------------------------------------------------------------- #
+# One unit
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True, eq=False)
+class Agent:
+    """A plant wrapped as a multi-integrator agent ``ξ^(r) = ν``.
+
+    Attributes
+    ----------
+    name : str or None
+        Generator name.
+    order : int
+        ``r = ρ + q``, the number of integrators seen from ``ν``.
+    relative_degree : int
+        ``ρ``, the plant's relative degree from ``u`` to ``P``.
+    input_integrators : int
+        ``q``, the number of input integrators appended.
+    A, B, E, C : numpy.ndarray
+        Extended system: ``ẋ_e = A x_e + B v + E d``, ``P = C x_e``.
+    x0 : numpy.ndarray
+        Extended rest state: the plant's, then ``u(0) = u0`` and zero
+        derivatives of ``u``.
+    state_names : tuple of str
+        Plant states, then ``"u"``, ``"u_dot"``, ``"u_dot2"``, …
+    T : numpy.ndarray
+        ``(r, n_e)`` matrix with rows ``C A^(k−1)``; ``ξ = T x_e + t_d d``.
+    t_d : numpy.ndarray
+        ``(r,)`` disturbance column: ``0`` then ``C A^(k−2) E`` for ``k ≥ 2``.
+    feedback_state : numpy.ndarray
+        ``C A^r`` (row of length ``n_e``).
+    feedback_d : float
+        ``C A^(r−1) E``.
+    hf_gain : float
+        High-frequency gain ``C A^(r−1) B`` (non-zero).
+    zeros : numpy.ndarray
+        Transmission zeros of the plant from ``u`` to ``P`` (python-control),
+        sorted; all have negative real part.
+    zero_dynamics_eigenvalues : numpy.ndarray
+        Eigenvalues of the zero dynamics computed independently with numpy;
+        they equal :attr:`zeros`.
+    plant : Plant
+        The plant that was wrapped.
+
+    Examples
+    --------
+    >>> from dispatch.plant import turbine_governor
+    >>> g1 = turbine_governor(dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
+    ...                            R=0.05, P0=30, d=30))
+    >>> a = wrap(g1, name="G1")
+    >>> a.order, a.relative_degree, a.state_names
+    (3, 2, ('P', 'X_e', 'omega', 'u'))
+    """
+
+    name: str | None
+    order: int
+    relative_degree: int
+    input_integrators: int
+    A: np.ndarray
+    B: np.ndarray
+    E: np.ndarray
+    C: np.ndarray
+    x0: np.ndarray
+    state_names: tuple[str, ...]
+    T: np.ndarray
+    t_d: np.ndarray
+    feedback_state: np.ndarray
+    feedback_d: float
+    hf_gain: float
+    zeros: np.ndarray
+    zero_dynamics_eigenvalues: np.ndarray
+    plant: Plant
+
+    def xi(self, x: np.ndarray, d: float | np.ndarray) -> np.ndarray:
+        """Integrator-chain coordinates ``ξ = T x + t_d d``.
+
+        Parameters
+        ----------
+        x : array_like, shape ``(..., n_e)``
+            Extended state(s), e.g. a trajectory with time along the first axis.
+        d : float or array_like, shape ``(...)``
+            Local demand (MW).
+
+        Returns
+        -------
+        numpy.ndarray, shape ``(..., r)``
+            ``ξ_1 = P``, ``ξ_2 = Ṗ``, …, ``ξ_r = P^(r−1)``.
+
+        Examples
+        --------
+        >>> from dispatch.plant import turbine_governor
+        >>> a = wrap(turbine_governor(dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
+        ...          H=4, R=0.05, P0=30, d=30)))
+        >>> a.xi(a.x0, 30.0).round(12).tolist()   # at rest: P = 30, no motion
+        [30.0, 0.0, 0.0]
+        """
+        x = np.asarray(x, dtype=float)
+        d = np.asarray(d, dtype=float)
+        return x @ self.T.T + d[..., None] * self.t_d
+
+    def linearizing_input(
+        self, x: np.ndarray, d: float | np.ndarray, nu: float | np.ndarray
+    ) -> float | np.ndarray:
+        """The input ``v`` that makes ``ξ^(r) = ν`` exactly.
+
+        ``v = (ν − C A^r x_e − C A^(r−1) E d) / (C A^(r−1) B)``.
+
+        Parameters
+        ----------
+        x : array_like, shape ``(..., n_e)``
+            Extended state(s).
+        d : float or array_like, shape ``(...)``
+            Local demand (MW).
+        nu : float or array_like, shape ``(...)``
+            Desired ``r``-th derivative of ``P`` (MW/s^r).
+
+        Returns
+        -------
+        float or numpy.ndarray, shape ``(...)``
+            The command ``v`` (for ``q = 1``, the rate of the load reference in MW/s).
+
+        Examples
+        --------
+        >>> from dispatch.plant import turbine_governor
+        >>> a = wrap(turbine_governor(dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
+        ...          H=4, R=0.05, P0=30, d=30)))
+        >>> abs(a.linearizing_input(a.x0, 30.0, 0.0)) < 1e-9   # rest stays rest
+        True
+        """
+        x = np.asarray(x, dtype=float)
+        v = (
+            np.asarray(nu, dtype=float)
+            - x @ self.feedback_state
+            - self.feedback_d * np.asarray(d, dtype=float)
+        ) / (self.hf_gain)
+        return float(v) if np.ndim(v) == 0 else v
+
+
+def _plant_zeros(plant: Plant, rho: int) -> np.ndarray:
+    """Transmission zeros from ``u`` to ``P`` by python-control, sorted.
+
+    Without slycot, python-control solves the pencil ``[A B; C 0] − λ[I 0; 0 0]``
+    by QZ and drops infinite eigenvalues; an infinite eigenvalue of multiplicity
+    ``ρ ≥ 2`` can come out numerically finite but huge, so only the ``n_x − ρ``
+    smallest in magnitude (the number of finite zeros of a SISO plant of
+    relative degree ``ρ``) are kept.
+    """
+    z = np.asarray(control.zeros(plant.sys[0, 0]), dtype=complex)
+    z = z[np.isfinite(z)]
+    keep = plant.A.shape[0] - rho
+    z = z[np.argsort(np.abs(z), kind="stable")][:keep]
+    return np.sort(z)
+
+
+def _zero_dynamics_single(A: np.ndarray, B: np.ndarray, C: np.ndarray, rho: int) -> np.ndarray:
+    """Zero-dynamics eigenvalues of one plant (kernel basis by scipy)."""
+    powers = [C @ np.linalg.matrix_power(A, k) for k in range(rho + 1)]
+    A_cl = A - np.outer(B, powers[rho]) / (powers[rho - 1] @ B)
+    basis = scipy.linalg.null_space(np.vstack(powers[:rho]))  # (n, n − ρ)
+    if basis.shape[1] == 0:
+        return np.zeros(0, dtype=complex)
+    return np.sort(np.linalg.eigvals(basis.T @ A_cl @ basis).astype(complex))
+
+
+def wrap(plant: Plant, input_integrators: int = 1, name: str | None = None) -> Agent:
+    """Wrap a plant as a multi-integrator agent by exact feedback linearization.
+
+    Parameters
+    ----------
+    plant : Plant
+        A SISO plant from ``u`` to ``P`` with the known constant disturbance ``d``.
+    input_integrators : int, default 1
+        ``q``: input integrators to append (1 = the load-reference motor
+        ``u̇ = v``; 0 = drive ``u`` directly).
+    name : str, optional
+        Generator name used in errors; defaults to ``plant.name``.
+
+    Returns
+    -------
+    Agent
+        Order ``r = ρ + q``; for the seed family ``ρ = 2``.
+
+    Raises
+    ------
+    ModelError
+        ``field="plant.model"``, naming the generator, when the high-frequency
+        gain is zero (``u`` does not reach ``P``), or a transmission zero has real
+        part ``≥ −1e-9`` (the message gives where the zero is).
+
+    Examples
+    --------
+    >>> from dispatch.plant import hydro_turbine, turbine_governor
+    >>> row = dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4, R=0.05, P0=30, d=30)
+    >>> a = wrap(turbine_governor(row), input_integrators=0)
+    >>> a.order, round(a.hf_gain, 6), a.zeros.round(6).tolist()
+    (2, 28.571429, [(-0.625+0j)])
+    >>> wrap(hydro_turbine(row), name="G1")
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.ModelError: generator 'G1', field 'plant.model': non-minimum-phase: transmission zero at +0.5 1/s; the zero dynamics are unstable, so exact linearization would destabilise the unit
+    """
+    q = _check_integrators(input_integrators)
+    name = plant.name if name is None else name
+    A, B, E, C = plant.A, plant.B, plant.E, plant.C
+    n = A.shape[0]
+
+    rho = int(_relative_degree(A, B, C))
+    if rho == 0:
+        raise _no_relative_degree_error(n, name)
+
+    zeros = _plant_zeros(plant, rho)
+    if np.any(zeros.real >= ZERO_REAL_MAX):
+        raise _unstable_zero_error(zeros, name)
+    zd = _zero_dynamics_single(A, B, C, rho)
+
+    r = rho + q
+    A_e, B_e, E_e, C_e = _extend(A, B, E, C, q)
+    # Rows C_e A_e^(k−1), k = 1..r+1, from explicit matrix powers (the batch
+    # version uses repeated products: two routes that the tests compare).
+    rows = [C_e @ np.linalg.matrix_power(A_e, k) for k in range(r + 1)]
+    T = np.vstack(rows[:r])
+    t_d = np.array([0.0] + [rows[k - 2] @ E_e for k in range(2, r + 1)])
+    x0 = np.concatenate([plant.x0, [plant.u0] if q else [], np.zeros(max(q - 1, 0))])
+    return Agent(
+        name=name,
+        order=r,
+        relative_degree=rho,
+        input_integrators=q,
+        A=_frozen(A_e),
+        B=_frozen(B_e),
+        E=_frozen(E_e),
+        C=_frozen(C_e),
+        x0=_frozen(x0),
+        state_names=tuple(plant.state_names) + tuple(_integrator_names(q)),
+        T=_frozen(T),
+        t_d=_frozen(t_d),
+        feedback_state=_frozen(rows[r]),
+        feedback_d=float(rows[r - 1] @ E_e),
+        hf_gain=float(rows[r - 1] @ B_e),
+        zeros=_frozen(zeros, complex),
+        zero_dynamics_eigenvalues=_frozen(zd, complex),
+        plant=plant,
+    )
+
+
+# --------------------------------------------------------------------------- #
+# Many units
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True, eq=False)
+class AgentBatch:
+    """Many units wrapped at once; the quantities of :class:`Agent`, stacked.
+
+    Attributes
+    ----------
+    names : tuple of str or None
+        Generator names.
+    order, relative_degree, input_integrators : int
+        Common to all units (a batch has one family, hence one ``ρ``).
+    A : numpy.ndarray
+        ``(N, n_e, n_e)``.
+    B, E, C, x0, feedback_state : numpy.ndarray
+        ``(N, n_e)``.
+    state_names : tuple of str
+        Names of the ``n_e`` extended states.
+    T : numpy.ndarray
+        ``(N, r, n_e)``.
+    t_d : numpy.ndarray
+        ``(N, r)``.
+    feedback_d, hf_gain : numpy.ndarray
+        ``(N,)``.
+    zero_dynamics_eigenvalues : numpy.ndarray
+        ``(N, n_x − ρ)`` complex, sorted per unit.
+
+    Examples
+    --------
+    >>> import pandas as pd
+    >>> from dispatch.plant import plant_matrices
+    >>> t = pd.DataFrame([dict(name=f"G{i}", T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
+    ...                        H=4, R=0.05, P0=30, d=30) for i in range(3)])
+    >>> ab = wrap_batch(plant_matrices(t))
+    >>> ab.T.shape, ab.order, len(ab)
+    ((3, 3, 4), 3, 3)
+    """
+
+    names: tuple[str, ...] | None
+    order: int
+    relative_degree: int
+    input_integrators: int
+    A: np.ndarray
+    B: np.ndarray
+    E: np.ndarray
+    C: np.ndarray
+    x0: np.ndarray
+    state_names: tuple[str, ...]
+    T: np.ndarray
+    t_d: np.ndarray
+    feedback_state: np.ndarray
+    feedback_d: np.ndarray
+    hf_gain: np.ndarray
+    zero_dynamics_eigenvalues: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.A.shape[0])
+
+    def xi(self, x: np.ndarray, d: float | np.ndarray) -> np.ndarray:
+        """Integrator-chain coordinates of every unit.
+
+        Parameters
+        ----------
+        x : array_like, shape ``(..., N, n_e)``
+            Extended states of the ``N`` units.
+        d : float or array_like, shape ``(N,)`` or ``(..., N)``
+            Local demands (MW).
+
+        Returns
+        -------
+        numpy.ndarray, shape ``(..., N, r)``
+
+        Examples
+        --------
+        >>> import pandas as pd
+        >>> from dispatch.plant import plant_matrices
+        >>> t = pd.DataFrame([dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
+        ...                        R=0.05, P0=30, d=30)] * 2)
+        >>> ab = wrap_batch(plant_matrices(t))
+        >>> ab.xi(ab.x0, [30.0, 30.0]).round(12).tolist()
+        [[30.0, 0.0, 0.0], [30.0, 0.0, 0.0]]
+        """
+        x = np.asarray(x, dtype=float)
+        d = np.asarray(d, dtype=float)
+        return np.einsum("...ni,nki->...nk", x, self.T) + d[..., None] * self.t_d
+
+    def linearizing_input(
+        self, x: np.ndarray, d: float | np.ndarray, nu: float | np.ndarray
+    ) -> np.ndarray:
+        """The inputs ``v`` that make ``ξ_i^(r) = ν_i`` exactly for every unit.
+
+        Parameters
+        ----------
+        x : array_like, shape ``(..., N, n_e)``
+            Extended states.
+        d : float or array_like, shape ``(N,)`` or ``(..., N)``
+            Local demands (MW).
+        nu : float or array_like, shape ``(N,)`` or ``(..., N)``
+            Desired ``r``-th derivatives of the powers.
+
+        Returns
+        -------
+        numpy.ndarray, shape ``(..., N)``
+
+        Examples
+        --------
+        >>> import numpy as np, pandas as pd
+        >>> from dispatch.plant import plant_matrices
+        >>> t = pd.DataFrame([dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
+        ...                        R=0.05, P0=30, d=30)] * 2)
+        >>> ab = wrap_batch(plant_matrices(t))
+        >>> bool(np.allclose(ab.linearizing_input(ab.x0, 30.0, 0.0), 0.0, atol=1e-9))
+        True
+        """
+        x = np.asarray(x, dtype=float)
+        fx = np.einsum("...ni,ni->...n", x, self.feedback_state)
+        return (np.asarray(nu, dtype=float) - fx - self.feedback_d * np.asarray(d)) / self.hf_gain
+
+
+def _unit_label(names: Sequence[str] | None, i: int) -> str | None:
+    return None if names is None else str(names[i])
+
+
+def wrap_batch(
+    batch: PlantBatch, input_integrators: int = 1, names: Sequence[str] | None = None
+) -> AgentBatch:
+    """Wrap every unit of a :class:`~dispatch.plant.PlantBatch` at once.
+
+    Same quantities as :func:`wrap`, built with einsum and broadcasting over the
+    leading unit axis (the only Python loops run over the chain length). The
+    zero check uses the zero-dynamics eigenvalues computed in batch (kernel of
+    ``[C; …; CA^(ρ−1)]`` by a stacked QR, then the output-zeroing closed loop
+    restricted to it), which agree with python-control's ``zeros`` unit by unit.
+
+    Parameters
+    ----------
+    batch : PlantBatch
+        Stacked plant matrices, e.g. from :func:`dispatch.plant.plant_matrices`.
+    input_integrators : int, default 1
+        ``q``, as in :func:`wrap`.
+    names : sequence of str, optional
+        Generator names for errors; defaults to ``batch.names``.
+
+    Returns
+    -------
+    AgentBatch
+
+    Raises
+    ------
+    ModelError
+        ``field="plant.model"``, naming the first offending generator (and how
+        many are affected), for a zero high-frequency gain, a relative degree that
+        differs between units, or a transmission zero with real part ``≥ −1e-9``.
+
+    Examples
+    --------
+    >>> import pandas as pd
+    >>> from dispatch.plant import plant_matrices
+    >>> t = pd.DataFrame([dict(name="G1", T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
+    ...                        H=4, R=0.05, P0=30, d=30)])
+    >>> ab = wrap_batch(plant_matrices(t), input_integrators=0)
+    >>> ab.order, ab.zero_dynamics_eigenvalues.round(6).tolist()
+    (2, [[(-0.625+0j)]])
+    >>> wrap_batch(plant_matrices(t, "hydro"))
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.ModelError: generator 'G1', field 'plant.model': non-minimum-phase: transmission zero at +0.5 1/s; the zero dynamics are unstable, so exact linearization would destabilise the unit
+    """
+    q = _check_integrators(input_integrators)
+    names = batch.names if names is None else tuple(str(n) for n in names)
+    A, B, E, C = batch.A, batch.B, batch.E, batch.C
+    N, n = A.shape[0], A.shape[-1]
+    if names is not None and len(names) != N:
+        raise ModelError(
+            f"{len(names)} names given for {N} units", field="agent.names", generator=None
+        )
+    if N == 0:
+        raise ModelError("the plant batch has no units", field=_FIELD)
+
+    rho_all = _relative_degree(A, B, C)
+    missing = np.flatnonzero(rho_all == 0)
+    if missing.size:
+        err = _no_relative_degree_error(n, _unit_label(names, int(missing[0])))
+        if missing.size > 1:
+            err = ModelError(
+                f"{err.reason} ({missing.size} units affected)",
+                field=_FIELD,
+                generator=err.generator,
+            )
+        raise err
+    rho = int(rho_all[0])
+    differ = np.flatnonzero(rho_all != rho)
+    if differ.size:
+        i = int(differ[0])
+        raise ModelError(
+            f"relative degree {int(rho_all[i])} differs from the batch's {rho}; "
+            "stacked agents need one common order (wrap such units separately)",
+            field=_FIELD,
+            generator=_unit_label(names, i),
+        )
+
+    zd = _zero_dynamics_batch(A, B, C, rho)
+    bad_units = np.flatnonzero((zd.real >= ZERO_REAL_MAX).any(axis=-1))
+    if bad_units.size:
+        i = int(bad_units[0])
+        err = _unstable_zero_error(zd[i], _unit_label(names, i))
+        if bad_units.size > 1:
+            err = ModelError(
+                f"{err.reason} ({bad_units.size} units affected)",
+                field=_FIELD,
+                generator=err.generator,
+            )
+        raise err
+
+    r = rho + q
+    A_e, B_e, E_e, C_e = _extend(A, B, E, C, q)
+    rows = [C_e]  # C_e A_e^k by repeated stacked products, k = 0..r
+    for _ in range(r):
+        rows.append(np.einsum("ni,nij->nj", rows[-1], A_e))
+    T = np.stack(rows[:r], axis=1)
+    t_d = np.zeros((N, r))
+    for k in range(2, r + 1):  # loop over the chain, not over units
+        t_d[:, k - 1] = np.einsum("ni,ni->n", rows[k - 2], E_e)
+    x0 = batch.x0
+    if q:
+        x0 = np.concatenate([x0, batch.u0[:, None], np.zeros((N, q - 1))], axis=1)
+    return AgentBatch(
+        names=names,
+        order=r,
+        relative_degree=rho,
+        input_integrators=q,
+        A=_frozen(A_e),
+        B=_frozen(B_e),
+        E=_frozen(E_e),
+        C=_frozen(C_e),
+        x0=_frozen(x0),
+        state_names=tuple(batch.state_names) + tuple(_integrator_names(q)),
+        T=_frozen(T),
+        t_d=_frozen(t_d),
+        feedback_state=_frozen(rows[r]),
+        feedback_d=_frozen(np.einsum("ni,ni->n", rows[r - 1], E_e)),
+        hf_gain=_frozen(np.einsum("ni,ni->n", rows[r - 1], B_e)),
+        zero_dynamics_eigenvalues=_frozen(zd, complex),
+    )

@@ -1,0 +1,368 @@
+"""Tests of dispatch.agent: exact wrapping as a multi-integrator agent (DESIGN 2.2)."""
+
+from __future__ import annotations
+
+import io
+
+import control
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.integrate import solve_ivp
+
+from dispatch.agent import Agent, AgentBatch, wrap, wrap_batch
+from dispatch.errors import DispatchError, ModelError
+from dispatch.plant import (
+    Plant,
+    PlantBatch,
+    build_plant,
+    hydro_turbine,
+    plant_matrices,
+    reheat_turbine,
+    turbine_governor,
+)
+
+SEED_CSV = """\
+name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max
+G1,0.35,0.10,1.0,1.0,5.0,4.0,0.05,5,12,1.0,30,30,20,30
+G2,0.30,0.12,1.1,1.1,4.0,3.5,0.04,8,10,0.5,35,45,45,50
+G3,0.28,0.08,0.9,0.9,3.0,2.8,0.03,6,11,0.8,20,28,25,35
+G4,0.40,0.11,1.2,1.2,4.5,4.2,0.06,9,11,0.7,35,40,30,40
+G5,0.43,0.90,0.8,0.8,3.5,3.0,0.04,7,13,1.1,22,33,20,30
+G6,0.35,0.10,1.0,1.0,5.0,4.0,0.05,8,14,0.6,28,25,20,37
+"""
+
+
+@pytest.fixture
+def seed() -> pd.DataFrame:
+    return pd.read_csv(io.StringIO(SEED_CSV))
+
+
+def _rows(table: pd.DataFrame):
+    return [row for _, row in table.iterrows()]
+
+
+def _synthetic_plant(A, B, E, C, x0=None, name="X1") -> Plant:
+    """A Plant built straight from matrices, for cases no family produces."""
+    A = np.asarray(A, float)
+    n = A.shape[0]
+    sys = control.ss(
+        A,
+        np.column_stack([B, E]),
+        np.atleast_2d(C),
+        np.zeros((1, 2)),
+        inputs=["u", "d"],
+        outputs=["P"],
+    )
+    return Plant(sys=sys, x0=np.zeros(n) if x0 is None else np.asarray(x0), u0=0.0, name=name)
+
+
+# --------------------------------------------------------------------------- #
+# Relative degree and structure
+# --------------------------------------------------------------------------- #
+
+
+def test_relative_degree_two_from_u_for_every_seed_unit(seed):
+    for row in _rows(seed):
+        p = turbine_governor(row)
+        assert p.C @ p.B == 0.0  # structurally zero: B only drives X_e
+        # CAB = K_m/(T_m T_e): one product of exact entries, a few ulps.
+        assert p.C @ p.A @ p.B == pytest.approx(row.K_m / (row.T_m * row.T_e), rel=1e-14)
+        a0 = wrap(p, input_integrators=0)
+        a1 = wrap(p)  # the load-reference motor is on by default
+        assert a0.relative_degree == a1.relative_degree == 2
+        assert (a0.order, a1.order) == (2, 3)
+        assert a0.hf_gain == pytest.approx(row.K_m / (row.T_m * row.T_e), rel=1e-14)
+        assert a1.hf_gain == pytest.approx(row.K_m / (row.T_m * row.T_e), rel=1e-14)
+
+
+def test_tiny_markov_parameter_counts_as_zero(seed):
+    # CB = 1e-17 against ‖C‖‖B‖ = 10: far below the relative tolerance, so the
+    # relative degree is still 2 (rounding noise must not make it 1).
+    p = turbine_governor(seed.iloc[0])
+    q = _synthetic_plant(p.A, p.B + np.array([1e-17, 0, 0]), p.E, p.C, x0=p.x0)
+    assert wrap(q).relative_degree == 2
+
+
+def test_extended_system_with_motor(seed):
+    p = turbine_governor(seed.iloc[3])
+    a = wrap(p, name="G4")
+    assert isinstance(a, Agent)
+    assert a.name == "G4"
+    assert a.input_integrators == 1
+    assert a.state_names == ("P", "X_e", "omega", "u")
+    np.testing.assert_array_equal(a.A[:3, :3], p.A)
+    np.testing.assert_array_equal(a.A[:3, 3], p.B)
+    np.testing.assert_array_equal(a.A[3], 0.0)
+    np.testing.assert_array_equal(a.B, [0, 0, 0, 1])
+    np.testing.assert_array_equal(a.E, np.append(p.E, 0.0))
+    np.testing.assert_array_equal(a.C, [1, 0, 0, 0])
+    np.testing.assert_array_equal(a.x0, np.append(p.x0, p.u0))
+    assert a.T.shape == (3, 4) and a.t_d.shape == (3,) and a.feedback_state.shape == (4,)
+
+
+def test_chain_of_two_integrators(seed):
+    p = turbine_governor(seed.iloc[0])
+    a = wrap(p, input_integrators=2)
+    assert a.order == 4
+    assert a.state_names == ("P", "X_e", "omega", "u", "u_dot")
+    np.testing.assert_array_equal(a.x0, [*p.x0, p.u0, 0.0])
+    assert wrap(p, input_integrators=3).state_names[-3:] == ("u", "u_dot", "u_dot2")
+
+
+def test_coordinates_are_derivatives_of_power(seed):
+    # ξ_(k+1) = dξ_k/dt along any trajectory: check T A_e = shifted T and the
+    # disturbance column, i.e. the defining identities of the coordinates.
+    for q in (0, 1, 2):
+        for row in _rows(seed):
+            a = wrap(reheat_turbine(row), input_integrators=q)
+            r = a.order
+            np.testing.assert_allclose(a.T[1:], a.T[:-1] @ a.A, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(a.t_d[1:], a.T[:-1] @ a.E, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(a.T[:-1] @ a.B, 0.0, atol=1e-12)
+            assert a.T[r - 1] @ a.B == pytest.approx(a.hf_gain)
+            np.testing.assert_allclose(a.feedback_state, a.T[r - 1] @ a.A, rtol=1e-12)
+            assert a.feedback_d == pytest.approx(a.T[r - 1] @ a.E, rel=1e-12, abs=1e-15)
+
+
+def test_disturbance_enters_the_coordinates_for_long_chains(seed):
+    # The seed family has CE = CAE = 0 but CA²E ≠ 0, so the d-term shows up in
+    # ξ_4 (r = 4) and in the feedback for r = 3: the wrapping must carry it.
+    row = seed.iloc[0]
+    a3 = wrap(turbine_governor(row), input_integrators=1)
+    a4 = wrap(turbine_governor(row), input_integrators=2)
+    np.testing.assert_array_equal(a3.t_d, 0.0)
+    ca2e = row.K_m * row.K_e / (2 * row.H * row.R * row.T_m * row.T_e)
+    assert a3.feedback_d == pytest.approx(ca2e, rel=1e-12)
+    assert a4.t_d[3] == pytest.approx(ca2e, rel=1e-12)
+
+
+def test_xi_and_linearizing_input_broadcast(seed):
+    a = wrap(turbine_governor(seed.iloc[1]))
+    xs = np.vstack([a.x0, 2 * a.x0, 0 * a.x0])
+    xi = a.xi(xs, 45.0)
+    assert xi.shape == (3, 3)
+    np.testing.assert_allclose(xi[1], a.T @ (2 * a.x0) + a.t_d * 45.0, rtol=1e-12, atol=1e-9)
+    v = a.linearizing_input(xs, 45.0, np.array([0.0, 1.0, 2.0]))
+    assert v.shape == (3,)
+    assert isinstance(a.linearizing_input(a.x0, 45.0, 0.0), float)
+
+
+# --------------------------------------------------------------------------- #
+# Exactness of the wrapping: simulate the plant and the integrator chain
+# --------------------------------------------------------------------------- #
+
+
+def _nu(t):
+    return np.sin(t) + 0.5 * np.cos(0.7 * t)
+
+
+@pytest.mark.parametrize("family", ["turbine-governor", "reheat"])
+@pytest.mark.parametrize("q", [0, 1, 2])
+def test_linearizing_feedback_is_exact(seed, family, q):
+    for row in _rows(seed)[:3] + _rows(seed)[4:5]:  # G5 has the odd T_e = 0.90
+        a = wrap(build_plant(family, row), input_integrators=q)
+        r, ne, d = a.order, a.A.shape[0], float(row.d)  # d ≠ P0 for most units
+
+        def rhs(t, z, a=a, ne=ne, r=r, d=d):
+            x, xi = z[:ne], z[ne:]
+            nu = _nu(t)
+            v = a.linearizing_input(x, d, nu)
+            dx = a.A @ x + a.B * v + a.E * d
+            dxi = np.append(xi[1:], nu)  # the chain ξ^(r) = ν
+            return np.concatenate([dx, dxi])
+
+        z0 = np.concatenate([a.x0, a.xi(a.x0, d)])
+        sol = solve_ivp(rhs, (0.0, 10.0), z0, method="DOP853", rtol=1e-10, atol=1e-12)
+        assert sol.success
+        x, xi_chain = sol.y[:ne].T, sol.y[ne:].T
+        P = x @ a.C
+        # Both are integrated to rtol 1e-10 over ~10 s with stable zero
+        # dynamics; 1e-7 relative to the power's size leaves ample margin.
+        scale = np.max(np.abs(P))
+        np.testing.assert_allclose(P, xi_chain[:, 0], rtol=0, atol=1e-7 * scale)
+        # All the coordinates, not only P, follow the chain.
+        xi_plant = a.xi(x, d)
+        for k in range(r):
+            s = max(1.0, np.max(np.abs(xi_chain[:, k])))
+            np.testing.assert_allclose(xi_plant[:, k], xi_chain[:, k], rtol=0, atol=1e-7 * s)
+
+
+# --------------------------------------------------------------------------- #
+# Zero dynamics
+# --------------------------------------------------------------------------- #
+
+
+def test_seed_zeros_are_real_negative_and_equal_minus_d_over_2h(seed):
+    for row in _rows(seed):
+        a = wrap(turbine_governor(row))
+        # 3 states, ρ = 2: exactly one zero; it is the swing pole −D/(2H)
+        # (with P ≡ 0 the swing equation is the only motion left).
+        assert a.zeros.shape == (1,)
+        z = a.zeros[0]
+        assert abs(z.imag) < 1e-12 and z.real < 0
+        assert z.real == pytest.approx(-row.D / (2 * row.H), rel=1e-9)
+        np.testing.assert_allclose(a.zero_dynamics_eigenvalues, a.zeros, rtol=1e-9)
+
+
+def test_reheat_zeros(seed):
+    for row in _rows(seed):
+        a = wrap(reheat_turbine(row, F_hp=0.3, T_rh=7.0))
+        expected = np.sort(np.array([-row.D / (2 * row.H), -1 / (0.3 * 7.0)], dtype=complex))
+        # QZ on a well-scaled 5×5 pencil: accurate to ~1e-12; 1e-9 is safe.
+        np.testing.assert_allclose(a.zeros, expected, rtol=1e-9)
+        np.testing.assert_allclose(a.zero_dynamics_eigenvalues, expected, rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("family", "options"), [("turbine-governor", {}), ("reheat", {}), ("reheat", {"F_hp": 0.5})]
+)
+def test_batch_zero_dynamics_equal_python_control_zeros(seed, family, options):
+    ab = wrap_batch(plant_matrices(seed, family=family, **options))
+    for i, row in enumerate(_rows(seed)):
+        zeros = np.sort(np.asarray(control.zeros(build_plant(family, row, **options).sys[0, 0])))
+        np.testing.assert_allclose(ab.zero_dynamics_eigenvalues[i], zeros, rtol=1e-9)
+
+
+# --------------------------------------------------------------------------- #
+# Refusals
+# --------------------------------------------------------------------------- #
+
+
+def test_hydro_refused_with_location_of_the_zero(seed):
+    with pytest.raises(ModelError) as info:
+        wrap(hydro_turbine(seed.iloc[0]), input_integrators=1, name="G1")
+    err = info.value
+    assert isinstance(err, DispatchError)
+    assert err.generator == "G1" and err.field == "plant.model"
+    msg = str(err)
+    assert "G1" in msg and "non-minimum-phase" in msg
+    assert "+0.5 1/s" in msg  # T_w = 2 s: the penstock zero at +1/T_w
+    assert "-0.625" not in msg  # the stable zero is not blamed
+
+
+def test_hydro_refused_in_batch(seed):
+    with pytest.raises(ModelError) as info:
+        wrap_batch(plant_matrices(seed, family="hydro", T_w=4.0))
+    assert info.value.generator == "G1"
+    assert "+0.25 1/s" in str(info.value)
+    assert "6 units affected" in str(info.value)
+
+
+def test_name_defaults_to_the_plant_name(seed):
+    with pytest.raises(ModelError) as info:
+        wrap(hydro_turbine(seed.iloc[2]))
+    assert info.value.generator == "G3"
+
+
+def test_undamped_unit_refused_as_marginal(seed):
+    # D = 0 puts the zero −D/(2H) on the imaginary axis.
+    row = seed.iloc[0].copy()
+    row["D"] = 0.0
+    with pytest.raises(ModelError, match="marginal") as info:
+        wrap(turbine_governor(row))
+    assert info.value.generator == "G1"
+    table = seed.copy()
+    table.loc[4, "D"] = 0.0
+    with pytest.raises(ModelError, match="marginal") as info:
+        wrap_batch(plant_matrices(table))
+    assert info.value.generator == "G5"
+
+
+def test_zero_high_frequency_gain_refused(seed):
+    p = turbine_governor(seed.iloc[0])
+    for B, C in [(np.zeros(3), p.C), (p.B, np.zeros(3))]:
+        with pytest.raises(ModelError, match="high-frequency gain") as info:
+            wrap(_synthetic_plant(p.A, B, p.E, C, name="X1"))
+        assert info.value.generator == "X1" and info.value.field == "plant.model"
+    # An output the input cannot reach: P decoupled from the governor.
+    A = p.A.copy()
+    A[0, 1] = 0.0
+    A[0, 2] = 0.0
+    with pytest.raises(ModelError, match="does not reach"):
+        wrap(_synthetic_plant(A, p.B, p.E, p.C), name="X2")
+
+
+def test_zero_high_frequency_gain_refused_in_batch(seed):
+    b = plant_matrices(seed)
+    B = b.B.copy()
+    B[2] = 0.0
+    broken = PlantBatch(
+        A=b.A, B=B, E=b.E, C=b.C, x0=b.x0, u0=b.u0, state_names=b.state_names, names=b.names
+    )
+    with pytest.raises(ModelError, match="high-frequency gain") as info:
+        wrap_batch(broken)
+    assert info.value.generator == "G3"
+
+
+def test_mixed_relative_degree_refused_in_batch(seed):
+    tg, hy = plant_matrices(seed.iloc[:2]), plant_matrices(seed.iloc[2:3], family="hydro")
+    mixed = PlantBatch(
+        *(np.concatenate([getattr(tg, k), getattr(hy, k)]) for k in "A B E C x0 u0".split()),
+        state_names=tg.state_names,
+        names=("G1", "G2", "G3"),
+    )
+    with pytest.raises(ModelError, match="relative degree 1 differs") as info:
+        wrap_batch(mixed)
+    assert info.value.generator == "G3"
+
+
+def test_negative_integrators_refused(seed):
+    p = turbine_governor(seed.iloc[0])
+    with pytest.raises(ModelError):
+        wrap(p, input_integrators=-1)
+    with pytest.raises(ModelError):
+        wrap(p, input_integrators=1.5)  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- #
+# Batch wrapping against the per-unit wrapping
+# --------------------------------------------------------------------------- #
+
+
+@pytest.mark.parametrize("family", ["turbine-governor", "reheat"])
+@pytest.mark.parametrize("q", [0, 1, 2])
+def test_batch_equals_per_unit_wrap(seed, family, q):
+    ab = wrap_batch(plant_matrices(seed, family=family), input_integrators=q)
+    assert isinstance(ab, AgentBatch)
+    assert len(ab) == len(seed) and ab.names == tuple(seed["name"])
+    for i, row in enumerate(_rows(seed)):
+        a = wrap(build_plant(family, row), input_integrators=q)
+        assert (ab.order, ab.relative_degree, ab.input_integrators) == (
+            a.order,
+            a.relative_degree,
+            a.input_integrators,
+        )
+        assert ab.state_names == a.state_names
+        # Matrix powers vs repeated products: equal up to rounding (entries up
+        # to ~1e5 for r = 4, hence the scale-aware absolute floor).
+        for k in ["A", "B", "E", "C", "x0", "T", "t_d", "feedback_state"]:
+            mine, theirs = getattr(ab, k)[i], getattr(a, k)
+            atol = 1e-12 * max(1.0, np.max(np.abs(theirs)))
+            np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=atol, err_msg=k)
+        assert ab.feedback_d[i] == pytest.approx(a.feedback_d, rel=1e-12, abs=1e-12)
+        assert ab.hf_gain[i] == pytest.approx(a.hf_gain, rel=1e-12)
+        np.testing.assert_allclose(ab.zero_dynamics_eigenvalues[i], a.zeros, rtol=1e-9)
+
+
+def test_batch_xi_and_input_match_per_unit(seed):
+    ab = wrap_batch(plant_matrices(seed))
+    rng = np.random.default_rng(0)
+    x = ab.x0 + rng.normal(size=ab.x0.shape)
+    d = seed["d"].to_numpy(float)
+    nu = rng.normal(size=len(seed))
+    xi, v = ab.xi(x, d), ab.linearizing_input(x, d, nu)
+    assert xi.shape == (6, 3) and v.shape == (6,)
+    for i, row in enumerate(_rows(seed)):
+        a = wrap(turbine_governor(row))
+        np.testing.assert_allclose(xi[i], a.xi(x[i], d[i]), rtol=1e-12, atol=1e-12)
+        assert v[i] == pytest.approx(a.linearizing_input(x[i], d[i], nu[i]), rel=1e-12)
+
+
+def test_batch_on_a_large_table(seed):
+    big = pd.concat([seed] * 5_000, ignore_index=True)  # 30 000 units
+    ab = wrap_batch(plant_matrices(big))
+    assert ab.T.shape == (30_000, 3, 4)
+    # Copies of G1 every sixth row: the same zero, to rounding.
+    z = ab.zero_dynamics_eigenvalues[::6, 0]
+    np.testing.assert_allclose(z, np.full(z.shape, -0.625 + 0j), rtol=1e-12)

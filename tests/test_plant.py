@@ -1,0 +1,314 @@
+"""Tests of dispatch.plant: the generator models of DESIGN 2.1 and their variants."""
+
+from __future__ import annotations
+
+import io
+
+import control
+import numpy as np
+import pandas as pd
+import pytest
+
+from dispatch.errors import ModelError
+from dispatch.plant import (
+    PLANT_FAMILIES,
+    Plant,
+    PlantBatch,
+    build_plant,
+    hydro_turbine,
+    plant_matrices,
+    reheat_turbine,
+    turbine_governor,
+)
+
+SEED_CSV = """\
+name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max
+G1,0.35,0.10,1.0,1.0,5.0,4.0,0.05,5,12,1.0,30,30,20,30
+G2,0.30,0.12,1.1,1.1,4.0,3.5,0.04,8,10,0.5,35,45,45,50
+G3,0.28,0.08,0.9,0.9,3.0,2.8,0.03,6,11,0.8,20,28,25,35
+G4,0.40,0.11,1.2,1.2,4.5,4.2,0.06,9,11,0.7,35,40,30,40
+G5,0.43,0.90,0.8,0.8,3.5,3.0,0.04,7,13,1.1,22,33,20,30
+G6,0.35,0.10,1.0,1.0,5.0,4.0,0.05,8,14,0.6,28,25,20,37
+"""
+
+S_BASE = 100.0
+W0 = 2 * np.pi * 50
+
+
+@pytest.fixture
+def seed() -> pd.DataFrame:
+    return pd.read_csv(io.StringIO(SEED_CSV))
+
+
+def _rows(table: pd.DataFrame):
+    return [row for _, row in table.iterrows()]
+
+
+# --------------------------------------------------------------------------- #
+# The seed family against DESIGN 2.1
+# --------------------------------------------------------------------------- #
+
+
+def test_g1_matrices_equal_design_equations_entry_by_entry(seed):
+    p = turbine_governor(seed.iloc[0])
+    # Hand-computed for G1 (T_m=0.35, T_e=0.1, K_m=K_e=1, D=5, H=4, R=0.05),
+    # S_base = 100, w0 = 100π:  K_e S/(R w0 T_e) = 100/(0.05·100π·0.1) = 200/π,
+    # w0/(2 H S) = 100π/800 = π/8, D/(2H) = 5/8.
+    A_hand = np.array(
+        [
+            [-1 / 0.35, 1 / 0.35, 0.0],
+            [0.0, -10.0, -200 / np.pi],
+            [np.pi / 8, 0.0, -5 / 8],
+        ]
+    )
+    # Entries are a handful of floating-point operations: agree to a few ulps.
+    np.testing.assert_allclose(p.A, A_hand, rtol=1e-14, atol=0)
+    np.testing.assert_array_equal(p.B, [0.0, 10.0, 0.0])
+    np.testing.assert_allclose(p.E, [0.0, 0.0, -np.pi / 8], rtol=1e-14, atol=0)
+    np.testing.assert_array_equal(p.C, [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(p.sys.D), np.zeros((1, 2)))
+
+
+def test_seed_family_names_and_dimensions(seed):
+    p = turbine_governor(seed.iloc[1])
+    assert isinstance(p, Plant)
+    assert p.sys.state_labels == ["P", "X_e", "omega"]
+    assert p.sys.input_labels == ["u", "d"]
+    assert p.sys.output_labels == ["P"]
+    assert p.A.shape == (3, 3)
+    assert p.B.shape == p.E.shape == p.C.shape == p.x0.shape == (3,)
+    assert p.name == "G2"
+    assert p.family == "turbine-governor"
+
+
+def test_rest_state_values(seed):
+    for row in _rows(seed):
+        p = turbine_governor(row)
+        np.testing.assert_array_equal(p.x0, [row.P0, row.P0 / row.K_m, 0.0])
+        assert p.u0 == row.P0 / row.K_m
+
+
+@pytest.mark.parametrize("family", sorted(PLANT_FAMILIES))
+def test_rest_state_is_equilibrium_when_demand_equals_power(seed, family):
+    for row in _rows(seed):
+        p = build_plant(family, row)
+        xdot = p.A @ p.x0 + p.B * p.u0 + p.E * row.P0
+        # Cancellation of terms of size ‖A‖·P0 ≈ 64·50: a few ulps of 3e3.
+        np.testing.assert_allclose(xdot, 0.0, atol=1e-11)
+
+
+def test_rest_state_is_not_equilibrium_with_table_demand(seed):
+    # G2 has d = 45 ≠ P0 = 35: the frequency must start to fall (dω/dt < 0).
+    row = seed.iloc[1]
+    p = turbine_governor(row)
+    xdot = p.A @ p.x0 + p.B * p.u0 + p.E * row.d
+    assert xdot[2] == pytest.approx(W0 / (2 * row.H) * (row.P0 - row.d) / S_BASE, rel=1e-14)
+    assert xdot[2] < 0
+
+
+def test_power_base_and_speed_are_parameters(seed):
+    p = turbine_governor(seed.iloc[0], s_base_mva=50.0, w0_rad_s=2 * np.pi * 60)
+    assert p.A[1, 2] == pytest.approx(-1.0 * 50 / (0.05 * 2 * np.pi * 60 * 0.1), rel=1e-14)
+    assert p.A[2, 0] == pytest.approx(2 * np.pi * 60 / (8 * 50), rel=1e-14)
+
+
+# --------------------------------------------------------------------------- #
+# Transfer functions against the textbook forms (an independent route)
+# --------------------------------------------------------------------------- #
+
+
+def _closed_loop_tf(s, row, turbine):
+    """P/u of governor → turbine → swing with droop feedback, from block diagrams."""
+    governor = 1 / (1 + s * row.T_e)
+    droop = row.K_e * S_BASE / (row.R * W0)
+    swing = (W0 / (2 * row.H * S_BASE)) / (s + row.D / (2 * row.H))
+    forward = governor * turbine
+    return forward / (1 + forward * droop * swing)
+
+
+def _state_space_tf(p: Plant, s):
+    n = p.A.shape[0]
+    return p.C @ np.linalg.solve(s * np.eye(n) - p.A, p.B)
+
+
+S_POINTS = [0.3j, 1.0 + 2.0j, 5.0j, -0.2 + 0.7j, 20.0]
+
+
+def test_seed_transfer_function(seed):
+    for row in _rows(seed):
+        p = turbine_governor(row)
+        for s in S_POINTS:
+            turbine = row.K_m / (1 + s * row.T_m)
+            # Well-conditioned 3×3 solves: agreement to ~1e-13 relative.
+            assert _state_space_tf(p, s) == pytest.approx(
+                _closed_loop_tf(s, row, turbine), rel=1e-11
+            )
+
+
+def test_reheat_transfer_function_is_kundurs(seed):
+    F_hp, T_rh = 0.3, 7.0
+    for row in _rows(seed):
+        p = reheat_turbine(row, F_hp=F_hp, T_rh=T_rh)
+        for s in S_POINTS:
+            turbine = row.K_m * (1 + s * F_hp * T_rh) / ((1 + s * row.T_m) * (1 + s * T_rh))
+            assert _state_space_tf(p, s) == pytest.approx(
+                _closed_loop_tf(s, row, turbine), rel=1e-11
+            )
+
+
+def test_hydro_transfer_function_is_the_penstock(seed):
+    T_w = 2.0
+    for row in _rows(seed):
+        p = hydro_turbine(row, T_w=T_w)
+        for s in S_POINTS:
+            turbine = row.K_m * (1 - T_w * s) / (1 + 0.5 * T_w * s)
+            assert _state_space_tf(p, s) == pytest.approx(
+                _closed_loop_tf(s, row, turbine), rel=1e-11
+            )
+
+
+def test_reheat_structure(seed):
+    p = reheat_turbine(seed.iloc[0])
+    assert p.state_names == ("P_ch", "P_rh", "X_e", "omega")
+    assert p.sys.output_labels == ["P"]
+    np.testing.assert_array_equal(p.C, [0.3, 0.7, 0.0, 0.0])
+    np.testing.assert_array_equal(p.x0, [30.0, 30.0, 30.0, 0.0])
+    # Minimum phase for typical data: zeros −1/(F_hp T_rh) and −D/(2H).
+    z = np.sort(control.zeros(p.sys[0, 0]).real)
+    np.testing.assert_allclose(z, [-0.625, -1 / 2.1], rtol=1e-9)
+
+
+def test_hydro_has_right_half_plane_zero(seed):
+    p = hydro_turbine(seed.iloc[0], T_w=4.0)
+    z = np.sort(control.zeros(p.sys[0, 0]).real)
+    np.testing.assert_allclose(z, [-0.625, 0.25], rtol=1e-9)
+    # Water hammer: the instantaneous response to u has the wrong sign.
+    assert p.C @ p.B == pytest.approx(-2 * 1.0 / 0.1)
+
+
+# --------------------------------------------------------------------------- #
+# Registry and errors
+# --------------------------------------------------------------------------- #
+
+
+def test_registry():
+    assert PLANT_FAMILIES == {
+        "turbine-governor": turbine_governor,
+        "reheat": reheat_turbine,
+        "hydro": hydro_turbine,
+    }
+
+
+def test_unknown_family_refused(seed):
+    with pytest.raises(ModelError) as info:
+        build_plant("gas-turbine", seed.iloc[0])
+    err = info.value
+    assert err.field == "plant.model"
+    for known in PLANT_FAMILIES:
+        assert known in str(err)
+    with pytest.raises(ModelError, match="known families"):
+        plant_matrices(seed, family="gas-turbine")
+
+
+def test_build_plant_passes_options(seed):
+    p = build_plant("reheat", seed.iloc[0], F_hp=0.25, T_rh=5.0, s_base_mva=200.0)
+    np.testing.assert_array_equal(p.C, [0.25, 0.75, 0.0, 0.0])
+    assert p.A[1, 1] == -1 / 5.0
+
+
+def test_missing_parameter_refused():
+    row = dict(name="G9", T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4, R=0.05, P0=30)
+    with pytest.raises(ModelError) as info:
+        turbine_governor(row)
+    assert info.value.field == "d"
+    assert info.value.generator == "G9"
+
+
+@pytest.mark.parametrize("key", ["T_m", "T_e", "K_m", "H", "R"])
+def test_non_positive_parameter_refused(seed, key):
+    row = seed.iloc[2].copy()
+    row[key] = 0.0
+    with pytest.raises(ModelError, match="positive") as info:
+        turbine_governor(row)
+    assert info.value.field == key and info.value.generator == "G3"
+    table = seed.copy()
+    table.loc[2, key] = -1.0
+    with pytest.raises(ModelError, match="positive") as info:
+        plant_matrices(table)
+    assert info.value.generator == "G3"
+
+
+def test_non_finite_parameter_refused(seed):
+    row = seed.iloc[0].copy()
+    row["D"] = np.nan
+    with pytest.raises(ModelError, match="finite"):
+        turbine_governor(row)
+
+
+def test_bad_family_options_refused(seed):
+    with pytest.raises(ModelError, match="F_hp"):
+        reheat_turbine(seed.iloc[0], F_hp=1.5)
+    with pytest.raises(ModelError, match="T_w"):
+        hydro_turbine(seed.iloc[0], T_w=0.0)
+    with pytest.raises(ModelError, match="do not apply"):
+        plant_matrices(seed, family="turbine-governor", T_w=1.0)
+
+
+def test_plant_is_immutable(seed):
+    p = turbine_governor(seed.iloc[0])
+    with pytest.raises(ValueError):
+        p.x0[0] = 1.0
+    with pytest.raises(AttributeError):
+        p.u0 = 3.0  # type: ignore[misc]
+
+
+# --------------------------------------------------------------------------- #
+# Batch builder against the per-row builders
+# --------------------------------------------------------------------------- #
+
+
+@pytest.mark.parametrize(
+    ("family", "options"),
+    [
+        ("turbine-governor", {}),
+        ("reheat", {}),
+        ("reheat", {"F_hp": 0.2, "T_rh": 9.0}),
+        ("hydro", {"T_w": 1.5}),
+    ],
+)
+def test_batch_equals_per_row_builders(seed, family, options):
+    batch = plant_matrices(
+        seed, family=family, s_base_mva=120.0, w0_rad_s=2 * np.pi * 60, **options
+    )
+    assert isinstance(batch, PlantBatch)
+    assert len(batch) == len(seed)
+    assert batch.names == tuple(seed["name"])
+    assert batch.family == family
+    for i, row in enumerate(_rows(seed)):
+        p = build_plant(family, row, s_base_mva=120.0, w0_rad_s=2 * np.pi * 60, **options)
+        assert batch.state_names == p.state_names
+        # Same formulas evaluated elementwise: equal to rounding (1e-12 relative).
+        for mine, theirs in [
+            (batch.A[i], p.A),
+            (batch.B[i], p.B),
+            (batch.E[i], p.E),
+            (batch.C[i], p.C),
+            (batch.x0[i], p.x0),
+        ]:
+            np.testing.assert_allclose(mine, theirs, rtol=1e-12, atol=1e-12)
+        assert batch.u0[i] == pytest.approx(p.u0, rel=1e-12)
+
+
+def test_batch_shapes_on_a_large_table(seed):
+    big = pd.concat([seed] * 20_000, ignore_index=True)  # 120 000 units
+    batch = plant_matrices(big, family="reheat")
+    assert batch.A.shape == (120_000, 4, 4)
+    assert batch.B.shape == batch.E.shape == batch.C.shape == batch.x0.shape == (120_000, 4)
+    assert batch.u0.shape == (120_000,)
+    np.testing.assert_array_equal(batch.A[6], batch.A[0])
+    assert not batch.A.flags.writeable
+
+
+def test_batch_without_name_column(seed):
+    batch = plant_matrices(seed.drop(columns="name"))
+    assert batch.names is None
