@@ -1577,3 +1577,76 @@ def boundary_layer_spectrum(
         conserved=_readonly(ev[[zero]]),
         max_real_part=float(rest.real.max()),
     )
+
+
+BUILDERS = {
+    "ring-plus-skip": ring_plus_skip,
+    "directed-ring": directed_ring,
+    "complete": complete,
+    "path": path,
+    "random-hamiltonian-cycles": random_hamiltonian_cycles,
+}
+
+
+def from_spec(spec: Mapping[str, Any] | None, nodes: Sequence[str]) -> Digraph:
+    """The checked digraph a scenario's ``"graph"`` section describes.
+
+    Parameters
+    ----------
+    spec : dict or None
+        None: :func:`default_graph`. ``{"builder": name, **options}`` with a name of
+        :data:`BUILDERS` (options such as ``"cycles"`` and ``"seed"``), or
+        ``{"edges": [[i, j, w], ...]}`` (``w_ij``: i receives from j; nodes by name
+        or index), or ``{"weights": N×N matrix}``.
+    nodes : sequence of str
+        The players' names, in order.
+
+    Raises
+    ------
+    GraphError
+        An unknown builder or option, a graph of the wrong size, an unbalanced
+        or not strongly connected graph (naming the nodes).
+
+    Examples
+    --------
+    >>> from_spec({"builder": "directed-ring"}, ["a", "b", "c"]).n_edges
+    3
+    """
+    names = tuple(str(x) for x in nodes)
+    if spec is None:
+        return default_graph(len(names), nodes=names).check()
+    if not isinstance(spec, Mapping):
+        raise GraphError("the graph must be an object", field="graph")
+    keys = set(spec)
+    if "builder" in keys:
+        name = spec["builder"]
+        if name not in BUILDERS:
+            raise GraphError(
+                f"unknown builder {name!r}; known: {', '.join(sorted(BUILDERS))}",
+                field="graph.builder",
+            )
+        options = {k: v for k, v in spec.items() if k != "builder"}
+        try:
+            graph = BUILDERS[name](len(names), nodes=names, **options)
+        except TypeError as exc:
+            raise GraphError(f"bad option for builder {name!r}: {exc}", field="graph") from exc
+    elif "edges" in keys:
+        extra = keys - {"edges", "nodes"}
+        if extra:
+            raise GraphError(f"unknown key {sorted(extra)[0]!r}", field="graph")
+        graph = Digraph.from_edges(spec["edges"], names)
+    elif "weights" in keys:
+        try:
+            W = np.asarray(spec["weights"], dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise GraphError(f"weights must be a numeric matrix: {exc}", field="graph.weights") from exc
+        if W.shape != (len(names), len(names)):
+            raise GraphError(
+                f"weights of shape {W.shape} for {len(names)} players", field="graph.weights"
+            )
+        graph = Digraph.from_matrix(W, nodes=names)
+    else:
+        raise GraphError("give a builder, edges or weights", field="graph")
+    if graph.n_nodes != len(names):
+        raise GraphError(f"graph has {graph.n_nodes} nodes for {len(names)} players", field="graph")
+    return graph.check()

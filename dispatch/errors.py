@@ -1,0 +1,72 @@
+"""Typed exceptions of ``dispatch``.
+
+Every error raised on bad input is a :class:`DispatchError`. Errors about a
+particular value carry the field (column, option or path), the generator (or
+graph node) and the reason, so that the command line and the HTTP service can
+report them without a traceback.
+"""
+
+from __future__ import annotations
+
+
+class DispatchError(ValueError):
+    """Base class of every input error raised by ``dispatch``.
+
+    Parameters
+    ----------
+    reason : str
+        Why the input is wrong, in plain words.
+    field : str, optional
+        The column, option or dotted path of the offending value.
+    generator : str, optional
+        The name of the offending generator (or graph node).
+    """
+
+    def __init__(self, reason: str, *, field: str | None = None, generator: str | None = None):
+        self.reason = reason
+        self.field = field
+        self.generator = generator
+        super().__init__(self._compose())
+
+    def _compose(self) -> str:
+        where = []
+        if self.generator is not None:
+            where.append(f"generator {self.generator!r}")
+        if self.field is not None:
+            where.append(f"field {self.field!r}")
+        return f"{', '.join(where)}: {self.reason}" if where else self.reason
+
+
+class TableError(DispatchError):
+    """A generator table is malformed: a missing column, a bad or missing value."""
+
+
+class ScenarioError(DispatchError):
+    """A scenario file or body is malformed, or names an unknown scenario."""
+
+
+class InfeasibleError(DispatchError):
+    """The coupled constraints cannot be met inside the units' limits.
+
+    For the demand balance the message gives ``Σ p_min``, ``Σ d`` and ``Σ p_max``.
+    """
+
+
+class GraphError(DispatchError):
+    """A communication graph is unbalanced, not strongly connected or mis-sized."""
+
+
+class ModelError(DispatchError):
+    """A plant model cannot be wrapped as a multi-integrator agent.
+
+    Raised for unstable zero dynamics (non-minimum-phase plants), a zero
+    high-frequency gain, or an output that the input does not reach.
+    """
+
+
+class GainError(DispatchError):
+    """Controller gains (k, alpha, epsilon, order) are invalid."""
+
+
+class SolverError(DispatchError):
+    """A numerical solver failed to converge; the cause is chained."""

@@ -1,0 +1,189 @@
+"""Plots of a simulation: the paper's Figs. 2–4 and the physical quantities.
+
+Each function takes a :class:`~dispatch.result.SimulationResult` and an
+optional matplotlib ``Axes`` and returns the ``Axes``, so they compose in
+notebooks; :func:`save_all` writes every plot that applies as PNG.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+
+__all__ = [
+    "PLOTS",
+    "plot_formation",
+    "plot_frequency",
+    "plot_multipliers",
+    "plot_price",
+    "plot_strategies",
+    "save_all",
+]
+
+
+def _axes(ax: Axes | None, figsize: tuple[float, float] = (7.0, 4.2)) -> Axes:
+    if ax is not None:
+        return ax
+    _, ax = plt.subplots(figsize=figsize, layout="constrained")
+    return ax
+
+
+def _legend(ax: Axes, n: int) -> None:
+    ax.legend(loc="best", fontsize="small", ncol=1 if n <= 6 else 2, framealpha=0.8)
+
+
+def plot_strategies(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
+    """Strategies ``y_i(t)`` with their boxes and equilibrium values (the paper's Fig. 3).
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> r = dispatch.simulate(horizon_s=5, samples=11)
+    >>> plot_strategies(r).get_ylabel()
+    'output y_i (MW)'
+    """
+    ax = _axes(ax)
+    game = result.loop.game
+    t = result.time_s
+    y = result.y[:, :, 0]
+    y_star = result.equilibrium.y[:, 0]
+    for i, name in enumerate(result.names[:max_units]):
+        (line,) = ax.plot(t, y[:, i], lw=1.4, label=f"{name} (y* = {y_star[i]:.2f})")
+        ax.axhline(y_star[i], color=line.get_color(), ls=":", lw=0.9)
+        ax.fill_between(
+            [t[0], t[-1]], game.box.lower[i, 0], game.box.upper[i, 0],
+            color=line.get_color(), alpha=0.06,
+        )  # fmt: skip
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("output y_i (MW)" if game.market is not None else "strategy y_i1")
+    ax.set_title("Strategies y_i = P_Ω(P_i) with boxes (shaded) and equilibrium (dotted)")
+    _legend(ax, min(len(result.names), max_units))
+    return ax
+
+
+def plot_multipliers(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
+    """Lagrange multipliers ``μ_i(t)`` reaching consensus at ``μ*`` (the paper's Fig. 4)."""
+    ax = _axes(ax)
+    t = result.time_s
+    mu = result.mu[:, :, 0]
+    for i, name in enumerate(result.names[:max_units]):
+        ax.plot(t, mu[:, i], lw=1.3, label=name)
+    mu_star = np.atleast_1d(result.equilibrium.multiplier)[0]
+    ax.axhline(mu_star, color="k", ls="--", lw=1.0, label=f"μ* = {mu_star:.4f}")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("multiplier μ_i ($/MWh)" if result.loop.game.market is not None else "μ_i1")
+    ax.set_title("Lagrange multipliers of the coupled constraint")
+    _legend(ax, min(len(result.names), max_units) + 1)
+    return ax
+
+
+def plot_frequency(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
+    """Speed deviations ``ω_i(t)`` of the units (physical plants with an ``omega`` state)."""
+    ax = _axes(ax)
+    names = result.state_names
+    if "omega" not in names:
+        raise ValueError("this result has no speed state")
+    k = names.index("omega")
+    t = result.time_s
+    omega = result.plant_states[:, :, k]
+    for i, name in enumerate(result.names[:max_units]):
+        ax.plot(t, omega[:, i], lw=1.3, label=name)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("speed deviation ω_i (rad/s)")
+    ax.set_title("Rotor speed deviations")
+    _legend(ax, min(len(result.names), max_units))
+    return ax
+
+
+def plot_price(result: Any, ax: Axes | None = None) -> Axes:
+    """System price ``p(σ(t))`` and the demand imbalance ``Σy − Σd`` (twin axes)."""
+    ax = _axes(ax)
+    if result.price is None:
+        raise ValueError("this result has no market price")
+    t = result.time_s
+    ax.plot(t, result.price, color="C0", lw=1.5, label="price p(σ)")
+    ax.axhline(result.equilibrium.price, color="C0", ls=":", lw=1.0, label="equilibrium price")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("price ($/MWh)", color="C0")
+    twin = ax.twinx()
+    twin.plot(t, result.imbalance[:, 0], color="C3", lw=1.2, label="imbalance Σy − Σd")
+    twin.axhline(0.0, color="C3", ls=":", lw=0.8)
+    twin.set_ylabel("imbalance Σy − Σd (MW)", color="C3")
+    lines = ax.get_lines()[:2] + twin.get_lines()[:1]
+    ax.legend(lines, [ln.get_label() for ln in lines], loc="best", fontsize="small")
+    ax.set_title("System price and demand balance")
+    return ax
+
+
+def plot_formation(result: Any, ax: Axes | None = None) -> Axes:
+    """Paths of the agents in the plane, start and end marked (the paper's Fig. 2)."""
+    ax = _axes(ax, (5.6, 5.2))
+    y = result.y
+    if y.shape[2] != 2:
+        raise ValueError("formation paths need planar strategies (n = 2)")
+    y_star = result.equilibrium.y
+    for i, name in enumerate(result.names):
+        (line,) = ax.plot(y[:, i, 0], y[:, i, 1], lw=1.3, label=name)
+        ax.plot(*y[0, i], "o", color=line.get_color(), ms=4)
+        ax.plot(*y_star[i], "*", color=line.get_color(), ms=11)
+    closed = np.vstack([y_star, y_star[:1]])
+    ax.plot(closed[:, 0], closed[:, 1], "k:", lw=0.8, label="equilibrium formation")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("position y_i1")
+    ax.set_ylabel("position y_i2")
+    ax.set_title("Formation paths (o start, * equilibrium Q + h_i)")
+    _legend(ax, len(result.names) + 1)
+    return ax
+
+
+PLOTS = {
+    "strategies": plot_strategies,
+    "multipliers": plot_multipliers,
+    "frequency": plot_frequency,
+    "price": plot_price,
+    "formation": plot_formation,
+}
+
+
+def available_plots(result: Any) -> list[str]:
+    """The plot kinds that apply to a result."""
+    kinds = ["strategies", "multipliers"]
+    if "omega" in result.state_names:
+        kinds.append("frequency")
+    if result.price is not None:
+        kinds.append("price")
+    if result.y.shape[2] == 2:
+        kinds.append("formation")
+    return kinds
+
+
+def render_png(result: Any, kind: str) -> bytes:
+    """One plot as PNG bytes."""
+    import io
+
+    if kind not in available_plots(result):
+        raise ValueError(f"plot {kind!r} does not apply; available: {', '.join(available_plots(result))}")
+    ax = PLOTS[kind](result)
+    buffer = io.BytesIO()
+    ax.figure.savefig(buffer, format="png", dpi=110)
+    plt.close(ax.figure)
+    return buffer.getvalue()
+
+
+def save_all(result: Any, folder: str | Path) -> list[Path]:
+    """Write every applicable plot as ``<kind>.png`` in ``folder``; returns the paths."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for kind in available_plots(result):
+        path = folder / f"{kind}.png"
+        path.write_bytes(render_png(result, kind))
+        paths.append(path)
+    return paths

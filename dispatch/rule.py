@@ -1,0 +1,524 @@
+"""The distributed strategy-updating rule (paper eqs. 8–10 for r = 2, eq. 17 for r ≥ 2).
+
+Agent i drives the integrator chain ``ξ_i^(r) = ν_i`` of each strategy
+coordinate with
+
+    ν_i     = −K·ξ_i + y_i − ∇_{y_i}J_i(y_i, η_i) − A_iᵀ μ_i,   K = [1, k_1, …, k_(r−1)]
+    y_i     = P_Ωi(ξ_i1)
+    μ_i'    = −α (Lμ)_i − z_i + A_i y_i − d_i,                 μ_i(0) = 0
+    z_i'    =  α (Lμ)_i,                                       z_i(0) = 0
+    ε η_i'  = −η_i − (Lη)_i − (Lw)_i + N φ_i(y_i)
+    ε w_i'  =  (Lᵀη)_i   (``estimator="transpose"``, default)  or  (Lη)_i  (``"paper"``)
+
+The chain is not simulated on its own: each coordinate is a physical plant
+whose exact linearizing feedback (:mod:`dispatch.agent`) turns ``ν`` into the
+plant input. :class:`ClosedLoop` holds the whole system, vectorised over
+agents, and for affine games assembles it as ``dx/dt = M_S x + b_S`` for each
+pattern ``S`` of active projections, which the simulation core steps exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import GainError, GraphError
+from .game import Game
+
+__all__ = ["ESTIMATORS", "Channels", "ClosedLoop", "Gains", "StateLayout"]
+
+ESTIMATORS = ("transpose", "paper")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Controller gains of the rule.
+
+    Parameters
+    ----------
+    order : int
+        r ≥ 2, the order of each agent's integrator chain.
+    k : tuple of float
+        ``k_1 … k_(r−1)`` > 0 (``K_i = [1, k_1, …, k_(r−1)]``), shared by all agents.
+    alpha : float
+        Gain of the multiplier consensus (> 0).
+    epsilon : float
+        Time-scale separation of the aggregate estimator (> 0).
+    estimator : {"transpose", "paper"}
+        ``"transpose"``: ``ε w' = Lᵀη`` (stable on every balanced digraph);
+        ``"paper"``: ``ε w' = Lη`` as printed.
+
+    Examples
+    --------
+    >>> Gains.from_dict({"order": 3, "k": [3, 3], "alpha": 1, "epsilon": 0.1})
+    Gains(order=3, k=(3.0, 3.0), alpha=1.0, epsilon=0.1, estimator='transpose')
+    """
+
+    order: int = 3
+    k: tuple[float, ...] = (3.0, 3.0)
+    alpha: float = 1.0
+    epsilon: float = 0.1
+    estimator: str = "transpose"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.order, bool) or not isinstance(self.order, int) or self.order < 2:
+            raise GainError(f"{self.order!r} must be an integer >= 2", field="controller.order")
+        k = tuple(self.k)
+        if len(k) != self.order - 1:
+            raise GainError(
+                f"order {self.order} needs {self.order - 1} gains k_1..k_{self.order - 1}, "
+                f"got {len(k)}",
+                field="controller.k",
+            )
+        for j, value in enumerate(k):
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise GainError(f"{value!r} must be a finite number > 0", field=f"controller.k[{j}]")
+        object.__setattr__(self, "k", tuple(float(v) for v in k))
+        for name in ("alpha", "epsilon"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise GainError(f"{value!r} must be a number", field=f"controller.{name}")
+            if not math.isfinite(value) or value <= 0:
+                raise GainError(f"{value!r} must be a finite number > 0", field=f"controller.{name}")
+            object.__setattr__(self, name, float(value))
+        if self.estimator not in ESTIMATORS:
+            raise GainError(
+                f"unknown estimator {self.estimator!r}; use one of {', '.join(ESTIMATORS)}",
+                field="controller.estimator",
+            )
+
+    @property
+    def K(self) -> np.ndarray:
+        """The state-feedback row ``[1, k_1, …, k_(r−1)]``."""
+        return np.concatenate([[1.0], self.k])
+
+    @classmethod
+    def from_dict(cls, body: Mapping[str, Any], n_players: int | None = None) -> Gains:
+        """Gains from a controller body; missing keys take the defaults for its order."""
+        if not isinstance(body, Mapping):
+            raise GainError("must be an object", field="controller")
+        allowed = {"order", "k", "alpha", "epsilon", "estimator"}
+        extra = sorted(set(body) - allowed)
+        if extra:
+            raise GainError(
+                f"unknown key {extra[0]!r}; known: {', '.join(sorted(allowed))}",
+                field=f"controller.{extra[0]}",
+            )
+        order = body.get("order", 3)
+        k = body.get("k")
+        if k is None:
+            k = [3.0] * (order - 1) if isinstance(order, int) and order >= 2 else []
+        if isinstance(k, (int, float)) and not isinstance(k, bool):
+            k = [k] * (order - 1 if isinstance(order, int) else 0)
+        if not isinstance(k, Sequence) or isinstance(k, str):
+            raise GainError(f"{k!r} must be a list of numbers", field="controller.k")
+        return cls(
+            order=order,
+            k=tuple(k),
+            alpha=body.get("alpha", 1.0),
+            epsilon=body.get("epsilon", 0.1),
+            estimator=body.get("estimator", "transpose"),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "order": self.order,
+            "k": list(self.k),
+            "alpha": self.alpha,
+            "epsilon": self.epsilon,
+            "estimator": self.estimator,
+        }
+
+
+@dataclass(frozen=True)
+class Channels:
+    """The wrapped plants of all strategy coordinates, stacked (one per channel).
+
+    Channel ``c = i·n + j`` is coordinate j of agent i. Each is a linear SISO
+    plant ``x' = A x + B v + E·dist`` of ``nx`` states whose output is
+    ``ξ_1 = C x`` and whose exact linearizing feedback is
+    ``v = (ν − f_x·x − f_d·dist)/g``; ``ξ = T x + t_d·dist``.
+    """
+
+    A: np.ndarray  # (C, nx, nx)
+    B: np.ndarray  # (C, nx)
+    E: np.ndarray  # (C, nx)
+    C: np.ndarray  # (C, nx)
+    T: np.ndarray  # (C, r, nx)
+    t_d: np.ndarray  # (C, r)
+    f_x: np.ndarray  # (C, nx)
+    f_d: np.ndarray  # (C,)
+    g: np.ndarray  # (C,)
+    dist: np.ndarray  # (C,) the known constant disturbance (local demand, MW)
+    x0: np.ndarray  # (C, nx)
+    state_names: tuple[str, ...]
+
+    @property
+    def n_channels(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def n_states(self) -> int:
+        return self.A.shape[1]
+
+    @property
+    def order(self) -> int:
+        return self.T.shape[1]
+
+    @classmethod
+    def integrator_chains(cls, order: int, xi0: np.ndarray) -> Channels:
+        """Pure chains ``ξ^(r) = ν`` (the paper's agents), from ``ξ(0) = xi0`` (C, r)."""
+        xi0 = np.atleast_2d(np.asarray(xi0, dtype=float))
+        n_ch = xi0.shape[0]
+        shift = np.eye(order, k=1)
+        e_last = np.zeros(order)
+        e_last[-1] = 1.0
+        e_first = np.zeros(order)
+        e_first[0] = 1.0
+        return cls(
+            A=np.broadcast_to(shift, (n_ch, order, order)).copy(),
+            B=np.broadcast_to(e_last, (n_ch, order)).copy(),
+            E=np.zeros((n_ch, order)),
+            C=np.broadcast_to(e_first, (n_ch, order)).copy(),
+            T=np.broadcast_to(np.eye(order), (n_ch, order, order)).copy(),
+            t_d=np.zeros((n_ch, order)),
+            f_x=np.zeros((n_ch, order)),
+            f_d=np.zeros(n_ch),
+            g=np.ones(n_ch),
+            dist=np.zeros(n_ch),
+            x0=xi0.copy(),
+            state_names=tuple(f"xi{k + 1}" for k in range(order)),
+        )
+
+    @classmethod
+    def from_agents(cls, agents: Any, demand: np.ndarray) -> Channels:
+        """Channels of a batch of wrapped plants (:class:`dispatch.agent.AgentBatch`)."""
+        return cls(
+            A=agents.A,
+            B=agents.B,
+            E=agents.E,
+            C=agents.C,
+            T=agents.T,
+            t_d=agents.t_d,
+            f_x=agents.feedback_state,
+            f_d=np.asarray(agents.feedback_d, dtype=float),
+            g=np.asarray(agents.hf_gain, dtype=float),
+            dist=np.asarray(demand, dtype=float),
+            x0=agents.x0,
+            state_names=tuple(agents.state_names),
+        )
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Where each block sits in the closed loop's state vector.
+
+    Order: plant states of every channel (C·nx), then μ (N·l), z (N·l),
+    η (N·m), w (N·m).
+    """
+
+    n_channels: int
+    n_states: int
+    n_players: int
+    n_rows: int
+    n_aggregate: int
+
+    @property
+    def plant(self) -> slice:
+        return slice(0, self.n_channels * self.n_states)
+
+    @property
+    def mu(self) -> slice:
+        s = self.plant.stop
+        return slice(s, s + self.n_players * self.n_rows)
+
+    @property
+    def z(self) -> slice:
+        s = self.mu.stop
+        return slice(s, s + self.n_players * self.n_rows)
+
+    @property
+    def eta(self) -> slice:
+        s = self.z.stop
+        return slice(s, s + self.n_players * self.n_aggregate)
+
+    @property
+    def w(self) -> slice:
+        s = self.eta.stop
+        return slice(s, s + self.n_players * self.n_aggregate)
+
+    @property
+    def size(self) -> int:
+        return self.w.stop
+
+
+class ClosedLoop:
+    """Plants, wrapping feedback and rule for all agents, as one dynamical system.
+
+    Parameters
+    ----------
+    game : Game
+        The aggregative game (boxes, coupled rows, gradients, aggregator).
+    channels : Channels
+        The wrapped plants, one per strategy coordinate (N·n of them).
+    laplacian : scipy.sparse matrix
+        ``L`` of the weight-balanced digraph, N × N.
+    gains : Gains
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> from dispatch.simulate import build_closed_loop
+    >>> loop = build_closed_loop(dispatch.load_scenario())
+    >>> loop.layout.size
+    48
+    """
+
+    def __init__(self, game: Game, channels: Channels, laplacian: Any, gains: Gains):
+        N, n = game.n_players, game.n_strategy
+        if channels.n_channels != N * n:
+            raise GainError(
+                f"{channels.n_channels} plant channels for {N} players of dimension {n}",
+                field="plant",
+            )
+        if channels.order != gains.order:
+            raise GainError(
+                f"the wrapped plants have order r = {channels.order} but the controller "
+                f"asks for order {gains.order}",
+                field="controller.order",
+            )
+        L = sp.csr_array(laplacian, dtype=float)
+        if L.shape != (N, N):
+            raise GraphError(f"graph has {L.shape[0]} nodes for {N} players", field="graph")
+        self.game = game
+        self.channels = channels
+        self.gains = gains
+        self.L = L
+        self.LT = sp.csr_array(L.T)
+        self.layout = StateLayout(
+            channels.n_channels, channels.n_states, N, game.n_rows, game.n_aggregate
+        )
+        self._K = gains.K
+        self._lo = game.box.lower.ravel()
+        self._hi = game.box.upper.ravel()
+
+    # -- state helpers ----------------------------------------------------------------
+    def initial_state(self) -> np.ndarray:
+        """Plants at rest from the table, ``μ(0) = z(0) = 0``; ``η(0) = w(0) = 0``."""
+        x = np.zeros(self.layout.size)
+        x[self.layout.plant] = self.channels.x0.ravel()
+        return x
+
+    def split(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """Views of one state (or of a (T, size) array of states) by block, shaped."""
+        lay, N = self.layout, self.layout.n_players
+        lead = x.shape[:-1]
+        return {
+            "plant": x[..., lay.plant].reshape(*lead, lay.n_channels, lay.n_states),
+            "mu": x[..., lay.mu].reshape(*lead, N, lay.n_rows),
+            "z": x[..., lay.z].reshape(*lead, N, lay.n_rows),
+            "eta": x[..., lay.eta].reshape(*lead, N, lay.n_aggregate),
+            "w": x[..., lay.w].reshape(*lead, N, lay.n_aggregate),
+        }
+
+    def xi(self, plant: np.ndarray) -> np.ndarray:
+        """Chain coordinates ``ξ`` (…, C, r) of plant states (…, C, nx)."""
+        ch = self.channels
+        return np.einsum("crk,...ck->...cr", ch.T, plant) + ch.t_d * ch.dist[:, None]
+
+    def output(self, x: np.ndarray) -> np.ndarray:
+        """The projected strategies ``y = P_Ω(ξ_1)``, shape (…, N, n)."""
+        parts = self.split(x)
+        xi1 = np.einsum("ck,...ck->...c", self.channels.C, parts["plant"])
+        y = np.clip(xi1, self._lo, self._hi)
+        return y.reshape(*x.shape[:-1], self.game.n_players, self.game.n_strategy)
+
+    def active_set(self, x: np.ndarray) -> np.ndarray:
+        """−1 / 0 / +1 per channel: ``ξ_1`` below, inside or above its interval."""
+        plant = x[self.layout.plant].reshape(self.layout.n_channels, -1)
+        xi1 = np.einsum("ck,ck->c", self.channels.C, plant)
+        return np.where(xi1 < self._lo, -1, np.where(xi1 > self._hi, 1, 0)).astype(np.int8)
+
+    # -- right-hand side --------------------------------------------------------------
+    def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
+        """``dx/dt``: plants under the linearizing feedback, multipliers, estimator."""
+        game, ch, lay, g = self.game, self.channels, self.layout, self.gains
+        N, n = lay.n_players, game.n_strategy
+        parts = self.split(x)
+        plant, mu, z, eta, w = parts["plant"], parts["mu"], parts["z"], parts["eta"], parts["w"]
+        xi = self.xi(plant)
+        y = np.clip(xi[:, 0], self._lo, self._hi).reshape(N, n)
+        grad = game.grad(y, eta)
+        nu = (-(xi @ self._K) + (y - grad - game.rows.transpose_times(mu)).ravel())
+        v = (nu - np.einsum("ck,ck->c", ch.f_x, plant) - ch.f_d * ch.dist) / ch.g
+        dplant = np.einsum("cjk,ck->cj", ch.A, plant) + ch.B * v[:, None] + ch.E * ch.dist[:, None]
+        Lmu = self.L @ mu
+        Ay = np.einsum("iln,in->il", game.rows.A, y)
+        dmu = -g.alpha * Lmu - z + Ay - game.rows.d
+        dz = g.alpha * Lmu
+        deta = (-eta - self.L @ eta - self.L @ w + N * game.phi(y)) / g.epsilon
+        coupling = self.LT if g.estimator == "transpose" else self.L
+        dw = (coupling @ eta) / g.epsilon
+        out = np.empty_like(x)
+        out[lay.plant] = dplant.ravel()
+        out[lay.mu] = dmu.ravel()
+        out[lay.z] = dz.ravel()
+        out[lay.eta] = deta.ravel()
+        out[lay.w] = dw.ravel()
+        return out
+
+    # -- affine assembly --------------------------------------------------------------
+    @cached_property
+    def _affine_parts(self) -> dict[str, Any]:
+        """The constant blocks of the affine closed loop (affine games only)."""
+        game, ch, lay = self.game, self.channels, self.layout
+        if not game.affine:
+            raise GainError("the game is not affine", field="game")
+        N, n, l, m = lay.n_players, game.n_strategy, lay.n_rows, lay.n_aggregate
+        C, nx = lay.n_channels, lay.n_states
+        y0 = np.zeros((N, n))
+        e0 = np.zeros((N, m))
+        Gy = game.grad_y(y0, e0)  # (N, n, n)
+        Ge = game.grad_eta(y0, e0)  # (N, n, m)
+        g0 = game.grad(y0, e0).ravel()  # (N·n)
+        Phi = game.phi_y(y0)  # (N, m, n)
+        phi0 = game.phi(y0).ravel()  # (N·m)
+        Gy_b = sp.block_diag(list(Gy), format="csr") if n > 1 else sp.diags(Gy[:, 0, 0])
+        Ge_b = sp.block_diag(list(Ge), format="csr") if (n > 1 or m > 1) else sp.diags(Ge[:, 0, 0])
+        Phi_b = sp.block_diag(list(Phi), format="csr") if (n > 1 or m > 1) else sp.diags(Phi[:, 0, 0])
+        A_b = (
+            sp.block_diag(list(game.rows.A), format="csr")
+            if (n > 1 or l > 1)
+            else sp.diags(game.rows.A[:, 0, 0])
+        )
+        # Per-channel rows: ξ = T x (+ t_d·dist); the row K·T gives K·ξ.
+        KT = np.einsum("r,crk->ck", self._K, ch.T)
+        rows = np.repeat(np.arange(C), nx)
+        cols = np.arange(C * nx)
+        KT_b = sp.csr_array((KT.ravel(), (rows, cols)), shape=(C, C * nx))
+        C1_b = sp.csr_array((ch.C.ravel(), (rows, cols)), shape=(C, C * nx))
+        F_b = sp.csr_array((ch.f_x.ravel(), (rows, cols)), shape=(C, C * nx))
+        A_pl = sp.block_diag(list(ch.A), format="csr")
+        Bg_b = sp.csr_array(((ch.B / ch.g[:, None]).ravel(), (cols, rows)), shape=(C * nx, C))
+        const_nu = -np.einsum("r,cr->c", self._K, ch.t_d) * ch.dist
+        const_plant = (
+            ch.E * ch.dist[:, None] - (ch.B / ch.g[:, None]) * (ch.f_d * ch.dist)[:, None]
+        ).ravel()
+        return {
+            "Gy": Gy_b, "Ge": Ge_b, "g0": g0, "Phi": Phi_b, "phi0": phi0, "A": A_b,
+            "KT": KT_b, "C1": C1_b, "F": F_b, "A_pl": A_pl, "Bg": Bg_b,
+            "const_nu": const_nu, "const_plant": const_plant,
+        }  # fmt: skip
+
+    def affine_system(self, active: np.ndarray) -> tuple[sp.csr_array, np.ndarray]:
+        """``(M_S, b_S)`` with ``dx/dt = M_S x + b_S`` while the active set is ``S``.
+
+        ``active`` (per channel, −1/0/+1) fixes which projections clip: a free
+        channel passes ``y = ξ_1``, a clipped one holds ``y`` at its bound.
+        """
+        p = self._affine_parts
+        lay, g, game = self.layout, self.gains, self.game
+        N, m = lay.n_players, lay.n_aggregate
+        free = (active == 0).astype(float)
+        bound = np.where(active < 0, self._lo, np.where(active > 0, self._hi, 0.0))
+        # y = S_y x + y_c
+        S_y = sp.diags(free) @ p["C1"]
+        y_c = bound
+        I_ch = sp.identity(lay.n_channels, format="csr")
+        ImG = I_ch - p["Gy"]
+        # ν = −KT x + (I − Gy) y − Ge η − Aᵀ μ − g0 + const
+        nu_x = -p["KT"] + ImG @ S_y
+        nu_mu = -p["A"].T
+        nu_eta = -p["Ge"]
+        nu_c = ImG @ y_c - p["g0"] + p["const_nu"]
+        Bg = p["Bg"]
+        plant_x = p["A_pl"] + Bg @ (nu_x - p["F"])
+        plant_mu = Bg @ nu_mu
+        plant_eta = Bg @ nu_eta
+        plant_c = Bg @ nu_c + p["const_plant"]
+        Ll = sp.kron(self.L, sp.identity(lay.n_rows)) if lay.n_rows > 1 else self.L
+        Lm = sp.kron(self.L, sp.identity(m)) if m > 1 else self.L
+        LmT = sp.csr_array(Lm.T)
+        Iml = sp.identity(N * lay.n_rows, format="csr")
+        Imm = sp.identity(N * m, format="csr")
+        eps = g.epsilon
+        coupling = LmT if g.estimator == "transpose" else Lm
+        M = sp.bmat(
+            [
+                [plant_x, plant_mu, None, plant_eta, None],
+                [p["A"] @ S_y, -g.alpha * Ll, -Iml, None, None],
+                [None, g.alpha * Ll, None, None, None],
+                [(N / eps) * (p["Phi"] @ S_y), None, None, -(Imm + Lm) / eps, -Lm / eps],
+                [None, None, None, coupling / eps, None],
+            ],
+            format="csr",
+        )
+        b = np.concatenate(
+            [
+                plant_c,
+                p["A"] @ y_c - game.rows.d.ravel(),
+                np.zeros(N * lay.n_rows),
+                (N / eps) * (p["Phi"] @ y_c + p["phi0"]),
+                np.zeros(N * m),
+            ]
+        )
+        return sp.csr_array(M), b
+
+    def equilibrium_state(self, y_star: np.ndarray, mu_star: np.ndarray) -> np.ndarray:
+        """The closed loop's equilibrium for a reference ``(y*, μ*)`` (Lemma 3).
+
+        ``μ_i = μ*``, ``η_i = σ(y*)``; ``z`` and ``w`` solve the consensus
+        balances with ``Σz = 0`` and ``Σw = 0`` (their conserved sums start at
+        zero); each plant rests where ``ξ = (ξ_1*, 0, …, 0)``, with
+        ``ξ_1* = y* − ∇J(y*, σ*) − A_iᵀμ*``, outside the box where a limit binds.
+        """
+        game, ch, lay = self.game, self.channels, self.layout
+        N, n, l, m = lay.n_players, game.n_strategy, lay.n_rows, lay.n_aggregate
+        y = np.asarray(y_star, dtype=float).reshape(N, n)
+        mu = np.broadcast_to(np.atleast_1d(np.asarray(mu_star, dtype=float)), (N, l))
+        sigma = game.sigma(y)
+        eta = np.broadcast_to(sigma, (N, m))
+        xi1 = (y - game.grad(y, eta) - game.rows.transpose_times(mu)).ravel()
+        # z_i = A_i y_i − d_i (μ in consensus); w from −η − Lw + Nφ = 0 with Σw = 0.
+        z = np.einsum("iln,in->il", game.rows.A, y) - game.rows.d
+        rhs_w = N * game.phi(y) - eta
+        w = _solve_laplacian(self.L, rhs_w)
+        w = w - w.mean(axis=0)
+        # Plant at rest with ξ = (ξ_1*, 0, …): [T; A] x = [ξ − t_d·d; −E·d] per channel
+        # (consistent, so the pseudo-inverse gives the exact rest point).
+        target = np.zeros((lay.n_channels, ch.order))
+        target[:, 0] = xi1
+        stacked = np.concatenate([ch.T, ch.A], axis=1)
+        rhs = np.concatenate(
+            [target - ch.t_d * ch.dist[:, None], -ch.E * ch.dist[:, None]], axis=1
+        )
+        plant = np.einsum("ckj,cj->ck", np.linalg.pinv(stacked), rhs)
+        x = np.empty(lay.size)
+        x[lay.plant] = plant.ravel()
+        x[lay.mu] = mu.ravel()
+        x[lay.z] = z.ravel()
+        x[lay.eta] = eta.ravel()
+        x[lay.w] = w.ravel()
+        return x
+
+
+def _solve_laplacian(L: sp.csr_array, rhs: np.ndarray) -> np.ndarray:
+    """Solve ``L w = rhs`` (columns of rhs sum to zero) with ``Σ w = 0``.
+
+    ``L`` of a strongly connected balanced digraph has rank N − 1 with kernel
+    ``1`` on both sides; the bordered system ``[[L, 1], [1ᵀ, 0]]`` is regular.
+    """
+    N = L.shape[0]
+    ones = np.ones((N, 1))
+    bordered = sp.bmat([[L, ones], [ones.T, None]], format="csc")
+    from scipy.sparse.linalg import splu
+
+    lu = splu(bordered)
+    sol = lu.solve(np.vstack([rhs, np.zeros((1, rhs.shape[1]))]))
+    return sol[:N]

@@ -1,0 +1,336 @@
+"""Stability report: the paper's sufficient conditions and the linearized spectrum.
+
+The paper's Theorems 1 (r = 2) and 2 (r ≥ 3) are evaluated as stated, but they
+do not certify anything here: Theorem 2 needs ``G(s) = C̄(sI − H_i)⁻¹B̄`` to be
+strictly positive real, which a transfer function of relative degree r ≥ 2
+cannot be (``P·B̄ = C̄ᵀ`` forces ``P_rr = C̄B̄ = 0``, so P is not positive
+definite). The verdict comes from the spectrum of the closed loop linearized
+at the reference equilibrium, with the projections frozen to their active set
+there and the conserved modes (``Σz``, ``Σw`` and any other linear invariant,
+the left null space of the system matrix) set aside.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .rule import ClosedLoop, Gains
+from .scenario import Scenario, load_scenario
+
+__all__ = ["GainChoice", "StabilityReport", "choose_gains", "stability_report"]
+
+DENSE_MAX_STATES = 2500
+# A mode counts as decaying when its real part is below −MARGIN (1/s); the
+# automatic gains ask for a slowest decay rate of at least TARGET_RATE.
+MARGIN = 1e-7
+TARGET_RATE = 0.05
+
+
+@dataclass(frozen=True)
+class StabilityReport:
+    """What the theory and the linearization say about a closed loop.
+
+    Attributes
+    ----------
+    gains : Gains
+    paper : dict
+        The paper's theorem for this order, each condition with its value and
+        whether it holds, and whether all hold.
+    eigenvalues : numpy.ndarray
+        Spectrum of the linearized closed loop without the conserved modes
+        (all of it for small systems; the rightmost ones for large).
+    conserved_modes : int
+        Linear invariants (``Σz``, ``Σw``, …) whose modes are set aside.
+    neutral_modes : int
+        Zero modes along a set of equilibria (non-unique multipliers), set aside.
+    spectral_abscissa : float
+        Largest real part among :attr:`eigenvalues` (1/s).
+    boundary_layer_abscissa : float
+        Largest real part of the aggregate estimator's boundary layer in its
+        own time ``τ = t/ε`` (conserved mode excluded).
+    frozen_limits : dict
+        Units whose projection is active at the equilibrium, and on which side.
+    verdict : str
+        ``"converges"``, ``"diverges"`` or ``"marginal"``.
+    """
+
+    gains: Gains
+    paper: dict[str, Any]
+    eigenvalues: np.ndarray
+    conserved_modes: int
+    neutral_modes: int
+    spectral_abscissa: float
+    boundary_layer_abscissa: float
+    frozen_limits: dict[str, str]
+    verdict: str
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def slowest_decay_rate(self) -> float:
+        """``−max Re λ`` in 1/s (negative when a mode grows)."""
+        return -self.spectral_abscissa
+
+    @property
+    def converges(self) -> bool:
+        return self.verdict == "converges"
+
+    def suggested_horizon_s(self, decades: float = 8.0) -> float:
+        """Time for the slowest mode to decay by ``10^-decades`` (10 s to 2000 s)."""
+        rate = self.slowest_decay_rate
+        if not rate > 0:
+            return 100.0
+        return float(np.clip(decades * math.log(10.0) / rate, 10.0, 2000.0))
+
+    def to_dict(self) -> dict[str, Any]:
+        ev = self.eigenvalues[np.argsort(-self.eigenvalues.real)][:12]
+        return {
+            "verdict": self.verdict,
+            "spectral_abscissa": self.spectral_abscissa,
+            "slowest_decay_rate_per_s": self.slowest_decay_rate,
+            "conserved_modes": self.conserved_modes,
+            "neutral_modes": self.neutral_modes,
+            "boundary_layer_abscissa": self.boundary_layer_abscissa,
+            "rightmost_eigenvalues": [[float(z.real), float(z.imag)] for z in ev],
+            "frozen_limits": self.frozen_limits,
+            "paper": self.paper,
+            "gains": self.gains.to_dict(),
+            "notes": self.notes,
+        }
+
+
+def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
+    game, gains = loop.game, loop.gains
+    omega, theta = game.monotonicity()
+    A = game.rows.matrix
+    norm_a2 = float(np.linalg.norm(A, 2) ** 2) if A.size <= 4_000_000 else float(
+        spla.svds(sp.csr_array(A), k=1, return_singular_vectors=False)[0] ** 2
+    )
+    conds: list[dict[str, Any]] = []
+    if gains.order == 2:
+        k = gains.k[0]
+        a1_bound = 2.0 / math.sqrt(1.2)  # min over a1 > 0 of (a1 + 1)/sqrt(6 a1 / 5), at a1 = 1
+        conds = [
+            {"condition": "k_max < 3 k_min", "value": [k, 3 * k], "holds": k < 3 * k},
+            {"condition": "k_min > (a1+1)/sqrt(6 a1/5) for some a1 > 0 (best a1 = 1)",
+             "value": [k, a1_bound], "holds": k > a1_bound},
+            {"condition": "||A||^2 < k_min (2 omega - theta^2) - 2 k_max",
+             "value": [norm_a2, k * (2 * omega - theta**2) - 2 * k],
+             "holds": norm_a2 < k * (2 * omega - theta**2) - 2 * k},
+            {"condition": "alpha > (k_min ||A||^2 + 2) / lambda2",
+             "value": [gains.alpha, (k * norm_a2 + 2) / lambda2 if lambda2 > 0 else math.inf],
+             "holds": lambda2 > 0 and gains.alpha > (k * norm_a2 + 2) / lambda2},
+        ]  # fmt: skip
+        theorem = "Theorem 1 (r = 2)"
+    else:
+        need = 3.0 if omega >= norm_a2 / 2 else 3.0 + 2.0 * norm_a2
+        conds = [
+            {"condition": "G(s) = C(sI - H)^-1 B strictly positive real", "value": None,
+             "holds": False,
+             "reason": f"G(s) has relative degree r = {gains.order} >= 2; an SPR function has "
+                       "relative degree 0 or 1, and P B = C^T forces P_rr = C B = 0"},
+            {"condition": "lambda_min(P) > " + ("3" if omega >= norm_a2 / 2 else "3 + 2||A||^2"),
+             "value": [None, need], "holds": False,
+             "reason": "no positive definite P with P B = C^T exists"},
+            {"condition": "alpha > (4 + ||A||^2) / (2 lambda2)",
+             "value": [gains.alpha, (4 + norm_a2) / (2 * lambda2) if lambda2 > 0 else math.inf],
+             "holds": lambda2 > 0 and gains.alpha > (4 + norm_a2) / (2 * lambda2)},
+        ]  # fmt: skip
+        theorem = "Theorem 2 (r >= 3)"
+    return {
+        "theorem": theorem,
+        "omega": omega,
+        "theta": theta,
+        "norm_A_squared": norm_a2,
+        "lambda2": lambda2,
+        "conditions": conds,
+        "all_hold": all(c["holds"] for c in conds),
+        "epsilon_note": "the theorems also need epsilon below an unspecified epsilon*",
+    }
+
+
+def _linearization(loop: ClosedLoop, x_star: np.ndarray) -> sp.csr_array:
+    if loop.game.affine:
+        return loop.affine_system(loop.active_set(x_star))[0]
+    # Central differences of the right-hand side; the projections stay frozen for
+    # a small enough step because the equilibrium is strictly inside each region.
+    n = x_star.size
+    jac = np.empty((n, n))
+    for j in range(n):
+        h = 1e-6 * max(1.0, abs(x_star[j]))
+        e = np.zeros(n)
+        e[j] = h
+        jac[:, j] = (loop.rhs(0.0, x_star + e) - loop.rhs(0.0, x_star - e)) / (2 * h)
+    return sp.csr_array(jac)
+
+
+def _spectrum(M: sp.csr_array, expected_conserved: int) -> tuple[np.ndarray, int, int, list[str]]:
+    """Spectrum on the invariant subspace, without its neutral (equilibrium-set) modes.
+
+    The left null space of M holds the linear invariants (``Σz``, ``Σw`` and, for
+    rank-deficient coupled rows, more); the flow stays on the affine subspace
+    they fix, whose tangent space ``V0`` is the range of M. M restricted to
+    ``V0`` may still have zero eigenvalues: right null vectors inside ``V0`` are
+    directions along a set of equilibria (a non-unique multiplier), harmless if
+    semisimple. Returns the remaining eigenvalues, the number of invariants and
+    the number of neutral modes; a Jordan block at zero is reported in the notes
+    and kept (it would drift).
+    """
+    notes: list[str] = []
+    n = M.shape[0]
+    if n > DENSE_MAX_STATES:
+        k = min(n - 2, expected_conserved + 8)
+        ev = spla.eigs(M.tocsc(), k=k, which="LR", return_eigenvectors=False, tol=1e-10, maxiter=n * 20)
+        order = np.argsort(np.abs(ev))
+        keep = np.ones(ev.size, dtype=bool)
+        keep[order[:expected_conserved]] = False
+        notes.append(f"large system ({n} states): the {k} rightmost eigenvalues by ARPACK")
+        return ev[keep], expected_conserved, 0, notes
+    dense = M.toarray()
+    U, sv, _ = scipy.linalg.svd(dense)
+    tol = 1e-10 * max(sv[0], 1.0)
+    rank = int(np.sum(sv > tol))
+    Q0 = U[:, :rank]  # orthonormal basis of range(M) = V0
+    reduced = Q0.T @ dense @ Q0
+    ev = scipy.linalg.eigvals(reduced)
+    sv_r = scipy.linalg.svdvals(reduced)
+    neutral = int(np.sum(sv_r <= 1e-10 * max(sv_r[0], 1.0)))
+    if neutral:
+        sq = scipy.linalg.svdvals(reduced @ reduced)
+        if int(np.sum(sq <= 1e-10 * max(sq[0], 1.0))) != neutral:
+            notes.append("a Jordan block at zero on the invariant subspace: a mode drifts")
+            neutral = 0
+    order = np.argsort(np.abs(ev))
+    keep = np.ones(ev.size, dtype=bool)
+    keep[order[:neutral]] = False
+    if neutral:
+        notes.append(
+            f"{neutral} neutral mode(s) along a set of equilibria (a non-unique multiplier)"
+        )
+    return ev[keep], n - rank, neutral, notes
+
+
+def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityReport:
+    """:func:`stability_report` for a built closed loop and its reference equilibrium."""
+    from . import graph as graphs
+
+    x_star = loop.equilibrium_state(reference.y, np.atleast_1d(reference.multiplier))
+    digraph = graphs.Digraph.from_matrix(
+        sp.csr_array(sp.diags(loop.L.diagonal()) - loop.L), nodes=loop.game.names
+    )
+    lambda2 = float(digraph.lambda2) if loop.layout.n_players > 1 else 0.0
+    paper = _paper_conditions(loop, lambda2)
+    M = _linearization(loop, x_star)
+    expected = loop.layout.n_rows + loop.layout.n_aggregate
+    ev, conserved, neutral, notes = _spectrum(M, expected)
+    abscissa = float(np.max(ev.real)) if ev.size else -math.inf
+    if loop.layout.n_players <= DENSE_MAX_STATES // 2:
+        bl = graphs.boundary_layer_spectrum(digraph, loop.gains.estimator)
+        bl_abscissa = float(bl.max_real_part)
+    else:
+        bl_abscissa = math.nan
+    act = loop.active_set(x_star)
+    frozen = {}
+    for c in np.flatnonzero(act):
+        unit = loop.game.names[c // loop.game.n_strategy]
+        frozen[unit] = "upper" if act[c] > 0 else "lower"
+    verdict = "converges" if abscissa < -MARGIN else ("diverges" if abscissa > MARGIN else "marginal")
+    return StabilityReport(
+        gains=loop.gains,
+        paper=paper,
+        eigenvalues=ev,
+        conserved_modes=conserved,
+        neutral_modes=neutral,
+        spectral_abscissa=abscissa,
+        boundary_layer_abscissa=bl_abscissa,
+        frozen_limits=frozen,
+        verdict=verdict,
+        notes=notes,
+    )
+
+
+def stability_report(scenario: Any = None, gains: Gains | dict[str, Any] | None = None, **overrides: Any) -> StabilityReport:
+    """Evaluate the paper's conditions and the linearized spectrum, before simulating.
+
+    Parameters
+    ----------
+    scenario : Scenario, str, path, DataFrame or None
+    gains : Gains or dict, optional
+        Default: the scenario's controller, else the automatic choice.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> dispatch.stability_report().verdict
+    'converges'
+    >>> dispatch.stability_report(gains={"order": 3, "k": [3, 3], "estimator": "paper"}).verdict
+    'diverges'
+    """
+    from .equilibrium import equilibrium_of_game
+    from .simulate import build_closed_loop, resolve_gains
+
+    if not isinstance(scenario, Scenario) or overrides:
+        scenario = load_scenario(scenario, **overrides)
+    used, _ = resolve_gains(scenario, gains)
+    loop = build_closed_loop(scenario, used)
+    return stability_report_for_loop(loop, equilibrium_of_game(loop.game))
+
+
+@dataclass(frozen=True)
+class GainChoice:
+    """The automatic gains and the candidates tried."""
+
+    gains: Gains
+    report: StabilityReport
+    tried: list[dict[str, Any]]
+
+
+def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
+    """Gains whose linearized closed loop decays at ``target_rate`` (1/s) or faster.
+
+    Candidates run from gentle to stiff (larger α for weakly connected graphs,
+    smaller ε for a faster estimator, larger k for a better damped chain); the
+    first whose stability report says ``"converges"`` with a slowest decay rate
+    of at least ``target_rate`` is taken, else the fastest converging one.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> choice = choose_gains(dispatch.load_scenario("seed", controller=None))
+    >>> choice.report.converges
+    True
+    """
+    from .equilibrium import equilibrium_of_game
+    from .simulate import build_closed_loop, natural_order
+
+    order = natural_order(scenario)
+    reference = None
+    tried: list[dict[str, Any]] = []
+    best: tuple[float, Gains, StabilityReport] | None = None
+    for k in (3.0, 5.0):
+        for epsilon in (0.1, 0.03, 0.01):
+            for alpha in (1.0, 3.0, 10.0):
+                gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose")
+                loop = build_closed_loop(scenario, gains)
+                if reference is None:
+                    reference = equilibrium_of_game(loop.game)
+                report = stability_report_for_loop(loop, reference)
+                tried.append({"gains": gains.to_dict(), "rate_per_s": report.slowest_decay_rate})
+                if report.converges and (best is None or report.slowest_decay_rate > best[0]):
+                    best = (report.slowest_decay_rate, gains, report)
+                if report.converges and report.slowest_decay_rate >= target_rate:
+                    return GainChoice(gains, report, tried)
+    if best is None:
+        from .errors import GainError
+
+        raise GainError(
+            "no candidate gains make the linearized closed loop converge; give gains explicitly",
+            field="controller",
+        )
+    return GainChoice(best[1], best[2], tried)

@@ -1,0 +1,316 @@
+"""Generator tables: the declared columns, their units and their checks.
+
+Every column of the fixed table format is declared once in :data:`COLUMNS`
+with its unit, meaning and valid range, in the manner of PyPSA's component
+attribute tables. :func:`read_table` uses the declaration to parse and to
+validate; :func:`describe_columns` uses it to document.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import warnings
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .errors import TableError
+
+__all__ = [
+    "COLUMNS",
+    "Column",
+    "ExtraColumnsWarning",
+    "describe_columns",
+    "read_table",
+    "validate_table",
+]
+
+
+class ExtraColumnsWarning(UserWarning):
+    """A generator table carries columns that ``dispatch`` ignores."""
+
+
+@dataclass(frozen=True)
+class Column:
+    """One declared column of the generator table.
+
+    Attributes
+    ----------
+    name : str
+        Column name as it appears in CSV headers and JSON keys.
+    unit : str
+        Physical unit ("" for dimensionless, "-" for text).
+    description : str
+        What the value means.
+    lower : float
+        Lower bound of the valid range.
+    lower_strict : bool
+        Whether the lower bound itself is excluded.
+    """
+
+    name: str
+    unit: str
+    description: str
+    lower: float = -math.inf
+    lower_strict: bool = False
+
+    @property
+    def valid_range(self) -> str:
+        """The valid range in interval notation, for messages and documentation."""
+        if self.unit == "-":
+            return "non-empty text"
+        if self.lower == -math.inf:
+            return "any finite number"
+        bracket = "(" if self.lower_strict else "["
+        return f"{bracket}{self.lower:g}, inf)"
+
+
+# The order is the order of the published table and of every export.
+COLUMNS: tuple[Column, ...] = (
+    Column("name", "-", "unique name of the generating unit"),
+    Column("T_m", "s", "turbine time constant", 0.0, True),
+    Column("T_e", "s", "governor (valve) time constant", 0.0, True),
+    Column("K_m", "", "turbine gain", 0.0, True),
+    Column("K_e", "", "governor gain", 0.0),
+    Column("D", "pu", "damping constant", 0.0),
+    Column("H", "s", "inertia constant", 0.0, True),
+    Column("R", "pu", "speed-droop regulation constant", 0.0, True),
+    Column("alpha", "$/h", "fixed cost coefficient of c(P) = alpha + beta P + xi P^2"),
+    Column("beta", "$/MWh", "linear cost coefficient"),
+    Column("xi", "$/MW^2h", "quadratic cost coefficient (convexity needs xi >= 0)", 0.0),
+    Column("P0", "MW", "initial electrical output P(0)"),
+    Column("d", "MW", "local demand served by the unit"),
+    Column("p_min", "MW", "lower output limit"),
+    Column("p_max", "MW", "upper output limit"),
+)
+COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
+NUMERIC_COLUMNS: tuple[Column, ...] = tuple(c for c in COLUMNS if c.unit != "-")
+
+
+def describe_columns() -> pd.DataFrame:
+    """The table format as a DataFrame: column, unit, meaning and valid range.
+
+    Examples
+    --------
+    >>> from dispatch.table import describe_columns
+    >>> describe_columns().loc["T_m", "unit"]
+    's'
+    """
+    return pd.DataFrame(
+        {
+            "unit": [c.unit for c in COLUMNS],
+            "description": [c.description for c in COLUMNS],
+            "valid range": [c.valid_range for c in COLUMNS],
+        },
+        index=pd.Index(COLUMN_NAMES, name="column"),
+    )
+
+
+def _row_label(names: pd.Series, pos: int) -> str:
+    name = names.iloc[pos]
+    if isinstance(name, str) and name.strip():
+        return name
+    return f"row {pos + 1}"
+
+
+def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
+    """Check a generator table against :data:`COLUMNS` and return a clean copy.
+
+    The result has exactly the declared columns, in order, ``name`` as text and
+    every other column as ``float64``; its index is the generator names.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        One row per unit with at least the declared columns. Extra columns are
+        dropped with an :class:`ExtraColumnsWarning`.
+
+    Returns
+    -------
+    pandas.DataFrame
+
+    Raises
+    ------
+    TableError
+        A missing column, a missing, non-numeric or non-finite value, a value
+        outside its valid range, ``p_min > p_max``, or a duplicate or empty
+        name. The message names the generator (or row) and the column.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> table = dispatch.load_scenario().generators
+    >>> validate_table(table.reset_index(drop=True)).index[0]
+    'G1'
+    """
+    if not isinstance(frame, pd.DataFrame):
+        raise TableError("a generator table must be a pandas DataFrame", field="generators")
+    frame = frame.reset_index(drop=True) if "name" in frame.columns else frame.reset_index()
+    missing = [c for c in COLUMN_NAMES if c not in frame.columns]
+    if missing:
+        raise TableError(
+            f"missing column(s) {', '.join(missing)}; a generator table needs "
+            f"{', '.join(COLUMN_NAMES)}",
+            field=missing[0],
+        )
+    extra = [str(c) for c in frame.columns if c not in COLUMN_NAMES]
+    if extra:
+        warnings.warn(
+            f"ignoring column(s) not in the generator table format: {', '.join(extra)}",
+            ExtraColumnsWarning,
+            stacklevel=2,
+        )
+    if len(frame) == 0:
+        raise TableError("the generator table has no rows", field="generators")
+
+    raw_names = frame["name"]
+    names: list[str] = []
+    seen: dict[str, int] = {}
+    for pos, value in enumerate(raw_names):
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            raise TableError("the name is missing", field="name", generator=f"row {pos + 1}")
+        text = str(value).strip()
+        if not text:
+            raise TableError("the name is empty", field="name", generator=f"row {pos + 1}")
+        if text in seen:
+            raise TableError(
+                f"duplicate name (also row {seen[text] + 1}); names must be unique",
+                field="name",
+                generator=text,
+            )
+        seen[text] = pos
+        names.append(text)
+    name_series = pd.Series(names)
+
+    clean: dict[str, np.ndarray] = {}
+    for col in NUMERIC_COLUMNS:
+        values = frame[col.name]
+        numeric = pd.to_numeric(values, errors="coerce")
+        out = np.empty(len(frame))
+        for pos in range(len(frame)):
+            original = values.iloc[pos]
+            number = numeric.iloc[pos]
+            if isinstance(original, bool) or pd.isna(number):
+                if original is None or (isinstance(original, float) and math.isnan(original)):
+                    reason = "the value is missing"
+                elif pd.isna(original) or (isinstance(original, str) and not original.strip()):
+                    reason = "the value is missing"
+                else:
+                    reason = f"{original!r} is not a number"
+                raise TableError(reason, field=col.name, generator=_row_label(name_series, pos))
+            out[pos] = float(number)
+        bad = ~np.isfinite(out)
+        if bad.any():
+            pos = int(np.flatnonzero(bad)[0])
+            raise TableError(
+                f"{out[pos]!r} is not finite", field=col.name, generator=_row_label(name_series, pos)
+            )
+        if col.lower > -math.inf:
+            low = out <= col.lower if col.lower_strict else out < col.lower
+            if low.any():
+                pos = int(np.flatnonzero(low)[0])
+                relation = "> " if col.lower_strict else ">= "
+                raise TableError(
+                    f"{out[pos]:g} {col.unit} is out of range: it must be {relation}{col.lower:g}"
+                    f" ({col.description})",
+                    field=col.name,
+                    generator=_row_label(name_series, pos),
+                )
+        clean[col.name] = out
+    inverted = clean["p_min"] > clean["p_max"]
+    if inverted.any():
+        pos = int(np.flatnonzero(inverted)[0])
+        raise TableError(
+            f"p_min = {clean['p_min'][pos]:g} MW exceeds p_max = {clean['p_max'][pos]:g} MW",
+            field="p_min",
+            generator=names[pos],
+        )
+    result = pd.DataFrame(clean, columns=[c.name for c in NUMERIC_COLUMNS])
+    result.insert(0, "name", names)
+    result.index = pd.Index(names, name="generator")
+    return result
+
+
+def _read_csv_text(text: str, origin: str) -> pd.DataFrame:
+    try:
+        return pd.read_csv(io.StringIO(text), skipinitialspace=True, comment="#")
+    except pd.errors.ParserError as exc:
+        # pandas says "Expected 15 fields in line 4, saw 16": keep its line number.
+        raise TableError(f"cannot parse CSV: {exc}".strip(), field=origin) from exc
+    except pd.errors.EmptyDataError as exc:
+        raise TableError("the CSV table is empty", field=origin) from exc
+    except UnicodeDecodeError as exc:
+        raise TableError("the CSV table is not UTF-8 text", field=origin) from exc
+
+
+def _records_frame(records: Any, origin: str) -> pd.DataFrame:
+    if isinstance(records, Mapping) and "generators" in records:
+        records = records["generators"]
+    if not isinstance(records, list) or not all(isinstance(r, Mapping) for r in records):
+        raise TableError("JSON generator records must be a list of objects", field=origin)
+    return pd.DataFrame.from_records(list(records))
+
+
+def read_table(
+    source: str | Path | pd.DataFrame | Iterable[Mapping[str, Any]] | bytes,
+) -> pd.DataFrame:
+    """Read and validate a generator table.
+
+    Parameters
+    ----------
+    source : path, CSV text or bytes, pandas.DataFrame, or list of dict
+        A ``.csv`` or ``.json`` file (JSON: a list of records, or an object
+        with a ``"generators"`` list), CSV content, a DataFrame, or records
+        with the keys of :data:`COLUMNS`.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The validated table (see :func:`validate_table`).
+
+    Raises
+    ------
+    TableError
+        Unreadable input (the message gives the parser's line) or a bad value.
+
+    Examples
+    --------
+    >>> from dispatch.table import read_table
+    >>> csv = "name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max\\n"
+    >>> csv += "G1,0.35,0.1,1,1,5,4,0.05,5,12,1,30,30,20,30\\n"
+    >>> read_table(csv.encode()).loc["G1", "p_max"]
+    np.float64(30.0)
+    """
+    if isinstance(source, pd.DataFrame):
+        return validate_table(source)
+    if isinstance(source, bytes):
+        try:
+            text = source.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise TableError("the CSV table is not UTF-8 text", field="table") from exc
+        return validate_table(_read_csv_text(text, "table"))
+    if isinstance(source, str) and "\n" in source:
+        return validate_table(_read_csv_text(source, "table"))
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise TableError(f"no such file: {path}", field="table")
+        if path.suffix.lower() == ".json":
+            try:
+                data = json.loads(path.read_text(encoding="utf-8"))
+            except json.JSONDecodeError as exc:
+                raise TableError(
+                    f"cannot parse JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})",
+                    field=str(path),
+                ) from exc
+            return validate_table(_records_frame(data, str(path)))
+        return validate_table(_read_csv_text(path.read_text(encoding="utf-8-sig"), str(path)))
+    if isinstance(source, Iterable):
+        return validate_table(_records_frame(list(source), "generators"))
+    raise TableError(f"cannot read a generator table from {type(source).__name__}", field="table")
