@@ -145,8 +145,9 @@ def _print_comparison(result: Any) -> None:
     print(f"Scenario {scenario.name}: {scenario.n_players} units, gains {result.gains.to_dict()}"
           f" ({result.gains_source})")  # fmt: skip
     table = result.comparison()
+    formats = {c: (lambda v: f"{v:.2e}") for c in table.columns if c.startswith("error")}
     with pd.option_context("display.width", 120):
-        print(table.to_string(float_format=lambda v: f"{v:.6f}"))
+        print(table.to_string(formatters=formats, float_format=lambda v: f"{v:.6f}"))
     if result.price is not None:
         print(
             f"price: equilibrium {result.equilibrium.price:.6f} $/MWh, "

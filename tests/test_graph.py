@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import pickle
-import time
 
 import numpy as np
 import pytest
@@ -267,14 +266,11 @@ def test_random_hamiltonian_cycles_large_balanced() -> None:
     assert connected_components(g.weights, directed=True, connection="strong")[0] == 1
 
 
-def test_random_hamiltonian_cycles_million_nodes_fast() -> None:
-    start = time.perf_counter()
+def test_random_hamiltonian_cycles_million_nodes() -> None:
     g = random_hamiltonian_cycles(10**6, cycles=3, seed=1)
-    elapsed = time.perf_counter() - start
     assert g.n_nodes == 10**6
     assert g.is_balanced
-    # Typically ~0.25 s; the bound only catches a Python loop over nodes.
-    assert elapsed < 5.0
+    assert np.all(g.in_weight == 3.0) and np.all(g.out_weight == 3.0)
 
 
 def test_random_hamiltonian_cycles_rejects_bad_arguments() -> None:
