@@ -183,7 +183,9 @@ def _clipped_linear_root(
 
     y = outputs(mu)
     interior = smooth & (y > lo) & (y < hi)
-    if interior.any():
+    # At a step unit's price the target sits inside its jump: μ* is that price
+    # exactly and the tied units absorb the rest, so μ must not be moved.
+    if interior.any() and not np.any(~smooth & (c == mu)):
         # Recompute μ from the active set: Σ_I (c_i − μ)/s_i + Σ_rest y_i = target.
         rest = float(np.sum(y[~interior]))
         mu = float((np.sum(c[interior] * inv[interior]) + rest - target) / np.sum(inv[interior]))
@@ -223,7 +225,7 @@ def solve_dispatch(
     >>> import dispatch
     >>> s = dispatch.load_scenario()
     >>> t = s.generators
-    >>> y, mu = solve_dispatch(s.market, t.p_min, t.p_max, t.d)
+    >>> y, mu = solve_dispatch(s.market_model(), t.p_min, t.p_max, t.d)
     >>> round(mu, 6)
     -4.57593
     """
@@ -273,7 +275,12 @@ def solve_vi(
     is inactive), least-squares steps (so rank-deficient coupled rows give the
     minimum-norm multiplier) and an Armijo line search on ``½‖Φ‖²``.
     Converges locally quadratically for strongly monotone ``F``; for affine
-    ``F`` in a handful of steps.
+    ``F`` in a handful of steps. Far from the solution ``Φ`` can be flat in μ
+    (every projection active, the Jacobian singular); where the line search
+    fails, a block of extragradient steps on the monotone operator
+    ``(y, μ) ↦ (F(y) + Aᵀμ, d − Ay)`` over ``Ω × R^l`` (globally convergent)
+    moves the iterate on before Newton resumes. μ starts at the least-squares
+    fit of ``F(y0) + Aᵀμ = 0``.
 
     Returns
     -------
@@ -292,11 +299,22 @@ def solve_vi(
     d = game.rows.rhs
     lo, hi = game.box.lower.ravel(), game.box.upper.ravel()
     y = game.box.project(0.5 * (game.box.lower + game.box.upper) if y0 is None else y0).ravel()
-    mu = np.zeros(l)
+    mu = np.linalg.lstsq(A.T, -game.pseudo_gradient(y).ravel(), rcond=None)[0]
 
     def residual(y: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u = y - game.pseudo_gradient(y).ravel() - A.T @ mu
         return np.concatenate([y - np.clip(u, lo, hi), A @ y - d]), u
+
+    def extragradient(y: np.ndarray, mu: np.ndarray, steps: int = 50) -> tuple:
+        # Korpelevich's method, step 0.9/L with L the norm of the operator's Jacobian.
+        jt = np.block([[game.pseudo_gradient_jacobian(y), A.T], [-A, np.zeros((l, l))]])
+        gamma = 0.9 / max(float(np.linalg.norm(jt, 2)), 1e-300)
+        for _ in range(steps):
+            y_half = np.clip(y - gamma * (game.pseudo_gradient(y).ravel() + A.T @ mu), lo, hi)
+            mu_half = mu - gamma * (d - A @ y)
+            y = np.clip(y - gamma * (game.pseudo_gradient(y_half).ravel() + A.T @ mu_half), lo, hi)
+            mu = mu - gamma * (d - A @ y_half)
+        return y, mu
 
     phi, u = residual(y, mu)
     merit = 0.5 * float(phi @ phi)
@@ -319,7 +337,9 @@ def solve_vi(
                 break
             t *= 0.5
         else:
-            return y.reshape(N, n), mu, it, False, "line search failed"
+            y_new, mu_new = extragradient(y, mu)
+            phi_new, u_new = residual(y_new, mu_new)
+            merit_new = 0.5 * float(phi_new @ phi_new)
         y, mu, phi, u, merit = y_new, mu_new, phi_new, u_new, merit_new
     ok = np.max(np.abs(phi)) <= tol
     return y.reshape(N, n), mu, max_iter, bool(ok), "iteration limit reached"
@@ -362,7 +382,7 @@ def equilibrium(scenario: Any = None, *, method: str = "auto", **overrides: Any)
     --------
     >>> import dispatch
     >>> r = dispatch.equilibrium()
-    >>> round(r.dispatch["G1"], 6), round(r.multiplier, 6), round(r.price, 6)
+    >>> round(float(r.dispatch["G1"]), 6), round(r.multiplier, 6), round(r.price, 6)
     (24.988538, -4.57593, 59.9)
     """
     from .scenario import Scenario, load_scenario

@@ -292,7 +292,17 @@ def _rank_one_extreme_eigenvalue(diag: np.ndarray, weight: float, largest: bool)
             return lo
     # Step off the poles by a few ulps of the bracket so that brentq sees finite values.
     step = 8 * np.finfo(float).eps * max(abs(lo), abs(hi), hi - lo)
-    return float(optimize.brentq(secular, lo + step, hi if largest else hi - step, xtol=step))
+    left, right = lo + step, hi if largest else hi - step
+    # The secular function increases on the bracket. When the root lies within a few
+    # ulps of an end (a tiny weight, or equal entries whose root is exactly c + N·w),
+    # rounding can give both ends one sign: that end is then the root.
+    if left >= right:  # the bracket is narrower than rounding: either end is the root
+        return float(hi if largest else lo)
+    if secular(left) >= 0.0:
+        return float(left)
+    if secular(right) <= 0.0:
+        return float(right)
+    return float(optimize.brentq(secular, left, right, xtol=step))
 
 
 def monotonicity_constants(market: Market, y: np.ndarray | None = None) -> tuple[float, float]:
