@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import ScenarioError
+from .errors import DispatchError, ScenarioError
 from .market import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
 from .table import COLUMN_NAMES, read_table, validate_table
 
@@ -320,7 +321,11 @@ def _from_body(body: Mapping[str, Any], base_dir: Path | None) -> Scenario:
         for unit, value in overrides.items():
             if unit not in generators.index:
                 raise ScenarioError("no such generator", field="demand_mw", generator=str(unit))
-            generators.loc[unit, "d"] = value
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ScenarioError(
+                    f"{value!r} is not a number (MW)", field="demand_mw", generator=str(unit)
+                )
+            generators.loc[unit, "d"] = float(value)
         if overrides:
             generators = validate_table(generators)
     else:
@@ -339,10 +344,16 @@ def _from_body(body: Mapping[str, Any], base_dir: Path | None) -> Scenario:
                 f"unknown key {extra[0]!r}; known: {', '.join(sorted(allowed))}",
                 field=f"{section}.{extra[0]}",
             )
+    coefficients = {}
+    for key, default in (("p0", DEFAULT_P0), ("a", DEFAULT_A)):
+        value = market.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ScenarioError(f"{value!r} is not a number", field=f"market.{key}")
+        coefficients[key] = float(value)
     try:
-        price = CournotPrice(float(market.get("p0", DEFAULT_P0)), float(market.get("a", DEFAULT_A)))
-    except (TypeError, ValueError) as exc:
-        raise ScenarioError(f"p0 and a must be numbers: {exc}", field="market") from exc
+        price = CournotPrice(coefficients["p0"], coefficients["a"])
+    except DispatchError as exc:  # a out of range, or a non-finite value: keep its field
+        raise ScenarioError(exc.reason, field=exc.field) from exc
     graph = body.get("graph")
     if graph is not None and not isinstance(graph, Mapping):
         raise ScenarioError("must be an object or null", field="graph")

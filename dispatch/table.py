@@ -152,6 +152,8 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     if not isinstance(frame, pd.DataFrame):
         raise TableError("a generator table must be a pandas DataFrame", field="generators")
     frame = frame.reset_index(drop=True) if "name" in frame.columns else frame.reset_index()
+    if len(frame) == 0:
+        raise TableError("the generator table has no rows", field="generators")
     missing = [c for c in COLUMN_NAMES if c not in frame.columns]
     if missing:
         raise TableError(
@@ -166,8 +168,6 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
             ExtraColumnsWarning,
             stacklevel=2,
         )
-    if len(frame) == 0:
-        raise TableError("the generator table has no rows", field="generators")
 
     raw_names = frame["name"]
     names: list[str] = []
@@ -192,24 +192,27 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     for col in NUMERIC_COLUMNS:
         values = frame[col.name]
         numeric = pd.to_numeric(values, errors="coerce")
-        out = np.empty(len(frame))
-        for pos in range(len(frame)):
+        out = numeric.to_numpy(dtype=float, na_value=np.nan)
+        # Only the flagged entries are looked at one by one, for the message.
+        flagged = np.isnan(out)
+        if values.dtype == object:
+            flagged |= np.fromiter((isinstance(v, bool) for v in values), bool, len(values))
+        for pos in np.flatnonzero(flagged)[:1]:
             original = values.iloc[pos]
-            number = numeric.iloc[pos]
-            if isinstance(original, bool) or pd.isna(number):
-                if original is None or (isinstance(original, float) and math.isnan(original)):
-                    reason = "the value is missing"
-                elif pd.isna(original) or (isinstance(original, str) and not original.strip()):
-                    reason = "the value is missing"
-                else:
-                    reason = f"{original!r} is not a number"
-                raise TableError(reason, field=col.name, generator=_row_label(name_series, pos))
-            out[pos] = float(number)
+            if original is None or (isinstance(original, float) and math.isnan(original)):
+                reason = "the value is missing"
+            elif pd.isna(original) or (isinstance(original, str) and not original.strip()):
+                reason = "the value is missing"
+            else:
+                reason = f"{original!r} is not a number"
+            raise TableError(reason, field=col.name, generator=_row_label(name_series, int(pos)))
         bad = ~np.isfinite(out)
         if bad.any():
             pos = int(np.flatnonzero(bad)[0])
             raise TableError(
-                f"{out[pos]!r} is not finite", field=col.name, generator=_row_label(name_series, pos)
+                f"{out[pos]:g} is not finite",
+                field=col.name,
+                generator=_row_label(name_series, pos),
             )
         if col.lower > -math.inf:
             low = out <= col.lower if col.lower_strict else out < col.lower
@@ -217,8 +220,8 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
                 pos = int(np.flatnonzero(low)[0])
                 relation = "> " if col.lower_strict else ">= "
                 raise TableError(
-                    f"{out[pos]:g} {col.unit} is out of range: it must be {relation}{col.lower:g}"
-                    f" ({col.description})",
+                    f"{out[pos]:g}{' ' + col.unit if col.unit else ''} is out of range: it must be"
+                    f" {relation}{col.lower:g} ({col.description})",
                     field=col.name,
                     generator=_row_label(name_series, pos),
                 )
@@ -239,7 +242,7 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
 
 def _read_csv_text(text: str, origin: str) -> pd.DataFrame:
     try:
-        return pd.read_csv(io.StringIO(text), skipinitialspace=True, comment="#")
+        frame = pd.read_csv(io.StringIO(text), skipinitialspace=True, comment="#")
     except pd.errors.ParserError as exc:
         # pandas says "Expected 15 fields in line 4, saw 16": keep its line number.
         raise TableError(f"cannot parse CSV: {exc}".strip(), field=origin) from exc
@@ -247,6 +250,18 @@ def _read_csv_text(text: str, origin: str) -> pd.DataFrame:
         raise TableError("the CSV table is empty", field=origin) from exc
     except UnicodeDecodeError as exc:
         raise TableError("the CSV table is not UTF-8 text", field=origin) from exc
+    if not isinstance(frame.index, pd.RangeIndex):
+        # The first data row has more fields than the header: pandas would silently take
+        # the first column(s) as the index and shift every value one column left.
+        lines = (k for k, line in enumerate(text.splitlines(), 1) if line.split("#")[0].strip())
+        next(lines)  # the header
+        fields = len(frame.columns) + frame.index.nlevels
+        raise TableError(
+            f"cannot parse CSV: Expected {len(frame.columns)} fields in line {next(lines)}, "
+            f"saw {fields}",
+            field=origin,
+        )
+    return frame
 
 
 def _records_frame(records: Any, origin: str) -> pd.DataFrame:
@@ -258,16 +273,16 @@ def _records_frame(records: Any, origin: str) -> pd.DataFrame:
 
 
 def read_table(
-    source: str | Path | pd.DataFrame | Iterable[Mapping[str, Any]] | bytes,
+    source: str | Path | pd.DataFrame | Iterable[Mapping[str, Any]] | Mapping[str, Any] | bytes,
 ) -> pd.DataFrame:
     """Read and validate a generator table.
 
     Parameters
     ----------
-    source : path, CSV text or bytes, pandas.DataFrame, or list of dict
+    source : path, CSV text or bytes, pandas.DataFrame, list of dict or dict
         A ``.csv`` or ``.json`` file (JSON: a list of records, or an object
-        with a ``"generators"`` list), CSV content, a DataFrame, or records
-        with the keys of :data:`COLUMNS`.
+        with a ``"generators"`` list), CSV content, a DataFrame, records
+        with the keys of :data:`COLUMNS`, or an object with a ``"generators"`` list.
 
     Returns
     -------
@@ -311,6 +326,8 @@ def read_table(
                 ) from exc
             return validate_table(_records_frame(data, str(path)))
         return validate_table(_read_csv_text(path.read_text(encoding="utf-8-sig"), str(path)))
+    if isinstance(source, Mapping):  # a JSON body {"generators": [...]}
+        return validate_table(_records_frame(source, "generators"))
     if isinstance(source, Iterable):
         return validate_table(_records_frame(list(source), "generators"))
     raise TableError(f"cannot read a generator table from {type(source).__name__}", field="table")
