@@ -1,0 +1,600 @@
+"""Tests of dispatch.equilibrium: reference values, exact cases, KKT, independent solvers.
+
+The reference dispatch is checked four ways: against the values of DESIGN 2.5,
+against cases solved by hand here, against its own KKT conditions recomputed
+from the output (not through ``kkt_residual``), and against two solvers that
+share no code with ``dispatch``:
+
+* ``dual_reference``: the 1-D dual. With σ* = Σd fixed, unit i's best output
+  is ``clip((p0 − a·Σd − β_i − μ)/(2ξ_i + a), p_min_i, p_max_i)`` and μ* is a
+  root of the continuous non-increasing function ``Σ_i y_i(μ) − Σd``, found
+  here by ``scipy.optimize.brentq`` on a bracket where it changes sign: no sort,
+  no breakpoints, no active set. Works for any N (used up to N = 10^4).
+* ``bvls_reference``: the primal QP ``min Σ c_i(y_i) + (a/2)y_i² − (p0 − aΣd)y_i``
+  over the boxes with ``Σy = Σd``, as a bounded least-squares problem solved by
+  ``scipy.optimize.lsq_linear(method="bvls")``, an exact active-set method. The
+  balance enters as a row of weight W; its penalty leaves ``|Σy − Σd| = |μ|/W²``.
+  General NLP solvers (SLSQP, trust-constr) were tried and reach only 1e-4 to
+  1e-5 MW on these tables, so they cannot check 1e-6.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import optimize
+
+import dispatch
+from dispatch.equilibrium import (
+    EquilibriumResult,
+    equilibrium_of_game,
+    kkt_residual,
+    solve_dispatch,
+    solve_vi,
+)
+from dispatch.errors import DispatchError, InfeasibleError
+from dispatch.market import CournotPrice, Market, QuadraticCost
+
+SEED_REFERENCE = {  # DESIGN 2.5, p0 = 80, a = 0.1, d_5 = 33 (Σd = 201)
+    "y": [24.988538, 49.523573, 31.456430, 35.650620, 22.380839, 37.000000],
+    "mu": -4.575930,
+}
+TEXT_REFERENCE = {  # DESIGN 2.5, p0 = 80, a = 0.1, d_5 = 23 (Σd = 191)
+    "y": [23.523418, 46.726526, 29.646576, 33.599452, 21.043121, 36.460907],
+    "mu": -0.499179,
+}
+# The printed references have six decimals (rounding error ≤ 5e-7).
+REF_TOL = 1e-6
+
+
+# --------------------------------------------------------------------------- #
+# helpers
+
+
+def make_table(beta, xi, p_min, p_max, d, alpha=None, names=None) -> pd.DataFrame:
+    """A generator table with the given market columns and plausible dynamics."""
+    beta = np.asarray(beta, dtype=float)
+    n = beta.size
+    return pd.DataFrame(
+        {
+            "name": list(names) if names is not None else [f"U{i + 1}" for i in range(n)],
+            "T_m": 0.3,
+            "T_e": 0.1,
+            "K_m": 1.0,
+            "K_e": 1.0,
+            "D": 4.0,
+            "H": 4.0,
+            "R": 0.05,
+            "alpha": np.zeros(n) if alpha is None else np.asarray(alpha, float),
+            "beta": beta,
+            "xi": np.broadcast_to(np.asarray(xi, float), (n,)),
+            "P0": np.asarray(p_min, float),
+            "d": np.broadcast_to(np.asarray(d, float), (n,)),
+            "p_min": np.broadcast_to(np.asarray(p_min, float), (n,)),
+            "p_max": np.broadcast_to(np.asarray(p_max, float), (n,)),
+        }
+    )
+
+
+def columns(table: pd.DataFrame) -> tuple[np.ndarray, ...]:
+    return tuple(table[c].to_numpy(float) for c in ("beta", "xi", "p_min", "p_max", "d"))
+
+
+def assert_kkt(table: pd.DataFrame, p0: float, a: float, y, mu: float) -> None:
+    """KKT of the variational GNE recomputed from the output, by the formula of DESIGN 2.4.
+
+    Unit i's stationarity residual g_i = β_i + 2ξ_i·y_i − (p0 − a·Σd) + a·y_i + μ
+    must vanish inside its box, be ≥ 0 on its lower limit and ≤ 0 on its upper;
+    Σy = Σd; every y_i in its box.
+    """
+    beta, xi, lo, hi, d = columns(table)
+    y = np.asarray(y, dtype=float)
+    total = float(d.sum())
+    g = beta + 2 * xi * y - (p0 - a * total) + a * y + mu
+    # g is a sum of terms of these sizes: rounding leaves ~1e-15 of the largest.
+    scale = max(
+        1.0, abs(p0 - a * total), np.max(np.abs(beta)), np.max((2 * xi + a) * np.abs(y)), abs(mu)
+    )
+    tol = 1e-11 * scale
+    assert np.all(y >= lo), "a unit below its lower limit"
+    assert np.all(y <= hi), "a unit above its upper limit"
+    # An N-term sum of values up to max|y| rounds to ~N·eps relative.
+    assert abs(y.sum() - total) <= 1e-12 * max(1.0, np.abs(d).sum())
+    free = lo < hi
+    interior = (y > lo) & (y < hi)
+    assert np.all(np.abs(g[interior]) <= tol), np.max(np.abs(g[interior]))
+    assert np.all(g[free & (y == lo)] >= -tol)
+    assert np.all(g[free & (y == hi)] <= tol)
+
+
+def dual_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray, float]:
+    """Independent solve of the 1-D dual with brentq (see the module docstring)."""
+    beta, xi, lo, hi, d = columns(table)
+    total = float(d.sum())
+    c = p0 - a * total - beta
+    s = 2 * xi + a
+    assert np.all(s > 0), "the dual reference needs strictly convex units"
+
+    def excess(mu: float) -> float:
+        return float(np.sum(np.clip((c - mu) / s, lo, hi)) - total)
+
+    # Below every unit's upper breakpoint all sit on p_max (excess ≥ 0); above every
+    # lower breakpoint all sit on p_min (excess ≤ 0).
+    left = float(np.min(c - s * hi)) - 1.0
+    right = float(np.max(c - s * lo)) + 1.0
+    mu = optimize.brentq(excess, left, right, xtol=1e-14, rtol=4 * np.finfo(float).eps, maxiter=500)
+    return np.clip((c - mu) / s, lo, hi), float(mu)
+
+
+def bvls_reference(table: pd.DataFrame, p0: float, a: float) -> np.ndarray:
+    """Independent primal QP solve by bounded least squares (see the module docstring)."""
+    beta, xi, lo, hi, d = columns(table)
+    total = float(d.sum())
+    c = p0 - a * total - beta
+    s = 2 * xi + a
+    y = lo.copy()
+    free = lo < hi  # lsq_linear needs lb < ub: fixed units are known
+    n = int(free.sum())
+    if n == 0:
+        return y
+    r = np.sqrt(s[free])
+    W = 1e5  # penalty bias |μ|/W² ≲ 1e-8 MW; condition ~W·√N/√s keeps rounding < 1e-7 MW
+    # Σ (s_i/2) y_i² − c_i y_i = ½‖√s·y − c/√s‖² + const, plus ½W²(Σy − Σd)².
+    A = np.vstack([np.diag(r), W * np.ones((1, n))])
+    rhs = np.concatenate([c[free] / r, [W * (total - lo[~free].sum())]])
+    res = optimize.lsq_linear(
+        A, rhs, bounds=(lo[free], hi[free]), method="bvls", tol=1e-12, max_iter=50 * n
+    )
+    assert res.status >= 1, res.message
+    y[free] = res.x
+    return y
+
+
+def random_table(rng: np.random.Generator, n: int, fixed_fraction: float = 0.0) -> pd.DataFrame:
+    """A random table whose costs spread widely, so that many units sit on a limit."""
+    p_min = rng.uniform(0, 50, n)
+    width = rng.uniform(0, 40, n)
+    width[rng.random(n) < fixed_fraction] = 0.0
+    frac = rng.uniform(0.1, 0.9)
+    return make_table(
+        beta=rng.uniform(0, 60, n),
+        xi=rng.uniform(0.02, 1.0, n),
+        p_min=p_min,
+        p_max=p_min + width,
+        d=p_min + frac * width,
+        alpha=rng.uniform(0, 10, n),
+    )
+
+
+def solve(table: pd.DataFrame, p0: float, a: float, **kw) -> EquilibriumResult:
+    return dispatch.equilibrium(table, p0=p0, a=a, **kw)
+
+
+# --------------------------------------------------------------------------- #
+# (1) the reference values of DESIGN 2.5
+
+
+@pytest.mark.parametrize(
+    ("name", "ref"), [("seed", SEED_REFERENCE), ("seed-text-demand", TEXT_REFERENCE)]
+)
+def test_reference_values(name: str, ref: dict) -> None:
+    result = dispatch.equilibrium(name)
+    np.testing.assert_allclose(result.dispatch.to_numpy(), ref["y"], rtol=0, atol=REF_TOL)
+    assert result.multiplier == pytest.approx(ref["mu"], abs=REF_TOL)
+    assert list(result.dispatch.index) == ["G1", "G2", "G3", "G4", "G5", "G6"]
+    scenario = dispatch.load_scenario(name)
+    total = scenario.generators["d"].sum()
+    assert result.price == pytest.approx(80.0 - 0.1 * total, abs=1e-12)
+    assert result.kkt_residual < 1e-12
+    assert result.converged and result.method == "exact-dispatch"
+    assert_kkt(scenario.generators, 80.0, 0.1, result.dispatch.to_numpy(), result.multiplier)
+
+
+def test_seed_has_g6_on_its_upper_limit_only() -> None:
+    result = dispatch.equilibrium()
+    assert result.at_limit.to_dict() == {
+        "G1": "",
+        "G2": "",
+        "G3": "",
+        "G4": "",
+        "G5": "",
+        "G6": "upper",
+    }
+    assert result.dispatch["G6"] == 37.0  # exactly p_max, not near it
+
+
+def test_text_demand_is_interior() -> None:
+    result = dispatch.equilibrium("seed-text-demand")
+    assert (result.at_limit == "").all()
+    table = dispatch.load_scenario("seed-text-demand").generators
+    assert np.all(result.dispatch > table["p_min"]) and np.all(result.dispatch < table["p_max"])
+
+
+def test_default_scenario_is_the_seed() -> None:
+    pd.testing.assert_series_equal(
+        dispatch.equilibrium().dispatch, dispatch.equilibrium("seed").dispatch
+    )
+
+
+def test_p0_moves_only_multiplier_and_price() -> None:
+    base = dispatch.equilibrium()
+    shifted = dispatch.equilibrium(p0=95.0)
+    np.testing.assert_allclose(shifted.dispatch, base.dispatch, rtol=0, atol=1e-12)
+    assert shifted.multiplier - base.multiplier == pytest.approx(15.0, abs=1e-9)
+    assert shifted.price - base.price == pytest.approx(15.0, abs=1e-9)
+
+
+# --------------------------------------------------------------------------- #
+# (2) cases solved by hand
+
+
+def test_identical_units_share_evenly() -> None:
+    n, beta, xi, total, p0, a = 4, 10.0, 0.5, 120.0, 80.0, 0.1
+    table = make_table([beta] * n, xi, 0.0, 100.0, total / n)
+    result = solve(table, p0, a)
+    share = total / n  # 30 MW each
+    # β + 2ξ·y − (p0 − aΣd) + a·y + μ = 0  ⇒  μ = 80 − 12 − 10 − 1.1·30 = 25
+    mu = p0 - a * total - beta - (2 * xi + a) * share
+    assert mu == pytest.approx(25.0)
+    np.testing.assert_allclose(result.dispatch.to_numpy(), share, rtol=0, atol=1e-12)
+    assert result.multiplier == pytest.approx(mu, abs=1e-12)
+    assert result.price == pytest.approx(68.0, abs=1e-12)
+    # profit = 68·30 − (0 + 10·30 + 0.5·30²) = 1290 $/h each
+    np.testing.assert_allclose(result.profit.to_numpy(), 1290.0, rtol=1e-13)
+
+
+def test_a_unit_pinned_at_its_upper_limit() -> None:
+    # A is cheap but capped at 10 MW; B covers the rest.
+    table = make_table([0.0, 50.0], 1.0, 0.0, [10.0, 100.0], 20.0, names=["A", "B"])
+    result = solve(table, 80.0, 0.1)
+    # Without A's cap y_A − y_B = 50/2.1 and y_A + y_B = 40 give y_A ≈ 31.9 > 10.
+    # So y_A = 10, y_B = 30, and B's stationarity 50 + 60 − 76 + 3 + μ = 0: μ = −37.
+    np.testing.assert_allclose(result.dispatch.to_numpy(), [10.0, 30.0], rtol=0, atol=1e-12)
+    assert result.multiplier == pytest.approx(-37.0, abs=1e-12)
+    assert result.at_limit.to_dict() == {"A": "upper", "B": ""}
+    # A's stationarity residual 0 + 20 − 76 + 1 − 37 = −92 ≤ 0: it would produce more.
+    assert_kkt(table, 80.0, 0.1, result.dispatch.to_numpy(), result.multiplier)
+
+
+def test_a_unit_pinned_at_its_lower_limit() -> None:
+    table = make_table([0.0, 50.0], 1.0, [0.0, 15.0], 100.0, 20.0, names=["A", "B"])
+    result = solve(table, 80.0, 0.1)
+    # Interior y_B would be (40 − 50/2.1)/2 ≈ 8.1 < 15: B sits on 15, A takes 25.
+    # A: 0 + 50 − 76 + 2.5 + μ = 0 ⇒ μ = 23.5.
+    np.testing.assert_allclose(result.dispatch.to_numpy(), [25.0, 15.0], rtol=0, atol=1e-12)
+    assert result.multiplier == pytest.approx(23.5, abs=1e-12)
+    assert result.at_limit.to_dict() == {"A": "", "B": "lower"}
+
+
+def test_price_taking_market_is_the_least_cost_merit_order() -> None:
+    # a = 0: every interior unit runs at the same marginal cost λ = p0 − μ.
+    scenario = dispatch.load_scenario(a=0.0)
+    table = scenario.generators
+    result = dispatch.equilibrium(scenario)
+    y = result.dispatch.to_numpy()
+    marginal = table["beta"].to_numpy() + 2 * table["xi"].to_numpy() * y
+    lam = 80.0 - result.multiplier
+    interior = (result.at_limit == "").to_numpy()
+    assert interior.sum() >= 2
+    np.testing.assert_allclose(marginal[interior], lam, rtol=0, atol=1e-10)
+    assert np.all(marginal[(result.at_limit == "upper").to_numpy()] <= lam + 1e-10)
+    assert np.all(marginal[(result.at_limit == "lower").to_numpy()] >= lam - 1e-10)
+    assert result.price == 80.0
+    least = result.least_cost
+    assert least.system_marginal_price == pytest.approx(lam, abs=1e-10)
+    np.testing.assert_allclose(least.dispatch.to_numpy(), y, rtol=0, atol=1e-10)
+    cost = table["alpha"] + table["beta"] * y + table["xi"] * y**2
+    assert least.total_cost_per_h == pytest.approx(cost.sum(), rel=1e-13)
+
+
+def test_price_taking_two_units_by_hand() -> None:
+    # 10 + 2·y1 = 20 + y2 and y1 + y2 = 30: y1 = 40/3, y2 = 50/3, λ = 110/3.
+    table = make_table([10.0, 20.0], [1.0, 0.5], 0.0, 100.0, 15.0)
+    result = solve(table, 80.0, 0.0)
+    np.testing.assert_allclose(result.dispatch.to_numpy(), [40 / 3, 50 / 3], rtol=0, atol=1e-12)
+    assert result.least_cost.system_marginal_price == pytest.approx(110 / 3, abs=1e-12)
+    assert result.multiplier == pytest.approx(80 - 110 / 3, abs=1e-12)
+
+
+def test_least_cost_is_independent_of_the_cournot_slope() -> None:
+    base = dispatch.equilibrium()
+    other = dispatch.equilibrium(a=0.4, p0=20.0)
+    pd.testing.assert_series_equal(base.least_cost.dispatch, other.least_cost.dispatch)
+
+
+def test_step_units_merit_order() -> None:
+    # xi = 0 and a = 0: linear costs, each unit all-or-nothing around its price.
+    table = make_table([10.0, 20.0, 30.0], 0.0, 0.0, 50.0, 70.0 / 3)
+    result = solve(table, 80.0, 0.0)
+    np.testing.assert_allclose(result.dispatch.to_numpy(), [50.0, 20.0, 0.0], rtol=0, atol=1e-12)
+    assert result.multiplier == pytest.approx(80.0 - 20.0, abs=1e-12)  # the marginal unit's β
+    assert result.at_limit.tolist() == ["upper", "", "lower"]
+    assert_kkt(table, 80.0, 0.0, result.dispatch.to_numpy(), result.multiplier)
+
+
+def test_tied_step_units_share_pro_rata() -> None:
+    table = make_table([10.0, 20.0, 20.0, 30.0], 0.0, 0.0, [50.0, 20.0, 60.0, 50.0], 25.0)
+    result = solve(table, 80.0, 0.0)
+    y = result.dispatch.to_numpy()
+    # 50 MW left for the two units priced at 20, shared in proportion to their ranges 20 : 60
+    np.testing.assert_allclose(y, [50.0, 12.5, 37.5, 0.0], rtol=0, atol=1e-12)
+    assert result.multiplier == pytest.approx(60.0, abs=1e-12)
+    assert_kkt(table, 80.0, 0.0, y, result.multiplier)
+
+
+def test_step_units_mixed_with_a_smooth_unit() -> None:
+    # S1: β = 10 on [5, 20]; S2, S3: β = 30 on [0, 10]; Q: marginal cost = y on [0, 50].
+    # For 10 < λ < 30 the total is 20 + λ ∈ (30, 50); at λ = 30 it spans [50, 70]:
+    # Σd = 60 puts λ* at 30 exactly, Q at 30 MW and 10 MW on S2 + S3.
+    table = make_table(
+        [10.0, 30.0, 30.0, 0.0],
+        [0.0, 0.0, 0.0, 0.5],
+        [5.0, 0.0, 0.0, 0.0],
+        [20.0, 10.0, 10.0, 50.0],
+        15.0,
+    )
+    result = solve(table, 80.0, 0.0)
+    y = result.dispatch.to_numpy()
+    assert y.sum() == pytest.approx(60.0, abs=1e-12)
+    np.testing.assert_allclose(y, [20.0, 5.0, 5.0, 30.0], rtol=0, atol=1e-12)
+    assert result.multiplier == pytest.approx(50.0, abs=1e-12)  # λ = p0 − μ = 30
+    assert_kkt(table, 80.0, 0.0, y, result.multiplier)
+    assert result.kkt_residual < 1e-12
+
+
+@pytest.mark.parametrize("where", ["lower", "upper"])
+def test_demand_exactly_at_the_total_limit(where: str) -> None:
+    table = dispatch.load_scenario().generators.copy()
+    limit = "p_min" if where == "lower" else "p_max"
+    table["d"] = table[limit]  # Σd = Σ p_min = 160 or Σ p_max = 222
+    result = solve(table, 80.0, 0.1)
+    np.testing.assert_array_equal(result.dispatch.to_numpy(), table[limit].to_numpy())
+    assert (result.at_limit == where).all()
+    assert_kkt(table, 80.0, 0.1, result.dispatch.to_numpy(), result.multiplier)
+    vi = solve(table, 80.0, 0.1, method="vi")
+    np.testing.assert_allclose(vi.dispatch.to_numpy(), table[limit].to_numpy(), rtol=0, atol=1e-9)
+
+
+def test_a_fixed_unit_keeps_its_output() -> None:
+    table = dispatch.load_scenario().generators.copy()
+    table.loc["G3", ["p_min", "p_max"]] = 27.0
+    result = solve(table, 80.0, 0.1)
+    assert result.dispatch["G3"] == 27.0
+    assert_kkt(table, 80.0, 0.1, result.dispatch.to_numpy(), result.multiplier)
+
+
+def test_one_unit_takes_all_the_demand() -> None:
+    table = make_table([12.0], 1.0, 0.0, 50.0, 30.0)
+    result = solve(table, 80.0, 0.1)
+    assert result.dispatch.iloc[0] == pytest.approx(30.0, abs=1e-12)
+    # 12 + 60 − (80 − 3) + 3 + μ = 0
+    assert result.multiplier == pytest.approx(2.0, abs=1e-12)
+
+
+# --------------------------------------------------------------------------- #
+# (3) + (4) KKT from the output, and agreement with the independent solvers
+
+
+unit = st.tuples(
+    st.floats(0.0, 40.0),  # β
+    st.floats(0.02, 2.0),  # ξ
+    st.floats(0.0, 60.0),  # p_min
+    st.one_of(st.just(0.0), st.floats(0.0, 40.0)),  # p_max − p_min, sometimes fixed
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    units=st.lists(unit, min_size=2, max_size=50),
+    fraction=st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0)),
+    p0=st.floats(-50.0, 200.0),
+    a=st.one_of(st.just(0.0), st.floats(0.0, 0.5)),
+)
+def test_exact_solver_agrees_with_independent_solvers(units, fraction, p0, a) -> None:
+    beta, xi, p_min, width = (np.array(v) for v in zip(*units, strict=True))
+    table = make_table(beta, xi, p_min, p_min + width, p_min + fraction * width)
+    result = solve(table, p0, a)
+    y = result.dispatch.to_numpy()
+    assert_kkt(table, p0, a, y, result.multiplier)
+    y_dual, mu_dual = dual_reference(table, p0, a)
+    # Both are exact up to rounding: the spec asks for 1e-6 MW.
+    assert np.max(np.abs(y - y_dual)) <= 1e-6
+    # μ* is unique only when some unit is inside its box; a margin far above the
+    # rounding of y (a unit on a limit may come out a few ulps inside) makes sure.
+    interior = (y > table["p_min"].to_numpy() + 1e-6) & (y < table["p_max"].to_numpy() - 1e-6)
+    if interior.any():
+        assert result.multiplier == pytest.approx(mu_dual, abs=1e-6)
+    y_qp = bvls_reference(table, p0, a)
+    assert np.max(np.abs(y - y_qp)) <= 1e-6
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    units=st.lists(
+        st.tuples(
+            st.sampled_from([10.0, 20.0, 30.0, 40.0]),  # few prices: many ties
+            st.one_of(st.just(0.0), st.floats(0.05, 1.0)),  # step units and smooth ones
+            st.integers(0, 20),
+            st.integers(0, 20),
+        ),
+        min_size=1,
+        max_size=12,
+    ),
+    fraction=st.floats(0.0, 1.0),
+    integral=st.booleans(),
+)
+def test_step_units_give_a_kkt_point(units, fraction, integral) -> None:
+    """a = 0 and some ξ = 0: y*(μ) jumps; the demand may fall inside a jump."""
+    beta, xi, p_min, width = (np.array(v, dtype=float) for v in zip(*units, strict=True))
+    total = p_min.sum() + fraction * width.sum()
+    if integral:  # an integral total often lands exactly on a jump's end
+        total = float(np.clip(np.round(total), p_min.sum(), p_min.sum() + width.sum()))
+    d = np.full(beta.size, total / beta.size)
+    market = Market(
+        tuple(f"U{i}" for i in range(beta.size)),
+        QuadraticCost(np.zeros_like(beta), beta, xi),
+        CournotPrice(80.0, 0.0),
+    )
+    y, mu = solve_dispatch(market, p_min, p_min + width, d)
+    assert_kkt(make_table(beta, xi, p_min, p_min + width, d), 80.0, 0.0, y, mu)
+
+
+LARGE_CASES = [(1_000, 11), (1_000, 12), (10_000, 21), (10_000, 22)]
+
+
+@pytest.mark.parametrize(("n", "seed"), LARGE_CASES)
+def test_large_tables_against_the_dual_reference(n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    table = random_table(rng, n, fixed_fraction=0.02)
+    p0, a = 120.0, float(rng.uniform(0.5, 5.0)) / n  # keeps p0 − a·Σd moderate
+    result = solve(table, p0, a)
+    y = result.dispatch.to_numpy()
+    assert (result.at_limit != "").mean() > 0.3  # many limits active, as intended
+    assert_kkt(table, p0, a, y, result.multiplier)
+    y_dual, mu_dual = dual_reference(table, p0, a)
+    assert np.max(np.abs(y - y_dual)) <= 1e-6
+    assert result.multiplier == pytest.approx(mu_dual, abs=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_moderate_tables_against_the_primal_qp(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    table = random_table(rng, int(rng.integers(5, 60)), fixed_fraction=0.1)
+    p0, a = float(rng.uniform(40, 150)), float(rng.uniform(0.0, 0.3))
+    y = solve(table, p0, a).dispatch.to_numpy()
+    assert np.max(np.abs(y - bvls_reference(table, p0, a))) <= 1e-6
+
+
+# --------------------------------------------------------------------------- #
+# (5) the general VI solver
+
+
+@pytest.mark.parametrize("name", ["seed", "seed-text-demand"])
+def test_vi_solver_agrees_on_the_seed(name: str) -> None:
+    exact = dispatch.equilibrium(name)
+    vi = dispatch.equilibrium(name, method="vi")
+    assert vi.method == "semismooth-newton" and vi.converged
+    # Newton stops at ‖Φ‖∞ ≤ 1e-11; ω ≈ 1.1 turns that into ~1e-11 MW.
+    np.testing.assert_allclose(vi.dispatch.to_numpy(), exact.dispatch.to_numpy(), rtol=0, atol=1e-9)
+    assert vi.multiplier == pytest.approx(exact.multiplier, abs=1e-9)
+    assert vi.at_limit.equals(exact.at_limit)
+    assert vi.kkt_residual < 1e-10
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_vi_solver_agrees_on_random_tables(seed: int) -> None:
+    # Prices far from marginal cost put every projection on a limit at the start,
+    # where the natural map is flat in μ: the solver must still get there.
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 30))
+    table = random_table(rng, n, fixed_fraction=0.05)
+    p0, a = float(rng.uniform(-50, 150)), float(rng.uniform(0.01, 0.5))
+    exact = solve(table, p0, a)
+    vi = solve(table, p0, a, method="vi")
+    # ω ≥ 2·min ξ ≥ 0.04 turns the stopping tolerance 1e-11 into ≲ 1e-9 MW.
+    np.testing.assert_allclose(vi.dispatch.to_numpy(), exact.dispatch.to_numpy(), rtol=0, atol=1e-8)
+    y = exact.dispatch.to_numpy()
+    if np.any((y > table["p_min"].to_numpy() + 1e-6) & (y < table["p_max"].to_numpy() - 1e-6)):
+        assert vi.multiplier == pytest.approx(exact.multiplier, abs=1e-8)
+
+
+def test_vi_solver_from_a_far_start() -> None:
+    game = dispatch.load_scenario().game()
+    y, _mu, _iterations, converged, message = solve_vi(game, y0=game.box.lower)
+    assert converged, message
+    exact = dispatch.equilibrium()
+    np.testing.assert_allclose(y.ravel(), exact.dispatch.to_numpy(), rtol=0, atol=1e-9)
+
+
+def test_formation_equilibrium_is_landmark_plus_offset() -> None:
+    scenario = dispatch.load_scenario("formation")
+    result = dispatch.equilibrium(scenario)
+    spec = scenario.formation
+    expected = spec.landmarks + spec.offsets
+    # An affine VI solved by Newton to ‖Φ‖∞ ≤ 1e-11.
+    np.testing.assert_allclose(result.dispatch.to_numpy(), expected, rtol=0, atol=1e-9)
+    assert list(result.dispatch.columns) == ["y1", "y2"]
+    assert result.price is None
+    assert result.kkt_residual < 1e-9
+    body = result.to_dict()
+    assert body["dispatch"]["A1"] == pytest.approx([6.0, 2.0], abs=1e-9)
+    assert len(body["multiplier"]) == scenario.game().n_rows
+
+
+def test_kkt_residual_detects_a_wrong_point() -> None:
+    game = dispatch.load_scenario().game()
+    exact = dispatch.equilibrium()
+    assert kkt_residual(game, exact.y, [exact.multiplier]) < 1e-12
+    assert kkt_residual(game, exact.y, [exact.multiplier + 1.0]) > 0.5
+    moved = exact.y.copy()
+    moved[0] += 0.5
+    assert kkt_residual(game, moved, [exact.multiplier]) >= 0.5
+
+
+def test_method_choices() -> None:
+    game = dispatch.load_scenario().game()
+    assert equilibrium_of_game(game, method="exact").method == "exact-dispatch"
+    with pytest.raises(DispatchError) as exc:
+        equilibrium_of_game(game, method="newton")
+    assert exc.value.field == "method"
+    with pytest.raises(DispatchError):
+        dispatch.equilibrium("formation", method="exact")
+
+
+# --------------------------------------------------------------------------- #
+# (6) errors and the result object
+
+
+@pytest.mark.parametrize("method", ["auto", "vi"])
+def test_infeasible_demand_names_the_three_totals(method: str) -> None:
+    with pytest.raises(InfeasibleError) as exc:
+        dispatch.equilibrium(demand_mw={"G1": 100.0}, method=method)  # Σd = 271 > 222
+    message = str(exc.value)
+    assert "Σ p_min = 160 MW" in message
+    assert "Σ d = 271 MW" in message
+    assert "Σ p_max = 222 MW" in message
+    with pytest.raises(InfeasibleError, match=r"Σ d = 80 MW"):  # 22 + 33 + 25 < 160
+        dispatch.equilibrium(demand_mw={"G1": 0.0, "G2": 0.0, "G3": 0.0, "G4": 22.0})
+
+
+def test_to_dict_is_json_with_dispatch_multiplier_price() -> None:
+    result = dispatch.equilibrium()
+    body = json.loads(json.dumps(result.to_dict()))
+    assert set(body) >= {"dispatch", "multiplier", "price", "kkt_residual", "converged"}
+    assert list(body["dispatch"]) == ["G1", "G2", "G3", "G4", "G5", "G6"]
+    assert body["dispatch"]["G6"] == 37.0
+    np.testing.assert_allclose(list(body["dispatch"].values()), SEED_REFERENCE["y"], atol=REF_TOL)
+    assert body["multiplier"] == pytest.approx(SEED_REFERENCE["mu"], abs=REF_TOL)
+    assert body["price"] == pytest.approx(59.9, abs=1e-12)
+    assert body["at_limit"] == {"G6": "upper"}
+    assert body["converged"] is True
+    assert body["least_cost"]["dispatch"]["G2"] == 50.0
+
+
+def test_result_fields_and_summary() -> None:
+    result = dispatch.equilibrium()
+    assert isinstance(result, EquilibriumResult)
+    assert result.dispatch.name == "p_mw"
+    assert result.aggregate == pytest.approx([201.0])
+    summary = result.summary()
+    assert list(summary.index) == list(result.dispatch.index)
+    assert {"p_mw", "at_limit", "profit_per_h", "least_cost_p_mw"} <= set(summary.columns)
+    assert summary.loc["G6", "at_limit"] == "upper"
+    np.testing.assert_allclose(
+        result.profit.to_numpy(),
+        result.accounts["revenue_per_h"].to_numpy() - result.accounts["cost_per_h"].to_numpy(),
+    )
+
+
+def test_message_totals_are_parseable() -> None:
+    """The three totals appear once each, in the order p_min, d, p_max."""
+    with pytest.raises(InfeasibleError) as exc:
+        dispatch.equilibrium(demand_mw={"G2": 10.0, "G3": 0.0, "G4": 0.0})
+    found = re.findall(r"Σ (p_min|d|p_max) = ([0-9.]+) MW", str(exc.value))
+    assert found == [("p_min", "160"), ("d", "98"), ("p_max", "222")]  # 30 + 10 + 33 + 25

@@ -1,0 +1,361 @@
+"""Tests of dispatch.table: the declared columns, reading and every validation path."""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import dispatch
+from dispatch.errors import TableError
+from dispatch.scenario import data_path
+from dispatch.table import (
+    COLUMN_NAMES,
+    COLUMNS,
+    ExtraColumnsWarning,
+    describe_columns,
+    read_table,
+    validate_table,
+)
+
+SEED_CSV = data_path("seed_table.csv")
+
+
+@pytest.fixture
+def raw() -> pd.DataFrame:
+    """Table 1 as pandas reads it, before validation (object-typed, so any value fits)."""
+    return pd.read_csv(SEED_CSV, comment="#").astype(object)
+
+
+def csv_text(frame: pd.DataFrame) -> str:
+    return frame.to_csv(index=False)
+
+
+def assert_names(exc: pytest.ExceptionInfo[TableError], generator: str, column: str) -> None:
+    """The error names the generator (or "row k") and the column, in its fields and its text."""
+    err = exc.value
+    assert isinstance(err, dispatch.TableError)
+    assert err.generator == generator
+    assert err.field == column
+    text = str(err)
+    assert repr(generator) in text
+    assert repr(column) in text
+
+
+# --------------------------------------------------------------------------- #
+# reading: every accepted source gives the same validated table
+
+
+def test_seed_table_reads_as_printed() -> None:
+    table = read_table(SEED_CSV)
+    assert list(table.columns) == list(COLUMN_NAMES)
+    assert list(table.index) == ["G1", "G2", "G3", "G4", "G5", "G6"]
+    assert table.index.name == "generator"
+    assert all(table[c].dtype == np.float64 for c in COLUMN_NAMES if c != "name")
+    # Spot values of Table 1, including the two documented oddities.
+    assert table.loc["G5", "T_e"] == 0.90
+    assert table.loc["G5", "d"] == 33.0
+    assert table.loc["G2", "p_min"] == 45.0
+    assert table.loc["G6", "p_max"] == 37.0
+    assert table["d"].sum() == 201.0
+
+
+def test_sources_agree(raw: pd.DataFrame, tmp_path) -> None:
+    expected = read_table(SEED_CSV)
+    records = pd.read_csv(SEED_CSV, comment="#").to_dict(orient="records")
+    (tmp_path / "records.json").write_text(json.dumps(records))
+    (tmp_path / "body.json").write_text(json.dumps({"generators": records}))
+    (tmp_path / "plain.csv").write_text(csv_text(raw))
+    sources = [
+        str(SEED_CSV),
+        tmp_path / "plain.csv",
+        tmp_path / "records.json",
+        tmp_path / "body.json",
+        records,
+        {"generators": records},
+        pd.read_csv(SEED_CSV, comment="#"),
+        pd.read_csv(SEED_CSV, comment="#").set_index("name"),  # names as the index
+        SEED_CSV.read_bytes(),
+        csv_text(raw),
+    ]
+    for source in sources:
+        pd.testing.assert_frame_equal(read_table(source), expected)
+
+
+def test_validate_is_idempotent() -> None:
+    table = read_table(SEED_CSV)
+    pd.testing.assert_frame_equal(validate_table(table), table)
+
+
+def test_names_are_stripped_and_numbers_may_be_text(raw: pd.DataFrame) -> None:
+    raw.loc[0, "name"] = "  G1 "
+    raw.loc[0, "beta"] = " 12 "
+    table = validate_table(raw)
+    assert table.index[0] == "G1"
+    assert table.loc["G1", "beta"] == 12.0
+
+
+# --------------------------------------------------------------------------- #
+# missing columns and values
+
+
+@pytest.mark.parametrize("column", COLUMN_NAMES)
+def test_missing_column(raw: pd.DataFrame, column: str) -> None:
+    with pytest.raises(TableError) as exc:
+        validate_table(raw.drop(columns=column))
+    assert exc.value.field == column
+    assert column in str(exc.value)
+
+
+@pytest.mark.parametrize("missing", [None, np.nan, "", "   "])
+def test_missing_value(raw: pd.DataFrame, missing: object) -> None:
+    raw.loc[3, "H"] = missing
+    with pytest.raises(TableError, match="missing") as exc:
+        validate_table(raw)
+    assert_names(exc, "G4", "H")
+
+
+def test_missing_value_in_csv_cell() -> None:
+    text = SEED_CSV.read_text().replace("G3,0.28,0.08,", "G3,0.28,,")
+    with pytest.raises(TableError, match="missing") as exc:
+        read_table(text)
+    assert_names(exc, "G3", "T_e")
+
+
+def test_missing_value_in_json_record() -> None:
+    records = pd.read_csv(SEED_CSV, comment="#").to_dict(orient="records")
+    del records[1]["xi"]
+    with pytest.raises(TableError, match="missing") as exc:
+        read_table(records)
+    assert_names(exc, "G2", "xi")
+
+
+@pytest.mark.parametrize("value", ["abc", "1,5", "12 MW", True])
+def test_non_numeric(raw: pd.DataFrame, value: object) -> None:
+    raw.loc[1, "beta"] = value
+    with pytest.raises(TableError, match="not a number") as exc:
+        validate_table(raw)
+    assert_names(exc, "G2", "beta")
+
+
+@pytest.mark.parametrize("value", [math.inf, -math.inf, "inf", "-inf"])
+def test_not_finite(raw: pd.DataFrame, value: object) -> None:
+    raw.loc[5, "alpha"] = value
+    with pytest.raises(TableError, match="not finite") as exc:
+        validate_table(raw)
+    assert_names(exc, "G6", "alpha")
+
+
+def test_nan_text_in_csv_is_missing() -> None:
+    text = SEED_CSV.read_text().replace("G4,0.40,", "G4,nan,")
+    with pytest.raises(TableError, match="missing") as exc:
+        read_table(text)
+    assert_names(exc, "G4", "T_m")
+
+
+# --------------------------------------------------------------------------- #
+# ranges
+
+
+@pytest.mark.parametrize("column", ["T_m", "T_e", "H", "R", "K_m"])
+@pytest.mark.parametrize("value", [0.0, -0.5])
+def test_strictly_positive_columns(raw: pd.DataFrame, column: str, value: float) -> None:
+    raw.loc[2, column] = value
+    with pytest.raises(TableError, match="> 0") as exc:
+        validate_table(raw)
+    assert_names(exc, "G3", column)
+
+
+@pytest.mark.parametrize("column", ["D", "K_e", "xi"])
+def test_non_negative_columns(raw: pd.DataFrame, column: str) -> None:
+    raw.loc[4, column] = -1e-6
+    with pytest.raises(TableError, match=">= 0") as exc:
+        validate_table(raw)
+    assert_names(exc, "G5", column)
+    raw.loc[4, column] = 0.0  # zero itself is allowed
+    assert validate_table(raw).loc["G5", column] == 0.0
+
+
+@pytest.mark.parametrize("column", ["alpha", "beta", "P0", "d", "p_min", "p_max"])
+def test_signed_columns_accept_negative_values(raw: pd.DataFrame, column: str) -> None:
+    raw.loc[0, column] = -1.0
+    if column == "p_max":
+        raw.loc[0, "p_min"] = -2.0
+    assert validate_table(raw).loc["G1", column] == -1.0
+
+
+def test_p_min_above_p_max(raw: pd.DataFrame) -> None:
+    raw.loc[3, "p_min"] = 40.5  # p_max of G4 is 40
+    with pytest.raises(TableError, match="exceeds") as exc:
+        validate_table(raw)
+    assert_names(exc, "G4", "p_min")
+    raw.loc[3, "p_min"] = 40.0  # a fixed unit, p_min == p_max, is allowed
+    assert validate_table(raw).loc["G4", "p_min"] == 40.0
+
+
+# --------------------------------------------------------------------------- #
+# names
+
+
+def test_duplicate_name(raw: pd.DataFrame) -> None:
+    raw.loc[4, "name"] = "G2"
+    with pytest.raises(TableError, match="duplicate") as exc:
+        validate_table(raw)
+    assert_names(exc, "G2", "name")
+    assert "row 2" in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["", "   "])
+def test_empty_name(raw: pd.DataFrame, name: str) -> None:
+    raw.loc[2, "name"] = name
+    with pytest.raises(TableError, match="empty") as exc:
+        validate_table(raw)
+    assert_names(exc, "row 3", "name")
+
+
+def test_missing_name_is_named_by_row(raw: pd.DataFrame) -> None:
+    raw.loc[5, "name"] = None
+    with pytest.raises(TableError, match="missing") as exc:
+        validate_table(raw)
+    assert_names(exc, "row 6", "name")
+
+
+def test_numbers_as_names_become_text(raw: pd.DataFrame) -> None:
+    raw["name"] = [101, 102, 103, 104, 105, 106]
+    assert list(validate_table(raw).index) == ["101", "102", "103", "104", "105", "106"]
+
+
+# --------------------------------------------------------------------------- #
+# unreadable input
+
+
+def test_csv_parse_error_names_the_line() -> None:
+    lines = SEED_CSV.read_text().splitlines()
+    # Six comment lines and the header come first: G3 is line 10 of the file.
+    assert lines[9].startswith("G3,")
+    lines[9] += ",99"
+    with pytest.raises(TableError) as exc:
+        read_table("\n".join(lines) + "\n")
+    assert "Expected 15 fields in line 10" in str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def test_csv_file_parse_error_names_the_file(tmp_path) -> None:
+    path = tmp_path / "broken.csv"
+    path.write_text(",".join(COLUMN_NAMES) + "\nG1,1,2\nG2," + ",".join(["1"] * 15) + "\n")
+    with pytest.raises(TableError, match="line 3") as exc:
+        read_table(path)
+    assert exc.value.field == str(path)
+
+
+def test_json_parse_error_names_the_line(tmp_path) -> None:
+    path = tmp_path / "broken.json"
+    path.write_text('[\n {"name": "G1",\n  "T_m": }\n]')
+    with pytest.raises(TableError, match="line 3") as exc:
+        read_table(path)
+    assert exc.value.field == str(path)
+
+
+@pytest.mark.parametrize(
+    "source",
+    [b"", "\n", [1, 2], {"generators": "G1"}, 3.5, b"\xff\xfe\x00"],
+    ids=["empty-bytes", "blank", "not-records", "not-a-list", "number", "not-utf8"],
+)
+def test_unreadable_sources(source: object) -> None:
+    with pytest.raises(TableError):
+        read_table(source)  # type: ignore[arg-type]
+
+
+def test_no_such_file(tmp_path) -> None:
+    with pytest.raises(TableError, match="no such file") as exc:
+        read_table(tmp_path / "absent.csv")
+    assert exc.value.field == "table"
+
+
+def test_header_only_table_has_no_rows() -> None:
+    with pytest.raises(TableError, match="no rows"):
+        read_table(",".join(COLUMN_NAMES) + "\n")
+
+
+def test_validate_needs_a_dataframe() -> None:
+    with pytest.raises(TableError, match="DataFrame"):
+        validate_table([{"name": "G1"}])  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- #
+# extra columns
+
+
+def test_extra_columns_warn_and_are_dropped(raw: pd.DataFrame) -> None:
+    raw["owner"] = "utility"
+    raw["fuel_cost"] = 3.0
+    with pytest.warns(ExtraColumnsWarning, match="owner, fuel_cost"):
+        table = validate_table(raw)
+    assert list(table.columns) == list(COLUMN_NAMES)
+
+
+def test_extra_columns_in_csv_file_warn(raw: pd.DataFrame, tmp_path) -> None:
+    raw["comment"] = "x"
+    path = tmp_path / "extra.csv"
+    path.write_text(csv_text(raw))
+    with pytest.warns(ExtraColumnsWarning, match="comment"):
+        table = read_table(path)
+    pd.testing.assert_frame_equal(table, read_table(SEED_CSV))
+
+
+def test_a_valid_table_does_not_warn() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_table(SEED_CSV)
+
+
+# --------------------------------------------------------------------------- #
+# the declaration
+
+
+def test_describe_columns_covers_every_column_with_its_unit() -> None:
+    doc = describe_columns()
+    assert list(doc.index) == list(COLUMN_NAMES)
+    assert list(doc.columns) == ["unit", "description", "valid range"]
+    # Units of DESIGN sections 2.1 and 2.4 ("" = dimensionless, "-" = text).
+    expected = {
+        "name": "-",
+        "T_m": "s",
+        "T_e": "s",
+        "K_m": "",
+        "K_e": "",
+        "D": "pu",
+        "H": "s",
+        "R": "pu",
+        "alpha": "$/h",
+        "beta": "$/MWh",
+        "xi": "$/MW^2h",
+        "P0": "MW",
+        "d": "MW",
+        "p_min": "MW",
+        "p_max": "MW",
+    }
+    assert doc["unit"].to_dict() == expected
+    assert doc["description"].str.len().min() > 0
+    assert doc.loc["T_m", "valid range"] == "(0, inf)"
+    assert doc.loc["xi", "valid range"] == "[0, inf)"
+    assert doc.loc["beta", "valid range"] == "any finite number"
+
+
+def test_declared_ranges_match_the_checks(raw: pd.DataFrame) -> None:
+    """Every declared lower bound is enforced exactly at the bound."""
+    for col in COLUMNS:
+        if col.lower == -math.inf:
+            continue
+        frame = raw.copy()
+        frame.loc[0, col.name] = col.lower
+        if col.lower_strict:
+            with pytest.raises(TableError) as exc:
+                validate_table(frame)
+            assert_names(exc, "G1", col.name)
+        else:
+            assert validate_table(frame).loc["G1", col.name] == col.lower
