@@ -353,8 +353,8 @@ def simulate(
     scenario : Scenario, str, path, DataFrame or None
         Anything :func:`dispatch.load_scenario` accepts (None: the seed case).
     horizon_s : float, optional
-        Simulated time; default: the scenario's, else long enough for the
-        slowest mode of the stability report to decay by 10⁻⁸.
+        Simulated time; default: the scenario's, else the stability report's
+        :meth:`~dispatch.stability.StabilityReport.suggested_horizon_s`.
     samples : int, optional
         Output samples, evenly spaced from 0 to the horizon (default 1001).
     estimator : {"transpose", "paper"}, optional
@@ -409,7 +409,7 @@ def simulate(
     report = stability_report_for_loop(loop, reference)
     horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
     if horizon is None:
-        horizon = report.suggested_horizon_s()
+        horizon = report.suggested_horizon_s(tolerance=tolerance)
     n_samples = samples if samples is not None else scenario.simulation.samples or 1001
     for name, value in (("horizon_s", horizon), ("samples", n_samples)):
         if not np.isfinite(value) or value <= 0 or (name == "samples" and value < 2):

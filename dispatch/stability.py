@@ -24,13 +24,21 @@ import scipy.sparse.linalg as spla
 from .rule import ClosedLoop, Gains
 from .scenario import Scenario, load_scenario
 
-__all__ = ["GainChoice", "StabilityReport", "choose_gains", "stability_report"]
+__all__ = [
+    "GainChoice",
+    "StabilityReport",
+    "choose_gains",
+    "frozen_limit_abscissa",
+    "stability_report",
+]
 
 DENSE_MAX_STATES = 2500
 # A mode counts as decaying when its real part is below −MARGIN (1/s); the
 # automatic gains ask for a slowest decay rate of at least TARGET_RATE.
 MARGIN = 1e-7
 TARGET_RATE = 0.05
+# The longest horizon the report suggests (s).
+MAX_HORIZON_S = 10_000.0
 
 
 @dataclass(frozen=True)
@@ -58,7 +66,14 @@ class StabilityReport:
     frozen_limits : dict
         Units whose projection is active at the equilibrium, and on which side.
     verdict : str
-        ``"converges"``, ``"diverges"`` or ``"marginal"``.
+        ``"converges"``, ``"diverges"`` or ``"marginal"``. It certifies local
+        convergence only (near the equilibrium, where the active set is that
+        of the equilibrium); the simulation is the check from the initial state.
+    initial_error : float
+        Largest initial distance to the reference (output, multiplier, balance).
+    transient_s : float
+        Estimated drift time of the multipliers while the units sit on their
+        limits, before the linearized decay applies (dispatch games; 0 otherwise).
     """
 
     gains: Gains
@@ -71,6 +86,8 @@ class StabilityReport:
     frozen_limits: dict[str, str]
     verdict: str
     notes: list[str] = field(default_factory=list)
+    initial_error: float = math.nan
+    transient_s: float = 0.0
 
     @property
     def slowest_decay_rate(self) -> float:
@@ -81,12 +98,24 @@ class StabilityReport:
     def converges(self) -> bool:
         return self.verdict == "converges"
 
-    def suggested_horizon_s(self, decades: float = 8.0) -> float:
-        """Time for the slowest mode to decay by ``10^-decades`` (10 s to 2000 s)."""
+    def suggested_horizon_s(self, decades: float | None = None, tolerance: float = 1e-4) -> float:
+        """A horizon long enough to converge from the initial state (10 s to 10⁴ s).
+
+        :attr:`transient_s` (the multipliers' drift while the units sit on their
+        limits) plus the time for the slowest linearized mode to decay by
+        ``10^-decades``; by default ``decades`` is the larger of 8 and
+        ``log10(initial_error / tolerance) + 2``. The linearization holds near
+        the equilibrium only, so this is an estimate, not a bound.
+        """
         rate = self.slowest_decay_rate
         if not rate > 0:
             return 100.0
-        return float(np.clip(decades * math.log(10.0) / rate, 10.0, 2000.0))
+        if decades is None:
+            decades = 8.0
+            if self.initial_error > 0 and tolerance > 0:
+                decades = max(decades, math.log10(self.initial_error / tolerance) + 2.0)
+        horizon = self.transient_s + decades * math.log(10.0) / rate
+        return float(np.clip(horizon, 10.0, MAX_HORIZON_S))
 
     def to_dict(self) -> dict[str, Any]:
         ev = self.eigenvalues[np.argsort(-self.eigenvalues.real)][:12]
@@ -99,6 +128,8 @@ class StabilityReport:
             "boundary_layer_abscissa": self.boundary_layer_abscissa,
             "rightmost_eigenvalues": [[float(z.real), float(z.imag)] for z in ev],
             "frozen_limits": self.frozen_limits,
+            "initial_error": self.initial_error,
+            "transient_s": self.transient_s,
             "paper": self.paper,
             "gains": self.gains.to_dict(),
             "notes": self.notes,
@@ -252,7 +283,35 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
         frozen_limits=frozen,
         verdict=verdict,
         notes=notes,
+        **_transient(loop, reference),
     )
+
+
+def _transient(loop: ClosedLoop, reference: Any) -> dict[str, float]:
+    """The initial distance to the reference and the multipliers' drift time.
+
+    From ``μ(0) = 0`` the mean multiplier integrates the imbalance,
+    ``d(mean μ)/dt = (Σy − Σd)/N``. Far from the equilibrium of a dispatch game
+    every unit sits on the limit on the side of ``μ*`` (all low when ``μ* < 0``),
+    so the drift to ``μ*`` takes about ``N·|μ*| / |Σ limit − Σd|`` seconds before
+    the linearized decay sets in (hundreds of seconds for a steep price ``a``).
+    """
+    game = loop.game
+    y_star = np.asarray(reference.y, dtype=float)
+    mu_star = np.atleast_1d(np.asarray(reference.multiplier, dtype=float))
+    y0 = loop.output(loop.initial_state())
+    initial = max(
+        float(np.max(np.abs(y0 - y_star))),
+        float(np.max(np.abs(mu_star))),
+        float(np.max(np.abs(game.rows.residual(y0)))),
+    )
+    drift = 0.0
+    if game.market is not None and mu_star.size == 1:
+        side = game.box.lower if mu_star[0] < 0 else game.box.upper
+        gap = float(abs(np.sum(side) - np.sum(game.rows.rhs)))
+        if gap > 0:
+            drift = loop.layout.n_players * abs(float(mu_star[0])) / gap
+    return {"initial_error": initial, "transient_s": min(drift, MAX_HORIZON_S)}
 
 
 def stability_report(scenario: Any = None, gains: Gains | dict[str, Any] | None = None, **overrides: Any) -> StabilityReport:
@@ -282,6 +341,50 @@ def stability_report(scenario: Any = None, gains: Gains | dict[str, Any] | None 
     return stability_report_for_loop(loop, equilibrium_of_game(loop.game))
 
 
+def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> float:
+    """Largest real part of the closed loop while every projection is clipped (1/s).
+
+    With every unit on a limit the outputs are constant, and the closed loop
+    falls apart into blocks: the multiplier consensus ``μ' = −αLμ − z + c``,
+    ``z' = αLμ``, whose characteristic polynomial is ``s² + αλ(s + 1)`` for each
+    eigenvalue ``λ ≠ 0`` of ``L``; each unit's chain ``s^r + k_(r−1)s^(r−1) + … +
+    k_1 s + 1`` driven by its multiplier; and the aggregate estimator (stable
+    for ``"transpose"``). On a weakly connected digraph (a long directed ring,
+    where ``L`` has eigenvalues close to 0 off the real axis) the consensus has
+    roots in the right half plane unless ``α·|λ|`` is large enough. The
+    linearization at the equilibrium does not see this when only some units sit
+    on limits there, yet a trajectory far from the equilibrium passes through
+    such states. The drift of ``Σμ`` (``λ = 0``), which moves the units off their
+    limits, is left out.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ring = 1 - np.exp(2j * np.pi * np.arange(30) / 30)  # directed ring of 30 nodes
+    >>> frozen_limit_abscissa(ring, Gains(alpha=1.0)) > 0
+    True
+    >>> frozen_limit_abscissa(ring, Gains(alpha=100.0)) < 0
+    True
+    """
+    lam = np.asarray(laplacian_eigenvalues, dtype=complex).ravel()
+    scale = max(1.0, float(np.max(np.abs(lam)))) if lam.size else 1.0
+    lam = lam[np.abs(lam) > 1e-9 * scale]
+    c = gains.alpha * lam
+    disc = np.sqrt(c * c - 4.0 * c)
+    roots = np.concatenate([(-c + disc) / 2, (-c - disc) / 2])
+    consensus = float(np.max(roots.real)) if roots.size else -math.inf
+    chain = float(np.max(np.roots(np.concatenate([[1.0], gains.k[::-1], [1.0]])).real))
+    return max(consensus, chain)
+
+
+#: Gains tried by :func:`choose_gains`, from gentle to stiff.
+CANDIDATE_K = (3.0, 5.0, 10.0)
+CANDIDATE_EPSILON = (0.1, 0.03, 0.01)
+CANDIDATE_ALPHA = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
+# Full reports per (k, ε) beyond the gentlest α that passes the frozen-limit test.
+_ALPHA_STEPS = 3
+
+
 @dataclass(frozen=True)
 class GainChoice:
     """The automatic gains and the candidates tried."""
@@ -294,10 +397,25 @@ class GainChoice:
 def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
     """Gains whose linearized closed loop decays at ``target_rate`` (1/s) or faster.
 
-    Candidates run from gentle to stiff (larger α for weakly connected graphs,
-    smaller ε for a faster estimator, larger k for a better damped chain); the
-    first whose stability report says ``"converges"`` with a slowest decay rate
-    of at least ``target_rate`` is taken, else the fastest converging one.
+    Candidates run from gentle to stiff: for each chain gain k (3, 5, 10; a
+    better damped chain) and estimator time scale ε (0.1, 0.03, 0.01; a faster
+    estimator), the consensus gains α from 1 to 3000 that pass the frozen-limit
+    test are tried, the gentlest three of them. The frozen-limit test
+    (:func:`frozen_limit_abscissa`) asks the closed loop with every unit on a
+    limit to decay at ``target_rate`` too: weakly connected digraphs (a directed
+    ring of 30 units has ``λ2 ≈ 0.02``) need α of order N there. Of the
+    candidates that pass it, the first whose stability report says
+    ``"converges"`` with a slowest decay rate of at least ``target_rate`` is
+    taken, else the fastest converging one (some tables cannot reach the
+    target: with many interior units and a steep price ``a`` the multiplier's
+    mean mode decays at about ``1/(N·a)`` whatever the gains). Only when no
+    candidate passes the test are the others considered.
+
+    The stability report linearizes at the equilibrium, so it certifies local
+    convergence only: from far away the trajectory crosses other active sets
+    of the projections (the frozen-limit test covers the extreme one of them
+    all clipped, not every mixture), and the simulation itself is the check of
+    global convergence.
 
     Examples
     --------
@@ -311,21 +429,61 @@ def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainCh
 
     order = natural_order(scenario)
     reference = None
+    laplacian = scenario.digraph().laplacian
+    lam = (
+        scipy.linalg.eigvals(laplacian.toarray())
+        if laplacian.shape[0] <= DENSE_MAX_STATES
+        else np.zeros(0, dtype=complex)  # too large for a dense spectrum: the test is skipped
+    )
     tried: list[dict[str, Any]] = []
     best: tuple[float, Gains, StabilityReport] | None = None
-    for k in (3.0, 5.0):
-        for epsilon in (0.1, 0.03, 0.01):
-            for alpha in (1.0, 3.0, 10.0):
+    fallback: tuple[float, Gains, StabilityReport] | None = None
+    deferred: list[Gains] = []
+    previous_best = -math.inf
+    for k in CANDIDATE_K:
+        for epsilon in CANDIDATE_EPSILON:
+            steps = 0
+            for alpha in CANDIDATE_ALPHA:
                 gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose")
+                frozen = frozen_limit_abscissa(lam, gains)
+                if frozen > -target_rate:
+                    tried.append({"gains": gains.to_dict(), "rate_per_s": None,
+                                  "frozen_limit_abscissa": frozen})  # fmt: skip
+                    if alpha <= 10.0:
+                        deferred.append(gains)
+                    continue
                 loop = build_closed_loop(scenario, gains)
                 if reference is None:
                     reference = equilibrium_of_game(loop.game)
                 report = stability_report_for_loop(loop, reference)
-                tried.append({"gains": gains.to_dict(), "rate_per_s": report.slowest_decay_rate})
-                if report.converges and (best is None or report.slowest_decay_rate > best[0]):
-                    best = (report.slowest_decay_rate, gains, report)
-                if report.converges and report.slowest_decay_rate >= target_rate:
+                rate = report.slowest_decay_rate
+                tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
+                              "frozen_limit_abscissa": frozen})  # fmt: skip
+                # A stiffer candidate replaces a gentler one only for a clear gain.
+                if report.converges and (best is None or rate > 1.05 * best[0]):
+                    best = (rate, gains, report)
+                if report.converges and rate >= target_rate:
                     return GainChoice(gains, report, tried)
+                steps += 1
+                if steps >= _ALPHA_STEPS:
+                    break
+        # A stiffer chain that gains nothing is not worth trying further.
+        if best is not None and best[0] <= 1.05 * previous_best:
+            break
+        previous_best = best[0] if best is not None else previous_best
+    if best is None:
+        # No candidate passes the frozen-limit test and converges: fall back to the
+        # local verdict alone for the gentle candidates.
+        for gains in deferred:
+            loop = build_closed_loop(scenario, gains)
+            if reference is None:
+                reference = equilibrium_of_game(loop.game)
+            report = stability_report_for_loop(loop, reference)
+            tried.append({"gains": gains.to_dict(), "rate_per_s": report.slowest_decay_rate,
+                          "frozen_limit_abscissa": frozen_limit_abscissa(lam, gains)})  # fmt: skip
+            if report.converges and (fallback is None or report.slowest_decay_rate > fallback[0]):
+                fallback = (report.slowest_decay_rate, gains, report)
+        best = fallback
     if best is None:
         from .errors import GainError
 
