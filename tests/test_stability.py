@@ -1,0 +1,250 @@
+"""Tests of dispatch.stability: the report predicts convergence before simulating.
+
+The report's spectrum is checked against an independent finite-difference
+Jacobian of the closed loop's right-hand side, and its verdicts against the
+simulation: the estimator as printed in the paper diverges on the default
+six-node digraph and converges on undirected graphs, where it coincides with
+the transposed one.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import scipy.linalg
+
+import dispatch
+import dispatch.graph
+from dispatch.equilibrium import equilibrium_of_game
+from dispatch.graph import directed_ring
+from dispatch.rule import Gains
+from dispatch.simulate import build_closed_loop
+from dispatch.stability import (
+    TARGET_RATE,
+    choose_gains,
+    frozen_limit_abscissa,
+)
+
+SEED_GAINS = {"order": 3, "k": [3.0, 3.0], "alpha": 1.0, "epsilon": 0.1}
+PAPER = {**SEED_GAINS, "estimator": "paper"}
+UNDIRECTED = [{"builder": "complete"}, {"builder": "path"}]
+
+
+@pytest.fixture(scope="module")
+def seed_report():
+    return dispatch.stability_report("seed")
+
+
+def test_seed_report(seed_report):
+    rep = seed_report
+    assert rep.verdict == "converges" and rep.converges
+    assert rep.gains == Gains(3, (3.0, 3.0), 1.0, 0.1, "transpose")
+    # Σz and Σw are the two conserved sums; nothing else is neutral.
+    assert rep.conserved_modes == 2 and rep.neutral_modes == 0
+    assert rep.eigenvalues.size == 48 - 2
+    assert rep.frozen_limits == {"G6": "upper"}
+    assert rep.slowest_decay_rate == pytest.approx(0.26383, abs=1e-4)
+    assert rep.boundary_layer_abscissa < 0
+    body = rep.to_dict()
+    json.dumps(body)
+    assert body["verdict"] == "converges"
+    assert len(body["rightmost_eigenvalues"]) == 12
+
+
+def test_paper_conditions_are_reported_but_certify_nothing(seed_report):
+    paper = seed_report.paper
+    assert paper["theorem"].startswith("Theorem 2")
+    assert paper["all_hold"] is False
+    spr = paper["conditions"][0]
+    assert "positive real" in spr["condition"] and spr["holds"] is False
+    assert "relative degree" in spr["reason"]
+    assert paper["lambda2"] == pytest.approx(1.25)
+    # The formation (r = 2) is judged by Theorem 1.
+    form = dispatch.stability_report("formation")
+    assert form.paper["theorem"].startswith("Theorem 1")
+    assert form.verdict == "converges"
+
+
+def test_spectrum_matches_a_finite_difference_jacobian(seed_report):
+    # Independent of the affine assembly: central differences of rhs at the
+    # closed loop's equilibrium, away from every switching surface.
+    loop = build_closed_loop(dispatch.load_scenario("seed"))
+    ref = equilibrium_of_game(loop.game)
+    x_star = loop.equilibrium_state(ref.y, np.atleast_1d(ref.multiplier))
+    n = x_star.size
+    jac = np.empty((n, n))
+    for j in range(n):
+        h = 1e-5 * max(1.0, abs(x_star[j]))
+        e = np.zeros(n)
+        e[j] = h
+        jac[:, j] = (loop.rhs(0.0, x_star + e) - loop.rhs(0.0, x_star - e)) / (2 * h)
+    # The affine assembly the report linearizes is the Jacobian (the rhs is affine
+    # there, so central differences are exact up to rounding).
+    M, _ = loop.affine_system(loop.active_set(x_star))
+    np.testing.assert_allclose(jac, M.toarray(), rtol=0, atol=1e-6 * max(1.0, abs(M).max()))
+    ev = scipy.linalg.eigvals(jac)
+    ev = ev[np.argsort(np.abs(ev))][2:]  # drop the two conserved modes (≈ 0)
+    # The rightmost modes are simple, so well conditioned (a cluster near −1 is not).
+    assert np.max(ev.real) == pytest.approx(seed_report.spectral_abscissa, abs=1e-6)
+    assert seed_report.eigenvalues.size == ev.size
+
+
+# --------------------------------------------------------------------------- #
+# The estimator as printed
+# --------------------------------------------------------------------------- #
+
+
+def test_paper_estimator_is_predicted_to_diverge_on_the_default_digraph():
+    rep = dispatch.stability_report("seed", gains=PAPER)
+    assert rep.verdict == "diverges"
+    # The boundary layer's unstable pair (design brief 2.3: growth like e^(0.1 t/ε)).
+    assert rep.boundary_layer_abscissa == pytest.approx(0.0999, abs=1e-3)
+    assert rep.spectral_abscissa == pytest.approx(rep.boundary_layer_abscissa / 0.1, rel=0.05)
+
+
+def test_paper_estimator_diverges_in_simulation():
+    r = dispatch.simulate("seed", estimator="paper", horizon_s=30, samples=61)
+    assert r.stability.verdict == "diverges"
+    assert not r.converged
+    assert "diverged" in r.solver
+    # The estimates leave σ(y) by many orders of magnitude.
+    est = r.errors["estimate"]
+    assert est[-1] > 1e6 * max(est[1], 1.0)
+
+
+@pytest.mark.parametrize("graph", UNDIRECTED, ids=lambda g: g["builder"])
+def test_paper_estimator_converges_on_undirected_graphs(graph):
+    rep = dispatch.stability_report("seed", graph=graph, gains=PAPER)
+    assert rep.verdict == "converges"
+    # With L = Lᵀ the printed estimator is the transposed one.
+    transpose = dispatch.stability_report("seed", graph=graph, gains=SEED_GAINS)
+    assert rep.spectral_abscissa == pytest.approx(transpose.spectral_abscissa, abs=1e-10)
+    r = dispatch.simulate("seed", graph=graph, gains=PAPER, samples=201)
+    assert r.gains.estimator == "paper"
+    assert r.converged, r.criterion
+    np.testing.assert_allclose(
+        r.final_dispatch.to_numpy(), r.equilibrium.dispatch.to_numpy(), atol=1e-4
+    )
+
+
+def test_report_does_not_simulate(monkeypatch):
+    import scipy.integrate
+
+    from dispatch.simulate import PiecewiseAffineStepper
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the stability report must not integrate")
+
+    monkeypatch.setattr(PiecewiseAffineStepper, "advance", forbidden)
+    monkeypatch.setattr(scipy.integrate, "solve_ivp", forbidden)
+    assert dispatch.stability_report("seed", gains=PAPER).verdict == "diverges"
+
+
+# --------------------------------------------------------------------------- #
+# The frozen-limit test and the automatic gains
+# --------------------------------------------------------------------------- #
+
+
+def _all_clipped_abscissa(loop) -> float:
+    M, _ = loop.affine_system(np.ones(loop.layout.n_channels, dtype=np.int8))
+    ev = scipy.linalg.eigvals(M.toarray())
+    ev = ev[np.abs(ev) > 1e-6]  # Σz, Σw conserved; Σμ drifts (a Jordan block at 0)
+    return float(np.max(ev.real))
+
+
+@pytest.mark.parametrize(("n", "alpha"), [(30, 1.0), (30, 10.0), (12, 3.0), (6, 1.0)])
+def test_frozen_limit_abscissa_is_the_clipped_spectrum(n, alpha):
+    table = _table(n)
+    scenario = dispatch.load_scenario(table, graph={"builder": "directed-ring"})
+    gains = Gains(3, (3.0, 3.0), alpha, 0.1)
+    loop = build_closed_loop(scenario, gains, plant="chain")
+    lam = np.linalg.eigvals(directed_ring(n).laplacian.toarray())
+    closed = frozen_limit_abscissa(lam, gains)
+    brute = _all_clipped_abscissa(loop)
+    # The estimator's modes (stable, in t/ε) may be the rightmost when the consensus is fast.
+    bl = dispatch.graph.boundary_layer_spectrum(directed_ring(n)).max_real_part / 0.1
+    assert brute == pytest.approx(max(closed, bl), abs=1e-7)
+
+
+def test_frozen_limit_abscissa_on_directed_rings():
+    for n in (6, 20, 30, 40):
+        lam = np.linalg.eigvals(directed_ring(n).laplacian.toarray())
+        assert frozen_limit_abscissa(lam, Gains(alpha=1.0)) > 0  # unstable when clipped
+        assert frozen_limit_abscissa(lam, Gains(alpha=3000.0)) < -0.9  # → −1 as α grows
+    # The seed's digraph (ring plus skip, six nodes) is fine with α = 1.
+    lam = dispatch.load_scenario("seed").digraph().laplacian.toarray()
+    assert frozen_limit_abscissa(np.linalg.eigvals(lam), Gains()) < -0.4
+
+
+def test_automatic_gains_for_the_seed_are_the_seed_gains():
+    choice = choose_gains(dispatch.load_scenario("seed", controller=None))
+    assert choice.gains == Gains()
+    assert choice.report.converges
+    assert choice.report.slowest_decay_rate >= TARGET_RATE
+    assert len(choice.tried) == 1
+
+
+@pytest.mark.parametrize("builder", ["directed-ring", "ring-plus-skip"])
+def test_automatic_gains_on_a_weakly_connected_graph(builder):
+    # 20 units, 11 of them on limits, a directed ring (λ2 ≈ 0.05): the gentle gains
+    # diverge here, and the automatic choice must not.
+    scenario = dispatch.load_scenario(_table(20), graph={"builder": builder})
+    assert scenario.controller is None
+    ref = dispatch.equilibrium(scenario)
+    assert (ref.at_limit != "").sum() >= 20 / 3
+    gentle = dispatch.stability_report(scenario, gains=SEED_GAINS)
+    assert gentle.verdict == "diverges"
+    choice = choose_gains(scenario)
+    assert choice.report.verdict == "converges"
+    assert choice.report.slowest_decay_rate >= TARGET_RATE
+    lam = np.linalg.eigvals(scenario.digraph().laplacian.toarray())
+    assert frozen_limit_abscissa(lam, choice.gains) <= -TARGET_RATE
+    # Every candidate the choice passed over either failed a test or was slower.
+    for tried in choice.tried[:-1]:
+        assert tried["rate_per_s"] is None or tried["rate_per_s"] < TARGET_RATE
+    r = dispatch.simulate(scenario, samples=201, stop_early=True)
+    assert r.gains == choice.gains and r.gains_source == "automatic"
+    assert r.converged, r.criterion
+
+
+def test_report_with_automatic_gains_is_the_choice():
+    scenario = dispatch.load_scenario(_table(8))
+    rep = dispatch.stability_report(scenario)
+    assert rep.gains == choose_gains(scenario).gains
+    # The horizon it suggests is long enough for its slowest mode to decay by 1e-8.
+    assert rep.suggested_horizon_s() >= 8 * np.log(10) / rep.slowest_decay_rate - 1e-9
+
+
+def _table(n: int, seed: int = 0) -> pd.DataFrame:
+    """A seeded random table with wide cost spread (as in test_simulate.py): a third
+    or more of the units end on a limit."""
+    rng = np.random.default_rng(seed)
+    p_min = rng.uniform(10, 40, n).round(2)
+    p_max = (p_min + rng.uniform(5, 30, n)).round(2)
+    k = rng.uniform(0.8, 1.2, n).round(3)
+    total = p_min.sum() + rng.uniform(0.3, 0.7) * (p_max - p_min).sum()
+    share = rng.uniform(0.5, 1.5, n)
+    d = (total * share / share.sum()).round(4)
+    d[-1] = round(total - d[:-1].sum(), 4)
+    return pd.DataFrame(
+        {
+            "name": [f"U{i + 1:02d}" for i in range(n)],
+            "T_m": rng.uniform(0.2, 0.5, n).round(3),
+            "T_e": rng.uniform(0.05, 0.9, n).round(3),
+            "K_m": k,
+            "K_e": k,
+            "D": rng.uniform(2, 6, n).round(2),
+            "H": rng.uniform(2.5, 5, n).round(2),
+            "R": rng.uniform(0.03, 0.07, n).round(3),
+            "alpha": rng.uniform(5, 10, n).round(2),
+            "beta": rng.uniform(5, 45, n).round(3),
+            "xi": rng.uniform(0.05, 1.5, n).round(3),
+            "P0": rng.uniform(p_min, p_max).round(2),
+            "d": d,
+            "p_min": p_min,
+            "p_max": p_max,
+        }
+    )
