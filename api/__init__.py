@@ -1,0 +1,1 @@
+"""The HTTP service of ``dispatch``: ``create_app()`` in :mod:`api.main`."""

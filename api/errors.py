@@ -1,0 +1,176 @@
+"""Error responses: one 422 shape for every bad input, and the safety nets.
+
+Errors from request validation (pydantic) and errors raised by ``dispatch``
+(:class:`dispatch.DispatchError`) come out alike, as the items of
+:mod:`api.problems`; other errors are ``{"detail": "message"}`` as for
+FastAPI's ``HTTPException``. The middlewares here refuse oversized bodies
+before anything parses them and turn a genuine bug into one log line and a 500.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from dispatch import DispatchError
+
+from .problems import (
+    InputError,
+    Source,
+    dispatch_error_item,
+    is_numerical,
+    item,
+    numerical_item,
+    pydantic_items,
+    strict_numerics,
+)
+
+__all__ = [
+    "BodyLimitMiddleware",
+    "InputError",
+    "InternalErrorMiddleware",
+    "Source",
+    "dispatch_error_item",
+    "install_handlers",
+    "is_numerical",
+    "item",
+    "numerical_item",
+    "pydantic_items",
+    "strict_numerics",
+]
+
+log = logging.getLogger("api")
+
+
+async def _input_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, InputError)
+    return JSONResponse({"detail": exc.items}, status_code=422)
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse({"detail": pydantic_items(exc.errors(), exc.body)}, status_code=422)
+
+
+async def _dispatch_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, DispatchError)
+    return JSONResponse({"detail": [dispatch_error_item(exc)]}, status_code=422)
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Register the 422 handlers (validation, ``DispatchError``, :class:`InputError`)."""
+    app.add_exception_handler(InputError, _input_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(DispatchError, _dispatch_error)
+
+
+async def _send_json(
+    send: Send, status: int, body: Any, headers: dict[str, str] | None = None
+) -> None:
+    response = JSONResponse(body, status_code=status, headers=headers)
+    await send(
+        {
+            "type": "http.response.start",
+            "status": response.status_code,
+            "headers": response.raw_headers,
+        }
+    )
+    await send({"type": "http.response.body", "body": response.body})
+
+
+class BodyLimitMiddleware:
+    """Refuse request bodies over ``max_bytes`` with 413, before anything parses them.
+
+    A declared ``Content-Length`` over the limit is refused at once; otherwise
+    the body is read (counting the bytes actually received, so a chunked or
+    mis-declared body cannot slip through) and then replayed to the app.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int):
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
+            await self.app(scope, receive, send)
+            return
+        too_large = {"detail": f"the request body exceeds the limit of {self.max_bytes} bytes"}
+        declared = None
+        for key, value in scope.get("headers", []):
+            if key == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    await _send_json(send, 400, {"detail": "invalid Content-Length header"})
+                    return
+        if declared is not None and declared > self.max_bytes:
+            await _send_json(send, 413, too_large)
+            return
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_bytes:
+                await _send_json(send, 413, too_large)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+class InternalErrorMiddleware:
+    """Last resort for genuine bugs: one log line and a 500, never a traceback.
+
+    Bad input never gets here (it is answered with 4xx before); the counter
+    ``app.state.internal_errors`` lets tests check that.
+    """
+
+    def __init__(self, app: ASGIApp, counter: Any):
+        self.app = app
+        self.counter = counter
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception as exc:
+            self.counter.internal_errors += 1
+            log.error(
+                "internal error on %s %s: %s: %s",
+                scope.get("method"),
+                scope.get("path"),
+                type(exc).__name__,
+                str(exc).splitlines()[0] if str(exc) else "",
+            )
+            if not started:
+                await _send_json(send, 500, {"detail": "internal server error"})

@@ -1,0 +1,80 @@
+"""The FastAPI application of ``dispatch``: ``create_app()``.
+
+Run it with ``dispatch serve [--host H] [--port P]`` or
+``uvicorn --factory api.main:create_app``. Settings come from ``DISPATCH_*``
+environment variables (see :class:`api.settings.Settings`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+import dispatch
+
+from .errors import BodyLimitMiddleware, InternalErrorMiddleware, install_handlers
+from .openapi import install_openapi
+from .routes import equilibrium, health, scenarios, simulations
+from .runtime import Runtime
+from .settings import Settings
+
+__all__ = ["create_app"]
+
+DESCRIPTION = """\
+Economic dispatch as an aggregative game, over HTTP.
+
+Post a scenario (JSON, as `GET /v1/scenarios/seed` returns) or upload a CSV generator
+table to get the exact reference equilibrium (`POST /v1/equilibrium`) or to start a
+stored simulation of the distributed strategy-updating rule (`POST /v1/simulations`),
+then fetch its status, diagnostics, trajectories (JSON or CSV) and plots (PNG).
+Bad input gets 422 naming the field and the generator.
+"""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the application; the run store and worker pool start with it."""
+    settings = settings if settings is not None else Settings()
+    runtime = Runtime(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        runtime.start()
+        try:
+            yield
+        finally:
+            runtime.stop()
+
+    app = FastAPI(
+        title="dispatch",
+        version=dispatch.__version__,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        openapi_tags=[
+            {"name": "health"},
+            {"name": "scenarios", "description": "The shipped cases."},
+            {"name": "equilibrium", "description": "The exact reference equilibrium."},
+            {"name": "simulations", "description": "Stored simulation runs."},
+        ],
+    )
+    app.state.runtime = runtime
+    app.state.settings = settings
+    install_handlers(app)
+    for module in (health, scenarios, equilibrium, simulations):
+        app.include_router(module.router)
+    install_openapi(app)
+    # Added innermost first: the body limit sees requests before any parsing, CORS
+    # wraps its answers too, and the last resort wraps everything.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Content-Type", "Accept", "X-API-Key"],
+            expose_headers=["Location", "Retry-After"],
+        )
+    app.add_middleware(InternalErrorMiddleware, counter=runtime)
+    return app

@@ -1,0 +1,332 @@
+"""The run store: simulation runs, their trajectories and rendered plots.
+
+Three tables (SQLAlchemy 2.0, any database SQLAlchemy supports; SQLite in WAL
+mode by default):
+
+``runs``
+    One row per run: public id, status, timestamps, the scenario body, the
+    options, and the JSON of the outcome (equilibrium, final dispatch,
+    diagnostics, stability report) or of the error. ``seq`` orders the runs
+    (newest first) and is the key of the listing cursor.
+``trajectories``
+    The tidy trajectories of a succeeded run as one compressed blob, kept out
+    of the run row so that listings and status polls stay light.
+``plots``
+    PNG renderings, cached on first request.
+
+Deleting a run deletes its trajectories and plots in the same transaction
+(and by ``ON DELETE CASCADE`` where the database enforces foreign keys).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    create_engine,
+    delete,
+    event,
+    func,
+    select,
+    update,
+)
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+from sqlalchemy.pool import StaticPool
+
+__all__ = ["ACTIVE", "STATUSES", "RunRecord", "RunStore"]
+
+STATUSES = ("queued", "running", "succeeded", "failed")
+ACTIVE = ("queued", "running")
+INTERRUPTED = "the server stopped while the run was in progress"
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Run(Base):
+    __tablename__ = "runs"
+    __table_args__: ClassVar[dict[str, Any]] = {"sqlite_autoincrement": True}
+
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[str] = mapped_column(String(32), unique=True, index=True)
+    status: Mapped[str] = mapped_column(String(16), index=True)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+    started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    scenario_name: Mapped[str] = mapped_column(String(200))
+    n_units: Mapped[int] = mapped_column(Integer)
+    scenario: Mapped[dict[str, Any]] = mapped_column(JSON)
+    options: Mapped[dict[str, Any]] = mapped_column(JSON)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    error: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+
+
+class Trajectory(Base):
+    __tablename__ = "trajectories"
+
+    run_seq: Mapped[int] = mapped_column(
+        ForeignKey("runs.seq", ondelete="CASCADE"), primary_key=True
+    )
+    encoding: Mapped[str] = mapped_column(String(16))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class Plot(Base):
+    __tablename__ = "plots"
+
+    run_seq: Mapped[int] = mapped_column(
+        ForeignKey("runs.seq", ondelete="CASCADE"), primary_key=True
+    )
+    kind: Mapped[str] = mapped_column(String(32), primary_key=True)
+    png: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A run as stored (detached from any session)."""
+
+    seq: int
+    id: str
+    status: str
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    scenario_name: str
+    n_units: int
+    scenario: dict[str, Any]
+    options: dict[str, Any]
+    result: dict[str, Any] | None
+    error: dict[str, Any] | None
+
+    @classmethod
+    def of(cls, run: Run) -> RunRecord:
+        return cls(
+            seq=run.seq,
+            id=run.id,
+            status=run.status,
+            created_at=_aware(run.created_at),
+            started_at=_aware(run.started_at),
+            finished_at=_aware(run.finished_at),
+            scenario_name=run.scenario_name,
+            n_units=run.n_units,
+            scenario=run.scenario,
+            options=run.options,
+            result=run.result,
+            error=run.error,
+        )
+
+
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def _aware(value: dt.datetime | None) -> Any:
+    # SQLite hands back naive datetimes; everything is stored in UTC.
+    if value is not None and value.tzinfo is None:
+        return value.replace(tzinfo=dt.UTC)
+    return value
+
+
+def _engine(url: str) -> Engine:
+    parsed = make_url(url)
+    kwargs: dict[str, Any] = {}
+    sqlite = parsed.get_backend_name() == "sqlite"
+    if sqlite:
+        kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
+        if parsed.database in (None, "", ":memory:"):
+            # One shared connection, or every thread would see its own empty database.
+            kwargs["poolclass"] = StaticPool
+    engine = create_engine(url, **kwargs)
+    if sqlite:
+
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+            cursor = dbapi_connection.cursor()
+            cursor.execute("PRAGMA journal_mode=WAL")
+            cursor.execute("PRAGMA foreign_keys=ON")
+            cursor.execute("PRAGMA synchronous=NORMAL")
+            cursor.close()
+
+    return engine
+
+
+class RunStore:
+    """Persistent runs behind a SQLAlchemy engine.
+
+    Parameters
+    ----------
+    url : str
+        SQLAlchemy database URL.
+    """
+
+    def __init__(self, url: str):
+        self.url = url
+        self.engine = _engine(url)
+        Base.metadata.create_all(self.engine)
+        self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+
+    @contextmanager
+    def _session(self) -> Iterator[Session]:
+        with self._sessions.begin() as session:
+            yield session
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    def ping(self) -> None:
+        """Raise unless the database answers."""
+        with self._session() as s:
+            s.execute(select(1))
+
+    # -- life cycle -------------------------------------------------------------------
+    def recover_interrupted(self, reason: str = INTERRUPTED) -> int:
+        """Mark runs left queued or running (by a server that stopped) as failed."""
+        with self._session() as s:
+            result = s.execute(
+                update(Run)
+                .where(Run.status.in_(ACTIVE))
+                .values(
+                    status="failed",
+                    finished_at=_now(),
+                    error={"kind": "interrupted", "message": reason, "detail": []},
+                )
+            )
+            return int(result.rowcount or 0)
+
+    def create(
+        self,
+        scenario: dict[str, Any],
+        options: dict[str, Any],
+        name: str,
+        n_units: int,
+        result: dict[str, Any] | None = None,
+    ) -> RunRecord:
+        """A new queued run (``result`` may hold what is known up front)."""
+        run = Run(
+            id=uuid.uuid4().hex,
+            status="queued",
+            created_at=_now(),
+            scenario_name=name[:200],
+            n_units=n_units,
+            scenario=scenario,
+            options=options,
+            result=result,
+        )
+        with self._session() as s:
+            s.add(run)
+            s.flush()
+            return RunRecord.of(run)
+
+    def mark_running(self, run_id: str) -> bool:
+        with self._session() as s:
+            result = s.execute(
+                update(Run)
+                .where(Run.id == run_id, Run.status == "queued")
+                .values(status="running", started_at=_now())
+            )
+            return bool(result.rowcount)
+
+    def finish(
+        self,
+        run_id: str,
+        *,
+        result: dict[str, Any] | None = None,
+        error: dict[str, Any] | None = None,
+        trajectories: bytes | None = None,
+        encoding: str = "npz",
+    ) -> bool:
+        """Store the outcome of a run; False if the run was deleted meanwhile."""
+        with self._session() as s:
+            run = s.scalar(select(Run).where(Run.id == run_id))
+            if run is None:
+                return False
+            run.status = "failed" if error is not None else "succeeded"
+            run.finished_at = _now()
+            run.result = result
+            run.error = error
+            if trajectories is not None:
+                s.merge(Trajectory(run_seq=run.seq, encoding=encoding, data=trajectories))
+            return True
+
+    # -- reading ----------------------------------------------------------------------
+    def get(self, run_id: str) -> RunRecord | None:
+        with self._session() as s:
+            run = s.scalar(select(Run).where(Run.id == run_id))
+            return None if run is None else RunRecord.of(run)
+
+    def page(
+        self,
+        *,
+        limit: int,
+        offset: int = 0,
+        before_seq: int | None = None,
+        status: str | None = None,
+    ) -> tuple[list[RunRecord], int, bool]:
+        """Runs newest first: the page, the total count and whether more follow."""
+        query = select(Run)
+        count = select(func.count()).select_from(Run)
+        if status is not None:
+            query = query.where(Run.status == status)
+            count = count.where(Run.status == status)
+        if before_seq is not None:
+            query = query.where(Run.seq < before_seq)
+        query = query.order_by(Run.seq.desc()).offset(offset).limit(limit + 1)
+        with self._session() as s:
+            rows = list(s.scalars(query))
+            total = int(s.scalar(count) or 0)
+        more = len(rows) > limit
+        return [RunRecord.of(r) for r in rows[:limit]], total, more
+
+    def trajectories(self, run_id: str) -> tuple[str, bytes] | None:
+        with self._session() as s:
+            row = s.execute(
+                select(Trajectory.encoding, Trajectory.data)
+                .join(Run, Run.seq == Trajectory.run_seq)
+                .where(Run.id == run_id)
+            ).first()
+            return None if row is None else (row[0], row[1])
+
+    def plot(self, run_id: str, kind: str) -> bytes | None:
+        with self._session() as s:
+            return s.scalar(
+                select(Plot.png)
+                .join(Run, Run.seq == Plot.run_seq)
+                .where(Run.id == run_id, Plot.kind == kind)
+            )
+
+    def save_plot(self, run_id: str, kind: str, png: bytes) -> None:
+        with self._session() as s:
+            seq = s.scalar(select(Run.seq).where(Run.id == run_id))
+            if seq is not None:
+                s.merge(Plot(run_seq=seq, kind=kind, png=png))
+
+    def delete(self, run_id: str) -> bool:
+        with self._session() as s:
+            seq = s.scalar(select(Run.seq).where(Run.id == run_id))
+            if seq is None:
+                return False
+            s.execute(delete(Plot).where(Plot.run_seq == seq))
+            s.execute(delete(Trajectory).where(Trajectory.run_seq == seq))
+            s.execute(delete(Run).where(Run.seq == seq))
+            return True
+
+    def counts(self) -> dict[str, int]:
+        """Row counts of the three tables (for monitoring and tests)."""
+        with self._session() as s:
+            return {
+                table.__tablename__: int(s.scalar(select(func.count()).select_from(table)) or 0)
+                for table in (Run, Trajectory, Plot)
+            }
