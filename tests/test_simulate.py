@@ -419,3 +419,18 @@ def test_automatic_horizon_follows_the_stability_report():
     r = dispatch.simulate(scenario, samples=101)
     assert r.time_s[-1] == pytest.approx(r.stability.suggested_horizon_s())
     assert r.converged
+
+
+def test_automatic_horizon_covers_the_multipliers_drift_under_a_steep_price():
+    # a = 2 $/MWh per MW: μ* ≈ −1e3, reached by a drift of the multipliers while the
+    # units sit on their limits before the linearized decay sets in. Eight decades
+    # of the slowest mode alone leave little margin here.
+    scenario = dispatch.load_scenario(random_table(10, 0), a=2.0)
+    r = dispatch.simulate(scenario, samples=401)
+    rep = r.stability
+    assert rep.transient_s > 50.0
+    assert rep.initial_error == pytest.approx(abs(r.equilibrium.multiplier), rel=1e-12)
+    eight_decades = 8 * math.log(10) / rep.slowest_decay_rate
+    assert r.time_s[-1] >= rep.transient_s + eight_decades - 1e-9
+    assert r.converged, r.criterion
+    assert r.time_to_converge_s <= 0.85 * r.time_s[-1]
