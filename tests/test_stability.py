@@ -187,14 +187,16 @@ def test_automatic_gains_for_the_seed_are_the_seed_gains():
     assert len(choice.tried) == 1
 
 
-@pytest.mark.parametrize("builder", ["directed-ring", "ring-plus-skip"])
-def test_automatic_gains_on_a_weakly_connected_graph(builder):
-    # 20 units, 11 of them on limits, a directed ring (λ2 ≈ 0.05): the gentle gains
-    # diverge here, and the automatic choice must not.
-    scenario = dispatch.load_scenario(_table(20), graph={"builder": builder})
+@pytest.mark.parametrize(
+    ("n", "builder"), [(20, "directed-ring"), (20, "ring-plus-skip"), (30, "directed-ring")]
+)
+def test_automatic_gains_on_a_weakly_connected_graph(n, builder):
+    # Many units on limits and a long ring (λ2 ≈ 0.05 for 20 directed nodes, 0.02
+    # for 30): the gentle gains diverge here, and the automatic choice must not.
+    scenario = dispatch.load_scenario(_table(n), graph={"builder": builder})
     assert scenario.controller is None
     ref = dispatch.equilibrium(scenario)
-    assert (ref.at_limit != "").sum() >= 20 / 3
+    assert (ref.at_limit != "").sum() >= n / 3
     gentle = dispatch.stability_report(scenario, gains=SEED_GAINS)
     assert gentle.verdict == "diverges"
     choice = choose_gains(scenario)
