@@ -1628,12 +1628,21 @@ def from_spec(spec: Mapping[str, Any] | None, nodes: Sequence[str]) -> Digraph:
         options = {k: v for k, v in spec.items() if k != "builder"}
         try:
             graph = BUILDERS[name](len(names), nodes=names, **options)
-        except TypeError as exc:
+        except GraphError:
+            raise
+        except (TypeError, ValueError) as exc:
             raise GraphError(f"bad option for builder {name!r}: {exc}", field="graph") from exc
     elif "edges" in keys:
         extra = keys - {"edges", "nodes"}
         if extra:
             raise GraphError(f"unknown key {sorted(extra)[0]!r}", field="graph")
+        listed = spec.get("nodes")
+        if listed is not None and [str(x) for x in listed] != list(names):
+            raise GraphError(
+                f"graph.nodes lists {len(listed)} node(s) that differ from the {len(names)} "
+                f"players {', '.join(names[:10])}{'…' if len(names) > 10 else ''}",
+                field="graph.nodes",
+            )
         graph = Digraph.from_edges(spec["edges"], names)
     elif "weights" in keys:
         try:

@@ -382,7 +382,20 @@ def _check_sections(scenario: Scenario) -> None:
     if scenario.controller is not None:
         from .rule import Gains
 
-        Gains.from_dict(scenario.controller, n_players=scenario.n_players)
+        gains = Gains.from_dict(scenario.controller, n_players=scenario.n_players)
+        if scenario.kind == "dispatch":
+            from .errors import GainError
+            from .simulate import natural_order
+
+            order = natural_order(scenario)
+            if gains.order != order:
+                motor = "with" if scenario.plant.load_reference_motor else "without"
+                raise GainError(
+                    f"the units' models have order r = {order} ({scenario.plant.model} "
+                    f"{motor} the load-reference motor) but the controller asks for "
+                    f"order {gains.order}",
+                    field="controller.order",
+                )
 
 
 OVERRIDES = {
