@@ -31,7 +31,7 @@ import scipy.sparse as sp
 from .errors import GainError, GraphError
 from .game import Game
 
-__all__ = ["ESTIMATORS", "Channels", "ClosedLoop", "Gains", "StateLayout"]
+__all__ = ["ESTIMATORS", "AffineSplit", "Channels", "ClosedLoop", "Gains", "StateLayout"]
 
 ESTIMATORS = ("transpose", "paper")
 
@@ -258,6 +258,21 @@ class StateLayout:
         return self.w.stop
 
 
+@dataclass(frozen=True, eq=False)
+class AffineSplit:
+    """``dx/dt = A0 x + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel."""
+
+    A0: sp.csr_array  # (size, size)
+    G: sp.csr_array  # (size, C)
+    C1: sp.csr_array  # (C, size)
+    c0: np.ndarray  # (size,)
+    lo: np.ndarray  # (C,)
+    hi: np.ndarray  # (C,)
+
+    def rhs(self, x: np.ndarray) -> np.ndarray:
+        return self.A0 @ x + self.G @ np.clip(self.C1 @ x, self.lo, self.hi) + self.c0
+
+
 class ClosedLoop:
     """Plants, wrapping feedback and rule for all agents, as one dynamical system.
 
@@ -416,59 +431,108 @@ class ClosedLoop:
             "const_nu": const_nu, "const_plant": const_plant,
         }  # fmt: skip
 
+    @cached_property
+    def affine_split(self) -> AffineSplit:
+        """The closed loop as ``dx/dt = A0 x + G·P_Ω(C1 x) + c0`` (affine games only).
+
+        Only the projection depends on the active set, so every ``(M_S, b_S)``
+        follows from these constant parts by :meth:`affine_system`, and the
+        right-hand side costs three sparse products (the fast path of the
+        simulation core). Assembled entry by entry (one COO list per matrix),
+        which for small systems is far cheaper than block-matrix algebra.
+        """
+        game, ch, lay, g = self.game, self.channels, self.layout, self.gains
+        if not game.affine:
+            raise GainError("the game is not affine", field="game")
+        N, n, l, m = lay.n_players, game.n_strategy, lay.n_rows, lay.n_aggregate
+        C, nx, size = lay.n_channels, lay.n_states, lay.size
+        eps = g.epsilon
+        y0, e0 = np.zeros((N, n)), np.zeros((N, m))
+        Gy = game.grad_y(y0, e0)  # (N, n, n)
+        Ge = game.grad_eta(y0, e0)  # (N, n, m)
+        g0 = game.grad(y0, e0).ravel()  # (N·n)
+        Phi = game.phi_y(y0)  # (N, m, n)
+        phi0 = game.phi(y0).ravel()  # (N·m)
+        Arow = game.rows.A  # (N, l, n)
+        bg = ch.B / ch.g[:, None]  # (C, nx): where the plant input enters, over g
+        p0, mu0, z0, eta0, w0 = 0, lay.mu.start, lay.z.start, lay.eta.start, lay.w.start
+        ci = np.arange(C)
+        player, coord = ci // n, ci % n
+        px = np.arange(nx)
+        # plant row (c, p) of channel c; player i = c // n, coordinate j = c % n
+        prow = (ci[:, None] * nx + px[None, :])  # (C, nx)
+        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+        def put(r: np.ndarray, c: np.ndarray, v: np.ndarray) -> None:
+            r, c, v = np.broadcast_arrays(r, c, v)
+            parts.append((r.ravel(), c.ravel(), v.ravel()))
+
+        # plants under the feedback: A_c − (B_c/g_c)(K·T_c + f_x,c), block diagonal
+        KT = np.einsum("r,crk->ck", self._K, ch.T)
+        blocks = ch.A - np.einsum("cp,ck->cpk", bg, KT + ch.f_x)
+        put(prow[:, :, None], prow[:, None, :], blocks)
+        # −(B_c/g_c)·(A_iᵀ μ_i)_j and −(B_c/g_c)·(Ge_i η_i)_j
+        k_l, q_m = np.arange(l), np.arange(m)
+        put(prow[:, :, None], (mu0 + player[:, None] * l + k_l[None, :])[:, None, :],
+            -bg[:, :, None] * Arow[player, :, coord][:, None, :])
+        put(prow[:, :, None], (eta0 + player[:, None] * m + q_m[None, :])[:, None, :],
+            -bg[:, :, None] * Ge[player, coord, :][:, None, :])
+        # the rule: Laplacian blocks (L ⊗ I)
+        Lc = self.L.tocoo()
+        coupling = (self.LT if g.estimator == "transpose" else self.L).tocoo()
+
+        def kron(base: int, col_base: int, A: Any, width: int, scale: float) -> None:
+            k = np.arange(width)
+            put(base + A.row[:, None] * width + k[None, :], col_base + A.col[:, None] * width + k[None, :],
+                scale * A.data[:, None])
+
+        kron(mu0, mu0, Lc, l, -g.alpha)
+        put(mu0 + np.arange(N * l), z0 + np.arange(N * l), -1.0)
+        kron(z0, mu0, Lc, l, g.alpha)
+        put(eta0 + np.arange(N * m), eta0 + np.arange(N * m), -1.0 / eps)
+        kron(eta0, eta0, Lc, m, -1.0 / eps)
+        kron(eta0, w0, Lc, m, -1.0 / eps)
+        kron(w0, eta0, coupling, m, 1.0 / eps)
+        rows, cols, vals = (np.concatenate(a) for a in zip(*parts, strict=True))
+        A0 = sp.csr_array(sp.coo_array((vals, (rows, cols)), shape=(size, size)))
+        A0.sum_duplicates()
+        # G: where y enters, per channel column c' = (i, j')
+        parts.clear()
+        jn = np.arange(n)
+        cols_i = player[:, None] * n + jn[None, :]  # channels of the same player
+        ImG = (coord[:, None] == jn[None, :]).astype(float) - Gy[player, coord, :]  # (C, n)
+        put(prow[:, :, None], cols_i[:, None, :], bg[:, :, None] * ImG[:, None, :])
+        ip = np.arange(N)
+        put((mu0 + ip[:, None, None] * l + k_l[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]), Arow)
+        put((eta0 + ip[:, None, None] * m + q_m[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
+            (N / eps) * Phi)
+        rows, cols, vals = (np.concatenate(a) for a in zip(*parts, strict=True))
+        G = sp.csr_array(sp.coo_array((vals, (rows, cols)), shape=(size, C)))
+        G.sum_duplicates()
+        C1 = sp.csr_array(
+            (ch.C.ravel(), (np.repeat(ci, nx), prow.ravel())), shape=(C, size)
+        )
+        const_nu = -np.einsum("r,cr->c", self._K, ch.t_d) * ch.dist
+        c0 = np.zeros(size)
+        c0[p0 : lay.plant.stop] = (
+            bg * (const_nu - g0)[:, None] + ch.E * ch.dist[:, None] - bg * (ch.f_d * ch.dist)[:, None]
+        ).ravel()
+        c0[lay.mu] = -game.rows.d.ravel()
+        c0[lay.eta] = (N / eps) * phi0
+        return AffineSplit(A0, G, C1, c0, self._lo, self._hi)
+
     def affine_system(self, active: np.ndarray) -> tuple[sp.csr_array, np.ndarray]:
         """``(M_S, b_S)`` with ``dx/dt = M_S x + b_S`` while the active set is ``S``.
 
         ``active`` (per channel, −1/0/+1) fixes which projections clip: a free
         channel passes ``y = ξ_1``, a clipped one holds ``y`` at its bound.
         """
-        p = self._affine_parts
-        lay, g, game = self.layout, self.gains, self.game
-        N, m = lay.n_players, lay.n_aggregate
+        split = self.affine_split
+        active = np.asarray(active)
         free = (active == 0).astype(float)
         bound = np.where(active < 0, self._lo, np.where(active > 0, self._hi, 0.0))
-        # y = S_y x + y_c
-        S_y = sp.diags(free) @ p["C1"]
-        y_c = bound
-        I_ch = sp.identity(lay.n_channels, format="csr")
-        ImG = I_ch - p["Gy"]
-        # ν = −KT x + (I − Gy) y − Ge η − Aᵀ μ − g0 + const
-        nu_x = -p["KT"] + ImG @ S_y
-        nu_mu = -p["A"].T
-        nu_eta = -p["Ge"]
-        nu_c = ImG @ y_c - p["g0"] + p["const_nu"]
-        Bg = p["Bg"]
-        plant_x = p["A_pl"] + Bg @ (nu_x - p["F"])
-        plant_mu = Bg @ nu_mu
-        plant_eta = Bg @ nu_eta
-        plant_c = Bg @ nu_c + p["const_plant"]
-        Ll = sp.kron(self.L, sp.identity(lay.n_rows)) if lay.n_rows > 1 else self.L
-        Lm = sp.kron(self.L, sp.identity(m)) if m > 1 else self.L
-        LmT = sp.csr_array(Lm.T)
-        Iml = sp.identity(N * lay.n_rows, format="csr")
-        Imm = sp.identity(N * m, format="csr")
-        eps = g.epsilon
-        coupling = LmT if g.estimator == "transpose" else Lm
-        M = sp.bmat(
-            [
-                [plant_x, plant_mu, None, plant_eta, None],
-                [p["A"] @ S_y, -g.alpha * Ll, -Iml, None, None],
-                [None, g.alpha * Ll, None, None, None],
-                [(N / eps) * (p["Phi"] @ S_y), None, None, -(Imm + Lm) / eps, -Lm / eps],
-                [None, None, None, coupling / eps, None],
-            ],
-            format="csr",
-        )
-        b = np.concatenate(
-            [
-                plant_c,
-                p["A"] @ y_c - game.rows.d.ravel(),
-                np.zeros(N * lay.n_rows),
-                (N / eps) * (p["Phi"] @ y_c + p["phi0"]),
-                np.zeros(N * m),
-            ]
-        )
-        return sp.csr_array(M), b
+        M = split.A0 + split.G @ sp.diags_array(free) @ split.C1
+        return sp.csr_array(M), split.c0 + split.G @ bound
 
     def equilibrium_state(self, y_star: np.ndarray, mu_star: np.ndarray) -> np.ndarray:
         """The closed loop's equilibrium for a reference ``(y*, μ*)`` (Lemma 3).
@@ -517,8 +581,23 @@ def _solve_laplacian(L: sp.csr_array, rhs: np.ndarray) -> np.ndarray:
     N = L.shape[0]
     ones = np.ones((N, 1))
     bordered = sp.bmat([[L, ones], [ones.T, None]], format="csc")
-    from scipy.sparse.linalg import splu
+    from scipy.sparse.linalg import gmres, splu
 
+    full = np.vstack([rhs, np.zeros((1, rhs.shape[1]))])
+    if N > 2000:
+        # Sparse LU fills in on well-connected random graphs (10⁴ nodes: tens of
+        # seconds); their Laplacians are well conditioned, so GMRES is fast.
+        A = sp.csr_array(bordered)
+        sols = []
+        for b in full.T:
+            scale = max(float(np.max(np.abs(b))), 1e-300)
+            x, info = gmres(A, b / scale, rtol=1e-13, atol=0.0, restart=100, maxiter=50)
+            x *= scale
+            if info != 0 or np.max(np.abs(A @ x - b)) > 1e-9 * scale:
+                break
+            sols.append(x)
+        else:
+            return np.column_stack(sols)[:N]
     lu = splu(bordered)
-    sol = lu.solve(np.vstack([rhs, np.zeros((1, rhs.shape[1]))]))
+    sol = lu.solve(full)
     return sol[:N]
