@@ -172,6 +172,11 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     raw_names = frame["name"]
     names: list[str] = []
     seen: dict[str, int] = {}
+    # Vectorised check of the names; the row loop below only runs to word an error.
+    fast = None if raw_names.isna().any() else raw_names.astype(str).str.strip()
+    if fast is not None and not (fast == "").any() and not fast.duplicated().any():
+        names = fast.tolist()
+        raw_names = raw_names.iloc[:0]
     for pos, value in enumerate(raw_names):
         if value is None or (isinstance(value, float) and math.isnan(value)):
             raise TableError("the name is missing", field="name", generator=f"row {pos + 1}")
