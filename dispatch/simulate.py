@@ -565,20 +565,37 @@ class PiecewiseAffineStepper:
 
     @staticmethod
     def _root(reg: _Regime, coef: np.ndarray, neg: np.ndarray, a: float, b: float) -> float | None:
-        """The earliest zero in (a, b] of the watched functions flagged in ``neg`` (2, C)."""
+        """The earliest zero in (a, b] of the watched functions flagged in ``neg`` (2, C).
+
+        The polynomial is sampled on a grid first, so the earliest of several
+        crossings is taken and a function that starts on its bound (``F(a) = 0``,
+        moving to the side ``active`` chose) is followed until it returns.
+        """
         best, found = b, False
         for f, c in zip(*np.nonzero(neg), strict=True):
             p = reg.sign[f, c] * coef[c]
             p[0] -= reg.sign[f, c] * reg.bound[f, c]
             poly = np.polynomial.Polynomial(p)
-            g0, g1 = float(poly(a)), float(poly(best))
-            if g0 <= 0.0:
-                tau = a
-            elif g1 >= 0.0:
-                continue  # crosses only after the earliest switch found so far
+            tol = float(reg.tol[f, c])
+            lo, hi = a, best
+            tau = None
+            for _ in range(6):
+                grid = np.linspace(lo, hi, 33)
+                v = poly(grid)
+                if v[0] < -tol:
+                    tau = lo  # already beyond the bound: the switch is now
+                    break
+                below = np.flatnonzero(v < -tol)
+                if below.size == 0:
+                    break  # no crossing before the earliest one found so far
+                j = int(below[0])
+                if v[j - 1] > 0.0:
+                    tau = optimize.brentq(poly, grid[j - 1], grid[j], xtol=1e-14 * max(b, 1.0), rtol=1e-15)
+                    break
+                lo, hi = grid[j - 1], grid[j]  # starts on the bound and dips at once: look closer
             else:
-                tau = optimize.brentq(poly, a, best, xtol=1e-14 * max(b, 1.0), rtol=1e-15)
-            if tau < best or not found:
+                tau = lo
+            if tau is not None and (tau < best or not found):
                 best, found = tau, True
         return best if found else None
 
@@ -928,7 +945,7 @@ _CHUNK = 16384  # vector operations of a step run chunk by chunk, in cache
 def _bs3(
     fun: Callable[[np.ndarray, np.ndarray], np.ndarray], x0: np.ndarray, t_eval: np.ndarray,
     rtol: float, atol: np.ndarray, observe: Callable[[int, np.ndarray], bool],
-    max_steps: int = 10_000_000,
+    max_steps: int = 10_000_000, groups: tuple[int, int] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """Bogacki–Shampine 3(2) with FSAL, PI step control and cubic Hermite output.
 
@@ -937,7 +954,9 @@ def _bs3(
     ``observe(i, x)`` receives the state at ``t_eval[i]`` and returns True to stop.
     All work arrays are allocated once, and the arithmetic between two
     evaluations of ``fun`` runs over cache-sized chunks of the state (for large
-    systems it is bound by memory traffic, not by arithmetic).
+    systems it is bound by memory traffic, not by arithmetic). ``groups = (B, m)``:
+    the state is ``(blocks, B, m)``, B independent systems, and the error test
+    takes the largest of their RMS norms (each system as accurate as on its own).
     """
     n = x0.size
     x = np.array(x0, dtype=float)
@@ -945,6 +964,7 @@ def _bs3(
     k1, k2, k3, k4 = (np.empty(n) for _ in range(4))
     chunks = [slice(i, min(i + _CHUNK, n)) for i in range(0, n, _CHUNK)]
     e_buf, s_buf = np.empty(min(n, _CHUNK)), np.empty(min(n, _CHUNK))
+    e_all = np.empty(n) if groups is not None else None
     t, t_end, T = float(t_eval[0]), float(t_eval[-1]), t_eval.size
     fun(x, k1)
     nfev, steps, rejected = 1, 0, 0
@@ -996,8 +1016,15 @@ def _bs3(
             sc *= rtol
             sc += atol[c]
             e /= sc
-            acc += float(np.dot(e, e))
-        en = 0.25 * math.sqrt(acc / n)
+            if e_all is None:
+                acc += float(np.dot(e, e))
+            else:
+                np.multiply(e, e, out=e_all[c])
+        if e_all is None or groups is None:
+            en = 0.25 * math.sqrt(acc / n)
+        else:
+            per = e_all.reshape(-1, groups[0], groups[1]).sum(axis=(0, 2))
+            en = 0.25 * math.sqrt(float(np.max(per)) * groups[0] / n)
         if not math.isfinite(en):
             en = math.inf
         if en <= 1.0:
