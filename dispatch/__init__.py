@@ -16,6 +16,7 @@ Examples
 
 from __future__ import annotations
 
+from .batch import simulate_batch
 from .equilibrium import EquilibriumResult, equilibrium
 from .errors import (
     DispatchError,
@@ -50,5 +51,6 @@ __all__ = [
     "read_table",
     "shipped_scenarios",
     "simulate",
+    "simulate_batch",
     "stability_report",
 ]
