@@ -503,13 +503,15 @@ def test_run_time_input_errors(
     e = only_error(c.post("/v1/simulations", json=mismatch))
     assert e["loc"] == ["body", "controller", "order"] and e["type"] == "gain_error"
     assert c.get("/v1/simulations").json()["count"] == 0  # a 422 stores nothing
+    # The order is checked when the scenario loads, so even a POST that would not
+    # wait for its run answers 422 and stores nothing.
     c = make_client(wait_s=0)
-    r = c.post("/v1/simulations", json=mismatch)
-    assert r.status_code == 202
-    run = poll(c, r.headers["location"])
-    assert run["status"] == "failed" and run["error"]["kind"] == "input"
-    assert run["error"]["detail"][0]["loc"] == ["body", "controller", "order"]
-    assert c.get(f"{r.headers['location']}/trajectories").status_code == 409
+    e = only_error(c.post("/v1/simulations", json=mismatch))
+    assert e["loc"] == ["body", "controller", "order"]
+    assert c.get("/v1/simulations").json()["count"] == 0
+    hydro = short(seed_body, plant={"model": "hydro"}, controller=None)
+    e = only_error(c.post("/v1/simulations", json=hydro))
+    assert e["type"] == "model_error" and "non-minimum-phase" in e["msg"]
 
 
 def test_formation_run(client: TestClient) -> None:
