@@ -34,6 +34,9 @@ from .game import Game
 __all__ = ["ESTIMATORS", "AffineSplit", "Channels", "ClosedLoop", "Gains", "StateLayout"]
 
 ESTIMATORS = ("transpose", "paper")
+# Gains outside this range put the closed loop's time scales more than twelve
+# decades apart, which no double-precision integrator resolves.
+GAIN_RANGE = (1e-6, 1e6)
 
 
 @dataclass(frozen=True)
@@ -76,9 +79,12 @@ class Gains:
                 f"got {len(k)}",
                 field="controller.k",
             )
+        lo, hi = GAIN_RANGE
         for j, value in enumerate(k):
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise GainError(f"{value!r} must be a finite number > 0", field=f"controller.k[{j}]")
+            if not lo <= value <= hi:
+                raise GainError(f"{value!r} is outside [{lo:g}, {hi:g}]", field=f"controller.k[{j}]")
         object.__setattr__(self, "k", tuple(float(v) for v in k))
         for name in ("alpha", "epsilon"):
             value = getattr(self, name)
@@ -86,6 +92,8 @@ class Gains:
                 raise GainError(f"{value!r} must be a number", field=f"controller.{name}")
             if not math.isfinite(value) or value <= 0:
                 raise GainError(f"{value!r} must be a finite number > 0", field=f"controller.{name}")
+            if not lo <= value <= hi:
+                raise GainError(f"{value!r} is outside [{lo:g}, {hi:g}]", field=f"controller.{name}")
             object.__setattr__(self, name, float(value))
         if self.estimator not in ESTIMATORS:
             raise GainError(
