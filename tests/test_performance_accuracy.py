@@ -1,0 +1,194 @@
+"""The fast paths agree with a tight-tolerance solve.
+
+Every fast path of the simulation core (batched exact stepping, the explicit
+chain-coordinate integration of large systems, the vectorised batch) is
+checked against ``scipy.integrate.solve_ivp`` with DOP853 at ``rtol = 1e-10``:
+``1e-6`` relative on the final dispatch, ``1e-4`` relative on trajectories (each
+block of the state against its own largest value). Sizes are small so that the
+file runs in well under a minute; timings are never asserted here (see
+``benchmarks/``).
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import scipy.linalg
+from scipy import integrate
+
+import dispatch
+from dispatch.batch import random_scenario
+from dispatch.equilibrium import equilibrium_of_game
+from dispatch.simulate import (
+    PiecewiseAffineStepper,
+    _ChainSystem,
+    _expm,
+    build_closed_loop,
+)
+from dispatch.stability import StabilityReport, stability_report_for_loop
+
+FINAL_RTOL = 1e-6
+TRAJECTORY_RTOL = 1e-4
+
+
+def tight_reference(loop, t_eval):
+    """DOP853 at rtol 1e-10 on the assembled right-hand side, sampled at ``t_eval``."""
+    x0 = loop.initial_state()
+    split = loop.affine_split
+    ref = equilibrium_of_game(loop.game)
+    scale = np.maximum(
+        np.abs(x0), np.abs(loop.equilibrium_state(ref.y, np.atleast_1d(ref.multiplier)))
+    )
+    sol = integrate.solve_ivp(
+        lambda t, x: split.rhs(x), (t_eval[0], t_eval[-1]), x0, method="DOP853", t_eval=t_eval,
+        rtol=1e-10, atol=1e-10 * np.maximum(scale, 1.0),
+    )  # fmt: skip
+    assert sol.success
+    return sol.y.T
+
+
+def blocks(loop, X):
+    """The state's blocks (plant states one by one, μ, z, η, w) and the outputs y."""
+    parts = loop.split(X)
+    out = {f"plant[{k}]": parts["plant"][..., k] for k in range(loop.layout.n_states)}
+    out.update({k: parts[k] for k in ("mu", "z", "eta", "w")})
+    out["y"] = loop.output(X)
+    return out
+
+
+def assert_agrees(loop, X, X_ref):
+    got, want = blocks(loop, X), blocks(loop, X_ref)
+    for name in want:
+        scale = max(float(np.max(np.abs(want[name]))), 1e-9)
+        err = float(np.max(np.abs(got[name] - want[name]))) / scale
+        assert err <= TRAJECTORY_RTOL, f"{name}: relative trajectory error {err:.2e}"
+    y, y_ref = got["y"][-1], want["y"][-1]
+    final = float(np.max(np.abs(y - y_ref))) / float(np.max(np.abs(y_ref)))
+    assert final <= FINAL_RTOL, f"final dispatch: relative error {final:.2e}"
+
+
+# --------------------------------------------------------------------------- #
+# Exact stepping (the seed's size)
+# --------------------------------------------------------------------------- #
+
+
+@pytest.mark.parametrize("name", ["seed", "seed-text-demand"])
+def test_exact_path_matches_tight_reference(name):
+    r = dispatch.simulate(name)  # 100 s, 1001 samples
+    assert r.solver["method"] == "exact"
+    assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s))
+
+
+def test_exact_path_misses_no_switch_between_coarse_samples():
+    # Ten samples over 100 s: every sample interval holds several switches and
+    # excursions of the projections; the states must not depend on the sampling.
+    fine = dispatch.simulate("seed", horizon_s=100, samples=1001, max_step_s=None)
+    coarse = dispatch.simulate("seed", horizon_s=100, samples=11, max_step_s=None)
+    scale = np.maximum(np.abs(fine.states).max(axis=0), 1.0)
+    err = np.abs(coarse.states - fine.states[::100]) / scale
+    assert err.max() <= 1e-9
+    assert coarse.solver["switches"] == fine.solver["switches"]
+
+
+def test_exact_stepper_advance_matches_run():
+    loop = build_closed_loop(dispatch.load_scenario())
+    x0 = loop.initial_state()
+    stepper = PiecewiseAffineStepper(loop)
+    x = x0
+    for _ in range(40):
+        x = stepper.advance(x, 0.1)
+    run = dispatch.simulate(horizon_s=4.0, samples=41)
+    np.testing.assert_allclose(x, run.states[-1], rtol=0, atol=1e-9 * np.abs(run.states).max())
+
+
+def test_expm_matches_scipy():
+    rng = np.random.default_rng(4)
+    loop = build_closed_loop(dispatch.load_scenario())
+    stepper = PiecewiseAffineStepper(loop)
+    reg = stepper._regime(stepper.active(loop.initial_state()))
+    cases = [reg.aug * h for h in (1e-3, 0.025, 0.1, 1.0)]
+    cases += [rng.standard_normal((n, n)) * s for n, s in ((5, 0.1), (30, 1.0), (60, 4.0))]
+    for A in cases:
+        want = scipy.linalg.expm(A)
+        got = _expm(A)
+        assert np.max(np.abs(got - want)) <= 1e-11 * max(1.0, np.max(np.abs(want)))
+
+
+# --------------------------------------------------------------------------- #
+# Explicit integration in chain coordinates (the large-system path)
+# --------------------------------------------------------------------------- #
+
+
+@pytest.mark.parametrize(("units", "method"), [(40, "explicit"), (120, "auto")])
+def test_explicit_path_matches_tight_reference(units, method):
+    s = random_scenario(units, seed=2)
+    r = dispatch.simulate(s, method=method)
+    assert r.solver["method"] == "explicit" and r.solver["form"] == "chain"
+    assert r.converged
+    assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s))
+
+
+def test_explicit_path_on_the_seed_matches_exact():
+    exact = dispatch.simulate("seed")
+    explicit = dispatch.simulate("seed", method="explicit")
+    assert_agrees(exact.loop, explicit.states, exact.states)
+
+
+def test_explicit_split_form_for_vector_games():
+    # The formation game (n = 2, m = 10) has no scalar chain form: the split system.
+    r = dispatch.simulate("formation", method="explicit", horizon_s=20, samples=81)
+    assert r.solver["form"] == "split"
+    exact = dispatch.simulate("formation", horizon_s=20, samples=81)
+    assert_agrees(exact.loop, r.states, exact.states)
+
+
+@pytest.mark.parametrize("model", ["turbine-governor", "reheat"])
+def test_chain_coordinates_reproduce_the_assembled_system(model):
+    s = random_scenario(30, seed=5).replace(plant=dispatch.scenario.PlantOptions(model=model))
+    loop = build_closed_loop(s)
+    chain = _ChainSystem(loop)
+    rng = np.random.default_rng(0)
+    x0 = loop.initial_state()
+    for x in (x0, x0 + rng.standard_normal(x0.size) * np.maximum(np.abs(x0), 1.0)):
+        X = chain.from_loop_state(x)
+        np.testing.assert_allclose(chain.to_loop_state(X)[0], x, rtol=1e-12, atol=1e-9)
+        dx = chain.to_loop_state(X + chain.rhs(X))[0] - chain.to_loop_state(X)[0]
+        want = loop.affine_split.rhs(x)
+        np.testing.assert_allclose(dx, want, rtol=1e-8, atol=1e-8 * np.max(np.abs(want)))
+
+
+# --------------------------------------------------------------------------- #
+# Batch: the vectorised sweep against single runs is in tests/test_batch.py;
+# here against the tight reference.
+# --------------------------------------------------------------------------- #
+
+
+def test_batch_matches_tight_reference():
+    s = dispatch.load_scenario("seed")
+    t_eval = np.linspace(0.0, 100.0, 201)
+    df = dispatch.simulate_batch(s, variants=[{}, {"demand_mw": {"G5": 23.0}}], samples=201)
+    for k, case in enumerate([s, dispatch.load_scenario("seed-text-demand")]):
+        loop = build_closed_loop(case)
+        y_ref = loop.output(tight_reference(loop, t_eval)[-1]).ravel()
+        y = df.loc[k, [f"p_mw[{n}]" for n in case.generators.index]].to_numpy(float)
+        assert np.max(np.abs(y - y_ref)) / np.max(np.abs(y_ref)) <= FINAL_RTOL
+
+
+# --------------------------------------------------------------------------- #
+# The report of a run is computed on first use, and is the same report
+# --------------------------------------------------------------------------- #
+
+
+def test_stability_report_is_deferred_and_unchanged():
+    r = dispatch.simulate("seed", horizon_s=10, samples=11)
+    assert isinstance(r.stability, StabilityReport)
+    assert not r.stability.computed
+    eager = stability_report_for_loop(r.loop, r.equilibrium)
+    assert r.stability.verdict == eager.verdict == "converges"
+    assert r.stability.computed
+    assert r.stability.spectral_abscissa == pytest.approx(eager.spectral_abscissa, rel=1e-12)
+    assert r.stability.to_dict() == eager.to_dict()
+    again = pickle.loads(pickle.dumps(r.stability))
+    assert type(again) is StabilityReport and again.verdict == "converges"
