@@ -502,20 +502,28 @@ class PiecewiseAffineStepper:
         ``ρ·length`` up to a few (checked by the caller); the series is summed
         until two consecutive terms fall below 10⁻¹⁸ of it.
         """
-        v = xa / reg.scale
-        terms = [v]
-        top = max(float(np.max(np.abs(v))), 1e-300)
-        small = 0
-        for k in range(1, 400):
-            v = (reg.balanced @ v) * (1.0 / k)
-            terms.append(v)
-            if float(np.max(np.abs(v))) * length**k <= 1e-18 * top:
-                small += 1
-                if small == 2:
-                    break
-            else:
-                small = 0
-        return np.array(terms)
+        z = reg.rho * length
+        # Terms needed if ‖B^k‖ grew like ρ^k (k with z^k/k! < 1e-18), then checked.
+        K, term = 1, z
+        while term > 1e-18 or K < 4:
+            K += 1
+            term *= z / K
+        terms = np.empty((K + 1, xa.size))
+        terms[0] = xa / reg.scale
+        top = max(float(np.abs(terms[0]).max()), 1e-300)
+        B = reg.balanced
+        done = 0
+        while True:
+            for k in range(done + 1, K + 1):
+                np.dot(B, terms[k - 1], out=terms[k])
+                terms[k] *= 1.0 / k
+            done = K
+            tail = float(np.abs(terms[K]).max()) * length**K
+            if tail <= 1e-18 * top or K >= 400:
+                return terms
+            more = np.empty((K + 9, xa.size))  # the transient grew: more terms
+            more[: K + 1] = terms
+            terms, K = more, K + 8
 
     def _walk(self, reg: _Regime, xa: np.ndarray, length: float) -> tuple[float | None, np.ndarray]:
         """Advance ``xa`` by ``length`` (ρ·length ≤ 4): ``(None, end)`` or ``(t, x(t))`` past a switch.
@@ -535,9 +543,11 @@ class PiecewiseAffineStepper:
         )
 
         def values(s: np.ndarray) -> np.ndarray:
+            powers = s[:, None] ** np.arange(coef.shape[1])[None, :]
             out = np.empty((s.size, 3, coef.shape[0]))
-            for row, c in enumerate((coef, d1, d4)):
-                out[:, row] = (s[:, None] ** np.arange(c.shape[1])[None, :]) @ c.T
+            out[:, 0] = powers @ coef.T
+            out[:, 1] = powers[:, : d1.shape[1]] @ d1.T
+            out[:, 2] = powers[:, : d4.shape[1]] @ d4.T
             return out
 
         def scan(a: float, b: float, m: int, depth: int) -> float | None:
@@ -575,7 +585,17 @@ class PiecewiseAffineStepper:
         for f, c in zip(*np.nonzero(neg), strict=True):
             p = reg.sign[f, c] * coef[c]
             p[0] -= reg.sign[f, c] * reg.bound[f, c]
-            poly = np.polynomial.Polynomial(p)
+            rev = p[::-1].copy()
+            rev_list = rev.tolist()
+
+            def poly(x: Any, rev: np.ndarray = rev, rev_list: list[float] = rev_list) -> Any:
+                if isinstance(x, float):  # Horner on floats, for the root finder
+                    acc = 0.0
+                    for c_k in rev_list:
+                        acc = acc * x + c_k
+                    return acc
+                return np.polyval(rev, x)
+
             tol = float(reg.tol[f, c])
             lo, hi = a, best
             tau = None
@@ -647,7 +667,7 @@ class PiecewiseAffineStepper:
             # last bits), so that every active set needs one propagator.
             dts[:] = (t_eval[-1] - t_eval[0]) / (T - 1)
         k = 0
-        block = 8
+        block = 32
         while k < T - 1:
             dt = float(dts[k])
             reg = self._regime(self.active(xa[:n]))
@@ -704,9 +724,9 @@ class PiecewiseAffineStepper:
                 if stopped is not None:
                     return stopped + 1, states, None
                 k += 1
-                block = 8
+                block = 32
             else:
-                block = min(2 * block, 512)
+                block = min(2 * block, 1024)
         return T, states, None
 
     @staticmethod
