@@ -42,6 +42,8 @@ __all__ = [
 ]
 
 KINDS = ("dispatch", "formation")
+# Wrapping 2·10^4 units costs about 40 ms; beyond, plants are checked when simulated.
+LOAD_CHECK_MAX_UNITS = 20_000
 
 
 def data_path(name: str = "") -> Path:
@@ -377,25 +379,34 @@ def _from_body(body: Mapping[str, Any], base_dir: Path | None) -> Scenario:
 
 
 def _check_sections(scenario: Scenario) -> None:
-    """Validate the graph and the controller now, so that errors surface at load time."""
+    """Validate graph, plants and controller now, so that errors surface at load time.
+
+    Wrapping the plants checks their zero dynamics (a non-minimum-phase unit is
+    refused here) and gives the order r that a given controller must match. Tables
+    beyond ``LOAD_CHECK_MAX_UNITS`` units, which only large studies build, are
+    wrapped (and so checked) when simulated, keeping their equilibrium fast.
+    """
     scenario.digraph()
+    order = None
+    if scenario.kind == "dispatch" and (
+        scenario.n_players <= LOAD_CHECK_MAX_UNITS or scenario.controller is not None
+    ):
+        from .simulate import natural_order
+
+        order = natural_order(scenario)
     if scenario.controller is not None:
+        from .errors import GainError
         from .rule import Gains
 
         gains = Gains.from_dict(scenario.controller, n_players=scenario.n_players)
-        if scenario.kind == "dispatch":
-            from .errors import GainError
-            from .simulate import natural_order
-
-            order = natural_order(scenario)
-            if gains.order != order:
-                motor = "with" if scenario.plant.load_reference_motor else "without"
-                raise GainError(
-                    f"the units' models have order r = {order} ({scenario.plant.model} "
-                    f"{motor} the load-reference motor) but the controller asks for "
-                    f"order {gains.order}",
-                    field="controller.order",
-                )
+        if order is not None and gains.order != order:
+            motor = "with" if scenario.plant.load_reference_motor else "without"
+            raise GainError(
+                f"the units' models have order r = {order} ({scenario.plant.model} "
+                f"{motor} the load-reference motor) but the controller asks for "
+                f"order {gains.order}",
+                field="controller.order",
+            )
 
 
 OVERRIDES = {
