@@ -42,11 +42,13 @@ __all__ = ["PiecewiseAffineStepper", "build_closed_loop", "resolve_gains", "simu
 
 METHODS = ("auto", "exact", "explicit", "Radau", "BDF", "LSODA", "RK45", "RK23", "DOP853")
 # Dense exact stepping costs O(n³) per distinct active set, and larger systems meet
-# more of them (every unit that reaches a limit adds one); beyond this size the
-# explicit integration of the chain coordinates is cheaper.
-EXACT_MAX_STATES = 400
-# Default relative tolerance of the explicit path: its trajectories agree with a
-# tight implicit solve to ~1e-7 of their scale (tests/test_performance_accuracy.py).
+# more of them (every unit that reaches a limit adds one); beyond this size (about 30
+# dispatch units, measured: 35 units 0.95 s exact, 0.76 s explicit) the explicit
+# integration of the chain coordinates is cheaper.
+EXACT_MAX_STATES = 256
+# Default relative tolerance of the explicit path: against DOP853 at rtol 1e-10 its
+# outputs agree to ~1e-7 of their scale, the estimator's integral states w to ~6e-5
+# (tests/test_performance_accuracy.py checks 1e-4).
 EXPLICIT_RTOL = 1e-5
 
 
