@@ -560,7 +560,9 @@ def _simulate_variants(
         else:
             from dask.distributed import as_completed
 
-            base_f = client.scatter(base, broadcast=True)
+            # hash=False: a key of its own, not shared with an earlier sweep of the same base
+            # (whose release would take this one's data along)
+            base_f = client.scatter(base, broadcast=True, hash=False)
             futures = {
                 client.submit(_run_chunk, base_f, used, var.take(slice(i, j)), t_eval, tolerance, rtol,
                               pure=False): k
@@ -675,7 +677,9 @@ def _simulate_listed(
         .reset_index(drop=True)
     )
     out.attrs["dispatch"] = (
-        pd.concat(long, ignore_index=True).sort_values("variant", kind="stable").reset_index(drop=True)
+        pd.concat(long, ignore_index=True)
+        .sort_values("variant", kind="stable")
+        .reset_index(drop=True)
     )
     if diverged:
         out.attrs["diverged"] = diverged

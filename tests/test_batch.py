@@ -183,7 +183,12 @@ def test_dask_client_gives_the_local_results(cluster, seed):
         remote = dispatch.simulate_batch(seed, variants=6, seed=11, chunk_size=2, horizon_s=30,
                                          samples=31, client=client,
                                          progress=lambda d, t: seen.append(d))  # fmt: skip
+        # a second sweep of the same base on the same client (its scattered copy of the
+        # base must not be released with the first one's)
+        again = dispatch.simulate_batch(seed, variants=6, seed=11, chunk_size=2, horizon_s=30,
+                                        samples=31, client=client)  # fmt: skip
     pd.testing.assert_frame_equal(local, remote)
+    pd.testing.assert_frame_equal(local, again)
     pd.testing.assert_frame_equal(local.attrs["dispatch"], remote.attrs["dispatch"])
     assert sorted(seen) == [2, 4, 6]
 

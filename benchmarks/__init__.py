@@ -1,0 +1,1 @@
+"""Benchmarks of the simulation core: ``python -m benchmarks`` (see benchmarks/run.py)."""

@@ -1,0 +1,437 @@
+"""Benchmarks of dispatch's simulation core against python-control and SciPy.
+
+Run from the repository root::
+
+    python -m benchmarks            # the full table (a few minutes on 2 cores)
+    python -m benchmarks --quick    # fewer repeats, no 10^4-unit SciPy baseline
+
+It prints one table (case, method, median seconds, ratio to each baseline,
+peak memory) and writes it to ``benchmarks/results/latest.csv``. Every timing
+is the median of several repeats after a warm-up run; a baseline and the
+method it is compared with are timed alternately in the same rounds, so that
+the ratios see the same machine load. Cases at scale run in a fresh
+subprocess each, which also gives their peak memory (``ru_maxrss``, the whole
+process including the interpreter, and the tracemalloc peak of the run).
+
+Cases
+-----
+seed
+    The paper's six units, r = 3, 100 s, 1,001 samples. Baselines: the closed
+    loop as a python-control user writes it (one ``control.nlsys`` whose
+    update function is ``ClosedLoop.rhs``, ``control.input_output_response``
+    with ``solve_ivp_kwargs={"rtol": 1e-6}``) and ``solve_ivp(rhs, "RK45",
+    rtol=1e-6)``; dispatch end to end (``dispatch.simulate(scenario)``) and its
+    integration core alone (``_integrate_exact`` on a built loop).
+scale-1000, scale-10000
+    Synthetic units (:func:`dispatch.batch.random_scenario`: the seed's column
+    ranges, three random Hamiltonian cycles, k = 3, α = 1, ε = 0.1), 100 s,
+    201 samples. Baseline: ``solve_ivp(rhs, "RK45", rtol=1e-6)``.
+equilibrium-1e6
+    The reference equilibrium of 10^6 synthetic units: ``solve_dispatch`` on
+    the arrays, ``validate_table`` of the table, the full
+    ``dispatch.equilibrium(scenario)`` path.
+batch-1000
+    1,000 variants of the seed (demand, β and ξ ±10 %) through
+    ``dispatch.simulate_batch``; baselines: 1,000 python-control runs and 1,000
+    ``dispatch.simulate`` calls (both timed on a sample and scaled).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+import tracemalloc
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+
+
+# --------------------------------------------------------------------------- #
+# Timing helpers
+# --------------------------------------------------------------------------- #
+
+
+def _time(fn: Callable[[], Any]) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def interleaved(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, list[float]]:
+    """Warm every function up, then time them in turn ``repeats`` times."""
+    for fn in fns.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            times[k].append(_time(fn))
+    return times
+
+
+def row(case: str, method: str, times: list[float], **extra: Any) -> dict[str, Any]:
+    return {"case": case, "method": method, "median_s": statistics.median(times), "repeats": len(times),
+            "min_s": min(times), **extra}  # fmt: skip
+
+
+# --------------------------------------------------------------------------- #
+# Cases
+# --------------------------------------------------------------------------- #
+
+
+def _python_control(loop: Any, T: np.ndarray) -> Callable[[], Any]:
+    import control
+
+    x0 = loop.initial_state()
+    sys_ = control.nlsys(lambda t, x, u, params: loop.rhs(t, x), None, states=x0.size, inputs=0,
+                         outputs=x0.size, name="closed_loop")  # fmt: skip
+    return lambda: control.input_output_response(sys_, T, 0, X0=x0, solve_ivp_kwargs={"rtol": 1e-6})
+
+
+def _rk45(loop: Any, T: np.ndarray) -> Callable[[], Any]:
+    from scipy.integrate import solve_ivp
+
+    x0 = loop.initial_state()
+    return lambda: solve_ivp(loop.rhs, (T[0], T[-1]), x0, method="RK45", t_eval=T, rtol=1e-6)
+
+
+def case_seed(repeats: int) -> list[dict[str, Any]]:
+    import dispatch
+    from dispatch.simulate import _integrate_exact, build_closed_loop
+
+    s = dispatch.load_scenario("seed")
+    loop = build_closed_loop(s)
+    T = np.linspace(0.0, 100.0, 1001)
+    x0 = loop.initial_state()
+    pc, rk = _python_control(loop, T), _rk45(loop, T)
+    times = interleaved(
+        {
+            "pc": pc,
+            "rk45": rk,
+            "simulate": lambda: dispatch.simulate(s),
+            "simulate_load": lambda: dispatch.simulate(),
+            "core": lambda: _integrate_exact(loop, x0, T, 0.05, None, None),
+        },
+        repeats,
+    )
+    # accuracy of each against the exact run
+    exact = dispatch.simulate(s)
+    y_exact = exact.y[-1].ravel()
+    import control  # noqa: F401  (imported by _python_control)
+
+    r_pc = pc()
+    r_rk = rk()
+    err_pc = float(np.max(np.abs(loop.output(r_pc.states.T[-1]).ravel() - y_exact)))
+    err_rk = float(np.max(np.abs(loop.output(r_rk.y.T[-1]).ravel() - y_exact)))
+    traj_pc = float(np.max(np.abs(loop.output(r_pc.states.T) - exact.y)))
+    traj_rk = float(np.max(np.abs(loop.output(r_rk.y.T) - exact.y)))
+    base_pc, base_rk = statistics.median(times["pc"]), statistics.median(times["rk45"])
+
+    def ratios(name: str) -> dict[str, float]:
+        m = statistics.median(times[name])
+        return {"vs_python_control": base_pc / m, "vs_scipy_rk45": base_rk / m}
+
+    solver = exact.solver
+    return [
+        row("seed", "python-control nlsys + input_output_response (rtol 1e-6)", times["pc"],
+            vs_python_control=1.0, vs_scipy_rk45=base_rk / base_pc,
+            notes=f"final |y - y_exact| {err_pc:.1e} MW, trajectory {traj_pc:.1e} MW"),
+        row("seed", "scipy solve_ivp RK45 (rtol 1e-6)", times["rk45"],
+            vs_python_control=base_pc / base_rk, vs_scipy_rk45=1.0,
+            notes=f"final |y - y_exact| {err_rk:.1e} MW, trajectory {traj_rk:.1e} MW"),
+        row("seed", "dispatch.simulate(scenario), end to end", times["simulate"], **ratios("simulate"),
+            notes=f"exact; {solver['switches']} switches, {solver['matrix_exponentials']} "
+                  f"exponentials, {solver['active_sets']} active sets"),
+        row("seed", "dispatch.simulate() from the shipped files", times["simulate_load"],
+            **ratios("simulate_load"), notes="includes load_scenario (CSV and JSON)"),
+        row("seed", "integration core alone (_integrate_exact)", times["core"], **ratios("core"),
+            notes="loop built once"),
+    ]  # fmt: skip
+
+
+def _scale_child(units: int, baseline: bool, trace: bool) -> dict[str, Any]:
+    """Run in a fresh process: one scale case, its timings and peak memory."""
+    import dispatch
+    from dispatch.batch import random_scenario
+    from dispatch.simulate import build_closed_loop
+
+    s = random_scenario(units, seed=1)
+    dispatch.simulate(s, horizon_s=1.0, samples=3)  # warm-up (imports, caches)
+    out: dict[str, Any] = {"units": units}
+    t = time.perf_counter()
+    r = dispatch.simulate(s)
+    out["simulate_s"] = time.perf_counter() - t
+    out["core_s"] = r.solver["wall_time_s"]
+    out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if trace:  # a second, untimed run: tracing every allocation slows numpy down
+        del r
+        tracemalloc.start()
+        r = dispatch.simulate(s)
+        out["tracemalloc_peak_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+    out["solver"] = {k: v for k, v in r.solver.items() if isinstance(v, (int, float, str))}
+    out["converged"] = bool(r.converged)
+    y_fast = r.y[-1].ravel()
+    if baseline:
+        loop = build_closed_loop(s)
+        T = r.time_s
+        t = time.perf_counter()
+        sol = _rk45(loop, T)()
+        out["rk45_s"] = time.perf_counter() - t
+        out["rk45_nfev"] = int(sol.nfev)
+        y_rk = loop.output(sol.y.T[-1]).ravel()
+        out["rk45_final_diff_mw"] = float(np.max(np.abs(y_rk - y_fast)))
+    return out
+
+
+def case_scale(units: int, repeats: int, baseline: bool) -> list[dict[str, Any]]:
+    runs = []
+    for k in range(repeats):
+        first = int(k == 0)
+        cmd = [
+            sys.executable,
+            "-m",
+            "benchmarks.run",
+            "--child",
+            f"scale:{units}:{int(baseline) * first}:{first}",
+        ]
+        proc = subprocess.run(cmd, cwd=HERE.parent, capture_output=True, text=True, check=True)
+        runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    sim = [r["simulate_s"] for r in runs]
+    core = [r["core_s"] for r in runs]
+    peak = max(r["maxrss_mb"] for r in runs)
+    traced = max(r.get("tracemalloc_peak_mb", 0.0) for r in runs)
+    solver = runs[0]["solver"]
+    rows = []
+    extra: dict[str, Any] = {}
+    base = [r for r in runs if "rk45_s" in r]
+    if base:
+        b = base[0]
+        rows.append(row(f"scale-{units}", "scipy solve_ivp RK45 (rtol 1e-6)", [b["rk45_s"]],
+                        vs_scipy_rk45=1.0, peak_mem_mb=None,
+                        notes=f"{b['rk45_nfev']} evaluations; final dispatch differs from dispatch's "
+                              f"by {b['rk45_final_diff_mw']:.1e} MW"))  # fmt: skip
+        extra = {"vs_scipy_rk45": b["rk45_s"] / statistics.median(sim)}
+    rows.append(row(f"scale-{units}", "dispatch.simulate(scenario), end to end", sim, **extra,
+                    peak_mem_mb=peak, tracemalloc_peak_mb=traced,
+                    per_unit_ms=1e3 * statistics.median(sim) / units,
+                    notes=f"{solver['method']} ({solver.get('form', '')}), {solver.get('nfev')} "
+                          f"evaluations, {solver.get('steps')} steps, converged={runs[0]['converged']}"))  # fmt: skip
+    extra_core = {"vs_scipy_rk45": base[0]["rk45_s"] / statistics.median(core)} if base else {}
+    rows.append(row(f"scale-{units}", "integration core alone (explicit)", core, **extra_core,
+                    per_unit_ms=1e3 * statistics.median(core) / units))  # fmt: skip
+    return rows
+
+
+def case_equilibrium(repeats: int) -> list[dict[str, Any]]:
+    import dispatch
+    from dispatch.batch import random_table
+    from dispatch.equilibrium import solve_dispatch
+    from dispatch.market import CournotPrice, market_from_table
+    from dispatch.scenario import Scenario
+    from dispatch.table import validate_table
+
+    n = 10**6
+    raw = random_table(n, seed=1)
+    table = validate_table(raw)
+    market = market_from_table(table, 80.0, 0.6 / n)
+    lo, hi, d = (table[c].to_numpy(float) for c in ("p_min", "p_max", "d"))
+    scenario = Scenario(name="1e6", generators=table, market=CournotPrice(80.0, 0.6 / n),
+                        graph={"builder": "random-hamiltonian-cycles", "seed": 1})  # fmt: skip
+    times = interleaved(
+        {
+            "solve": lambda: solve_dispatch(market, lo, hi, d),
+            "validate": lambda: validate_table(raw),
+            "full": lambda: dispatch.equilibrium(scenario),
+        },
+        repeats,
+    )
+    res = dispatch.equilibrium(scenario)
+    return [
+        row("equilibrium-1e6", "solve_dispatch on the arrays", times["solve"],
+            notes="sort-based exact root of the balance"),
+        row("equilibrium-1e6", "validate_table (10^6 rows)", times["validate"]),
+        row("equilibrium-1e6", "dispatch.equilibrium(scenario), full path", times["full"],
+            notes=f"game, solve, KKT residual {res.kkt_residual:.1e}, accounts, least-cost dispatch"),
+    ]  # fmt: skip
+
+
+def case_batch(repeats: int, dask: bool) -> list[dict[str, Any]]:
+    import dispatch
+    from dispatch.batch import _random_variants
+    from dispatch.simulate import build_closed_loop
+
+    base = dispatch.load_scenario("seed")
+    times = interleaved(
+        {"batch": lambda: dispatch.simulate_batch(base, variants=1000, seed=3)}, repeats
+    )
+    df = dispatch.simulate_batch(base, variants=1000, seed=3)
+    # baselines on a sample of 10 variants, scaled to 1000
+    var = _random_variants(base, 1000, 0.1, 3)
+    sample = []
+    for k in range(10):
+        t = base.generators.copy()
+        t["d"], t["beta"], t["xi"] = var.d[k], var.beta[k], var.xi[k]
+        sample.append(base.replace(generators=t))
+    T = np.linspace(0.0, 100.0, 1001)
+    pcs = [_python_control(build_closed_loop(s), T) for s in sample]
+    t_pc = [1000 / len(pcs) * _time(lambda: [f() for f in pcs])]
+    dispatch.simulate(sample[0])
+    t_sim = [
+        1000 / len(sample) * _time(lambda: [dispatch.simulate(s) for s in sample])
+        for _ in range(repeats)
+    ]
+    m = statistics.median(times["batch"])
+    rows = [
+        row("batch-1000", "1000 x python-control (10 timed, scaled)", t_pc, vs_python_control=1.0),
+        row("batch-1000", "1000 x dispatch.simulate (10 timed, scaled)", t_sim,
+            vs_python_control=t_pc[0] / statistics.median(t_sim)),
+        row("batch-1000", "dispatch.simulate_batch, local", times["batch"], vs_python_control=t_pc[0] / m,
+            notes=f"all converged={bool(df.converged.all())}, max error vs own reference "
+                  f"{df.error_mw.max():.1e} MW"),
+    ]  # fmt: skip
+    if dask:
+        from dask.distributed import Client, LocalCluster
+
+        with LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cl:
+            with Client(cl) as client:
+                dispatch.simulate_batch(
+                    base, variants=4, client=client, chunk_size=2
+                )  # workers warm
+                t_dask = [_time(lambda: dispatch.simulate_batch(base, variants=1000, seed=3, client=client,
+                                                                chunk_size=250))
+                          for _ in range(repeats)]  # fmt: skip
+        rows.append(row("batch-1000", "dispatch.simulate_batch, Dask LocalCluster (2 processes)", t_dask,
+                        vs_python_control=t_pc[0] / statistics.median(t_dask),
+                        notes="4 chunks of 250; cluster started beforehand"))  # fmt: skip
+    return rows
+
+
+# --------------------------------------------------------------------------- #
+# Report
+# --------------------------------------------------------------------------- #
+
+
+def machine() -> dict[str, str]:
+    import control
+    import numpy
+    import pandas
+    import scipy
+
+    cpu = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        cpu = platform.processor()
+    return {
+        "nproc": str(os.cpu_count()),
+        "cpu": cpu,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "control": control.__version__,
+        "pandas": pandas.__version__,
+        "load_average": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "(unset)"),
+    }
+
+
+COLUMNS = ["case", "method", "median_s", "vs_python_control", "vs_scipy_rk45", "peak_mem_mb",
+           "per_unit_ms", "repeats", "notes"]  # fmt: skip
+
+
+def table_text(rows: list[dict[str, Any]]) -> str:
+    def fmt(v: Any, col: str) -> str:
+        if v is None or (isinstance(v, float) and not np.isfinite(v)):
+            return ""
+        if col == "median_s":
+            return f"{v:.4f}" if v < 1 else f"{v:.2f}"
+        if col in ("vs_python_control", "vs_scipy_rk45"):
+            return f"{v:.1f}x"
+        if col in ("peak_mem_mb",):
+            return f"{v:.0f}"
+        if col == "per_unit_ms":
+            return f"{v:.3f}"
+        return str(v)
+
+    head = "| " + " | ".join(COLUMNS) + " |"
+    sep = "|" + "|".join("---" for _ in COLUMNS) + "|"
+    body = ["| " + " | ".join(fmt(r.get(c), c) for c in COLUMNS) + " |" for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--quick", action="store_true", help="3 repeats, no 10^4-unit SciPy baseline, no Dask"
+    )
+    p.add_argument(
+        "--repeats", type=int, default=None, help="repeats per timing (default 7, quick 3)"
+    )
+    p.add_argument("--cases", default="seed,scale,equilibrium,batch",
+                   help="comma-separated subset of seed, scale, equilibrium, batch")  # fmt: skip
+    p.add_argument("--out", default=str(RESULTS / "latest.csv"), help="CSV file to write")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        _, units, baseline, trace = args.child.split(":")
+        print(json.dumps(_scale_child(int(units), bool(int(baseline)), bool(int(trace)))))
+        return 0
+    repeats = args.repeats or (3 if args.quick else 7)
+    cases = {c.strip() for c in args.cases.split(",")}
+    info = machine()
+    print("machine: " + ", ".join(f"{k} {v}" for k, v in info.items()), flush=True)
+    rows: list[dict[str, Any]] = []
+    if "seed" in cases:
+        rows += case_seed(repeats)
+        print(table_text(rows), flush=True)
+    if "scale" in cases:
+        rows += case_scale(1000, min(repeats, 5), baseline=True)
+        rows += case_scale(10_000, min(repeats, 3), baseline=not args.quick)
+        per = {r["case"]: r["per_unit_ms"] for r in rows if r["method"].startswith("dispatch.simulate")
+               and r["case"].startswith("scale")}  # fmt: skip
+        if {"scale-1000", "scale-10000"} <= set(per):
+            rows[-2]["notes"] += (
+                f"; cost per unit {per['scale-10000'] / per['scale-1000']:.2f}x that at 1000"
+            )
+    if "equilibrium" in cases:
+        rows += case_equilibrium(repeats)
+    if "batch" in cases:
+        rows += case_batch(min(repeats, 5), dask=not args.quick)
+    info["load_average_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    text = table_text(rows)
+    print()
+    print(text)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    import pandas as pd
+
+    frame = pd.DataFrame(rows)
+    for k, v in info.items():
+        frame.attrs[k] = v
+    with out.open("w") as fh:
+        for k, v in info.items():
+            fh.write(f"# {k}: {v}\n")
+        frame.to_csv(fh, index=False)
+    print(f"\nwritten to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
