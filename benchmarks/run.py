@@ -115,11 +115,20 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
     T = np.linspace(0.0, 100.0, 1001)
     x0 = loop.initial_state()
     pc, rk = _python_control(loop, T), _rk45(loop, T)
+    # A new closed loop every call (p0 moves only μ*, the price and b_S): nothing cached
+    # but the wrapped plants.
+    fresh = iter(
+        [
+            s.replace(market=type(s.market)(s.market.p0 + 1e-6 * k, s.market.a))
+            for k in range(1, 200)
+        ]
+    )
     times = interleaved(
         {
             "pc": pc,
             "rk45": rk,
             "simulate": lambda: dispatch.simulate(s),
+            "simulate_cold": lambda: dispatch.simulate(next(fresh)),
             "simulate_load": lambda: dispatch.simulate(),
             "core": lambda: _integrate_exact(loop, x0, T, 0.05, None, None),
         },
@@ -151,12 +160,15 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
             vs_python_control=base_pc / base_rk, vs_scipy_rk45=1.0,
             notes=f"final |y - y_exact| {err_rk:.1e} MW, trajectory {traj_rk:.1e} MW"),
         row("seed", "dispatch.simulate(scenario), end to end", times["simulate"], **ratios("simulate"),
-            notes=f"exact; {solver['switches']} switches, {solver['matrix_exponentials']} "
-                  f"exponentials, {solver['active_sets']} active sets"),
+            notes=f"exact; {solver['switches']} switches, {solver['active_sets']} active sets; "
+                  "propagators reused from the previous run of this loop"),
+        row("seed", "dispatch.simulate(scenario), end to end, new loop each run", times["simulate_cold"],
+            **ratios("simulate_cold"),
+            notes=f"{solver['matrix_exponentials']} exponentials computed per run"),
         row("seed", "dispatch.simulate() from the shipped files", times["simulate_load"],
             **ratios("simulate_load"), notes="includes load_scenario (CSV and JSON)"),
         row("seed", "integration core alone (_integrate_exact)", times["core"], **ratios("core"),
-            notes="loop built once"),
+            notes="loop built once, propagators reused"),
     ]  # fmt: skip
 
 

@@ -21,6 +21,7 @@ in on well-connected random graphs. Non-affine games use
 from __future__ import annotations
 
 import math
+import threading
 import time as _time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -170,7 +171,23 @@ MAX_NODES = 16  # check intervals per step; longer sample spacings take several 
 REFINE = 4  # a suspect interval is split into this many for a closer look
 MAX_DEPTH = 4  # ... this many times (the error term shrinks by REFINE**4 each time)
 FOURTH_SAFETY = 4.0  # margin on the sampled bound of |d⁴ξ_1/dt⁴| inside an interval
-_STACK_BYTES = 256 * 2**20  # cached propagators kept at most
+_STACK_BYTES = 256 * 2**20  # cached propagators kept at most, per closed loop
+_PROPAGATORS: dict[bytes, tuple[dict, OrderedDict, list[int]]] = {}
+_PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
+_CACHE_LOCK = threading.Lock()  # runs in threads (Dask, the HTTP service) share the cache
+
+
+def _loop_key(split: Any, max_step_s: float) -> bytes:
+    """A digest of the assembled closed loop: equal digests, equal propagators."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=20)
+    for M in (split.A0, split.G, split.C1):
+        for part in (M.data, M.indices, M.indptr, np.asarray(M.shape)):
+            h.update(np.ascontiguousarray(part).tobytes())
+    for v in (split.c0, split.lo, split.hi, np.array([max_step_s])):
+        h.update(np.ascontiguousarray(v, dtype=float).tobytes())
+    return h.digest()
 
 
 _PADE13 = (
@@ -331,13 +348,26 @@ class PiecewiseAffineStepper:
         self._C = loop.channels.C
         self._plant = lay.plant
         self._nch = lay.n_channels
-        self._systems: dict[bytes, _Regime] = {}
-        self._stacks: OrderedDict[tuple[bytes, float, int], _Stack] = OrderedDict()
-        self._stack_bytes = 0
+        # Active sets and propagators are shared by every stepper of the same closed
+        # loop (same assembled system and check spacing), within and across runs.
+        key = _loop_key(split, self.max_step_s)
+        with _CACHE_LOCK:
+            shared = _PROPAGATORS.pop(key, None)
+            if shared is None:
+                shared = ({}, OrderedDict(), [0])
+            _PROPAGATORS[key] = shared
+            while len(_PROPAGATORS) > _PROPAGATORS_MAX:
+                _PROPAGATORS.pop(next(iter(_PROPAGATORS)))
+        self._systems: dict[bytes, _Regime] = shared[0]
+        self._stacks: OrderedDict[tuple[bytes, float, int], _Stack] = shared[1]
+        self._stack_size = shared[2]  # bytes held, in a list shared with the cache
         self._nudge = 1e-12
         self.n_switches = 0
         self.n_expm = 0
         self.n_refined = 0
+        self.n_reused = 0
+        self._seen: set[bytes] = set()  # active sets this stepper met
+        self._used: set[tuple[bytes, float, int]] = set()  # propagators it used
 
     # -- active sets ------------------------------------------------------------------
     def xi1(self, x: np.ndarray) -> np.ndarray:
@@ -375,6 +405,7 @@ class PiecewiseAffineStepper:
     def _regime(self, act: np.ndarray) -> _Regime:
         key = act.tobytes()
         reg = self._systems.get(key)
+        self._seen.add(key)
         if reg is not None:
             return reg
         n, C = self._n, self._nch
@@ -427,10 +458,16 @@ class PiecewiseAffineStepper:
             m = self._nodes_for(reg, length)
         key = (reg.key, float(length), m)
         if cache:
-            st = self._stacks.get(key)
+            with _CACHE_LOCK:
+                st = self._stacks.get(key)
+                if st is not None:
+                    self._stacks.move_to_end(key)
             if st is not None:
-                self._stacks.move_to_end(key)
+                if key not in self._used:
+                    self._used.add(key)
+                    self.n_reused += 1
                 return st
+            self._used.add(key)
         delta = length / m
         E = _expm(reg.balanced * delta, reg.scale)
         E[-1] = 0.0
@@ -443,11 +480,13 @@ class PiecewiseAffineStepper:
             blocks.append(rows)
         st = _Stack(length=float(length), m=m, delta=delta, P=np.vstack(blocks), E=E)
         if cache:
-            self._stacks[key] = st
-            self._stack_bytes += st.P.nbytes + st.E.nbytes
-            while self._stack_bytes > _STACK_BYTES and len(self._stacks) > 1:
-                _, old = self._stacks.popitem(last=False)
-                self._stack_bytes -= old.P.nbytes + old.E.nbytes
+            with _CACHE_LOCK:
+                if key not in self._stacks:
+                    self._stack_size[0] += st.P.nbytes + st.E.nbytes
+                self._stacks[key] = st
+                while self._stack_size[0] > _STACK_BYTES and len(self._stacks) > 1:
+                    _, old = self._stacks.popitem(last=False)
+                    self._stack_size[0] -= old.P.nbytes + old.E.nbytes
         return st
 
     # -- checks -----------------------------------------------------------------------
@@ -612,7 +651,9 @@ class PiecewiseAffineStepper:
                     break  # no crossing before the earliest one found so far
                 j = int(below[0])
                 if v[j - 1] > 0.0:
-                    tau = optimize.brentq(poly, grid[j - 1], grid[j], xtol=1e-14 * max(b, 1.0), rtol=1e-15)
+                    tau = optimize.brentq(
+                        poly, grid[j - 1], grid[j], xtol=1e-14 * max(b, 1.0), rtol=1e-15
+                    )
                     break
                 lo, hi = grid[j - 1], grid[j]  # starts on the bound and dips at once: look closer
             else:
@@ -760,8 +801,9 @@ def _integrate_exact(
     stats: dict[str, Any] = {
         "method": "exact",
         "switches": stepper.n_switches,
-        "matrix_exponentials": stepper.n_expm,
-        "active_sets": len(stepper._systems),
+        "matrix_exponentials": stepper.n_expm + stepper.n_reused,
+        "reused_propagators": stepper.n_reused,
+        "active_sets": len(stepper._seen),
         "refined_intervals": stepper.n_refined,
     }
     if diverged is not None:
