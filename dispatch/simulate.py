@@ -48,7 +48,7 @@ METHODS = ("auto", "exact", "explicit", "Radau", "BDF", "LSODA", "RK45", "RK23",
 # integration of the chain coordinates is cheaper.
 EXACT_MAX_STATES = 256
 # Default relative tolerance of the explicit path: against DOP853 at rtol 1e-10 its
-# outputs agree to ~1e-7 of their scale, the estimator's integral states w to ~6e-5
+# outputs agree to ~2e-7 of their scale, the estimator's integral states w to ~2e-5
 # (tests/test_performance_accuracy.py checks 1e-4).
 EXPLICIT_RTOL = 1e-5
 
@@ -1014,29 +1014,38 @@ def _bs3(
     """Bogacki–Shampine 3(2) with FSAL, PI step control and cubic Hermite output.
 
     ``fun(x, out)`` writes ``dx/dt`` into ``out``. A step is accepted when the
-    RMS over the components of ``err_i / (atol_i + rtol·|x_new_i|)`` is at most 1.
-    ``observe(i, x)`` receives the state at ``t_eval[i]`` and returns True to stop.
-    All work arrays are allocated once, and the arithmetic between two
-    evaluations of ``fun`` runs over cache-sized chunks of the state (for large
-    systems it is bound by memory traffic, not by arithmetic). ``groups = (B, m)``:
-    the state is ``(blocks, B, m)``, B independent systems, and the error test
-    takes the largest of their RMS norms (each system as accurate as on its own).
+    RMS over the components of ``err_i / (atol_i + rtol·|x_i|)`` is at most 1
+    (``|x_i|`` refreshed every few steps). ``observe(i, x)`` receives the state
+    at ``t_eval[i]`` and returns True to stop. All work arrays are allocated
+    once; for large systems the vector arithmetic of a step costs as much as
+    the three evaluations of ``fun``, so it is kept to 15 passes over the state
+    (in cache-sized chunks). ``groups = (B, m)``: the state is ``(blocks, B, m)``,
+    B independent systems, and the error test takes the largest of their RMS
+    norms (each system as accurate as on its own).
     """
     n = x0.size
     x = np.array(x0, dtype=float)
-    x_new, tmp, xs = (np.empty(n) for _ in range(3))
+    x_new, tmp, xs, dx = (np.empty(n) for _ in range(4))
     k1, k2, k3, k4 = (np.empty(n) for _ in range(4))
     chunks = [slice(i, min(i + _CHUNK, n)) for i in range(0, n, _CHUNK)]
-    e_buf, s_buf = np.empty(min(n, _CHUNK)), np.empty(min(n, _CHUNK))
+    e_buf = np.empty(min(n, _CHUNK))
     e_all = np.empty(n) if groups is not None else None
+    inv_scale = np.empty(n)
     t, t_end, T = float(t_eval[0]), float(t_eval[-1]), t_eval.size
     fun(x, k1)
     nfev, steps, rejected = 1, 0, 0
     if observe(0, x):
         return {"nfev": nfev, "steps": steps, "rejected": rejected, "stopped_at": 0}
-    sc = atol + rtol * np.abs(x)
-    d0 = float(np.sqrt(np.mean((x / sc) ** 2)))
-    d1 = float(np.sqrt(np.mean((k1 / sc) ** 2)))
+
+    def refresh_scale() -> None:
+        np.abs(x, out=inv_scale)
+        np.multiply(inv_scale, rtol, out=inv_scale)
+        np.add(inv_scale, atol, out=inv_scale)
+        np.reciprocal(inv_scale, out=inv_scale)
+
+    refresh_scale()
+    d0 = float(np.sqrt(np.mean((x * inv_scale) ** 2)))
+    d1 = float(np.sqrt(np.mean((k1 * inv_scale) ** 2)))
     h = 0.01 * d0 / d1 if d0 > 1e-5 and d1 > 1e-5 else 1e-6
     h = min(h, t_end - t)
     err_old = 1e-4
@@ -1057,29 +1066,24 @@ def _bs3(
             np.multiply(k2[c], 0.75 * h, out=tmp[c])
             tmp[c] += x[c]
         fun(tmp, k3)
-        for c in chunks:
-            xn, w = x_new[c], e_buf[: c.stop - c.start]
-            np.multiply(k1[c], 2.0 / 9.0 * h, out=xn)
-            xn += x[c]
+        for c in chunks:  # dx = h (2/9 k1 + 1/3 k2 + 4/9 k3), x_new = x + dx
+            d, w = dx[c], e_buf[: c.stop - c.start]
+            np.multiply(k1[c], 2.0 / 9.0 * h, out=d)
             np.multiply(k2[c], h / 3.0, out=w)
-            xn += w
+            d += w
             np.multiply(k3[c], 4.0 / 9.0 * h, out=w)
-            xn += w
+            d += w
+            np.add(x[c], d, out=x_new[c])
         fun(x_new, k4)
         nfev += 3
-        # err = h(5/72 k1 − 1/12 k2 − 1/9 k3 + 1/8 k4) = [h/2 (k1 + k4) − (x_new − x)] / 4
+        # err = h(5/72 k1 − 1/12 k2 − 1/9 k3 + 1/8 k4) = [h/2 (k1 + k4) − dx] / 4
         acc = 0.0
         for c in chunks:
-            m = c.stop - c.start
-            e, sc = e_buf[:m], s_buf[:m]
+            e = e_buf[: c.stop - c.start]
             np.add(k1[c], k4[c], out=e)
             e *= 0.5 * h
-            e -= x_new[c]
-            e += x[c]
-            np.abs(x_new[c], out=sc)
-            sc *= rtol
-            sc += atol[c]
-            e /= sc
+            e -= dx[c]
+            e *= inv_scale[c]
             if e_all is None:
                 acc += float(np.dot(e, e))
             else:
@@ -1110,6 +1114,8 @@ def _bs3(
             t = t_new
             x, x_new = x_new, x
             k1, k4 = k4, k1
+            if steps % 8 == 0:
+                refresh_scale()
             fac = 5.0 if en == 0.0 else 0.9 * en ** (-0.7 / 3.0) * err_old ** (0.4 / 3.0)
             h *= min(5.0, max(0.2, fac))
             err_old = max(en, 1e-4)
@@ -1124,11 +1130,20 @@ def _bs3(
 def _block_atol(
     x0: np.ndarray, x_ref: np.ndarray | None, rtol: float, blocks: np.ndarray
 ) -> np.ndarray:
-    """Absolute tolerance per state: ``rtol·10⁻³`` of its block's largest typical value (≥ 1)."""
+    """Absolute tolerance per state: ``rtol·10⁻³`` of its block's largest typical value (≥ 1).
+
+    States that pass through zero (the chain's derivatives, the estimator's
+    integral w) are held to this floor. The last block (w, the integral of the
+    estimator's error, whose own error accumulates) gets 10⁻⁴: with 10⁻³ its
+    error reached ~8e-5 of its scale against a tight solve.
+    """
     typ = np.abs(x0) if x_ref is None else np.maximum(np.abs(x0), np.abs(x_ref))
-    top = np.zeros(int(blocks.max()) + 1)
+    last = int(blocks.max())
+    top = np.zeros(last + 1)
     np.maximum.at(top, blocks, typ)
-    return rtol * 1e-3 * np.maximum(top[blocks], 1.0)
+    factor = np.full(last + 1, 1e-3)
+    factor[last] = 1e-4
+    return rtol * (factor * np.maximum(top, 1.0))[blocks]
 
 
 def _integrate_explicit(
@@ -1307,8 +1322,8 @@ def simulate(
     rtol, atol : float, optional
         Tolerances of the integrators (the exact method needs none). Defaults:
         1e-8 and 1e-10 for the ``solve_ivp`` methods; for ``"explicit"``
-        ``rtol = 1e-5`` and per state ``atol = 10⁻³·rtol`` of the largest typical
-        value (initial or equilibrium) of its block.
+        ``rtol = 1e-5`` and per state ``atol = 10⁻³·rtol`` (w: 10⁻⁴·rtol) of the
+        largest typical value (initial or equilibrium) of its block.
     max_step_s : float or None
         Exact method: the longest interval between two switch checks inside a
         step (None: only the spectral bound applies).
