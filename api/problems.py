@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 
 from dispatch import DispatchError
-from dispatch.table import COLUMN_NAMES
+from dispatch.model.table import COLUMN_NAMES
 
 __all__ = [
     "InputError",

@@ -4,7 +4,7 @@ Families follow the ``Base`` / ``Create`` / ``Public`` pattern: ``*Base`` holds 
 fields shared by input and output, ``*Create`` is what a client sends,
 ``*Public`` what the service answers. Every physical field states its unit in
 its description (and as ``x-unit`` in the JSON schema). The generator columns
-take their meaning, unit and valid range from :data:`dispatch.table.COLUMNS`,
+take their meaning, unit and valid range from :data:`dispatch.model.table.COLUMNS`,
 the one declaration of the table format.
 
 Value ranges that ``dispatch`` checks itself (``T_m > 0``, ``p_min <= p_max``,
@@ -21,10 +21,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, Json
 
-from dispatch.graph import BUILDERS
-from dispatch.market import DEFAULT_A, DEFAULT_P0
-from dispatch.rule import ESTIMATORS
-from dispatch.table import COLUMN_NAMES, COLUMNS
+from dispatch.control.graph import BUILDERS
+from dispatch.control.rule import ESTIMATORS
+from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
+from dispatch.model.table import COLUMN_NAMES, COLUMNS
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # Gains are O(1) numbers; beyond 1e6 they only overflow the simulation.
@@ -32,7 +32,7 @@ Gain = Annotated[float, Field(allow_inf_nan=False, le=1e6)]
 Status = Literal["queued", "running", "succeeded", "failed"]
 PlotKind = Literal["strategies", "multipliers", "frequency", "price", "formation"]
 Builder = Literal[tuple(BUILDERS)]  # type: ignore[valid-type]
-# dispatch.plant.PLANT_FAMILIES, spelt out: importing dispatch.plant loads python-control,
+# dispatch.model.plant.PLANT_FAMILIES, spelt out: importing dispatch.model.plant loads python-control,
 # which the server process never needs (tests/test_api.py checks that both agree).
 PlantFamily = Literal["turbine-governor", "reheat", "hydro"]
 Estimator = Literal[tuple(ESTIMATORS)]  # type: ignore[valid-type]

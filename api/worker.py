@@ -41,8 +41,6 @@ def _pyplot() -> None:
 
 def warm() -> int:
     """Import the simulation stack ahead of the first run; returns the process id."""
-    import dispatch.plant
-    import dispatch.stability  # noqa: F401
 
     return os.getpid()
 

@@ -249,10 +249,10 @@ def case_scale(units: int, repeats: int, baseline: bool) -> list[dict[str, Any]]
 def case_equilibrium(repeats: int) -> list[dict[str, Any]]:
     import dispatch
     from dispatch.batch import random_table
-    from dispatch.equilibrium import solve_dispatch
-    from dispatch.market import CournotPrice, market_from_table
+    from dispatch.market.cournot import CournotPrice, market_from_table
+    from dispatch.market.equilibrium import solve_dispatch
+    from dispatch.model.table import validate_table
     from dispatch.scenario import Scenario
-    from dispatch.table import validate_table
 
     n = 10**6
     raw = random_table(n, seed=1)

@@ -16,9 +16,9 @@ Examples
 
 from __future__ import annotations
 
-from .batch import simulate_batch
-from .equilibrium import EquilibriumResult, equilibrium
-from .errors import (
+from dispatch.analysis import equilibrium, stability_report
+from dispatch.batch import simulate_batch
+from dispatch.errors import (
     DispatchError,
     GainError,
     GraphError,
@@ -28,10 +28,10 @@ from .errors import (
     SolverError,
     TableError,
 )
-from .scenario import Scenario, load_scenario, shipped_scenarios
-from .simulate import simulate
-from .stability import stability_report
-from .table import read_table
+from dispatch.market.equilibrium import EquilibriumResult
+from dispatch.model.table import read_table
+from dispatch.scenario import Scenario, load_scenario, shipped_scenarios
+from dispatch.simulate import simulate
 
 __version__ = "0.1.0"
 

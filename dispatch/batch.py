@@ -32,10 +32,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import DispatchError, ScenarioError
-from .market import CournotPrice
-from .rule import Gains
-from .scenario import Scenario, load_scenario
+from dispatch.control.rule import Gains
+from dispatch.errors import DispatchError, ScenarioError
+from dispatch.market.cournot import CournotPrice
+from dispatch.scenario import Scenario, load_scenario
 
 __all__ = ["random_scenario", "random_table", "simulate_batch"]
 
@@ -133,7 +133,7 @@ def random_scenario(
     >>> s.n_players, s.market.a == 0.6 / 50
     (50, True)
     """
-    from .table import validate_table
+    from dispatch.model.table import validate_table
 
     if isinstance(gains, str) and gains == "default":
         controller: dict[str, Any] | None = Gains().to_dict()
@@ -141,7 +141,7 @@ def random_scenario(
         controller = gains.to_dict()
     else:
         controller = None if gains is None else dict(gains)
-    from .scenario import SimulationOptions
+    from dispatch.scenario import SimulationOptions
 
     return Scenario(
         name=f"random-{n}-{seed}",
@@ -276,8 +276,8 @@ def _structure_key(s: Scenario) -> Any:
 
 def _references(var: _Variants, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact variational GNE of every variant: ``(y* (B, N), μ* (B,))``."""
-    from .constraints import check_demand_feasible
-    from .equilibrium import _clipped_linear_root
+    from dispatch.market.constraints import check_demand_feasible
+    from dispatch.market.equilibrium import _clipped_linear_root
 
     B = var.size
     y = np.empty(var.d.shape)
@@ -294,7 +294,7 @@ _LOOPS: dict[Any, Any] = {}
 
 
 def _base_loop(base: Scenario, gains: Gains) -> Any:
-    from .simulate import build_closed_loop
+    from dispatch.simulate import build_closed_loop
 
     key = (_structure_key(base), gains, base.market.p0, base.market.a)
     loop = _LOOPS.get(key)
@@ -309,7 +309,7 @@ def _run_chunk(
     base: Scenario, gains: Gains, var: _Variants, t_eval: np.ndarray, tolerance: float, rtol: float,
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """Simulate one chunk of variants together; per-variant outcome arrays."""
-    from .simulate import BLOW_UP, _bs3, _ChainSystem, _Diverged
+    from dispatch.simulate import BLOW_UP, _bs3, _ChainSystem, _Diverged
 
     loop = _base_loop(base, gains)
     game = loop.game
@@ -517,13 +517,13 @@ def simulate_batch(
 
 def _resolve_run(base: Scenario, horizon_s: float | None, samples: int | None, gains: Any
                  ) -> tuple[Gains, np.ndarray]:  # fmt: skip
-    from .simulate import resolve_gains
+    from dispatch.simulate import resolve_gains
 
     used, _ = resolve_gains(base, gains)
     horizon = horizon_s if horizon_s is not None else base.simulation.horizon_s
     if horizon is None:
-        from .equilibrium import equilibrium_of_game
-        from .stability import stability_report_for_loop
+        from dispatch.control.stability import stability_report_for_loop
+        from dispatch.market.equilibrium import equilibrium_of_game
 
         loop = _base_loop(base, used)
         horizon = stability_report_for_loop(
@@ -688,7 +688,7 @@ def _simulate_listed(
 
 def _single(k: int, s: Scenario, horizon_s: float | None, samples: int | None, gains: Any,
             tolerance: float, wide: bool) -> pd.DataFrame:  # fmt: skip
-    from .simulate import simulate
+    from dispatch.simulate import simulate
 
     r = simulate(s, horizon_s=horizon_s, samples=samples, gains=gains, tolerance=tolerance)
     e = r.criterion

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import DispatchError
+from dispatch.errors import DispatchError
 
 __all__ = ["main"]
 
@@ -69,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace) -> Any:
-    from .scenario import load_scenario
+    from dispatch.scenario import load_scenario
 
     overrides = {"p0": args.p0, "a": args.a}
     return load_scenario(args.source, **{k: v for k, v in overrides.items() if v is not None})
@@ -85,7 +85,7 @@ def _sim_options(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _cmd_equilibrium(args: argparse.Namespace) -> None:
-    from .equilibrium import equilibrium
+    from dispatch.analysis import equilibrium
 
     scenario = _load(args)
     result = equilibrium(scenario)
@@ -123,7 +123,7 @@ def _progress_printer(quiet: bool) -> Any:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from .simulate import simulate
+    from dispatch.simulate import simulate
 
     result = simulate(_load(args), **_sim_options(args))
     if args.json:
@@ -166,8 +166,8 @@ def _print_comparison(result: Any) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> None:
-    from .plots import save_all
-    from .simulate import simulate
+    from dispatch.plots import save_all
+    from dispatch.simulate import simulate
 
     scenario = _load(args)
     result = simulate(scenario, progress=_progress_printer(args.quiet), **_sim_options(args))
@@ -191,7 +191,7 @@ def _cmd_serve(args: argparse.Namespace) -> None:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> None:
-    from .scenario import load_scenario, shipped_scenarios
+    from dispatch.scenario import load_scenario, shipped_scenarios
 
     for name in shipped_scenarios():
         s = load_scenario(name)

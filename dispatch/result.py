@@ -16,10 +16,10 @@ import numpy as np
 import pandas as pd
 
 if TYPE_CHECKING:
-    from .equilibrium import EquilibriumResult
-    from .rule import ClosedLoop, Gains
-    from .scenario import Scenario
-    from .stability import StabilityReport
+    from dispatch.control.rule import ClosedLoop, Gains
+    from dispatch.control.stability import StabilityReport
+    from dispatch.market.equilibrium import EquilibriumResult
+    from dispatch.scenario import Scenario
 
 __all__ = ["SimulationResult"]
 

@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import DispatchError, ScenarioError
-from .market import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
-from .table import COLUMN_NAMES, read_table, validate_table
+from dispatch.errors import DispatchError, ScenarioError
+from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
+from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
 
 __all__ = [
     "FormationSpec",
@@ -77,7 +77,7 @@ class PlantOptions:
     Attributes
     ----------
     model : str
-        Plant family (``"turbine-governor"``; see :mod:`dispatch.plant`).
+        Plant family (``"turbine-governor"``; see :mod:`dispatch.model.plant`).
     s_base_mva : float
         Power base converting MW to per unit in the swing equation.
     w0_rad_s : float
@@ -236,14 +236,14 @@ class Scenario:
         return market_from_table(self.generators, self.market.p0, self.market.a)
 
     def digraph(self) -> Any:
-        """The communication digraph (:class:`dispatch.graph.Digraph`), checked."""
-        from . import graph as graphs
+        """The communication digraph (:class:`dispatch.control.graph.Digraph`), checked."""
+        from dispatch.control import graph as graphs
 
         return graphs.from_spec(self.graph, self.names)
 
     def game(self) -> Any:
-        """The aggregative game (:class:`dispatch.game.Game`) of this scenario."""
-        from .game import dispatch_game, formation_game
+        """The aggregative game (:class:`dispatch.market.game.Game`) of this scenario."""
+        from dispatch.market.game import dispatch_game, formation_game
 
         if self.kind == "formation":
             assert self.formation is not None
@@ -391,12 +391,12 @@ def _check_sections(scenario: Scenario) -> None:
     if scenario.kind == "dispatch" and (
         scenario.n_players <= LOAD_CHECK_MAX_UNITS or scenario.controller is not None
     ):
-        from .simulate import natural_order
+        from dispatch.simulate import natural_order
 
         order = natural_order(scenario)
     if scenario.controller is not None:
-        from .errors import GainError
-        from .rule import Gains
+        from dispatch.control.rule import Gains
+        from dispatch.errors import GainError
 
         gains = Gains.from_dict(scenario.controller, n_players=scenario.n_players)
         if order is not None and gains.order != order:

@@ -33,11 +33,11 @@ import scipy.linalg
 import scipy.sparse as sp
 from scipy import integrate, optimize
 
-from .errors import DispatchError, GainError
-from .result import SimulationResult
-from .rule import Channels, ClosedLoop, Gains
-from .scenario import Scenario, load_scenario
-from .stability import StabilityReport
+from dispatch.control.rule import Channels, ClosedLoop, Gains
+from dispatch.control.stability import StabilityReport
+from dispatch.errors import DispatchError, GainError
+from dispatch.result import SimulationResult
+from dispatch.scenario import Scenario, load_scenario
 
 __all__ = ["PiecewiseAffineStepper", "build_closed_loop", "resolve_gains", "simulate"]
 
@@ -67,8 +67,8 @@ def channels_for(scenario: Scenario, order: int | None = None, plant: str = "phy
     ``plant="chain"``: bare integrator chains of ``order`` from the same initial
     ``ξ`` (the paper's agents), for checking that the wrapping is exact.
     """
-    from .agent import wrap_batch
-    from .plant import PLANT_PARAMETERS, plant_matrices
+    from dispatch.model.agent import wrap_batch
+    from dispatch.model.plant import PLANT_PARAMETERS, plant_matrices
 
     if scenario.kind == "formation":
         f = scenario.formation
@@ -126,7 +126,7 @@ def resolve_gains(
         return Gains.from_dict(gains, scenario.n_players), "given"
     if scenario.controller is not None:
         return Gains.from_dict(scenario.controller, scenario.n_players), "scenario"
-    from .stability import choose_gains
+    from dispatch.control.stability import choose_gains
 
     return choose_gains(scenario).gains, "automatic"
 
@@ -1304,14 +1304,14 @@ def simulate(
         Anything :func:`dispatch.load_scenario` accepts (None: the seed case).
     horizon_s : float, optional
         Simulated time; default: the scenario's, else the stability report's
-        :meth:`~dispatch.stability.StabilityReport.suggested_horizon_s`.
+        :meth:`~dispatch.control.stability.StabilityReport.suggested_horizon_s`.
     samples : int, optional
         Output samples, evenly spaced from 0 to the horizon (default 1001).
     estimator : {"transpose", "paper"}, optional
         Overrides the controller's aggregate estimator.
     gains : Gains or dict, optional
         Overrides the scenario's controller; without either, gains are chosen
-        automatically (:func:`dispatch.stability.choose_gains`).
+        automatically (:func:`dispatch.control.stability.choose_gains`).
     method : {"auto", "exact", "explicit", "Radau", "BDF", "LSODA", "RK45", "RK23", "DOP853"}
         ``"exact"``: piecewise matrix exponentials with located switches
         (affine games); ``"explicit"``: Bogacki–Shampine 3(2) on the exact
@@ -1358,12 +1358,12 @@ def simulate(
         )
     if not isinstance(scenario, Scenario) or overrides:
         scenario = load_scenario(scenario, **overrides)
-    from .equilibrium import equilibrium_of_game
-    from .stability import stability_report_for_loop
+    from dispatch.control.stability import stability_report_for_loop
+    from dispatch.market.equilibrium import equilibrium_of_game
 
     choice_report: StabilityReport | None = None
     if gains is None and scenario.controller is None:
-        from .stability import choose_gains
+        from dispatch.control.stability import choose_gains
 
         choice = choose_gains(scenario)
         gains_used, source, choice_report = choice.gains, "automatic", choice.report
@@ -1458,7 +1458,7 @@ _REPORT_FIELDS = tuple(f.name for f in fields(StabilityReport))
 
 
 class DeferredStabilityReport(StabilityReport):
-    """A :class:`~dispatch.stability.StabilityReport` computed on first use.
+    """A :class:`~dispatch.control.stability.StabilityReport` computed on first use.
 
     For small systems the report (a dense SVD and eigenvalue problem) costs
     more than the run itself, for large ones far more; a simulation result

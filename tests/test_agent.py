@@ -1,4 +1,4 @@
-"""Tests of dispatch.agent: exact wrapping as a multi-integrator agent (DESIGN 2.2)."""
+"""Tests of dispatch.model.agent: exact wrapping as a multi-integrator agent (DESIGN 2.2)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 from scipy.integrate import solve_ivp
 
-from dispatch.agent import Agent, AgentBatch, wrap, wrap_batch
 from dispatch.errors import DispatchError, ModelError
-from dispatch.plant import (
+from dispatch.model.agent import Agent, AgentBatch, wrap, wrap_batch
+from dispatch.model.plant import (
     Plant,
     PlantBatch,
     build_plant,

@@ -701,7 +701,7 @@ def test_plant_families_match_dispatch() -> None:
     from typing import get_args
 
     from api.schemas import PlantFamily
-    from dispatch.plant import PLANT_FAMILIES
+    from dispatch.model.plant import PLANT_FAMILIES
 
     assert get_args(PlantFamily) == tuple(PLANT_FAMILIES)
 

@@ -36,7 +36,7 @@ from schemathesis.checks import (
 import dispatch
 from api.main import create_app
 from api.settings import Settings
-from dispatch.table import COLUMN_NAMES
+from dispatch.model.table import COLUMN_NAMES
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette's notice that it prefers httpx2 over httpx

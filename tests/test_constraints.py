@@ -1,4 +1,4 @@
-"""Tests of dispatch.constraints: boxes, coupled rows and the demand-feasibility check."""
+"""Tests of dispatch.market.constraints: boxes, coupled rows and the demand-feasibility check."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import dispatch
-from dispatch.constraints import Box, CoupledRows, check_demand_feasible, demand_balance
 from dispatch.errors import DispatchError, InfeasibleError
+from dispatch.market.constraints import Box, CoupledRows, check_demand_feasible, demand_balance
 
 # --------------------------------------------------------------------------- #
 # boxes

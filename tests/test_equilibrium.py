@@ -1,4 +1,4 @@
-"""Tests of dispatch.equilibrium: reference values, exact cases, KKT, independent solvers.
+"""Tests of dispatch.market.equilibrium: reference values, exact cases, KKT, independent solvers.
 
 The reference dispatch is checked four ways: against the values of DESIGN 2.5,
 against cases solved by hand here, against its own KKT conditions recomputed
@@ -31,15 +31,15 @@ from hypothesis import strategies as st
 from scipy import optimize
 
 import dispatch
-from dispatch.equilibrium import (
+from dispatch.errors import DispatchError, InfeasibleError
+from dispatch.market.cournot import CournotPrice, Market, QuadraticCost
+from dispatch.market.equilibrium import (
     EquilibriumResult,
     equilibrium_of_game,
     kkt_residual,
     solve_dispatch,
     solve_vi,
 )
-from dispatch.errors import DispatchError, InfeasibleError
-from dispatch.market import CournotPrice, Market, QuadraticCost
 
 SEED_REFERENCE = {  # DESIGN 2.5, p0 = 80, a = 0.1, d_5 = 33 (Σd = 201)
     "y": [24.988538, 49.523573, 31.456430, 35.650620, 22.380839, 37.000000],

@@ -1,4 +1,4 @@
-"""Tests of dispatch.graph: Laplacians, builders, λ2, errors, boundary layer."""
+"""Tests of dispatch.control.graph: Laplacians, builders, λ2, errors, boundary layer."""
 
 from __future__ import annotations
 
@@ -12,9 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.sparse.csgraph import connected_components
 
-from dispatch import graph as graph_module
-from dispatch.errors import GraphError
-from dispatch.graph import (
+from dispatch.control import graph as graph_module
+from dispatch.control.graph import (
     Digraph,
     boundary_layer_matrix,
     boundary_layer_spectrum,
@@ -28,6 +27,7 @@ from dispatch.graph import (
     transpose_boundary_layer_matrix,
     undirected,
 )
+from dispatch.errors import GraphError
 
 
 def dense_symmetric_lambda2(g: Digraph) -> float:

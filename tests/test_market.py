@@ -1,4 +1,4 @@
-"""Tests of dispatch.market: price, costs, gradient, pseudo-gradient, accounts, ω and θ."""
+"""Tests of dispatch.market.cournot: price, costs, gradient, pseudo-gradient, accounts, ω and θ."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 import dispatch
 from dispatch.errors import DispatchError
-from dispatch.market import (
+from dispatch.market.cournot import (
     DEFAULT_A,
     DEFAULT_P0,
     ConvexCost,

@@ -20,14 +20,14 @@ from scipy import integrate
 
 import dispatch
 from dispatch.batch import random_scenario
-from dispatch.equilibrium import equilibrium_of_game
+from dispatch.control.stability import StabilityReport, stability_report_for_loop
+from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.simulate import (
     PiecewiseAffineStepper,
     _ChainSystem,
     _expm,
     build_closed_loop,
 )
-from dispatch.stability import StabilityReport, stability_report_for_loop
 
 FINAL_RTOL = 1e-6
 TRAJECTORY_RTOL = 1e-4

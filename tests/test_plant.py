@@ -1,4 +1,4 @@
-"""Tests of dispatch.plant: the generator models of DESIGN 2.1 and their variants."""
+"""Tests of dispatch.model.plant: the generator models of DESIGN 2.1 and their variants."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from dispatch.errors import ModelError
-from dispatch.plant import (
+from dispatch.model.plant import (
     PLANT_FAMILIES,
     Plant,
     PlantBatch,

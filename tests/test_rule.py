@@ -1,4 +1,4 @@
-"""Tests of dispatch.rule: the gains, the closed loop's right-hand side and its
+"""Tests of dispatch.control.rule: the gains, the closed loop's right-hand side and its
 affine pieces (design brief 2.3)."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import dispatch
-from dispatch.equilibrium import equilibrium_of_game
+from dispatch.control.rule import ESTIMATORS, Channels, ClosedLoop, Gains
 from dispatch.errors import GainError
-from dispatch.rule import ESTIMATORS, Channels, ClosedLoop, Gains
+from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.simulate import build_closed_loop, channels_for
 
 

@@ -12,6 +12,7 @@ import pytest
 
 import dispatch
 from dispatch.errors import GainError, GraphError, ScenarioError, TableError
+from dispatch.model.table import read_table
 from dispatch.scenario import (
     OVERRIDES,
     PlantOptions,
@@ -21,7 +22,6 @@ from dispatch.scenario import (
     load_scenario,
     shipped_scenarios,
 )
-from dispatch.table import read_table
 
 
 @pytest.fixture

@@ -246,8 +246,8 @@ def test_bad_graphs_get_named_errors(edges, words):
 
 
 def test_graph_of_the_wrong_size_is_refused_by_the_closed_loop():
-    from dispatch.graph import ring_plus_skip
-    from dispatch.rule import ClosedLoop
+    from dispatch.control.graph import ring_plus_skip
+    from dispatch.control.rule import ClosedLoop
 
     loop = build_closed_loop(dispatch.load_scenario("seed"))
     with pytest.raises(dispatch.GraphError, match="5 nodes for 6 players"):

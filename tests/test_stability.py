@@ -1,4 +1,4 @@
-"""Tests of dispatch.stability: the report predicts convergence before simulating.
+"""Tests of dispatch.control.stability: the report predicts convergence before simulating.
 
 The report's spectrum is checked against an independent finite-difference
 Jacobian of the closed loop's right-hand side, and its verdicts against the
@@ -18,16 +18,16 @@ import scipy.linalg
 from random_tables import random_table
 
 import dispatch
-import dispatch.graph
-from dispatch.equilibrium import equilibrium_of_game
-from dispatch.graph import directed_ring
-from dispatch.rule import Gains
-from dispatch.simulate import build_closed_loop
-from dispatch.stability import (
+import dispatch.control.graph
+from dispatch.control.graph import directed_ring
+from dispatch.control.rule import Gains
+from dispatch.control.stability import (
     TARGET_RATE,
     choose_gains,
     frozen_limit_abscissa,
 )
+from dispatch.market.equilibrium import equilibrium_of_game
+from dispatch.simulate import build_closed_loop
 
 SEED_GAINS = {"order": 3, "k": [3.0, 3.0], "alpha": 1.0, "epsilon": 0.1}
 PAPER = {**SEED_GAINS, "estimator": "paper"}
@@ -166,7 +166,7 @@ def test_frozen_limit_abscissa_is_the_clipped_spectrum(n, alpha):
     closed = frozen_limit_abscissa(lam, gains)
     brute = _all_clipped_abscissa(loop)
     # The estimator's modes (stable, in t/ε) may be the rightmost when the consensus is fast.
-    bl = dispatch.graph.boundary_layer_spectrum(directed_ring(n)).max_real_part / 0.1
+    bl = dispatch.control.graph.boundary_layer_spectrum(directed_ring(n)).max_real_part / 0.1
     assert brute == pytest.approx(max(closed, bl), abs=1e-7)
 
 

@@ -1,4 +1,4 @@
-"""Tests of dispatch.table: the declared columns, reading and every validation path."""
+"""Tests of dispatch.model.table: the declared columns, reading and every validation path."""
 
 from __future__ import annotations
 
@@ -12,8 +12,7 @@ import pytest
 
 import dispatch
 from dispatch.errors import TableError
-from dispatch.scenario import data_path
-from dispatch.table import (
+from dispatch.model.table import (
     COLUMN_NAMES,
     COLUMNS,
     ExtraColumnsWarning,
@@ -21,6 +20,7 @@ from dispatch.table import (
     read_table,
     validate_table,
 )
+from dispatch.scenario import data_path
 
 SEED_CSV = data_path("seed_table.csv")
 

@@ -19,7 +19,7 @@ Three families are provided:
     A tandem-compound single-reheat steam unit (Kundur 1994, Sec. 9.2).
 ``"hydro"`` (:func:`hydro_turbine`)
     A hydro unit with the classic non-minimum-phase penstock (Kundur 1994,
-    Sec. 9.1); it exists to show that :func:`dispatch.agent.wrap` refuses it.
+    Sec. 9.1); it exists to show that :func:`dispatch.model.agent.wrap` refuses it.
 
 For large tables, :func:`plant_matrices` builds the matrices of every unit at once
 with numpy broadcasting instead of one python-control object per unit.
@@ -518,7 +518,7 @@ def hydro_turbine(
     difference from the seed family is the penstock. From ``u`` to ``P`` the relative
     degree is 1 with a *negative* high-frequency gain ``−2 K_m/T_e``, and the
     transmission zeros are ``+1/T_w`` (right half plane) and ``−D/(2H)``, so
-    :func:`dispatch.agent.wrap` refuses it.
+    :func:`dispatch.model.agent.wrap` refuses it.
 
     Parameters
     ----------

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize
 
-from .errors import DispatchError
+from dispatch.errors import DispatchError
 
 __all__ = [
     "ConvexCost",

@@ -17,7 +17,7 @@ transposed one of Freeman et al. is not).
 
 Examples
 --------
->>> from dispatch.graph import ring_plus_skip, boundary_layer_spectrum
+>>> from dispatch.control.graph import ring_plus_skip, boundary_layer_spectrum
 >>> g = ring_plus_skip(6)
 >>> g.is_balanced, g.is_strongly_connected
 (True, True)

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .errors import TableError
+from dispatch.errors import TableError
 
 __all__ = [
     "COLUMNS",
@@ -98,7 +98,7 @@ def describe_columns() -> pd.DataFrame:
 
     Examples
     --------
-    >>> from dispatch.table import describe_columns
+    >>> from dispatch.model.table import describe_columns
     >>> describe_columns().loc["T_m", "unit"]
     's'
     """
@@ -301,7 +301,7 @@ def read_table(
 
     Examples
     --------
-    >>> from dispatch.table import read_table
+    >>> from dispatch.model.table import read_table
     >>> csv = "name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max\\n"
     >>> csv += "G1,0.35,0.1,1,1,5,4,0.05,5,12,1,30,30,20,30\\n"
     >>> read_table(csv.encode()).loc["G1", "p_max"]

@@ -11,7 +11,7 @@ coordinate with
     ε w_i'  =  (Lᵀη)_i   (``estimator="transpose"``, default)  or  (Lη)_i  (``"paper"``)
 
 The chain is not simulated on its own: each coordinate is a physical plant
-whose exact linearizing feedback (:mod:`dispatch.agent`) turns ``ν`` into the
+whose exact linearizing feedback (:mod:`dispatch.model.agent`) turns ``ν`` into the
 plant input. :class:`ClosedLoop` holds the whole system, vectorised over
 agents, and for affine games assembles it as ``dx/dt = M_S x + b_S`` for each
 pattern ``S`` of active projections, which the simulation core steps exactly.
@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import GainError, GraphError
-from .game import Game
+from dispatch.errors import GainError, GraphError
+from dispatch.market.game import Game
 
 __all__ = ["ESTIMATORS", "AffineSplit", "Channels", "ClosedLoop", "Gains", "StateLayout"]
 
@@ -206,7 +206,7 @@ class Channels:
 
     @classmethod
     def from_agents(cls, agents: Any, demand: np.ndarray) -> Channels:
-        """Channels of a batch of wrapped plants (:class:`dispatch.agent.AgentBatch`)."""
+        """Channels of a batch of wrapped plants (:class:`dispatch.model.agent.AgentBatch`)."""
         return cls(
             A=agents.A,
             B=agents.B,

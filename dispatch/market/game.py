@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constraints import Box, CoupledRows, demand_balance
-from .errors import DispatchError
-from .market import Market, QuadraticCost
+from dispatch.errors import DispatchError
+from dispatch.market.constraints import Box, CoupledRows, demand_balance
+from dispatch.market.cournot import Market, QuadraticCost
 
 __all__ = ["Game", "dispatch_game", "formation_game"]
 
@@ -113,10 +113,10 @@ class Game:
 
         ω is the smallest eigenvalue of the symmetric part of ``∂F/∂y`` and θ its
         spectral norm; exact for affine games. Dispatch games use the O(N log N)
-        formula of :func:`dispatch.market.monotonicity_constants`.
+        formula of :func:`dispatch.market.cournot.monotonicity_constants`.
         """
         if self.market is not None:
-            from .market import monotonicity_constants
+            from dispatch.market.cournot import monotonicity_constants
 
             return monotonicity_constants(self.market, None if y is None else np.ravel(y))
         y = self.box.project(self.box.lower if y is None else y)

@@ -37,9 +37,9 @@ states are the zero dynamics; their eigenvalues are the transmission zeros of
 the plant from ``u`` to ``P`` (integrators add poles, not zeros). A plant whose
 zeros are not in the open left half plane is refused with :class:`ModelError`.
 
-:func:`wrap` does this for one :class:`~dispatch.plant.Plant` (zeros by
+:func:`wrap` does this for one :class:`~dispatch.model.plant.Plant` (zeros by
 python-control); :func:`wrap_batch` does it for a whole
-:class:`~dispatch.plant.PlantBatch` with stacked numpy arrays.
+:class:`~dispatch.model.plant.PlantBatch` with stacked numpy arrays.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ import numpy as np
 import scipy.linalg
 
 from dispatch.errors import ModelError
-from dispatch.plant import Plant, PlantBatch
+from dispatch.model.plant import Plant, PlantBatch
 
 __all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch"]
 
@@ -262,7 +262,7 @@ class Agent:
 
     Examples
     --------
-    >>> from dispatch.plant import turbine_governor
+    >>> from dispatch.model.plant import turbine_governor
     >>> g1 = turbine_governor(dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
     ...                            R=0.05, P0=30, d=30))
     >>> a = wrap(g1, name="G1")
@@ -306,7 +306,7 @@ class Agent:
 
         Examples
         --------
-        >>> from dispatch.plant import turbine_governor
+        >>> from dispatch.model.plant import turbine_governor
         >>> a = wrap(turbine_governor(dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
         ...          H=4, R=0.05, P0=30, d=30)))
         >>> a.xi(a.x0, 30.0).round(12).tolist()   # at rest: P = 30, no motion
@@ -339,7 +339,7 @@ class Agent:
 
         Examples
         --------
-        >>> from dispatch.plant import turbine_governor
+        >>> from dispatch.model.plant import turbine_governor
         >>> a = wrap(turbine_governor(dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
         ...          H=4, R=0.05, P0=30, d=30)))
         >>> abs(a.linearizing_input(a.x0, 30.0, 0.0)) < 1e-9   # rest stays rest
@@ -407,7 +407,7 @@ def wrap(plant: Plant, input_integrators: int = 1, name: str | None = None) -> A
 
     Examples
     --------
-    >>> from dispatch.plant import hydro_turbine, turbine_governor
+    >>> from dispatch.model.plant import hydro_turbine, turbine_governor
     >>> row = dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4, R=0.05, P0=30, d=30)
     >>> a = wrap(turbine_governor(row), input_integrators=0)
     >>> a.order, round(a.hf_gain, 6), a.zeros.round(6).tolist()
@@ -494,7 +494,7 @@ class AgentBatch:
     Examples
     --------
     >>> import pandas as pd
-    >>> from dispatch.plant import plant_matrices
+    >>> from dispatch.model.plant import plant_matrices
     >>> t = pd.DataFrame([dict(name=f"G{i}", T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
     ...                        H=4, R=0.05, P0=30, d=30) for i in range(3)])
     >>> ab = wrap_batch(plant_matrices(t))
@@ -539,7 +539,7 @@ class AgentBatch:
         Examples
         --------
         >>> import pandas as pd
-        >>> from dispatch.plant import plant_matrices
+        >>> from dispatch.model.plant import plant_matrices
         >>> t = pd.DataFrame([dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
         ...                        R=0.05, P0=30, d=30)] * 2)
         >>> ab = wrap_batch(plant_matrices(t))
@@ -571,7 +571,7 @@ class AgentBatch:
         Examples
         --------
         >>> import numpy as np, pandas as pd
-        >>> from dispatch.plant import plant_matrices
+        >>> from dispatch.model.plant import plant_matrices
         >>> t = pd.DataFrame([dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
         ...                        R=0.05, P0=30, d=30)] * 2)
         >>> ab = wrap_batch(plant_matrices(t))
@@ -590,7 +590,7 @@ def _unit_label(names: Sequence[str] | None, i: int) -> str | None:
 def wrap_batch(
     batch: PlantBatch, input_integrators: int = 1, names: Sequence[str] | None = None
 ) -> AgentBatch:
-    """Wrap every unit of a :class:`~dispatch.plant.PlantBatch` at once.
+    """Wrap every unit of a :class:`~dispatch.model.plant.PlantBatch` at once.
 
     Same quantities as :func:`wrap`, built with einsum and broadcasting over the
     leading unit axis (the only Python loops run over the chain length). The
@@ -601,7 +601,7 @@ def wrap_batch(
     Parameters
     ----------
     batch : PlantBatch
-        Stacked plant matrices, e.g. from :func:`dispatch.plant.plant_matrices`.
+        Stacked plant matrices, e.g. from :func:`dispatch.model.plant.plant_matrices`.
     input_integrators : int, default 1
         ``q``, as in :func:`wrap`.
     names : sequence of str, optional
@@ -621,7 +621,7 @@ def wrap_batch(
     Examples
     --------
     >>> import pandas as pd
-    >>> from dispatch.plant import plant_matrices
+    >>> from dispatch.model.plant import plant_matrices
     >>> t = pd.DataFrame([dict(name="G1", T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
     ...                        H=4, R=0.05, P0=30, d=30)])
     >>> ab = wrap_batch(plant_matrices(t), input_integrators=0)

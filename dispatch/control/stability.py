@@ -21,15 +21,14 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .rule import ClosedLoop, Gains
-from .scenario import Scenario, load_scenario
+from dispatch.control.rule import ClosedLoop, Gains
+from dispatch.scenario import Scenario
 
 __all__ = [
     "GainChoice",
     "StabilityReport",
     "choose_gains",
     "frozen_limit_abscissa",
-    "stability_report",
 ]
 
 DENSE_MAX_STATES = 2500
@@ -249,7 +248,7 @@ def _spectrum(M: sp.csr_array, expected_conserved: int) -> tuple[np.ndarray, int
 
 def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityReport:
     """:func:`stability_report` for a built closed loop and its reference equilibrium."""
-    from . import graph as graphs
+    from dispatch.control import graph as graphs
 
     x_star = loop.equilibrium_state(reference.y, np.atleast_1d(reference.multiplier))
     digraph = graphs.Digraph.from_matrix(
@@ -312,33 +311,6 @@ def _transient(loop: ClosedLoop, reference: Any) -> dict[str, float]:
         if gap > 0:
             drift = loop.layout.n_players * abs(float(mu_star[0])) / gap
     return {"initial_error": initial, "transient_s": min(drift, MAX_HORIZON_S)}
-
-
-def stability_report(scenario: Any = None, gains: Gains | dict[str, Any] | None = None, **overrides: Any) -> StabilityReport:
-    """Evaluate the paper's conditions and the linearized spectrum, before simulating.
-
-    Parameters
-    ----------
-    scenario : Scenario, str, path, DataFrame or None
-    gains : Gains or dict, optional
-        Default: the scenario's controller, else the automatic choice.
-
-    Examples
-    --------
-    >>> import dispatch
-    >>> dispatch.stability_report().verdict
-    'converges'
-    >>> dispatch.stability_report(gains={"order": 3, "k": [3, 3], "estimator": "paper"}).verdict
-    'diverges'
-    """
-    from .equilibrium import equilibrium_of_game
-    from .simulate import build_closed_loop, resolve_gains
-
-    if not isinstance(scenario, Scenario) or overrides:
-        scenario = load_scenario(scenario, **overrides)
-    used, _ = resolve_gains(scenario, gains)
-    loop = build_closed_loop(scenario, used)
-    return stability_report_for_loop(loop, equilibrium_of_game(loop.game))
 
 
 def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> float:
@@ -424,8 +396,8 @@ def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainCh
     >>> choice.report.converges
     True
     """
-    from .equilibrium import equilibrium_of_game
-    from .simulate import build_closed_loop, natural_order
+    from dispatch.market.equilibrium import equilibrium_of_game
+    from dispatch.simulate import build_closed_loop, natural_order
 
     order = natural_order(scenario)
     reference = None
@@ -485,7 +457,7 @@ def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainCh
                 fallback = (report.slowest_decay_rate, gains, report)
         best = fallback
     if best is None:
-        from .errors import GainError
+        from dispatch.errors import GainError
 
         raise GainError(
             "no candidate gains make the linearized closed loop converge; give gains explicitly",

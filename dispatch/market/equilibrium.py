@@ -16,15 +16,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .constraints import check_demand_feasible
-from .errors import DispatchError, SolverError
-from .game import Game
-from .market import CournotPrice, Market, QuadraticCost
+from dispatch.errors import DispatchError, SolverError
+from dispatch.market.constraints import check_demand_feasible
+from dispatch.market.cournot import CournotPrice, Market, QuadraticCost
+from dispatch.market.game import Game
 
 __all__ = [
     "EquilibriumResult",
     "LeastCostDispatch",
-    "equilibrium",
     "kkt_residual",
     "solve_dispatch",
     "solve_vi",
@@ -353,48 +352,8 @@ def _limits(game: Game, y: np.ndarray) -> pd.Series:
     return pd.Series(per_unit, index=pd.Index(game.names, name="generator"), name="at_limit")
 
 
-def equilibrium(scenario: Any = None, *, method: str = "auto", **overrides: Any) -> EquilibriumResult:
-    """The variational generalized Nash equilibrium of a scenario's game.
-
-    Parameters
-    ----------
-    scenario : Scenario, str, path, DataFrame or None
-        Anything :func:`dispatch.load_scenario` accepts (None: the seed case).
-    method : {"auto", "exact", "vi"}
-        ``"exact"``: the scalar-root solver of quadratic dispatch games;
-        ``"vi"``: the general semismooth Newton solver; ``"auto"`` picks
-        ``"exact"`` where it applies.
-    **overrides
-        Keyword overrides for :func:`dispatch.load_scenario` (``p0=``, ``a=``).
-
-    Returns
-    -------
-    EquilibriumResult
-
-    Raises
-    ------
-    InfeasibleError
-        The demand cannot be met within the limits.
-    SolverError
-        The general solver did not converge.
-
-    Examples
-    --------
-    >>> import dispatch
-    >>> r = dispatch.equilibrium()
-    >>> round(float(r.dispatch["G1"]), 6), round(r.multiplier, 6), round(r.price, 6)
-    (24.988538, -4.57593, 59.9)
-    """
-    from .scenario import Scenario, load_scenario
-
-    if not isinstance(scenario, Scenario) or overrides:
-        scenario = load_scenario(scenario, **overrides)
-    game = scenario.game()
-    return equilibrium_of_game(game, method=method)
-
-
 def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
-    """:func:`equilibrium` for a :class:`~dispatch.game.Game` already built.
+    """:func:`equilibrium` for a :class:`~dispatch.market.game.Game` already built.
 
     Examples
     --------

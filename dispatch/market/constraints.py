@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import DispatchError, InfeasibleError
+from dispatch.errors import DispatchError, InfeasibleError
 
 __all__ = ["Box", "CoupledRows", "check_demand_feasible", "demand_balance"]
 

@@ -1,0 +1,1 @@
+"""The distributed rule: communication graphs, the rule, the closed loop, its stability."""

@@ -1,0 +1,1 @@
+"""Integrators of the closed loop, behind one signature (see :data:`METHODS`)."""

@@ -1,0 +1,1 @@
+"""Reading what users bring: shipped data, scenario files, standard grid cases."""

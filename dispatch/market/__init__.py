@@ -1,0 +1,1 @@
+"""The market: Cournot price and costs, constraints, the game and its exact equilibrium."""

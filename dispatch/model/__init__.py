@@ -1,0 +1,1 @@
+"""The units: the generator table, plant families and their multi-integrator wrapping."""
