@@ -29,6 +29,7 @@ import pandas as pd
 
 from dispatch.errors import DispatchError, ScenarioError
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
+from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
 
 __all__ = [
@@ -229,6 +230,15 @@ class Scenario:
         """A copy with fields replaced (see :func:`dataclasses.replace`)."""
         return replace(self, **changes)
 
+    def agents(self) -> AgentBatch:
+        """Every unit's plant, wrapped as a multi-integrator agent (cached by content)."""
+        if self.generators is None:
+            raise ScenarioError("a formation scenario has no plants", field="plant")
+        p = self.plant
+        return wrap_table(
+            self.generators, p.model, p.s_base_mva, p.w0_rad_s, int(p.load_reference_motor)
+        )
+
     def market_model(self) -> Market:
         """The quadratic-cost Cournot market of the generator table."""
         if self.generators is None:
@@ -391,9 +401,7 @@ def _check_sections(scenario: Scenario) -> None:
     if scenario.kind == "dispatch" and (
         scenario.n_players <= LOAD_CHECK_MAX_UNITS or scenario.controller is not None
     ):
-        from dispatch.simulate import natural_order
-
-        order = natural_order(scenario)
+        order = scenario.agents().order
     if scenario.controller is not None:
         from dispatch.control.rule import Gains
         from dispatch.errors import GainError

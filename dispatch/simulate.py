@@ -53,12 +53,6 @@ EXACT_MAX_STATES = 256
 EXPLICIT_RTOL = 1e-5
 
 
-# Wrapped plants (read-only arrays) by table content and plant options: repeated runs
-# of one table (sweeps over demand, costs or gains) wrap the units once.
-_WRAPPED: dict[Any, Any] = {}
-_WRAPPED_MAX = 8
-
-
 def channels_for(scenario: Scenario, order: int | None = None, plant: str = "physical") -> Channels:
     """The wrapped plants of a scenario, one channel per strategy coordinate.
 
@@ -67,9 +61,6 @@ def channels_for(scenario: Scenario, order: int | None = None, plant: str = "phy
     ``plant="chain"``: bare integrator chains of ``order`` from the same initial
     ``ξ`` (the paper's agents), for checking that the wrapping is exact.
     """
-    from dispatch.model.agent import wrap_batch
-    from dispatch.model.plant import PLANT_PARAMETERS, plant_matrices
-
     if scenario.kind == "formation":
         f = scenario.formation
         assert f is not None
@@ -79,27 +70,7 @@ def channels_for(scenario: Scenario, order: int | None = None, plant: str = "phy
         return Channels.integrator_chains(r, xi0)
     table = scenario.generators
     assert table is not None
-    q = 1 if scenario.plant.load_reference_motor else 0
-    names = tuple(table.index)
-    cols = list(PLANT_PARAMETERS)
-    key = None
-    if set(cols) <= set(table.columns):
-        values = table[cols].to_numpy(dtype=float)
-        popt = scenario.plant
-        key = (popt.model, popt.s_base_mva, popt.w0_rad_s, q, names, values.shape, values.tobytes())
-    agents = _WRAPPED.get(key) if key is not None else None
-    if agents is None:
-        batch = plant_matrices(
-            table,
-            family=scenario.plant.model,
-            s_base_mva=scenario.plant.s_base_mva,
-            w0_rad_s=scenario.plant.w0_rad_s,
-        )
-        agents = wrap_batch(batch, input_integrators=q, names=names)
-        if key is not None:
-            _WRAPPED[key] = agents
-            while len(_WRAPPED) > _WRAPPED_MAX:
-                _WRAPPED.pop(next(iter(_WRAPPED)))
+    agents = scenario.agents()
     channels = Channels.from_agents(agents, table["d"].to_numpy(float))
     if plant == "chain":
         xi0 = agents.xi(agents.x0, table["d"].to_numpy(float))

@@ -45,17 +45,21 @@ python-control); :func:`wrap_batch` does it for a whole
 from __future__ import annotations
 
 import operator
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import control
 import numpy as np
+import pandas as pd
 import scipy.linalg
 
 from dispatch.errors import ModelError
-from dispatch.model.plant import Plant, PlantBatch
+from dispatch.model.plant import PLANT_PARAMETERS, Plant, PlantBatch, plant_matrices
 
-__all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch"]
+__all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch", "wrap_table"]
 
 #: Relative tolerance for a Markov parameter ``C A^(k−1) B`` to count as non-zero.
 MARKOV_RTOL = 1e-12
@@ -708,3 +712,68 @@ def wrap_batch(
         hf_gain=_frozen(np.einsum("ni,ni->n", rows[r - 1], B_e)),
         zero_dynamics_eigenvalues=_frozen(zd, complex),
     )
+
+
+# Wrapped plants (read-only arrays) by table content and plant options: repeated runs
+# of one table (sweeps over demand, costs or gains) wrap the units once. Runs in
+# threads (Dask, the HTTP service) share it, hence the lock.
+_WRAPPED: OrderedDict[Any, AgentBatch] = OrderedDict()
+_WRAPPED_MAX = 8
+_WRAPPED_LOCK = threading.Lock()
+
+
+def wrap_table(
+    table: pd.DataFrame,
+    family: str = "turbine-governor",
+    s_base_mva: float = 100.0,
+    w0_rad_s: float = 2 * np.pi * 50,
+    input_integrators: int = 1,
+) -> AgentBatch:
+    """Build and wrap every unit of a generator table, cached by content.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        Generator table indexed by name with the plant columns
+        (:data:`dispatch.model.plant.PLANT_PARAMETERS`).
+    family : str, default "turbine-governor"
+        Plant family (:func:`dispatch.model.plant.plant_matrices`).
+    s_base_mva : float, default 100.0
+        Power base (MVA).
+    w0_rad_s : float, default 2π·50
+        Synchronous speed (rad/s).
+    input_integrators : int, default 1
+        ``q``: 1 with the load-reference motor.
+
+    Returns
+    -------
+    AgentBatch
+        Read-only; the same object for a table of the same content.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> table = dispatch.load_scenario().generators
+    >>> wrap_table(table).order
+    3
+    >>> wrap_table(table) is wrap_table(table.copy())
+    True
+    """
+    names = tuple(str(n) for n in table.index)
+    if not set(PLANT_PARAMETERS) <= set(table.columns):  # plant_matrices names what is missing
+        batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
+        return wrap_batch(batch, input_integrators=input_integrators, names=names)
+    values = table[list(PLANT_PARAMETERS)].to_numpy(dtype=float)
+    key = (family, s_base_mva, w0_rad_s, input_integrators, names, values.shape, values.tobytes())
+    with _WRAPPED_LOCK:
+        agents = _WRAPPED.get(key)
+        if agents is not None:
+            _WRAPPED.move_to_end(key)
+            return agents
+    batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
+    agents = wrap_batch(batch, input_integrators=input_integrators, names=names)
+    with _WRAPPED_LOCK:
+        _WRAPPED[key] = agents
+        while len(_WRAPPED) > _WRAPPED_MAX:
+            _WRAPPED.popitem(last=False)
+    return agents
