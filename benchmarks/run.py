@@ -21,7 +21,7 @@ seed
     update function is ``ClosedLoop.rhs``, ``control.input_output_response``
     with ``solve_ivp_kwargs={"rtol": 1e-6}``) and ``solve_ivp(rhs, "RK45",
     rtol=1e-6)``; dispatch end to end (``dispatch.simulate(scenario)``) and its
-    integration core alone (``_integrate_exact`` on a built loop).
+    integration core alone (``integrate_exact`` on a built loop).
 scale-1000, scale-10000
     Synthetic units (:func:`dispatch.batch.random_scenario`: the seed's column
     ranges, three random Hamiltonian cycles, k = 3, α = 1, ε = 0.1), 100 s,
@@ -108,7 +108,8 @@ def _rk45(loop: Any, T: np.ndarray) -> Callable[[], Any]:
 
 def case_seed(repeats: int) -> list[dict[str, Any]]:
     import dispatch
-    from dispatch.simulate import _integrate_exact, build_closed_loop
+    from dispatch.integrate.exact import integrate_exact
+    from dispatch.simulate import build_closed_loop
 
     s = dispatch.load_scenario("seed")
     loop = build_closed_loop(s)
@@ -130,7 +131,7 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
             "simulate": lambda: dispatch.simulate(s),
             "simulate_cold": lambda: dispatch.simulate(next(fresh)),
             "simulate_load": lambda: dispatch.simulate(),
-            "core": lambda: _integrate_exact(loop, x0, T, 0.05, None, None),
+            "core": lambda: integrate_exact(loop, x0, T),
         },
         repeats,
     )
@@ -167,7 +168,7 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
             notes=f"{solver['matrix_exponentials']} exponentials computed per run"),
         row("seed", "dispatch.simulate() from the shipped files", times["simulate_load"],
             **ratios("simulate_load"), notes="includes load_scenario (CSV and JSON)"),
-        row("seed", "integration core alone (_integrate_exact)", times["core"], **ratios("core"),
+        row("seed", "integration core alone (integrate_exact)", times["core"], **ratios("core"),
             notes="loop built once, propagators reused"),
     ]  # fmt: skip
 

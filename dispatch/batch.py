@@ -33,9 +33,17 @@ import numpy as np
 import pandas as pd
 
 from dispatch.control.rule import Gains
+from dispatch.control.stability import stability_report_for_loop
 from dispatch.errors import DispatchError, ScenarioError
+from dispatch.integrate.base import Diverged
+from dispatch.integrate.explicit import ChainSystem, bs3
+from dispatch.market.constraints import check_demand_feasible
 from dispatch.market.cournot import CournotPrice
-from dispatch.scenario import Scenario, load_scenario
+from dispatch.market.equilibrium import _clipped_linear_root, equilibrium_of_game
+from dispatch.model.table import validate_table
+from dispatch.options import BLOW_UP
+from dispatch.scenario import Scenario, SimulationOptions, load_scenario
+from dispatch.simulate import build_closed_loop, resolve_gains, simulate
 
 __all__ = ["random_scenario", "random_table", "simulate_batch"]
 
@@ -133,7 +141,6 @@ def random_scenario(
     >>> s.n_players, s.market.a == 0.6 / 50
     (50, True)
     """
-    from dispatch.model.table import validate_table
 
     if isinstance(gains, str) and gains == "default":
         controller: dict[str, Any] | None = Gains().to_dict()
@@ -141,7 +148,6 @@ def random_scenario(
         controller = gains.to_dict()
     else:
         controller = None if gains is None else dict(gains)
-    from dispatch.scenario import SimulationOptions
 
     return Scenario(
         name=f"random-{n}-{seed}",
@@ -276,8 +282,6 @@ def _structure_key(s: Scenario) -> Any:
 
 def _references(var: _Variants, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact variational GNE of every variant: ``(y* (B, N), μ* (B,))``."""
-    from dispatch.market.constraints import check_demand_feasible
-    from dispatch.market.equilibrium import _clipped_linear_root
 
     B = var.size
     y = np.empty(var.d.shape)
@@ -294,7 +298,6 @@ _LOOPS: dict[Any, Any] = {}
 
 
 def _base_loop(base: Scenario, gains: Gains) -> Any:
-    from dispatch.simulate import build_closed_loop
 
     key = (_structure_key(base), gains, base.market.p0, base.market.a)
     loop = _LOOPS.get(key)
@@ -309,7 +312,6 @@ def _run_chunk(
     base: Scenario, gains: Gains, var: _Variants, t_eval: np.ndarray, tolerance: float, rtol: float,
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """Simulate one chunk of variants together; per-variant outcome arrays."""
-    from dispatch.simulate import BLOW_UP, _bs3, _ChainSystem, _Diverged
 
     loop = _base_loop(base, gains)
     game = loop.game
@@ -318,7 +320,7 @@ def _run_chunk(
     B, N = var.d.shape
     a = var.a[:, None]
     # ∇_y J_i = β_i + 2ξ_i y − (p0 − a η) + a y  (QuadraticCost, CournotPrice)
-    chain = _ChainSystem(
+    chain = ChainSystem(
         loop, demand=var.d, g0=var.beta - var.p0[:, None], gy=2.0 * var.xi + a,
         ge=np.broadcast_to(a, (B, N)), row_d=var.d,
     )  # fmt: skip
@@ -357,8 +359,8 @@ def _run_chunk(
 
     started = time.perf_counter()
     try:
-        info = _bs3(chain.rhs, X0, t_eval, rtol, atol, observe, groups=(B, N))
-    except _Diverged as exc:
+        info = bs3(chain.rhs, X0, t_eval, rtol, atol, observe, groups=(B, N))
+    except Diverged as exc:
         info = {"nfev": -1}
         status["diverged"] = str(exc)
     elapsed = time.perf_counter() - started
@@ -517,13 +519,10 @@ def simulate_batch(
 
 def _resolve_run(base: Scenario, horizon_s: float | None, samples: int | None, gains: Any
                  ) -> tuple[Gains, np.ndarray]:  # fmt: skip
-    from dispatch.simulate import resolve_gains
 
     used, _ = resolve_gains(base, gains)
     horizon = horizon_s if horizon_s is not None else base.simulation.horizon_s
     if horizon is None:
-        from dispatch.control.stability import stability_report_for_loop
-        from dispatch.market.equilibrium import equilibrium_of_game
 
         loop = _base_loop(base, used)
         horizon = stability_report_for_loop(
@@ -688,7 +687,6 @@ def _simulate_listed(
 
 def _single(k: int, s: Scenario, horizon_s: float | None, samples: int | None, gains: Any,
             tolerance: float, wide: bool) -> pd.DataFrame:  # fmt: skip
-    from dispatch.simulate import simulate
 
     r = simulate(s, horizon_s=horizon_s, samples=samples, gains=gains, tolerance=tolerance)
     e = r.criterion

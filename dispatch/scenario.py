@@ -27,8 +27,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.errors import DispatchError, ScenarioError
+from dispatch.control import graph as graphs
+from dispatch.control.loop import agent_channels, integrator_channels
+from dispatch.control.rule import Channels, Gains
+from dispatch.errors import DispatchError, GainError, ScenarioError
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
+from dispatch.market.game import dispatch_game, formation_game
 from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
 
@@ -239,6 +243,19 @@ class Scenario:
             self.generators, p.model, p.s_base_mva, p.w0_rad_s, int(p.load_reference_motor)
         )
 
+    def channels(self, order: int | None = None, plant: str = "physical") -> Channels:
+        """The players' channels: wrapped plants, or integrator chains (formation).
+
+        ``order`` applies to formation agents (default 2; a unit's order comes
+        from its model); ``plant="chain"`` replaces each unit's model by an
+        integrator chain from the same ``ξ`` (see :func:`dispatch.control.loop.agent_channels`).
+        """
+        if self.kind == "formation":
+            assert self.formation is not None
+            return integrator_channels(self.formation.y0, 2 if order is None else order)
+        assert self.generators is not None
+        return agent_channels(self.agents(), self.generators["d"].to_numpy(float), plant)
+
     def market_model(self) -> Market:
         """The quadratic-cost Cournot market of the generator table."""
         if self.generators is None:
@@ -247,14 +264,10 @@ class Scenario:
 
     def digraph(self) -> Any:
         """The communication digraph (:class:`dispatch.control.graph.Digraph`), checked."""
-        from dispatch.control import graph as graphs
-
         return graphs.from_spec(self.graph, self.names)
 
     def game(self) -> Any:
         """The aggregative game (:class:`dispatch.market.game.Game`) of this scenario."""
-        from dispatch.market.game import dispatch_game, formation_game
-
         if self.kind == "formation":
             assert self.formation is not None
             f = self.formation
@@ -403,9 +416,6 @@ def _check_sections(scenario: Scenario) -> None:
     ):
         order = scenario.agents().order
     if scenario.controller is not None:
-        from dispatch.control.rule import Gains
-        from dispatch.errors import GainError
-
         gains = Gains.from_dict(scenario.controller, n_players=scenario.n_players)
         if order is not None and gains.order != order:
             motor = "with" if scenario.plant.load_reference_motor else "without"

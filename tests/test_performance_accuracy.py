@@ -15,19 +15,15 @@ import pickle
 
 import numpy as np
 import pytest
-import scipy.linalg
 from scipy import integrate
 
 import dispatch
 from dispatch.batch import random_scenario
 from dispatch.control.stability import StabilityReport, stability_report_for_loop
+from dispatch.integrate.exact import PiecewiseAffineStepper
+from dispatch.integrate.explicit import ChainSystem
 from dispatch.market.equilibrium import equilibrium_of_game
-from dispatch.simulate import (
-    PiecewiseAffineStepper,
-    _ChainSystem,
-    _expm,
-    build_closed_loop,
-)
+from dispatch.simulate import build_closed_loop
 
 FINAL_RTOL = 1e-6
 TRAJECTORY_RTOL = 1e-4
@@ -103,19 +99,6 @@ def test_exact_stepper_advance_matches_run():
     np.testing.assert_allclose(x, run.states[-1], rtol=0, atol=1e-9 * np.abs(run.states).max())
 
 
-def test_expm_matches_scipy():
-    rng = np.random.default_rng(4)
-    loop = build_closed_loop(dispatch.load_scenario())
-    stepper = PiecewiseAffineStepper(loop)
-    reg = stepper._regime(stepper.active(loop.initial_state()))
-    cases = [reg.aug * h for h in (1e-3, 0.025, 0.1, 1.0)]
-    cases += [rng.standard_normal((n, n)) * s for n, s in ((5, 0.1), (30, 1.0), (60, 4.0))]
-    for A in cases:
-        want = scipy.linalg.expm(A)
-        got = _expm(A)
-        assert np.max(np.abs(got - want)) <= 1e-11 * max(1.0, np.max(np.abs(want)))
-
-
 # --------------------------------------------------------------------------- #
 # Explicit integration in chain coordinates (the large-system path)
 # --------------------------------------------------------------------------- #
@@ -148,7 +131,7 @@ def test_explicit_split_form_for_vector_games():
 def test_chain_coordinates_reproduce_the_assembled_system(model):
     s = random_scenario(30, seed=5).replace(plant=dispatch.scenario.PlantOptions(model=model))
     loop = build_closed_loop(s)
-    chain = _ChainSystem(loop)
+    chain = ChainSystem(loop)
     rng = np.random.default_rng(0)
     x0 = loop.initial_state()
     for x in (x0, x0 + rng.standard_normal(x0.size) * np.maximum(np.abs(x0), 1.0)):

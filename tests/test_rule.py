@@ -12,7 +12,7 @@ import dispatch
 from dispatch.control.rule import ESTIMATORS, Channels, ClosedLoop, Gains
 from dispatch.errors import GainError
 from dispatch.market.equilibrium import equilibrium_of_game
-from dispatch.simulate import build_closed_loop, channels_for
+from dispatch.simulate import build_closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -175,8 +175,8 @@ def test_paper_and_transpose_estimators_differ_only_in_w(seed_loop):
 
 def test_chain_channels_start_from_the_physical_coordinates():
     scenario = dispatch.load_scenario("seed")
-    phys = channels_for(scenario)
-    chain = channels_for(scenario, plant="chain")
+    phys = scenario.channels()
+    chain = scenario.channels(plant="chain")
     assert chain.order == phys.order == 3
     assert chain.n_states == 3 and phys.n_states == 4
     # ξ(0) of the chain is T·x(0) (+ t_d·d) of the physical plant: ξ_1 = P, at rest.

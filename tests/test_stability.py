@@ -19,15 +19,12 @@ from random_tables import random_table
 
 import dispatch
 import dispatch.control.graph
+from dispatch.control.gains import frozen_limit_abscissa
 from dispatch.control.graph import directed_ring
 from dispatch.control.rule import Gains
-from dispatch.control.stability import (
-    TARGET_RATE,
-    choose_gains,
-    frozen_limit_abscissa,
-)
 from dispatch.market.equilibrium import equilibrium_of_game
-from dispatch.simulate import build_closed_loop
+from dispatch.options import TARGET_RATE
+from dispatch.simulate import build_closed_loop, choose_gains
 
 SEED_GAINS = {"order": 3, "k": [3.0, 3.0], "alpha": 1.0, "epsilon": 0.1}
 PAPER = {**SEED_GAINS, "estimator": "paper"}
@@ -134,7 +131,7 @@ def test_paper_estimator_converges_on_undirected_graphs(graph):
 def test_report_does_not_simulate(monkeypatch):
     import scipy.integrate
 
-    from dispatch.simulate import PiecewiseAffineStepper
+    from dispatch.integrate.exact import PiecewiseAffineStepper
 
     def forbidden(*args, **kwargs):
         raise AssertionError("the stability report must not integrate")

@@ -13,7 +13,8 @@ the left null space of the system matrix) set aside.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -21,23 +22,12 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from dispatch.control import graph as graphs
 from dispatch.control.rule import ClosedLoop, Gains
-from dispatch.scenario import Scenario
+from dispatch.options import DENSE_MAX_STATES, MARGIN, MAX_HORIZON_S
 
-__all__ = [
-    "GainChoice",
-    "StabilityReport",
-    "choose_gains",
-    "frozen_limit_abscissa",
-]
+__all__ = ["DeferredStabilityReport", "StabilityReport", "stability_report_for_loop"]
 
-DENSE_MAX_STATES = 2500
-# A mode counts as decaying when its real part is below −MARGIN (1/s); the
-# automatic gains ask for a slowest decay rate of at least TARGET_RATE.
-MARGIN = 1e-7
-TARGET_RATE = 0.05
-# The longest horizon the report suggests (s).
-MAX_HORIZON_S = 10_000.0
 
 
 @dataclass(frozen=True)
@@ -247,9 +237,19 @@ def _spectrum(M: sp.csr_array, expected_conserved: int) -> tuple[np.ndarray, int
 
 
 def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityReport:
-    """:func:`stability_report` for a built closed loop and its reference equilibrium."""
-    from dispatch.control import graph as graphs
+    """The stability report of a built closed loop at its reference equilibrium.
 
+    Parameters
+    ----------
+    loop : ClosedLoop
+        The assembled closed loop.
+    reference : EquilibriumResult
+        Its reference equilibrium (:func:`dispatch.market.equilibrium.equilibrium_of_game`).
+
+    Returns
+    -------
+    StabilityReport
+    """
     x_star = loop.equilibrium_state(reference.y, np.atleast_1d(reference.multiplier))
     digraph = graphs.Digraph.from_matrix(
         sp.csr_array(sp.diags(loop.L.diagonal()) - loop.L), nodes=loop.game.names
@@ -313,154 +313,40 @@ def _transient(loop: ClosedLoop, reference: Any) -> dict[str, float]:
     return {"initial_error": initial, "transient_s": min(drift, MAX_HORIZON_S)}
 
 
-def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> float:
-    """Largest real part of the closed loop while every projection is clipped (1/s).
+_REPORT_FIELDS = tuple(f.name for f in fields(StabilityReport))
 
-    With every unit on a limit the outputs are constant, and the closed loop
-    falls apart into blocks: the multiplier consensus ``μ' = −αLμ − z + c``,
-    ``z' = αLμ``, whose characteristic polynomial is ``s² + αλ(s + 1)`` for each
-    eigenvalue ``λ ≠ 0`` of ``L``; each unit's chain ``s^r + k_(r−1)s^(r−1) + … +
-    k_1 s + 1`` driven by its multiplier; and the aggregate estimator (stable
-    for ``"transpose"``). On a weakly connected digraph (a long directed ring,
-    where ``L`` has eigenvalues close to 0 off the real axis) the consensus has
-    roots in the right half plane unless ``α·|λ|`` is large enough. The
-    linearization at the equilibrium does not see this when only some units sit
-    on limits there, yet a trajectory far from the equilibrium passes through
-    such states. The drift of ``Σμ`` (``λ = 0``), which moves the units off their
-    limits, is left out.
 
-    Examples
-    --------
-    >>> import numpy as np
-    >>> ring = 1 - np.exp(2j * np.pi * np.arange(30) / 30)  # directed ring of 30 nodes
-    >>> frozen_limit_abscissa(ring, Gains(alpha=1.0)) > 0
-    True
-    >>> frozen_limit_abscissa(ring, Gains(alpha=100.0)) < 0
-    True
+class DeferredStabilityReport(StabilityReport):
+    """A :class:`~dispatch.control.stability.StabilityReport` computed on first use.
+
+    For small systems the report (a dense SVD and eigenvalue problem) costs
+    more than the run itself, for large ones far more; a simulation result
+    carries it deferred and the first attribute read computes it.
     """
-    lam = np.asarray(laplacian_eigenvalues, dtype=complex).ravel()
-    scale = max(1.0, float(np.max(np.abs(lam)))) if lam.size else 1.0
-    lam = lam[np.abs(lam) > 1e-9 * scale]
-    c = gains.alpha * lam
-    disc = np.sqrt(c * c - 4.0 * c)
-    roots = np.concatenate([(-c + disc) / 2, (-c - disc) / 2])
-    consensus = float(np.max(roots.real)) if roots.size else -math.inf
-    chain = float(np.max(np.roots(np.concatenate([[1.0], gains.k[::-1], [1.0]])).real))
-    return max(consensus, chain)
 
+    def __init__(self, compute: Callable[[], StabilityReport]):  # not the dataclass __init__
+        object.__setattr__(self, "_compute", compute)
 
-#: Gains tried by :func:`choose_gains`, from gentle to stiff.
-CANDIDATE_K = (3.0, 5.0, 10.0)
-CANDIDATE_EPSILON = (0.1, 0.03, 0.01)
-CANDIDATE_ALPHA = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
-# Full reports per (k, ε) beyond the gentlest α that passes the frozen-limit test.
-_ALPHA_STEPS = 3
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or name == "_compute":
+            raise AttributeError(name)
+        compute = self.__dict__.pop("_compute", None)
+        if compute is None:
+            raise AttributeError(name)
+        report = compute()
+        for key in _REPORT_FIELDS:
+            object.__setattr__(self, key, getattr(report, key))
+        return getattr(self, name)
 
+    @property
+    def computed(self) -> bool:
+        """Whether the report has been computed yet."""
+        return "_compute" not in self.__dict__
 
-@dataclass(frozen=True)
-class GainChoice:
-    """The automatic gains and the candidates tried."""
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (StabilityReport, tuple(getattr(self, key) for key in _REPORT_FIELDS))
 
-    gains: Gains
-    report: StabilityReport
-    tried: list[dict[str, Any]]
-
-
-def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
-    """Gains whose linearized closed loop decays at ``target_rate`` (1/s) or faster.
-
-    Candidates run from gentle to stiff: for each chain gain k (3, 5, 10; a
-    better damped chain) and estimator time scale ε (0.1, 0.03, 0.01; a faster
-    estimator), the consensus gains α from 1 to 3000 that pass the frozen-limit
-    test are tried, the gentlest three of them. The frozen-limit test
-    (:func:`frozen_limit_abscissa`) asks the closed loop with every unit on a
-    limit to decay at ``target_rate`` too: weakly connected digraphs (a directed
-    ring of 30 units has ``λ2 ≈ 0.02``) need α of order N there. Of the
-    candidates that pass it, the first whose stability report says
-    ``"converges"`` with a slowest decay rate of at least ``target_rate`` is
-    taken, else the fastest converging one (some tables cannot reach the
-    target: with many interior units and a steep price ``a`` the multiplier's
-    mean mode decays at about ``1/(N·a)`` whatever the gains). Only when no
-    candidate passes the test are the others considered.
-
-    The stability report linearizes at the equilibrium, so it certifies local
-    convergence only: from far away the trajectory crosses other active sets
-    of the projections (the frozen-limit test covers the extreme one of them
-    all clipped, not every mixture), and the simulation itself is the check of
-    global convergence.
-
-    Examples
-    --------
-    >>> import dispatch
-    >>> choice = choose_gains(dispatch.load_scenario("seed", controller=None))
-    >>> choice.report.converges
-    True
-    """
-    from dispatch.market.equilibrium import equilibrium_of_game
-    from dispatch.simulate import build_closed_loop, natural_order
-
-    order = natural_order(scenario)
-    reference = None
-    laplacian = scenario.digraph().laplacian
-    lam = (
-        scipy.linalg.eigvals(laplacian.toarray())
-        if laplacian.shape[0] <= DENSE_MAX_STATES
-        else np.zeros(0, dtype=complex)  # too large for a dense spectrum: the test is skipped
-    )
-    tried: list[dict[str, Any]] = []
-    best: tuple[float, Gains, StabilityReport] | None = None
-    fallback: tuple[float, Gains, StabilityReport] | None = None
-    deferred: list[Gains] = []
-    previous_best = -math.inf
-    for k in CANDIDATE_K:
-        for epsilon in CANDIDATE_EPSILON:
-            steps = 0
-            for alpha in CANDIDATE_ALPHA:
-                gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose")
-                frozen = frozen_limit_abscissa(lam, gains)
-                if frozen > -target_rate:
-                    tried.append({"gains": gains.to_dict(), "rate_per_s": None,
-                                  "frozen_limit_abscissa": frozen})  # fmt: skip
-                    if alpha <= 10.0:
-                        deferred.append(gains)
-                    continue
-                loop = build_closed_loop(scenario, gains)
-                if reference is None:
-                    reference = equilibrium_of_game(loop.game)
-                report = stability_report_for_loop(loop, reference)
-                rate = report.slowest_decay_rate
-                tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
-                              "frozen_limit_abscissa": frozen})  # fmt: skip
-                # A stiffer candidate replaces a gentler one only for a clear gain.
-                if report.converges and (best is None or rate > 1.05 * best[0]):
-                    best = (rate, gains, report)
-                if report.converges and rate >= target_rate:
-                    return GainChoice(gains, report, tried)
-                steps += 1
-                if steps >= _ALPHA_STEPS:
-                    break
-        # A stiffer chain that gains nothing is not worth trying further.
-        if best is not None and best[0] <= 1.05 * previous_best:
-            break
-        previous_best = best[0] if best is not None else previous_best
-    if best is None:
-        # No candidate passes the frozen-limit test and converges: fall back to the
-        # local verdict alone for the gentle candidates.
-        for gains in deferred:
-            loop = build_closed_loop(scenario, gains)
-            if reference is None:
-                reference = equilibrium_of_game(loop.game)
-            report = stability_report_for_loop(loop, reference)
-            tried.append({"gains": gains.to_dict(), "rate_per_s": report.slowest_decay_rate,
-                          "frozen_limit_abscissa": frozen_limit_abscissa(lam, gains)})  # fmt: skip
-            if report.converges and (fallback is None or report.slowest_decay_rate > fallback[0]):
-                fallback = (report.slowest_decay_rate, gains, report)
-        best = fallback
-    if best is None:
-        from dispatch.errors import GainError
-
-        raise GainError(
-            "no candidate gains make the linearized closed loop converge; give gains explicitly",
-            field="controller",
-        )
-    return GainChoice(best[1], best[2], tried)
+    def __repr__(self) -> str:
+        if not self.computed:
+            return "StabilityReport(<computed on first use>)"
+        return StabilityReport.__repr__(self)

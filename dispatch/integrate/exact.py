@@ -1,0 +1,641 @@
+"""Exact stepping of piecewise-affine closed loops with located projection switches."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from scipy import optimize
+
+from dispatch.control.rule import ClosedLoop
+from dispatch.integrate.base import Diverged, Integration, Progress, Stop
+from dispatch.options import BLOW_UP
+
+# Check intervals are at most THETA / ρ long, ρ ≥ the spectral radius of M_S: every
+# mode of the flow turns by at most THETA radians between two nodes.
+THETA = 1.0
+MAX_NODES = 16  # check intervals per step; longer sample spacings take several steps
+REFINE = 4  # a suspect interval is split into this many for a closer look
+MAX_DEPTH = 4  # ... this many times (the error term shrinks by REFINE**4 each time)
+FOURTH_SAFETY = 4.0  # margin on the sampled bound of |d⁴ξ_1/dt⁴| inside an interval
+_STACK_BYTES = 256 * 2**20  # cached propagators kept at most, per closed loop
+_PROPAGATORS: dict[bytes, tuple[dict, OrderedDict, list[int]]] = {}
+_PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
+_CACHE_LOCK = threading.Lock()  # runs in threads (Dask, the HTTP service) share the cache
+
+
+def _loop_key(split: Any, max_step_s: float) -> bytes:
+    """A digest of the assembled closed loop: equal digests, equal propagators."""
+    h = hashlib.blake2b(digest_size=20)
+    for M in (split.A0, split.G, split.C1):
+        for part in (M.data, M.indices, M.indptr, np.asarray(M.shape)):
+            h.update(np.ascontiguousarray(part).tobytes())
+    for v in (split.c0, split.lo, split.hi, np.array([max_step_s])):
+        h.update(np.ascontiguousarray(v, dtype=float).tobytes())
+    return h.digest()
+
+
+def _expm(A: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``e^A`` of a balanced matrix ``A = D⁻¹·M·D``, returned for ``M`` (``scale`` = D).
+
+    Balancing first keeps the augmented matrices (whose last column makes ‖A‖
+    large without making the exponential hard) well scaled for ``expm``.
+    """
+    R = scipy.linalg.expm(A)
+    R *= scale[:, None]
+    R /= scale[None, :]
+    return R
+
+
+def _spectral_bound(B: np.ndarray) -> float:
+    """``min_k ‖B^k‖₁^(1/k)`` over k = 1, 2, 4, 8, 16: an upper bound of the spectral radius.
+
+    Four squarings of the (balanced) matrix instead of an eigenvalue problem;
+    the powers are renormalised as they go, their norms kept as logarithms.
+    """
+    best, log_c, k, P = math.inf, 0.0, 1, B
+    for i in range(5):
+        norm = float(np.max(np.sum(np.abs(P), axis=0)))
+        if norm == 0.0:
+            return 0.0
+        log_norm = math.log(norm) + log_c  # log ‖B^k‖
+        best = min(best, math.exp(log_norm / k))
+        if i == 4:
+            break
+        P = P * (1.0 / norm)
+        P = P @ P  # B^(2k) / ‖B^k‖²
+        log_c, k = 2.0 * log_norm, 2 * k
+    return best
+
+
+@dataclass(eq=False)
+class _Regime:
+    """One active set: its augmented matrix, check rows and watched bounds."""
+
+    key: bytes
+    act: np.ndarray
+    aug: np.ndarray  # [[M_S, b_S], [0, 0]]
+    rows: np.ndarray  # (3C, n+1): ξ_1, dξ_1/dt and d⁴ξ_1/dt⁴ of the augmented state
+    r0_balanced: np.ndarray  # ξ_1 rows acting on balanced coordinates
+    balanced: np.ndarray  # D⁻¹·aug·D
+    scale: np.ndarray  # D
+    rho: float  # an upper bound of the spectral radius of M_S
+    sign: np.ndarray  # (2, C): the watched functions are sign·(ξ_1 − bound) ≥ 0
+    bound: np.ndarray  # (2, C)
+    tol: np.ndarray  # (2, C)
+
+
+@dataclass(eq=False)
+class _Stack:
+    """Propagator over ``length`` stacked with the check rows at its m interior nodes."""
+
+    length: float
+    m: int
+    delta: float
+    P: np.ndarray  # (n+1 + 3·C·m, n+1)
+    E: np.ndarray  # (n+1, n+1): one check interval
+
+
+class PiecewiseAffineStepper:
+    """Exact stepping of ``dx/dt = M_S x + b_S`` with located projection switches.
+
+    Between switches the flow is ``x(t+h) = e^{M h} x + ∫_0^h e^{M s} ds · b``,
+    one exponential of the augmented matrix ``[[M, b], [0, 0]]`` (exact also
+    for the singular ``M`` of the conserved sums). The propagator of a step is
+    computed once per active set and step length and stacked with the rows that
+    give ``ξ_1`` and its first and fourth time derivatives at ``m`` interior
+    nodes, so one matrix-vector product advances the state *and* samples every
+    projection's argument inside the step.
+
+    A step is accepted when no watched function ``ξ_1 − bound`` (free channels:
+    both bounds; clipped channels: the one they sit beyond) can have crossed
+    zero: not at a node, and not in between, by a lower bound of the function on
+    each interval between nodes (the cubic Hermite interpolant of values and
+    slopes in Bernstein form, minus the interpolation error term with the
+    sampled fourth derivative times :data:`FOURTH_SAFETY`). The nodes are at
+    most ``THETA/ρ`` apart (ρ ≥ the spectral radius of ``M_S``), so no mode
+    turns by more than a radian between two of them. An interval
+    that fails the bound without a sign change is split (:data:`REFINE`,
+    :data:`MAX_DEPTH`); a sign change is located by Brent's method on the
+    Taylor series of the exact flow, and the step restarts there under the new
+    active set. Many steps of one active set are advanced before their nodes
+    are checked together, so the per-step cost is one small matrix product.
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        An affine closed loop.
+    max_step_s : float or None
+        Longest interval between two checks (default 0.05 s); None: no limit
+        beyond the spectral one.
+    """
+
+    def __init__(self, loop: ClosedLoop, max_step_s: float | None = 0.05):
+        self.loop = loop
+        self.max_step_s = math.inf if not max_step_s else float(max_step_s)
+        split = loop.affine_split
+        self._A0 = split.A0.toarray()
+        self._G = split.G.toarray()
+        self._C1 = split.C1.toarray()
+        self._c0 = split.c0
+        self._lo = split.lo
+        self._hi = split.hi
+        self._n = self._A0.shape[0]
+        lay = loop.layout
+        self._C = loop.channels.C
+        self._plant = lay.plant
+        self._nch = lay.n_channels
+        # Active sets and propagators are shared by every stepper of the same closed
+        # loop (same assembled system and check spacing), within and across runs.
+        key = _loop_key(split, self.max_step_s)
+        with _CACHE_LOCK:
+            shared = _PROPAGATORS.pop(key, None)
+            if shared is None:
+                shared = ({}, OrderedDict(), [0])
+            _PROPAGATORS[key] = shared
+            while len(_PROPAGATORS) > _PROPAGATORS_MAX:
+                _PROPAGATORS.pop(next(iter(_PROPAGATORS)))
+        self._systems: dict[bytes, _Regime] = shared[0]
+        self._stacks: OrderedDict[tuple[bytes, float, int], _Stack] = shared[1]
+        self._stack_size = shared[2]  # bytes held, in a list shared with the cache
+        self._nudge = 1e-12
+        self.n_switches = 0
+        self.n_expm = 0
+        self.n_refined = 0
+        self.n_reused = 0
+        self._seen: set[bytes] = set()  # active sets this stepper met
+        self._used: set[tuple[bytes, float, int]] = set()  # propagators it used
+
+    # -- active sets ------------------------------------------------------------------
+    def xi1(self, x: np.ndarray) -> np.ndarray:
+        return np.einsum("ck,ck->c", self._C, x[self._plant].reshape(self._nch, -1))
+
+    def active(self, x: np.ndarray) -> np.ndarray:
+        """The active set the flow enters from ``x``.
+
+        Strictly outside the box a channel is clipped. Exactly on a bound (as at
+        a switch, or when a unit starts at its limit) the side is the one the
+        flow moves to: the sign of the first non-zero derivative ``ξ_2 … ξ_r``,
+        then ``ν = ξ_r'``, which the clipped output fixes at that instant.
+        """
+        xi1 = self.xi1(x)
+        act = np.where(xi1 < self._lo, -1, np.where(xi1 > self._hi, 1, 0)).astype(np.int8)
+        scale = 1e-13 * np.maximum(1.0, np.abs(xi1))
+        on_lo = np.abs(xi1 - self._lo) <= scale
+        on_hi = np.abs(xi1 - self._hi) <= scale
+        edge = np.flatnonzero(on_lo | on_hi)
+        if edge.size:
+            loop = self.loop
+            plant = x[self._plant].reshape(self._nch, -1)
+            xi = loop.xi(plant)[edge]
+            dplant = loop.rhs(0.0, x)[self._plant].reshape(self._nch, -1)[edge]
+            nu = np.einsum("ck,ck->c", loop.channels.T[edge, -1, :], dplant)
+            derivs = np.column_stack([xi[:, 1:], nu])
+            tiny = 1e-12 * np.maximum(1.0, np.abs(derivs))
+            first = np.argmax(np.abs(derivs) > tiny, axis=1)
+            direction = np.sign(derivs[np.arange(edge.size), first])
+            up = on_hi[edge] & (direction > 0)
+            down = on_lo[edge] & (direction < 0)
+            act[edge] = np.where(up, 1, np.where(down, -1, 0))
+        return act
+
+    def _regime(self, act: np.ndarray) -> _Regime:
+        key = act.tobytes()
+        reg = self._systems.get(key)
+        self._seen.add(key)
+        if reg is not None:
+            return reg
+        n, C = self._n, self._nch
+        free = act == 0
+        bound = np.where(act < 0, self._lo, np.where(act > 0, self._hi, 0.0))
+        aug = np.zeros((n + 1, n + 1))
+        aug[:n, :n] = self._A0 + (self._G * free) @ self._C1
+        aug[:n, n] = self._c0 + self._G @ bound
+        r0 = np.zeros((C, n + 1))
+        r0[:, :n] = self._C1
+        r1 = r0 @ aug
+        r4 = r1 @ aug @ aug @ aug
+        balanced, (scale, _) = scipy.linalg.matrix_balance(aug, permute=False, separate=True)
+        rho = _spectral_bound(balanced[:n, :n])
+        # Free channels watch both bounds; a clipped one the bound it sits beyond.
+        sign = np.empty((2, C))
+        bnd = np.empty((2, C))
+        sign[0] = np.where(act < 0, -1.0, 1.0)
+        bnd[0] = np.where(act > 0, self._hi, self._lo)
+        sign[1] = np.where(act == 0, -1.0, sign[0])
+        bnd[1] = np.where(act == 0, self._hi, bnd[0])
+        reg = _Regime(
+            key=key,
+            act=act.copy(),
+            aug=aug,
+            rows=np.ascontiguousarray(np.vstack([r0, r1, r4])),
+            r0_balanced=r0 * scale[None, :],
+            balanced=balanced,
+            scale=scale,
+            rho=max(rho, 1e-12),
+            sign=sign,
+            bound=bnd,
+            tol=1e-12 * np.maximum(1.0, np.abs(bnd)),
+        )
+        self._systems[key] = reg
+        return reg
+
+    # -- propagators ------------------------------------------------------------------
+    def _nodes_for(self, reg: _Regime, length: float) -> int:
+        m = max(length * reg.rho / THETA, length / self.max_step_s)
+        return max(1, math.ceil(m - 1e-9))
+
+    def _substeps(self, reg: _Regime, dt: float) -> int:
+        return max(1, math.ceil(self._nodes_for(reg, dt) / MAX_NODES - 1e-9))
+
+    def _stack(
+        self, reg: _Regime, length: float, m: int | None = None, cache: bool = True
+    ) -> _Stack:
+        if m is None:
+            m = self._nodes_for(reg, length)
+        key = (reg.key, float(length), m)
+        if cache:
+            with _CACHE_LOCK:
+                st = self._stacks.get(key)
+                if st is not None:
+                    self._stacks.move_to_end(key)
+            if st is not None:
+                if key not in self._used:
+                    self._used.add(key)
+                    self.n_reused += 1
+                return st
+            self._used.add(key)
+        delta = length / m
+        E = _expm(reg.balanced * delta, reg.scale)
+        E[-1] = 0.0
+        E[-1, -1] = 1.0  # the augmented coordinate stays exactly 1
+        self.n_expm += 1
+        blocks = [np.linalg.matrix_power(E, m)]
+        rows = reg.rows
+        for _ in range(m):
+            rows = rows @ E
+            blocks.append(rows)
+        st = _Stack(length=float(length), m=m, delta=delta, P=np.vstack(blocks), E=E)
+        if cache:
+            with _CACHE_LOCK:
+                if key not in self._stacks:
+                    self._stack_size[0] += st.P.nbytes + st.E.nbytes
+                self._stacks[key] = st
+                while self._stack_size[0] > _STACK_BYTES and len(self._stacks) > 1:
+                    _, old = self._stacks.popitem(last=False)
+                    self._stack_size[0] -= old.P.nbytes + old.E.nbytes
+        return st
+
+    # -- checks -----------------------------------------------------------------------
+    @staticmethod
+    def _flags(reg: _Regime, V: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per interval between consecutive nodes of ``V`` (nodes, 3, C): sign change, suspect.
+
+        Returns two boolean arrays (intervals, 2, C). Channels whose watched
+        functions stay clear of zero over all of ``V`` by the same bounds taken
+        over the whole block (smallest value, largest slope, largest fourth
+        derivative) are passed without the per-interval test.
+        """
+        xi, dxi, d4 = V[:, 0], np.abs(V[:, 1]), np.abs(V[:, 2])
+        shape = (V.shape[0] - 1, 2, V.shape[2])
+        sign, bound, tol = reg.sign, reg.bound, reg.tol
+        margin = np.where(sign > 0, xi.min(axis=0) - bound, bound - xi.max(axis=0))
+        margin -= dxi.max(axis=0) * (delta / 3.0) + FOURTH_SAFETY * d4.max(axis=0) * (
+            delta**4 / 144.0
+        )
+        near = np.flatnonzero(np.any(margin < -tol, axis=0))
+        neg_all = np.zeros(shape, dtype=bool)
+        sus_all = np.zeros(shape, dtype=bool)
+        if near.size == 0:
+            return neg_all, sus_all
+        V = V[:, :, near]
+        sign, bound, tol = sign[:, near], bound[:, near], tol[:, near]
+        xi, dxi, d4 = V[:, 0, None, :], V[:, 1, None, :], np.abs(V[:, 2, None, :])
+        F = sign * (xi - bound)
+        D = sign * dxi
+        Fa, Fb, Da, Db = F[:-1], F[1:], D[:-1], D[1:]
+        neg = Fb < -tol
+        # Quartic Bernstein coefficients of Hermite(s) − K·s²(δ−s)²/24 on [0, δ]:
+        # their minimum bounds the function from below on the interval.
+        K = FOURTH_SAFETY * np.maximum(d4[:-1], d4[1:])
+        c1 = Fa + Da * (0.25 * delta)
+        c3 = Fb - Db * (0.25 * delta)
+        c2 = 0.5 * (Fa + Fb) + (Da - Db) * (delta / 6.0) - K * (delta**4 / 144.0)
+        low = np.minimum(np.minimum(c1, c3), c2)
+        neg_all[:, :, near] = neg
+        sus_all[:, :, near] = (low < -tol) & ~neg
+        return neg_all, sus_all
+
+    def _node_values(
+        self, reg: _Regime, xa: np.ndarray, tail: np.ndarray, m_total: int
+    ) -> np.ndarray:
+        first = (reg.rows @ xa).reshape(1, 3, -1)
+        return np.concatenate([first, tail.reshape(m_total, 3, -1)])
+
+    # -- one step, carefully: on the Taylor series of the exact flow ------------------------
+    def _series(self, reg: _Regime, xa: np.ndarray, length: float) -> np.ndarray:
+        """Taylor coefficients ``aug^k x / k!`` of the flow from ``xa``, balanced coordinates.
+
+        In balanced coordinates the terms stay of the state's size for
+        ``ρ·length`` up to a few (checked by the caller); the series is summed
+        until two consecutive terms fall below 10⁻¹⁸ of it.
+        """
+        z = reg.rho * length
+        # Terms needed if ‖B^k‖ grew like ρ^k (k with z^k/k! < 1e-18), then checked.
+        K, term = 1, z
+        while term > 1e-18 or K < 4:
+            K += 1
+            term *= z / K
+        terms = np.empty((K + 1, xa.size))
+        terms[0] = xa / reg.scale
+        top = max(float(np.abs(terms[0]).max()), 1e-300)
+        B = reg.balanced
+        done = 0
+        while True:
+            for k in range(done + 1, K + 1):
+                np.dot(B, terms[k - 1], out=terms[k])
+                terms[k] *= 1.0 / k
+            done = K
+            tail = float(np.abs(terms[K]).max()) * length**K
+            if tail <= 1e-18 * top or K >= 400:
+                return terms
+            more = np.empty((K + 9, xa.size))  # the transient grew: more terms
+            more[: K + 1] = terms
+            terms, K = more, K + 8
+
+    def _walk(self, reg: _Regime, xa: np.ndarray, length: float) -> tuple[float | None, np.ndarray]:
+        """Advance ``xa`` by ``length`` (ρ·length ≤ 4): ``(None, end)`` or ``(t, x(t))`` past a switch.
+
+        The flow over the step is one Taylor series, so ``ξ_1`` of every channel
+        is a polynomial in time: nodes, refinement and the root of a crossing
+        cost no further matrix exponential.
+        """
+        W = self._series(reg, xa, length)
+        coef = reg.r0_balanced @ W.T  # (C, K+1): ξ_1(s) = Σ_k coef_k s^k
+        k = np.arange(coef.shape[1], dtype=float)
+        d1 = coef[:, 1:] * k[1:]
+        d4 = (
+            coef[:, 4:] * (k * (k - 1) * (k - 2) * (k - 3))[4:]
+            if coef.shape[1] > 4
+            else coef[:, :1] * 0
+        )
+
+        def values(s: np.ndarray) -> np.ndarray:
+            powers = s[:, None] ** np.arange(coef.shape[1])[None, :]
+            out = np.empty((s.size, 3, coef.shape[0]))
+            out[:, 0] = powers @ coef.T
+            out[:, 1] = powers[:, : d1.shape[1]] @ d1.T
+            out[:, 2] = powers[:, : d4.shape[1]] @ d4.T
+            return out
+
+        def scan(a: float, b: float, m: int, depth: int) -> float | None:
+            s = np.linspace(a, b, m + 1)
+            neg, sus = self._flags(reg, values(s), (b - a) / m)
+            bad_neg = neg.reshape(m, -1).any(axis=1)
+            bad_sus = sus.reshape(m, -1).any(axis=1)
+            for j in np.flatnonzero(bad_neg | bad_sus):
+                if bad_sus[j] and depth < MAX_DEPTH:
+                    self.n_refined += 1
+                    t = scan(float(s[j]), float(s[j + 1]), REFINE, depth + 1)
+                    if t is not None:
+                        return t
+                if bad_neg[j]:
+                    t = self._root(reg, coef, neg[j], float(s[j]), float(s[j + 1]))
+                    if t is not None:
+                        return t
+            return None
+
+        tau = scan(0.0, length, self._nodes_for(reg, length), 0)
+        t = length if tau is None else min(tau + self._nudge, length)
+        out = (t ** np.arange(W.shape[0]) @ W) * reg.scale
+        out[-1] = 1.0
+        return (None if tau is None else t), out
+
+    @staticmethod
+    def _root(reg: _Regime, coef: np.ndarray, neg: np.ndarray, a: float, b: float) -> float | None:
+        """The earliest zero in (a, b] of the watched functions flagged in ``neg`` (2, C).
+
+        The polynomial is sampled on a grid first, so the earliest of several
+        crossings is taken and a function that starts on its bound (``F(a) = 0``,
+        moving to the side ``active`` chose) is followed until it returns.
+        """
+        best, found = b, False
+        for f, c in zip(*np.nonzero(neg), strict=True):
+            p = reg.sign[f, c] * coef[c]
+            p[0] -= reg.sign[f, c] * reg.bound[f, c]
+            rev = p[::-1].copy()
+            rev_list = rev.tolist()
+
+            def poly(x: Any, rev: np.ndarray = rev, rev_list: list[float] = rev_list) -> Any:
+                if isinstance(x, float):  # Horner on floats, for the root finder
+                    acc = 0.0
+                    for c_k in rev_list:
+                        acc = acc * x + c_k
+                    return acc
+                return np.polyval(rev, x)
+
+            tol = float(reg.tol[f, c])
+            lo, hi = a, best
+            tau = None
+            for _ in range(6):
+                grid = np.linspace(lo, hi, 33)
+                v = poly(grid)
+                if v[0] < -tol:
+                    tau = lo  # already beyond the bound: the switch is now
+                    break
+                below = np.flatnonzero(v < -tol)
+                if below.size == 0:
+                    break  # no crossing before the earliest one found so far
+                j = int(below[0])
+                if v[j - 1] > 0.0:
+                    tau = optimize.brentq(
+                        poly, grid[j - 1], grid[j], xtol=1e-14 * max(b, 1.0), rtol=1e-15
+                    )
+                    break
+                lo, hi = grid[j - 1], grid[j]  # starts on the bound and dips at once: look closer
+            else:
+                tau = lo
+            if tau is not None and (tau < best or not found):
+                best, found = tau, True
+        return best if found else None
+
+    def _finish(self, xa: np.ndarray, h: float) -> np.ndarray:
+        """``xa`` advanced by ``h`` through any number of switches (the careful path)."""
+        t = 0.0
+        for _ in range(10_000):
+            rest = h - t
+            if rest <= 1e-15 * max(h, 1.0):
+                return xa
+            reg = self._regime(self.active(xa[:-1]))
+            piece = min(rest, 4.0 / reg.rho)
+            tau, xa = self._walk(reg, xa, piece)
+            if tau is None:
+                t += piece
+            else:
+                self.n_switches += 1
+                t += tau
+        raise Diverged("the projections switch without end within one step")
+
+    def advance(self, x: np.ndarray, h: float) -> np.ndarray:
+        """The state after ``h`` seconds from ``x``, switches included."""
+        xa = np.append(np.asarray(x, dtype=float), 1.0)
+        reg = self._regime(self.active(xa[:-1]))
+        pieces = self._substeps(reg, h)
+        self._nudge = 1e-12 * max(h / pieces, 1.0)
+        for _ in range(pieces):
+            xa = self._finish(xa, h / pieces)
+        return xa[:-1]
+
+    # -- whole runs ---------------------------------------------------------------------
+    def run(
+        self, x0: np.ndarray, t_eval: np.ndarray, limit: float,
+        stop: Callable[[np.ndarray, np.ndarray], int | None] | None = None,
+        progress: Callable[[float], None] | None = None,
+    ) -> tuple[int, np.ndarray, str | None]:  # fmt: skip
+        """States at ``t_eval`` from ``x0``: ``(samples done, states, divergence message)``."""
+        n = self._n
+        n1 = n + 1
+        T = t_eval.size
+        states = np.empty((T, n))
+        states[0] = x0
+        xa = np.empty(n1)
+        xa[:n] = x0
+        xa[n] = 1.0
+        dts = np.diff(t_eval)
+        if T > 1 and np.allclose(dts, dts[0], rtol=1e-9, atol=0.0):
+            # An even grid: one step length for all (linspace's spacings differ in the
+            # last bits), so that every active set needs one propagator.
+            dts[:] = (t_eval[-1] - t_eval[0]) / (T - 1)
+        k = 0
+        block = 32
+        while k < T - 1:
+            dt = float(dts[k])
+            reg = self._regime(self.active(xa[:n]))
+            sub = self._substeps(reg, dt)
+            h = dt / sub
+            self._nudge = 1e-12 * max(h, 1.0)
+            st = self._stack(reg, h)
+            same = np.abs(dts[k : k + block] - dt) <= 1e-9 * dt
+            nsamp = int(np.argmin(same)) if not same.all() else int(same.size)
+            nsteps = nsamp * sub
+            Z = np.empty((nsteps, st.P.shape[0]))
+            prev = xa
+            for j in range(nsteps):
+                np.dot(st.P, prev, out=Z[j])
+                prev = Z[j, :n1]
+            V = self._node_values(reg, xa, Z[:, n1:], nsteps * st.m)
+            neg, sus = self._flags(reg, V, st.delta)
+            bad = (neg | sus).reshape(nsteps * st.m, -1).any(axis=1)
+            ok_steps = int(np.argmax(bad)) // st.m if bad.any() else nsteps
+            big = ~np.all(np.abs(Z[:ok_steps, :n]) < limit, axis=1)
+            blown = int(np.argmax(big)) if big.any() else None
+            if blown is not None:
+                ok_steps = blown
+            ok = ok_steps // sub
+            if ok:
+                states[k + 1 : k + 1 + ok] = Z[sub - 1 : ok * sub : sub, :n]
+                xa = Z[ok * sub - 1, :n1].copy()
+                stopped = self._report(t_eval, states, k + 1, k + 1 + ok, stop, progress)
+                if stopped is not None:
+                    return stopped + 1, states, None
+                k += ok
+            if blown is not None and ok == blown // sub:
+                if k < T - 1:
+                    return (
+                        k + 1,
+                        states,
+                        (
+                            f"stopped at t = {t_eval[k]:.6g} s: the state exceeded {limit:.3g} in magnitude"
+                        ),
+                    )
+            if k >= T - 1:
+                break
+            if ok < nsamp:
+                # A flagged (or diverging) step in the next sample: take it carefully.
+                try:
+                    for _ in range(sub):
+                        xa = self._finish(xa, h)
+                        if not np.all(np.abs(xa[:n]) < limit):
+                            raise Diverged(f"the state exceeded {limit:.3g} in magnitude")
+                except Diverged as exc:
+                    return k + 1, states, f"stopped at t = {t_eval[k]:.6g} s: {exc}"
+                states[k + 1] = xa[:n]
+                stopped = self._report(t_eval, states, k + 1, k + 2, stop, progress)
+                if stopped is not None:
+                    return stopped + 1, states, None
+                k += 1
+                block = 32
+            else:
+                block = min(2 * block, 1024)
+        return T, states, None
+
+    @staticmethod
+    def _report(
+        t_eval: np.ndarray, states: np.ndarray, start: int, stop_at: int,
+        stop: Callable[[np.ndarray, np.ndarray], int | None] | None,
+        progress: Callable[[float], None] | None,
+    ) -> int | None:  # fmt: skip
+        """Progress calls for samples ``start … stop_at−1``; the first converged one, if any."""
+        hit = None
+        if stop is not None:
+            first = stop(t_eval[start:stop_at], states[start:stop_at])
+            if first is not None:
+                hit = start + first
+        if progress is not None:
+            for i in range(start, stop_at if hit is None else hit + 1):
+                progress(float(t_eval[i]))
+        return hit
+
+
+def integrate_exact(
+    loop: ClosedLoop,
+    x0: np.ndarray,
+    t_eval: np.ndarray,
+    *,
+    max_step_s: float | None = 0.05,
+    stop: Stop | None = None,
+    progress: Progress | None = None,
+    **_: Any,
+) -> Integration:
+    """Step an affine closed loop exactly (:class:`PiecewiseAffineStepper`).
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        An affine closed loop.
+    x0 : numpy.ndarray
+        Initial state.
+    t_eval : numpy.ndarray
+        Output times, increasing, from the initial time.
+    max_step_s : float or None
+        Longest interval between two switch checks inside a step.
+    stop, progress : callable, optional
+        See :mod:`dispatch.integrate.base`.
+    **_
+        Tolerances of the other methods (the exact method needs none).
+
+    Returns
+    -------
+    Integration
+    """
+    stepper = PiecewiseAffineStepper(loop, max_step_s)
+    limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
+    n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
+    stats: dict[str, Any] = {
+        "method": "exact",
+        "switches": stepper.n_switches,
+        "matrix_exponentials": stepper.n_expm + stepper.n_reused,
+        "reused_propagators": stepper.n_reused,
+        "active_sets": len(stepper._seen),
+        "refined_intervals": stepper.n_refined,
+    }
+    if diverged is not None:
+        stats["diverged"] = diverged
+    return Integration(t_eval[:n_done], states[:n_done], stats)

@@ -1,0 +1,34 @@
+"""Thresholds and defaults that decide how the library behaves, in one place.
+
+Each is a plain module constant with its unit and the reason for its value;
+modules import them from here rather than declaring their own.
+"""
+
+from __future__ import annotations
+
+# -- integration ------------------------------------------------------------------------
+#: Dense exact stepping costs O(n³) per distinct active set, and larger systems meet
+#: more of them (every unit that reaches a limit adds one); beyond this many states
+#: (about 30 dispatch units; measured: 35 units 0.95 s exact, 0.76 s explicit) the
+#: explicit integration of the chain coordinates is cheaper.
+EXACT_MAX_STATES = 256
+#: Default relative tolerance of the explicit path: against DOP853 at rtol 1e-10 its
+#: outputs agree to ~2e-7 of their scale, the estimator's integral states w to ~2e-5
+#: (tests/test_performance_accuracy.py checks 1e-4).
+EXPLICIT_RTOL = 1e-5
+#: A state larger than this times (1 + max|x0|) has left every bounded region.
+BLOW_UP = 1e8
+
+# -- stability report and automatic gains -----------------------------------------------
+#: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.
+DENSE_MAX_STATES = 2500
+#: A mode counts as decaying when its real part is below −MARGIN (1/s).
+MARGIN = 1e-7
+#: The automatic gains ask for a slowest decay rate of at least this (1/s).
+TARGET_RATE = 0.05
+#: The longest horizon the report suggests (s).
+MAX_HORIZON_S = 10_000.0
+#: Candidate chain gains, estimator time scales (s) and consensus gains, gentle to stiff.
+CANDIDATE_K = (3.0, 5.0, 10.0)
+CANDIDATE_EPSILON = (0.1, 0.03, 0.01)
+CANDIDATE_ALPHA = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
