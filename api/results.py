@@ -96,7 +96,7 @@ def equilibrium_payload(result: Any) -> dict[str, Any]:
 
 def simulation_payload(result: Any) -> dict[str, Any]:
     """The outcome of a simulation run (everything but the trajectories)."""
-    from dispatch.plots import available_plots
+    from dispatch.plots import available_plots  # noqa: PLC0415 (keeps matplotlib off the server)
 
     d = result.to_dict()
     diagnostics = result.diagnostics()

@@ -34,7 +34,7 @@ class _Stop(Exception):
 
 
 def _pyplot() -> None:
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 (the backend is chosen before pyplot loads)
 
     matplotlib.use("Agg")  # the service only renders to PNG, often off the main thread
 
@@ -122,7 +122,7 @@ def render_plot(job: dict[str, Any]) -> dict[str, Any]:
     """
     try:
         _pyplot()
-        from dispatch.plots import render_png
+        from dispatch.plots import render_png  # noqa: PLC0415 (after the Agg backend is set)
 
         with strict_numerics():
             result = simulate(

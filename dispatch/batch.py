@@ -546,7 +546,7 @@ def _simulate_variants(
     done = 0
     own_client = None
     if client is None and scheduler is not None:
-        from dask.distributed import Client
+        from dask.distributed import Client  # noqa: PLC0415 (dask is an optional extra)
 
         client = own_client = Client(scheduler)
     try:
@@ -557,7 +557,7 @@ def _simulate_variants(
                 if report is not None:
                     report(done, B)
         else:
-            from dask.distributed import as_completed
+            from dask.distributed import as_completed  # noqa: PLC0415 (optional extra)
 
             # hash=False: a key of its own, not shared with an earlier sweep of the same base
             # (whose release would take this one's data along)

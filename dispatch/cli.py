@@ -17,8 +17,12 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import uvicorn
 
+from dispatch.analysis import equilibrium
 from dispatch.errors import DispatchError
+from dispatch.scenario import load_scenario, shipped_scenarios
+from dispatch.simulate import simulate
 
 __all__ = ["main"]
 
@@ -69,8 +73,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace) -> Any:
-    from dispatch.scenario import load_scenario
-
     overrides = {"p0": args.p0, "a": args.a}
     return load_scenario(args.source, **{k: v for k, v in overrides.items() if v is not None})
 
@@ -85,8 +87,6 @@ def _sim_options(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _cmd_equilibrium(args: argparse.Namespace) -> None:
-    from dispatch.analysis import equilibrium
-
     scenario = _load(args)
     result = equilibrium(scenario)
     if args.json:
@@ -123,8 +123,6 @@ def _progress_printer(quiet: bool) -> Any:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from dispatch.simulate import simulate
-
     result = simulate(_load(args), **_sim_options(args))
     if args.json:
         print(json.dumps(result.to_dict(), default=_json_default))
@@ -166,8 +164,8 @@ def _print_comparison(result: Any) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> None:
-    from dispatch.plots import save_all
-    from dispatch.simulate import simulate
+    # matplotlib (about 0.5 s to import) only for the command that draws
+    from dispatch.plots import save_all  # noqa: PLC0415
 
     scenario = _load(args)
     result = simulate(scenario, progress=_progress_printer(args.quiet), **_sim_options(args))
@@ -181,18 +179,12 @@ def _cmd_run(args: argparse.Namespace) -> None:
 
 
 def _cmd_serve(args: argparse.Namespace) -> None:
-    try:
-        import uvicorn
-    except ImportError as exc:  # pragma: no cover - uvicorn is a dependency
-        raise DispatchError("uvicorn is not installed", field="serve") from exc
-    from api.main import create_app
-
-    uvicorn.run(create_app(), host=args.host, port=args.port)
+    # The service lives above the library (api/ imports dispatch, never the reverse):
+    # uvicorn loads its application factory by name.
+    uvicorn.run("api.main:create_app", factory=True, host=args.host, port=args.port)
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> None:
-    from dispatch.scenario import load_scenario, shipped_scenarios
-
     for name in shipped_scenarios():
         s = load_scenario(name)
         print(f"{name:20s} {s.n_players} players  {s.description}")

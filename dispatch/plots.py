@@ -7,6 +7,7 @@ notebooks; :func:`save_all` writes every plot that applies as PNG.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
 
@@ -163,8 +164,6 @@ def available_plots(result: Any) -> list[str]:
 
 def render_png(result: Any, kind: str) -> bytes:
     """One plot as PNG bytes."""
-    import io
-
     if kind not in available_plots(result):
         raise ValueError(f"plot {kind!r} does not apply; available: {', '.join(available_plots(result))}")
     ax = PLOTS[kind](result)

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.linalg import gmres, splu
 
 from dispatch.errors import GainError, GraphError
 from dispatch.market.game import Game
@@ -589,8 +590,6 @@ def _solve_laplacian(L: sp.csr_array, rhs: np.ndarray) -> np.ndarray:
     N = L.shape[0]
     ones = np.ones((N, 1))
     bordered = sp.bmat([[L, ones], [ones.T, None]], format="csc")
-    from scipy.sparse.linalg import gmres, splu
-
     full = np.vstack([rhs, np.zeros((1, rhs.shape[1]))])
     if N > 2000:
         # Sparse LU fills in on well-connected random graphs (10⁴ nodes: tens of

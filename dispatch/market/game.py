@@ -21,7 +21,7 @@ import numpy as np
 
 from dispatch.errors import DispatchError
 from dispatch.market.constraints import Box, CoupledRows, demand_balance
-from dispatch.market.cournot import Market, QuadraticCost
+from dispatch.market.cournot import Market, QuadraticCost, monotonicity_constants
 
 __all__ = ["Game", "dispatch_game", "formation_game"]
 
@@ -116,8 +116,6 @@ class Game:
         formula of :func:`dispatch.market.cournot.monotonicity_constants`.
         """
         if self.market is not None:
-            from dispatch.market.cournot import monotonicity_constants
-
             return monotonicity_constants(self.market, None if y is None else np.ravel(y))
         y = self.box.project(self.box.lower if y is None else y)
         jac = self.pseudo_gradient_jacobian(y)
