@@ -21,7 +21,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, Json
 
-from dispatch.control.graph import BUILDERS
+from dispatch.control.builders import BUILDERS
 from dispatch.control.rule import ESTIMATORS
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
 from dispatch.model.table import COLUMN_NAMES, COLUMNS

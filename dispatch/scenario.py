@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.control import graph as graphs
+from dispatch.control.builders import from_spec
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
 from dispatch.errors import DispatchError, GainError, ScenarioError
@@ -264,7 +264,7 @@ class Scenario:
 
     def digraph(self) -> Any:
         """The communication digraph (:class:`dispatch.control.graph.Digraph`), checked."""
-        return graphs.from_spec(self.graph, self.names)
+        return from_spec(self.graph, self.names)
 
     def game(self) -> Any:
         """The aggregative game (:class:`dispatch.market.game.Game`) of this scenario."""

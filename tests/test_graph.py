@@ -13,20 +13,22 @@ from hypothesis import strategies as st
 from scipy.sparse.csgraph import connected_components
 
 from dispatch.control import graph as graph_module
-from dispatch.control.graph import (
-    Digraph,
-    boundary_layer_matrix,
-    boundary_layer_spectrum,
+from dispatch.control.builders import (
     complete,
     default_graph,
     directed_ring,
-    paper_boundary_layer_matrix,
     path,
     random_hamiltonian_cycles,
     ring_plus_skip,
-    transpose_boundary_layer_matrix,
     undirected,
 )
+from dispatch.control.estimator import (
+    boundary_layer_matrix,
+    boundary_layer_spectrum,
+    paper_boundary_layer_matrix,
+    transpose_boundary_layer_matrix,
+)
+from dispatch.control.graph import Digraph
 from dispatch.errors import GraphError
 
 

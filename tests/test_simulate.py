@@ -246,7 +246,7 @@ def test_bad_graphs_get_named_errors(edges, words):
 
 
 def test_graph_of_the_wrong_size_is_refused_by_the_closed_loop():
-    from dispatch.control.graph import ring_plus_skip
+    from dispatch.control.builders import ring_plus_skip
     from dispatch.control.rule import ClosedLoop
 
     loop = build_closed_loop(dispatch.load_scenario("seed"))

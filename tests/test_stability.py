@@ -19,8 +19,9 @@ from random_tables import random_table
 
 import dispatch
 import dispatch.control.graph
+from dispatch.control.builders import directed_ring
+from dispatch.control.estimator import boundary_layer_spectrum
 from dispatch.control.gains import frozen_limit_abscissa
-from dispatch.control.graph import directed_ring
 from dispatch.control.rule import Gains
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.options import TARGET_RATE
@@ -163,7 +164,7 @@ def test_frozen_limit_abscissa_is_the_clipped_spectrum(n, alpha):
     closed = frozen_limit_abscissa(lam, gains)
     brute = _all_clipped_abscissa(loop)
     # The estimator's modes (stable, in t/ε) may be the rightmost when the consensus is fast.
-    bl = dispatch.control.graph.boundary_layer_spectrum(directed_ring(n)).max_real_part / 0.1
+    bl = boundary_layer_spectrum(directed_ring(n)).max_real_part / 0.1
     assert brute == pytest.approx(max(closed, bl), abs=1e-7)
 
 

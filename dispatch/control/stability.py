@@ -22,7 +22,8 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from dispatch.control import graph as graphs
+from dispatch.control.estimator import boundary_layer_spectrum
+from dispatch.control.graph import Digraph
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.options import DENSE_MAX_STATES, MARGIN, MAX_HORIZON_S
 
@@ -251,7 +252,7 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
     StabilityReport
     """
     x_star = loop.equilibrium_state(reference.y, np.atleast_1d(reference.multiplier))
-    digraph = graphs.Digraph.from_matrix(
+    digraph = Digraph.from_matrix(
         sp.csr_array(sp.diags(loop.L.diagonal()) - loop.L), nodes=loop.game.names
     )
     lambda2 = float(digraph.lambda2) if loop.layout.n_players > 1 else 0.0
@@ -261,7 +262,7 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
     ev, conserved, neutral, notes = _spectrum(M, expected)
     abscissa = float(np.max(ev.real)) if ev.size else -math.inf
     if loop.layout.n_players <= DENSE_MAX_STATES // 2:
-        bl = graphs.boundary_layer_spectrum(digraph, loop.gains.estimator)
+        bl = boundary_layer_spectrum(digraph, loop.gains.estimator)
         bl_abscissa = float(bl.max_real_part)
     else:
         bl_abscissa = math.nan
