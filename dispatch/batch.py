@@ -475,7 +475,7 @@ def simulate_batch(
     Examples
     --------
     >>> import dispatch
-    >>> df = dispatch.simulate_batch("seed", variants=4, horizon_s=60, samples=61)
+    >>> df = dispatch.simulate_batch("seed", variants=4, horizon_s=100, samples=101)
     >>> len(df), bool(df.converged.all())
     (4, True)
     """

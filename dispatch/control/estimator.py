@@ -70,6 +70,7 @@ def boundary_layer_matrix(graph: Digraph, estimator: Estimator = "transpose") ->
 
     Examples
     --------
+    >>> from dispatch.control.builders import path
     >>> boundary_layer_matrix(path(2), "paper").toarray().tolist()
     [[-2.0, 1.0, -1.0, 1.0], [1.0, -2.0, 1.0, -1.0], [1.0, -1.0, 0.0, 0.0], [-1.0, 1.0, 0.0, 0.0]]
     """
@@ -95,6 +96,7 @@ def paper_boundary_layer_matrix(graph: Digraph) -> sp.csr_array:
 
     Examples
     --------
+    >>> from dispatch.control.builders import ring_plus_skip
     >>> paper_boundary_layer_matrix(ring_plus_skip(6)).shape
     (12, 12)
     """
@@ -114,6 +116,7 @@ def transpose_boundary_layer_matrix(graph: Digraph) -> sp.csr_array:
 
     Examples
     --------
+    >>> from dispatch.control.builders import path
     >>> g = path(3)  # undirected: L = Lᵀ, so both estimators coincide
     >>> (transpose_boundary_layer_matrix(g) != paper_boundary_layer_matrix(g)).nnz
     0
@@ -140,6 +143,7 @@ class BoundaryLayerSpectrum:
 
     Examples
     --------
+    >>> from dispatch.control.builders import ring_plus_skip
     >>> s = boundary_layer_spectrum(ring_plus_skip(6))
     >>> s.eigenvalues.size, s.stable
     (11, True)
@@ -156,6 +160,7 @@ class BoundaryLayerSpectrum:
 
         Examples
         --------
+        >>> from dispatch.control.builders import path
         >>> boundary_layer_spectrum(path(4)).stable
         True
         """
@@ -167,6 +172,7 @@ class BoundaryLayerSpectrum:
 
         Examples
         --------
+        >>> from dispatch.control.builders import ring_plus_skip
         >>> boundary_layer_spectrum(ring_plus_skip(6), "paper").unstable_eigenvalues.size
         2
         """
@@ -206,6 +212,7 @@ def boundary_layer_spectrum(
 
     Examples
     --------
+    >>> from dispatch.control.builders import ring_plus_skip
     >>> g = ring_plus_skip(6)
     >>> round(boundary_layer_spectrum(g, "paper").max_real_part, 4)
     0.0999

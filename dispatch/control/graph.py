@@ -20,7 +20,7 @@ graph's own node names; split, they would need the class and it them.
 
 Examples
 --------
->>> g = Digraph.from_edges([("a", "b", 1.0), ("b", "a", 1.0)])
+>>> g = Digraph.from_edges([("a", "b", 1.0), ("b", "a", 1.0)], ["a", "b"])
 >>> g.is_balanced, g.lambda2
 (True, 2.0)
 """
@@ -490,6 +490,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import directed_ring
         >>> directed_ring(3).weights.toarray().tolist()
         [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]
         """
@@ -501,6 +502,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import path
         >>> path(3).nodes
         ('0', '1', '2')
         """
@@ -516,6 +518,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import ring_plus_skip
         >>> ring_plus_skip(6).n_nodes
         6
         """
@@ -527,6 +530,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import ring_plus_skip
         >>> ring_plus_skip(6).n_edges
         12
         """
@@ -538,6 +542,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import ring_plus_skip
         >>> ring_plus_skip(4).in_weight.tolist()
         [1.5, 1.5, 1.5, 1.5]
         """
@@ -564,6 +569,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import directed_ring
         >>> directed_ring(3).laplacian.toarray().tolist()
         [[1.0, -1.0, 0.0], [0.0, 1.0, -1.0], [-1.0, 0.0, 1.0]]
         """
@@ -589,6 +595,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import directed_ring
         >>> directed_ring(5).is_balanced
         True
         >>> Digraph.from_edges([(0, 1, 1.0)], 2).is_balanced
@@ -609,6 +616,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import directed_ring
         >>> directed_ring(4).is_strongly_connected
         True
         >>> Digraph.from_edges([(0, 1, 1.0)], 2).is_strongly_connected
@@ -647,6 +655,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import ring_plus_skip
         >>> ring_plus_skip(6).check().n_nodes
         6
         >>> g = Digraph.from_edges([("G1", "G2", 1.5), ("G2", "G1", 2.0)], ["G1", "G2"])
@@ -726,6 +735,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import complete
         >>> round(complete(4).lambda2, 12)
         4.0
         """
@@ -753,6 +763,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import ring_plus_skip
         >>> ev = ring_plus_skip(6).laplacian_eigenvalues()
         >>> bool(abs(ev.imag).max() > 0)
         True
@@ -773,6 +784,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import directed_ring
         >>> directed_ring(3, nodes=["a", "b", "c"]).edges()
         [('a', 'b', 1.0), ('b', 'c', 1.0), ('c', 'a', 1.0)]
         """
@@ -791,6 +803,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import directed_ring
         >>> directed_ring(2, nodes=["a", "b"]).to_dict()
         {'nodes': ['a', 'b'], 'edges': [['a', 'b', 1.0], ['b', 'a', 1.0]]}
         """
@@ -816,6 +829,7 @@ class Digraph:
 
         Examples
         --------
+        >>> from dispatch.control.builders import directed_ring
         >>> directed_ring(2).relabel(["G1", "G2"]).nodes
         ('G1', 'G2')
         >>> directed_ring(2).relabel({"1": "x"}).nodes

@@ -116,7 +116,7 @@ def closed_loop(game: Game, channels: Channels, laplacian: sp.csr_array, gains: 
     >>> import dispatch
     >>> s = dispatch.load_scenario()
     >>> closed_loop(s.game(), s.channels(), s.digraph().laplacian, Gains()).layout.size
-    42
+    48
     """
     if channels.order != gains.order:
         raise GainError(

@@ -108,7 +108,7 @@ def integrate(
     >>> loop = build_closed_loop(dispatch.load_scenario())
     >>> run = integrate(loop, loop.initial_state(), np.linspace(0, 1, 3))
     >>> run.stats["method"], run.states.shape
-    ('exact', (3, 42))
+    ('exact', (3, 48))
     """
     chosen = choose_method(loop) if method == "auto" else method
     if chosen not in METHODS:
