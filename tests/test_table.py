@@ -13,8 +13,10 @@ import pytest
 import dispatch
 from dispatch.errors import TableError
 from dispatch.model.table import (
+    ALL_COLUMN_NAMES,
     COLUMN_NAMES,
     COLUMNS,
+    OPTIONAL_COLUMN_NAMES,
     ExtraColumnsWarning,
     describe_columns,
     read_table,
@@ -319,8 +321,8 @@ def test_a_valid_table_does_not_warn() -> None:
 
 def test_describe_columns_covers_every_column_with_its_unit() -> None:
     doc = describe_columns()
-    assert list(doc.index) == list(COLUMN_NAMES)
-    assert list(doc.columns) == ["unit", "description", "valid range"]
+    assert list(doc.index) == [*COLUMN_NAMES, *OPTIONAL_COLUMN_NAMES]
+    assert list(doc.columns) == ["unit", "description", "valid range", "required", "default"]
     # Units of DESIGN sections 2.1 and 2.4 ("" = dimensionless, "-" = text).
     expected = {
         "name": "-",
@@ -338,6 +340,7 @@ def test_describe_columns_covers_every_column_with_its_unit() -> None:
         "d": "MW",
         "p_min": "MW",
         "p_max": "MW",
+        "S_n": "MVA",
     }
     assert doc["unit"].to_dict() == expected
     assert doc["description"].str.len().min() > 0
@@ -352,6 +355,8 @@ def test_declared_ranges_match_the_checks(raw: pd.DataFrame) -> None:
         if col.lower == -math.inf:
             continue
         frame = raw.copy()
+        if col.name not in frame.columns:  # an optional column: give it to every row
+            frame[col.name] = 100.0
         frame.loc[0, col.name] = col.lower
         if col.lower_strict:
             with pytest.raises(TableError) as exc:
@@ -359,3 +364,64 @@ def test_declared_ranges_match_the_checks(raw: pd.DataFrame) -> None:
             assert_names(exc, "G1", col.name)
         else:
             assert validate_table(frame).loc["G1", col.name] == col.lower
+
+
+# --------------------------------------------------------------------------- #
+# the optional machine base S_n
+
+
+def test_machine_base_is_declared_optional_after_the_published_columns() -> None:
+    (s_n,) = (c for c in COLUMNS if c.name == "S_n")
+    assert s_n.optional and s_n.unit == "MVA"
+    assert "system base" in s_n.default
+    assert s_n.valid_range == "(0, inf)"
+    assert OPTIONAL_COLUMN_NAMES == ("S_n",)
+    # DESIGN section 4's table, in its order, is the required part; S_n comes after it.
+    assert COLUMN_NAMES == (
+        "name", "T_m", "T_e", "K_m", "K_e", "D", "H", "R",
+        "alpha", "beta", "xi", "P0", "d", "p_min", "p_max",
+    )  # fmt: skip
+    assert ALL_COLUMN_NAMES == (*COLUMN_NAMES, "S_n")
+    assert not any(c.optional for c in COLUMNS if c.name != "S_n")
+
+
+def test_table_without_machine_base_has_no_such_column(raw: pd.DataFrame) -> None:
+    table = validate_table(raw)
+    assert "S_n" not in table.columns
+
+
+def test_machine_base_is_kept_validated_and_placed_last(raw: pd.DataFrame) -> None:
+    raw.insert(1, "S_n", ["250", 100, 100, 80.5, 100, 100])  # first, and partly as text
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a declared column: no warning
+        table = validate_table(raw)
+    assert list(table.columns) == [*COLUMN_NAMES, "S_n"]
+    assert table["S_n"].dtype == np.float64
+    assert table["S_n"].tolist() == [250.0, 100.0, 100.0, 80.5, 100.0, 100.0]
+    pd.testing.assert_frame_equal(validate_table(table), table)
+    # Every other column is exactly what the same table without S_n gives.
+    pd.testing.assert_frame_equal(
+        table.drop(columns="S_n"), validate_table(raw.drop(columns="S_n"))
+    )
+
+
+def test_machine_base_from_csv_and_json(raw: pd.DataFrame, tmp_path) -> None:
+    raw["S_n"] = 200.0
+    (tmp_path / "t.csv").write_text(csv_text(raw))
+    records = pd.read_csv(SEED_CSV, comment="#").assign(S_n=200.0).to_dict(orient="records")
+    for source in (tmp_path / "t.csv", records, {"generators": records}):
+        assert read_table(source)["S_n"].tolist() == [200.0] * 6
+
+
+@pytest.mark.parametrize(
+    ("value", "reason"),
+    [(0.0, "> 0"), (-50.0, "> 0"), (math.inf, "not finite"), ("inf", "not finite"),
+     ("abc", "not a number"), (None, "missing"), ("", "missing")],
+)  # fmt: skip
+def test_bad_machine_base_names_row_and_column(raw: pd.DataFrame, value, reason) -> None:
+    raw["S_n"] = 100.0
+    raw["S_n"] = raw["S_n"].astype(object)
+    raw.loc[3, "S_n"] = value
+    with pytest.raises(TableError, match=reason) as exc:
+        validate_table(raw)
+    assert_names(exc, "G4", "S_n")

@@ -52,6 +52,11 @@ class Column:
         Lower bound of the valid range.
     lower_strict : bool
         Whether the lower bound itself is excluded.
+    optional : bool
+        Whether a table may leave the column out (every row then takes
+        :attr:`default`); a column that is present must be valid in every row.
+    default : str
+        For an optional column, what its absence means ("" for a required one).
     """
 
     name: str
@@ -59,6 +64,8 @@ class Column:
     description: str
     lower: float = -math.inf
     lower_strict: bool = False
+    optional: bool = False
+    default: str = ""
 
     @property
     def valid_range(self) -> str:
@@ -88,27 +95,41 @@ COLUMNS: tuple[Column, ...] = (
     Column("d", "MW", "local demand served by the unit"),
     Column("p_min", "MW", "lower output limit"),
     Column("p_max", "MW", "upper output limit"),
-)
-COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
+    # Optional columns follow the published ones.
+    Column(
+        "S_n", "MVA", "machine base on which H, D and R are per unit", 0.0, True,
+        optional=True, default="the system base (the scenario's plant.s_base_mva)",
+    ),
+)  # fmt: skip
+#: The required columns, in the order of the published table (DESIGN section 4).
+COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS if not c.optional)
+#: The optional columns: a validated table carries those the input had, after the others.
+OPTIONAL_COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS if c.optional)
+ALL_COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
 NUMERIC_COLUMNS: tuple[Column, ...] = tuple(c for c in COLUMNS if c.unit != "-")
 
 
 def describe_columns() -> pd.DataFrame:
-    """The table format as a DataFrame: column, unit, meaning and valid range.
+    """The table format as a DataFrame: column, unit, meaning, valid range, default.
 
     Examples
     --------
     >>> from dispatch.model.table import describe_columns
     >>> describe_columns().loc["T_m", "unit"]
     's'
+    >>> doc = describe_columns()
+    >>> bool(doc.loc["S_n", "required"]), doc.loc["S_n", "default"]
+    (False, "the system base (the scenario's plant.s_base_mva)")
     """
     return pd.DataFrame(
         {
             "unit": [c.unit for c in COLUMNS],
             "description": [c.description for c in COLUMNS],
             "valid range": [c.valid_range for c in COLUMNS],
+            "required": [not c.optional for c in COLUMNS],
+            "default": [c.default for c in COLUMNS],
         },
-        index=pd.Index(COLUMN_NAMES, name="column"),
+        index=pd.Index(ALL_COLUMN_NAMES, name="column"),
     )
 
 
@@ -122,14 +143,16 @@ def _row_label(names: pd.Series, pos: int) -> str:
 def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     """Check a generator table against :data:`COLUMNS` and return a clean copy.
 
-    The result has exactly the declared columns, in order, ``name`` as text and
-    every other column as ``float64``; its index is the generator names.
+    The result has the required columns in their declared order, then the
+    optional ones (``S_n``) that ``frame`` has, ``name`` as text and every other
+    column as ``float64``; its index is the generator names.
 
     Parameters
     ----------
     frame : pandas.DataFrame
-        One row per unit with at least the declared columns. Extra columns are
-        dropped with an :class:`ExtraColumnsWarning`.
+        One row per unit with at least the required columns. An optional column,
+        when present, is checked like the others; columns that are not declared
+        are dropped with an :class:`ExtraColumnsWarning`.
 
     Returns
     -------
@@ -161,7 +184,7 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
             f"{', '.join(COLUMN_NAMES)}",
             field=missing[0],
         )
-    extra = [str(c) for c in frame.columns if c not in COLUMN_NAMES]
+    extra = [str(c) for c in frame.columns if c not in ALL_COLUMN_NAMES]
     if extra:
         warnings.warn(
             f"ignoring column(s) not in the generator table format: {', '.join(extra)}",
@@ -195,6 +218,8 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
 
     clean: dict[str, np.ndarray] = {}
     for col in NUMERIC_COLUMNS:
+        if col.optional and col.name not in frame.columns:
+            continue
         values = frame[col.name]
         numeric = pd.to_numeric(values, errors="coerce")
         out = numeric.to_numpy(dtype=float, na_value=np.nan)
@@ -239,7 +264,7 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
             field="p_min",
             generator=names[pos],
         )
-    result = pd.DataFrame(clean, columns=[c.name for c in NUMERIC_COLUMNS])
+    result = pd.DataFrame(clean, columns=[c.name for c in NUMERIC_COLUMNS if c.name in clean])
     result.insert(0, "name", names)
     result.index = pd.Index(names, name="generator")
     return result
