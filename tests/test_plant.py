@@ -11,7 +11,11 @@ import pytest
 
 from dispatch.errors import ModelError
 from dispatch.model.plant import (
+    BASE_PARAMETERS,
+    FAMILY_SPECS,
     PLANT_FAMILIES,
+    PLANT_PARAMETERS,
+    TABLE_PARAMETERS,
     Plant,
     PlantBatch,
     build_plant,
@@ -312,3 +316,260 @@ def test_batch_shapes_on_a_large_table(seed):
 def test_batch_without_name_column(seed):
     batch = plant_matrices(seed.drop(columns="name"))
     assert batch.names is None
+
+
+# --------------------------------------------------------------------------- #
+# One place for each family: the per-row plant is unit i of the batch
+# --------------------------------------------------------------------------- #
+
+
+@pytest.mark.parametrize(
+    ("family", "options"),
+    [("turbine-governor", {}), ("reheat", {"F_hp": 0.2, "T_rh": 9.0}), ("hydro", {"T_w": 1.5})],
+)
+def test_per_row_plant_is_the_batch_unit_exactly(seed, family, options):
+    batch = plant_matrices(seed, family=family, **options)
+    for i, row in enumerate(_rows(seed)):
+        p = build_plant(family, row, **options)
+        for mine, theirs in [
+            (p.A, batch.A[i]),
+            (p.B, batch.B[i]),
+            (p.E, batch.E[i]),
+            (p.C, batch.C[i]),
+            (p.x0, batch.x0[i]),
+        ]:
+            np.testing.assert_array_equal(mine, theirs)
+        assert p.u0 == batch.u0[i]
+        assert (p.name, p.family, p.state_names) == (row["name"], family, batch.state_names)
+        q = batch.plant(i)
+        np.testing.assert_array_equal(np.asarray(q.sys.A), np.asarray(p.sys.A))
+        assert q.name == p.name and q.sys.state_labels == p.sys.state_labels
+
+
+def test_seed_matrices_are_design_equations_bit_for_bit(seed):
+    """Without S_n the matrices are DESIGN 2.1's expressions, evaluated as written."""
+    b = plant_matrices(seed)
+    for i, row in enumerate(_rows(seed)):
+        Tm, Te, Km, Ke, D, H, R = (
+            float(row[k]) for k in ("T_m", "T_e", "K_m", "K_e", "D", "H", "R")
+        )
+        droop = Ke * S_BASE / (R * W0)
+        swing = W0 / (2.0 * H * S_BASE)
+        A = np.array(
+            [[-1.0 / Tm, Km / Tm, 0.0], [0.0, -1.0 / Te, -droop / Te], [swing, 0.0, -D / (2.0 * H)]]
+        )
+        np.testing.assert_array_equal(b.A[i], A)
+        np.testing.assert_array_equal(b.E[i], [0.0, 0.0, -swing])
+        np.testing.assert_array_equal(b.x0[i], [row.P0, row.P0 / Km, 0.0])
+
+
+@pytest.mark.parametrize("family", sorted(PLANT_FAMILIES))
+def test_machine_base_equal_to_system_base_changes_nothing_bit_for_bit(seed, family):
+    without = plant_matrices(seed, family=family, s_base_mva=120.0)
+    with_sn = plant_matrices(seed.assign(S_n=120.0), family=family, s_base_mva=120.0)
+    for k in ("A", "B", "E", "C", "x0", "u0"):
+        np.testing.assert_array_equal(getattr(with_sn, k), getattr(without, k), err_msg=k)
+
+
+# --------------------------------------------------------------------------- #
+# Machine bases (DESIGN 8.1): H, D, R per unit on S_n
+# --------------------------------------------------------------------------- #
+
+
+def test_machine_base_scales_swing_and_droop_by_hand(seed):
+    # G1 (T_e=0.1, K_e=1, D=5, H=4, R=0.05) on a 250 MVA machine base, S_base = 100:
+    # H_sys = 4·2.5 = 10 s, D_sys = 12.5, 1/R_sys = 2.5/0.05 = 50, so
+    # w0/(2 H_sys S_base) = 100π/2000 = π/20, D_sys/(2 H_sys) = 5/8 (unchanged),
+    # K_e S_base/(R_sys w0 T_e) = 100·50/(100π·0.1) = 500/π.
+    row = seed.iloc[0].copy()
+    row["S_n"] = 250.0
+    p = turbine_governor(row)
+    assert p.A[2, 0] == pytest.approx(np.pi / 20, rel=1e-14)
+    assert p.E[2] == pytest.approx(-np.pi / 20, rel=1e-14)
+    assert p.A[2, 2] == pytest.approx(-5 / 8, rel=1e-14)
+    assert p.A[1, 2] == pytest.approx(-500 / np.pi, rel=1e-14)
+    # The rest of the model does not depend on the base.
+    base = turbine_governor(seed.iloc[0])
+    np.testing.assert_array_equal(p.A[:2, :2], base.A[:2, :2])
+    np.testing.assert_array_equal(p.B, base.B)
+    np.testing.assert_array_equal(p.x0, base.x0)
+
+
+@pytest.mark.parametrize("family", sorted(PLANT_FAMILIES))
+def test_steady_speed_deviation_on_a_machine_base(seed, family):
+    # Hand derivation: at rest with u fixed, P = K_m (u − K_e S_n ω/(R w0)) and
+    # D S_n ω/w0 = P − d (H, D, R on S_n), hence
+    #     ω = w0 (K_m u − d) / (S_n (D + K_m K_e / R)),
+    # the textbook Δω/w0 = −ΔP/(S_n (D + 1/R)) for K_m = K_e = 1.
+    s_n = np.array([250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+    table = seed.assign(S_n=s_n)
+    b = plant_matrices(table, family=family)
+    for i, row in enumerate(_rows(table)):
+        u = row.P0 / row.K_m
+        x = np.linalg.solve(b.A[i], -(b.B[i] * u + b.E[i] * row.d))
+        omega = W0 * (row.K_m * u - row.d) / (row.S_n * (row.D + row.K_m * row.K_e / row.R))
+        # A 3×3 or 4×4 solve with entries up to ~1e2: a few ulps of |ω|.
+        assert x[-1] == pytest.approx(omega, rel=1e-12, abs=1e-15)
+        assert b.C[i] @ x == pytest.approx(row.d + row.D * row.S_n * x[-1] / W0, rel=1e-12)
+
+
+def test_machine_base_equals_hand_converted_data(seed):
+    # Data on S_n, or the same data converted to S_base by hand (H·S_n/S_base,
+    # D·S_n/S_base, R·S_base/S_n): the same plant.
+    s_n = np.array([250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+    ratio = s_n / S_BASE
+    on_machine = plant_matrices(seed.assign(S_n=s_n), family="reheat")
+    converted = seed.assign(H=seed.H * ratio, D=seed.D * ratio, R=seed.R / ratio)
+    on_system = plant_matrices(converted, family="reheat")
+    np.testing.assert_allclose(on_machine.A, on_system.A, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(on_machine.E, on_system.E, rtol=1e-14, atol=0)
+
+
+def test_machine_base_in_a_row_and_in_a_table_agree(seed):
+    table = seed.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+    b = plant_matrices(table, family="hydro")
+    for i, row in enumerate(_rows(table)):
+        np.testing.assert_array_equal(hydro_turbine(row).A, b.A[i])
+
+
+@pytest.mark.parametrize("value", [0.0, -100.0, np.inf, np.nan])
+def test_bad_machine_base_refused(seed, value):
+    table = seed.assign(S_n=100.0)
+    table.loc[3, "S_n"] = value
+    with pytest.raises(ModelError) as info:
+        plant_matrices(table)
+    assert info.value.field == "S_n" and info.value.generator == "G4"
+    assert "S_n" in str(info.value)
+    row = table.iloc[3]
+    with pytest.raises(ModelError) as info:
+        turbine_governor(row)
+    assert info.value.field == "S_n" and info.value.generator == "G4"
+
+
+# --------------------------------------------------------------------------- #
+# Declarations
+# --------------------------------------------------------------------------- #
+
+
+def test_table_parameters_are_the_table_declaration():
+    from dispatch.model.table import COLUMNS
+
+    declared = {c.name: c for c in COLUMNS}
+    assert set(TABLE_PARAMETERS) == {*PLANT_PARAMETERS, "S_n"}
+    for name, param in TABLE_PARAMETERS.items():
+        col = declared[name]
+        assert (param.unit, param.description, param.lower, param.lower_strict) == (
+            col.unit,
+            col.description,
+            col.lower,
+            col.lower_strict,
+        )
+
+
+def test_per_row_defaults_are_the_declared_ones():
+    import inspect
+
+    for family, builder in PLANT_FAMILIES.items():
+        spec = FAMILY_SPECS[family]
+        sig = inspect.signature(builder).parameters
+        assert [o.name for o in spec.options] == list(sig)[3:]
+        for opt in spec.options:
+            assert sig[opt.name].default == opt.default
+        assert sig["s_base_mva"].default == BASE_PARAMETERS["s_base_mva"].default
+        assert sig["w0_rad_s"].default == BASE_PARAMETERS["w0_rad_s"].default
+
+
+@pytest.mark.parametrize(
+    ("family", "option", "good", "bad"),
+    [
+        ("reheat", "F_hp", [0.0, 1.0], [-1e-12, 1.0 + 1e-12, np.nan]),
+        ("reheat", "T_rh", [1e-3], [0.0, -1.0, np.inf]),
+        ("hydro", "T_w", [1e-3], [0.0, -2.0]),
+    ],
+)
+def test_declared_option_ranges_are_enforced_at_the_bounds(seed, family, option, good, bad):
+    for value in good:
+        plant_matrices(seed, family=family, **{option: value})
+        build_plant(family, seed.iloc[0], **{option: value})
+    for value in bad:
+        for build in (
+            lambda v: plant_matrices(seed, family=family, **{option: v}),
+            lambda v: build_plant(family, seed.iloc[0], **{option: v}),
+        ):
+            with pytest.raises(ModelError, match=option) as info:
+                build(value)
+            assert info.value.field == f"plant.{option}"
+
+
+def test_option_of_another_family_refused_per_row(seed):
+    with pytest.raises(ModelError, match="do not apply") as info:
+        build_plant("hydro", seed.iloc[0], F_hp=0.3)
+    assert info.value.field == "plant.options"
+    assert "T_w" in str(info.value)  # says what the family does take
+
+
+def test_bases_refused_with_their_field(seed):
+    for field, value in (("s_base_mva", 0.0), ("w0_rad_s", -1.0), ("s_base_mva", np.nan)):
+        with pytest.raises(ModelError) as info:
+            plant_matrices(seed, **{field: value})
+        assert info.value.field == field
+        with pytest.raises(ModelError) as info:
+            build_plant("turbine-governor", seed.iloc[0], **{field: value})
+        assert info.value.field == field
+
+
+def test_non_numeric_value_named_with_its_unit(seed):
+    table = seed.astype(object)
+    table.loc[4, "H"] = "four"
+    with pytest.raises(ModelError, match="must be a number, got 'four'") as info:
+        plant_matrices(table)
+    assert (info.value.field, info.value.generator) == ("H", "G5")
+    row = dict(seed.iloc[1])
+    row["T_e"] = None
+    with pytest.raises(ModelError, match="must be a number, got None") as info:
+        turbine_governor(row)
+    assert (info.value.field, info.value.generator) == ("T_e", "G2")
+
+
+def test_batch_error_counts_the_affected_units(seed):
+    table = seed.copy()
+    table.loc[[1, 3], "R"] = 0.0
+    with pytest.raises(ModelError, match=r"2 units affected") as info:
+        plant_matrices(table)
+    assert (info.value.field, info.value.generator) == ("R", "G2")
+
+
+def test_missing_column_refused_in_batch(seed):
+    with pytest.raises(ModelError, match="missing plant parameter") as info:
+        plant_matrices(seed.drop(columns=["H", "d"]))
+    assert info.value.field == "H"
+    assert "'d'" in str(info.value)
+
+
+# --------------------------------------------------------------------------- #
+# python-control is loaded only by the per-row objects
+# --------------------------------------------------------------------------- #
+
+
+def test_batched_path_does_not_load_python_control(seed, tmp_path):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import pandas as pd\n"
+        "import api.main\n"
+        "import dispatch\n"
+        "from dispatch.model.agent import wrap_batch, wrap_table\n"
+        "from dispatch.model.plant import plant_matrices\n"
+        f"t = pd.read_csv({str(tmp_path / 't.csv')!r})\n"
+        "wrap_batch(plant_matrices(t))\n"
+        "wrap_table(dispatch.load_scenario().generators)\n"
+        "assert 'control' not in sys.modules, 'python-control was loaded'\n"
+        "from dispatch.model.plant import turbine_governor\n"
+        "turbine_governor(t.iloc[0])\n"
+        "assert 'control' in sys.modules\n"
+    )
+    seed.to_csv(tmp_path / "t.csv", index=False)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr

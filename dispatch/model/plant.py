@@ -1,7 +1,8 @@
-"""Generator models as python-control state-space systems.
+"""Generator models: the plant families, each declared and written once.
 
-Each *plant family* turns one row of the generator table (a mapping with the keys
-``T_m, T_e, K_m, K_e, D, H, R, P0, d``) into a linear state-space model
+Each *plant family* turns the rows of the generator table (the columns
+``T_m, T_e, K_m, K_e, D, H, R, P0, d`` and, optionally, the machine base
+``S_n``) into linear state-space models
 
 .. math::
 
@@ -21,8 +22,26 @@ Three families are provided:
     A hydro unit with the classic non-minimum-phase penstock (Kundur 1994,
     Sec. 9.1); it exists to show that :func:`dispatch.model.agent.wrap` refuses it.
 
-For large tables, :func:`plant_matrices` builds the matrices of every unit at once
-with numpy broadcasting instead of one python-control object per unit.
+One place for each family
+-------------------------
+A family is a :class:`FamilySpec` in :data:`FAMILY_SPECS`: its state names, its
+own options declared as :class:`Parameter` (unit, default, valid range, in the
+manner of ANDES's ``TGOV1``) and one function that writes its equations for a
+whole stack of units with numpy broadcasting. The table columns it reads are
+declared once, in :data:`dispatch.model.table.COLUMNS` (unit, meaning, valid
+range), and checked from that declaration. :func:`plant_matrices` evaluates the
+equations for every unit of a table at once (a :class:`PlantBatch`); the per-row
+builders (:func:`build_plant` and the functions of :data:`PLANT_FAMILIES`) build a
+batch of one and hand its unit out as a :class:`Plant` holding a python-control
+system. python-control is imported only then: the batched path never needs it.
+
+Machine bases
+-------------
+``H``, ``D`` and ``R`` are per unit on the unit's machine base ``S_n`` (MVA, the
+optional table column; absent, ``S_n = S_base``). The equations of DESIGN 2.1 are
+written on the system base ``S_base``, so the three are converted first
+(:func:`to_system_base`): ``H_sys = H·S_n/S_base``, ``D_sys = D·S_n/S_base`` and
+``1/R_sys = (1/R)·S_n/S_base``.
 
 References
 ----------
@@ -30,43 +49,483 @@ References
    large-scale power systems", Automatica 36 (2000).
 .. [2] P. Kundur, *Power System Stability and Control*, McGraw-Hill, 1994,
    Ch. 9: Sec. 9.1 (hydraulic turbines, the penstock model) and Sec. 9.2
-   (steam turbines, the tandem-compound single-reheat model).
+   (steam turbines, the tandem-compound single-reheat model); Sec. 11.1
+   (per-unit systems and the change of base).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from functools import cached_property
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 import pandas as pd
 
 from dispatch.errors import ModelError
+from dispatch.model.table import COLUMNS
+
+if TYPE_CHECKING:
+    import control
 
 __all__ = [
+    "BASE_PARAMETERS",
+    "FAMILY_SPECS",
+    "MACHINE_BASE",
     "PLANT_FAMILIES",
     "PLANT_PARAMETERS",
+    "TABLE_PARAMETERS",
+    "FamilyInputs",
+    "FamilySpec",
+    "Parameter",
     "Plant",
     "PlantBatch",
     "build_plant",
     "hydro_turbine",
+    "plant_columns",
     "plant_matrices",
     "reheat_turbine",
+    "to_system_base",
     "turbine_governor",
 ]
+
+
+# --------------------------------------------------------------------------- #
+# Declared parameters
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One declared parameter of a plant: unit, meaning, default and valid range.
+
+    Attributes
+    ----------
+    name : str
+        Column or option name.
+    unit : str
+        Physical unit (``""`` for dimensionless).
+    description : str
+        What the value means.
+    default : float or None
+        Value when the caller gives none; ``None`` for a table column, which
+        every row must carry (the machine base ``S_n`` documents its own default).
+    lower, upper : float
+        Bounds of the valid range.
+    lower_strict : bool
+        Whether ``lower`` itself is excluded (``upper`` is always included).
+    kind : str
+        ``"plant parameter"`` (a table column) or ``"plant option"``, for messages.
+    field : str or None
+        The field named in errors; defaults to ``name``.
+
+    Examples
+    --------
+    >>> FAMILY_SPECS["reheat"].option("F_hp")
+    Parameter(name='F_hp', unit='', description='high-pressure fraction of the turbine power', default=0.3, lower=0.0, upper=1.0, lower_strict=False, kind='plant option', field='plant.F_hp')
+    >>> FAMILY_SPECS["reheat"].option("F_hp").valid_range
+    '[0, 1]'
+    """
+
+    name: str
+    unit: str
+    description: str
+    default: float | None = None
+    lower: float = -math.inf
+    upper: float = math.inf
+    lower_strict: bool = False
+    kind: str = "plant parameter"
+    field: str | None = None
+
+    @property
+    def valid_range(self) -> str:
+        """The valid range in interval notation."""
+        if self.lower == -math.inf and self.upper == math.inf:
+            return "any finite number"
+        bracket = "(" if self.lower_strict or self.lower == -math.inf else "["
+        upper = "inf)" if self.upper == math.inf else f"{self.upper:g}]"
+        return f"{bracket}{self.lower:g}, {upper}"
+
+    @property
+    def requirement(self) -> str:
+        """The range as words for a message: ``positive``, ``in [0, 1]``, …"""
+        if self.upper == math.inf and self.lower == 0.0:
+            return "positive" if self.lower_strict else "non-negative"
+        if self.lower == -math.inf and self.upper == math.inf:
+            return "finite"
+        return f"in {self.valid_range}"
+
+    def invalid(self, values: np.ndarray) -> np.ndarray:
+        """Mask of the values that are not finite or lie outside the range."""
+        with np.errstate(invalid="ignore"):
+            low = values <= self.lower if self.lower_strict else values < self.lower
+            return ~np.isfinite(values) | low | (values > self.upper)
+
+    def check(self, values: np.ndarray, names: Sequence[str] | None = None) -> None:
+        """Raise :class:`ModelError` for the first invalid value, naming its generator.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> TABLE_PARAMETERS["H"].check(np.array([4.0, 0.0, -1.0]), ("G1", "G2", "G3"))
+        Traceback (most recent call last):
+        ...
+        dispatch.errors.ModelError: generator 'G2', field 'H': plant parameter 'H' (inertia constant) must be positive, got 0.0 (2 units affected)
+        """
+        bad = self.invalid(values)
+        if not bad.any():
+            return
+        i = int(np.flatnonzero(bad)[0])
+        value = float(values[i])
+        need = "finite" if not math.isfinite(value) else self.requirement
+        count = int(bad.sum())
+        affected = f" ({count} units affected)" if count > 1 else ""
+        raise ModelError(
+            f"{self.kind} {self.name!r} ({self.description}) must be {need}, "
+            f"got {value!r}{affected}",
+            field=self.field or self.name,
+            generator=_label(names, i),
+        )
+
+
+def _column_parameter(name: str) -> Parameter:
+    """A table column as a plant parameter: its unit, meaning and range as declared."""
+    col = next(c for c in COLUMNS if c.name == name)
+    return Parameter(
+        name=col.name,
+        unit=col.unit,
+        description=col.description,
+        lower=col.lower,
+        lower_strict=col.lower_strict,
+    )
+
+
+#: Name of the optional machine-base column (MVA); absent, the system base.
+MACHINE_BASE = "S_n"
 
 #: Table columns every plant family reads (MW and seconds, see DESIGN 2.1).
 PLANT_PARAMETERS: tuple[str, ...] = ("T_m", "T_e", "K_m", "K_e", "D", "H", "R", "P0", "d")
 
-# Parameters that appear in a denominator (or, for K_m, in X_e(0) = P0/K_m); a
-# zero or negative value would give a meaningless or singular model.
-_POSITIVE: tuple[str, ...] = ("T_m", "T_e", "K_m", "H", "R")
+#: The table columns a plant reads, with the declaration of
+#: :data:`dispatch.model.table.COLUMNS`: the nine of :data:`PLANT_PARAMETERS`, then
+#: the optional machine base.
+TABLE_PARAMETERS: dict[str, Parameter] = {
+    name: _column_parameter(name) for name in (*PLANT_PARAMETERS, MACHINE_BASE)
+}
 
 _DEFAULT_S_BASE = 100.0
 _DEFAULT_W0 = 2.0 * np.pi * 50.0
+
+#: The power base and synchronous speed that every family takes.
+BASE_PARAMETERS: dict[str, Parameter] = {
+    "s_base_mva": Parameter(
+        "s_base_mva", "MVA", "system power base", _DEFAULT_S_BASE, 0.0, lower_strict=True,
+        kind="plant option",
+    ),
+    "w0_rad_s": Parameter(
+        "w0_rad_s", "rad/s", "synchronous speed", _DEFAULT_W0, 0.0, lower_strict=True,
+        kind="plant option",
+    ),
+}  # fmt: skip
+
+
+def _label(names: Sequence[str] | None, i: int) -> str | None:
+    return None if names is None else str(names[i])
+
+
+def to_system_base(
+    H: np.ndarray,
+    D: np.ndarray,
+    R: np.ndarray,
+    s_n_mva: np.ndarray | None,
+    s_base_mva: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inertia, damping and droop converted from the machine base to the system base.
+
+    The swing equation of a unit, per unit on its own base ``S_n``, is
+
+    .. math::
+
+        2 H\\,\\dot\\omega = -D\\,\\omega + w_0\\,(P - d)/S_n .
+
+    Multiplying by ``S_n/S_base`` gives DESIGN 2.1's swing equation on the system
+    base, ``2 H_sys ω̇ = −D_sys ω + w0 (P − d)/S_base``, with
+
+    .. math::
+
+        H_{sys} = H\\,S_n/S_{base}, \\qquad D_{sys} = D\\,S_n/S_{base} .
+
+    A droop ``R`` per unit on ``S_n`` moves the set-point by ``(1/R)·(ω/w0)``
+    per unit of ``S_n``, that is ``S_n ω/(R w0)`` MW; DESIGN 2.1's governor term
+    ``K_e S_base ω/(R_sys w0)`` is the same when
+
+    .. math::
+
+        1/R_{sys} = (1/R)\\,S_n/S_{base}, \\qquad R_{sys} = R\\,S_{base}/S_n .
+
+    So ``D/(2H)`` (the swing pole, also a zero of the plant) does not depend on
+    the base, the swing coefficient is ``w0/(2 H_sys S_base) = w0/(2 H S_n)`` and
+    the droop gain ``K_e S_base/(R_sys w0) = K_e S_n/(R w0)``. With
+    ``S_n = S_base`` the ratio is exactly 1, and so are the results, bit for bit.
+
+    Parameters
+    ----------
+    H : numpy.ndarray
+        Inertia constants (s, on ``S_n``).
+    D : numpy.ndarray
+        Damping constants (pu on ``S_n``).
+    R : numpy.ndarray
+        Speed-droop constants (pu on ``S_n``).
+    s_n_mva : numpy.ndarray or None
+        Machine bases (MVA); ``None`` means ``S_n = S_base`` for every unit.
+    s_base_mva : float
+        System base (MVA).
+
+    Returns
+    -------
+    H_sys, D_sys, R_sys : numpy.ndarray
+        The same constants on the system base.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> H, D, R = to_system_base(np.array([4.0]), np.array([5.0]), np.array([0.05]),
+    ...                          np.array([250.0]), 100.0)
+    >>> float(H[0]), float(D[0]), float(R[0])
+    (10.0, 12.5, 0.02)
+    """
+    if s_n_mva is None:
+        return H, D, R
+    ratio = s_n_mva / s_base_mva  # exactly 1.0 where S_n = S_base
+    return H * ratio, D * ratio, R / ratio
+
+
+# --------------------------------------------------------------------------- #
+# The families: equations written once, for a stack of units
+# --------------------------------------------------------------------------- #
+
+
+@dataclass(frozen=True)
+class FamilyInputs:
+    """What a family's equations see: ``(N,)`` arrays on the system base.
+
+    Attributes
+    ----------
+    T_m, T_e, K_m, K_e, P0 : numpy.ndarray
+        The table columns.
+    H, D, R : numpy.ndarray
+        Inertia, damping and droop on the system base (:func:`to_system_base`).
+    s_base_mva, w0_rad_s : float
+        System base (MVA) and synchronous speed (rad/s).
+    options : mapping of str to float
+        The family's options, defaults filled in.
+    """
+
+    T_m: np.ndarray
+    T_e: np.ndarray
+    K_m: np.ndarray
+    K_e: np.ndarray
+    D: np.ndarray
+    H: np.ndarray
+    R: np.ndarray
+    P0: np.ndarray
+    s_base_mva: float
+    w0_rad_s: float
+    options: Mapping[str, float]
+
+    @property
+    def n(self) -> int:
+        """Number of units."""
+        return int(self.T_m.shape[0])
+
+    @cached_property
+    def droop(self) -> np.ndarray:
+        """``K_e S_base/(R w0)``: the governor's MW of set-point per rad/s of speed."""
+        return self.K_e * self.s_base_mva / (self.R * self.w0_rad_s)
+
+    @cached_property
+    def swing(self) -> np.ndarray:
+        """``w0/(2 H S_base)``: the speed's acceleration per MW of imbalance."""
+        return self.w0_rad_s / (2.0 * self.H * self.s_base_mva)
+
+    @cached_property
+    def damping(self) -> np.ndarray:
+        """``D/(2H)``: the swing equation's own decay rate (1/s)."""
+        return self.D / (2.0 * self.H)
+
+    @cached_property
+    def X_e0(self) -> np.ndarray:
+        """Rest valve position ``P0/K_m``, also the rest load reference ``u(0)``."""
+        return self.P0 / self.K_m
+
+    def matrix(self, rows: Sequence[Sequence[Any]]) -> np.ndarray:
+        """Stack a matrix written entry by entry (scalars or ``(N,)`` arrays) to ``(N, r, c)``."""
+        return np.stack([self.vector(row) for row in rows], axis=1)
+
+    def vector(self, entries: Sequence[Any]) -> np.ndarray:
+        """Stack a vector written entry by entry to ``(N, k)``."""
+        n = self.n
+        return np.stack(
+            [np.broadcast_to(np.asarray(e, dtype=float), (n,)) for e in entries], axis=-1
+        )
+
+
+#: ``(A, B, E, C, x0)`` of a stack of units: ``(N, n, n)`` then four ``(N, n)``.
+Matrices = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _turbine_governor_equations(p: FamilyInputs) -> Matrices:
+    """DESIGN 2.1, states ``(P, X_e, omega)``; see :func:`turbine_governor`."""
+    A = p.matrix(
+        [
+            [-1.0 / p.T_m, p.K_m / p.T_m, 0.0],
+            [0.0, -1.0 / p.T_e, -p.droop / p.T_e],
+            [p.swing, 0.0, -p.damping],
+        ]
+    )
+    B = p.vector([0.0, 1.0 / p.T_e, 0.0])
+    E = p.vector([0.0, 0.0, -p.swing])
+    C = p.vector([1.0, 0.0, 0.0])
+    x0 = p.vector([p.P0, p.X_e0, 0.0])
+    return A, B, E, C, x0
+
+
+def _reheat_equations(p: FamilyInputs) -> Matrices:
+    """Kundur's single-reheat unit, states ``(P_ch, P_rh, X_e, omega)``; see :func:`reheat_turbine`."""
+    F_hp, T_rh = p.options["F_hp"], p.options["T_rh"]
+    swing = p.swing
+    A = p.matrix(
+        [
+            [-1.0 / p.T_m, 0.0, p.K_m / p.T_m, 0.0],
+            [1.0 / T_rh, -1.0 / T_rh, 0.0, 0.0],
+            [0.0, 0.0, -1.0 / p.T_e, -p.droop / p.T_e],
+            # The swing equation sees the total power P = F_hp P_ch + (1 - F_hp) P_rh.
+            [swing * F_hp, swing * (1.0 - F_hp), 0.0, -p.damping],
+        ]
+    )
+    B = p.vector([0.0, 0.0, 1.0 / p.T_e, 0.0])
+    E = p.vector([0.0, 0.0, 0.0, -swing])
+    C = p.vector([F_hp, 1.0 - F_hp, 0.0, 0.0])
+    x0 = p.vector([p.P0, p.P0, p.X_e0, 0.0])
+    return A, B, E, C, x0
+
+
+def _hydro_equations(p: FamilyInputs) -> Matrices:
+    """The penstock of Kundur Sec. 9.1, states ``(P, X_e, omega)``; see :func:`hydro_turbine`."""
+    T_w = p.options["T_w"]
+    droop, Km, Te = p.droop, p.K_m, p.T_e  # X_e loses droop·ω / T_e per second
+    A = p.matrix(
+        [
+            [-2.0 / T_w, 2.0 * Km * (1.0 / T_w + 1.0 / Te), 2.0 * Km * droop / Te],
+            [0.0, -1.0 / Te, -droop / Te],
+            [p.swing, 0.0, -p.damping],
+        ]
+    )
+    B = p.vector([-2.0 * Km / Te, 1.0 / Te, 0.0])
+    E = p.vector([0.0, 0.0, -p.swing])
+    C = p.vector([1.0, 0.0, 0.0])
+    x0 = p.vector([p.P0, p.X_e0, 0.0])
+    return A, B, E, C, x0
+
+
+@dataclass(frozen=True)
+class FamilySpec:
+    """A plant family: its states, its declared options and its equations.
+
+    Attributes
+    ----------
+    name : str
+        The family's name (the scenario's ``plant.model``).
+    states : tuple of str
+        State names, in order.
+    options : tuple of Parameter
+        The family's own options, with defaults and valid ranges.
+    equations : callable
+        ``equations(FamilyInputs) -> (A, B, E, C, x0)`` for a stack of units.
+
+    Examples
+    --------
+    >>> spec = FAMILY_SPECS["hydro"]
+    >>> spec.states, [o.name for o in spec.options], spec.option("T_w").default
+    (('P', 'X_e', 'omega'), ['T_w'], 2.0)
+    """
+
+    name: str
+    states: tuple[str, ...]
+    options: tuple[Parameter, ...]
+    equations: Callable[[FamilyInputs], Matrices]
+
+    def option(self, name: str) -> Parameter:
+        """The declared option ``name`` (:class:`KeyError` if the family has none)."""
+        for opt in self.options:
+            if opt.name == name:
+                return opt
+        raise KeyError(name)
+
+    def resolve(self, options: Mapping[str, Any]) -> dict[str, float]:
+        """The family's options with defaults filled in, checked against the declaration."""
+        known = {o.name for o in self.options}
+        extra = sorted(set(options) - known)
+        if extra:
+            takes = ", ".join(sorted(known)) if known else "none"
+            raise ModelError(
+                f"option(s) {', '.join(extra)} do not apply to the {self.name!r} family "
+                f"(its options: {takes})",
+                field="plant.options",
+            )
+        resolved: dict[str, float] = {}
+        for opt in self.options:
+            raw = options.get(opt.name, opt.default)
+            resolved[opt.name] = _scalar(opt, raw)
+        return resolved
+
+
+def _scalar(param: Parameter, raw: Any) -> float:
+    """One checked option value."""
+    try:
+        value = float(raw)
+    except (TypeError, ValueError):
+        raise ModelError(
+            f"{param.kind} {param.name!r} ({param.description}) must be a number, got {raw!r}",
+            field=param.field or param.name,
+        ) from None
+    param.check(np.array([value]))
+    return value
+
+
+#: The plant families, by name.
+FAMILY_SPECS: dict[str, FamilySpec] = {
+    "turbine-governor": FamilySpec(
+        "turbine-governor", ("P", "X_e", "omega"), (), _turbine_governor_equations
+    ),
+    "reheat": FamilySpec(
+        "reheat",
+        ("P_ch", "P_rh", "X_e", "omega"),
+        (
+            Parameter("F_hp", "", "high-pressure fraction of the turbine power", 0.3, 0.0, 1.0,
+                      kind="plant option", field="plant.F_hp"),
+            Parameter("T_rh", "s", "reheater time constant", 7.0, 0.0, lower_strict=True,
+                      kind="plant option", field="plant.T_rh"),
+        ),
+        _reheat_equations,
+    ),
+    "hydro": FamilySpec(
+        "hydro",
+        ("P", "X_e", "omega"),
+        (
+            Parameter("T_w", "s", "water starting time at full load", 2.0, 0.0, lower_strict=True,
+                      kind="plant option", field="plant.T_w"),
+        ),
+        _hydro_equations,
+    ),
+}  # fmt: skip
+
+
+# --------------------------------------------------------------------------- #
+# Models
+# --------------------------------------------------------------------------- #
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:
@@ -74,6 +533,13 @@ def _frozen(array: np.ndarray) -> np.ndarray:
     out = np.array(array, dtype=float)
     out.setflags(write=False)
     return out
+
+
+def _python_control() -> Any:
+    """The python-control package, loaded on first use of a per-row :class:`Plant`."""
+    import control  # noqa: PLC0415, RUF100  (heavy optional import: only per-row plants use it)
+
+    return control
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,6 +563,8 @@ class Plant:
     -----
     ``eq=False``: the fields hold numpy arrays, for which the automatic
     field-by-field ``==`` would be ambiguous; plants compare by identity.
+    A family's plant is unit ``i`` of a :class:`PlantBatch`
+    (:meth:`PlantBatch.plant`).
 
     Examples
     --------
@@ -228,10 +696,115 @@ class PlantBatch:
     def __len__(self) -> int:
         return int(self.A.shape[0])
 
+    def plant(self, i: int = 0) -> Plant:
+        """Unit ``i`` as a :class:`Plant` (a python-control system, loaded on first use).
+
+        Parameters
+        ----------
+        i : int, default 0
+            Position of the unit in the batch.
+
+        Returns
+        -------
+        Plant
+
+        Examples
+        --------
+        >>> import pandas as pd
+        >>> t = pd.DataFrame([dict(name=f"G{k}", T_m=0.35, T_e=0.1, K_m=1, K_e=1,
+        ...                        D=5, H=4, R=0.05, P0=30, d=30) for k in (1, 2)])
+        >>> p = plant_matrices(t).plant(1)
+        >>> p.name, p.sys.input_labels, p.sys.output_labels
+        ('G2', ['u', 'd'], ['P'])
+        """
+        control = _python_control()
+        name = _label(self.names, i)
+        sys = control.ss(
+            self.A[i],
+            np.column_stack([self.B[i], self.E[i]]),
+            self.C[i][None, :],
+            np.zeros((1, 2)),
+            states=list(self.state_names),
+            inputs=["u", "d"],
+            outputs=["P"],
+            **({"name": name} if name is not None else {}),
+        )
+        return Plant(sys=sys, x0=_frozen(self.x0[i]), u0=float(self.u0[i]), family=self.family,
+                     name=name)  # fmt: skip
+
 
 # --------------------------------------------------------------------------- #
-# Parameter handling
+# Reading the parameters: one route for a table and for a row
 # --------------------------------------------------------------------------- #
+
+
+def plant_columns(columns: Iterable[Any]) -> tuple[str, ...]:
+    """The table columns a plant reads, of those given: the nine, then ``S_n`` if present.
+
+    Examples
+    --------
+    >>> plant_columns(["name", *PLANT_PARAMETERS, "S_n", "alpha"])[-2:]
+    ('d', 'S_n')
+    """
+    present = set(columns)
+    return PLANT_PARAMETERS + ((MACHINE_BASE,) if MACHINE_BASE in present else ())
+
+
+def _as_float(param: Parameter, values: Any, names: Sequence[str] | None) -> np.ndarray:
+    """A column as floats; a value that is not a number is named with its unit."""
+    arr = np.asarray(values)
+    if arr.dtype.kind in "biuf":
+        return arr.astype(float, copy=False).reshape(-1)
+    arr = arr.reshape(-1)
+    out = np.empty(arr.shape[0])
+    for i, raw in enumerate(arr):  # only untyped (object) input gets here
+        try:
+            out[i] = float(raw)
+        except (TypeError, ValueError):
+            raise ModelError(
+                f"{param.kind} {param.name!r} ({param.description}) must be a number, got {raw!r}",
+                field=param.name,
+                generator=_label(names, i),
+            ) from None
+    return out
+
+
+def _read_columns(
+    source: pd.DataFrame | Mapping[str, Any] | pd.Series, names: Sequence[str] | None
+) -> dict[str, np.ndarray]:
+    """The plant columns of a table (or of one row, as columns of length 1), checked.
+
+    A missing column, a value that is not a number, not finite or outside the
+    declared range raises :class:`ModelError` naming the column and the first
+    offending generator (and how many are affected).
+    """
+    if isinstance(source, pd.DataFrame):
+        present: Iterable[Any] = source.columns
+
+        def column(key: str) -> Any:
+            return source[key].to_numpy()
+    else:
+        present = source.keys()
+
+        def column(key: str) -> Any:
+            return [source[key]]
+
+    keys = plant_columns(present)
+    missing = [k for k in PLANT_PARAMETERS if k not in set(present)]
+    if missing:
+        raise ModelError(
+            f"missing plant parameter(s) {', '.join(map(repr, missing))}; a plant needs "
+            f"{', '.join(PLANT_PARAMETERS)}",
+            field=missing[0],
+            generator=_label(names, 0) if not isinstance(source, pd.DataFrame) else None,
+        )
+    cols: dict[str, np.ndarray] = {}
+    for key in keys:
+        param = TABLE_PARAMETERS[key]
+        values = _as_float(param, column(key), names)
+        param.check(values, names)
+        cols[key] = values
+    return cols
 
 
 def _row_name(params: Mapping[str, Any] | pd.Series) -> str | None:
@@ -243,84 +816,126 @@ def _row_name(params: Mapping[str, Any] | pd.Series) -> str | None:
     return None if name is None else str(name)
 
 
-def _read_params(params: Mapping[str, Any] | pd.Series) -> dict[str, float]:
-    """Read and check the plant parameters of one table row.
-
-    A missing, non-numeric or non-finite value, or a non-positive time constant,
-    inertia, droop or turbine gain, raises :class:`ModelError` naming the field,
-    so the caller sees which number is wrong rather than a ``ZeroDivisionError``.
-    """
-    name = _row_name(params)
-    values: dict[str, float] = {}
-    for key in PLANT_PARAMETERS:
-        try:
-            raw = params[key]
-        except (KeyError, IndexError):
-            raise ModelError(
-                f"missing plant parameter {key!r}; a plant needs {', '.join(PLANT_PARAMETERS)}",
-                field=key,
-                generator=name,
-            ) from None
-        try:
-            value = float(raw)
-        except (TypeError, ValueError):
-            raise ModelError(
-                f"plant parameter {key!r} must be a number, got {raw!r}",
-                field=key,
-                generator=name,
-            ) from None
-        if not math.isfinite(value):
-            raise ModelError(
-                f"plant parameter {key!r} must be finite, got {value!r}",
-                field=key,
-                generator=name,
-            )
-        values[key] = value
-    for key in _POSITIVE:
-        if values[key] <= 0.0:
-            raise ModelError(
-                f"plant parameter {key!r} must be positive, got {values[key]!r}",
-                field=key,
-                generator=name,
-            )
-    return values
+def _spec(family: object) -> FamilySpec:
+    try:
+        return FAMILY_SPECS[family]  # type: ignore[index]
+    except (KeyError, TypeError):
+        known = ", ".join(repr(k) for k in FAMILY_SPECS)
+        raise ModelError(
+            f"unknown plant family {family!r}; known families are {known}", field="plant.model"
+        ) from None
 
 
-def _check_bases(s_base_mva: float, w0_rad_s: float) -> None:
-    """Refuse a non-positive power base or synchronous speed."""
-    for field, value in (("s_base_mva", s_base_mva), ("w0_rad_s", w0_rad_s)):
-        if not (math.isfinite(float(value)) and float(value) > 0.0):
-            raise ModelError(f"{field} must be a positive number, got {value!r}", field=field)
-
-
-def _make_plant(
-    A: np.ndarray,
-    B: np.ndarray,
-    E: np.ndarray,
-    C: np.ndarray,
-    states: list[str],
-    x0: np.ndarray,
-    u0: float,
-    family: str,
-    name: str | None,
-) -> Plant:
-    """Assemble a :class:`Plant` with named signals."""
-    sys = control.ss(
-        A,
-        np.column_stack([B, E]),
-        np.atleast_2d(C),
-        np.zeros((1, 2)),
-        states=states,
-        inputs=["u", "d"],
-        outputs=["P"],
-        **({"name": name} if name is not None else {}),
+def _build(
+    family: object,
+    source: pd.DataFrame | Mapping[str, Any] | pd.Series,
+    names: Sequence[str] | None,
+    s_base_mva: float,
+    w0_rad_s: float,
+    options: Mapping[str, Any],
+) -> PlantBatch:
+    """The one builder: check everything, evaluate the family's equations, freeze."""
+    spec = _spec(family)
+    opts = spec.resolve(options)
+    S = _scalar(BASE_PARAMETERS["s_base_mva"], s_base_mva)
+    w0 = _scalar(BASE_PARAMETERS["w0_rad_s"], w0_rad_s)
+    p = _read_columns(source, names)
+    H, D, R = to_system_base(p["H"], p["D"], p["R"], p.get(MACHINE_BASE), S)
+    inputs = FamilyInputs(
+        T_m=p["T_m"], T_e=p["T_e"], K_m=p["K_m"], K_e=p["K_e"], D=D, H=H, R=R, P0=p["P0"],
+        s_base_mva=S, w0_rad_s=w0, options=opts,
+    )  # fmt: skip
+    A, B, E, C, x0 = spec.equations(inputs)
+    return PlantBatch(
+        A=_frozen(A),
+        B=_frozen(B),
+        E=_frozen(E),
+        C=_frozen(C),
+        x0=_frozen(x0),
+        u0=_frozen(inputs.X_e0),
+        state_names=spec.states,
+        family=spec.name,
+        names=None if names is None else tuple(names),
     )
-    return Plant(sys=sys, x0=_frozen(x0), u0=float(u0), family=family, name=name)
 
 
 # --------------------------------------------------------------------------- #
-# Families (per row, python-control)
+# Many units
 # --------------------------------------------------------------------------- #
+
+
+def plant_matrices(
+    table: pd.DataFrame,
+    family: str = "turbine-governor",
+    s_base_mva: float = _DEFAULT_S_BASE,
+    w0_rad_s: float = _DEFAULT_W0,
+    **options: Any,
+) -> PlantBatch:
+    """Matrices of every unit of a table at once (numpy broadcasting, no row loop).
+
+    This is where the families' equations are evaluated; the per-row builders
+    of :data:`PLANT_FAMILIES` evaluate them on a table of one. No python-control
+    object is built, so tables of 10^4–10^6 units take a few vectorised
+    operations.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        One row per unit with the columns ``T_m, T_e, K_m, K_e, D, H, R, P0, d``
+        and optionally ``S_n`` (MVA, the machine base of ``H``, ``D`` and ``R``;
+        absent, the system base). A ``name`` column, if present, names the units.
+    family : str, default "turbine-governor"
+        Plant family, as in :func:`build_plant`.
+    s_base_mva : float, default 100.0
+        System power base (MVA).
+    w0_rad_s : float, default 2π·50
+        Synchronous speed (rad/s).
+    **options
+        Family options: ``F_hp``, ``T_rh`` (reheat), ``T_w`` (hydro); see
+        :data:`FAMILY_SPECS` for their units, defaults and ranges.
+
+    Returns
+    -------
+    PlantBatch
+
+    Raises
+    ------
+    ModelError
+        Unknown family, unknown option, a missing column or a bad value (naming
+        the column, the first offending unit and how many are affected).
+
+    Examples
+    --------
+    >>> import pandas as pd
+    >>> t = pd.DataFrame([dict(name="G1", T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
+    ...                        H=4, R=0.05, P0=30, d=30)] * 4)
+    >>> b = plant_matrices(t, "reheat")
+    >>> b.A.shape, b.state_names
+    ((4, 4, 4), ('P_ch', 'P_rh', 'X_e', 'omega'))
+    >>> t["S_n"] = 200.0   # machine base twice the system base: twice the inertia
+    >>> round(float(plant_matrices(t).A[0, 2, 0]), 6)   # w0 / (2 H S_n)
+    0.19635
+    """
+    names = tuple(str(n) for n in table["name"]) if "name" in table.columns else None
+    return _build(family, table, names, s_base_mva, w0_rad_s, options)
+
+
+# --------------------------------------------------------------------------- #
+# One unit
+# --------------------------------------------------------------------------- #
+
+
+def _one(
+    family: str,
+    params: Mapping[str, Any] | pd.Series,
+    s_base_mva: float,
+    w0_rad_s: float,
+    options: Mapping[str, Any],
+) -> Plant:
+    """A table of one row through :func:`_build`, handed out as a :class:`Plant`."""
+    name = _row_name(params)
+    names = None if name is None else (name,)
+    return _build(family, params, names, s_base_mva, w0_rad_s, options).plant(0)
 
 
 def turbine_governor(
@@ -338,15 +953,16 @@ def turbine_governor(
 
     with states ``["P", "X_e", "omega"]`` (MW, MW, rad/s), inputs ``["u", "d"]``
     (MW) and output ``P`` (MW). ``S_base`` converts MW to per unit so that the
-    speed deviation stays physically sized.
+    speed deviation stays physically sized; ``H``, ``D`` and ``R`` here are on
+    ``S_base`` (:func:`to_system_base` converts them from the machine base ``S_n``).
 
     Parameters
     ----------
     params : mapping or pandas.Series
         A table row with ``T_m, T_e, K_m, K_e, D, H, R, P0, d`` (and optionally
-        ``name``).
+        ``S_n`` and ``name``).
     s_base_mva : float, default 100.0
-        Power base (MVA).
+        System power base (MVA).
     w0_rad_s : float, default 2π·50
         Synchronous speed (rad/s).
 
@@ -359,8 +975,8 @@ def turbine_governor(
     Raises
     ------
     ModelError
-        A parameter is missing, not finite, or a time constant, inertia, droop or
-        ``K_m`` is not positive.
+        A parameter is missing, not finite, or outside its declared range (a
+        time constant, inertia, droop or ``K_m`` that is not positive, …).
 
     Examples
     --------
@@ -369,40 +985,19 @@ def turbine_governor(
     >>> p.x0.tolist(), p.u0
     ([30.0, 30.0, 0.0], 30.0)
     """
-    _check_bases(s_base_mva, w0_rad_s)
-    v = _read_params(params)
-    Tm, Te, Km, Ke, D, H, R = (v[k] for k in ("T_m", "T_e", "K_m", "K_e", "D", "H", "R"))
-    S, w0 = float(s_base_mva), float(w0_rad_s)
-    A = np.array(
-        [
-            [-1.0 / Tm, Km / Tm, 0.0],
-            [0.0, -1.0 / Te, -Ke * S / (R * w0 * Te)],
-            [w0 / (2.0 * H * S), 0.0, -D / (2.0 * H)],
-        ]
-    )
-    B = np.array([0.0, 1.0 / Te, 0.0])
-    E = np.array([0.0, 0.0, -w0 / (2.0 * H * S)])
-    C = np.array([1.0, 0.0, 0.0])
-    xe0 = v["P0"] / Km
-    x0 = np.array([v["P0"], xe0, 0.0])
-    return _make_plant(
-        A, B, E, C, ["P", "X_e", "omega"], x0, xe0, "turbine-governor", _row_name(params)
-    )
+    return _one("turbine-governor", params, s_base_mva, w0_rad_s, {})
 
 
-def _check_reheat_options(F_hp: float, T_rh: float) -> None:
-    if not (math.isfinite(F_hp) and 0.0 <= F_hp <= 1.0):
-        raise ModelError(f"F_hp must lie in [0, 1], got {F_hp!r}", field="plant.F_hp")
-    if not (math.isfinite(T_rh) and T_rh > 0.0):
-        raise ModelError(f"T_rh must be a positive time (s), got {T_rh!r}", field="plant.T_rh")
+_REHEAT = FAMILY_SPECS["reheat"]
+_HYDRO = FAMILY_SPECS["hydro"]
 
 
 def reheat_turbine(
     params: Mapping[str, Any] | pd.Series,
     s_base_mva: float = _DEFAULT_S_BASE,
     w0_rad_s: float = _DEFAULT_W0,
-    F_hp: float = 0.3,
-    T_rh: float = 7.0,
+    F_hp: float = _REHEAT.option("F_hp").default,  # type: ignore[assignment]
+    T_rh: float = _REHEAT.option("T_rh").default,  # type: ignore[assignment]
 ) -> Plant:
     """Tandem-compound single-reheat steam unit (Kundur 1994, Sec. 9.2).
 
@@ -429,9 +1024,9 @@ def reheat_turbine(
     Parameters
     ----------
     params : mapping or pandas.Series
-        A table row with ``T_m, T_e, K_m, K_e, D, H, R, P0, d``.
+        A table row with ``T_m, T_e, K_m, K_e, D, H, R, P0, d`` (optionally ``S_n``).
     s_base_mva : float, default 100.0
-        Power base (MVA).
+        System power base (MVA).
     w0_rad_s : float, default 2π·50
         Synchronous speed (rad/s).
     F_hp : float, default 0.3
@@ -458,44 +1053,14 @@ def reheat_turbine(
     >>> p.C.tolist()
     [0.3, 0.7, 0.0, 0.0]
     """
-    _check_bases(s_base_mva, w0_rad_s)
-    F_hp, T_rh = float(F_hp), float(T_rh)
-    _check_reheat_options(F_hp, T_rh)
-    v = _read_params(params)
-    Tm, Te, Km, Ke, D, H, R = (v[k] for k in ("T_m", "T_e", "K_m", "K_e", "D", "H", "R"))
-    S, w0 = float(s_base_mva), float(w0_rad_s)
-    swing = w0 / (2.0 * H * S)
-    A = np.array(
-        [
-            [-1.0 / Tm, 0.0, Km / Tm, 0.0],
-            [1.0 / T_rh, -1.0 / T_rh, 0.0, 0.0],
-            [0.0, 0.0, -1.0 / Te, -Ke * S / (R * w0 * Te)],
-            # The swing equation sees the total power P = F_hp P_ch + (1 - F_hp) P_rh.
-            [swing * F_hp, swing * (1.0 - F_hp), 0.0, -D / (2.0 * H)],
-        ]
-    )
-    B = np.array([0.0, 0.0, 1.0 / Te, 0.0])
-    E = np.array([0.0, 0.0, 0.0, -swing])
-    C = np.array([F_hp, 1.0 - F_hp, 0.0, 0.0])
-    xe0 = v["P0"] / Km
-    x0 = np.array([v["P0"], v["P0"], xe0, 0.0])
-    return _make_plant(
-        A, B, E, C, ["P_ch", "P_rh", "X_e", "omega"], x0, xe0, "reheat", _row_name(params)
-    )
-
-
-def _check_hydro_options(T_w: float) -> None:
-    if not (math.isfinite(T_w) and T_w > 0.0):
-        raise ModelError(
-            f"T_w must be a positive water starting time (s), got {T_w!r}", field="plant.T_w"
-        )
+    return _one("reheat", params, s_base_mva, w0_rad_s, {"F_hp": F_hp, "T_rh": T_rh})
 
 
 def hydro_turbine(
     params: Mapping[str, Any] | pd.Series,
     s_base_mva: float = _DEFAULT_S_BASE,
     w0_rad_s: float = _DEFAULT_W0,
-    T_w: float = 2.0,
+    T_w: float = _HYDRO.option("T_w").default,  # type: ignore[assignment]
 ) -> Plant:
     """Hydro unit with the classic non-minimum-phase penstock (Kundur 1994, Sec. 9.1).
 
@@ -523,9 +1088,9 @@ def hydro_turbine(
     Parameters
     ----------
     params : mapping or pandas.Series
-        A table row with ``T_m, T_e, K_m, K_e, D, H, R, P0, d``.
+        A table row with ``T_m, T_e, K_m, K_e, D, H, R, P0, d`` (optionally ``S_n``).
     s_base_mva : float, default 100.0
-        Power base (MVA).
+        System power base (MVA).
     w0_rad_s : float, default 2π·50
         Synchronous speed (rad/s).
     T_w : float, default 2.0
@@ -549,40 +1114,15 @@ def hydro_turbine(
     >>> sorted(round(float(z.real), 6) for z in control.zeros(p.sys[0, 0]))
     [-0.625, 0.5]
     """
-    _check_bases(s_base_mva, w0_rad_s)
-    T_w = float(T_w)
-    _check_hydro_options(T_w)
-    v = _read_params(params)
-    Te, Km, Ke, D, H, R = (v[k] for k in ("T_e", "K_m", "K_e", "D", "H", "R"))
-    S, w0 = float(s_base_mva), float(w0_rad_s)
-    droop = Ke * S / (R * w0)  # X_e loses droop·ω / T_e per second
-    A = np.array(
-        [
-            [-2.0 / T_w, 2.0 * Km * (1.0 / T_w + 1.0 / Te), 2.0 * Km * droop / Te],
-            [0.0, -1.0 / Te, -droop / Te],
-            [w0 / (2.0 * H * S), 0.0, -D / (2.0 * H)],
-        ]
-    )
-    B = np.array([-2.0 * Km / Te, 1.0 / Te, 0.0])
-    E = np.array([0.0, 0.0, -w0 / (2.0 * H * S)])
-    C = np.array([1.0, 0.0, 0.0])
-    xe0 = v["P0"] / Km
-    x0 = np.array([v["P0"], xe0, 0.0])
-    return _make_plant(A, B, E, C, ["P", "X_e", "omega"], x0, xe0, "hydro", _row_name(params))
+    return _one("hydro", params, s_base_mva, w0_rad_s, {"T_w": T_w})
 
 
+#: The per-row builders, by family name (the equations are in :data:`FAMILY_SPECS`).
 PLANT_FAMILIES: dict[str, Callable[..., Plant]] = {
     "turbine-governor": turbine_governor,
     "reheat": reheat_turbine,
     "hydro": hydro_turbine,
 }
-
-
-def _unknown_family(family: object) -> ModelError:
-    known = ", ".join(repr(k) for k in PLANT_FAMILIES)
-    return ModelError(
-        f"unknown plant family {family!r}; known families are {known}", field="plant.model"
-    )
 
 
 def build_plant(family: str, params: Mapping[str, Any] | pd.Series, **options: Any) -> Plant:
@@ -596,8 +1136,8 @@ def build_plant(family: str, params: Mapping[str, Any] | pd.Series, **options: A
     params : mapping or pandas.Series
         A table row (see :func:`turbine_governor`).
     **options
-        Passed to the family: ``s_base_mva``, ``w0_rad_s`` and the family's own
-        options (``F_hp``, ``T_rh`` for ``"reheat"``; ``T_w`` for ``"hydro"``).
+        ``s_base_mva``, ``w0_rad_s`` and the family's own options (``F_hp``,
+        ``T_rh`` for ``"reheat"``; ``T_w`` for ``"hydro"``).
 
     Returns
     -------
@@ -607,7 +1147,8 @@ def build_plant(family: str, params: Mapping[str, Any] | pd.Series, **options: A
     ------
     ModelError
         ``field="plant.model"`` for an unknown family (the message lists the
-        known ones); otherwise as raised by the family.
+        known ones), ``field="plant.options"`` for an option the family does
+        not take; otherwise as raised by the family.
 
     Examples
     --------
@@ -619,176 +1160,7 @@ def build_plant(family: str, params: Mapping[str, Any] | pd.Series, **options: A
     ...
     dispatch.errors.ModelError: field 'plant.model': unknown plant family 'gas'; known families are 'turbine-governor', 'reheat', 'hydro'
     """
-    try:
-        builder = PLANT_FAMILIES[family]
-    except (KeyError, TypeError):
-        raise _unknown_family(family) from None
-    return builder(params, **options)
-
-
-# --------------------------------------------------------------------------- #
-# Vectorised batch builder
-# --------------------------------------------------------------------------- #
-
-
-def _table_columns(table: pd.DataFrame, names: tuple[str, ...] | None) -> dict[str, np.ndarray]:
-    """Plant columns of a table as float arrays, checked like :func:`_read_params`."""
-    missing = [k for k in PLANT_PARAMETERS if k not in table.columns]
-    if missing:
-        raise ModelError(
-            f"missing plant parameter column(s) {', '.join(map(repr, missing))}",
-            field=missing[0],
-        )
-    cols: dict[str, np.ndarray] = {}
-    for key in PLANT_PARAMETERS:
-        try:
-            col = pd.to_numeric(table[key], errors="raise").to_numpy(dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ModelError(f"plant parameter {key!r} must be numeric: {exc}", field=key) from None
-        bad = ~np.isfinite(col)
-        if key in _POSITIVE:
-            bad |= ~(col > 0.0)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            need = "positive and finite" if key in _POSITIVE else "finite"
-            raise ModelError(
-                f"plant parameter {key!r} must be {need}, got {col[i]!r} "
-                f"({int(bad.sum())} unit(s) affected)",
-                field=key,
-                generator=None if names is None else names[i],
-            )
-        cols[key] = col
-    return cols
-
-
-def plant_matrices(
-    table: pd.DataFrame,
-    family: str = "turbine-governor",
-    s_base_mva: float = _DEFAULT_S_BASE,
-    w0_rad_s: float = _DEFAULT_W0,
-    **options: Any,
-) -> PlantBatch:
-    """Matrices of every unit of a table at once (numpy broadcasting, no row loop).
-
-    Building one python-control object per unit costs tens of microseconds
-    each; for tables of 10^4–10^6 units the stacked arrays are built in a few
-    vectorised operations instead. The result equals, unit by unit, what the
-    per-row builders of :data:`PLANT_FAMILIES` give.
-
-    Parameters
-    ----------
-    table : pandas.DataFrame
-        One row per unit with the columns ``T_m, T_e, K_m, K_e, D, H, R, P0, d``
-        (a ``name`` column, if present, names the units in errors).
-    family : str, default "turbine-governor"
-        Plant family, as in :func:`build_plant`.
-    s_base_mva : float, default 100.0
-        Power base (MVA).
-    w0_rad_s : float, default 2π·50
-        Synchronous speed (rad/s).
-    **options
-        Family options: ``F_hp``, ``T_rh`` (reheat), ``T_w`` (hydro).
-
-    Returns
-    -------
-    PlantBatch
-
-    Raises
-    ------
-    ModelError
-        Unknown family, unknown option, a missing column or a bad value (naming
-        the first offending unit).
-
-    Examples
-    --------
-    >>> import pandas as pd
-    >>> t = pd.DataFrame([dict(name="G1", T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
-    ...                        H=4, R=0.05, P0=30, d=30)] * 4)
-    >>> b = plant_matrices(t, "reheat")
-    >>> b.A.shape, b.state_names
-    ((4, 4, 4), ('P_ch', 'P_rh', 'X_e', 'omega'))
-    """
-    if family not in PLANT_FAMILIES:
-        raise _unknown_family(family)
-    allowed = {"reheat": {"F_hp", "T_rh"}, "hydro": {"T_w"}}.get(family, set())
-    extra = set(options) - allowed
-    if extra:
-        raise ModelError(
-            f"option(s) {', '.join(sorted(extra))} do not apply to the {family!r} family",
-            field="plant.options",
-        )
-    _check_bases(s_base_mva, w0_rad_s)
-    names = tuple(str(n) for n in table["name"]) if "name" in table.columns else None
-    p = _table_columns(table, names)
-    S, w0 = float(s_base_mva), float(w0_rad_s)
-    n = len(table)
-    Tm, Te, Km, Ke, D, H, R = (p[k] for k in ("T_m", "T_e", "K_m", "K_e", "D", "H", "R"))
-    zeros, ones = np.zeros(n), np.ones(n)
-    droop = Ke * S / (R * w0)
-    swing = w0 / (2.0 * H * S)
-    xe0 = p["P0"] / Km
-
-    if family == "turbine-governor":
-        states = ("P", "X_e", "omega")
-        # Rows of A as (n,)-arrays, stacked to (n, 3, 3): one vectorised pass.
-        A = np.stack(
-            [
-                np.stack([-1.0 / Tm, Km / Tm, zeros], axis=-1),
-                np.stack([zeros, -1.0 / Te, -droop / Te], axis=-1),
-                np.stack([swing, zeros, -D / (2.0 * H)], axis=-1),
-            ],
-            axis=1,
-        )
-        B = np.stack([zeros, 1.0 / Te, zeros], axis=-1)
-        E = np.stack([zeros, zeros, -swing], axis=-1)
-        C = np.stack([ones, zeros, zeros], axis=-1)
-        x0 = np.stack([p["P0"], xe0, zeros], axis=-1)
-    elif family == "reheat":
-        F_hp = float(options.get("F_hp", 0.3))
-        T_rh = float(options.get("T_rh", 7.0))
-        _check_reheat_options(F_hp, T_rh)
-        states = ("P_ch", "P_rh", "X_e", "omega")
-        A = np.stack(
-            [
-                np.stack([-1.0 / Tm, zeros, Km / Tm, zeros], axis=-1),
-                np.stack([ones / T_rh, -ones / T_rh, zeros, zeros], axis=-1),
-                np.stack([zeros, zeros, -1.0 / Te, -droop / Te], axis=-1),
-                np.stack([swing * F_hp, swing * (1.0 - F_hp), zeros, -D / (2.0 * H)], axis=-1),
-            ],
-            axis=1,
-        )
-        B = np.stack([zeros, zeros, 1.0 / Te, zeros], axis=-1)
-        E = np.stack([zeros, zeros, zeros, -swing], axis=-1)
-        C = np.stack([F_hp * ones, (1.0 - F_hp) * ones, zeros, zeros], axis=-1)
-        x0 = np.stack([p["P0"], p["P0"], xe0, zeros], axis=-1)
-    else:  # hydro
-        T_w = float(options.get("T_w", 2.0))
-        _check_hydro_options(T_w)
-        states = ("P", "X_e", "omega")
-        A = np.stack(
-            [
-                np.stack(
-                    [-2.0 / T_w * ones, 2.0 * Km * (1.0 / T_w + 1.0 / Te), 2.0 * Km * droop / Te],
-                    axis=-1,
-                ),
-                np.stack([zeros, -1.0 / Te, -droop / Te], axis=-1),
-                np.stack([swing, zeros, -D / (2.0 * H)], axis=-1),
-            ],
-            axis=1,
-        )
-        B = np.stack([-2.0 * Km / Te, 1.0 / Te, zeros], axis=-1)
-        E = np.stack([zeros, zeros, -swing], axis=-1)
-        C = np.stack([ones, zeros, zeros], axis=-1)
-        x0 = np.stack([p["P0"], xe0, zeros], axis=-1)
-
-    return PlantBatch(
-        A=_frozen(A),
-        B=_frozen(B),
-        E=_frozen(E),
-        C=_frozen(C),
-        x0=_frozen(x0),
-        u0=_frozen(xe0),
-        state_names=states,
-        family=family,
-        names=names,
-    )
+    options = dict(options)
+    s_base_mva = options.pop("s_base_mva", _DEFAULT_S_BASE)
+    w0_rad_s = options.pop("w0_rad_s", _DEFAULT_W0)
+    return _one(family, params, s_base_mva, w0_rad_s, options)  # type: ignore[arg-type]
