@@ -366,3 +366,112 @@ def test_batch_on_a_large_table(seed):
     # Copies of G1 every sixth row: the same zero, to rounding.
     z = ab.zero_dynamics_eigenvalues[::6, 0]
     np.testing.assert_allclose(z, np.full(z.shape, -0.625 + 0j), rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- #
+# One wrapping: the per-unit agent is the batch of one, checked by other routes
+# --------------------------------------------------------------------------- #
+
+
+@pytest.mark.parametrize("family", ["turbine-governor", "reheat"])
+@pytest.mark.parametrize("q", [0, 1, 2])
+def test_per_unit_agent_is_the_batch_unit_exactly(seed, family, q):
+    ab = wrap_batch(plant_matrices(seed, family=family), input_integrators=q)
+    for i, row in enumerate(_rows(seed)):
+        a = wrap(build_plant(family, row), input_integrators=q)
+        for k in ["A", "B", "E", "C", "x0", "T", "t_d", "feedback_state",
+                  "zero_dynamics_eigenvalues"]:  # fmt: skip
+            np.testing.assert_array_equal(getattr(a, k), getattr(ab, k)[i], err_msg=k)
+        assert (a.feedback_d, a.hf_gain) == (ab.feedback_d[i], ab.hf_gain[i])
+        assert a.name == row["name"]
+        assert not a.T.flags.writeable and not a.zeros.flags.writeable
+
+
+def _zero_dynamics_by_scipy(A, B, C, rho):
+    """Zero dynamics of one plant: kernel of [C; …; CA^(ρ−1)] by SVD (scipy), explicit powers."""
+    from scipy.linalg import null_space
+
+    powers = [C @ np.linalg.matrix_power(A, k) for k in range(rho + 1)]
+    A_cl = A - np.outer(B, powers[rho]) / (powers[rho - 1] @ B)
+    basis = null_space(np.vstack(powers[:rho]))
+    return np.sort(np.linalg.eigvals(basis.T @ A_cl @ basis).astype(complex))
+
+
+@pytest.mark.parametrize(
+    ("family", "options"),
+    [("turbine-governor", {}), ("reheat", {}), ("reheat", {"F_hp": 0.0}), ("hydro", {})],
+)
+def test_batch_zero_dynamics_equal_an_independent_single_unit_route(seed, family, options):
+    table = seed.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+    batch = plant_matrices(table, family=family, **options)
+    from dispatch.model.agent import _relative_degree, _zero_dynamics_batch
+
+    rho = int(_relative_degree(batch.A, batch.B, batch.C)[0])
+    assert rho == {"hydro": 1, "reheat": 3 if options else 2}.get(family, 2)
+    zd = _zero_dynamics_batch(batch.A, batch.B, batch.C, rho)
+    for i in range(len(batch)):
+        theirs = _zero_dynamics_by_scipy(batch.A[i], batch.B[i], batch.C[i], rho)
+        # Two orthonormal kernel bases (QR, SVD) of a well-conditioned 3×3/4×4 system.
+        np.testing.assert_allclose(zd[i], theirs, rtol=1e-9, atol=1e-12)
+        zeros = np.asarray(control.zeros(batch.plant(i).sys[0, 0]))
+        zeros = np.sort(zeros[np.argsort(np.abs(zeros))][: batch.A.shape[-1] - rho])
+        np.testing.assert_allclose(zd[i], zeros, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("q", [0, 1, 2])
+def test_coordinates_equal_explicit_matrix_powers(seed, q):
+    # The wrapping builds C_e A_e^k by repeated products; compare with matrix_power.
+    for row in _rows(seed):
+        a = wrap(turbine_governor(row), input_integrators=q)
+        rows = [a.C @ np.linalg.matrix_power(a.A, k) for k in range(a.order + 1)]
+        scale = max(1.0, np.max(np.abs(rows[-1])))
+        np.testing.assert_allclose(a.T, np.vstack(rows[:-1]), rtol=1e-12, atol=1e-12 * scale)
+        np.testing.assert_allclose(a.feedback_state, rows[-1], rtol=1e-12, atol=1e-12 * scale)
+        t_d = [0.0] + [rows[k - 2] @ a.E for k in range(2, a.order + 1)]
+        np.testing.assert_allclose(a.t_d, t_d, rtol=1e-12, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- #
+# Machine bases through the wrapping
+# --------------------------------------------------------------------------- #
+
+
+def test_machine_base_leaves_zeros_and_gains_invariant(seed):
+    # D/(2H), K_m/(T_m T_e) and droop·swing = K_e/(2 H R) do not depend on the base
+    # (see dispatch.model.plant.to_system_base), so neither do the zeros, the
+    # high-frequency gain or C A² E; only the speed's coupling to P changes.
+    table = seed.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+    on_sn = wrap_batch(plant_matrices(table))
+    on_base = wrap_batch(plant_matrices(seed))
+    np.testing.assert_allclose(on_sn.zero_dynamics_eigenvalues, on_base.zero_dynamics_eigenvalues,
+                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(on_sn.hf_gain, on_base.hf_gain, rtol=1e-14)
+    np.testing.assert_allclose(on_sn.feedback_d, on_base.feedback_d, rtol=1e-12)
+    ratio = table["S_n"].to_numpy() / 100.0
+    np.testing.assert_allclose(on_sn.A[:, 2, 0], on_base.A[:, 2, 0] / ratio, rtol=1e-14)
+
+
+def test_wrap_table_machine_base_bit_for_bit_and_cached_apart():
+    import dispatch
+    from dispatch.model.agent import wrap_table
+
+    table = dispatch.load_scenario().generators
+    plain = wrap_table(table)
+    same = wrap_table(table.assign(S_n=100.0))  # S_n = S_base: the same numbers
+    for k in ["A", "B", "E", "C", "x0", "T", "t_d", "feedback_state", "feedback_d",
+              "hf_gain", "zero_dynamics_eigenvalues"]:  # fmt: skip
+        np.testing.assert_array_equal(getattr(same, k), getattr(plain, k), err_msg=k)
+    other = wrap_table(table.assign(S_n=250.0))
+    assert other is not plain and other is wrap_table(table.assign(S_n=250.0))
+    assert not np.array_equal(other.A, plain.A)
+
+
+def test_scenario_with_machine_base_column_simulates_bit_for_bit(tmp_path):
+    import dispatch
+    from dispatch.scenario import data_path
+
+    raw = pd.read_csv(data_path("seed_table.csv"), comment="#")
+    raw.assign(S_n=100.0).to_csv(tmp_path / "with_sn.csv", index=False)
+    plain = dispatch.simulate("seed", horizon_s=5, samples=21)
+    with_sn = dispatch.simulate(str(tmp_path / "with_sn.csv"), horizon_s=5, samples=21)
+    pd.testing.assert_frame_equal(with_sn.trajectories, plain.trajectories, check_exact=True)

@@ -37,9 +37,12 @@ states are the zero dynamics; their eigenvalues are the transmission zeros of
 the plant from ``u`` to ``P`` (integrators add poles, not zeros). A plant whose
 zeros are not in the open left half plane is refused with :class:`ModelError`.
 
-:func:`wrap` does this for one :class:`~dispatch.model.plant.Plant` (zeros by
-python-control); :func:`wrap_batch` does it for a whole
-:class:`~dispatch.model.plant.PlantBatch` with stacked numpy arrays.
+:func:`wrap_batch` does this for a whole :class:`~dispatch.model.plant.PlantBatch`
+with stacked numpy arrays; it is the only place where the wrapping is computed.
+:func:`wrap` wraps one :class:`~dispatch.model.plant.Plant` as a batch of one and
+adds the plant's transmission zeros computed by python-control (through the
+plant's own system object), an independent check of the zero dynamics. Nothing
+here imports python-control: the batched path never loads it.
 """
 
 from __future__ import annotations
@@ -51,13 +54,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import control
 import numpy as np
 import pandas as pd
-import scipy.linalg
 
 from dispatch.errors import ModelError
-from dispatch.model.plant import PLANT_PARAMETERS, Plant, PlantBatch, plant_matrices
+from dispatch.model.plant import PLANT_PARAMETERS, Plant, PlantBatch, plant_columns, plant_matrices
 
 __all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch", "wrap_table"]
 
@@ -259,8 +260,8 @@ class Agent:
         Transmission zeros of the plant from ``u`` to ``P`` (python-control),
         sorted; all have negative real part.
     zero_dynamics_eigenvalues : numpy.ndarray
-        Eigenvalues of the zero dynamics computed independently with numpy;
-        they equal :attr:`zeros`.
+        Eigenvalues of the zero dynamics, as :func:`wrap_batch` computes them
+        with numpy (no python-control); they equal :attr:`zeros`.
     plant : Plant
         The plant that was wrapped.
 
@@ -367,25 +368,18 @@ def _plant_zeros(plant: Plant, rho: int) -> np.ndarray:
     smallest in magnitude (the number of finite zeros of a SISO plant of
     relative degree ``ρ``) are kept.
     """
-    z = np.asarray(control.zeros(plant.sys[0, 0]), dtype=complex)
+    z = np.asarray(plant.sys[0, 0].zeros(), dtype=complex)
     z = z[np.isfinite(z)]
     keep = plant.A.shape[0] - rho
     z = z[np.argsort(np.abs(z), kind="stable")][:keep]
     return np.sort(z)
 
 
-def _zero_dynamics_single(A: np.ndarray, B: np.ndarray, C: np.ndarray, rho: int) -> np.ndarray:
-    """Zero-dynamics eigenvalues of one plant (kernel basis by scipy)."""
-    powers = [C @ np.linalg.matrix_power(A, k) for k in range(rho + 1)]
-    A_cl = A - np.outer(B, powers[rho]) / (powers[rho - 1] @ B)
-    basis = scipy.linalg.null_space(np.vstack(powers[:rho]))  # (n, n − ρ)
-    if basis.shape[1] == 0:
-        return np.zeros(0, dtype=complex)
-    return np.sort(np.linalg.eigvals(basis.T @ A_cl @ basis).astype(complex))
-
-
 def wrap(plant: Plant, input_integrators: int = 1, name: str | None = None) -> Agent:
     """Wrap a plant as a multi-integrator agent by exact feedback linearization.
+
+    The plant is wrapped as a batch of one by :func:`wrap_batch` (the same
+    checks, the same numbers); the agent adds the python-control zeros.
 
     Parameters
     ----------
@@ -421,46 +415,37 @@ def wrap(plant: Plant, input_integrators: int = 1, name: str | None = None) -> A
     ...
     dispatch.errors.ModelError: generator 'G1', field 'plant.model': non-minimum-phase: transmission zero at +0.5 1/s; the zero dynamics are unstable, so exact linearization would destabilise the unit
     """
-    q = _check_integrators(input_integrators)
     name = plant.name if name is None else name
-    A, B, E, C = plant.A, plant.B, plant.E, plant.C
-    n = A.shape[0]
-
-    rho = int(_relative_degree(A, B, C))
-    if rho == 0:
-        raise _no_relative_degree_error(n, name)
-
-    zeros = _plant_zeros(plant, rho)
-    if np.any(zeros.real >= ZERO_REAL_MAX):
-        raise _unstable_zero_error(zeros, name)
-    zd = _zero_dynamics_single(A, B, C, rho)
-
-    r = rho + q
-    A_e, B_e, E_e, C_e = _extend(A, B, E, C, q)
-    # Rows C_e A_e^(k−1), k = 1..r+1, from explicit matrix powers (the batch
-    # version uses repeated products: two routes that the tests compare).
-    rows = [C_e @ np.linalg.matrix_power(A_e, k) for k in range(r + 1)]
-    T = np.vstack(rows[:r])
-    t_d = np.array([0.0] + [rows[k - 2] @ E_e for k in range(2, r + 1)])
-    x0 = np.concatenate([plant.x0, [plant.u0] if q else [], np.zeros(max(q - 1, 0))])
+    one = PlantBatch(
+        A=plant.A[None],
+        B=plant.B[None],
+        E=plant.E[None],
+        C=plant.C[None],
+        x0=plant.x0[None],
+        u0=np.array([plant.u0], dtype=float),
+        state_names=plant.state_names,
+        family=plant.family,
+        names=None if name is None else (str(name),),
+    )
+    ab = wrap_batch(one, input_integrators=input_integrators)
     return Agent(
         name=name,
-        order=r,
-        relative_degree=rho,
-        input_integrators=q,
-        A=_frozen(A_e),
-        B=_frozen(B_e),
-        E=_frozen(E_e),
-        C=_frozen(C_e),
-        x0=_frozen(x0),
-        state_names=tuple(plant.state_names) + tuple(_integrator_names(q)),
-        T=_frozen(T),
-        t_d=_frozen(t_d),
-        feedback_state=_frozen(rows[r]),
-        feedback_d=float(rows[r - 1] @ E_e),
-        hf_gain=float(rows[r - 1] @ B_e),
-        zeros=_frozen(zeros, complex),
-        zero_dynamics_eigenvalues=_frozen(zd, complex),
+        order=ab.order,
+        relative_degree=ab.relative_degree,
+        input_integrators=ab.input_integrators,
+        A=ab.A[0],
+        B=ab.B[0],
+        E=ab.E[0],
+        C=ab.C[0],
+        x0=ab.x0[0],
+        state_names=ab.state_names,
+        T=ab.T[0],
+        t_d=ab.t_d[0],
+        feedback_state=ab.feedback_state[0],
+        feedback_d=float(ab.feedback_d[0]),
+        hf_gain=float(ab.hf_gain[0]),
+        zeros=_frozen(_plant_zeros(plant, ab.relative_degree), complex),
+        zero_dynamics_eigenvalues=ab.zero_dynamics_eigenvalues[0],
         plant=plant,
     )
 
@@ -735,7 +720,7 @@ def wrap_table(
     ----------
     table : pandas.DataFrame
         Generator table indexed by name with the plant columns
-        (:data:`dispatch.model.plant.PLANT_PARAMETERS`).
+        (:data:`dispatch.model.plant.PLANT_PARAMETERS`, and ``S_n`` if given).
     family : str, default "turbine-governor"
         Plant family (:func:`dispatch.model.plant.plant_matrices`).
     s_base_mva : float, default 100.0
@@ -763,8 +748,9 @@ def wrap_table(
     if not set(PLANT_PARAMETERS) <= set(table.columns):  # plant_matrices names what is missing
         batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
         return wrap_batch(batch, input_integrators=input_integrators, names=names)
-    values = table[list(PLANT_PARAMETERS)].to_numpy(dtype=float)
-    key = (family, s_base_mva, w0_rad_s, input_integrators, names, values.shape, values.tobytes())
+    columns = plant_columns(table.columns)  # the nine, and the machine base when given
+    values = table[list(columns)].to_numpy(dtype=float)
+    key = (family, s_base_mva, w0_rad_s, input_integrators, names, columns, values.tobytes())
     with _WRAPPED_LOCK:
         agents = _WRAPPED.get(key)
         if agents is not None:
