@@ -466,12 +466,23 @@ def test_wrap_table_machine_base_bit_for_bit_and_cached_apart():
     assert not np.array_equal(other.A, plain.A)
 
 
-def test_scenario_with_machine_base_column_simulates_bit_for_bit(tmp_path):
+def test_machine_base_through_a_simulation():
     import dispatch
-    from dispatch.scenario import data_path
 
-    raw = pd.read_csv(data_path("seed_table.csv"), comment="#")
-    raw.assign(S_n=100.0).to_csv(tmp_path / "with_sn.csv", index=False)
-    plain = dispatch.simulate("seed", horizon_s=5, samples=21)
-    with_sn = dispatch.simulate(str(tmp_path / "with_sn.csv"), horizon_s=5, samples=21)
-    pd.testing.assert_frame_equal(with_sn.trajectories, plain.trajectories, check_exact=True)
+    s = dispatch.load_scenario("seed")
+    plain = dispatch.simulate(s, horizon_s=5, samples=21)
+    # S_n = S_base in a column: the same run, bit for bit.
+    same = dispatch.simulate(s.replace(generators=s.generators.assign(S_n=100.0)),
+                             horizon_s=5, samples=21)  # fmt: skip
+    pd.testing.assert_frame_equal(same.trajectories, plain.trajectories, check_exact=True)
+    # S_n = 2.5 S_base: exact linearization makes P(t) independent of the plant, and
+    # with P(t) given, dω/dt = −D/(2H) ω + w0 (P − d)/(2 H S_n) from ω(0) = 0 gives
+    # ω(t) scaled by S_base/S_n = 0.4 at every instant (H, D per unit on S_n).
+    big = dispatch.simulate(s.replace(generators=s.generators.assign(S_n=250.0)),
+                            horizon_s=5, samples=21)  # fmt: skip
+    a, b = plain.trajectories, big.trajectories
+    # Two exact (matrix-exponential) runs of different closed loops: P agrees to ~1e-11 MW.
+    np.testing.assert_allclose(b["P_mw"], a["P_mw"], rtol=0, atol=1e-8)
+    scale = np.max(np.abs(a["omega_rad_s"]))
+    np.testing.assert_allclose(b["omega_rad_s"], 0.4 * a["omega_rad_s"], rtol=0, atol=1e-8 * scale)
+    assert scale > 1.0  # the speeds do move: the check is not vacuous
