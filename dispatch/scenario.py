@@ -20,7 +20,6 @@ import math
 import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from dispatch.errors import DispatchError, ScenarioError
+from dispatch.io.data import data_path, shipped_scenarios
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
 from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
@@ -45,30 +45,6 @@ __all__ = [
 KINDS = ("dispatch", "formation")
 # Wrapping 2·10^4 units costs about 40 ms; beyond, plants are checked when simulated.
 LOAD_CHECK_MAX_UNITS = 20_000
-
-
-def data_path(name: str = "") -> Path:
-    """Path of a shipped data file, from an installed wheel or a source checkout.
-
-    Examples
-    --------
-    >>> data_path("seed_table.csv").name
-    'seed_table.csv'
-    """
-    packaged = resources.files("dispatch").joinpath("_data")
-    base = Path(str(packaged)) if packaged.is_dir() else Path(__file__).resolve().parents[1] / "data"
-    return base / name if name else base
-
-
-def shipped_scenarios() -> list[str]:
-    """Names of the shipped scenarios.
-
-    Examples
-    --------
-    >>> shipped_scenarios()
-    ['formation', 'seed', 'seed-text-demand']
-    """
-    return sorted(p.stem for p in data_path().glob("*.json"))
 
 
 @dataclass(frozen=True)
