@@ -1,4 +1,4 @@
-"""The ``dispatch`` command line: equilibrium, simulate, run, serve, scenarios.
+"""The ``dispatch`` command line: equilibrium, simulate, run, serve, scenarios, cases.
 
 Errors are one readable line on stderr and a non-zero exit status, never a
 traceback: 2 for bad input, 1 for anything else.
@@ -65,6 +65,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     sub.add_parser("scenarios", help="list the shipped scenarios")
+    sub.add_parser("cases", help="list the shipped grid cases")
     return parser
 
 
@@ -198,12 +199,23 @@ def _cmd_scenarios(args: argparse.Namespace) -> None:
         print(f"{name:20s} {s.n_players} players  {s.description}")
 
 
+def _cmd_cases(args: argparse.Namespace) -> None:
+    from dispatch.io.cases import grid_case_names, read_case
+
+    print(f"{'case':10s} {'buses':>6s} {'units':>6s} {'demand MW':>11s}")
+    for name in grid_case_names():
+        case = read_case(name)
+        print(f"{name:10s} {case.n_buses:6d} {case.n_units:6d} {case.total_demand_mw:11.2f}")
+    print("units: in-service generators; demand: PD + GS of the buses (MW)")
+
+
 COMMANDS = {
     "equilibrium": _cmd_equilibrium,
     "simulate": _cmd_simulate,
     "run": _cmd_run,
     "serve": _cmd_serve,
     "scenarios": _cmd_scenarios,
+    "cases": _cmd_cases,
 }
 
 

@@ -116,6 +116,7 @@ GRID_COLUMNS: tuple[str, ...] = (*COLUMN_NAMES, "S_n", "bus")
 SHIPPED_CASES: tuple[str, ...] = ("case14", "case30", "case39", "case57", "case118", "case300")
 RATED_POWER_FACTOR = 0.9
 _TIE_RTOL = 1e-9
+_DIJKSTRA_BLOCK = 256  # sources per shortest-path block
 _REQUIRED = {"bus": idx_bus.GS + 1, "gen": idx_gen.PMIN + 1, "branch": idx_brch.BR_STATUS + 1,
              "gencost": idx_cost.COST}  # fmt: skip
 _CURVATURE = (
@@ -697,11 +698,11 @@ def _allocate_demand(
     jj = merged.index.get_level_values("j").to_numpy(int)
     graph = sparse.csr_matrix((weight, (ii, jj)), shape=(n, n))  # explicit zeros stay edges
     sources = np.unique(unit_bus)
-    count = np.bincount(np.searchsorted(sources, unit_bus), minlength=sources.size)
-    dist = dijkstra(graph, directed=False, indices=sources)  # (sources, buses)
-    nearest = dist.min(axis=0)
-    tie = np.isfinite(dist) & (dist <= nearest * (1.0 + _TIE_RTOL))
-    tie &= live_bus[None, :]
+    src_of_unit = np.searchsorted(sources, unit_bus)
+    count = np.bincount(src_of_unit, minlength=sources.size)  # units at each source bus
+    nearest, _, label = dijkstra(
+        graph, directed=False, indices=sources, min_only=True, return_predecessors=True
+    )
     loaded = demand != 0
     unreached = loaded & ~np.isfinite(nearest)
     if unreached.any():
@@ -711,13 +712,32 @@ def _allocate_demand(
             "connected to it",
             field="bus.PD",
         )
-    units_per_bus = (tie * count[:, None]).sum(axis=0)  # generators sharing each bus's demand
+    # One multi-source search labels each bus with a nearest source. A tie anywhere shows
+    # as a tight edge (on a shortest path) between buses of different labels; only then
+    # are the sources' distances computed one by one, in blocks (memory O(block·buses)).
+    edges = graph.tocoo()  # upper triangle, explicit zero weights kept
+    u = np.concatenate([edges.row, edges.col])
+    v = np.concatenate([edges.col, edges.row])
+    w = np.concatenate([edges.data, edges.data])
+    reach = np.isfinite(nearest[u]) & np.isfinite(nearest[v])
+    tight = reach & (nearest[u] + w <= nearest[v] * (1.0 + _TIE_RTOL))
+    if np.any(tight & (label[u] != label[v])):
+        blocks = []
+        for start in range(0, sources.size, _DIJKSTRA_BLOCK):
+            block = sources[start : start + _DIJKSTRA_BLOCK]
+            dist = dijkstra(graph, directed=False, indices=block)
+            near = np.isfinite(dist) & (dist <= nearest * (1.0 + _TIE_RTOL)) & loaded[None, :]
+            blocks.append(sparse.csr_matrix(near, dtype=float))
+        tie = sparse.vstack(blocks).tocsr()  # (sources, buses)
+    else:
+        hit = np.flatnonzero(loaded)
+        rows = np.searchsorted(sources, label[hit])
+        tie = sparse.csr_matrix((np.ones(hit.size), (rows, hit)), shape=(sources.size, n))
+    units_per_bus = tie.T @ count  # units sharing each bus's demand
     share = np.where(units_per_bus > 0, demand / np.maximum(units_per_bus, 1), 0.0)
-    per_source = (tie * share[None, :]).sum(axis=1)  # MW of one unit at each source bus
-    src_of_unit = np.searchsorted(sources, unit_bus)
-    d = per_source[src_of_unit]
-    served = [np.flatnonzero(tie[src_of_unit, b]) if loaded[b] else np.zeros(0, int)
-              for b in range(n)]  # fmt: skip
+    d = (tie @ share)[src_of_unit]  # each unit at a source gets that source's shares
+    by_bus = tie[src_of_unit].tocsc()  # (units, buses)
+    served = [np.sort(by_bus.indices[by_bus.indptr[b] : by_bus.indptr[b + 1]]) for b in range(n)]
     return d, served
 
 

@@ -30,7 +30,9 @@ def data_path(name: str = "") -> Path:
     True
     """
     packaged = resources.files("dispatch").joinpath("_data")
-    base = Path(str(packaged)) if packaged.is_dir() else Path(__file__).resolve().parents[2] / "data"
+    base = (
+        Path(str(packaged)) if packaged.is_dir() else Path(__file__).resolve().parents[2] / "data"
+    )
     return base / name if name else base
 
 

@@ -150,7 +150,8 @@ def read_dynamics(source: Any) -> pd.DataFrame:
         if bad.any():
             pos = int(np.flatnonzero(bad.to_numpy())[0])
             raise DynamicsError(
-                f"{out[col].iloc[pos]!r} is not a number", field=f"dynamics.{col}",
+                f"{out[col].iloc[pos]!r} is not a number",
+                field=f"dynamics.{col}",
                 generator=_row_key(out, pos),
             )
         out[col] = numeric.astype(float)
@@ -167,8 +168,10 @@ def read_dynamics(source: Any) -> pd.DataFrame:
 
 
 def _missing(value: Any) -> bool:
-    return value is None or (isinstance(value, float) and math.isnan(value)) or (
-        isinstance(value, str) and not value.strip()
+    return (
+        value is None
+        or (isinstance(value, float) and math.isnan(value))
+        or (isinstance(value, str) and not value.strip())
     )
 
 
@@ -247,7 +250,9 @@ def apply_dynamics(
                                         field="dynamics.bus")  # fmt: skip
                 key = ("bus", float(bus))
             if key in seen:
-                raise DynamicsError(f"{key[0]} {key[1]!s} is given twice", field=f"dynamics.{key[0]}")
+                raise DynamicsError(
+                    f"{key[0]} {key[1]!s} is given twice", field=f"dynamics.{key[0]}"
+                )
             seen.add(key)
             for col in _SETTABLE:
                 if col in table.columns and not math.isnan(table[col].iloc[k]):
