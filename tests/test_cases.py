@@ -459,6 +459,18 @@ def test_dynamic_table_merges_by_name_then_by_bus() -> None:
     assert ("G1@bus1", "H") in listed
 
 
+def test_machine_base_default_and_its_override() -> None:
+    case = read_case("case14")  # mBase = 100 MVA everywhere; G1 and G2 exceed 100 MW
+    used = case.defaults_used[case.defaults_used["column"] == "S_n"].set_index("unit")
+    assert sorted(used.index) == ["G1@bus1", "G2@bus2"]
+    assert case.generators.loc["G1@bus1", "S_n"] == pytest.approx(332.4 / 0.9)
+    assert case.generators.loc["G3@bus3", "S_n"] == 100.0  # mBase kept: 100 MW fits 100 MVA
+    given = read_case("case14", dynamics=[{"name": "G1@bus1", "S_n": 400.0}])
+    used = given.defaults_used[given.defaults_used["column"] == "S_n"]
+    assert list(used["unit"]) == ["G2@bus2"]
+    assert given.generators.loc["G1@bus1", "S_n"] == 400.0
+
+
 def test_dynamic_table_errors_name_the_generator_or_column(tmp_path) -> None:
     with pytest.raises(DynamicsError) as info:
         read_case("case30", dynamics=[{"name": "G9@bus9", "H": 5.0}])

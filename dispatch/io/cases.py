@@ -624,8 +624,9 @@ def _grid_case(
     )
 
     # dynamics, then the validated table
-    units, used = apply_dynamics(units, dynamics)
-    defaults.extend(used)
+    s_n_defaults = [r for r in defaults if r["column"] == "S_n"]
+    units, used = apply_dynamics(units, dynamics, s_n_defaults=s_n_defaults)
+    defaults = [r for r in defaults if r["column"] != "S_n"] + used
     generators = validate_table(units[list(COLUMN_NAMES)])
     generators["S_n"] = units["S_n"].to_numpy(float)
     generators["bus"] = _ids(units["bus"].to_numpy(float))

@@ -184,7 +184,10 @@ def _row_key(frame: pd.DataFrame, pos: int) -> str:
 
 
 def apply_dynamics(
-    units: pd.DataFrame, dynamics: Any = None, unit_type: str = "steam"
+    units: pd.DataFrame,
+    dynamics: Any = None,
+    unit_type: str = "steam",
+    s_n_defaults: list[dict[str, Any]] | None = None,
 ) -> tuple[pd.DataFrame, list[dict[str, Any]]]:
     """Fill the dynamic columns of a case's units: table values, else defaults.
 
@@ -196,6 +199,10 @@ def apply_dynamics(
         A dynamic-data table (see :func:`read_dynamics`).
     unit_type : str
         The key of :data:`UNIT_DEFAULTS` used for every unit (``"steam"``).
+    s_n_defaults : list of dict, optional
+        Records of machine bases that the case did not give (``{"unit", "column":
+        "S_n", "value", "source"}``); a unit's record is dropped where the table
+        gives its ``S_n``.
 
     Returns
     -------
@@ -257,8 +264,9 @@ def apply_dynamics(
             for col in _SETTABLE:
                 if col in table.columns and not math.isnan(table[col].iloc[k]):
                     given.loc[rows, col] = table[col].iloc[k]
-    used: list[dict[str, Any]] = []
-    if given["S_n"].notna().any():
+    given_s_n = set(given.index[given["S_n"].notna()])
+    used = [r for r in (s_n_defaults or []) if r["unit"] not in given_s_n]
+    if given_s_n:
         out["S_n"] = given["S_n"].where(given["S_n"].notna(), out["S_n"])
     for col in DYNAMIC_COLUMNS:
         spec = defaults[col]
