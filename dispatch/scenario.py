@@ -20,7 +20,6 @@ import math
 import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ from dispatch.control.builders import from_spec
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
 from dispatch.errors import DispatchError, GainError, ScenarioError
+from dispatch.io.data import data_path, shipped_scenarios
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
 from dispatch.market.game import dispatch_game, formation_game
 from dispatch.model.agent import AgentBatch, wrap_table
@@ -49,30 +49,6 @@ __all__ = [
 KINDS = ("dispatch", "formation")
 # Wrapping 2·10^4 units costs about 40 ms; beyond, plants are checked when simulated.
 LOAD_CHECK_MAX_UNITS = 20_000
-
-
-def data_path(name: str = "") -> Path:
-    """Path of a shipped data file, from an installed wheel or a source checkout.
-
-    Examples
-    --------
-    >>> data_path("seed_table.csv").name
-    'seed_table.csv'
-    """
-    packaged = resources.files("dispatch").joinpath("_data")
-    base = Path(str(packaged)) if packaged.is_dir() else Path(__file__).resolve().parents[1] / "data"
-    return base / name if name else base
-
-
-def shipped_scenarios() -> list[str]:
-    """Names of the shipped scenarios.
-
-    Examples
-    --------
-    >>> shipped_scenarios()
-    ['formation', 'seed', 'seed-text-demand']
-    """
-    return sorted(p.stem for p in data_path().glob("*.json"))
 
 
 @dataclass(frozen=True)
