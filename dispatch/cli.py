@@ -21,6 +21,7 @@ import uvicorn
 
 from dispatch.analysis import equilibrium
 from dispatch.errors import DispatchError
+from dispatch.io.cases import grid_case_names, read_case
 from dispatch.scenario import load_scenario, shipped_scenarios
 from dispatch.simulate import simulate
 
@@ -192,8 +193,6 @@ def _cmd_scenarios(args: argparse.Namespace) -> None:
 
 
 def _cmd_cases(args: argparse.Namespace) -> None:
-    from dispatch.io.cases import grid_case_names, read_case
-
     print(f"{'case':10s} {'buses':>6s} {'units':>6s} {'demand MW':>11s}")
     for name in grid_case_names():
         case = read_case(name)

@@ -45,6 +45,14 @@ class ScenarioError(DispatchError):
     """A scenario file or body is malformed, or names an unknown scenario."""
 
 
+class CaseError(ScenarioError):
+    """A grid case is malformed: a missing matrix, a bad value, an unknown name."""
+
+
+class DynamicsError(ScenarioError):
+    """A dynamic-data table is malformed or names an unknown generator or bus."""
+
+
 class InfeasibleError(DispatchError):
     """The coupled constraints cannot be met inside the units' limits.
 

@@ -22,11 +22,10 @@ from dispatch.io.cases import (
     CaseError,
     grid_case_names,
     read_case,
-    write_matpower,
-    write_pypower_cases,
 )
 from dispatch.io.data import data_path
 from dispatch.io.dynamics import UNIT_DEFAULTS, DynamicsError
+from dispatch.io.matpower import write_matpower, write_pypower_cases
 from dispatch.model.table import COLUMN_NAMES
 
 SHIPPED = ["case14", "case30", "case39", "case57", "case118", "case300"]

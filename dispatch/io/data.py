@@ -45,3 +45,7 @@ def shipped_scenarios() -> list[str]:
     ['formation', 'seed', 'seed-text-demand']
     """
     return sorted(p.stem for p in data_path().glob("*.json"))
+
+
+#: MATPOWER's names of the grid cases shipped in ``data/cases``.
+SHIPPED_CASES: tuple[str, ...] = ("case14", "case30", "case39", "case57", "case118", "case300")

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.errors import ScenarioError
+from dispatch.errors import DynamicsError
 
 __all__ = [
     "DYNAMIC_COLUMNS",
@@ -59,10 +59,6 @@ __all__ = [
 DYNAMIC_COLUMNS: tuple[str, ...] = ("T_m", "T_e", "K_m", "K_e", "D", "H", "R")
 _SETTABLE: tuple[str, ...] = (*DYNAMIC_COLUMNS, "S_n")
 _KUNDUR = "Kundur, Power System Stability and Control (1994)"
-
-
-class DynamicsError(ScenarioError):
-    """A dynamic-data table is malformed or names an unknown generator or bus."""
 
 
 @dataclass(frozen=True)
