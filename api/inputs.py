@@ -1,9 +1,14 @@
 """Reading a scenario from a request: a JSON body or a CSV table upload.
 
-Both paths end in :func:`dispatch.load_scenario`, which validates everything
-(the table, the market, the graph, the controller); the service adds its
-limits (units, horizon, samples). Any problem raises :class:`api.errors.InputError`
-with the 422 items.
+A JSON body is validated by :class:`api.schemas.ScenarioCreate` (that is,
+:class:`dispatch.schema.ScenarioBody`) and handed, validated, to
+:func:`dispatch.load_scenario`. An upload's text fields are decoded (numbers
+and JSON objects from their text) and passed to :func:`dispatch.load_scenario`
+as keyword overrides, which the same schema validates. Both paths end there,
+which checks everything the schema cannot (the table's ranges, the graph
+against the units, the controller against the plants); the service adds its
+limits (units, horizon, samples). Any problem raises
+:class:`api.errors.InputError` with the 422 items.
 """
 
 from __future__ import annotations
@@ -21,9 +26,11 @@ from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
 from dispatch import DispatchError, Scenario, load_scenario, read_table
+from dispatch.model.table import ExtraColumnsWarning
+from dispatch.schema import ControllerSection, validated
 
 from .errors import InputError, Source, dispatch_error_item, item, pydantic_items
-from .schemas import ScenarioCreate, SimulationTableFields, TableFields
+from .schemas import ScenarioCreate, SimulationTableUpload, TableUpload
 from .settings import Settings
 
 __all__ = ["ParsedScenario", "RawInput", "parse_scenario", "read_request"]
@@ -58,7 +65,7 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
     """Read a JSON body or a multipart upload (no validation yet)."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "multipart/form-data":
-        allowed = SimulationTableFields if simulation else TableFields
+        allowed = SimulationTableUpload if simulation else TableUpload
         form = await request.form(max_files=2, max_fields=len(allowed.model_fields) + 2)
         table: bytes | None = None
         filename = None
@@ -183,19 +190,67 @@ def _from_json(raw: RawInput, settings: Settings) -> ParsedScenario:
         if isinstance(agents, list) and len(agents) > settings.max_units:
             raise _too_many_units(len(agents), ["body", "formation", "agents"], settings)
     model = _validate(ScenarioCreate, data, ["body"])
-    body, notes = model.to_body()
-    names = [str(r["name"]).strip() for r in body.get("generators") or []]
-    try:
-        scenario = load_scenario(body)
-    except DispatchError as exc:
-        raise _dispatch_failure(exc, "json", names) from None
+    names = [row.name.strip() for row in model.generators or []]
+    # The table's check warns about extra columns: those warnings go into the response.
+    with _WARNINGS_LOCK, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ExtraColumnsWarning)
+        try:
+            scenario = load_scenario(model)
+        except DispatchError as exc:
+            raise _dispatch_failure(exc, "json", names) from None
+    notes = _notes(caught)
     _check_limits(scenario, "json", settings)
     return ParsedScenario(scenario, "json", list(scenario.names), notes)
 
 
+def _notes(caught: list[warnings.WarningMessage]) -> list[str]:
+    """The extra-column notes of a table check; other warnings are passed on."""
+    notes = []
+    for w in caught:
+        if issubclass(w.category, ExtraColumnsWarning):
+            notes.append(str(w.message))
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return notes
+
+
+# Form fields given as text: the others are numbers or JSON objects in their text.
+_TEXT_FIELDS = ("name", "estimator")
+_JSON_FIELDS = ("controller", "graph")
+
+
+def _form_value(key: str, text: str) -> Any:
+    """A form field's value: text, a JSON object, or a number (else the text, for the
+    schema to refuse with the field's name)."""
+    if key in _TEXT_FIELDS:
+        return text
+    try:
+        value = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        if key in _JSON_FIELDS:
+            reason = exc.msg if isinstance(exc, json.JSONDecodeError) else str(exc)
+            raise InputError(
+                [item(["body", key], f"JSON decode error: {reason}", "json_invalid", field=key)]
+            ) from None
+        return text
+    if key in _JSON_FIELDS or (isinstance(value, (int, float)) and not isinstance(value, bool)):
+        return value
+    return text
+
+
 def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedScenario:
-    model_type = SimulationTableFields if simulation else TableFields
-    fields = _validate(model_type, raw.fields, ["body"])
+    upload = SimulationTableUpload if simulation else TableUpload
+    known = [k for k in upload.model_fields if k != "table"]
+    unknown = [k for k in raw.fields if k not in known]
+    if unknown:
+        raise InputError(
+            [
+                item(["body", k], f"unknown form field {k!r}; this endpoint takes table, "
+                     f"{', '.join(known)}", "extra_forbidden", field=k)
+                for k in unknown
+            ]
+        )  # fmt: skip
+    values = {k: _form_value(k, v) for k, v in raw.fields.items()}
     assert raw.table is not None
     with _WARNINGS_LOCK, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -207,25 +262,24 @@ def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedSce
     names = [str(n) for n in table.index]
     if len(table) > settings.max_units:
         raise _too_many_units(len(table), ["body", "table"], settings)
-    name = fields.name
-    if name is None and raw.filename:
-        name = raw.filename.rsplit("/", 1)[-1].rsplit(".", 1)[0][:200] or None
-    overrides: dict[str, Any] = {"p0": fields.p0, "a": fields.a, "name": name or "upload"}
-    estimator = None
-    if isinstance(fields, SimulationTableFields):
-        overrides["horizon_s"] = fields.horizon_s
-        overrides["samples"] = fields.samples
-        if fields.graph is not None:
-            overrides["graph"] = fields.graph.model_dump(exclude_none=True)
-        if fields.controller is not None:
-            controller = fields.controller.model_dump(exclude_none=True)
-            if fields.estimator is not None:
-                controller["estimator"] = fields.estimator
-            overrides["controller"] = controller
-        else:
-            estimator = fields.estimator
-    try:
-        scenario = load_scenario(table, **{k: v for k, v in overrides.items() if v is not None})
+    if "name" not in values and raw.filename:
+        values["name"] = raw.filename.rsplit("/", 1)[-1].rsplit(".", 1)[0][:200] or "upload"
+    values.setdefault("name", "upload")
+    estimator = values.pop("estimator", None)
+    if estimator is not None:
+        controller = values.get("controller")
+        if isinstance(controller, dict):
+            controller["estimator"] = estimator
+            estimator = None
+        else:  # no controller: the estimator of the automatic gains, checked now
+            try:
+                validated(ControllerSection, {"estimator": estimator}, at=["controller"])
+            except DispatchError as exc:
+                raise InputError(
+                    [item(["body", "estimator"], str(exc), "gain_error", field=exc.field)]
+                ) from None
+    try:  # the other form fields are load_scenario's keyword overrides by name
+        scenario = load_scenario(table, **values)
     except DispatchError as exc:
         raise _dispatch_failure(exc, "form", names) from None
     _check_limits(scenario, "form", settings)

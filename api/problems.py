@@ -23,6 +23,7 @@ import numpy as np
 
 from dispatch import DispatchError
 from dispatch.model.table import COLUMN_NAMES
+from dispatch.schema import problems
 
 __all__ = [
     "InputError",
@@ -175,24 +176,12 @@ def dispatch_error_item(
     )
 
 
-def _generator_name(body: Any, index: int) -> str | None:
-    try:
-        name = body["generators"][index]["name"]
-    except (KeyError, IndexError, TypeError):
-        return None
-    return name.strip() if isinstance(name, str) else None
-
-
-def _dotted(parts: Sequence[Any]) -> str | None:
-    text = ""
-    for p in parts:
-        text += f"[{p}]" if isinstance(p, int) else (f".{p}" if text else str(p))
-    return text or None
-
-
 # Names pydantic puts in ``loc`` for the member of a union that failed.
 _UNION_TAGS = {"constrained-float", "constrained-int", "constrained-str", "float", "int", "str",
                "bool", "list", "dict", "tuple", "none", "json-or-python"}  # fmt: skip
+# Errors about the request's structure keep pydantic's type; the others take the type of
+# the dispatch error the library raises for them (``gain_error`` inside ``controller``).
+_STRUCTURAL = {"missing", "extra_forbidden", "json_invalid"}
 
 
 def _is_union_tag(part: Any) -> bool:
@@ -202,33 +191,25 @@ def _is_union_tag(part: Any) -> bool:
 def pydantic_items(errors: Sequence[Any], body: Any = None) -> list[dict[str, Any]]:
     """FastAPI/pydantic validation errors in the service's 422 shape.
 
-    ``loc`` is the path in the request only: the union-member tags pydantic adds
-    (``"list[constrained-float]"``) are left out.
+    Worded by :func:`dispatch.schema.problems`, as the library words them. ``loc``
+    is the path in the request only: the union-member tags pydantic adds
+    (``"list[constrained-float]"``) are left out. A generator row's error names
+    the row's unit and, as ``field``, the column.
     """
     out = []
     for error in errors:
         loc = [p for p in error.get("loc", ()) if not _is_union_tag(p)]
-        field: str | None
-        generator = None
-        rest = loc[1:] if loc and loc[0] in ("body", "query", "path", "header") else loc
-        if len(rest) >= 2 and rest[0] == "generators" and isinstance(rest[1], int):
-            generator = _generator_name(body, rest[1])
+        where = loc[:1] if loc and loc[0] in ("body", "query", "path", "header") else []
+        in_body = where == ["body"]
+        problem = problems([{**error, "loc": loc[len(where) :]}], body if in_body else None)[0]
+        field, generator = problem.field, problem.generator
+        rest = problem.loc
+        if in_body and len(rest) >= 2 and rest[0] == "generators" and isinstance(rest[1], int):
             field = str(rest[2]) if len(rest) > 2 else "generators"
+        if in_body and problem.type not in _STRUCTURAL:
+            kind = _snake(problem.error.__name__)
         else:
-            field = _dotted(rest)
-        where = []
-        if generator is not None:
-            where.append(f"generator {generator!r}")
-        if field is not None:
-            where.append(f"field {field!r}")
-        msg = str(error.get("msg", "invalid value"))
-        out.append(
-            item(
-                loc,
-                f"{', '.join(where)}: {msg}" if where else msg,
-                str(error.get("type", "value_error")),
-                field=field,
-                generator=generator,
-            )
-        )
+            kind = problem.type
+        message = problem.error(problem.reason, field=field, generator=generator)
+        out.append(item([*where, *rest], str(message), kind, field=field, generator=generator))
     return out

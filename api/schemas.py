@@ -1,269 +1,42 @@
 """Request and response models of the HTTP service.
 
+The scenario body is :class:`dispatch.schema.ScenarioBody`, declared once in
+``dispatch``: :class:`ScenarioCreate` extends it and this module holds no
+second copy of any scenario field. Every physical field states its unit in
+its description (and as ``x-unit`` in the JSON schema); the generator columns
+take theirs from :data:`dispatch.model.table.COLUMNS`.
+
 Families follow the ``Base`` / ``Create`` / ``Public`` pattern: ``*Base`` holds the
 fields shared by input and output, ``*Create`` is what a client sends,
-``*Public`` what the service answers. Every physical field states its unit in
-its description (and as ``x-unit`` in the JSON schema). The generator columns
-take their meaning, unit and valid range from :data:`dispatch.model.table.COLUMNS`,
-the one declaration of the table format.
-
-Value ranges that ``dispatch`` checks itself (``T_m > 0``, ``p_min <= p_max``,
-a feasible demand, a balanced graph, ...) are documented in the schema and
-reported by ``dispatch`` with its own messages; the models enforce types,
-shapes and the bounds that keep a request cheap.
+``*Public`` what the service answers.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Json
+from pydantic import BaseModel, Field, create_model
 
-from dispatch.control.graph import BUILDERS
-from dispatch.control.rule import ESTIMATORS
-from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
-from dispatch.model.table import COLUMN_NAMES, COLUMNS
+from dispatch.model.table import COLUMN_NAMES
+from dispatch.schema import ControllerSection, MarketSection, ScenarioBody, SimulationOptions
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-# Gains are O(1) numbers; beyond 1e6 they only overflow the simulation.
-Gain = Annotated[float, Field(allow_inf_nan=False, le=1e6)]
 Status = Literal["queued", "running", "succeeded", "failed"]
 PlotKind = Literal["strategies", "multipliers", "frequency", "price", "formation"]
-Builder = Literal[tuple(BUILDERS)]  # type: ignore[valid-type]
-# dispatch.model.plant.PLANT_FAMILIES, spelt out: importing dispatch.model.plant loads python-control,
-# which the server process never needs (tests/test_api.py checks that both agree).
-PlantFamily = Literal["turbine-governor", "reheat", "hydro"]
-Estimator = Literal[tuple(ESTIMATORS)]  # type: ignore[valid-type]
-
-_UNIT_TEXT = {"": "dimensionless"}
-
-
-def _column(name: str) -> Any:
-    """A generator-table field documented from the table declaration."""
-    col = next(c for c in COLUMNS if c.name == name)
-    unit = _UNIT_TEXT.get(col.unit, col.unit)
-    extra: dict[str, Any] = {"x-unit": col.unit or "1"}
-    if col.lower > -math.inf:
-        extra["exclusiveMinimum" if col.lower_strict else "minimum"] = col.lower
-    return Field(
-        ...,
-        description=f"{col.description[0].upper()}{col.description[1:]} ({unit}); "
-        f"valid range {col.valid_range}.",
-        json_schema_extra=extra,
-    )
 
 
 def _unit(unit: str) -> dict[str, Any]:
     return {"x-unit": unit}
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
 # --------------------------------------------------------------------------- inputs
-class GeneratorRow(BaseModel):
-    """One generating unit: a row of the generator table.
-
-    Keys beyond the table's columns are accepted and ignored with a warning in
-    the response, as for CSV tables.
-    """
-
-    model_config = ConfigDict(extra="allow")
-
-    name: str = Field(
-        ..., min_length=1, max_length=100, description="Unique name of the generating unit."
-    )
-    T_m: Finite = _column("T_m")
-    T_e: Finite = _column("T_e")
-    K_m: Finite = _column("K_m")
-    K_e: Finite = _column("K_e")
-    D: Finite = _column("D")
-    H: Finite = _column("H")
-    R: Finite = _column("R")
-    alpha: Finite = _column("alpha")
-    beta: Finite = _column("beta")
-    xi: Finite = _column("xi")
-    P0: Finite = _column("P0")
-    d: Finite = _column("d")
-    p_min: Finite = _column("p_min")
-    p_max: Finite = _column("p_max")
-
-
-class MarketBody(_Strict):
-    """The Cournot price ``p(σ) = p0 − a·σ``."""
-
-    p0: Finite = Field(
-        DEFAULT_P0,
-        description="Price intercept, in $/MWh (assumed default: the paper gives none).",
-        json_schema_extra=_unit("$/MWh"),
-    )
-    a: Finite = Field(
-        DEFAULT_A,
-        description="Price slope, in $/MWh per MW; valid range [0, inf) (assumed default).",
-        json_schema_extra={"x-unit": "$/MWh/MW", "minimum": 0},
-    )
-
-
-class PlantBody(_Strict):
-    """How each unit's dynamic model is built."""
-
-    model: PlantFamily = Field("turbine-governor", description="Plant family.")
-    s_base_mva: Finite = Field(
-        100.0,
-        description="Power base converting MW to per unit in the swing equation, in MVA; > 0.",
-        json_schema_extra={"x-unit": "MVA", "exclusiveMinimum": 0},
-    )
-    w0_rad_s: Finite = Field(
-        2 * math.pi * 50,
-        description="Synchronous speed, in rad/s; > 0.",
-        json_schema_extra={"x-unit": "rad/s", "exclusiveMinimum": 0},
-    )
-    load_reference_motor: bool = Field(
-        True,
-        description="Whether the load reference is driven by an integrating motor "
-        "(adds one integrator: order r = 3 for the turbine-governor family).",
-    )
-
-
-class GraphSpec(_Strict):
-    """The communication digraph: a builder, an edge list or a weight matrix.
-
-    Absent: the default graph (ring plus skip ring for three or more units).
-    The graph must be weight-balanced and strongly connected.
-    """
-
-    builder: Builder | None = Field(None, description="Name of a graph builder.")
-    ring_weight: Finite | None = Field(None, description="`ring-plus-skip`: ring weight, > 0.")
-    skip_weight: Finite | None = Field(None, description="`ring-plus-skip`: skip-ring weight, > 0.")
-    weight: Finite | None = Field(None, description="`directed-ring`: edge weight, > 0.")
-    cycles: int | None = Field(
-        None, ge=1, le=64, description="`random-hamiltonian-cycles`: number of cycles."
-    )
-    seed: int | None = Field(
-        None, ge=0, le=2**63 - 1, description="`random-hamiltonian-cycles`: random seed."
-    )
-    edges: list[tuple[str | int, str | int, Finite]] | None = Field(
-        None,
-        max_length=100_000,
-        description="Edges `[i, j, w]`: node i receives from node j with weight w > 0 "
-        "(nodes by name or index).",
-    )
-    nodes: list[str] | None = Field(
-        None, max_length=10_000, description="Node names of `edges` (default: the units)."
-    )
-    weights: list[list[Finite]] | None = Field(
-        None, max_length=10_000, description="Weight matrix `W[i][j]` = w_ij, N×N."
-    )
-
-
-class ControllerBody(_Strict):
-    """Gains of the strategy-updating rule; absent keys take their defaults."""
-
-    order: int | None = Field(
-        None, ge=2, le=8, description="Order r of each agent's integrator chain (default 3)."
-    )
-    k: Annotated[list[Gain], Field(max_length=7)] | Gain | None = Field(
-        None,
-        description="Feedback gains k_1..k_(r-1) > 0 (one number: the same for all).",
-    )
-    alpha: Gain | None = Field(
-        None, description="Gain of the multiplier consensus, > 0 (default 1).",
-    )  # fmt: skip
-    epsilon: Gain | None = Field(
-        None, description="Time-scale separation of the aggregate estimator, > 0 (default 0.1).",
-    )  # fmt: skip
-    estimator: Estimator | None = Field(
-        None,
-        description="Aggregate estimator: `transpose` (stable on every balanced digraph, "
-        "default) or `paper` (as printed).",
-    )
-
-
-class SimulationBody(_Strict):
-    """Horizon and sampling (absent or null: chosen automatically)."""
-
-    horizon_s: Finite | None = Field(
-        None,
-        description="Simulated time, in s; > 0 and at most the server's `max_horizon_s`.",
-        json_schema_extra={"x-unit": "s", "exclusiveMinimum": 0},
-    )
-    samples: int | None = Field(
-        None,
-        ge=2,
-        description="Output samples from 0 to the horizon (default 1001); at most the "
-        "server's `max_samples`.",
-    )
-
-
-class FormationBody(_Strict):
-    """The formation game of the paper's Sec. V.A (`kind: formation`)."""
-
-    agents: list[str] = Field(..., max_length=10_000, description="Agent names.")
-    landmarks: list[list[Finite]] = Field(..., description="Landmark Q_i of each agent.")
-    offsets: list[list[Finite]] = Field(..., description="Desired offset h_i of each agent.")
-    beta: Finite = Field(..., description="Weight of the formation cost.")
-    box: tuple[Finite, Finite] = Field(..., description="Interval of every coordinate.")
-    y0: list[list[Finite]] = Field(..., description="Initial position of each agent.")
-
-
-class ScenarioBase(_Strict):
-    """The players and the market of a scenario."""
-
-    name: str = Field("custom", max_length=200, description="Name of the scenario.")
-    description: str = Field("", max_length=10_000, description="Free text.")
-    kind: Literal["dispatch", "formation"] = Field(
-        "dispatch", description="`dispatch` (generator table) or `formation` (Sec. V.A)."
-    )
-    generators: list[GeneratorRow] | None = Field(
-        None,
-        min_length=1,
-        description="The generator table, one object per unit (dispatch scenarios); at most "
-        "the server's `max_units` rows.",
-    )
-    market: MarketBody | None = None
-    plant: PlantBody | None = None
-    demand_mw: dict[str, Finite] | None = Field(
-        None,
-        description="Demand overrides by unit name, in MW.",
-        json_schema_extra=_unit("MW"),
-    )
-    formation: FormationBody | None = None
-
-
-class ScenarioCreate(ScenarioBase):
+class ScenarioCreate(ScenarioBody):
     """A scenario as posted: players, market, graph, controller and run settings.
 
     Exactly the body `GET /v1/scenarios/{name}` returns, so shipped cases can be
-    posted back as they are.
+    posted back as they are. The service limits the units (`max_units`), the
+    horizon (`max_horizon_s`) and the samples (`max_samples`).
     """
-
-    graph: GraphSpec | None = None
-    controller: ControllerBody | None = None
-    simulation: SimulationBody | None = None
-
-    def to_body(self) -> tuple[dict[str, Any], list[str]]:
-        """The ``dispatch.load_scenario`` body and the warnings about ignored keys."""
-        body: dict[str, Any] = {}
-        warnings: list[str] = []
-        for key in self.model_fields_set:
-            value = getattr(self, key)
-            if key == "generators" and value is not None:
-                extra = sorted({k for row in value for k in (row.model_extra or {})})
-                if extra:
-                    warnings.append(
-                        "ignoring column(s) not in the generator table format: " + ", ".join(extra)
-                    )
-                body[key] = [row.model_dump(include=set(COLUMN_NAMES)) for row in value]
-            elif key in ("graph", "controller") and value is not None:
-                body[key] = value.model_dump(exclude_none=True)
-            elif isinstance(value, BaseModel):
-                body[key] = value.model_dump(exclude_unset=True)
-            else:
-                body[key] = value
-        return body, warnings
 
 
 class ScenarioPublic(ScenarioCreate):
@@ -283,49 +56,50 @@ class ScenariosPublic(BaseModel):
     count: int
 
 
-class TableUpload(BaseModel):
-    """A CSV generator table upload (`multipart/form-data`)."""
-
-    table: bytes = Field(
-        ...,
-        description="The generator table as CSV: header `"
-        + ",".join(COLUMN_NAMES)
-        + "`; `#` starts a comment line.",
-        json_schema_extra={"format": "binary"},
-    )
-    p0: Finite | None = Field(None, description="Price intercept, in $/MWh.")
-    a: Finite | None = Field(None, description="Price slope, in $/MWh per MW, >= 0.")
-    name: str | None = Field(None, max_length=200, description="Scenario name.")
-
-
-class SimulationTableUpload(TableUpload):
-    """A CSV generator table upload that starts a simulation (`multipart/form-data`)."""
-
-    horizon_s: Finite | None = Field(None, description="Simulated time, in s.")
-    samples: int | None = Field(None, ge=2, description="Output samples.")
-    estimator: Estimator | None = Field(None, description="Aggregate estimator.")
-    controller: str | None = Field(
-        None, description="Controller gains as a JSON object (see `ControllerBody`)."
-    )
-    graph: str | None = Field(
-        None, description="Communication graph as a JSON object (see `GraphSpec`)."
+def _form_field(section: type[BaseModel], key: str) -> tuple[Any, Any]:
+    """A multipart text field carrying one scenario field (documented from the schema)."""
+    info = section.model_fields[key]
+    kind = Annotated[info.annotation, *info.metadata] if info.metadata else info.annotation
+    return kind | None, Field(
+        None, description=info.description, json_schema_extra=info.json_schema_extra
     )
 
 
-class TableFields(_Strict):
-    """The text fields of a table upload, validated."""
+_TABLE = Field(
+    ...,
+    description="The generator table as CSV: header `"
+    + ",".join(COLUMN_NAMES)
+    + "`; `#` starts a comment line.",
+    json_schema_extra={"format": "binary"},
+)
 
-    p0: Finite | None = None
-    a: Finite | None = None
-    name: str | None = Field(None, max_length=200)
-
-
-class SimulationTableFields(TableFields):
-    horizon_s: Finite | None = None
-    samples: int | None = Field(None, ge=2)
-    estimator: Estimator | None = None
-    controller: Json[ControllerBody] | None = None
-    graph: Json[GraphSpec] | None = None
+#: The multipart upload of ``POST /v1/equilibrium``: a CSV table and text fields, each
+#: one scenario field (a keyword override of ``dispatch.load_scenario`` by that name).
+TableUpload = create_model(
+    "TableUpload",
+    __doc__="A CSV generator table upload (`multipart/form-data`).",
+    table=(bytes, _TABLE),
+    p0=_form_field(MarketSection, "p0"),
+    a=_form_field(MarketSection, "a"),
+    name=_form_field(ScenarioBody, "name"),
+)
+#: The multipart upload of ``POST /v1/simulations``.
+SimulationTableUpload = create_model(
+    "SimulationTableUpload",
+    __base__=TableUpload,
+    __doc__="A CSV generator table upload that starts a simulation (`multipart/form-data`).",
+    horizon_s=_form_field(SimulationOptions, "horizon_s"),
+    samples=_form_field(SimulationOptions, "samples"),
+    estimator=_form_field(ControllerSection, "estimator"),
+    controller=(
+        str | None,
+        Field(None, description="Controller gains as a JSON object (see `ControllerSection`)."),
+    ),
+    graph=(
+        str | None,
+        Field(None, description="Communication graph as a JSON object (see `GraphSection`)."),
+    ),
+)
 
 
 # -------------------------------------------------------------------------- outputs
@@ -407,12 +181,8 @@ class EquilibriumPublic(EquilibriumBase):
     warnings: list[str] = Field(default_factory=list)
 
 
-class GainsPublic(BaseModel):
-    order: int
-    k: list[float]
-    alpha: float
-    epsilon: float
-    estimator: str
+class GainsPublic(ControllerSection):
+    """The controller gains a run used (every key given)."""
 
 
 class Criterion(BaseModel):

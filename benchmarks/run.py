@@ -119,7 +119,7 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
     # but the wrapped plants.
     fresh = iter(
         [
-            s.replace(market=type(s.market)(s.market.p0 + 1e-6 * k, s.market.a))
+            s.replace(price=type(s.price)(s.price.p0 + 1e-6 * k, s.price.a))
             for k in range(1, 200)
         ]
     )
@@ -259,7 +259,7 @@ def case_equilibrium(repeats: int) -> list[dict[str, Any]]:
     table = validate_table(raw)
     market = market_from_table(table, 80.0, 0.6 / n)
     lo, hi, d = (table[c].to_numpy(float) for c in ("p_min", "p_max", "d"))
-    scenario = Scenario(name="1e6", generators=table, market=CournotPrice(80.0, 0.6 / n),
+    scenario = Scenario(name="1e6", generators=table, price=CournotPrice(80.0, 0.6 / n),
                         graph={"builder": "random-hamiltonian-cycles", "seed": 1})  # fmt: skip
     times = interleaved(
         {

@@ -130,7 +130,7 @@ def random_scenario(
     Examples
     --------
     >>> s = random_scenario(50, seed=2)
-    >>> s.n_players, s.market.a == 0.6 / 50
+    >>> s.n_players, s.price.a == 0.6 / 50
     (50, True)
     """
     from dispatch.model.table import validate_table
@@ -147,7 +147,7 @@ def random_scenario(
         name=f"random-{n}-{seed}",
         description=f"{n} synthetic units drawn from the seed's column ranges (seed {seed})",
         generators=validate_table(random_table(n, seed, load)),
-        market=CournotPrice(80.0, 0.6 / n),
+        price=CournotPrice(80.0, 0.6 / n),
         graph={"builder": "random-hamiltonian-cycles", "cycles": cycles, "seed": seed},
         controller=controller,
         simulation=SimulationOptions(horizon_s=horizon_s, samples=samples),
@@ -217,7 +217,7 @@ def _random_variants(base: Scenario, count: int, spread: float, seed: int | None
     d *= (target / total)[:, None]
     alpha = np.broadcast_to(t["alpha"].to_numpy(float), (count, N)).copy()
     return _Variants(
-        d, alpha, beta, xi, np.full(count, base.market.p0), np.full(count, base.market.a)
+        d, alpha, beta, xi, np.full(count, base.price.p0), np.full(count, base.price.a)
     )
 
 
@@ -246,7 +246,7 @@ def _listed_variants(base: Scenario, variants: Sequence[Mapping[str, Any]]) -> _
                 basecol if value is None else _per_unit(value, basecol, names, f"variants[{k}].{c}")
             )
         for c in VARIANT_MARKET:
-            market[c].append(float(body.get(c, getattr(base.market, c))))
+            market[c].append(float(body.get(c, getattr(base.price, c))))
     return _Variants(
         *(np.array(cols[c]).reshape(len(variants), len(names)) for c in VARIANT_COLUMNS),
         *(np.array(market[c]) for c in VARIANT_MARKET),
@@ -296,7 +296,7 @@ _LOOPS: dict[Any, Any] = {}
 def _base_loop(base: Scenario, gains: Gains) -> Any:
     from dispatch.simulate import build_closed_loop
 
-    key = (_structure_key(base), gains, base.market.p0, base.market.a)
+    key = (_structure_key(base), gains, base.price.p0, base.price.a)
     loop = _LOOPS.get(key)
     if loop is None:
         loop = build_closed_loop(base, gains)
@@ -648,8 +648,8 @@ def _simulate_listed(
         var = _Variants(
             *(np.array([s.generators[c].to_numpy(float) for s in (scenarios[m] for m in members)])  # type: ignore[index]
               for c in VARIANT_COLUMNS),
-            np.array([scenarios[m].market.p0 for m in members]),
-            np.array([scenarios[m].market.a for m in members]),
+            np.array([scenarios[m].price.p0 for m in members]),
+            np.array([scenarios[m].price.a for m in members]),
         )  # fmt: skip
         frames.append(
             _simulate_variants(

@@ -94,7 +94,7 @@ def _cmd_equilibrium(args: argparse.Namespace) -> None:
         return
     print(f"Scenario {scenario.name}: {scenario.n_players} units, method {result.method}")
     if scenario.kind == "dispatch":
-        print(f"p0 = {scenario.market.p0:g} $/MWh, a = {scenario.market.a:g} $/MWh per MW")
+        print(f"p0 = {scenario.price.p0:g} $/MWh, a = {scenario.price.a:g} $/MWh per MW")
         print(result.summary().to_string(float_format=lambda v: f"{v:.6f}"))
         print(f"multiplier mu* = {result.multiplier:.6f} $/MWh, price p = {result.price:.6f} $/MWh")
         if result.least_cost is not None:

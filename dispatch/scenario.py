@@ -2,7 +2,7 @@
 controller and simulation settings, and the shipped cases.
 
 A scenario file is JSON that maps one-to-one onto the HTTP body of
-``POST /v1/simulations``::
+``POST /v1/simulations``; both are declared once, in :mod:`dispatch.schema`::
 
     {"name": ..., "generators": [rows] | "table.csv", "market": {"p0", "a"},
      "plant": {...}, "graph": {...}, "controller": {...} | null,
@@ -11,13 +11,25 @@ A scenario file is JSON that maps one-to-one onto the HTTP body of
 In a file, ``"generators"`` may name a CSV table beside it; ``"demand_mw"``
 overrides single units' demand. :meth:`Scenario.to_dict` gives the expanded
 body. The shipped cases live in ``data/`` (installed as ``dispatch/_data``).
+
+:func:`load_scenario` turns any source into a :class:`Scenario` without a
+detour through JSON: a body is validated by the schema, a table (CSV, records,
+DataFrame) by :func:`dispatch.model.table.validate_table`, and keyword
+overrides are validated by the schema as a partial body and applied to the
+scenario; the table is never serialised.
+
+:class:`Scenario` is plain data. Its plant and simulation settings are the
+schema's own section models (:class:`dispatch.schema.PlantOptions`,
+:class:`dispatch.schema.SimulationOptions`: frozen, compared by value, their
+fields the JSON keys, so a dataclass beside them would only repeat every
+field); the price and the formation are built from their sections
+(:class:`~dispatch.market.cournot.CournotPrice`, :class:`FormationSpec` with
+numpy arrays), because the computation wants them in another form than JSON.
 """
 
 from __future__ import annotations
 
 import json
-import math
-import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -27,10 +39,22 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.errors import DispatchError, ScenarioError
-from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0, CournotPrice, Market, market_from_table
+from dispatch.control import graph as graphs
+from dispatch.control.rule import Gains
+from dispatch.errors import GainError, ScenarioError
+from dispatch.market.cournot import CournotPrice, Market, market_from_table
+from dispatch.market.game import Game, dispatch_game, formation_game
 from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
+from dispatch.schema import (
+    FormationSection,
+    MarketSection,
+    PlantOptions,
+    ScenarioBody,
+    ScenarioFile,
+    SimulationOptions,
+    validated,
+)
 
 __all__ = [
     "FormationSpec",
@@ -42,7 +66,6 @@ __all__ = [
     "shipped_scenarios",
 ]
 
-KINDS = ("dispatch", "formation")
 # Wrapping 2·10^4 units costs about 40 ms; beyond, plants are checked when simulated.
 LOAD_CHECK_MAX_UNITS = 20_000
 
@@ -72,53 +95,11 @@ def shipped_scenarios() -> list[str]:
 
 
 @dataclass(frozen=True)
-class PlantOptions:
-    """How each unit's turbine-governor-generator model is built.
-
-    Attributes
-    ----------
-    model : str
-        Plant family (``"turbine-governor"``; see :mod:`dispatch.model.plant`).
-    s_base_mva : float
-        Power base converting MW to per unit in the swing equation.
-    w0_rad_s : float
-        Synchronous speed in rad/s (2π·50 by default).
-    load_reference_motor : bool
-        Whether the load reference is driven by an integrating motor
-        (``du/dt = v``), adding one integrator: r = 3 for the seed's units.
-    """
-
-    model: str = "turbine-governor"
-    s_base_mva: float = 100.0
-    w0_rad_s: float = 2 * math.pi * 50
-    load_reference_motor: bool = True
-
-    def __post_init__(self) -> None:
-        for name in ("s_base_mva", "w0_rad_s"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ScenarioError(f"{value!r} must be a finite number > 0", field=f"plant.{name}")
-
-
-@dataclass(frozen=True)
-class SimulationOptions:
-    """Horizon and output sampling of a simulation (None: chosen automatically)."""
-
-    horizon_s: float | None = None
-    samples: int | None = None
-
-    def __post_init__(self) -> None:
-        h = self.horizon_s
-        if h is not None and (not isinstance(h, (int, float)) or not math.isfinite(h) or h <= 0):
-            raise ScenarioError(f"{h!r} must be a finite number > 0", field="simulation.horizon_s")
-        n = self.samples
-        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 2):
-            raise ScenarioError(f"{n!r} must be an integer >= 2", field="simulation.samples")
-
-
-@dataclass(frozen=True)
 class FormationSpec:
     """The formation game of Sec. V.A: N agents in R^n.
+
+    Built from a validated :class:`dispatch.schema.FormationSection`
+    (:meth:`from_section`), which checks the shapes.
 
     Attributes
     ----------
@@ -142,28 +123,16 @@ class FormationSpec:
     y0: np.ndarray
 
     @classmethod
-    def from_dict(cls, body: Mapping[str, Any]) -> FormationSpec:
-        try:
-            agents = tuple(str(a) for a in body["agents"])
-            arrays = {k: np.asarray(body[k], dtype=float) for k in ("landmarks", "offsets", "y0")}
-            beta = float(body["beta"])
-            box = (float(body["box"][0]), float(body["box"][1]))
-        except KeyError as exc:
-            raise ScenarioError(f"missing key {exc.args[0]!r}", field="formation") from exc
-        except (TypeError, ValueError, IndexError) as exc:
-            raise ScenarioError(f"malformed formation: {exc}", field="formation") from exc
-        N = len(agents)
-        for key, arr in arrays.items():
-            if arr.ndim != 2 or arr.shape[0] != N or not np.all(np.isfinite(arr)):
-                raise ScenarioError(
-                    f"needs {N} finite rows of equal length, got shape {arr.shape}",
-                    field=f"formation.{key}",
-                )
-        if len({a.shape[1] for a in arrays.values()}) != 1:
-            raise ScenarioError("landmarks, offsets and y0 differ in dimension", field="formation")
-        if not box[0] < box[1]:
-            raise ScenarioError(f"box {box} is empty", field="formation.box")
-        return cls(agents, arrays["landmarks"], arrays["offsets"], beta, box, arrays["y0"])
+    def from_section(cls, section: FormationSection) -> FormationSpec:
+        """The formation of a validated section, as arrays."""
+        return cls(
+            tuple(section.agents),
+            np.asarray(section.landmarks, dtype=float),
+            np.asarray(section.offsets, dtype=float),
+            section.beta,
+            section.box,
+            np.asarray(section.y0, dtype=float),
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -178,7 +147,7 @@ class FormationSpec:
 
 @dataclass(frozen=True)
 class Scenario:
-    """One case: the players, the market, the dynamics and the run settings.
+    """One case: the players, the price, the dynamics and the run settings.
 
     Build it with :func:`load_scenario`; derive variants with :meth:`replace`.
 
@@ -188,15 +157,17 @@ class Scenario:
     kind : {"dispatch", "formation"}
     generators : pandas.DataFrame or None
         The validated generator table (dispatch scenarios).
-    market : CournotPrice
-        ``p0`` ($/MWh) and ``a`` ($/MWh per MW).
+    price : CournotPrice
+        The inverse demand ``p(σ) = p0 − a·σ``: ``p0`` ($/MWh) and ``a`` ($/MWh
+        per MW); the ``"market"`` section of the body. The market itself (costs,
+        aggregator, price) is :meth:`market_model`.
     plant : PlantOptions
     graph : dict or None
         ``{"builder": "ring-plus-skip" | "directed-ring" | "complete" | "path" |
         "random-hamiltonian-cycles", ...}`` or ``{"edges": [[i, j, w], ...]}``
         (``w_ij``: node i receives from node j); None: the default graph.
     controller : dict or None
-        Gains ``{"order", "k", "alpha", "epsilon", "estimator"}``; None:
+        Gains ``{"order", "k", "consensus_gain", "epsilon", "estimator"}``; None:
         chosen automatically from the stability report.
     simulation : SimulationOptions
     formation : FormationSpec or None
@@ -206,7 +177,7 @@ class Scenario:
     description: str = ""
     kind: str = "dispatch"
     generators: pd.DataFrame | None = None
-    market: CournotPrice = field(default_factory=CournotPrice)
+    price: CournotPrice = field(default_factory=CournotPrice)
     plant: PlantOptions = field(default_factory=PlantOptions)
     graph: dict[str, Any] | None = None
     controller: dict[str, Any] | None = None
@@ -220,11 +191,16 @@ class Scenario:
             assert self.formation is not None
             return self.formation.agents
         assert self.generators is not None
-        return tuple(self.generators.index)
+        return tuple(self.generators.index.tolist())
 
     @property
     def n_players(self) -> int:
-        return len(self.names)
+        """The number of players."""
+        if self.kind == "formation":
+            assert self.formation is not None
+            return len(self.formation.agents)
+        assert self.generators is not None
+        return len(self.generators)
 
     def replace(self, **changes: Any) -> Scenario:
         """A copy with fields replaced (see :func:`dataclasses.replace`)."""
@@ -243,18 +219,14 @@ class Scenario:
         """The quadratic-cost Cournot market of the generator table."""
         if self.generators is None:
             raise ScenarioError("a formation scenario has no market", field="market")
-        return market_from_table(self.generators, self.market.p0, self.market.a)
+        return market_from_table(self.generators, self.price.p0, self.price.a)
 
-    def digraph(self) -> Any:
+    def digraph(self) -> graphs.Digraph:
         """The communication digraph (:class:`dispatch.control.graph.Digraph`), checked."""
-        from dispatch.control import graph as graphs
-
         return graphs.from_spec(self.graph, self.names)
 
-    def game(self) -> Any:
+    def game(self) -> Game:
         """The aggregative game (:class:`dispatch.market.game.Game`) of this scenario."""
-        from dispatch.market.game import dispatch_game, formation_game
-
         if self.kind == "formation":
             assert self.formation is not None
             f = self.formation
@@ -270,122 +242,72 @@ class Scenario:
         if self.kind != "dispatch":
             body["kind"] = self.kind
         if self.generators is not None:
+            columns = [c for c in COLUMN_NAMES if c in self.generators.columns]
             body["generators"] = [
                 {k: (v if k == "name" else float(v)) for k, v in row.items()}
-                for row in self.generators[list(COLUMN_NAMES)].to_dict(orient="records")
+                for row in self.generators[columns].to_dict(orient="records")
             ]
-            body["market"] = {"p0": self.market.p0, "a": self.market.a}
-            body["plant"] = {
-                "model": self.plant.model,
-                "s_base_mva": self.plant.s_base_mva,
-                "w0_rad_s": self.plant.w0_rad_s,
-                "load_reference_motor": self.plant.load_reference_motor,
-            }
+            body["market"] = {"p0": self.price.p0, "a": self.price.a}
+            body["plant"] = self.plant.model_dump()
         if self.formation is not None:
             body["formation"] = self.formation.to_dict()
         body["graph"] = self.graph
         body["controller"] = self.controller
-        body["simulation"] = {
-            "horizon_s": self.simulation.horizon_s,
-            "samples": self.simulation.samples,
-        }
+        body["simulation"] = self.simulation.model_dump()
         return body
 
 
-def _section(body: Mapping[str, Any], key: str) -> dict[str, Any]:
-    value = body.get(key)
-    if value is None:
-        return {}
-    if not isinstance(value, Mapping):
-        raise ScenarioError("must be an object", field=key)
-    return dict(value)
+def _with_demand(table: pd.DataFrame, demand_mw: Mapping[str, float]) -> pd.DataFrame:
+    """The table with single units' demand replaced, checked again."""
+    for unit in demand_mw:
+        if unit not in table.index:
+            raise ScenarioError("no such generator", field="demand_mw", generator=str(unit))
+    if not demand_mw:
+        return table
+    table = table.copy()
+    table.loc[list(demand_mw), "d"] = [float(v) for v in demand_mw.values()]
+    return validate_table(table)
 
 
-def _from_body(body: Mapping[str, Any], base_dir: Path | None) -> Scenario:
-    if not isinstance(body, Mapping):
-        raise ScenarioError("a scenario must be a JSON object", field="scenario")
-    known = {
-        "name", "description", "kind", "generators", "market", "plant", "graph",
-        "controller", "simulation", "formation", "demand_mw",
-    }  # fmt: skip
-    unknown = sorted(set(body) - known)
-    if unknown:
-        raise ScenarioError(
-            f"unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}",
-            field=unknown[0],
-        )
-    kind = body.get("kind", "dispatch")
-    if kind not in KINDS:
-        raise ScenarioError(f"unknown kind {kind!r}; use one of {KINDS}", field="kind")
+def _section_dict(section: Any) -> dict[str, Any] | None:
+    """A graph or controller section as the scenario keeps it: plain JSON, nulls dropped."""
+    return None if section is None else section.model_dump(mode="json", exclude_none=True)
+
+
+def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
+    """The scenario of a validated body (a file's: ``base_dir`` is its folder)."""
     generators = None
     formation = None
-    if kind == "dispatch":
-        source = body.get("generators")
-        if source is None:
-            raise ScenarioError("a dispatch scenario needs a generator table", field="generators")
+    if body.kind == "dispatch":
+        source = body.generators
+        assert source is not None  # the schema requires it
         if isinstance(source, str):
             if base_dir is None:
-                raise ScenarioError("must be a list of generator records", field="generators")
+                raise ScenarioError(
+                    f"{source!r} names a table beside a scenario file: load the file's path",
+                    field="generators",
+                )
             generators = read_table(base_dir / source)
         else:
-            generators = read_table(source)
-        overrides = _section(body, "demand_mw")
-        for unit, value in overrides.items():
-            if unit not in generators.index:
-                raise ScenarioError("no such generator", field="demand_mw", generator=str(unit))
-            if isinstance(value, bool) or not isinstance(value, numbers.Real):
-                raise ScenarioError(
-                    f"{value!r} is not a number (MW)", field="demand_mw", generator=str(unit)
-                )
-            generators.loc[unit, "d"] = float(value)
-        if overrides:
-            generators = validate_table(generators)
+            rows = [r.model_dump(exclude_none=True) for r in source]
+            generators = read_table(pd.DataFrame.from_records(rows))
+        generators = _with_demand(generators, body.demand_mw or {})
     else:
-        formation = FormationSpec.from_dict(_section(body, "formation"))
-    market = _section(body, "market")
-    plant = _section(body, "plant")
-    sim = _section(body, "simulation")
-    for section, values, allowed in (
-        ("market", market, {"p0", "a"}),
-        ("plant", plant, {"model", "s_base_mva", "w0_rad_s", "load_reference_motor"}),
-        ("simulation", sim, {"horizon_s", "samples"}),
-    ):
-        extra = sorted(set(values) - allowed)
-        if extra:
-            raise ScenarioError(
-                f"unknown key {extra[0]!r}; known: {', '.join(sorted(allowed))}",
-                field=f"{section}.{extra[0]}",
-            )
-    coefficients = {}
-    for key, default in (("p0", DEFAULT_P0), ("a", DEFAULT_A)):
-        value = market.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, numbers.Real):
-            raise ScenarioError(f"{value!r} is not a number", field=f"market.{key}")
-        coefficients[key] = float(value)
-    try:
-        price = CournotPrice(coefficients["p0"], coefficients["a"])
-    except DispatchError as exc:  # a out of range, or a non-finite value: keep its field
-        raise ScenarioError(exc.reason, field=exc.field) from exc
-    graph = body.get("graph")
-    if graph is not None and not isinstance(graph, Mapping):
-        raise ScenarioError("must be an object or null", field="graph")
-    controller = body.get("controller")
-    if controller is not None and not isinstance(controller, Mapping):
-        raise ScenarioError("must be an object or null", field="controller")
-    scenario = Scenario(
-        name=str(body.get("name", "custom")),
-        description=str(body.get("description", "")),
-        kind=kind,
+        assert body.formation is not None
+        formation = FormationSpec.from_section(body.formation)
+    market = body.market or MarketSection()
+    return Scenario(
+        name=body.name,
+        description=body.description,
+        kind=body.kind,
         generators=generators,
-        market=price,
-        plant=PlantOptions(**plant),
-        graph=None if graph is None else dict(graph),
-        controller=None if controller is None else dict(controller),
-        simulation=SimulationOptions(**sim),
+        price=CournotPrice(market.p0, market.a),
+        plant=body.plant or PlantOptions(),
+        graph=_section_dict(body.graph),
+        controller=_section_dict(body.controller),
+        simulation=body.simulation or SimulationOptions(),
         formation=formation,
     )
-    _check_sections(scenario)
-    return scenario
 
 
 def _check_sections(scenario: Scenario) -> None:
@@ -403,9 +325,6 @@ def _check_sections(scenario: Scenario) -> None:
     ):
         order = scenario.agents().order
     if scenario.controller is not None:
-        from dispatch.control.rule import Gains
-        from dispatch.errors import GainError
-
         gains = Gains.from_dict(scenario.controller, n_players=scenario.n_players)
         if order is not None and gains.order != order:
             motor = "with" if scenario.plant.load_reference_motor else "without"
@@ -417,7 +336,8 @@ def _check_sections(scenario: Scenario) -> None:
             )
 
 
-OVERRIDES = {
+#: The keyword overrides of :func:`load_scenario`: the body section and key each sets.
+OVERRIDES: dict[str, tuple[str | None, str]] = {
     "p0": ("market", "p0"),
     "a": ("market", "a"),
     "horizon_s": ("simulation", "horizon_s"),
@@ -434,23 +354,59 @@ OVERRIDES = {
 }
 
 
+def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
+    """The scenario with keyword overrides applied, checked by the schema as a partial body."""
+    patch: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if value is None and key not in ("graph", "controller"):
+            continue
+        section, name = OVERRIDES[key]
+        if section is None:
+            patch[name] = value
+        else:
+            patch.setdefault(section, {})[name] = value
+    # A section's other keys keep the scenario's values.
+    if "market" in patch:
+        patch["market"] = {"p0": scenario.price.p0, "a": scenario.price.a, **patch["market"]}
+    for section in ("plant", "simulation"):
+        if section in patch:
+            patch[section] = {**getattr(scenario, section).model_dump(), **patch[section]}
+    body = validated(ScenarioBody, patch, partial=True)
+    changes: dict[str, Any] = {}
+    for key in body.model_fields_set:
+        value = getattr(body, key)
+        if key == "market":
+            changes["price"] = CournotPrice(value.p0, value.a)
+        elif key in ("graph", "controller"):
+            changes[key] = _section_dict(value)
+        elif key == "demand_mw":
+            if scenario.generators is None:
+                raise ScenarioError("a formation scenario has no generators", field="demand_mw")
+            changes["generators"] = _with_demand(scenario.generators, value)
+        else:
+            changes[key] = value
+    return scenario.replace(**changes)
+
+
 def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
     """Load a scenario: a shipped case, a file, a table, or a JSON body.
 
     Parameters
     ----------
-    source : None, str, path, pandas.DataFrame, dict or Scenario
+    source : None, str, path, pandas.DataFrame, dict, ScenarioBody or Scenario
         None or ``"seed"``: Table 1 of the paper as printed (d_5 = 33 MW);
         ``"seed-text-demand"``: the demand of the paper's text (d_5 = 23 MW);
         ``"formation"``: Sec. V.A. A path to a scenario ``.json`` or a generator
         table (``.csv``, or ``.json`` records); a DataFrame with the table's
-        columns; a dict in the scenario body format. A bare table gets the
+        columns; a dict in the scenario body format (or the body already
+        validated, a :class:`dispatch.schema.ScenarioBody`). A bare table gets the
         default market (p0 = 80 $/MWh, a = 0.1 $/MWh per MW: assumed values,
         the paper gives none), the default graph and automatic gains.
     **overrides
         ``p0``, ``a``, ``horizon_s`` (or ``horizon``), ``samples``, ``s_base_mva``,
         ``w0_rad_s``, ``model``, ``load_reference_motor``, ``graph``,
-        ``controller``, ``name``, ``demand_mw``.
+        ``controller``, ``name``, ``demand_mw``. None leaves a value as it is
+        (``graph=None`` and ``controller=None`` reset to the defaults).
 
     Returns
     -------
@@ -458,16 +414,22 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
 
     Raises
     ------
-    ScenarioError, TableError
-        An unknown name or key, an unreadable file, a bad value.
+    ScenarioError, TableError, GraphError, GainError, ModelError
+        An unknown name or key, an unreadable file, a bad value (the error
+        names its field: ``market.a``, ``controller.k[1]``, ``generators[3].H``),
+        a graph unfit for the players, a controller unfit for the plants.
 
     Examples
     --------
     >>> s = load_scenario()
-    >>> s.name, s.n_players, s.market.p0
+    >>> s.name, s.n_players, s.price.p0
     ('seed', 6, 80.0)
-    >>> load_scenario("seed", a=0.2).market.a
+    >>> load_scenario("seed", a=0.2).price.a
     0.2
+    >>> load_scenario("seed", controller={"k": [3.0, -1.0]})
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.GainError: field 'controller.k[1]': k[1] = -1 must be >= 1e-06
     """
     unknown = sorted(set(overrides) - set(OVERRIDES))
     if unknown:
@@ -475,42 +437,25 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
             f"unknown override {unknown[0]!r}; known: {', '.join(sorted(OVERRIDES))}",
             field=unknown[0],
         )
-    body, base_dir = _resolve(source)
+    scenario = _resolve(source)
     if overrides:
-        body = json.loads(json.dumps(body, default=_jsonable))
-        for key, value in overrides.items():
-            if value is None and key not in {"graph", "controller"}:
-                continue
-            section, name = OVERRIDES[key]
-            if section is None:
-                body[name] = value
-            else:
-                body.setdefault(section, {})
-                if body[section] is None:
-                    body[section] = {}
-                body[section][name] = value
-    return _from_body(body, base_dir)
+        scenario = _apply_overrides(scenario, overrides)
+    _check_sections(scenario)
+    return scenario
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
-
-
-def _resolve(source: Any) -> tuple[dict[str, Any], Path | None]:
-    """Turn any accepted source into a scenario body and the folder its files are in."""
+def _resolve(source: Any) -> Scenario:
+    """Turn any accepted source into a scenario (validated, not yet checked as a whole)."""
     if source is None:
         source = "seed"
     if isinstance(source, Scenario):
-        return source.to_dict(), None
+        return source
+    if isinstance(source, ScenarioBody):
+        return _from_body(source, None)
     if isinstance(source, pd.DataFrame):
-        table = read_table(source)
-        return Scenario(name="custom", generators=table).to_dict(), None
+        return Scenario(name="custom", generators=read_table(source))
     if isinstance(source, Mapping):
-        return dict(source), None
+        return _from_body(validated(ScenarioBody, source), None)
     if isinstance(source, (str, Path)):
         text = str(source)
         if isinstance(source, str) and text in shipped_scenarios():
@@ -532,11 +477,7 @@ def _resolve(source: Any) -> tuple[dict[str, Any], Path | None]:
                     field=str(path),
                 ) from exc
             if isinstance(body, list):  # a table as JSON records
-                table = read_table(body)
-                return Scenario(name=path.stem, generators=table).to_dict(), None
-            return body, path.parent
-        table = read_table(path)
-        return Scenario(name=path.stem, generators=table).to_dict(), None
+                return Scenario(name=path.stem, generators=read_table(body))
+            return _from_body(validated(ScenarioFile, body), path.parent)
+        return Scenario(name=path.stem, generators=read_table(path))
     raise ScenarioError(f"cannot load a scenario from {type(source).__name__}", field="scenario")
-
-

@@ -828,7 +828,7 @@ class _ChainSystem:
         self.phi0 = N * coef(phi0, game.phi(y0)[:, 0])
         self.lo, self.hi = loop._lo, loop._hi
         self.K = gains.K
-        self.alpha = gains.alpha
+        self.consensus_gain = gains.consensus_gain
         self.inv_eps = 1.0 / gains.epsilon
         # Chain and zero-dynamics coordinates, per channel: ζ are plant states themselves
         # (those a pivoted QR of T leaves out, ω for the turbine-governor family), so
@@ -962,7 +962,7 @@ class _ChainSystem:
         np.multiply(self.row, y, out=dmu)
         dmu -= self.row_d
         dmu -= z
-        np.multiply(Lmu, self.alpha, out=out[nx + 1])
+        np.multiply(Lmu, self.consensus_gain, out=out[nx + 1])
         dmu -= out[nx + 1]
         deta = out[nx + 2]
         np.multiply(self.phi, y, out=deta)
@@ -1342,7 +1342,7 @@ def simulate(
         gains_used, source = resolve_gains(scenario, gains)
     if estimator is not None and estimator != gains_used.estimator:
         gains_used = Gains(
-            gains_used.order, gains_used.k, gains_used.alpha, gains_used.epsilon, estimator
+            gains_used.order, gains_used.k, gains_used.consensus_gain, gains_used.epsilon, estimator
         )
         choice_report = None
     loop = build_closed_loop(scenario, gains_used, plant)

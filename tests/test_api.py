@@ -439,7 +439,7 @@ def test_simulation_run_lifecycle(client: TestClient, seed_body: dict[str, Any])
     assert run["gains"] == {
         "order": 3,
         "k": [3.0, 3.0],
-        "alpha": 1.0,
+        "consensus_gain": 1.0,
         "epsilon": 0.1,
         "estimator": "transpose",
     }
@@ -697,13 +697,16 @@ def test_internal_errors_are_one_log_line_and_a_500(
     caplog.clear()
 
 
-def test_plant_families_match_dispatch() -> None:
-    from typing import get_args
+def test_the_body_is_the_library_schema() -> None:
+    from api.schemas import ScenarioCreate, SimulationTableUpload
+    from dispatch.schema import ScenarioBody
 
-    from api.schemas import PlantFamily
-    from dispatch.model.plant import PLANT_FAMILIES
-
-    assert get_args(PlantFamily) == tuple(PLANT_FAMILIES)
+    assert issubclass(ScenarioCreate, ScenarioBody)
+    own = {k: repr(v) for k, v in ScenarioCreate.model_fields.items()}
+    assert own == {k: repr(v) for k, v in ScenarioBody.model_fields.items()}  # none of its own
+    # Every upload field but the table is a load_scenario override (or the estimator).
+    fields = set(SimulationTableUpload.model_fields) - {"table", "estimator"}
+    assert fields <= set(dispatch.scenario.OVERRIDES)
 
 
 def test_openapi_documents_both_bodies_with_examples(client: TestClient) -> None:

@@ -33,7 +33,7 @@ def seed_star(seed_loop):
 
 def test_default_gains_are_the_briefs():
     g = Gains()
-    assert (g.order, g.k, g.alpha, g.epsilon, g.estimator) == (3, (3.0, 3.0), 1.0, 0.1, "transpose")
+    assert (g.order, g.k, g.consensus_gain, g.epsilon, g.estimator) == (3, (3.0, 3.0), 1.0, 0.1, "transpose")
     np.testing.assert_array_equal(g.K, [1.0, 3.0, 3.0])
     assert ESTIMATORS == ("transpose", "paper")
 
@@ -47,7 +47,7 @@ def test_gains_from_dict_fill_defaults_for_the_order():
         {"order": 3, "k": [2, 4], "alpha": 3, "epsilon": 0.01, "estimator": "paper"}
     )
     assert Gains.from_dict(g.to_dict()) == g
-    assert isinstance(g.alpha, float) and isinstance(g.k[0], float)
+    assert isinstance(g.consensus_gain, float) and isinstance(g.k[0], float)
 
 
 @pytest.mark.parametrize(
@@ -60,9 +60,9 @@ def test_gains_from_dict_fill_defaults_for_the_order():
         ({"k": (3.0, 0.0)}, "controller.k[1]"),
         ({"k": (-1.0, 3.0)}, "controller.k[0]"),
         ({"k": (math.inf, 3.0)}, "controller.k[0]"),
-        ({"alpha": 0.0}, "controller.alpha"),
-        ({"alpha": math.nan}, "controller.alpha"),
-        ({"alpha": "1"}, "controller.alpha"),
+        ({"consensus_gain": 0.0}, "controller.consensus_gain"),
+        ({"consensus_gain": math.nan}, "controller.consensus_gain"),
+        ({"consensus_gain": "1"}, "controller.consensus_gain"),
         ({"epsilon": -1e-3}, "controller.epsilon"),
         ({"epsilon": True}, "controller.epsilon"),
         ({"estimator": "Lt"}, "controller.estimator"),

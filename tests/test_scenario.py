@@ -1,4 +1,5 @@
-"""Tests of dispatch.scenario: shipped cases, sources, overrides, errors, round trips."""
+"""Tests of dispatch.scenario and dispatch.schema: shipped cases, sources, overrides, errors,
+round trips, and the schema against an independent JSON Schema validator."""
 
 from __future__ import annotations
 
@@ -6,13 +7,16 @@ import json
 import math
 import shutil
 
+import jsonschema
 import numpy as np
 import pandas as pd
 import pytest
 
 import dispatch
-from dispatch.errors import GainError, GraphError, ScenarioError, TableError
-from dispatch.model.table import read_table
+from dispatch.control import graph as graphs
+from dispatch.control.rule import Gains
+from dispatch.errors import DispatchError, GainError, GraphError, ScenarioError, TableError
+from dispatch.model.table import COLUMN_NAMES, ExtraColumnsWarning, read_table
 from dispatch.scenario import (
     OVERRIDES,
     PlantOptions,
@@ -21,6 +25,13 @@ from dispatch.scenario import (
     data_path,
     load_scenario,
     shipped_scenarios,
+)
+from dispatch.schema import (
+    BUILDER_OPTIONS,
+    GraphSection,
+    ScenarioBody,
+    ScenarioFile,
+    validated,
 )
 
 
@@ -43,7 +54,7 @@ def write_json(path, body) -> str:
 
 def assert_same_case(left: Scenario, right: Scenario) -> None:
     pd.testing.assert_frame_equal(left.generators, right.generators)
-    assert left.market == right.market
+    assert left.price == right.price
 
 
 # --------------------------------------------------------------------------- #
@@ -67,12 +78,12 @@ def test_seed_is_table_1_as_printed(source) -> None:
     assert s.names == ("G1", "G2", "G3", "G4", "G5", "G6")
     pd.testing.assert_frame_equal(s.generators, read_table(data_path("seed_table.csv")))
     assert s.generators.loc["G5", "d"] == 33.0
-    assert s.market.p0 == 80.0 and s.market.a == 0.1
+    assert s.price.p0 == 80.0 and s.price.a == 0.1
     assert s.plant == PlantOptions()
     assert s.plant.w0_rad_s == pytest.approx(2 * math.pi * 50)
     assert s.graph == {"builder": "ring-plus-skip"}
     assert s.controller["order"] == 3 and s.controller["k"] == [3.0, 3.0]
-    assert s.controller["alpha"] == 1.0 and s.controller["epsilon"] == 0.1
+    assert s.controller["consensus_gain"] == 1.0 and s.controller["epsilon"] == 0.1
     assert s.controller["estimator"] == "transpose"
     assert "assumed" in s.description
 
@@ -130,7 +141,7 @@ def test_path_to_a_scenario_file_naming_a_csv_beside_it(scenario_dir) -> None:
     }
     s = load_scenario(write_json(scenario_dir / "case.json", body))
     assert s.name == "mine"
-    assert s.market.p0 == 90.0 and s.market.a == 0.1  # a keeps its default
+    assert s.price.p0 == 90.0 and s.price.a == 0.1  # a keeps its default
     assert s.generators.loc["G5", "d"] == 23.0
     assert s.simulation == SimulationOptions(horizon_s=50.0, samples=None)
     pd.testing.assert_frame_equal(s.generators, load_scenario("seed-text-demand").generators)
@@ -146,7 +157,7 @@ def test_dataframe_source() -> None:
 def test_dict_source(seed_records) -> None:
     s = load_scenario({"name": "body", "generators": seed_records, "market": {"p0": 70, "a": 0.2}})
     assert s.name == "body"
-    assert (s.market.p0, s.market.a) == (70.0, 0.2)
+    assert (s.price.p0, s.price.a) == (70.0, 0.2)
     pd.testing.assert_frame_equal(s.generators, load_scenario().generators)
 
 
@@ -161,9 +172,9 @@ def test_scenario_source_passes_through() -> None:
 
 def test_market_overrides() -> None:
     s = load_scenario("seed", p0=95.0, a=0.25)
-    assert (s.market.p0, s.market.a) == (95.0, 0.25)
+    assert (s.price.p0, s.price.a) == (95.0, 0.25)
     pd.testing.assert_frame_equal(s.generators, load_scenario().generators)
-    assert load_scenario(a=0.0).market.a == 0.0
+    assert load_scenario(a=0.0).price.a == 0.0
 
 
 @pytest.mark.parametrize("key", ["horizon", "horizon_s"])
@@ -176,7 +187,7 @@ def test_overrides_apply_to_every_source(tmp_path) -> None:
     shutil.copy(data_path("seed_table.csv"), path)
     frame = load_scenario().generators
     for source in (None, "seed-text-demand", path, frame, load_scenario()):
-        assert load_scenario(source, p0=60.0).market.p0 == 60.0
+        assert load_scenario(source, p0=60.0).price.p0 == 60.0
 
 
 def test_demand_override() -> None:
@@ -196,7 +207,7 @@ def test_other_overrides() -> None:
 
 
 def test_none_overrides_are_ignored() -> None:
-    assert load_scenario(p0=None, a=None).market == load_scenario().market
+    assert load_scenario(p0=None, a=None).price == load_scenario().price
 
 
 # --------------------------------------------------------------------------- #
@@ -374,3 +385,168 @@ def test_equilibrium_accepts_every_source(tmp_path) -> None:
     reference = dispatch.equilibrium().dispatch
     for source in ("seed", path, load_scenario().generators, load_scenario().to_dict()):
         np.testing.assert_array_equal(dispatch.equilibrium(source).dispatch, reference)
+
+
+# --------------------------------------------------------------------------- #
+# the schema: one declaration for the library, the files and HTTP
+
+
+def test_overrides_never_serialise_the_table(monkeypatch) -> None:
+    frame = load_scenario().generators
+    monkeypatch.setattr(Scenario, "to_dict", lambda self: pytest.fail("to_dict was called"))
+    monkeypatch.setattr(json, "dumps", lambda *a, **k: pytest.fail("json.dumps was called"))
+    s = load_scenario(frame, p0=85.0, a=0.2, horizon_s=30.0, name="x")
+    assert (s.price.p0, s.price.a, s.simulation.horizon_s, s.name) == (85.0, 0.2, 30.0, "x")
+    # Overrides of a scenario keep its table as it is: the same object, not a copy.
+    base = load_scenario()
+    assert load_scenario(base, p0=70.0, samples=11).generators is base.generators
+
+
+def test_consensus_gain_and_its_alias() -> None:
+    for key in ("consensus_gain", "alpha"):
+        s = load_scenario(controller={"order": 3, key: 2.5})
+        assert s.controller == {"order": 3, "consensus_gain": 2.5}
+        assert Gains.from_dict(s.controller).consensus_gain == 2.5
+    with pytest.raises(GainError, match="not both") as exc:
+        load_scenario(controller={"alpha": 1.0, "consensus_gain": 2.0})
+    assert exc.value.field == "controller.alpha"
+    # The shipped files use the new name; a file with the old one still loads.
+    assert "consensus_gain" in json.loads(data_path("seed.json").read_text())["controller"]
+
+
+def test_generator_rows_name_their_path_and_unit(seed_records) -> None:
+    rows = [dict(r) for r in seed_records]
+    rows[3]["H"] = "heavy"
+    with pytest.raises(TableError) as exc:
+        load_scenario({"generators": rows})
+    assert (exc.value.field, exc.value.generator) == ("generators[3].H", "G4")
+    assert "'heavy' is not a number" in exc.value.reason
+    rows = [dict(r) for r in seed_records]
+    del rows[1]["xi"]
+    with pytest.raises(TableError) as exc:
+        load_scenario({"generators": rows})
+    assert (exc.value.field, exc.value.generator) == ("generators[1]", "G2")
+    assert "missing key 'xi'" in exc.value.reason
+    # Ranges are the table's check, the same for rows, CSV and DataFrames.
+    rows = [dict(r) for r in seed_records]
+    rows[3]["T_m"] = -0.4
+    with pytest.raises(TableError) as exc:
+        load_scenario({"generators": rows})
+    assert (exc.value.field, exc.value.generator) == ("T_m", "G4")
+
+
+def test_extra_row_keys_are_ignored_with_a_warning(seed_records) -> None:
+    rows = [{**r, "owner": "utility"} for r in seed_records]
+    with pytest.warns(ExtraColumnsWarning, match="owner"):
+        s = load_scenario({"generators": rows})
+    assert list(s.generators.columns) == list(COLUMN_NAMES)
+
+
+def test_only_a_file_may_name_a_table(scenario_dir) -> None:
+    body = {"generators": "units.csv"}
+    assert validated(ScenarioFile, body).generators == "units.csv"
+    with pytest.raises(ScenarioError) as exc:
+        validated(ScenarioBody, body)
+    assert exc.value.field == "generators" and "must be a list" in exc.value.reason
+    assert load_scenario(write_json(scenario_dir / "case.json", body)).n_players == 6
+
+
+def test_sections_built_by_hand_raise_named_errors() -> None:
+    assert PlantOptions(s_base_mva=200.0) == PlantOptions(s_base_mva=200)
+    assert hash(SimulationOptions(samples=5)) == hash(SimulationOptions(samples=5))
+    for build, field in (
+        (lambda: PlantOptions(s_base_mva=-1.0), "plant.s_base_mva"),
+        (lambda: PlantOptions(model="diesel"), "plant.model"),
+        (lambda: SimulationOptions(samples=True), "simulation.samples"),
+        (lambda: SimulationOptions(horizon_s=1.0, dt=0.1), "simulation.dt"),
+    ):
+        with pytest.raises(ScenarioError) as exc:
+            build()
+        assert exc.value.field == field
+
+
+@pytest.mark.parametrize(
+    ("graph", "field"),
+    [
+        ({"builder": "ring-plus-skip", "cycles": 3}, "graph.cycles"),
+        ({"builder": "directed-ring", "weight": 0.0}, "graph.weight"),
+        ({"builder": "random-hamiltonian-cycles", "cycles": 0}, "graph.cycles"),
+        ({"edges": [["G1", "G2", 1.0]], "weights": [[0.0]]}, "graph.weights"),
+        ({"edges": [["G1", 2.5, 1.0]]}, "graph.edges[0][1]"),
+        ({"weights": [[0, 1], [1, 0]], "nodes": ["G1", "G2"]}, "graph.nodes"),
+        ({}, "graph"),
+    ],
+)
+def test_graph_sections_are_checked_by_the_schema(graph: dict, field: str) -> None:
+    with pytest.raises(GraphError) as exc:
+        load_scenario(graph=graph)
+    assert exc.value.field == field
+
+
+def test_every_builder_option_is_declared() -> None:
+    assert set(BUILDER_OPTIONS) == set(graphs.BUILDERS)
+    for options in BUILDER_OPTIONS.values():
+        assert set(options) <= set(GraphSection.model_fields)
+    s = load_scenario(graph={"builder": "random-hamiltonian-cycles", "cycles": 2, "seed": 4})
+    assert s.digraph() == graphs.random_hamiltonian_cycles(6, 2, 4, nodes=s.names)
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"landmarks": [[1.0, 2.0]] * 4}, "formation.landmarks"),
+        ({"y0": [[0.0]] * 5}, "formation"),
+        ({"box": [3.0, 3.0]}, "formation.box"),
+        ({"offsets": [[0.0, "x"]] * 5}, "formation.offsets[0][1]"),
+    ],
+)
+def test_formation_shapes(change: dict, field: str) -> None:
+    body = load_scenario("formation").to_dict()
+    body["formation"].update(change)
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(body)
+    assert exc.value.field == field
+
+
+GOOD_CHANGES = [
+    {"market": {"a": 0.0}},
+    {"controller": {"k": 5}},
+    {"controller": None, "graph": {"builder": "complete"}},
+    {"simulation": {"horizon_s": 12.5, "samples": 3}},
+]
+BAD_CHANGES = [
+    {"market": {"a": -1}},
+    {"market": {"p0": "80"}},
+    {"controller": {"k": [3, -1]}},
+    {"controller": {"order": 1}},
+    {"kind": "market"},
+    {"plant": {"model": "diesel"}},
+    {"colour": "red"},
+    {"simulation": {"samples": 1}},
+    {"graph": {"builder": "star"}},
+    {"description": 5},
+]
+
+
+@pytest.mark.parametrize("name", ["seed", "formation"])
+def test_the_json_schema_agrees_with_the_loader(name: str) -> None:
+    # An independent validator (jsonschema) reads the published JSON Schema; a body
+    # passes it exactly when load_scenario takes it.
+    validator = jsonschema.Draft202012Validator(ScenarioBody.model_json_schema())
+    base = json.loads(json.dumps(load_scenario(name).to_dict()))
+    validator.validate(base)
+    for change in GOOD_CHANGES:
+        body = {**base, **change}
+        validator.validate(body)
+        load_scenario(body)
+    for change in BAD_CHANGES:
+        body = {**base, **change}
+        assert not validator.is_valid(body), change
+        with pytest.raises(DispatchError):
+            load_scenario(body)
+    if name == "seed":
+        body = json.loads(json.dumps(base))
+        body["generators"][3]["T_m"] = -0.4  # the table's ranges are in the schema too
+        assert not validator.is_valid(body)
+        with pytest.raises(TableError):
+            load_scenario(body)

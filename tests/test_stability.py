@@ -173,8 +173,8 @@ def test_frozen_limit_abscissa_is_the_clipped_spectrum(n, alpha):
 def test_frozen_limit_abscissa_on_directed_rings():
     for n in (6, 20, 30, 40):
         lam = np.linalg.eigvals(directed_ring(n).laplacian.toarray())
-        assert frozen_limit_abscissa(lam, Gains(alpha=1.0)) > 0  # unstable when clipped
-        assert frozen_limit_abscissa(lam, Gains(alpha=3000.0)) < -0.9  # → −1 as α grows
+        assert frozen_limit_abscissa(lam, Gains(consensus_gain=1.0)) > 0  # unstable when clipped
+        assert frozen_limit_abscissa(lam, Gains(consensus_gain=3000.0)) < -0.9  # → −1 as α grows
     # The seed's digraph (ring plus skip, six nodes) is fine with α = 1.
     lam = dispatch.load_scenario("seed").digraph().laplacian.toarray()
     assert frozen_limit_abscissa(np.linalg.eigvals(lam), Gains()) < -0.4

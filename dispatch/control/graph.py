@@ -32,7 +32,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from numbers import Integral, Real
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import scipy.linalg
@@ -44,7 +44,9 @@ from dispatch.errors import GraphError, SolverError
 
 __all__ = [
     "BALANCE_RTOL",
+    "BUILDERS",
     "DENSE_EIGEN_LIMIT",
+    "ESTIMATORS",
     "BoundaryLayerSpectrum",
     "Digraph",
     "Estimator",
@@ -70,8 +72,10 @@ DENSE_EIGEN_LIMIT = 2000
 #: carry rounding, so exact equality would reject graphs that are balanced on paper.
 BALANCE_RTOL = 1e-9
 
-#: Names of the two aggregate estimators (design brief, section 2.3).
+#: Names of the two aggregate estimators (design brief, section 2.3): the one
+#: declaration, read by the rule, the scenario schema and the command line.
 Estimator = Literal["transpose", "paper"]
+ESTIMATORS: tuple[str, ...] = get_args(Estimator)
 
 # Memory budget (in float64 entries) of the banded Cholesky factor used by the
 # sparse λ2 path; ring- and path-like graphs fit easily, expander-like graphs do
@@ -1384,9 +1388,9 @@ def default_graph(n: int, nodes: Iterable[str] | None = None) -> Digraph:
 
 
 def _estimator(estimator: Any) -> str:
-    if estimator not in ("transpose", "paper"):
+    if estimator not in ESTIMATORS:
         raise GraphError(
-            f"unknown estimator {estimator!r}; use 'transpose' (default) or 'paper'",
+            f"unknown estimator {estimator!r}; use {' or '.join(map(repr, ESTIMATORS))}",
             field="estimator",
         )
     return str(estimator)
@@ -1579,7 +1583,10 @@ def boundary_layer_spectrum(
     )
 
 
-BUILDERS = {
+#: The graph builders a scenario's ``"graph"`` section can name; the options of
+#: each are its keyword parameters beyond ``n`` and ``nodes``
+#: (:data:`dispatch.schema.BUILDER_OPTIONS`).
+BUILDERS: dict[str, Callable[..., Digraph]] = {
     "ring-plus-skip": ring_plus_skip,
     "directed-ring": directed_ring,
     "complete": complete,
@@ -1594,48 +1601,34 @@ def from_spec(spec: Mapping[str, Any] | None, nodes: Sequence[str]) -> Digraph:
     Parameters
     ----------
     spec : dict or None
-        None: :func:`default_graph`. ``{"builder": name, **options}`` with a name of
-        :data:`BUILDERS` (options such as ``"cycles"`` and ``"seed"``), or
-        ``{"edges": [[i, j, w], ...]}`` (``w_ij``: i receives from j; nodes by name
-        or index), or ``{"weights": N×N matrix}``.
+        A graph section as :class:`dispatch.schema.GraphSection` validates it
+        (keys, types and option ranges are checked there). None:
+        :func:`default_graph`. ``{"builder": name, **options}`` with a name of
+        :data:`BUILDERS`, ``{"edges": [[i, j, w], ...], "nodes": [...]}``
+        (``w_ij``: i receives from j; nodes by name or index), or
+        ``{"weights": N×N matrix}``.
     nodes : sequence of str
         The players' names, in order.
 
     Raises
     ------
     GraphError
-        An unknown builder or option, a graph of the wrong size, an unbalanced
-        or not strongly connected graph (naming the nodes).
+        A graph that does not fit the players (size, node names), a builder
+        that cannot build one for them, or a graph that is unbalanced or not
+        strongly connected (naming the nodes).
 
     Examples
     --------
     >>> from_spec({"builder": "directed-ring"}, ["a", "b", "c"]).n_edges
     3
     """
-    names = tuple(str(x) for x in nodes)
+    names = nodes if isinstance(nodes, tuple) else tuple(str(x) for x in nodes)
     if spec is None:
-        return default_graph(len(names), nodes=names).check()
-    if not isinstance(spec, Mapping):
-        raise GraphError("the graph must be an object", field="graph")
-    keys = set(spec)
-    if "builder" in keys:
-        name = spec["builder"]
-        if name not in BUILDERS:
-            raise GraphError(
-                f"unknown builder {name!r}; known: {', '.join(sorted(BUILDERS))}",
-                field="graph.builder",
-            )
-        options = {k: v for k, v in spec.items() if k != "builder"}
-        try:
-            graph = BUILDERS[name](len(names), nodes=names, **options)
-        except GraphError:
-            raise
-        except (TypeError, ValueError) as exc:
-            raise GraphError(f"bad option for builder {name!r}: {exc}", field="graph") from exc
-    elif "edges" in keys:
-        extra = keys - {"edges", "nodes"}
-        if extra:
-            raise GraphError(f"unknown key {sorted(extra)[0]!r}", field="graph")
+        return default_graph(len(names), nodes=names)  # checked as built
+    if spec.get("builder") is not None:
+        options = {k: v for k, v in spec.items() if k != "builder" and v is not None}
+        return BUILDERS[spec["builder"]](len(names), nodes=names, **options)  # checked as built
+    if spec.get("edges") is not None:
         listed = spec.get("nodes")
         if listed is not None and [str(x) for x in listed] != list(names):
             raise GraphError(
@@ -1644,18 +1637,11 @@ def from_spec(spec: Mapping[str, Any] | None, nodes: Sequence[str]) -> Digraph:
                 field="graph.nodes",
             )
         graph = Digraph.from_edges(spec["edges"], names)
-    elif "weights" in keys:
-        try:
-            W = np.asarray(spec["weights"], dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise GraphError(f"weights must be a numeric matrix: {exc}", field="graph.weights") from exc
+    else:
+        W = np.asarray(spec["weights"], dtype=float)
         if W.shape != (len(names), len(names)):
             raise GraphError(
                 f"weights of shape {W.shape} for {len(names)} players", field="graph.weights"
             )
         graph = Digraph.from_matrix(W, nodes=names)
-    else:
-        raise GraphError("give a builder, edges or weights", field="graph")
-    if graph.n_nodes != len(names):
-        raise GraphError(f"graph has {graph.n_nodes} nodes for {len(names)} players", field="graph")
     return graph.check()

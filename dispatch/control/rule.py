@@ -19,7 +19,6 @@ pattern ``S`` of active projections, which the simulation core steps exactly.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -28,20 +27,39 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from dispatch.control.graph import ESTIMATORS
 from dispatch.errors import GainError, GraphError
 from dispatch.market.game import Game
+from dispatch.schema import (
+    DEFAULT_CONSENSUS_GAIN,
+    DEFAULT_EPSILON,
+    DEFAULT_ESTIMATOR,
+    DEFAULT_K,
+    DEFAULT_ORDER,
+    GAIN_RANGE,
+    ControllerSection,
+    validated,
+)
 
-__all__ = ["ESTIMATORS", "AffineSplit", "Channels", "ClosedLoop", "Gains", "StateLayout"]
-
-ESTIMATORS = ("transpose", "paper")
-# Gains outside this range put the closed loop's time scales more than twelve
-# decades apart, which no double-precision integrator resolves.
-GAIN_RANGE = (1e-6, 1e6)
+__all__ = [
+    "ESTIMATORS",
+    "GAIN_RANGE",
+    "AffineSplit",
+    "Channels",
+    "ClosedLoop",
+    "Gains",
+    "StateLayout",
+]
 
 
 @dataclass(frozen=True)
 class Gains:
     """Controller gains of the rule.
+
+    Built from a scenario's controller section (:meth:`from_dict`) or directly;
+    either way the values are checked by :class:`dispatch.schema.ControllerSection`
+    and a bad one raises :class:`~dispatch.errors.GainError` naming it
+    (``controller.k[1]``).
 
     Parameters
     ----------
@@ -49,8 +67,9 @@ class Gains:
         r ≥ 2, the order of each agent's integrator chain.
     k : tuple of float
         ``k_1 … k_(r−1)`` > 0 (``K_i = [1, k_1, …, k_(r−1)]``), shared by all agents.
-    alpha : float
-        Gain of the multiplier consensus (> 0).
+    consensus_gain : float
+        Gain α of the multiplier consensus (> 0); ``alpha`` in the paper and, as
+        an alias, in a controller section.
     epsilon : float
         Time-scale separation of the aggregate estimator (> 0).
     estimator : {"transpose", "paper"}
@@ -60,46 +79,33 @@ class Gains:
     Examples
     --------
     >>> Gains.from_dict({"order": 3, "k": [3, 3], "alpha": 1, "epsilon": 0.1})
-    Gains(order=3, k=(3.0, 3.0), alpha=1.0, epsilon=0.1, estimator='transpose')
+    Gains(order=3, k=(3.0, 3.0), consensus_gain=1.0, epsilon=0.1, estimator='transpose')
+    >>> Gains(k=(3.0, 0.0))
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.GainError: field 'controller.k[1]': k[1] = 0 must be >= 1e-06
     """
 
-    order: int = 3
-    k: tuple[float, ...] = (3.0, 3.0)
-    alpha: float = 1.0
-    epsilon: float = 0.1
-    estimator: str = "transpose"
+    order: int = DEFAULT_ORDER
+    k: tuple[float, ...] = (DEFAULT_K,) * (DEFAULT_ORDER - 1)
+    consensus_gain: float = DEFAULT_CONSENSUS_GAIN
+    epsilon: float = DEFAULT_EPSILON
+    estimator: str = DEFAULT_ESTIMATOR
 
     def __post_init__(self) -> None:
-        if isinstance(self.order, bool) or not isinstance(self.order, int) or self.order < 2:
-            raise GainError(f"{self.order!r} must be an integer >= 2", field="controller.order")
-        k = tuple(self.k)
-        if len(k) != self.order - 1:
-            raise GainError(
-                f"order {self.order} needs {self.order - 1} gains k_1..k_{self.order - 1}, "
-                f"got {len(k)}",
-                field="controller.k",
-            )
-        lo, hi = GAIN_RANGE
-        for j, value in enumerate(k):
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise GainError(f"{value!r} must be a finite number > 0", field=f"controller.k[{j}]")
-            if not lo <= value <= hi:
-                raise GainError(f"{value!r} is outside [{lo:g}, {hi:g}]", field=f"controller.k[{j}]")
-        object.__setattr__(self, "k", tuple(float(v) for v in k))
-        for name in ("alpha", "epsilon"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise GainError(f"{value!r} must be a number", field=f"controller.{name}")
-            if not math.isfinite(value) or value <= 0:
-                raise GainError(f"{value!r} must be a finite number > 0", field=f"controller.{name}")
-            if not lo <= value <= hi:
-                raise GainError(f"{value!r} is outside [{lo:g}, {hi:g}]", field=f"controller.{name}")
-            object.__setattr__(self, name, float(value))
-        if self.estimator not in ESTIMATORS:
-            raise GainError(
-                f"unknown estimator {self.estimator!r}; use one of {', '.join(ESTIMATORS)}",
-                field="controller.estimator",
-            )
+        k = self.k
+        if isinstance(k, (Sequence, np.ndarray)) and not isinstance(k, str):
+            k = list(k)
+        values = {
+            "order": self.order,
+            "k": k,
+            "consensus_gain": self.consensus_gain,
+            "epsilon": self.epsilon,
+            "estimator": self.estimator,
+        }
+        section = validated(ControllerSection, values, at=("controller",))
+        for name, value in section.resolved().items():
+            object.__setattr__(self, name, value)
 
     @property
     def K(self) -> np.ndarray:
@@ -108,37 +114,14 @@ class Gains:
 
     @classmethod
     def from_dict(cls, body: Mapping[str, Any], n_players: int | None = None) -> Gains:
-        """Gains from a controller body; missing keys take the defaults for its order."""
-        if not isinstance(body, Mapping):
-            raise GainError("must be an object", field="controller")
-        allowed = {"order", "k", "alpha", "epsilon", "estimator"}
-        extra = sorted(set(body) - allowed)
-        if extra:
-            raise GainError(
-                f"unknown key {extra[0]!r}; known: {', '.join(sorted(allowed))}",
-                field=f"controller.{extra[0]}",
-            )
-        order = body.get("order", 3)
-        k = body.get("k")
-        if k is None:
-            k = [3.0] * (order - 1) if isinstance(order, int) and order >= 2 else []
-        if isinstance(k, (int, float)) and not isinstance(k, bool):
-            k = [k] * (order - 1 if isinstance(order, int) else 0)
-        if not isinstance(k, Sequence) or isinstance(k, str):
-            raise GainError(f"{k!r} must be a list of numbers", field="controller.k")
-        return cls(
-            order=order,
-            k=tuple(k),
-            alpha=body.get("alpha", 1.0),
-            epsilon=body.get("epsilon", 0.1),
-            estimator=body.get("estimator", "transpose"),
-        )
+        """Gains from a controller section; missing keys take the defaults for its order."""
+        return cls(**validated(ControllerSection, body, at=("controller",)).resolved())
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "order": self.order,
             "k": list(self.k),
-            "alpha": self.alpha,
+            "consensus_gain": self.consensus_gain,
             "epsilon": self.epsilon,
             "estimator": self.estimator,
         }
@@ -383,8 +366,8 @@ class ClosedLoop:
         dplant = np.einsum("cjk,ck->cj", ch.A, plant) + ch.B * v[:, None] + ch.E * ch.dist[:, None]
         Lmu = self.L @ mu
         Ay = np.einsum("iln,in->il", game.rows.A, y)
-        dmu = -g.alpha * Lmu - z + Ay - game.rows.d
-        dz = g.alpha * Lmu
+        dmu = -g.consensus_gain * Lmu - z + Ay - game.rows.d
+        dz = g.consensus_gain * Lmu
         deta = (-eta - self.L @ eta - self.L @ w + N * game.phi(y)) / g.epsilon
         coupling = self.LT if g.estimator == "transpose" else self.L
         dw = (coupling @ eta) / g.epsilon
@@ -494,9 +477,9 @@ class ClosedLoop:
             put(base + A.row[:, None] * width + k[None, :], col_base + A.col[:, None] * width + k[None, :],
                 scale * A.data[:, None])
 
-        kron(mu0, mu0, Lc, l, -g.alpha)
+        kron(mu0, mu0, Lc, l, -g.consensus_gain)
         put(mu0 + np.arange(N * l), z0 + np.arange(N * l), -1.0)
-        kron(z0, mu0, Lc, l, g.alpha)
+        kron(z0, mu0, Lc, l, g.consensus_gain)
         put(eta0 + np.arange(N * m), eta0 + np.arange(N * m), -1.0 / eps)
         kron(eta0, eta0, Lc, m, -1.0 / eps)
         kron(eta0, w0, Lc, m, -1.0 / eps)

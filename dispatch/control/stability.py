@@ -154,8 +154,8 @@ def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
              "value": [norm_a2, k * (2 * omega - theta**2) - 2 * k],
              "holds": norm_a2 < k * (2 * omega - theta**2) - 2 * k},
             {"condition": "alpha > (k_min ||A||^2 + 2) / lambda2",
-             "value": [gains.alpha, (k * norm_a2 + 2) / lambda2 if lambda2 > 0 else math.inf],
-             "holds": lambda2 > 0 and gains.alpha > (k * norm_a2 + 2) / lambda2},
+             "value": [gains.consensus_gain, (k * norm_a2 + 2) / lambda2 if lambda2 > 0 else math.inf],
+             "holds": lambda2 > 0 and gains.consensus_gain > (k * norm_a2 + 2) / lambda2},
         ]  # fmt: skip
         theorem = "Theorem 1 (r = 2)"
     else:
@@ -169,8 +169,8 @@ def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
              "value": [None, need], "holds": False,
              "reason": "no positive definite P with P B = C^T exists"},
             {"condition": "alpha > (4 + ||A||^2) / (2 lambda2)",
-             "value": [gains.alpha, (4 + norm_a2) / (2 * lambda2) if lambda2 > 0 else math.inf],
-             "holds": lambda2 > 0 and gains.alpha > (4 + norm_a2) / (2 * lambda2)},
+             "value": [gains.consensus_gain, (4 + norm_a2) / (2 * lambda2) if lambda2 > 0 else math.inf],
+             "holds": lambda2 > 0 and gains.consensus_gain > (4 + norm_a2) / (2 * lambda2)},
         ]  # fmt: skip
         theorem = "Theorem 2 (r >= 3)"
     return {
@@ -333,15 +333,15 @@ def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> fl
     --------
     >>> import numpy as np
     >>> ring = 1 - np.exp(2j * np.pi * np.arange(30) / 30)  # directed ring of 30 nodes
-    >>> frozen_limit_abscissa(ring, Gains(alpha=1.0)) > 0
+    >>> frozen_limit_abscissa(ring, Gains(consensus_gain=1.0)) > 0
     True
-    >>> frozen_limit_abscissa(ring, Gains(alpha=100.0)) < 0
+    >>> frozen_limit_abscissa(ring, Gains(consensus_gain=100.0)) < 0
     True
     """
     lam = np.asarray(laplacian_eigenvalues, dtype=complex).ravel()
     scale = max(1.0, float(np.max(np.abs(lam)))) if lam.size else 1.0
     lam = lam[np.abs(lam) > 1e-9 * scale]
-    c = gains.alpha * lam
+    c = gains.consensus_gain * lam
     disc = np.sqrt(c * c - 4.0 * c)
     roots = np.concatenate([(-c + disc) / 2, (-c - disc) / 2])
     consensus = float(np.max(roots.real)) if roots.size else -math.inf

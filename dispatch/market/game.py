@@ -139,7 +139,7 @@ def dispatch_game(market: Market, p_min_mw: Array, p_max_mw: Array, demand_mw: A
     --------
     >>> import dispatch
     >>> s = dispatch.load_scenario()
-    >>> g = dispatch_game(s.market, s.generators.p_min, s.generators.p_max, s.generators.d)
+    >>> g = dispatch_game(s.market_model(), s.generators.p_min, s.generators.p_max, s.generators.d)
     >>> g.n_players, g.n_strategy, g.n_rows, g.n_aggregate
     (6, 1, 1, 1)
     """

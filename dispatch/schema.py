@@ -1,0 +1,868 @@
+"""The scenario schema, declared once: for the library, the scenario files and HTTP.
+
+A scenario body is JSON (or the same structure in Python)::
+
+    {"name": ..., "description": ..., "kind": "dispatch" | "formation",
+     "generators": [rows], "market": {"p0", "a"}, "plant": {...},
+     "demand_mw": {name: MW}, "formation": {...}, "graph": {...} | null,
+     "controller": {...} | null, "simulation": {"horizon_s", "samples"}}
+
+Each section is one pydantic model here: :class:`ScenarioBody` holds them,
+:class:`ScenarioFile` widens it for files (``"generators"`` may name a CSV table
+beside the file), and the HTTP service extends :class:`ScenarioBody` with its own
+fields only. :func:`dispatch.load_scenario` validates dicts, files and keyword
+overrides with these models.
+
+What is checked where
+---------------------
+The models check types, shapes, keys and every range that needs nothing but
+the value itself (``a >= 0``, ``k_j`` in :data:`GAIN_RANGE`, ``order >= 2``,
+``len(k) = order − 1``, a graph given one way only, a formation's array
+shapes). The generator rows take their columns from
+:data:`dispatch.model.table.COLUMNS`, the one declaration of the table format;
+a row is checked for its types here and for its ranges by
+:func:`dispatch.model.table.validate_table`, vectorised over the whole table
+(the same check a CSV table or a DataFrame gets, which never goes through
+per-row models). What needs more than one value is checked where that
+knowledge lives: the graph against the players (:func:`dispatch.control.graph.from_spec`),
+the controller's order against the plants (:func:`dispatch.load_scenario`).
+
+Plain data
+----------
+:class:`PlantOptions` and :class:`SimulationOptions` are the section models
+themselves: frozen, hashable, compared by value, and their fields are exactly
+the JSON keys, so a second (dataclass) declaration would only repeat them. The
+market becomes a :class:`dispatch.market.cournot.CournotPrice` and the
+formation a :class:`dispatch.scenario.FormationSpec` (numpy arrays), because
+the computation wants a different form than the JSON has; the graph and the
+controller stay dicts (validated, ``null`` values dropped) that
+:func:`dispatch.control.graph.from_spec` and :class:`dispatch.control.rule.Gains`
+read.
+
+Errors
+------
+A :class:`pydantic.ValidationError` becomes one :class:`~dispatch.errors.DispatchError`
+(:func:`validated`) whose field is the path of the value (``controller.k[1]``,
+``generators[3].H``), whose generator is the row's name, and whose reason
+quotes the value: :class:`~dispatch.errors.GainError` inside ``controller``,
+:class:`~dispatch.errors.GraphError` inside ``graph``,
+:class:`~dispatch.errors.TableError` inside ``generators`` and
+:class:`~dispatch.errors.ScenarioError` otherwise. :func:`problems` gives the
+same wording to the HTTP layer for its 422 items.
+
+Examples
+--------
+>>> body = validated(ScenarioBody, {"kind": "formation", "formation": {
+...     "agents": ["a", "b"], "landmarks": [[0.0], [1.0]], "offsets": [[0.0], [0.0]],
+...     "beta": 1.0, "box": [-1, 1], "y0": [[0.0], [0.0]]}})
+>>> body.formation.box
+(-1.0, 1.0)
+>>> validated(ScenarioBody, {"controller": {"alpha": -1}}, partial=True)
+Traceback (most recent call last):
+...
+dispatch.errors.GainError: field 'controller.alpha': alpha = -1 must be >= 1e-06
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from contextvars import ContextVar
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
+
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Strict,
+    Tag,
+    ValidationError,
+    ValidationInfo,
+    create_model,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from dispatch.control.graph import BUILDERS, ESTIMATORS, Estimator
+from dispatch.errors import DispatchError, GainError, GraphError, ScenarioError, TableError
+from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
+from dispatch.model.plant import PLANT_FAMILIES
+from dispatch.model.table import COLUMNS, Column
+
+__all__ = [
+    "BUILDER_OPTIONS",
+    "DEFAULT_CONSENSUS_GAIN",
+    "DEFAULT_EPSILON",
+    "DEFAULT_ESTIMATOR",
+    "DEFAULT_K",
+    "DEFAULT_ORDER",
+    "ESTIMATORS",
+    "GAIN_RANGE",
+    "ControllerSection",
+    "FormationSection",
+    "GeneratorRow",
+    "GraphSection",
+    "MarketSection",
+    "PlantOptions",
+    "Problem",
+    "ScenarioBody",
+    "ScenarioFile",
+    "SimulationOptions",
+    "problems",
+    "validated",
+]
+
+# Gains outside this range put the closed loop's time scales more than twelve
+# decades apart, which no double-precision integrator resolves.
+GAIN_RANGE = (1e-6, 1e6)
+# The gains a controller section leaves out (design brief, section 2.3).
+DEFAULT_ORDER = 3
+DEFAULT_K = 3.0
+DEFAULT_CONSENSUS_GAIN = 1.0
+DEFAULT_EPSILON = 0.1
+DEFAULT_ESTIMATOR: Estimator = "transpose"
+# More integrators than any plant family has relative degree plus motor, with room.
+MAX_ORDER = 8
+# A union of this many random Hamiltonian cycles is already an excellent expander.
+MAX_CYCLES = 64
+
+#: The options each graph builder takes: its keyword parameters beyond the node count
+#: and names, read from the builders themselves.
+BUILDER_OPTIONS: dict[str, tuple[str, ...]] = {
+    name: tuple(p for p in inspect.signature(fn).parameters if p not in ("n", "nodes"))
+    for name, fn in BUILDERS.items()
+}
+
+# ----------------------------------------------------------------------------- types
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Integer = Annotated[int, Strict()]
+Text = Annotated[str, Strict()]
+Gain = Annotated[float, Strict(), Field(allow_inf_nan=False, ge=GAIN_RANGE[0], le=GAIN_RANGE[1])]
+PositiveWeight = Annotated[float, Strict(), Field(allow_inf_nan=False, gt=0)]
+PlantFamily = Literal[tuple(PLANT_FAMILIES)]  # type: ignore[valid-type]
+Builder = Literal[tuple(BUILDERS)]  # type: ignore[valid-type]
+
+# Tags of the unions below; they appear in pydantic's error locations and are left out
+# of every path this module reports.
+_TAGS = frozenset({"<list>", "<number>", "<name>", "<index>", "<records>", "<file>"})
+
+
+def _number_or_list(value: Any) -> str | None:
+    if isinstance(value, (list, tuple)):
+        return "<list>"
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return "<number>"
+    return None
+
+
+def _name_or_index(value: Any) -> str | None:
+    if isinstance(value, str):
+        return "<name>"
+    if isinstance(value, int) and not isinstance(value, bool):
+        return "<index>"
+    return None
+
+
+def _records_or_file(value: Any) -> str:
+    return "<file>" if isinstance(value, str) else "<records>"
+
+
+ChainGains = Annotated[
+    Annotated[list[Gain], Tag("<list>")] | Annotated[Gain, Tag("<number>")],
+    Discriminator(
+        _number_or_list,
+        custom_error_type="number_or_list",
+        custom_error_message="must be a number or a list of numbers",
+    ),
+]
+Node = Annotated[
+    Annotated[Text, Tag("<name>")] | Annotated[Integer, Tag("<index>")],
+    Discriminator(
+        _name_or_index,
+        custom_error_type="node_type",
+        custom_error_message="must be a node name or a node index",
+    ),
+]
+
+
+def _unit(unit: str) -> dict[str, Any]:
+    return {"x-unit": unit}
+
+
+def _error(kind: str, message: str, at: Sequence[str | int] = (), **context: Any) -> Exception:
+    """A validation error located at ``at`` below the model that raises it."""
+    return PydanticCustomError(kind, message, {**context, "at": tuple(at)})
+
+
+def _keys(model: type[BaseModel]) -> list[str]:
+    keys = []
+    for name, info in model.model_fields.items():
+        keys.append(name)
+        if isinstance(info.validation_alias, AliasChoices):
+            keys.extend(str(c) for c in info.validation_alias.choices if c != name)
+    return keys
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+# Set while pydantic validates: a section built inside a validation reports its errors
+# to that validation (with their paths); one built by hand raises a DispatchError.
+_VALIDATING: ContextVar[bool] = ContextVar("dispatch_schema_validating", default=False)
+
+
+class _Section(BaseModel):
+    """A section of the body: unknown keys are refused, naming the known ones."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    #: Where the section sits in a body (the path of errors on direct construction).
+    _path: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def model_validate(cls, obj: Any, **kwargs: Any) -> Any:  # type: ignore[override]
+        token = _VALIDATING.set(True)
+        try:
+            return super().model_validate(obj, **kwargs)
+        finally:
+            _VALIDATING.reset(token)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data: Any) -> Any:
+        if isinstance(data, Mapping):
+            known = _keys(cls)
+            for key in data:
+                if key not in known:
+                    raise _error(
+                        "extra_forbidden",
+                        "unknown key {key}; known: {known}",
+                        (key,),
+                        key=repr(key),
+                        known=", ".join(sorted(known)),
+                    )
+        return data
+
+
+class _Options(_Section):
+    """A section that is plain data: built by hand, a bad value raises a DispatchError."""
+
+    def __init__(self, /, **data: Any) -> None:
+        if _VALIDATING.get():
+            super().__init__(**data)
+            return
+        token = _VALIDATING.set(True)
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise _dispatch_error(exc, self._path, data) from None
+        finally:
+            _VALIDATING.reset(token)
+
+
+# -------------------------------------------------------------------------- sections
+def _row_field(col: Column) -> tuple[Any, Any]:
+    """The type and field of a generator-row key, documented from the table declaration."""
+    if col.unit == "-":
+        kind: Any = Annotated[str, Strict(), Field(min_length=1)]
+        extra: dict[str, Any] = {}
+        text = f"{col.description[0].upper()}{col.description[1:]}."
+    else:
+        kind = Finite
+        extra = {"x-unit": col.unit or "1"}
+        if col.lower > -math.inf:
+            extra["exclusiveMinimum" if col.lower_strict else "minimum"] = col.lower
+        unit = col.unit or "dimensionless"
+        text = (
+            f"{col.description[0].upper()}{col.description[1:]} ({unit}); "
+            f"valid range {col.valid_range}."
+        )
+    # A column that the table declares with a default may be left out of a row.
+    default = getattr(col, "default", None)
+    if default is None:
+        return kind, Field(..., description=text, json_schema_extra=extra or None)
+    text += f" Default {default:g}."
+    return kind | None, Field(None, description=text, json_schema_extra=extra or None)
+
+
+class _Row(BaseModel):
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+
+GeneratorRow = create_model(  # type: ignore[call-overload]
+    "GeneratorRow",
+    __base__=_Row,
+    __doc__="One generating unit: a row of the generator table.\n\n"
+    "Keys beyond the table's columns are accepted and ignored with a warning, as for "
+    "CSV tables. The valid ranges are checked for the whole table at once.",
+    **{c.name: _row_field(c) for c in COLUMNS},
+)
+Rows = Annotated[list[GeneratorRow], Field(min_length=1)]  # type: ignore[valid-type]
+
+
+class MarketSection(_Options):
+    """The Cournot price ``p(σ) = p0 − a·σ``."""
+
+    _path = ("market",)
+
+    p0: Finite = Field(
+        DEFAULT_P0,
+        description="Price intercept, in $/MWh (assumed default: the paper gives none).",
+        json_schema_extra=_unit("$/MWh"),
+    )
+    a: Finite = Field(
+        DEFAULT_A,
+        ge=0,
+        description="Price slope, in $/MWh per MW; valid range [0, inf) (assumed default).",
+        json_schema_extra=_unit("$/MWh/MW"),
+    )
+
+
+class PlantOptions(_Options):
+    """How each unit's turbine-governor-generator model is built.
+
+    Attributes
+    ----------
+    model : str
+        Plant family (``"turbine-governor"``, ``"reheat"``, ``"hydro"``; see
+        :mod:`dispatch.model.plant`).
+    s_base_mva : float
+        Power base converting MW to per unit in the swing equation.
+    w0_rad_s : float
+        Synchronous speed in rad/s (2π·50 by default).
+    load_reference_motor : bool
+        Whether the load reference is driven by an integrating motor
+        (``du/dt = v``), adding one integrator: r = 3 for the seed's units.
+
+    Examples
+    --------
+    >>> PlantOptions(s_base_mva=200.0).w0_rad_s == PlantOptions().w0_rad_s
+    True
+    >>> PlantOptions(s_base_mva=0)
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.ScenarioError: field 'plant.s_base_mva': s_base_mva = 0 must be > 0
+    """
+
+    _path = ("plant",)
+
+    model: PlantFamily = Field("turbine-governor", description="Plant family.")
+    s_base_mva: Finite = Field(
+        100.0,
+        gt=0,
+        description="Power base converting MW to per unit in the swing equation, in MVA; > 0.",
+        json_schema_extra=_unit("MVA"),
+    )
+    w0_rad_s: Finite = Field(
+        2 * math.pi * 50,
+        gt=0,
+        description="Synchronous speed, in rad/s; > 0.",
+        json_schema_extra=_unit("rad/s"),
+    )
+    load_reference_motor: Annotated[bool, Strict()] = Field(
+        True,
+        description="Whether the load reference is driven by an integrating motor "
+        "(adds one integrator: order r = 3 for the turbine-governor family).",
+    )
+
+
+class SimulationOptions(_Options):
+    """Horizon and output sampling of a simulation (None: chosen automatically).
+
+    Examples
+    --------
+    >>> SimulationOptions(horizon_s=50.0).samples is None
+    True
+    """
+
+    _path = ("simulation",)
+
+    horizon_s: Finite | None = Field(
+        None,
+        gt=0,
+        description="Simulated time, in s; > 0 (the HTTP service also caps it: `max_horizon_s`).",
+        json_schema_extra=_unit("s"),
+    )
+    samples: Integer | None = Field(
+        None,
+        ge=2,
+        description="Output samples from 0 to the horizon (default 1001); the HTTP service "
+        "caps it at `max_samples`.",
+    )
+
+
+class FormationSection(_Options):
+    """The formation game of the paper's Sec. V.A (``kind: formation``): N agents in R^n."""
+
+    _path = ("formation",)
+
+    agents: Annotated[list[Text], Field(min_length=1)] = Field(..., description="Agent names.")
+    landmarks: list[list[Finite]] = Field(..., description="Landmark Q_i of each agent (N×n).")
+    offsets: list[list[Finite]] = Field(
+        ..., description="Desired offset h_i of each agent: the formation (N×n)."
+    )
+    beta: Finite = Field(..., description="Weight of the formation cost.")
+    box: tuple[Finite, Finite] = Field(..., description="Interval of every coordinate.")
+    y0: list[list[Finite]] = Field(..., description="Initial position of each agent (N×n).")
+
+    @model_validator(mode="after")
+    def _shapes(self) -> FormationSection:
+        n_agents = len(self.agents)
+        widths = {}
+        for key in ("landmarks", "offsets", "y0"):
+            rows = getattr(self, key)
+            lengths = {len(r) for r in rows}
+            if len(rows) != n_agents or len(lengths) != 1 or 0 in lengths:
+                raise _error(
+                    "formation_shape",
+                    "needs {n} rows of equal length, one per agent; got {rows} row(s) of "
+                    "length(s) {lengths}",
+                    (key,),
+                    n=n_agents,
+                    rows=len(rows),
+                    lengths=", ".join(map(str, sorted(lengths))) or "none",
+                )
+            widths[key] = lengths.pop()
+        if len(set(widths.values())) != 1:
+            raise _error(
+                "formation_shape",
+                "landmarks, offsets and y0 differ in dimension ({dims})",
+                dims=", ".join(f"{k}: {v}" for k, v in widths.items()),
+            )
+        if not self.box[0] < self.box[1]:
+            raise _error("formation_box", "box {box} is empty", ("box",), box=list(self.box))
+        return self
+
+
+class GraphSection(_Options):
+    """The communication digraph: a builder, an edge list or a weight matrix.
+
+    Absent or null: the default graph (ring plus skip ring for three or more
+    units). The graph must be weight-balanced and strongly connected; that is
+    checked against the players when the scenario loads.
+    """
+
+    _path = ("graph",)
+
+    builder: Builder | None = Field(None, description="Name of a graph builder.")
+    ring_weight: PositiveWeight | None = Field(
+        None, description="`ring-plus-skip`: ring weight, > 0 (default 1)."
+    )
+    skip_weight: PositiveWeight | None = Field(
+        None, description="`ring-plus-skip`: skip-ring weight, > 0 (default 0.5)."
+    )
+    weight: PositiveWeight | None = Field(
+        None, description="`directed-ring`: edge weight, > 0 (default 1)."
+    )
+    cycles: Integer | None = Field(
+        None,
+        ge=1,
+        le=MAX_CYCLES,
+        description="`random-hamiltonian-cycles`: number of cycles (default 3).",
+    )
+    seed: Integer | None = Field(
+        None, ge=0, le=2**63 - 1, description="`random-hamiltonian-cycles`: random seed."
+    )
+    edges: list[tuple[Node, Node, Finite]] | None = Field(
+        None,
+        description="Edges `[i, j, w]`: node i receives from node j with weight w > 0 "
+        "(nodes by name or index).",
+    )
+    nodes: list[Text] | None = Field(
+        None, description="Node names of `edges`, in the units' order (default: the units)."
+    )
+    weights: list[list[Finite]] | None = Field(
+        None, description="Weight matrix `W[i][j]` = w_ij >= 0, N×N in the units' order."
+    )
+
+    @model_validator(mode="after")
+    def _one_form(self) -> GraphSection:
+        given = sorted(k for k in self.model_fields_set if getattr(self, k) is not None)
+        forms = [k for k in ("builder", "edges", "weights") if k in given]
+        if not forms:
+            raise _error("graph_form", "give a builder, edges or weights")
+        if len(forms) > 1:
+            raise _error(
+                "graph_form",
+                "give one of builder, edges or weights, not {both}",
+                (forms[1],),
+                both=" and ".join(forms),
+            )
+        if self.builder is not None:
+            allowed: Sequence[str] = BUILDER_OPTIONS[self.builder]
+            which = f"builder {self.builder!r}"
+        else:
+            allowed = ("nodes",) if forms == ["edges"] else ()
+            which = f"a graph given by {forms[0]}"
+        for key in given:
+            if key not in (*forms, *allowed):
+                takes = f"it takes {', '.join(allowed)}" if allowed else "it takes no options"
+                raise _error(
+                    "graph_option", "{key} does not apply to {which}; {takes}", (key,),
+                    key=repr(key), which=which, takes=takes,
+                )  # fmt: skip
+        return self
+
+
+class ControllerSection(_Options):
+    """Gains of the strategy-updating rule; absent keys take their defaults.
+
+    ``alpha`` is accepted as an alias of ``consensus_gain`` (its name in the
+    paper and in older scenario files; in the generator table ``alpha`` is the
+    fixed cost coefficient).
+
+    Examples
+    --------
+    >>> ControllerSection(alpha=2.0, k=5).resolved()["consensus_gain"]
+    2.0
+    >>> ControllerSection(order=4, k=5).resolved()["k"]
+    (5.0, 5.0, 5.0)
+    """
+
+    _path = ("controller",)
+
+    order: Integer | None = Field(
+        None,
+        ge=2,
+        le=MAX_ORDER,
+        description=f"Order r of each agent's integrator chain (default {DEFAULT_ORDER}; it "
+        "must match the units' models: r = 3 with the load-reference motor, 2 without).",
+    )
+    k: ChainGains | None = Field(
+        None,
+        description=f"Feedback gains k_1..k_(r-1), each in [{GAIN_RANGE[0]:g}, "
+        f"{GAIN_RANGE[1]:g}] (one number: the same for all; default {DEFAULT_K:g}).",
+    )
+    consensus_gain: Gain | None = Field(
+        None,
+        validation_alias=AliasChoices("consensus_gain", "alpha"),
+        description="Gain α of the multiplier consensus, in "
+        f"[{GAIN_RANGE[0]:g}, {GAIN_RANGE[1]:g}] (default {DEFAULT_CONSENSUS_GAIN:g}); "
+        "`alpha` is accepted as an alias.",
+    )
+    epsilon: Gain | None = Field(
+        None,
+        description="Time-scale separation ε of the aggregate estimator, in "
+        f"[{GAIN_RANGE[0]:g}, {GAIN_RANGE[1]:g}] (default {DEFAULT_EPSILON:g}).",
+    )
+    estimator: Estimator | None = Field(
+        None,
+        description="Aggregate estimator: `transpose` (stable on every balanced digraph, "
+        "default) or `paper` (as printed).",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_name(cls, data: Any) -> Any:
+        if isinstance(data, Mapping) and "alpha" in data and "consensus_gain" in data:
+            raise _error(
+                "extra_forbidden", "give consensus_gain or its alias alpha, not both", ("alpha",)
+            )
+        return data
+
+    @model_validator(mode="after")
+    def _k_matches_order(self) -> ControllerSection:
+        order = DEFAULT_ORDER if self.order is None else self.order
+        if isinstance(self.k, list) and len(self.k) != order - 1:
+            raise _error(
+                "k_length",
+                "order {order} needs {n} gains k_1..k_{n}, got {got}",
+                ("k",),
+                order=order,
+                n=order - 1,
+                got=len(self.k),
+            )
+        return self
+
+    def resolved(self) -> dict[str, Any]:
+        """Every gain, with the defaults for what the section leaves out."""
+        order = DEFAULT_ORDER if self.order is None else self.order
+        k = DEFAULT_K if self.k is None else self.k
+        return {
+            "order": order,
+            "k": tuple(k) if isinstance(k, list) else (k,) * (order - 1),
+            "consensus_gain": (
+                DEFAULT_CONSENSUS_GAIN if self.consensus_gain is None else self.consensus_gain
+            ),
+            "epsilon": DEFAULT_EPSILON if self.epsilon is None else self.epsilon,
+            "estimator": DEFAULT_ESTIMATOR if self.estimator is None else self.estimator,
+        }
+
+
+class ScenarioBody(_Section):
+    """A scenario: the players, the market, the dynamics and the run settings.
+
+    Exactly the body :meth:`dispatch.Scenario.to_dict` writes, so that every
+    scenario can be posted back as it is.
+    """
+
+    name: str = Field("custom", max_length=200, strict=True, description="Name of the scenario.")
+    description: str = Field("", max_length=10_000, strict=True, description="Free text.")
+    kind: Literal["dispatch", "formation"] = Field(
+        "dispatch", description="`dispatch` (generator table) or `formation` (Sec. V.A)."
+    )
+    generators: Rows | None = Field(
+        None,
+        description="The generator table, one object per unit (dispatch scenarios).",
+    )
+    market: MarketSection | None = None
+    plant: PlantOptions | None = None
+    demand_mw: dict[str, Annotated[float, Strict()]] | None = Field(
+        None,
+        description="Demand overrides by unit name, in MW (checked as the table's `d`).",
+        json_schema_extra=_unit("MW"),
+    )
+    formation: FormationSection | None = None
+    graph: GraphSection | None = None
+    controller: ControllerSection | None = None
+    simulation: SimulationOptions | None = None
+
+    @model_validator(mode="after")
+    def _complete(self, info: ValidationInfo) -> ScenarioBody:
+        if info.context and info.context.get("partial"):
+            return self
+        if self.kind == "dispatch" and self.generators is None:
+            raise _error(
+                "incomplete", "a dispatch scenario needs a generator table", ("generators",)
+            )
+        if self.kind == "formation" and self.formation is None:
+            raise _error(
+                "incomplete", "a formation scenario needs a formation section", ("formation",)
+            )
+        return self
+
+
+class ScenarioFile(ScenarioBody):
+    """A scenario file: as :class:`ScenarioBody`, and ``"generators"`` may name a CSV table
+    (a path relative to the file)."""
+
+    generators: (  # type: ignore[assignment]
+        Annotated[
+            Annotated[Rows, Tag("<records>")] | Annotated[Text, Tag("<file>")],
+            Discriminator(_records_or_file),
+        ]
+        | None
+    ) = Field(None, description="The generator rows, or the path of a CSV table.")
+
+
+# ---------------------------------------------------------------------------- errors
+@dataclass(frozen=True)
+class Problem:
+    """One validation error, worded for people.
+
+    Attributes
+    ----------
+    loc : tuple of str and int
+        Path of the offending value (union tags left out).
+    field : str or None
+        The same path dotted (``controller.k[1]``); for a missing key, the object
+        that lacks it; for a demand override, ``demand_mw``.
+    generator : str or None
+        The row's unit name (``generators[i]``) or the demand override's key.
+    reason : str
+        What is wrong, quoting the value.
+    type : str
+        pydantic's error type (or this module's).
+    error : type of DispatchError
+        The class :func:`validated` raises for it.
+    """
+
+    loc: tuple[str | int, ...]
+    field: str | None
+    generator: str | None
+    reason: str
+    type: str
+    error: type[DispatchError]
+
+
+_SECTION_ERRORS: dict[str, type[DispatchError]] = {
+    "controller": GainError,
+    "graph": GraphError,
+    "generators": TableError,
+}
+_CONTAINERS = {
+    "dict_type": "an object",
+    "model_type": "an object",
+    "model_attributes_type": "an object",
+    "list_type": "a list",
+    "tuple_type": "a list",
+}
+_NOT_A = {
+    "float_type": "a number",
+    "float_parsing": "a number",
+    "int_type": "an integer",
+    "int_parsing": "an integer",
+    "int_from_float": "an integer",
+    "bool_type": "true or false",
+    "bool_parsing": "true or false",
+    "string_type": "text",
+}
+_BOUNDS = {
+    "greater_than": ("gt", ">"),
+    "greater_than_equal": ("ge", ">="),
+    "less_than": ("lt", "<"),
+    "less_than_equal": ("le", "<="),
+}
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, float):
+        return (
+            f"{value:g}" if math.isfinite(value) and value == float(f"{value:g}") else repr(value)
+        )
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _dotted(parts: Iterable[str | int]) -> str | None:
+    text = ""
+    for p in parts:
+        text += f"[{p}]" if isinstance(p, int) else (f".{p}" if text else str(p))
+    return text or None
+
+
+def _leaf(loc: Sequence[str | int]) -> str | None:
+    """The last key of a path with the indices after it: ``k[1]``, ``edges[0][2]``."""
+    for i in range(len(loc) - 1, -1, -1):
+        if isinstance(loc[i], str):
+            return _dotted(loc[i:])
+    return None
+
+
+def _row_name(body: Any, index: int) -> str:
+    try:
+        name = body["generators"][index]["name"]
+    except (KeyError, IndexError, TypeError):
+        name = None
+    return name.strip() if isinstance(name, str) and name.strip() else f"row {index + 1}"
+
+
+def _reason(kind: str, loc: Sequence[str | int], value: Any, msg: str, ctx: Mapping) -> str:
+    leaf = None if loc[:1] == ("demand_mw",) else _leaf(loc)
+    subject = f"{leaf} = {_show(value)}" if leaf else _show(value)
+    if kind in ("number_or_list", "node_type"):
+        return f"{subject} {msg}"
+    if "at" in ctx:  # raised here, worded already
+        return msg
+    if kind == "extra_forbidden":
+        return f"unknown key {loc[-1]!r}" if loc else msg
+    if kind == "missing":
+        last = loc[-1] if loc else None
+        return f"item {last} is missing" if isinstance(last, int) else f"missing key {last!r}"
+    if kind in _CONTAINERS:
+        return f"{leaf or 'the value'} must be {_CONTAINERS[kind]}, not {type(value).__name__}"
+    if kind in _NOT_A:
+        if value is None:
+            return f"{leaf or 'the value'} is null; give {_NOT_A[kind]}"
+        return f"{subject} is not {_NOT_A[kind]}"
+    if kind in _BOUNDS:
+        key, relation = _BOUNDS[kind]
+        return f"{subject} must be {relation} {_show(ctx.get(key))}"
+    if kind == "finite_number":
+        return f"{subject} is not finite"
+    if kind == "literal_error":
+        return f"unknown {leaf or 'value'} {_show(value)}; use {ctx.get('expected')}"
+    if kind in ("too_short", "string_too_short") and ctx.get("min_length") == 1:
+        return f"{leaf or 'the value'} must not be empty"
+    if kind.startswith("string_too_long"):
+        return f"{leaf or 'the value'} is longer than {ctx.get('max_length')} characters"
+    return f"{subject}: {msg[0].lower()}{msg[1:]}" if msg else subject
+
+
+def problems(
+    errors: Iterable[Mapping[str, Any]],
+    body: Any = None,
+    at: Sequence[str | int] = (),
+) -> list[Problem]:
+    """Word pydantic's errors: path, field, generator, reason and error class.
+
+    Parameters
+    ----------
+    errors : iterable of dict
+        ``ValidationError.errors()``.
+    body : optional
+        The validated input, to name the unit of a ``generators[i]`` error.
+    at : sequence
+        Where the validated value sits in a scenario body (``("controller",)``
+        when a controller section is validated on its own).
+
+    Examples
+    --------
+    >>> try:
+    ...     ScenarioBody.model_validate({"market": {"a": "steep"}}, context={"partial": True})
+    ... except ValidationError as exc:
+    ...     p = problems(exc.errors())[0]
+    >>> p.field, p.reason, p.error.__name__
+    ('market.a', "a = 'steep' is not a number", 'ScenarioError')
+    """
+    out = []
+    for error in errors:
+        ctx = error.get("ctx") or {}
+        kind = str(error.get("type", "value_error"))
+        loc = tuple(p for p in error.get("loc", ()) if p not in _TAGS)
+        loc = (*at, *loc, *ctx.get("at", ()))
+        msg = str(error.get("msg", ""))
+        if kind == "value_error" and msg.startswith("Value error, "):
+            msg = msg[len("Value error, ") :]
+        reason = _reason(kind, loc, error.get("input"), msg, ctx)
+        generator = None
+        if kind == "missing" and "at" not in ctx and len(loc) > 1:
+            field = _dotted(loc[:-1])
+        else:
+            field = _dotted(loc)
+        if loc[:1] == ("demand_mw",) and len(loc) > 1:
+            field, generator = "demand_mw", str(loc[1])
+        elif loc[:1] == ("generators",) and len(loc) > 1 and isinstance(loc[1], int):
+            generator = _row_name(body, loc[1]) if not at else f"row {loc[1] + 1}"
+        # A section that is not an object is the scenario's concern; what it holds, the
+        # section's (a controller section checked on its own: all of it).
+        whole = len(loc) == 1 and not at and kind in _CONTAINERS
+        cls = ScenarioError if whole or not loc else _SECTION_ERRORS.get(str(loc[0]), ScenarioError)
+        out.append(Problem(loc, field, generator, reason, kind, cls))
+    return out
+
+
+def _dispatch_error(exc: ValidationError, at: Sequence[str | int], body: Any) -> DispatchError:
+    first = problems(exc.errors(), body=body, at=at)[0]
+    return first.error(first.reason, field=first.field, generator=first.generator)
+
+
+def validated(
+    model: type[M], data: Any, *, at: Sequence[str | int] = (), partial: bool = False
+) -> M:
+    """``model.model_validate(data)``, raising a :class:`~dispatch.errors.DispatchError`.
+
+    Parameters
+    ----------
+    model : type
+        A model of this module.
+    data : any
+        The input.
+    at : sequence, optional
+        Where ``data`` sits in a scenario body, for the error's field.
+    partial : bool, default False
+        A :class:`ScenarioBody` that only carries changes: no section is required.
+
+    Raises
+    ------
+    DispatchError
+        The first problem (:func:`problems`), as its class.
+
+    Examples
+    --------
+    >>> validated(MarketSection, {"p0": 90}).p0
+    90.0
+    >>> validated(ControllerSection, {"k": [3, 0]}, at=["controller"])
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.GainError: field 'controller.k[1]': k[1] = 0 must be >= 1e-06
+    """
+    try:
+        return model.model_validate(data, context={"partial": partial})
+    except ValidationError as exc:
+        raise _dispatch_error(exc, at, data) from None
+    except RecursionError:
+        raise ScenarioError("the value is nested too deeply", field=_dotted(at)) from None
