@@ -209,7 +209,7 @@ def simulate(
         gains_used, source = resolve_gains(scenario, gains)
     if estimator is not None and estimator != gains_used.estimator:
         gains_used = Gains(
-            gains_used.order, gains_used.k, gains_used.alpha, gains_used.epsilon, estimator
+            gains_used.order, gains_used.k, gains_used.consensus_gain, gains_used.epsilon, estimator
         )
         choice_report = None
     loop = build_closed_loop(scenario, gains_used, plant)

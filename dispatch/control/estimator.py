@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from dispatch.control.graph import Digraph, Estimator, _readonly
+from dispatch.control.graph import ESTIMATORS, Digraph, Estimator, _readonly
 from dispatch.errors import GraphError
 
 __all__ = [
@@ -38,9 +38,9 @@ __all__ = [
 
 
 def _estimator(estimator: Any) -> str:
-    if estimator not in ("transpose", "paper"):
+    if estimator not in ESTIMATORS:
         raise GraphError(
-            f"unknown estimator {estimator!r}; use 'transpose' (default) or 'paper'",
+            f"unknown estimator {estimator!r}; use {' or '.join(map(repr, ESTIMATORS))}",
             field="estimator",
         )
     return str(estimator)

@@ -52,15 +52,15 @@ def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> fl
     --------
     >>> import numpy as np
     >>> ring = 1 - np.exp(2j * np.pi * np.arange(30) / 30)  # directed ring of 30 nodes
-    >>> frozen_limit_abscissa(ring, Gains(alpha=1.0)) > 0
+    >>> frozen_limit_abscissa(ring, Gains(consensus_gain=1.0)) > 0
     True
-    >>> frozen_limit_abscissa(ring, Gains(alpha=100.0)) < 0
+    >>> frozen_limit_abscissa(ring, Gains(consensus_gain=100.0)) < 0
     True
     """
     lam = np.asarray(laplacian_eigenvalues, dtype=complex).ravel()
     scale = max(1.0, float(np.max(np.abs(lam)))) if lam.size else 1.0
     lam = lam[np.abs(lam) > 1e-9 * scale]
-    c = gains.alpha * lam
+    c = gains.consensus_gain * lam
     disc = np.sqrt(c * c - 4.0 * c)
     roots = np.concatenate([(-c + disc) / 2, (-c - disc) / 2])
     consensus = float(np.max(roots.real)) if roots.size else -math.inf

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from numbers import Integral, Real
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import scipy.linalg
@@ -39,7 +39,7 @@ from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, LinearOperator
 
 from dispatch.errors import GraphError, SolverError
 
-__all__ = ["BALANCE_RTOL", "DENSE_EIGEN_LIMIT", "Digraph", "Estimator"]
+__all__ = ["BALANCE_RTOL", "DENSE_EIGEN_LIMIT", "ESTIMATORS", "Digraph", "Estimator"]
 
 #: Largest graph whose λ2 is computed with a dense symmetric eigensolver; beyond
 #: it the sparse path (banded shift-invert Lanczos) is used.
@@ -50,8 +50,10 @@ DENSE_EIGEN_LIMIT = 2000
 #: carry rounding, so exact equality would reject graphs that are balanced on paper.
 BALANCE_RTOL = 1e-9
 
-#: Names of the two aggregate estimators (design brief, section 2.3).
+#: Names of the two aggregate estimators (design brief, section 2.3): the one
+#: declaration, read by the rule, the scenario schema and the command line.
 Estimator = Literal["transpose", "paper"]
+ESTIMATORS: tuple[str, ...] = get_args(Estimator)
 
 # Memory budget (in float64 entries) of the banded Cholesky factor used by the
 # sparse λ2 path; ring- and path-like graphs fit easily, expander-like graphs do

@@ -145,8 +145,8 @@ def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
              "value": [norm_a2, k * (2 * omega - theta**2) - 2 * k],
              "holds": norm_a2 < k * (2 * omega - theta**2) - 2 * k},
             {"condition": "alpha > (k_min ||A||^2 + 2) / lambda2",
-             "value": [gains.alpha, (k * norm_a2 + 2) / lambda2 if lambda2 > 0 else math.inf],
-             "holds": lambda2 > 0 and gains.alpha > (k * norm_a2 + 2) / lambda2},
+             "value": [gains.consensus_gain, (k * norm_a2 + 2) / lambda2 if lambda2 > 0 else math.inf],
+             "holds": lambda2 > 0 and gains.consensus_gain > (k * norm_a2 + 2) / lambda2},
         ]  # fmt: skip
         theorem = "Theorem 1 (r = 2)"
     else:
@@ -160,8 +160,8 @@ def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
              "value": [None, need], "holds": False,
              "reason": "no positive definite P with P B = C^T exists"},
             {"condition": "alpha > (4 + ||A||^2) / (2 lambda2)",
-             "value": [gains.alpha, (4 + norm_a2) / (2 * lambda2) if lambda2 > 0 else math.inf],
-             "holds": lambda2 > 0 and gains.alpha > (4 + norm_a2) / (2 * lambda2)},
+             "value": [gains.consensus_gain, (4 + norm_a2) / (2 * lambda2) if lambda2 > 0 else math.inf],
+             "holds": lambda2 > 0 and gains.consensus_gain > (4 + norm_a2) / (2 * lambda2)},
         ]  # fmt: skip
         theorem = "Theorem 2 (r >= 3)"
     return {

@@ -61,7 +61,7 @@ class ChainSystem:
         self.phi0 = N * coef(phi0, game.phi(y0)[:, 0])
         self.lo, self.hi = loop._lo, loop._hi
         self.K = gains.K
-        self.alpha = gains.alpha
+        self.consensus_gain = gains.consensus_gain
         self.inv_eps = 1.0 / gains.epsilon
         # Chain and zero-dynamics coordinates, per channel: ζ are plant states themselves
         # (those a pivoted QR of T leaves out, ω for the turbine-governor family), so
@@ -195,7 +195,7 @@ class ChainSystem:
         np.multiply(self.row, y, out=dmu)
         dmu -= self.row_d
         dmu -= z
-        np.multiply(Lmu, self.alpha, out=out[nx + 1])
+        np.multiply(Lmu, self.consensus_gain, out=out[nx + 1])
         dmu -= out[nx + 1]
         deta = out[nx + 2]
         np.multiply(self.phi, y, out=deta)
