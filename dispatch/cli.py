@@ -21,7 +21,7 @@ import uvicorn
 
 from dispatch.analysis import equilibrium
 from dispatch.errors import DispatchError
-from dispatch.io.cases import grid_case_names, read_case
+from dispatch.io.cases import dc_opf_dispatch, grid_case_names, read_case
 from dispatch.scenario import load_scenario, shipped_scenarios
 from dispatch.simulate import simulate
 
@@ -148,6 +148,11 @@ def _print_comparison(result: Any) -> None:
     formats = {c: (lambda v: f"{v:.2e}") for c in table.columns if c.startswith("error")}
     with pd.option_context("display.width", 120):
         print(table.to_string(formatters=formats, float_format=lambda v: f"{v:.6f}"))
+    if scenario.grid is not None:
+        opf = dc_opf_dispatch(scenario.grid)
+        gap = float((result.equilibrium.dispatch - opf).abs().max())
+        print(f"DC OPF without line limits (PYPOWER rundcopf): total {opf.sum():.6f} MW, "
+              f"max |equilibrium - OPF| {gap:.2e} MW")  # fmt: skip
     if result.price is not None:
         print(
             f"price: equilibrium {result.equilibrium.price:.6f} $/MWh, "

@@ -43,6 +43,7 @@ from dispatch.control.graph import Digraph
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
 from dispatch.errors import GainError, ScenarioError
+from dispatch.io.cases import GridCase, grid_case_names, read_case
 from dispatch.io.data import data_path, shipped_scenarios
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
 from dispatch.market.game import Game, dispatch_game, formation_game
@@ -149,6 +150,9 @@ class Scenario:
         chosen automatically from the stability report.
     simulation : SimulationOptions
     formation : FormationSpec or None
+    grid : GridCase or None
+        The grid case the scenario was read from (buses, branches, the notes on
+        special units and every dynamic default used); None for a bare table.
     """
 
     name: str = "custom"
@@ -161,6 +165,7 @@ class Scenario:
     controller: dict[str, Any] | None = None
     simulation: SimulationOptions = field(default_factory=SimulationOptions)
     formation: FormationSpec | None = None
+    grid: GridCase | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -387,7 +392,12 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
     source : None, str, path, pandas.DataFrame, dict, ScenarioBody or Scenario
         None or ``"seed"``: Table 1 of the paper as printed (d_5 = 33 MW);
         ``"seed-text-demand"``: the demand of the paper's text (d_5 = 23 MW);
-        ``"formation"``: Sec. V.A. A path to a scenario ``.json`` or a generator
+        ``"formation"``: Sec. V.A. A grid case: a shipped name (``"case14"``,
+        ``"case30"``, ``"case39"``, ``"case57"``, ``"case118"``, ``"case300"``), a
+        MATPOWER ``.m`` file, a PYPOWER case dict or a pandapower network
+        (:func:`dispatch.io.cases.read_case`: in-service units, costs, machine
+        bases, textbook dynamics, price-taking market at the least-cost price).
+        A path to a scenario ``.json`` or a generator
         table (``.csv``, or ``.json`` records); a DataFrame with the table's
         columns; a dict in the scenario body format (or the body already
         validated, a :class:`dispatch.schema.ScenarioBody`). A bare table gets the
@@ -417,6 +427,8 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
     ('seed', 6, 80.0)
     >>> load_scenario("seed", a=0.2).price.a
     0.2
+    >>> load_scenario("case14").n_players, load_scenario("case14").price.a
+    (5, 0.0)
     >>> load_scenario("seed", controller={"k": [3.0, -1.0]})
     Traceback (most recent call last):
     ...
@@ -435,6 +447,29 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
     return scenario
 
 
+def _is_case(source: Any) -> bool:
+    """A grid case: a shipped case name, a ``.m`` file, a PYPOWER dict, a pandapower net."""
+    if isinstance(source, str) and source in grid_case_names():
+        return True
+    if isinstance(source, (str, Path)):
+        return Path(source).suffix.lower() == ".m"
+    if isinstance(source, Mapping):
+        return {"bus", "gen", "branch"} <= set(source)
+    return type(source).__name__ == "pandapowerNet"
+
+
+def _from_case(case: GridCase) -> Scenario:
+    """The scenario of a grid case: its table (with machine bases) and its market."""
+    table = case.generators.drop(columns=["bus"])
+    return Scenario(
+        name=case.name,
+        description=case.description,
+        generators=validate_table(table),
+        price=CournotPrice(case.market["p0"], case.market["a"]),
+        grid=case,
+    )
+
+
 def _resolve(source: Any) -> Scenario:
     """Turn any accepted source into a scenario (validated, not yet checked as a whole)."""
     if source is None:
@@ -445,6 +480,8 @@ def _resolve(source: Any) -> Scenario:
         return _from_body(source, None)
     if isinstance(source, pd.DataFrame):
         return Scenario(name="custom", generators=read_table(source))
+    if _is_case(source):
+        return _from_case(read_case(source))
     if isinstance(source, Mapping):
         return _from_body(validated(ScenarioBody, source), None)
     if isinstance(source, (str, Path)):
@@ -456,7 +493,7 @@ def _resolve(source: Any) -> Scenario:
             if not path.is_file():
                 raise ScenarioError(
                     f"no shipped scenario or file named {text!r}; shipped: "
-                    f"{', '.join(shipped_scenarios())}",
+                    f"{', '.join(shipped_scenarios() + grid_case_names())}",
                     field="scenario",
                 )
         if path.suffix.lower() == ".json":

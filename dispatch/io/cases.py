@@ -89,10 +89,11 @@ import numpy as np
 import pandas as pd
 from matpowercaseframes import CaseFrames
 from pypower import idx_brch, idx_bus, idx_cost, idx_gen
+from pypower.api import ppoption, rundcopf
 from scipy import optimize, sparse
 from scipy.sparse.csgraph import dijkstra
 
-from dispatch.errors import CaseError
+from dispatch.errors import CaseError, SolverError
 from dispatch.io.data import data_path
 from dispatch.io.dynamics import apply_dynamics
 from dispatch.market.cournot import market_from_table
@@ -103,6 +104,7 @@ __all__ = [
     "GRID_COLUMNS",
     "CaseError",
     "GridCase",
+    "dc_opf_dispatch",
     "grid_case_names",
     "least_cost_price",
     "read_case",
@@ -739,3 +741,43 @@ def _allocate_demand(
 # ---------------------------------------------------------------- writing
 
 
+
+
+def dc_opf_dispatch(case: GridCase) -> pd.Series:
+    """The dispatch of PYPOWER's DC OPF of a case with every branch rating removed.
+
+    Without line limits the DC OPF is the least-cost dispatch, which the
+    price-taking equilibrium (``a = 0``) must equal: an outside check.
+
+    Parameters
+    ----------
+    case : GridCase
+        A case read by :func:`read_case`.
+
+    Returns
+    -------
+    pandas.Series
+        PG (MW) of each in-service unit, indexed like ``case.generators``.
+
+    Raises
+    ------
+    SolverError
+        PYPOWER's solver reports no success.
+
+    Examples
+    --------
+    >>> case = read_case("case14")
+    >>> round(float(dc_opf_dispatch(case).sum()), 6) == round(case.total_demand_mw, 6)
+    True
+    """
+    ppc = {k: (np.array(v, dtype=float) if isinstance(v, np.ndarray) else v)
+           for k, v in case.matpower.items()}  # fmt: skip
+    ppc["branch"] = ppc["branch"].copy()
+    ppc["branch"][:, idx_brch.RATE_A] = 0.0  # 0: unlimited
+    options = ppoption(VERBOSE=0, OUT_ALL=0, OPF_VIOLATION=1e-10, PDIPM_GRADTOL=1e-12,
+                       PDIPM_COMPTOL=1e-12, PDIPM_COSTTOL=1e-12, PDIPM_FEASTOL=1e-12)  # fmt: skip
+    result = rundcopf(ppc, options)
+    if not result["success"]:
+        raise SolverError("PYPOWER's DC OPF did not converge", field="case")
+    rows = [int(str(n).split("@")[0][1:]) - 1 for n in case.generators.index]
+    return pd.Series(result["gen"][rows, idx_gen.PG], index=case.generators.index, name="p_mw")
