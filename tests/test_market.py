@@ -91,7 +91,7 @@ def test_convex_cost_without_curvature_has_no_jacobian() -> None:
 
 
 # --------------------------------------------------------------------------- #
-# gradient and pseudo-gradient (DESIGN 2.4)
+# gradient and pseudo-gradient (the costs and price of the paper's Sec. V.B)
 
 
 def test_gradient_by_hand_for_each_unit(seed_market: Market) -> None:

@@ -1,5 +1,5 @@
 """Tests of dispatch.control.rule: the gains, the closed loop's right-hand side and its
-affine pieces (design brief 2.3)."""
+affine pieces (paper eqs. 8–10 and 17)."""
 
 from __future__ import annotations
 
@@ -31,7 +31,8 @@ def seed_star(seed_loop):
 # --------------------------------------------------------------------------- #
 
 
-def test_default_gains_are_the_briefs():
+def test_default_gains_are_the_documented_defaults():
+    # data/README.md, "Gaps in the source": r = 3, k = 3, α = 1, ε = 0.1, transposed estimator.
     g = Gains()
     assert (g.order, g.k, g.alpha, g.epsilon, g.estimator) == (3, (3.0, 3.0), 1.0, 0.1, "transpose")
     np.testing.assert_array_equal(g.K, [1.0, 3.0, 3.0])

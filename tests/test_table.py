@@ -323,7 +323,7 @@ def test_describe_columns_covers_every_column_with_its_unit() -> None:
     doc = describe_columns()
     assert list(doc.index) == [*COLUMN_NAMES, *OPTIONAL_COLUMN_NAMES]
     assert list(doc.columns) == ["unit", "description", "valid range", "required", "default"]
-    # Units of DESIGN sections 2.1 and 2.4 ("" = dimensionless, "-" = text).
+    # Units of the README's "The generator table" ("" = dimensionless, "-" = text).
     expected = {
         "name": "-",
         "T_m": "s",
@@ -376,7 +376,7 @@ def test_machine_base_is_declared_optional_after_the_published_columns() -> None
     assert "system base" in s_n.default
     assert s_n.valid_range == "(0, inf)"
     assert OPTIONAL_COLUMN_NAMES == ("S_n",)
-    # DESIGN section 4's table, in its order, is the required part; S_n comes after it.
+    # Table 1's columns, in the paper's order, are the required part; S_n comes after it.
     assert COLUMN_NAMES == (
         "name", "T_m", "T_e", "K_m", "K_e", "D", "H", "R",
         "alpha", "beta", "xi", "P0", "d", "p_min", "p_max",

@@ -1,8 +1,8 @@
 """Builders of weight-balanced digraphs, and the graph section of a scenario.
 
-The product's default for N ≥ 3 units is :func:`ring_plus_skip` (design brief,
-section 3); :func:`from_spec` turns a scenario's ``"graph"`` section into a
-:class:`~dispatch.control.graph.Digraph`.
+The product's default for N ≥ 3 units is :func:`ring_plus_skip` (Fig. 1 of the
+paper is empty; see ``data/README.md``, "Gaps in the source"); :func:`from_spec`
+turns a scenario's ``"graph"`` section into a :class:`~dispatch.control.graph.Digraph`.
 
 Examples
 --------
@@ -59,8 +59,8 @@ def ring_plus_skip(
     """Directed ring plus skip ring: the product's default graph.
 
     Node i receives from ``(i+1) mod n`` with ``ring_weight`` and from
-    ``(i+2) mod n`` with ``skip_weight`` (design brief, section 3: Fig. 1(b) of
-    the paper is empty, this is the deliberate replacement).
+    ``(i+2) mod n`` with ``skip_weight`` (Fig. 1(b) of the paper is empty; this is
+    the deliberate replacement, see ``data/README.md``, "Gaps in the source").
 
     Parameters
     ----------
@@ -313,7 +313,7 @@ def random_hamiltonian_cycles(
 def default_graph(n: int, nodes: Iterable[str] | None = None) -> Digraph:
     """The communication graph used when a scenario gives none.
 
-    * n ≥ 3: :func:`ring_plus_skip` (weights 1 and 0.5, design brief section 3);
+    * n ≥ 3: :func:`ring_plus_skip` (weights 1 and 0.5, as ``data/README.md`` states);
     * n = 2: the single undirected edge of weight 1;
     * n = 1: a single node without edges (L = 0; the rule needs no consensus).
 

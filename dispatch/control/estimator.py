@@ -1,9 +1,9 @@
 """The aggregate estimator's boundary layer on a digraph, as printed and transposed.
 
-Design brief, section 2.3: the estimator as printed in the paper (eq. 10,
-``ε·dw/dt = Lη``) is unstable on some weight-balanced digraphs; the
-proportional-integral estimator of Freeman et al. (``ε·dw/dt = Lᵀη``) is
-stable on every balanced digraph.
+The estimator as printed in the paper (eq. 10, ``ε·dw/dt = Lη``) is unstable
+on some weight-balanced digraphs; the proportional-integral estimator of
+Freeman et al. (2006, cited by the paper; ``ε·dw/dt = Lᵀη``) is stable on every
+balanced digraph (README, "The model, and where it departs from the paper").
 
 Examples
 --------

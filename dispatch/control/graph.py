@@ -50,7 +50,8 @@ DENSE_EIGEN_LIMIT = 2000
 #: carry rounding, so exact equality would reject graphs that are balanced on paper.
 BALANCE_RTOL = 1e-9
 
-#: Names of the two aggregate estimators (design brief, section 2.3).
+#: Names of the two aggregate estimators: ``"transpose"`` (``ε·dw/dt = Lᵀη``, the default)
+#: and ``"paper"`` (eq. 10 as printed, ``ε·dw/dt = Lη``); see :mod:`dispatch.control.estimator`.
 Estimator = Literal["transpose", "paper"]
 
 # Memory budget (in float64 entries) of the banded Cholesky factor used by the

@@ -16,8 +16,8 @@ Sources
 - a pandapower network (converted by pandapower's own ``to_mpc``; needs the
   ``grid`` extra, ``pip install "dispatch[grid]"``).
 
-Mapping (DESIGN.md 7.1)
------------------------
+Mapping
+-------
 Generators
     Only in-service units (``GEN_STATUS > 0``, not at an isolated bus) become
     rows. ``p_min, p_max = PMIN, PMAX``; ``P0`` is ``PG`` clipped into

@@ -30,8 +30,8 @@ __all__ = [
     "monotonicity_constants",
 ]
 
-# The seed's table gives no p0 and no a. These defaults put the Cournot price near
-# the units' marginal cost at the seed's demand (DESIGN.md, section 2.4).
+# The seed's table gives no p0 and no a. These assumed defaults put the Cournot price
+# near the units' marginal cost at the seed's demand (README, "Assumed values").
 DEFAULT_P0 = 80.0  # $/MWh
 DEFAULT_A = 0.1  # $/MWh per MW
 

@@ -1,4 +1,4 @@
-"""Exact wrapping of a generator as a multi-integrator agent (DESIGN 2.2).
+"""Exact wrapping of a generator as a multi-integrator agent (the agents of the paper's Sec. IV).
 
 A linear SISO plant ``ẋ = A x + B u + E d``, ``y = C x`` with a known constant
 disturbance ``d`` is extended by ``q ≥ 0`` input integrators

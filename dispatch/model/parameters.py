@@ -138,7 +138,7 @@ def _column_parameter(name: str) -> Parameter:
 #: Name of the optional machine-base column (MVA); absent, the system base.
 MACHINE_BASE = "S_n"
 
-#: Table columns every plant family reads (MW and seconds, see DESIGN 2.1).
+#: Table columns every plant family reads (units in :data:`dispatch.model.table.COLUMNS`).
 PLANT_PARAMETERS: tuple[str, ...] = ("T_m", "T_e", "K_m", "K_e", "D", "H", "R", "P0", "d")
 
 #: The table columns a plant reads, with the declaration of
@@ -183,7 +183,8 @@ def to_system_base(
 
         2 H\\,\\dot\\omega = -D\\,\\omega + w_0\\,(P - d)/S_n .
 
-    Multiplying by ``S_n/S_base`` gives DESIGN 2.1's swing equation on the system
+    Multiplying by ``S_n/S_base`` gives the swing equation of
+    :func:`~dispatch.model.plant.turbine_governor` on the system
     base, ``2 H_sys ω̇ = −D_sys ω + w0 (P − d)/S_base``, with
 
     .. math::
@@ -191,7 +192,8 @@ def to_system_base(
         H_{sys} = H\\,S_n/S_{base}, \\qquad D_{sys} = D\\,S_n/S_{base} .
 
     A droop ``R`` per unit on ``S_n`` moves the set-point by ``(1/R)·(ω/w0)``
-    per unit of ``S_n``, that is ``S_n ω/(R w0)`` MW; DESIGN 2.1's governor term
+    per unit of ``S_n``, that is ``S_n ω/(R w0)`` MW; the governor term of
+    :func:`~dispatch.model.plant.turbine_governor`
     ``K_e S_base ω/(R_sys w0)`` is the same when
 
     .. math::

@@ -14,8 +14,8 @@ known constant disturbance), and one output, the mechanical power ``P`` (MW).
 Three families are provided:
 
 ``"turbine-governor"`` (:func:`turbine_governor`)
-    The seed model of DESIGN 2.1 (Guo, Hill and Wang 2000): governor, one
-    non-reheat turbine lag and the swing equation.
+    The seed model of the paper's Sec. V.B (after Guo, Hill and Wang 2000 [1]),
+    with a power base: governor, one non-reheat turbine lag and the swing equation.
 ``"reheat"`` (:func:`reheat_turbine`)
     A tandem-compound single-reheat steam unit (Kundur 1994, Sec. 9.2).
 ``"hydro"`` (:func:`hydro_turbine`)
@@ -43,10 +43,10 @@ parameter declarations are in :mod:`dispatch.model.parameters`.
 Machine bases
 -------------
 ``H``, ``D`` and ``R`` are per unit on the unit's machine base ``S_n`` (MVA, the
-optional table column; absent, ``S_n = S_base``). The equations of DESIGN 2.1 are
-written on the system base ``S_base``, so the three are converted first
-(:func:`to_system_base`): ``H_sys = H·S_n/S_base``, ``D_sys = D·S_n/S_base`` and
-``1/R_sys = (1/R)·S_n/S_base``.
+optional table column; absent, ``S_n = S_base``). The equations of
+:func:`turbine_governor` are written on the system base ``S_base``, so the three are
+converted first (:func:`to_system_base`): ``H_sys = H·S_n/S_base``,
+``D_sys = D·S_n/S_base`` and ``1/R_sys = (1/R)·S_n/S_base``.
 
 References
 ----------
@@ -181,7 +181,7 @@ Matrices = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _turbine_governor_equations(p: FamilyInputs) -> Matrices:
-    """DESIGN 2.1, states ``(P, X_e, omega)``; see :func:`turbine_governor`."""
+    """The seed model, states ``(P, X_e, omega)``; see :func:`turbine_governor`."""
     A = p.matrix(
         [
             [-1.0 / p.T_m, p.K_m / p.T_m, 0.0],
@@ -747,7 +747,7 @@ def turbine_governor(
     s_base_mva: float = _DEFAULT_S_BASE,
     w0_rad_s: float = _DEFAULT_W0,
 ) -> Plant:
-    """Turbine-governor-generator model of DESIGN 2.1 (the seed family).
+    """Turbine-governor-generator model of the paper's Sec. V.B (the seed family).
 
     .. math::
 
@@ -805,7 +805,7 @@ def reheat_turbine(
 ) -> Plant:
     """Tandem-compound single-reheat steam unit (Kundur 1994, Sec. 9.2).
 
-    The governor is that of DESIGN 2.1; ``T_m`` is the steam-chest (inlet
+    The governor is that of :func:`turbine_governor`; ``T_m`` is the steam-chest (inlet
     volume) time constant ``T_CH``, the high-pressure stage delivers the
     fraction ``F_hp`` of the power at once and the reheater, with time constant
     ``T_rh``, delivers the rest:
@@ -868,7 +868,7 @@ def hydro_turbine(
 ) -> Plant:
     """Hydro unit with the classic non-minimum-phase penstock (Kundur 1994, Sec. 9.1).
 
-    The gate ``X_e`` follows the governor of DESIGN 2.1 and the ideal lossless
+    The gate ``X_e`` follows the governor of :func:`turbine_governor` and the ideal lossless
     penstock gives ``P = K_m (1 − T_w s)/(1 + 0.5 T_w s) · X_e``: opening the gate
     first *lowers* the power (water hammer). Written as
     ``0.5 T_w Ṗ = −P + K_m X_e − K_m T_w Ẋ_e`` with ``Ẋ_e`` substituted:
