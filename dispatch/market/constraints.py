@@ -52,11 +52,39 @@ class Box:
         return self.lower.shape  # type: ignore[return-value]
 
     def project(self, x: np.ndarray) -> np.ndarray:
-        """Euclidean projection ``P_Ω(x)``, coordinate-wise clipping, shape (N, n)."""
+        """Euclidean projection ``P_Ω(x)``, coordinate-wise clipping, shape (N, n).
+
+        Parameters
+        ----------
+        x : array_like, N·n values
+            Any point (reshaped to (N, n)).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n)
+        """
         return np.clip(np.asarray(x, dtype=float).reshape(self.shape), self.lower, self.upper)
 
     def contains(self, y: np.ndarray, tol: float = 0.0) -> bool:
-        """Whether every coordinate lies in its interval (within ``tol``)."""
+        """Whether every coordinate lies in its interval (within ``tol``).
+
+        Parameters
+        ----------
+        y : array_like, N·n values
+            The strategies (reshaped to (N, n)).
+        tol : float, default 0.0
+            Absolute slack on both bounds (MW for the dispatch game).
+
+        Returns
+        -------
+        bool
+
+        Examples
+        --------
+        >>> box = Box([20.0, 45.0], [30.0, 50.0])
+        >>> box.contains([30.0, 44.99]), box.contains([30.0, 44.99], tol=0.1)
+        (False, True)
+        """
         y = np.asarray(y, dtype=float).reshape(self.shape)
         return bool(np.all(y >= self.lower - tol) and np.all(y <= self.upper + tol))
 
@@ -64,6 +92,23 @@ class Box:
         """−1 where ``y`` sits on its lower bound, +1 on its upper, 0 inside.
 
         A degenerate interval (``lower == upper``) reads as +1.
+
+        Parameters
+        ----------
+        y : array_like, N·n values
+            The strategies (reshaped to (N, n)).
+        tol : float, default 1e-9
+            Relative tolerance: a bound counts as reached within
+            ``tol·max(1, |y|)`` of it.
+
+        Returns
+        -------
+        numpy.ndarray of int, shape (N, n)
+
+        Examples
+        --------
+        >>> Box([20.0, 45.0], [30.0, 50.0]).active([30.0, 47.0]).ravel()
+        array([1, 0])
         """
         y = np.asarray(y, dtype=float).reshape(self.shape)
         scale = tol * np.maximum(1.0, np.abs(y))
@@ -123,12 +168,38 @@ class CoupledRows:
         return self.d.sum(axis=0)
 
     def residual(self, y: np.ndarray) -> np.ndarray:
-        """``Σ_i A_i y_i − Σ_i d_i``."""
+        """``Σ_i A_i y_i − Σ_i d_i``.
+
+        Parameters
+        ----------
+        y : array_like, N·n values
+            The strategies (reshaped to (N, n)).
+
+        Returns
+        -------
+        numpy.ndarray, shape (l,)
+            The residual of each row (MW for the demand balance).
+        """
         y = np.asarray(y, dtype=float).reshape(self.A.shape[0], self.A.shape[2])
         return np.einsum("iln,in->l", self.A, y) - self.rhs
 
     def transpose_times(self, mu: np.ndarray) -> np.ndarray:
-        """``A_iᵀ μ_i`` for every agent: mu of shape (N, l) or (l,), result (N, n)."""
+        """``A_iᵀ μ_i`` for every agent: mu of shape (N, l) or (l,), result (N, n).
+
+        Parameters
+        ----------
+        mu : array_like, shape (N, l) or (l,)
+            Each agent's multipliers, or one vector shared by all.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n)
+
+        Examples
+        --------
+        >>> demand_balance([30.0, 45.0]).transpose_times([2.0]).ravel()
+        array([2., 2.])
+        """
         mu = np.asarray(mu, dtype=float)
         if mu.ndim == 1:
             return np.einsum("iln,l->in", self.A, mu)
@@ -137,6 +208,15 @@ class CoupledRows:
 
 def demand_balance(demand_mw: np.ndarray) -> CoupledRows:
     """The dispatch game's single row ``Σ y_i = Σ d_i`` (``A_i = 1``, ``d_i`` = local demand).
+
+    Parameters
+    ----------
+    demand_mw : array_like, shape (N,)
+        Each unit's local demand in MW.
+
+    Returns
+    -------
+    CoupledRows
 
     Examples
     --------
@@ -149,6 +229,21 @@ def demand_balance(demand_mw: np.ndarray) -> CoupledRows:
 
 def check_demand_feasible(p_min_mw: np.ndarray, p_max_mw: np.ndarray, demand_mw: np.ndarray) -> None:
     """Raise :class:`InfeasibleError` unless ``Σ p_min ≤ Σ d ≤ Σ p_max``.
+
+    A relative slack of ``1e-12·max(1, |Σ p_min|, |Σ p_max|)`` keeps a demand
+    exactly at a bound feasible.
+
+    Parameters
+    ----------
+    p_min_mw, p_max_mw : array_like
+        The units' output limits in MW.
+    demand_mw : array_like
+        The units' local demands in MW.
+
+    Raises
+    ------
+    InfeasibleError
+        The total demand lies outside the limits' sums (field ``d``).
 
     Examples
     --------

@@ -83,11 +83,47 @@ class CostModel(Protocol):
     ``curvature`` returns ``None`` where ``c″`` does not exist.
     """
 
-    def value(self, y: np.ndarray) -> np.ndarray: ...  # $/h
+    def value(self, y: np.ndarray) -> np.ndarray:
+        """The costs ``c_i(y_i)``.
 
-    def marginal(self, y: np.ndarray) -> np.ndarray: ...  # $/MWh
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
 
-    def curvature(self, y: np.ndarray) -> np.ndarray | None: ...  # $/MW²h
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In $/h.
+        """
+
+    def marginal(self, y: np.ndarray) -> np.ndarray:
+        """The marginal costs ``c_i′(y_i)``.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In $/MWh.
+        """
+
+    def curvature(self, y: np.ndarray) -> np.ndarray | None:
+        """The second derivatives ``c_i″(y_i)``, or None where they do not exist.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray of shape (N,), or None
+            In $/MW²h.
+        """
 
 
 @dataclass(frozen=True)
@@ -115,12 +151,48 @@ class QuadraticCost:
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
 
     def value(self, y: np.ndarray) -> np.ndarray:
+        """``alpha + beta·y + xi·y²`` per unit.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In $/h.
+        """
         return self.alpha + self.beta * y + self.xi * y * y
 
     def marginal(self, y: np.ndarray) -> np.ndarray:
+        """``beta + 2·xi·y`` per unit.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In $/MWh.
+        """
         return self.beta + 2.0 * self.xi * y
 
     def curvature(self, y: np.ndarray) -> np.ndarray:
+        """``2·xi`` per unit, whatever ``y``.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In $/MW²h.
+        """
         return np.broadcast_to(2.0 * self.xi, np.shape(y)).copy()
 
 
@@ -130,9 +202,9 @@ class ConvexCost:
 
     Parameters
     ----------
-    value, marginal : callable
+    value_fn, marginal_fn : callable
         ``c(y)`` and ``c′(y)`` mapping an array of outputs (MW) to $/h and $/MWh.
-    curvature : callable, optional
+    curvature_fn : callable, optional
         ``c″(y)`` in $/MW²h; omit it where it does not exist.
 
     Examples
@@ -147,12 +219,48 @@ class ConvexCost:
     curvature_fn: Callable[[np.ndarray], np.ndarray] | None = None
 
     def value(self, y: np.ndarray) -> np.ndarray:
+        """``value_fn(y)`` as floats.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In $/h.
+        """
         return np.asarray(self.value_fn(y), dtype=float)
 
     def marginal(self, y: np.ndarray) -> np.ndarray:
+        """``marginal_fn(y)`` as floats.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In $/MWh.
+        """
         return np.asarray(self.marginal_fn(y), dtype=float)
 
     def curvature(self, y: np.ndarray) -> np.ndarray | None:
+        """``curvature_fn(y)`` as floats, or None without a ``curvature_fn``.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray of shape (N,), or None
+            In $/MW²h.
+        """
         return None if self.curvature_fn is None else np.asarray(self.curvature_fn(y), float)
 
 
@@ -161,9 +269,32 @@ class IdentityAggregator:
     """``φ_i(y_i) = y_i``: the aggregate is total output in MW."""
 
     def value(self, y: np.ndarray) -> np.ndarray:
+        """``φ_i(y_i) = y_i``.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            In MW.
+        """
         return np.asarray(y, dtype=float)
 
     def derivative(self, y: np.ndarray) -> np.ndarray:
+        """``φ_i′(y_i) = 1``.
+
+        Parameters
+        ----------
+        y : numpy.ndarray, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+        """
         return np.ones_like(np.asarray(y, dtype=float))
 
 
@@ -203,17 +334,58 @@ class Market:
         """``∇_{y_i} J_i(y_i, η_i) = c_i′(y_i) − (p0 − a·η_i) + a·y_i`` in $/MWh.
 
         ``η_i`` is unit i's estimate of the aggregate ``σ`` (MW).
+
+        Parameters
+        ----------
+        y : array_like, shape (N,)
+            Every unit's output in MW.
+        eta : array_like, shape (N,) or scalar
+            Each unit's estimate of the aggregate ``σ`` in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            The gradients in $/MWh.
+
+        Examples
+        --------
+        >>> m = Market(("A", "B"), QuadraticCost([0, 0], [10, 10], [1, 1]), CournotPrice(80, 0.1))
+        >>> m.gradient(np.array([20.0, 30.0]), 50.0)
+        array([-23.,  -2.])
         """
         y = np.asarray(y, dtype=float)
         return self.cost.marginal(y) - (self.price.p0 - self.price.a * eta) + self.price.a * y
 
     def pseudo_gradient(self, y: np.ndarray) -> np.ndarray:
-        """``F(y)``: every unit's gradient at the true aggregate ``σ(y)``."""
+        """``F(y)``: every unit's gradient at the true aggregate ``σ(y)``.
+
+        Parameters
+        ----------
+        y : array_like, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            ``F(y)`` in $/MWh.
+        """
         y = np.asarray(y, dtype=float)
         return self.gradient(y, np.sum(self.aggregator.value(y)))
 
     def pseudo_gradient_jacobian_parts(self, y: np.ndarray) -> tuple[np.ndarray, float]:
         """``∂F/∂y = diag(c″ + a) + a·11ᵀ`` as its diagonal and rank-one weight.
+
+        Parameters
+        ----------
+        y : array_like, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        diagonal : numpy.ndarray, shape (N,)
+            ``c_i″(y_i) + a`` in $/MWh per MW.
+        weight : float
+            ``a`` in $/MWh per MW.
 
         Raises
         ------
@@ -226,17 +398,57 @@ class Market:
         return curv + self.price.a, self.price.a
 
     def revenue(self, y: np.ndarray) -> np.ndarray:
-        """Revenue ``p(σ)·y_i`` of each unit in $/h."""
+        """Revenue ``p(σ)·y_i`` of each unit in $/h.
+
+        Parameters
+        ----------
+        y : array_like, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            Revenue in $/h.
+        """
         y = np.asarray(y, dtype=float)
         return self.price(float(np.sum(y))) * y
 
     def profit(self, y: np.ndarray) -> np.ndarray:
-        """Profit ``p(σ)·y_i − c_i(y_i) = −J_i`` of each unit in $/h."""
+        """Profit ``p(σ)·y_i − c_i(y_i) = −J_i`` of each unit in $/h.
+
+        Parameters
+        ----------
+        y : array_like, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N,)
+            Profit in $/h.
+        """
         y = np.asarray(y, dtype=float)
         return self.revenue(y) - self.cost.value(y)
 
     def accounts(self, y: np.ndarray) -> pd.DataFrame:
-        """Per-unit output, revenue, cost, profit and marginal cost, indexed by name."""
+        """Per-unit output, revenue, cost, profit and marginal cost, indexed by name.
+
+        Parameters
+        ----------
+        y : array_like, shape (N,)
+            Every unit's output in MW.
+
+        Returns
+        -------
+        pandas.DataFrame
+            Columns ``p_mw``, ``revenue_per_h``, ``cost_per_h``, ``profit_per_h`` ($/h)
+            and ``marginal_cost_per_mwh`` ($/MWh), indexed by ``generator``.
+
+        Examples
+        --------
+        >>> m = Market(("A", "B"), QuadraticCost([5, 5], [10, 10], [1, 1]), CournotPrice(80, 0.1))
+        >>> m.accounts(np.array([20.0, 30.0]))["profit_per_h"].tolist()
+        [895.0, 1045.0]
+        """
         y = np.asarray(y, dtype=float)
         return pd.DataFrame(
             {
@@ -254,6 +466,19 @@ def market_from_table(
     table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DEFAULT_A
 ) -> Market:
     """The quadratic-cost Cournot market of a validated generator table.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A validated generator table, indexed by name (``alpha``, ``beta``, ``xi`` are used).
+    p0 : float, default 80
+        Price intercept in $/MWh (an assumed value: the paper gives none).
+    a : float, default 0.1
+        Price slope in $/MWh per MW (assumed, as ``p0``).
+
+    Returns
+    -------
+    Market
 
     Examples
     --------

@@ -79,6 +79,8 @@ class EquilibriumResult:
         The price-taking dispatch at the same demand, for comparison.
     aggregate : numpy.ndarray
         ``σ(y*)``.
+    y : numpy.ndarray, shape (N, n)
+        ``y*`` as an array (the rule's layout), whatever the form of ``dispatch``.
     """
 
     dispatch: pd.Series | pd.DataFrame
@@ -97,7 +99,15 @@ class EquilibriumResult:
     y: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)), repr=False)
 
     def summary(self) -> pd.DataFrame:
-        """One row per unit: equilibrium and least-cost output, limits and accounts."""
+        """One row per unit: equilibrium and least-cost output, limits and accounts.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> table = dispatch.equilibrium().summary()
+        >>> list(table.columns[:2]), str(table.loc["G6", "at_limit"])
+        (['p_mw', 'at_limit'], 'upper')
+        """
         if isinstance(self.dispatch, pd.DataFrame):
             frame = self.dispatch.copy()
             frame["at_limit"] = self.at_limit
@@ -110,7 +120,15 @@ class EquilibriumResult:
         return frame
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON object of the command line: dispatch, multiplier, price and more."""
+        """The JSON object of the command line: dispatch, multiplier, price and more.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> body = dispatch.equilibrium().to_dict()
+        >>> body["at_limit"] == {"G6": "upper"}, round(body["price"], 6)
+        (True, 59.9)
+        """
         if isinstance(self.dispatch, pd.DataFrame):
             disp: dict[str, Any] = {k: list(map(float, v)) for k, v in self.dispatch.iterrows()}
         else:
@@ -210,6 +228,15 @@ def solve_dispatch(
     ``y_i(μ) = clip((p0 − a·Σd − β_i − μ)/(2ξ_i + a), p_min_i, p_max_i)``, and μ*
     solves ``Σ_i y_i(μ) = Σd``. O(N log N).
 
+    Parameters
+    ----------
+    market : Market
+        A market with quadratic costs (:class:`~dispatch.market.cournot.QuadraticCost`).
+    p_min_mw, p_max_mw : array_like, shape (N,)
+        Output limits in MW.
+    demand_mw : array_like, shape (N,)
+        Local demands in MW.
+
     Returns
     -------
     (y, mu) : numpy.ndarray of MW, float in $/MWh
@@ -246,6 +273,20 @@ def solve_dispatch(
 def kkt_residual(game: Game, y: np.ndarray, mu: np.ndarray) -> float:
     """``max(‖y − P_Ω(y − F(y) − Aᵀμ)‖∞, ‖Σ A_i y_i − Σ d_i‖∞)`` of a candidate.
 
+    Parameters
+    ----------
+    game : Game
+        The aggregative game.
+    y : array_like, N·n values
+        Candidate strategies (MW for dispatch).
+    mu : array_like, shape (l,) or scalar
+        Candidate multiplier ($/MWh for dispatch).
+
+    Returns
+    -------
+    float
+        The larger of the stationarity and balance residuals.
+
     Examples
     --------
     >>> import dispatch
@@ -281,9 +322,24 @@ def solve_vi(
     moves the iterate on before Newton resumes. μ starts at the least-squares
     fit of ``F(y0) + Aᵀμ = 0``.
 
+    Parameters
+    ----------
+    game : Game
+        A game with a strongly monotone pseudo-gradient.
+    y0 : array_like, shape (N, n), optional
+        Starting strategies, projected on the boxes (default: the boxes' centres).
+    tol : float, default 1e-11
+        Stop when ``‖Φ(y, μ)‖∞`` is at most this.
+    max_iter : int, default 100
+        Most Newton iterations.
+
     Returns
     -------
-    (y, mu, iterations, converged, message)
+    y : numpy.ndarray, shape (N, n)
+    mu : numpy.ndarray, shape (l,)
+    iterations : int
+    converged : bool
+    message : str
 
     Examples
     --------

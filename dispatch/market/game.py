@@ -84,17 +84,49 @@ class Game:
         return self.rows.n_rows
 
     def sigma(self, y: Array) -> Array:
-        """The aggregate ``σ(y) = Σ_i φ_i(y_i)``, shape (m,)."""
+        """The aggregate ``σ(y) = Σ_i φ_i(y_i)``, shape (m,).
+
+        Parameters
+        ----------
+        y : array_like, N·n values
+            The strategies (reshaped to (N, n); MW for dispatch).
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,)
+            The aggregate (total output in MW for dispatch).
+        """
         return self.phi(self._shape(y)).sum(axis=0)
 
     def pseudo_gradient(self, y: Array) -> Array:
-        """``F(y)``, shape (N, n)."""
+        """``F(y)``, shape (N, n).
+
+        Parameters
+        ----------
+        y : array_like, N·n values
+            The strategies (reshaped to (N, n); MW for dispatch).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n)
+            Every player's gradient at the true aggregate ($/MWh for dispatch).
+        """
         y = self._shape(y)
         eta = np.broadcast_to(self.sigma(y), (self.n_players, self.n_aggregate))
         return self.grad(y, eta)
 
     def pseudo_gradient_jacobian(self, y: Array) -> Array:
-        """Dense ``∂F/∂y`` of shape (N·n, N·n); for small and medium games."""
+        """Dense ``∂F/∂y`` of shape (N·n, N·n); for small and medium games.
+
+        Parameters
+        ----------
+        y : array_like, N·n values
+            The strategies (reshaped to (N, n); MW for dispatch).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N·n, N·n)
+        """
         y = self._shape(y)
         N, n, m = self.n_players, self.n_strategy, self.n_aggregate
         eta = np.broadcast_to(self.sigma(y), (N, m))
@@ -114,6 +146,24 @@ class Game:
         ω is the smallest eigenvalue of the symmetric part of ``∂F/∂y`` and θ its
         spectral norm; exact for affine games. Dispatch games use the O(N log N)
         formula of :func:`dispatch.market.cournot.monotonicity_constants`.
+
+        Parameters
+        ----------
+        y : array_like, optional
+            Where to evaluate ``∂F/∂y``: projected on the boxes, default the
+            lower bounds (a dispatch game evaluates ``c″`` at ``y`` as given,
+            default zeros). Affine games give the same constants everywhere.
+
+        Returns
+        -------
+        (omega, theta) : tuple of float
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> omega, theta = dispatch.load_scenario().game().monotonicity()
+        >>> bool(0 < omega <= theta)
+        True
         """
         if self.market is not None:
             return monotonicity_constants(self.market, None if y is None else np.ravel(y))
@@ -132,6 +182,20 @@ def dispatch_game(market: Market, p_min_mw: Array, p_max_mw: Array, demand_mw: A
 
     ``∇_{y_i} J_i(y_i, η_i) = c_i′(y_i) − (p0 − a·η_i) + a·y_i``, ``φ_i(y) = y``,
     ``Ω_i = [p_min_i, p_max_i]`` and the demand balance ``Σ y_i = Σ d_i``.
+
+    Parameters
+    ----------
+    market : Market
+        The units' costs and the price.
+    p_min_mw, p_max_mw : array_like, shape (N,)
+        Output limits in MW.
+    demand_mw : array_like, shape (N,)
+        Local demands in MW.
+
+    Returns
+    -------
+    Game
+        Affine when the costs are quadratic.
 
     Examples
     --------
@@ -193,6 +257,30 @@ def formation_game(
     ``∇_{y_i} J_i(y_i, η_i) = 2(y_i − Q_i) + β Σ_j (l_ij + l_ji) η_{i,j}``,
     and the coupled rows ``(L ⊗ I_n)(y − h) = 0`` (``A_i = L[:, i] ⊗ I_n``,
     ``d_i = A_i h_i``). Its equilibrium is ``y_i = Q_i + h_i`` when ``Σ h_i = 0``.
+
+    Parameters
+    ----------
+    names : sequence of str
+        The N agents.
+    laplacian : array_like, shape (N, N)
+        ``L`` of the communication digraph (it also defines the formation cost).
+    landmarks : array_like, shape (N, n)
+        ``Q_i``.
+    offsets : array_like, shape (N, n)
+        ``h_i``, the desired formation.
+    beta : float
+        ``β``, the weight of the formation term.
+    box : (float, float)
+        Every coordinate's interval.
+
+    Returns
+    -------
+    Game
+
+    Raises
+    ------
+    DispatchError
+        The sizes of ``laplacian``, ``landmarks`` and ``offsets`` differ.
 
     Examples
     --------
