@@ -48,6 +48,20 @@ def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> fl
     such states. The drift of ``Σμ`` (``λ = 0``), which moves the units off their
     limits, is left out.
 
+    Parameters
+    ----------
+    laplacian_eigenvalues : array_like of complex
+        Eigenvalues of the communication digraph's Laplacian ``L``; the zero
+        eigenvalue (and any within ``1e-9·max|λ|`` of it) is left out. Empty:
+        only the chains count.
+    gains : Gains
+        The candidate gains (``alpha`` and ``k`` are used).
+
+    Returns
+    -------
+    float
+        The largest real part of the consensus and chain roots, in 1/s.
+
     Examples
     --------
     >>> import numpy as np
@@ -74,7 +88,20 @@ _ALPHA_STEPS = 3
 
 @dataclass(frozen=True)
 class GainChoice:
-    """The automatic gains and the candidates tried."""
+    """The automatic gains and the candidates tried.
+
+    Attributes
+    ----------
+    gains : Gains
+        The gains taken.
+    report : StabilityReport
+        Their stability report.
+    tried : list of dict
+        Every candidate in the order tried: its ``gains`` (as a dict), its
+        ``rate_per_s`` (slowest linearized decay rate, 1/s; None when the
+        frozen-limit test ruled it out before a report) and its
+        ``frozen_limit_abscissa`` (1/s).
+    """
 
     gains: Gains
     report: StabilityReport
@@ -105,6 +132,27 @@ def search_gains(
     of the projections (the frozen-limit test covers the extreme one of them
     all clipped, not every mixture), and the simulation itself is the check of
     global convergence.
+
+    Parameters
+    ----------
+    game : Game
+        The aggregative game.
+    channels : Channels
+        The wrapped plants; their order fixes the gains' order.
+    laplacian : scipy.sparse.csr_array
+        Laplacian of the communication digraph (N × N).
+    target_rate : float, default ``TARGET_RATE``
+        Slowest decay rate asked of the linearized closed loop, in 1/s.
+
+    Returns
+    -------
+    GainChoice
+        The gains taken, their stability report and every candidate tried.
+
+    Raises
+    ------
+    GainError
+        No candidate makes the linearized closed loop converge.
 
     Examples
     --------

@@ -109,7 +109,32 @@ class Gains:
 
     @classmethod
     def from_dict(cls, body: Mapping[str, Any], n_players: int | None = None) -> Gains:
-        """Gains from a controller body; missing keys take the defaults for its order."""
+        """Gains from a controller body; missing keys take the defaults for its order.
+
+        Parameters
+        ----------
+        body : mapping
+            The scenario's ``controller`` section: ``order`` (default 3), ``k``
+            (a list of ``order − 1`` gains, or one number for all; default 3 each),
+            ``alpha`` (default 1), ``epsilon`` (default 0.1), ``estimator``
+            (default ``"transpose"``).
+        n_players : int, optional
+            Not used: the gains are shared by every player.
+
+        Returns
+        -------
+        Gains
+
+        Raises
+        ------
+        GainError
+            ``body`` is not a mapping, has an unknown key or a bad value.
+
+        Examples
+        --------
+        >>> Gains.from_dict({"order": 2, "k": 5}).k
+        (5.0,)
+        """
         if not isinstance(body, Mapping):
             raise GainError("must be an object", field="controller")
         allowed = {"order", "k", "alpha", "epsilon", "estimator"}
@@ -136,6 +161,13 @@ class Gains:
         )
 
     def to_dict(self) -> dict[str, Any]:
+        """The controller body of these gains (inverse of :meth:`from_dict`).
+
+        Examples
+        --------
+        >>> Gains().to_dict()
+        {'order': 3, 'k': [3.0, 3.0], 'alpha': 1.0, 'epsilon': 0.1, 'estimator': 'transpose'}
+        """
         return {
             "order": self.order,
             "k": list(self.k),
@@ -153,6 +185,28 @@ class Channels:
     plant ``x' = A x + B v + E·dist`` of ``nx`` states whose output is
     ``ξ_1 = C x`` and whose exact linearizing feedback is
     ``v = (ν − f_x·x − f_d·dist)/g``; ``ξ = T x + t_d·dist``.
+
+    Attributes
+    ----------
+    A : numpy.ndarray, shape (C, nx, nx)
+    B, E, C : numpy.ndarray, shape (C, nx)
+        Input, disturbance and output vectors of each plant.
+    T : numpy.ndarray, shape (C, r, nx)
+        Chain coordinates of the plant states.
+    t_d : numpy.ndarray, shape (C, r)
+        Their disturbance part.
+    f_x : numpy.ndarray, shape (C, nx)
+        State part of the linearizing feedback (``C A^r``).
+    f_d : numpy.ndarray, shape (C,)
+        Disturbance part of the linearizing feedback.
+    g : numpy.ndarray, shape (C,)
+        High-frequency gain ``C A^(r−1) B`` (non-zero).
+    dist : numpy.ndarray, shape (C,)
+        The known constant disturbance (local demand, MW).
+    x0 : numpy.ndarray, shape (C, nx)
+        Initial plant states.
+    state_names : tuple of str
+        Names of the nx plant states.
     """
 
     A: np.ndarray  # (C, nx, nx)
@@ -182,7 +236,25 @@ class Channels:
 
     @classmethod
     def integrator_chains(cls, order: int, xi0: np.ndarray) -> Channels:
-        """Pure chains ``ξ^(r) = ν`` (the paper's agents), from ``ξ(0) = xi0`` (C, r)."""
+        """Pure chains ``ξ^(r) = ν`` (the paper's agents), from ``ξ(0) = xi0`` (C, r).
+
+        Parameters
+        ----------
+        order : int
+            Chain length r.
+        xi0 : array_like, shape (C, r)
+            Initial chain coordinates, one row per channel.
+
+        Returns
+        -------
+        Channels
+
+        Examples
+        --------
+        >>> ch = Channels.integrator_chains(2, [[1.0, 0.0], [2.0, 0.0]])
+        >>> ch.n_channels, ch.order, ch.state_names
+        (2, 2, ('xi1', 'xi2'))
+        """
         xi0 = np.atleast_2d(np.asarray(xi0, dtype=float))
         n_ch = xi0.shape[0]
         shift = np.eye(order, k=1)
@@ -207,7 +279,26 @@ class Channels:
 
     @classmethod
     def from_agents(cls, agents: Any, demand: np.ndarray) -> Channels:
-        """Channels of a batch of wrapped plants (:class:`dispatch.model.agent.AgentBatch`)."""
+        """Channels of a batch of wrapped plants (:class:`dispatch.model.agent.AgentBatch`).
+
+        Parameters
+        ----------
+        agents : AgentBatch
+            The wrapped units, one channel each.
+        demand : array_like, shape (C,)
+            Each unit's local demand in MW (the known constant disturbance).
+
+        Returns
+        -------
+        Channels
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> s = dispatch.load_scenario()
+        >>> Channels.from_agents(s.agents(), s.generators["d"].to_numpy()).n_states
+        4
+        """
         return cls(
             A=agents.A,
             B=agents.B,
@@ -230,6 +321,25 @@ class StateLayout:
 
     Order: plant states of every channel (C·nx), then μ (N·l), z (N·l),
     η (N·m), w (N·m).
+
+    Attributes
+    ----------
+    n_channels : int
+        C, the number of channels (N·n).
+    n_states : int
+        nx, plant states per channel.
+    n_players : int
+        N.
+    n_rows : int
+        l, coupled rows.
+    n_aggregate : int
+        m, the dimension of the aggregate.
+
+    Examples
+    --------
+    >>> lay = StateLayout(n_channels=6, n_states=4, n_players=6, n_rows=1, n_aggregate=1)
+    >>> lay.mu, lay.size
+    (slice(24, 30, None), 48)
     """
 
     n_channels: int
@@ -269,7 +379,21 @@ class StateLayout:
 
 @dataclass(frozen=True, eq=False)
 class AffineSplit:
-    """``dx/dt = A0 x + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel."""
+    """``dx/dt = A0 x + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel.
+
+    Attributes
+    ----------
+    A0 : scipy.sparse.csr_array, shape (size, size)
+        The closed loop with every output held at zero.
+    G : scipy.sparse.csr_array, shape (size, C)
+        Where each channel's output enters.
+    C1 : scipy.sparse.csr_array, shape (C, size)
+        ``ξ_1`` of each channel.
+    c0 : numpy.ndarray, shape (size,)
+        The constant part.
+    lo, hi : numpy.ndarray, shape (C,)
+        Each channel's interval.
+    """
 
     A0: sp.csr_array  # (size, size)
     G: sp.csr_array  # (size, C)
@@ -279,6 +403,17 @@ class AffineSplit:
     hi: np.ndarray  # (C,)
 
     def rhs(self, x: np.ndarray) -> np.ndarray:
+        """``dx/dt`` at the state ``x`` (three sparse products).
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (size,)
+            The closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+        """
         return self.A0 @ x + self.G @ np.clip(self.C1 @ x, self.lo, self.hi) + self.c0
 
 
@@ -334,13 +469,41 @@ class ClosedLoop:
 
     # -- state helpers ----------------------------------------------------------------
     def initial_state(self) -> np.ndarray:
-        """Plants at rest from the table, ``μ(0) = z(0) = 0``; ``η(0) = w(0) = 0``."""
+        """Plants at rest from the table, ``μ(0) = z(0) = 0``; ``η(0) = w(0) = 0``.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> from dispatch.simulate import build_closed_loop
+        >>> build_closed_loop(dispatch.load_scenario()).initial_state().shape
+        (48,)
+        """
         x = np.zeros(self.layout.size)
         x[self.layout.plant] = self.channels.x0.ravel()
         return x
 
     def split(self, x: np.ndarray) -> dict[str, np.ndarray]:
-        """Views of one state (or of a (T, size) array of states) by block, shaped."""
+        """Views of one state (or of a (T, size) array of states) by block, shaped.
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (..., size)
+            One state or a stack of states.
+
+        Returns
+        -------
+        dict of str to numpy.ndarray
+            ``"plant"`` (…, C, nx), ``"mu"`` and ``"z"`` (…, N, l), ``"eta"`` and
+            ``"w"`` (…, N, m).
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> from dispatch.simulate import build_closed_loop
+        >>> loop = build_closed_loop(dispatch.load_scenario())
+        >>> {k: v.shape for k, v in loop.split(loop.initial_state()).items()}
+        {'plant': (6, 4), 'mu': (6, 1), 'z': (6, 1), 'eta': (6, 1), 'w': (6, 1)}
+        """
         lay, N = self.layout, self.layout.n_players
         lead = x.shape[:-1]
         return {
@@ -352,26 +515,78 @@ class ClosedLoop:
         }
 
     def xi(self, plant: np.ndarray) -> np.ndarray:
-        """Chain coordinates ``ξ`` (…, C, r) of plant states (…, C, nx)."""
+        """Chain coordinates ``ξ`` (…, C, r) of plant states (…, C, nx).
+
+        Parameters
+        ----------
+        plant : numpy.ndarray, shape (..., C, nx)
+            Plant states per channel (the ``"plant"`` block of :meth:`split`).
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., C, r)
+            ``ξ = T x + t_d·dist``; ``ξ_1`` is the output (MW for dispatch).
+        """
         ch = self.channels
         return np.einsum("crk,...ck->...cr", ch.T, plant) + ch.t_d * ch.dist[:, None]
 
     def output(self, x: np.ndarray) -> np.ndarray:
-        """The projected strategies ``y = P_Ω(ξ_1)``, shape (…, N, n)."""
+        """The projected strategies ``y = P_Ω(ξ_1)``, shape (…, N, n).
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (..., size)
+            One closed-loop state or a stack of states.
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., N, n)
+            The strategies (MW for dispatch).
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> from dispatch.simulate import build_closed_loop
+        >>> loop = build_closed_loop(dispatch.load_scenario())
+        >>> loop.output(loop.initial_state())[:, 0].tolist()
+        [30.0, 45.0, 25.0, 35.0, 22.0, 28.0]
+        """
         parts = self.split(x)
         xi1 = np.einsum("ck,...ck->...c", self.channels.C, parts["plant"])
         y = np.clip(xi1, self._lo, self._hi)
         return y.reshape(*x.shape[:-1], self.game.n_players, self.game.n_strategy)
 
     def active_set(self, x: np.ndarray) -> np.ndarray:
-        """−1 / 0 / +1 per channel: ``ξ_1`` below, inside or above its interval."""
+        """−1 / 0 / +1 per channel: ``ξ_1`` below, inside or above its interval.
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (size,)
+            One closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray of int8, shape (C,)
+        """
         plant = x[self.layout.plant].reshape(self.layout.n_channels, -1)
         xi1 = np.einsum("ck,ck->c", self.channels.C, plant)
         return np.where(xi1 < self._lo, -1, np.where(xi1 > self._hi, 1, 0)).astype(np.int8)
 
     # -- right-hand side --------------------------------------------------------------
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
-        """``dx/dt``: plants under the linearizing feedback, multipliers, estimator."""
+        """``dx/dt``: plants under the linearizing feedback, multipliers, estimator.
+
+        Parameters
+        ----------
+        t : float
+            Time in seconds (the closed loop is autonomous: not used).
+        x : numpy.ndarray, shape (size,)
+            The closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+        """
         game, ch, lay, g = self.game, self.channels, self.layout, self.gains
         N, n = lay.n_players, game.n_strategy
         parts = self.split(x)
@@ -535,6 +750,21 @@ class ClosedLoop:
 
         ``active`` (per channel, −1/0/+1) fixes which projections clip: a free
         channel passes ``y = ξ_1``, a clipped one holds ``y`` at its bound.
+
+        Parameters
+        ----------
+        active : array_like of int, shape (C,)
+            The active set, as :meth:`active_set` gives it.
+
+        Returns
+        -------
+        M_S : scipy.sparse.csr_array, shape (size, size)
+        b_S : numpy.ndarray, shape (size,)
+
+        Raises
+        ------
+        GainError
+            The game is not affine.
         """
         split = self.affine_split
         active = np.asarray(active)
@@ -550,6 +780,27 @@ class ClosedLoop:
         balances with ``Σz = 0`` and ``Σw = 0`` (their conserved sums start at
         zero); each plant rests where ``ξ = (ξ_1*, 0, …, 0)``, with
         ``ξ_1* = y* − ∇J(y*, σ*) − A_iᵀμ*``, outside the box where a limit binds.
+
+        Parameters
+        ----------
+        y_star : array_like, shape (N, n) or (N·n,)
+            Equilibrium strategies (MW for dispatch).
+        mu_star : array_like, shape (l,) or (N, l)
+            Equilibrium multiplier ($/MWh for dispatch), the same for every agent.
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+
+        Examples
+        --------
+        >>> import numpy as np, dispatch
+        >>> from dispatch.simulate import build_closed_loop
+        >>> loop = build_closed_loop(dispatch.load_scenario())
+        >>> eq = dispatch.equilibrium()
+        >>> x = loop.equilibrium_state(eq.y, [eq.multiplier])
+        >>> bool(np.max(np.abs(loop.rhs(0.0, x))) < 1e-9)
+        True
         """
         game, ch, lay = self.game, self.channels, self.layout
         N, n, l, m = lay.n_players, game.n_strategy, lay.n_rows, lay.n_aggregate

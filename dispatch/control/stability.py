@@ -59,6 +59,9 @@ class StabilityReport:
         ``"converges"``, ``"diverges"`` or ``"marginal"``. It certifies local
         convergence only (near the equilibrium, where the active set is that
         of the equilibrium); the simulation is the check from the initial state.
+    notes : list of str
+        What the spectrum computation had to decide (a large system's partial
+        spectrum, neutral modes, a Jordan block at zero).
     initial_error : float
         Largest initial distance to the reference (output, multiplier, balance).
     transient_s : float
@@ -96,6 +99,26 @@ class StabilityReport:
         ``10^-decades``; by default ``decades`` is the larger of 8 and
         ``log10(initial_error / tolerance) + 2``. The linearization holds near
         the equilibrium only, so this is an estimate, not a bound.
+
+        Parameters
+        ----------
+        decades : float, optional
+            Decades of decay asked of the slowest mode (default: see above).
+        tolerance : float, default 1e-4
+            The run's convergence tolerance (MW, $/MWh), for the default ``decades``.
+
+        Returns
+        -------
+        float
+            The horizon in seconds, clipped to [10, ``MAX_HORIZON_S``]; 100 s when
+            no mode decays.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> report = dispatch.stability_report()
+        >>> 10.0 <= report.suggested_horizon_s() <= 1e4
+        True
         """
         rate = self.slowest_decay_rate
         if not rate > 0:
@@ -108,6 +131,15 @@ class StabilityReport:
         return float(np.clip(horizon, 10.0, MAX_HORIZON_S))
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-able report: verdict, rates, the 12 rightmost eigenvalues, the paper's conditions.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> body = dispatch.stability_report().to_dict()
+        >>> body["verdict"], len(body["rightmost_eigenvalues"]) <= 12
+        ('converges', True)
+        """
         ev = self.eigenvalues[np.argsort(-self.eigenvalues.real)][:12]
         return {
             "verdict": self.verdict,
@@ -323,6 +355,11 @@ class DeferredStabilityReport(StabilityReport):
     For small systems the report (a dense SVD and eigenvalue problem) costs
     more than the run itself, for large ones far more; a simulation result
     carries it deferred and the first attribute read computes it.
+
+    Parameters
+    ----------
+    compute : callable
+        ``compute() -> StabilityReport``, called once, on first use.
     """
 
     def __init__(self, compute: Callable[[], StabilityReport]):  # not the dataclass __init__

@@ -62,6 +62,16 @@ AFFINE_ONLY = ("exact", "explicit")
 def choose_method(loop: ClosedLoop) -> str:
     """``"exact"`` for small affine loops, ``"explicit"`` for large ones, else ``"BDF"``.
 
+    Parameters
+    ----------
+    loop : ClosedLoop
+        The assembled closed loop; "small" is at most ``EXACT_MAX_STATES`` states.
+
+    Returns
+    -------
+    str
+        A key of :data:`METHODS`.
+
     Examples
     --------
     >>> import dispatch
