@@ -657,6 +657,21 @@ def least_cost_price(table: pd.DataFrame) -> float:
     The least-cost dispatch is the dispatch game's equilibrium with a = 0 and
     p0 = 0, where every unit's condition reads ``c_i′(y_i) = −μ``: λ = −μ*.
 
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A validated generator table (its cost, demand and limit columns are used).
+
+    Returns
+    -------
+    float
+        λ in $/MWh.
+
+    Raises
+    ------
+    InfeasibleError
+        The total demand lies outside ``[Σ p_min, Σ p_max]``.
+
     Examples
     --------
     >>> round(least_cost_price(read_case("case14").generators), 6)

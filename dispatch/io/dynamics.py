@@ -63,7 +63,17 @@ _KUNDUR = "Kundur, Power System Stability and Control (1994)"
 
 @dataclass(frozen=True)
 class DefaultValue:
-    """One default of a unit type: its value, unit and where it comes from."""
+    """One default of a unit type: its value, unit and where it comes from.
+
+    Attributes
+    ----------
+    value : float
+        The default, in ``unit``.
+    unit : str
+        Its unit (``""`` for dimensionless; per unit values name their base).
+    source : str
+        Where the value comes from (a reference and what it gives).
+    """
 
     value: float
     unit: str

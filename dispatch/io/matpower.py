@@ -99,6 +99,11 @@ def write_pypower_cases(folder: str | Path) -> list[Path]:
 
     ``python -c "from dispatch.io.matpower import write_pypower_cases; write_pypower_cases('data/cases')"``
 
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+        Where to write ``<case>.m`` for each shipped case; created if missing.
+
     Returns
     -------
     list of pathlib.Path

@@ -91,13 +91,43 @@ class Parameter:
         return f"in {self.valid_range}"
 
     def invalid(self, values: np.ndarray) -> np.ndarray:
-        """Mask of the values that are not finite or lie outside the range."""
+        """Mask of the values that are not finite or lie outside the range.
+
+        Parameters
+        ----------
+        values : numpy.ndarray of float
+            Values in the parameter's unit.
+
+        Returns
+        -------
+        numpy.ndarray of bool
+            True where a value is invalid.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> TABLE_PARAMETERS["H"].invalid(np.array([4.0, 0.0, np.nan]))
+        array([False,  True,  True])
+        """
         with np.errstate(invalid="ignore"):
             low = values <= self.lower if self.lower_strict else values < self.lower
             return ~np.isfinite(values) | low | (values > self.upper)
 
     def check(self, values: np.ndarray, names: Sequence[str] | None = None) -> None:
         """Raise :class:`ModelError` for the first invalid value, naming its generator.
+
+        Parameters
+        ----------
+        values : numpy.ndarray of float
+            Values in the parameter's unit, one per unit.
+        names : sequence of str, optional
+            The units' names, for the message.
+
+        Raises
+        ------
+        ModelError
+            A value is not finite or lies outside the range; the message counts
+            the units affected.
 
         Examples
         --------

@@ -165,11 +165,32 @@ class FamilyInputs:
         return self.P0 / self.K_m
 
     def matrix(self, rows: Sequence[Sequence[Any]]) -> np.ndarray:
-        """Stack a matrix written entry by entry (scalars or ``(N,)`` arrays) to ``(N, r, c)``."""
+        """Stack a matrix written entry by entry (scalars or ``(N,)`` arrays) to ``(N, r, c)``.
+
+        Parameters
+        ----------
+        rows : sequence of sequences
+            The r rows of c entries each; an entry is a scalar (the same for
+            every unit) or an ``(N,)`` array.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, r, c)
+        """
         return np.stack([self.vector(row) for row in rows], axis=1)
 
     def vector(self, entries: Sequence[Any]) -> np.ndarray:
-        """Stack a vector written entry by entry to ``(N, k)``."""
+        """Stack a vector written entry by entry to ``(N, k)``.
+
+        Parameters
+        ----------
+        entries : sequence
+            The k entries, each a scalar or an ``(N,)`` array.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, k)
+        """
         n = self.n
         return np.stack(
             [np.broadcast_to(np.asarray(e, dtype=float), (n,)) for e in entries], axis=-1
@@ -262,14 +283,51 @@ class FamilySpec:
     equations: Callable[[FamilyInputs], Matrices]
 
     def option(self, name: str) -> Parameter:
-        """The declared option ``name`` (:class:`KeyError` if the family has none)."""
+        """The declared option ``name`` (:class:`KeyError` if the family has none).
+
+        Parameters
+        ----------
+        name : str
+            The option's name (``"F_hp"``, ``"T_rh"``, ``"T_w"``, …).
+
+        Returns
+        -------
+        Parameter
+
+        Raises
+        ------
+        KeyError
+            The family declares no such option.
+        """
         for opt in self.options:
             if opt.name == name:
                 return opt
         raise KeyError(name)
 
     def resolve(self, options: Mapping[str, Any]) -> dict[str, float]:
-        """The family's options with defaults filled in, checked against the declaration."""
+        """The family's options with defaults filled in, checked against the declaration.
+
+        Parameters
+        ----------
+        options : mapping of str to number
+            The options given (any subset of the declared ones).
+
+        Returns
+        -------
+        dict of str to float
+            Every declared option, given or default.
+
+        Raises
+        ------
+        ModelError
+            An option the family does not declare, or a value that is not a
+            number or lies outside its range.
+
+        Examples
+        --------
+        >>> FAMILY_SPECS["reheat"].resolve({"T_rh": 5})
+        {'F_hp': 0.3, 'T_rh': 5.0}
+        """
         known = {o.name for o in self.options}
         extra = sorted(set(options) - known)
         if extra:
@@ -543,7 +601,17 @@ class PlantBatch:
 
 
 def plant_columns(columns: Iterable[Any]) -> tuple[str, ...]:
-    """The table columns a plant reads, of those given: the nine, then ``S_n`` if present.
+    """The table columns a plant reads: the nine of every family, then ``S_n`` if present.
+
+    Parameters
+    ----------
+    columns : iterable
+        The columns of a table (or the keys of a row).
+
+    Returns
+    -------
+    tuple of str
+        :data:`PLANT_PARAMETERS`, followed by ``"S_n"`` when ``columns`` holds it.
 
     Examples
     --------
