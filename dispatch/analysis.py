@@ -62,8 +62,17 @@ def stability_report(scenario: Any = None, gains: Gains | dict[str, Any] | None 
     Parameters
     ----------
     scenario : Scenario, str, path, DataFrame or None
+        Anything :func:`dispatch.load_scenario` accepts (None: the seed case).
     gains : Gains or dict, optional
         Default: the scenario's controller, else the automatic choice.
+    **overrides
+        Keyword overrides for :func:`dispatch.load_scenario` (``p0=``, ``a=``, …).
+
+    Returns
+    -------
+    StabilityReport
+        The paper's conditions and the spectrum of the closed loop linearized
+        at the reference equilibrium.
 
     Examples
     --------

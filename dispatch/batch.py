@@ -79,6 +79,25 @@ def random_table(n: int, seed: int | None = 0, load: float = 0.5) -> pd.DataFram
     so that ``Σd = Σp_min + load·(Σp_max − Σp_min)``: feasible, with some units on
     their limits at the equilibrium.
 
+    Parameters
+    ----------
+    n : int
+        Number of units (≥ 1), named ``G1 … Gn`` (zero-padded).
+    seed : int or None, default 0
+        Seed of :func:`numpy.random.default_rng`; None draws a fresh table each call.
+    load : float, default 0.5
+        Where the total demand sits between ``Σp_min`` and ``Σp_max``, in (0, 1).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The table's columns (``name, T_m, …, p_min, p_max``), not yet validated.
+
+    Raises
+    ------
+    ScenarioError
+        ``n < 1`` or ``load`` outside (0, 1).
+
     Examples
     --------
     >>> t = random_table(100, seed=1)
@@ -134,6 +153,28 @@ def random_scenario(
     that ``a·n`` (the aggregate's weight in every unit's price response) is the
     seed's 0.1·6. ``gains="default"``: k = 3, α = 1, ε = 0.1, transposed
     estimator (the seed's); None: chosen automatically.
+
+    Parameters
+    ----------
+    n : int
+        Number of units.
+    seed : int or None, default 0
+        Seed of the table (:func:`random_table`) and of the graph's cycles.
+    cycles : int, default 3
+        Number of random Hamiltonian cycles whose union is the communication digraph.
+    gains : "default", Gains, mapping or None
+        The controller: ``"default"`` (the seed's gains), given gains (a
+        :class:`~dispatch.control.rule.Gains` or its dict), or None (automatic).
+    horizon_s : float, default 100.0
+        Simulated time in seconds.
+    samples : int, default 201
+        Output samples over the horizon.
+    load : float, default 0.5
+        Position of the total demand between ``Σp_min`` and ``Σp_max`` (see :func:`random_table`).
+
+    Returns
+    -------
+    Scenario
 
     Examples
     --------
@@ -439,8 +480,14 @@ def simulate_batch(
         mappings gives each variant's overrides: ``d`` (or ``demand_mw``),
         ``alpha``, ``beta``, ``xi`` as per-unit arrays, scalars or
         ``{name: value}``, and ``p0``, ``a``. None with a list of scenarios.
+    spread : float, default 0.1
+        Half-width of the random factors of a variant count, in [0, 1).
+    seed : int or None, default 0
+        Seed of the random factors (None: fresh ones each call).
     horizon_s, samples : optional
-        Default: the base's, else 100 s and 1001 samples.
+        Simulated time (s) and output samples. Default: the base's, else the
+        base's suggested horizon (:meth:`~dispatch.control.stability.StabilityReport.suggested_horizon_s`)
+        and 1001 samples.
     gains : Gains or dict, optional
         Default: the base's controller, else chosen automatically for the base
         (and used for every variant).

@@ -211,7 +211,27 @@ COMMANDS = {
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``dispatch`` console script; returns the exit status."""
+    """Entry point of the ``dispatch`` console script; returns the exit status.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        The arguments after the program name (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 on success, 2 for bad input (one ``dispatch: error:`` line on stderr),
+        1 for an internal error, 130 when interrupted.
+
+    Examples
+    --------
+    >>> main(["scenarios"])  # doctest: +ELLIPSIS
+    formation ...
+    0
+    >>> main(["equilibrium", "no-such-table.csv"])
+    2
+    """
     args = _parser().parse_args(argv)
     try:
         with warnings.catch_warnings():

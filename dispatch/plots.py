@@ -40,6 +40,19 @@ def _legend(ax: Axes, n: int) -> None:
 def plot_strategies(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
     """Strategies ``y_i(t)`` with their boxes and equilibrium values (the paper's Fig. 3).
 
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (default: a new figure).
+    max_units : int, default 12
+        Draw at most this many units (the first ones).
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+
     Examples
     --------
     >>> import dispatch
@@ -67,7 +80,28 @@ def plot_strategies(result: Any, ax: Axes | None = None, max_units: int = 12) ->
 
 
 def plot_multipliers(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
-    """Lagrange multipliers ``μ_i(t)`` reaching consensus at ``μ*`` (the paper's Fig. 4)."""
+    """Lagrange multipliers ``μ_i(t)`` reaching consensus at ``μ*`` (the paper's Fig. 4).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (default: a new figure).
+    max_units : int, default 12
+        Draw at most this many units (the first ones).
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> r = dispatch.simulate(horizon_s=5, samples=11)
+    >>> plot_multipliers(r).get_ylabel()
+    'multiplier μ_i ($/MWh)'
+    """
     ax = _axes(ax)
     t = result.time_s
     mu = result.mu[:, :, 0]
@@ -83,7 +117,26 @@ def plot_multipliers(result: Any, ax: Axes | None = None, max_units: int = 12) -
 
 
 def plot_frequency(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
-    """Speed deviations ``ω_i(t)`` of the units (physical plants with an ``omega`` state)."""
+    """Speed deviations ``ω_i(t)`` of the units (physical plants with an ``omega`` state).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (default: a new figure).
+    max_units : int, default 12
+        Draw at most this many units (the first ones).
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+
+    Raises
+    ------
+    ValueError
+        The result has no ``omega`` state (integrator chains, formation).
+    """
     ax = _axes(ax)
     names = result.state_names
     if "omega" not in names:
@@ -101,7 +154,25 @@ def plot_frequency(result: Any, ax: Axes | None = None, max_units: int = 12) -> 
 
 
 def plot_price(result: Any, ax: Axes | None = None) -> Axes:
-    """System price ``p(σ(t))`` and the demand imbalance ``Σy − Σd`` (twin axes)."""
+    """System price ``p(σ(t))`` and the demand imbalance ``Σy − Σd`` (twin axes).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (default: a new figure).
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+        The price axes (the imbalance is on its twin).
+
+    Raises
+    ------
+    ValueError
+        The result has no market price (a formation).
+    """
     ax = _axes(ax)
     if result.price is None:
         raise ValueError("this result has no market price")
@@ -121,7 +192,24 @@ def plot_price(result: Any, ax: Axes | None = None) -> Axes:
 
 
 def plot_formation(result: Any, ax: Axes | None = None) -> Axes:
-    """Paths of the agents in the plane, start and end marked (the paper's Fig. 2)."""
+    """Paths of the agents in the plane, start and end marked (the paper's Fig. 2).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (default: a new figure).
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+
+    Raises
+    ------
+    ValueError
+        The strategies are not planar (n ≠ 2).
+    """
     ax = _axes(ax, (5.6, 5.2))
     y = result.y
     if y.shape[2] != 2:
@@ -174,7 +262,19 @@ def render_png(result: Any, kind: str) -> bytes:
 
 
 def save_all(result: Any, folder: str | Path) -> list[Path]:
-    """Write every applicable plot as ``<kind>.png`` in ``folder``; returns the paths."""
+    """Write every applicable plot as ``<kind>.png`` in ``folder``; returns the paths.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+    folder : str or pathlib.Path
+        Where to write; created if missing.
+
+    Returns
+    -------
+    list of pathlib.Path
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     paths = []

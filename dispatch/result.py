@@ -36,14 +36,20 @@ class SimulationResult:
 
     Attributes
     ----------
+    scenario : Scenario
+        The scenario simulated.
+    loop : ClosedLoop
+        The closed loop integrated (its ``layout`` places each block of ``states``).
     time_s : numpy.ndarray, shape (T,)
+        Sample times in seconds.
     states : numpy.ndarray, shape (T, n_states)
         The closed loop's state at each sample (layout: ``loop.layout``).
     equilibrium : EquilibriumResult
         The reference (variational GNE) computed centrally.
     gains : Gains
-        The controller gains used; ``gains_source`` says whether they came
-        from the scenario, the caller or the automatic choice.
+        The controller gains used.
+    gains_source : {"scenario", "given", "automatic"}
+        Whether the gains came from the scenario, the caller or the automatic choice.
     stability : StabilityReport
         The paper's conditions and the linearized spectrum, computed before the run.
     solver : dict
@@ -51,6 +57,15 @@ class SimulationResult:
         evaluations, wall time).
     tolerance : float
         The convergence tolerance (MW for outputs and balance, $/MWh for μ).
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> r = dispatch.simulate(horizon_s=60, samples=61)
+    >>> r.converged, r.time_s.shape, r.y.shape, r.gains_source
+    (True, (61,), (61, 6, 1), 'scenario')
+    >>> round(float(r.final_dispatch["G1"]), 4)
+    24.9885
     """
 
     scenario: Scenario
@@ -197,6 +212,13 @@ class SimulationResult:
         ``omega_rad_s``, ``u_mw`` for the seed's family), ``y_mw``, ``mu``, ``z``,
         ``eta_mw``, ``w`` (suffixed ``_1 … `` for vector strategies, rows or
         aggregates) and the system-wide ``price`` and ``imbalance_mw``.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> frame = dispatch.simulate(horizon_s=5, samples=6).to_pandas()
+        >>> frame.shape, list(frame.columns[:5])
+        ((36, 13), ['time_s', 'unit', 'P_mw', 'X_e_mw', 'omega_rad_s'])
         """
         T = self.time_s.size
         game = self.loop.game
@@ -235,13 +257,40 @@ class SimulationResult:
         return self.to_pandas()
 
     def to_csv(self, path: str | Path) -> Path:
-        """Write the tidy trajectories as CSV and return the path."""
+        """Write the tidy trajectories as CSV and return the path.
+
+        Parameters
+        ----------
+        path : str or pathlib.Path
+            The file to write (its folder must exist).
+
+        Returns
+        -------
+        pathlib.Path
+
+        Examples
+        --------
+        >>> import tempfile, pathlib, pandas as pd, dispatch
+        >>> r = dispatch.simulate(horizon_s=5, samples=6)
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = r.to_csv(pathlib.Path(folder) / "trajectories.csv")
+        ...     pd.read_csv(path).shape
+        (36, 13)
+        """
         path = Path(path)
         self.trajectories.to_csv(path, index=False, float_format="%.10g")
         return path
 
     def comparison(self) -> pd.DataFrame:
-        """Reference equilibrium beside the simulated final dispatch, per unit."""
+        """Reference equilibrium beside the simulated final dispatch, per unit.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> table = dispatch.simulate(horizon_s=60, samples=61).comparison()
+        >>> list(table.columns), bool((table["error_mw"].abs() < 1e-4).all())
+        (['equilibrium_mw', 'simulated_mw', 'error_mw', 'at_limit'], True)
+        """
         ref = self.equilibrium.dispatch
         fin = self.final_dispatch
         if isinstance(ref, pd.Series):
@@ -252,7 +301,17 @@ class SimulationResult:
         return ref.add_suffix("_equilibrium").join(fin.add_suffix("_simulated"))
 
     def diagnostics(self) -> dict[str, Any]:
-        """JSON-able diagnostics: criterion, time to converge, gains, solver, stability."""
+        """JSON-able diagnostics: criterion, time to converge, gains, solver, stability.
+
+        Computing them computes the stability report if it is still deferred.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> d = dispatch.simulate(horizon_s=60, samples=61).diagnostics()
+        >>> d["converged"], d["samples"], d["stability"]["verdict"]
+        (True, 61, 'converges')
+        """
         return {
             "converged": self.converged,
             "criterion": self.criterion,
@@ -267,7 +326,15 @@ class SimulationResult:
         }
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON object of ``dispatch simulate --json``."""
+        """The JSON object of ``dispatch simulate --json``.
+
+        Examples
+        --------
+        >>> import json, dispatch
+        >>> body = dispatch.simulate(horizon_s=60, samples=61).to_dict()
+        >>> body["converged"], round(body["price"], 4), len(json.dumps(body)) > 0
+        (True, 59.9, True)
+        """
         eq = self.equilibrium.to_dict()
         fin = self.final_dispatch
         if isinstance(fin, pd.Series):

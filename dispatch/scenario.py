@@ -123,6 +123,24 @@ class FormationSpec:
 
     @classmethod
     def from_dict(cls, body: Mapping[str, Any]) -> FormationSpec:
+        """The formation of a scenario body's ``"formation"`` section.
+
+        Parameters
+        ----------
+        body : mapping
+            ``agents``, ``landmarks``, ``offsets`` and ``y0`` (N rows of n
+            numbers each), ``beta`` and ``box`` ``[low, high]``.
+
+        Returns
+        -------
+        FormationSpec
+
+        Raises
+        ------
+        ScenarioError
+            A key is missing, an array is malformed or not finite, the
+            dimensions differ, or the box is empty.
+        """
         try:
             agents = tuple(str(a) for a in body["agents"])
             arrays = {k: np.asarray(body[k], dtype=float) for k in ("landmarks", "offsets", "y0")}
@@ -146,6 +164,14 @@ class FormationSpec:
         return cls(agents, arrays["landmarks"], arrays["offsets"], beta, box, arrays["y0"])
 
     def to_dict(self) -> dict[str, Any]:
+        """The ``"formation"`` section of a scenario body (inverse of :meth:`from_dict`).
+
+        Examples
+        --------
+        >>> spec = load_scenario("formation").formation
+        >>> FormationSpec.from_dict(spec.to_dict()).agents == spec.agents
+        True
+        """
         return {
             "agents": list(self.agents),
             "landmarks": self.landmarks.tolist(),
@@ -207,11 +233,39 @@ class Scenario:
         return len(self.names)
 
     def replace(self, **changes: Any) -> Scenario:
-        """A copy with fields replaced (see :func:`dataclasses.replace`)."""
+        """A copy with fields replaced (see :func:`dataclasses.replace`).
+
+        Parameters
+        ----------
+        **changes
+            New values of fields (``name=``, ``generators=``, ``market=``, …),
+            taken as given: unlike :func:`load_scenario`, nothing is re-checked.
+
+        Returns
+        -------
+        Scenario
+
+        Examples
+        --------
+        >>> s = load_scenario()
+        >>> s.replace(name="variant").name, s.name
+        ('variant', 'seed')
+        """
         return replace(self, **changes)
 
     def agents(self) -> AgentBatch:
-        """Every unit's plant, wrapped as a multi-integrator agent (cached by content)."""
+        """Every unit's plant, wrapped as a multi-integrator agent (cached by content).
+
+        Raises
+        ------
+        ScenarioError
+            A formation scenario has no plants.
+
+        Examples
+        --------
+        >>> load_scenario().agents().order
+        3
+        """
         if self.generators is None:
             raise ScenarioError("a formation scenario has no plants", field="plant")
         p = self.plant
@@ -222,9 +276,26 @@ class Scenario:
     def channels(self, order: int | None = None, plant: str = "physical") -> Channels:
         """The players' channels: wrapped plants, or integrator chains (formation).
 
-        ``order`` applies to formation agents (default 2; a unit's order comes
-        from its model); ``plant="chain"`` replaces each unit's model by an
-        integrator chain from the same ``ξ`` (see :func:`dispatch.control.loop.agent_channels`).
+        Parameters
+        ----------
+        order : int, optional
+            Chain length of formation agents (default 2); ignored for dispatch,
+            where a unit's order comes from its model.
+        plant : {"physical", "chain"}
+            Dispatch only: ``"chain"`` replaces each unit's model by an
+            integrator chain from the same ``ξ`` (see
+            :func:`dispatch.control.loop.agent_channels`).
+
+        Returns
+        -------
+        Channels
+
+        Examples
+        --------
+        >>> load_scenario().channels(plant="chain").state_names
+        ('xi1', 'xi2', 'xi3')
+        >>> load_scenario("formation").channels().order
+        2
         """
         if self.kind == "formation":
             assert self.formation is not None
@@ -233,17 +304,35 @@ class Scenario:
         return agent_channels(self.agents(), self.generators["d"].to_numpy(float), plant)
 
     def market_model(self) -> Market:
-        """The quadratic-cost Cournot market of the generator table."""
+        """The quadratic-cost Cournot market of the generator table.
+
+        Examples
+        --------
+        >>> load_scenario().market_model().price
+        CournotPrice(p0=80.0, a=0.1)
+        """
         if self.generators is None:
             raise ScenarioError("a formation scenario has no market", field="market")
         return market_from_table(self.generators, self.market.p0, self.market.a)
 
     def digraph(self) -> Any:
-        """The communication digraph (:class:`dispatch.control.graph.Digraph`), checked."""
+        """The communication digraph (:class:`dispatch.control.graph.Digraph`), checked.
+
+        Examples
+        --------
+        >>> load_scenario().digraph()
+        Digraph(n_nodes=6, n_edges=12)
+        """
         return from_spec(self.graph, self.names)
 
     def game(self) -> Any:
-        """The aggregative game (:class:`dispatch.market.game.Game`) of this scenario."""
+        """The aggregative game (:class:`dispatch.market.game.Game`) of this scenario.
+
+        Examples
+        --------
+        >>> load_scenario().game().kind, load_scenario("formation").game().n_strategy
+        ('dispatch', 2)
+        """
         if self.kind == "formation":
             assert self.formation is not None
             f = self.formation
@@ -254,7 +343,15 @@ class Scenario:
         return dispatch_game(self.market_model(), t["p_min"], t["p_max"], t["d"])
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON body of this scenario (inverse of ``load_scenario(dict)``)."""
+        """The JSON body of this scenario (inverse of ``load_scenario(dict)``).
+
+        Examples
+        --------
+        >>> s = load_scenario()
+        >>> body = s.to_dict()
+        >>> len(body["generators"]), load_scenario(body).generators.equals(s.generators)
+        (6, True)
+        """
         body: dict[str, Any] = {"name": self.name, "description": self.description}
         if self.kind != "dispatch":
             body["kind"] = self.kind
