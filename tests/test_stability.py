@@ -132,14 +132,21 @@ def test_paper_estimator_converges_on_undirected_graphs(graph):
 def test_report_does_not_simulate(monkeypatch):
     import scipy.integrate
 
+    from dispatch.integrate import METHODS
     from dispatch.integrate.exact import PiecewiseAffineStepper
 
     def forbidden(*args, **kwargs):
         raise AssertionError("the stability report must not integrate")
 
+    for name in METHODS:  # every integrator the package dispatches to
+        monkeypatch.setitem(METHODS, name, forbidden)
+    monkeypatch.setattr(PiecewiseAffineStepper, "run", forbidden)
     monkeypatch.setattr(PiecewiseAffineStepper, "advance", forbidden)
     monkeypatch.setattr(scipy.integrate, "solve_ivp", forbidden)
     assert dispatch.stability_report("seed", gains=PAPER).verdict == "diverges"
+    # The guard is live: a simulation trips it.
+    with pytest.raises(AssertionError, match="must not integrate"):
+        dispatch.simulate("seed", horizon_s=1.0, samples=2)
 
 
 # --------------------------------------------------------------------------- #
