@@ -1,8 +1,6 @@
-"""Tests of dispatch.model.agent: exact wrapping as a multi-integrator agent (DESIGN 2.2)."""
+"""Tests of dispatch.model.agent: exact wrapping as a multi-integrator agent (paper Sec. IV)."""
 
 from __future__ import annotations
-
-import io
 
 import control
 import numpy as np
@@ -21,21 +19,6 @@ from dispatch.model.plant import (
     reheat_turbine,
     turbine_governor,
 )
-
-SEED_CSV = """\
-name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max
-G1,0.35,0.10,1.0,1.0,5.0,4.0,0.05,5,12,1.0,30,30,20,30
-G2,0.30,0.12,1.1,1.1,4.0,3.5,0.04,8,10,0.5,35,45,45,50
-G3,0.28,0.08,0.9,0.9,3.0,2.8,0.03,6,11,0.8,20,28,25,35
-G4,0.40,0.11,1.2,1.2,4.5,4.2,0.06,9,11,0.7,35,40,30,40
-G5,0.43,0.90,0.8,0.8,3.5,3.0,0.04,7,13,1.1,22,33,20,30
-G6,0.35,0.10,1.0,1.0,5.0,4.0,0.05,8,14,0.6,28,25,20,37
-"""
-
-
-@pytest.fixture
-def seed() -> pd.DataFrame:
-    return pd.read_csv(io.StringIO(SEED_CSV))
 
 
 def _rows(table: pd.DataFrame):
@@ -62,8 +45,8 @@ def _synthetic_plant(A, B, E, C, x0=None, name="X1") -> Plant:
 # --------------------------------------------------------------------------- #
 
 
-def test_relative_degree_two_from_u_for_every_seed_unit(seed):
-    for row in _rows(seed):
+def test_relative_degree_two_from_u_for_every_seed_unit(seed_table):
+    for row in _rows(seed_table):
         p = turbine_governor(row)
         assert p.C @ p.B == 0.0  # structurally zero: B only drives X_e
         # CAB = K_m/(T_m T_e): one product of exact entries, a few ulps.
@@ -76,16 +59,16 @@ def test_relative_degree_two_from_u_for_every_seed_unit(seed):
         assert a1.hf_gain == pytest.approx(row.K_m / (row.T_m * row.T_e), rel=1e-14)
 
 
-def test_tiny_markov_parameter_counts_as_zero(seed):
+def test_tiny_markov_parameter_counts_as_zero(seed_table):
     # CB = 1e-17 against ‖C‖‖B‖ = 10: far below the relative tolerance, so the
     # relative degree is still 2 (rounding noise must not make it 1).
-    p = turbine_governor(seed.iloc[0])
+    p = turbine_governor(seed_table.iloc[0])
     q = _synthetic_plant(p.A, p.B + np.array([1e-17, 0, 0]), p.E, p.C, x0=p.x0)
     assert wrap(q).relative_degree == 2
 
 
-def test_extended_system_with_motor(seed):
-    p = turbine_governor(seed.iloc[3])
+def test_extended_system_with_motor(seed_table):
+    p = turbine_governor(seed_table.iloc[3])
     a = wrap(p, name="G4")
     assert isinstance(a, Agent)
     assert a.name == "G4"
@@ -101,8 +84,8 @@ def test_extended_system_with_motor(seed):
     assert a.T.shape == (3, 4) and a.t_d.shape == (3,) and a.feedback_state.shape == (4,)
 
 
-def test_chain_of_two_integrators(seed):
-    p = turbine_governor(seed.iloc[0])
+def test_chain_of_two_integrators(seed_table):
+    p = turbine_governor(seed_table.iloc[0])
     a = wrap(p, input_integrators=2)
     assert a.order == 4
     assert a.state_names == ("P", "X_e", "omega", "u", "u_dot")
@@ -110,11 +93,11 @@ def test_chain_of_two_integrators(seed):
     assert wrap(p, input_integrators=3).state_names[-3:] == ("u", "u_dot", "u_dot2")
 
 
-def test_coordinates_are_derivatives_of_power(seed):
+def test_coordinates_are_derivatives_of_power(seed_table):
     # ξ_(k+1) = dξ_k/dt along any trajectory: check T A_e = shifted T and the
     # disturbance column, i.e. the defining identities of the coordinates.
     for q in (0, 1, 2):
-        for row in _rows(seed):
+        for row in _rows(seed_table):
             a = wrap(reheat_turbine(row), input_integrators=q)
             r = a.order
             np.testing.assert_allclose(a.T[1:], a.T[:-1] @ a.A, rtol=1e-12, atol=1e-12)
@@ -125,10 +108,10 @@ def test_coordinates_are_derivatives_of_power(seed):
             assert a.feedback_d == pytest.approx(a.T[r - 1] @ a.E, rel=1e-12, abs=1e-15)
 
 
-def test_disturbance_enters_the_coordinates_for_long_chains(seed):
+def test_disturbance_enters_the_coordinates_for_long_chains(seed_table):
     # The seed family has CE = CAE = 0 but CA²E ≠ 0, so the d-term shows up in
     # ξ_4 (r = 4) and in the feedback for r = 3: the wrapping must carry it.
-    row = seed.iloc[0]
+    row = seed_table.iloc[0]
     a3 = wrap(turbine_governor(row), input_integrators=1)
     a4 = wrap(turbine_governor(row), input_integrators=2)
     np.testing.assert_array_equal(a3.t_d, 0.0)
@@ -137,8 +120,8 @@ def test_disturbance_enters_the_coordinates_for_long_chains(seed):
     assert a4.t_d[3] == pytest.approx(ca2e, rel=1e-12)
 
 
-def test_xi_and_linearizing_input_broadcast(seed):
-    a = wrap(turbine_governor(seed.iloc[1]))
+def test_xi_and_linearizing_input_broadcast(seed_table):
+    a = wrap(turbine_governor(seed_table.iloc[1]))
     xs = np.vstack([a.x0, 2 * a.x0, 0 * a.x0])
     xi = a.xi(xs, 45.0)
     assert xi.shape == (3, 3)
@@ -159,12 +142,12 @@ def _nu(t):
 
 @pytest.mark.parametrize("family", ["turbine-governor", "reheat"])
 @pytest.mark.parametrize("q", [0, 1, 2])
-def test_linearizing_feedback_is_exact(seed, family, q):
-    for row in _rows(seed)[:3] + _rows(seed)[4:5]:  # G5 has the odd T_e = 0.90
+def test_linearizing_feedback_is_exact(seed_table, family, q):
+    for row in _rows(seed_table)[:3] + _rows(seed_table)[4:5]:  # G5 has the odd T_e = 0.90
         a = wrap(build_plant(family, row), input_integrators=q)
         r, ne, d = a.order, a.A.shape[0], float(row.d)  # d ≠ P0 for most units
 
-        def rhs(t, z, a=a, ne=ne, r=r, d=d):
+        def rhs(t, z, a=a, ne=ne, d=d):
             x, xi = z[:ne], z[ne:]
             nu = _nu(t)
             v = a.linearizing_input(x, d, nu)
@@ -193,8 +176,8 @@ def test_linearizing_feedback_is_exact(seed, family, q):
 # --------------------------------------------------------------------------- #
 
 
-def test_seed_zeros_are_real_negative_and_equal_minus_d_over_2h(seed):
-    for row in _rows(seed):
+def test_seed_zeros_are_real_negative_and_equal_minus_d_over_2h(seed_table):
+    for row in _rows(seed_table):
         a = wrap(turbine_governor(row))
         # 3 states, ρ = 2: exactly one zero; it is the swing pole −D/(2H)
         # (with P ≡ 0 the swing equation is the only motion left).
@@ -205,8 +188,8 @@ def test_seed_zeros_are_real_negative_and_equal_minus_d_over_2h(seed):
         np.testing.assert_allclose(a.zero_dynamics_eigenvalues, a.zeros, rtol=1e-9)
 
 
-def test_reheat_zeros(seed):
-    for row in _rows(seed):
+def test_reheat_zeros(seed_table):
+    for row in _rows(seed_table):
         a = wrap(reheat_turbine(row, F_hp=0.3, T_rh=7.0))
         expected = np.sort(np.array([-row.D / (2 * row.H), -1 / (0.3 * 7.0)], dtype=complex))
         # QZ on a well-scaled 5×5 pencil: accurate to ~1e-12; 1e-9 is safe.
@@ -217,9 +200,9 @@ def test_reheat_zeros(seed):
 @pytest.mark.parametrize(
     ("family", "options"), [("turbine-governor", {}), ("reheat", {}), ("reheat", {"F_hp": 0.5})]
 )
-def test_batch_zero_dynamics_equal_python_control_zeros(seed, family, options):
-    ab = wrap_batch(plant_matrices(seed, family=family, **options))
-    for i, row in enumerate(_rows(seed)):
+def test_batch_zero_dynamics_equal_python_control_zeros(seed_table, family, options):
+    ab = wrap_batch(plant_matrices(seed_table, family=family, **options))
+    for i, row in enumerate(_rows(seed_table)):
         zeros = np.sort(np.asarray(control.zeros(build_plant(family, row, **options).sys[0, 0])))
         np.testing.assert_allclose(ab.zero_dynamics_eigenvalues[i], zeros, rtol=1e-9)
 
@@ -229,9 +212,9 @@ def test_batch_zero_dynamics_equal_python_control_zeros(seed, family, options):
 # --------------------------------------------------------------------------- #
 
 
-def test_hydro_refused_with_location_of_the_zero(seed):
+def test_hydro_refused_with_location_of_the_zero(seed_table):
     with pytest.raises(ModelError) as info:
-        wrap(hydro_turbine(seed.iloc[0]), input_integrators=1, name="G1")
+        wrap(hydro_turbine(seed_table.iloc[0]), input_integrators=1, name="G1")
     err = info.value
     assert isinstance(err, DispatchError)
     assert err.generator == "G1" and err.field == "plant.model"
@@ -241,36 +224,36 @@ def test_hydro_refused_with_location_of_the_zero(seed):
     assert "-0.625" not in msg  # the stable zero is not blamed
 
 
-def test_hydro_refused_in_batch(seed):
+def test_hydro_refused_in_batch(seed_table):
     with pytest.raises(ModelError) as info:
-        wrap_batch(plant_matrices(seed, family="hydro", T_w=4.0))
+        wrap_batch(plant_matrices(seed_table, family="hydro", T_w=4.0))
     assert info.value.generator == "G1"
     assert "+0.25 1/s" in str(info.value)
     assert "6 units affected" in str(info.value)
 
 
-def test_name_defaults_to_the_plant_name(seed):
+def test_name_defaults_to_the_plant_name(seed_table):
     with pytest.raises(ModelError) as info:
-        wrap(hydro_turbine(seed.iloc[2]))
+        wrap(hydro_turbine(seed_table.iloc[2]))
     assert info.value.generator == "G3"
 
 
-def test_undamped_unit_refused_as_marginal(seed):
+def test_undamped_unit_refused_as_marginal(seed_table):
     # D = 0 puts the zero −D/(2H) on the imaginary axis.
-    row = seed.iloc[0].copy()
+    row = seed_table.iloc[0].copy()
     row["D"] = 0.0
     with pytest.raises(ModelError, match="marginal") as info:
         wrap(turbine_governor(row))
     assert info.value.generator == "G1"
-    table = seed.copy()
+    table = seed_table.copy()
     table.loc[4, "D"] = 0.0
     with pytest.raises(ModelError, match="marginal") as info:
         wrap_batch(plant_matrices(table))
     assert info.value.generator == "G5"
 
 
-def test_zero_high_frequency_gain_refused(seed):
-    p = turbine_governor(seed.iloc[0])
+def test_zero_high_frequency_gain_refused(seed_table):
+    p = turbine_governor(seed_table.iloc[0])
     for B, C in [(np.zeros(3), p.C), (p.B, np.zeros(3))]:
         with pytest.raises(ModelError, match="high-frequency gain") as info:
             wrap(_synthetic_plant(p.A, B, p.E, C, name="X1"))
@@ -283,8 +266,8 @@ def test_zero_high_frequency_gain_refused(seed):
         wrap(_synthetic_plant(A, p.B, p.E, p.C), name="X2")
 
 
-def test_zero_high_frequency_gain_refused_in_batch(seed):
-    b = plant_matrices(seed)
+def test_zero_high_frequency_gain_refused_in_batch(seed_table):
+    b = plant_matrices(seed_table)
     B = b.B.copy()
     B[2] = 0.0
     broken = PlantBatch(
@@ -295,8 +278,8 @@ def test_zero_high_frequency_gain_refused_in_batch(seed):
     assert info.value.generator == "G3"
 
 
-def test_mixed_relative_degree_refused_in_batch(seed):
-    tg, hy = plant_matrices(seed.iloc[:2]), plant_matrices(seed.iloc[2:3], family="hydro")
+def test_mixed_relative_degree_refused_in_batch(seed_table):
+    tg, hy = plant_matrices(seed_table.iloc[:2]), plant_matrices(seed_table.iloc[2:3], family="hydro")
     mixed = PlantBatch(
         *(np.concatenate([getattr(tg, k), getattr(hy, k)]) for k in "A B E C x0 u0".split()),
         state_names=tg.state_names,
@@ -307,8 +290,8 @@ def test_mixed_relative_degree_refused_in_batch(seed):
     assert info.value.generator == "G3"
 
 
-def test_negative_integrators_refused(seed):
-    p = turbine_governor(seed.iloc[0])
+def test_negative_integrators_refused(seed_table):
+    p = turbine_governor(seed_table.iloc[0])
     with pytest.raises(ModelError):
         wrap(p, input_integrators=-1)
     with pytest.raises(ModelError):
@@ -322,11 +305,11 @@ def test_negative_integrators_refused(seed):
 
 @pytest.mark.parametrize("family", ["turbine-governor", "reheat"])
 @pytest.mark.parametrize("q", [0, 1, 2])
-def test_batch_equals_per_unit_wrap(seed, family, q):
-    ab = wrap_batch(plant_matrices(seed, family=family), input_integrators=q)
+def test_batch_equals_per_unit_wrap(seed_table, family, q):
+    ab = wrap_batch(plant_matrices(seed_table, family=family), input_integrators=q)
     assert isinstance(ab, AgentBatch)
-    assert len(ab) == len(seed) and ab.names == tuple(seed["name"])
-    for i, row in enumerate(_rows(seed)):
+    assert len(ab) == len(seed_table) and ab.names == tuple(seed_table["name"])
+    for i, row in enumerate(_rows(seed_table)):
         a = wrap(build_plant(family, row), input_integrators=q)
         assert (ab.order, ab.relative_degree, ab.input_integrators) == (
             a.order,
@@ -345,22 +328,22 @@ def test_batch_equals_per_unit_wrap(seed, family, q):
         np.testing.assert_allclose(ab.zero_dynamics_eigenvalues[i], a.zeros, rtol=1e-9)
 
 
-def test_batch_xi_and_input_match_per_unit(seed):
-    ab = wrap_batch(plant_matrices(seed))
+def test_batch_xi_and_input_match_per_unit(seed_table):
+    ab = wrap_batch(plant_matrices(seed_table))
     rng = np.random.default_rng(0)
     x = ab.x0 + rng.normal(size=ab.x0.shape)
-    d = seed["d"].to_numpy(float)
-    nu = rng.normal(size=len(seed))
+    d = seed_table["d"].to_numpy(float)
+    nu = rng.normal(size=len(seed_table))
     xi, v = ab.xi(x, d), ab.linearizing_input(x, d, nu)
     assert xi.shape == (6, 3) and v.shape == (6,)
-    for i, row in enumerate(_rows(seed)):
+    for i, row in enumerate(_rows(seed_table)):
         a = wrap(turbine_governor(row))
         np.testing.assert_allclose(xi[i], a.xi(x[i], d[i]), rtol=1e-12, atol=1e-12)
         assert v[i] == pytest.approx(a.linearizing_input(x[i], d[i], nu[i]), rel=1e-12)
 
 
-def test_batch_on_a_large_table(seed):
-    big = pd.concat([seed] * 5_000, ignore_index=True)  # 30 000 units
+def test_batch_on_a_large_table(seed_table):
+    big = pd.concat([seed_table] * 5_000, ignore_index=True)  # 30 000 units
     ab = wrap_batch(plant_matrices(big))
     assert ab.T.shape == (30_000, 3, 4)
     # Copies of G1 every sixth row: the same zero, to rounding.
@@ -375,9 +358,9 @@ def test_batch_on_a_large_table(seed):
 
 @pytest.mark.parametrize("family", ["turbine-governor", "reheat"])
 @pytest.mark.parametrize("q", [0, 1, 2])
-def test_per_unit_agent_is_the_batch_unit_exactly(seed, family, q):
-    ab = wrap_batch(plant_matrices(seed, family=family), input_integrators=q)
-    for i, row in enumerate(_rows(seed)):
+def test_per_unit_agent_is_the_batch_unit_exactly(seed_table, family, q):
+    ab = wrap_batch(plant_matrices(seed_table, family=family), input_integrators=q)
+    for i, row in enumerate(_rows(seed_table)):
         a = wrap(build_plant(family, row), input_integrators=q)
         for k in ["A", "B", "E", "C", "x0", "T", "t_d", "feedback_state",
                   "zero_dynamics_eigenvalues"]:  # fmt: skip
@@ -401,8 +384,8 @@ def _zero_dynamics_by_scipy(A, B, C, rho):
     ("family", "options"),
     [("turbine-governor", {}), ("reheat", {}), ("reheat", {"F_hp": 0.0}), ("hydro", {})],
 )
-def test_batch_zero_dynamics_equal_an_independent_single_unit_route(seed, family, options):
-    table = seed.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+def test_batch_zero_dynamics_equal_an_independent_single_unit_route(seed_table, family, options):
+    table = seed_table.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
     batch = plant_matrices(table, family=family, **options)
     from dispatch.model.agent import _relative_degree, _zero_dynamics_batch
 
@@ -419,9 +402,9 @@ def test_batch_zero_dynamics_equal_an_independent_single_unit_route(seed, family
 
 
 @pytest.mark.parametrize("q", [0, 1, 2])
-def test_coordinates_equal_explicit_matrix_powers(seed, q):
+def test_coordinates_equal_explicit_matrix_powers(seed_table, q):
     # The wrapping builds C_e A_e^k by repeated products; compare with matrix_power.
-    for row in _rows(seed):
+    for row in _rows(seed_table):
         a = wrap(turbine_governor(row), input_integrators=q)
         rows = [a.C @ np.linalg.matrix_power(a.A, k) for k in range(a.order + 1)]
         scale = max(1.0, np.max(np.abs(rows[-1])))
@@ -436,13 +419,13 @@ def test_coordinates_equal_explicit_matrix_powers(seed, q):
 # --------------------------------------------------------------------------- #
 
 
-def test_machine_base_leaves_zeros_and_gains_invariant(seed):
+def test_machine_base_leaves_zeros_and_gains_invariant(seed_table):
     # D/(2H), K_m/(T_m T_e) and droop·swing = K_e/(2 H R) do not depend on the base
     # (see dispatch.model.plant.to_system_base), so neither do the zeros, the
     # high-frequency gain or C A² E; only the speed's coupling to P changes.
-    table = seed.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+    table = seed_table.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
     on_sn = wrap_batch(plant_matrices(table))
-    on_base = wrap_batch(plant_matrices(seed))
+    on_base = wrap_batch(plant_matrices(seed_table))
     np.testing.assert_allclose(on_sn.zero_dynamics_eigenvalues, on_base.zero_dynamics_eigenvalues,
                                rtol=1e-12)  # fmt: skip
     np.testing.assert_allclose(on_sn.hf_gain, on_base.hf_gain, rtol=1e-14)

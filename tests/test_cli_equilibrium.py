@@ -15,12 +15,6 @@ import dispatch
 from dispatch.cli import main
 from dispatch.scenario import data_path
 
-SEED_Y = [24.988538, 49.523573, 31.456430, 35.650620, 22.380839, 37.000000]  # DESIGN 2.5
-SEED_MU = -4.575930
-TEXT_Y = [23.523418, 46.726526, 29.646576, 33.599452, 21.043121, 36.460907]
-TEXT_MU = -0.499179
-REF_TOL = 1e-6  # the printed references have six decimals
-
 HEADER = "name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max"
 
 
@@ -58,32 +52,36 @@ def write_table(path: Path, *rows: str) -> Path:
 # output
 
 
-def test_json_has_the_reference_values(capsys) -> None:
+def test_json_has_the_reference_values(capsys, references) -> None:
+    ref = references["seed"]
     body = run_json(capsys)
     assert set(body) >= {"dispatch", "multiplier", "price"}
     assert list(body["dispatch"]) == ["G1", "G2", "G3", "G4", "G5", "G6"]
-    np.testing.assert_allclose(list(body["dispatch"].values()), SEED_Y, rtol=0, atol=REF_TOL)
-    assert body["multiplier"] == pytest.approx(SEED_MU, abs=REF_TOL)
-    assert body["price"] == pytest.approx(59.9, abs=1e-12)
-    assert body["at_limit"] == {"G6": "upper"}
+    np.testing.assert_allclose(list(body["dispatch"].values()), ref.y_mw, rtol=0, atol=ref.tol)
+    assert body["multiplier"] == pytest.approx(ref.mu, abs=ref.tol)
+    assert body["price"] == pytest.approx(ref.price, abs=1e-12)
+    assert body["at_limit"] == ref.at_limit
 
 
-def test_json_of_a_shipped_variant(capsys) -> None:
+def test_json_of_a_shipped_variant(capsys, references) -> None:
+    ref = references["seed-text-demand"]
     body = run_json(capsys, "seed-text-demand")
-    np.testing.assert_allclose(list(body["dispatch"].values()), TEXT_Y, rtol=0, atol=REF_TOL)
-    assert body["multiplier"] == pytest.approx(TEXT_MU, abs=REF_TOL)
-    assert body["at_limit"] == {}
+    np.testing.assert_allclose(list(body["dispatch"].values()), ref.y_mw, rtol=0, atol=ref.tol)
+    assert body["multiplier"] == pytest.approx(ref.mu, abs=ref.tol)
+    assert body["price"] == pytest.approx(ref.price, abs=1e-12)
+    assert body["at_limit"] == ref.at_limit
 
 
-def test_human_table(capsys) -> None:
+def test_human_table(capsys, references) -> None:
+    ref = references["seed"]
     status, out, err = run(capsys, "equilibrium")
     assert status == 0 and err == ""
     assert "Scenario seed: 6 units, method exact-dispatch" in out
     assert "p0 = 80 $/MWh, a = 0.1 $/MWh per MW" in out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith("G")}
     assert list(rows) == ["G1", "G2", "G3", "G4", "G5", "G6"]
-    for name, expected in zip(rows, SEED_Y, strict=True):
-        assert float(rows[name][1]) == pytest.approx(expected, abs=REF_TOL)
+    for name, expected in zip(rows, ref.y_mw, strict=True):
+        assert float(rows[name][1]) == pytest.approx(expected, abs=ref.tol)
     assert rows["G6"][2] == "upper"
     assert "mu* = -4.575930 $/MWh, price p = 59.900000 $/MWh" in out
     assert "least-cost (price-taking) system marginal price = 61.312810 $/MWh" in out
@@ -98,7 +96,8 @@ def test_formation_output(capsys) -> None:
     assert status == 0 and "A5" in out
 
 
-def test_p0_and_a_overrides(capsys) -> None:
+def test_p0_and_a_overrides(capsys, references) -> None:
+    ref = references["seed"]
     body = run_json(capsys, "--p0", "95", "--a", "0.2")
     expected = dispatch.equilibrium(p0=95.0, a=0.2)
     np.testing.assert_allclose(
@@ -108,8 +107,8 @@ def test_p0_and_a_overrides(capsys) -> None:
     assert body["price"] == pytest.approx(95.0 - 0.2 * 201.0, abs=1e-12)
     # p0 alone moves only the multiplier and the price.
     shifted = run_json(capsys, "--p0", "90")
-    np.testing.assert_allclose(list(shifted["dispatch"].values()), SEED_Y, rtol=0, atol=REF_TOL)
-    assert shifted["multiplier"] == pytest.approx(SEED_MU + 10.0, abs=REF_TOL)
+    np.testing.assert_allclose(list(shifted["dispatch"].values()), ref.y_mw, rtol=0, atol=ref.tol)
+    assert shifted["multiplier"] == pytest.approx(ref.mu + 10.0, abs=ref.tol)
 
 
 def test_csv_path(capsys, tmp_path) -> None:
@@ -125,9 +124,10 @@ def test_csv_path(capsys, tmp_path) -> None:
     assert body["at_limit"] == {"A": "upper"}
 
 
-def test_shipped_table_path(capsys) -> None:
+def test_shipped_table_path(capsys, references) -> None:
+    ref = references["seed"]
     body = run_json(capsys, str(data_path("seed_table.csv")))
-    np.testing.assert_allclose(list(body["dispatch"].values()), SEED_Y, rtol=0, atol=REF_TOL)
+    np.testing.assert_allclose(list(body["dispatch"].values()), ref.y_mw, rtol=0, atol=ref.tol)
 
 
 def test_extra_columns_warn_on_stderr_only(capsys, tmp_path) -> None:
@@ -189,7 +189,8 @@ def test_bad_override(capsys) -> None:
 # the installed console script
 
 
-def test_console_script(tmp_path) -> None:
+def test_console_script(tmp_path, references) -> None:
+    ref = references["seed"]
     script = Path(sys.executable).with_name("dispatch")
     exe = str(script) if script.is_file() else shutil.which("dispatch")
     if exe is None:
@@ -199,5 +200,5 @@ def test_console_script(tmp_path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     body = json.loads(proc.stdout)
-    np.testing.assert_allclose(list(body["dispatch"].values()), SEED_Y, rtol=0, atol=REF_TOL)
-    assert body["multiplier"] == pytest.approx(SEED_MU, abs=REF_TOL)
+    np.testing.assert_allclose(list(body["dispatch"].values()), ref.y_mw, rtol=0, atol=ref.tol)
+    assert body["multiplier"] == pytest.approx(ref.mu, abs=ref.tol)

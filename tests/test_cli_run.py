@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -11,8 +10,6 @@ import pytest
 
 from dispatch.cli import main
 
-SEED_Y = [24.988538, 49.523573, 31.456430, 35.650620, 22.380839, 37.000000]  # DESIGN 2.5
-NAMES = ["G1", "G2", "G3", "G4", "G5", "G6"]
 TOL_MW = 1e-4
 
 
@@ -31,53 +28,23 @@ def assert_one_error_line(status: int, out: str, err: str) -> str:
     return lines[0]
 
 
-def random_table_csv(path: Path, n: int = 10, seed: int = 5) -> Path:
-    """A seeded random table (wide cost spread, several units on limits) as CSV."""
-    rng = np.random.default_rng(seed)
-    p_min = rng.uniform(10, 40, n).round(2)
-    p_max = (p_min + rng.uniform(5, 30, n)).round(2)
-    k = rng.uniform(0.8, 1.2, n).round(3)
-    total = p_min.sum() + 0.5 * (p_max - p_min).sum()
-    d = np.full(n, round(total / n, 4))
-    d[-1] = round(total - d[:-1].sum(), 4)
-    table = pd.DataFrame(
-        {
-            "name": [f"U{i + 1:02d}" for i in range(n)],
-            "T_m": rng.uniform(0.2, 0.5, n).round(3),
-            "T_e": rng.uniform(0.05, 0.9, n).round(3),
-            "K_m": k,
-            "K_e": k,
-            "D": rng.uniform(2, 6, n).round(2),
-            "H": rng.uniform(2.5, 5, n).round(2),
-            "R": rng.uniform(0.03, 0.07, n).round(3),
-            "alpha": rng.uniform(5, 10, n).round(2),
-            "beta": rng.uniform(5, 45, n).round(3),
-            "xi": rng.uniform(0.05, 1.5, n).round(3),
-            "P0": rng.uniform(p_min, p_max).round(2),
-            "d": d,
-            "p_min": p_min,
-            "p_max": p_max,
-        }
-    )
-    table.to_csv(path, index=False)
-    return path
-
-
 # --------------------------------------------------------------------------- #
 # dispatch run
 # --------------------------------------------------------------------------- #
 
 
-def test_run_writes_trajectories_summary_and_plots(capsys, tmp_path):
+def test_run_writes_trajectories_summary_and_plots(capsys, tmp_path, references):
+    ref = references["seed"]
+    names = list(ref.dispatch)
     out = tmp_path / "seed-out"
     status, stdout, stderr = run(capsys, "run", "--out", str(out))
     assert status == 0, stderr
     assert "Traceback" not in stderr
     # The comparison: every unit with its equilibrium and simulated output.
-    for name, value in zip(NAMES, SEED_Y, strict=True):
+    for name, value in ref.dispatch.items():
         line = next(ln for ln in stdout.splitlines() if ln.startswith(name + " "))
         numbers = [float(tok) for tok in line.split()[1:4]]
-        assert numbers[0] == pytest.approx(value, abs=1e-6)
+        assert numbers[0] == pytest.approx(value, abs=ref.tol)
         assert numbers[1] == pytest.approx(value, abs=TOL_MW)
     assert "equilibrium_mw" in stdout and "simulated_mw" in stdout
     assert "converged: yes" in stdout
@@ -87,13 +54,13 @@ def test_run_writes_trajectories_summary_and_plots(capsys, tmp_path):
     assert {"time_s", "unit", "P_mw", "y_mw", "mu", "eta_mw", "price", "imbalance_mw"} <= set(
         tr.columns
     )
-    assert sorted(tr["unit"].unique()) == NAMES
+    assert sorted(tr["unit"].unique()) == names
     last = tr[tr["time_s"] == tr["time_s"].max()].set_index("unit")["y_mw"]
-    np.testing.assert_allclose(last[NAMES].to_numpy(), SEED_Y, atol=TOL_MW)
+    np.testing.assert_allclose(last[names].to_numpy(), ref.y_mw, atol=TOL_MW)
     # Summary.
     summary = json.loads((out / "summary.json").read_text())
     assert summary["converged"] is True
-    assert summary["dispatch"] == pytest.approx(dict(zip(NAMES, SEED_Y, strict=True)), abs=TOL_MW)
+    assert summary["dispatch"] == pytest.approx(ref.dispatch, abs=TOL_MW)
     assert summary["stability"]["verdict"] == "converges"
     # Plots.
     pngs = sorted(p.name for p in out.glob("*.png"))
@@ -126,21 +93,23 @@ def _json(stdout: str) -> dict:
     return json.loads(stdout)
 
 
-def test_simulate_json_for_the_seed(capsys):
+def test_simulate_json_for_the_seed(capsys, references):
+    ref = references["seed"]
     status, stdout, stderr = run(capsys, "simulate", "--json", "--horizon", "90", "--samples", "91")
     assert status == 0, stderr
     body = _json(stdout)
     assert {"dispatch", "multiplier", "price", "converged"} <= set(body)
     assert body["converged"] is True
-    assert list(body["dispatch"]) == NAMES
-    np.testing.assert_allclose(list(body["dispatch"].values()), SEED_Y, atol=TOL_MW)
-    assert body["multiplier"] == pytest.approx(-4.575930, abs=TOL_MW)
-    assert body["price"] == pytest.approx(80 - 0.1 * 201, abs=TOL_MW)
+    assert list(body["dispatch"]) == list(ref.dispatch)
+    np.testing.assert_allclose(list(body["dispatch"].values()), ref.y_mw, atol=TOL_MW)
+    assert body["multiplier"] == pytest.approx(ref.mu, abs=TOL_MW)
+    assert body["price"] == pytest.approx(ref.price, abs=TOL_MW)
     assert body["gains_source"] == "scenario"
 
 
-def test_simulate_json_on_a_random_table_uses_automatic_gains(capsys, tmp_path):
-    path = random_table_csv(tmp_path / "units.csv")
+def test_simulate_json_on_a_random_table_uses_automatic_gains(capsys, tmp_path, random_table):
+    path = tmp_path / "units.csv"
+    random_table(10, 5).to_csv(path, index=False)
     status, stdout, stderr = run(capsys, "simulate", str(path), "--json", "--samples", "201")
     assert status == 0, stderr
     body = _json(stdout)
@@ -154,14 +123,14 @@ def test_simulate_json_on_a_random_table_uses_automatic_gains(capsys, tmp_path):
     assert sum(body["dispatch"].values()) == pytest.approx(pd.read_csv(path)["d"].sum(), abs=TOL_MW)
 
 
-def test_simulate_overrides_change_the_market(capsys):
+def test_simulate_overrides_change_the_market(capsys, references):
     status, stdout, stderr = run(
         capsys, "simulate", "--json", "--p0", "90", "--horizon", "90", "--samples", "46"
     )
     assert status == 0, stderr
     body = _json(stdout)
-    # p0 moves the price and the multiplier, not the dispatch (design brief 2.4).
-    np.testing.assert_allclose(list(body["dispatch"].values()), SEED_Y, atol=TOL_MW)
+    # p0 moves the price and the multiplier, not the dispatch (README, "Assumed values").
+    np.testing.assert_allclose(list(body["dispatch"].values()), references["seed"].y_mw, atol=TOL_MW)
     assert body["price"] == pytest.approx(90 - 0.1 * 201, abs=TOL_MW)
 
 

@@ -1,6 +1,7 @@
 """Tests of dispatch.market.equilibrium: reference values, exact cases, KKT, independent solvers.
 
-The reference dispatch is checked four ways: against the values of DESIGN 2.5,
+The reference dispatch is checked four ways: against the reference values of
+``data/README.md`` (``references`` in ``conftest.py``),
 against cases solved by hand here, against its own KKT conditions recomputed
 from the output (not through ``kkt_residual``), and against two solvers that
 share no code with ``dispatch``:
@@ -41,18 +42,6 @@ from dispatch.market.equilibrium import (
     solve_vi,
 )
 
-SEED_REFERENCE = {  # DESIGN 2.5, p0 = 80, a = 0.1, d_5 = 33 (Σd = 201)
-    "y": [24.988538, 49.523573, 31.456430, 35.650620, 22.380839, 37.000000],
-    "mu": -4.575930,
-}
-TEXT_REFERENCE = {  # DESIGN 2.5, p0 = 80, a = 0.1, d_5 = 23 (Σd = 191)
-    "y": [23.523418, 46.726526, 29.646576, 33.599452, 21.043121, 36.460907],
-    "mu": -0.499179,
-}
-# The printed references have six decimals (rounding error ≤ 5e-7).
-REF_TOL = 1e-6
-
-
 # --------------------------------------------------------------------------- #
 # helpers
 
@@ -87,7 +76,7 @@ def columns(table: pd.DataFrame) -> tuple[np.ndarray, ...]:
 
 
 def assert_kkt(table: pd.DataFrame, p0: float, a: float, y, mu: float) -> None:
-    """KKT of the variational GNE recomputed from the output, by the formula of DESIGN 2.4.
+    """KKT of the variational GNE recomputed from the output, by the paper's Sec. V.B costs.
 
     Unit i's stationarity residual g_i = β_i + 2ξ_i·y_i − (p0 − a·Σd) + a·y_i + μ
     must vanish inside its box, be ≥ 0 on its lower limit and ≤ 0 on its upper;
@@ -177,20 +166,22 @@ def solve(table: pd.DataFrame, p0: float, a: float, **kw) -> EquilibriumResult:
 
 
 # --------------------------------------------------------------------------- #
-# (1) the reference values of DESIGN 2.5
+# (1) the reference values (data/README.md; p0 = 80, a = 0.1)
 
 
-@pytest.mark.parametrize(
-    ("name", "ref"), [("seed", SEED_REFERENCE), ("seed-text-demand", TEXT_REFERENCE)]
-)
-def test_reference_values(name: str, ref: dict) -> None:
+@pytest.mark.parametrize("name", ["seed", "seed-text-demand"])
+def test_reference_values(name: str, references) -> None:
+    ref = references[name]
     result = dispatch.equilibrium(name)
-    np.testing.assert_allclose(result.dispatch.to_numpy(), ref["y"], rtol=0, atol=REF_TOL)
-    assert result.multiplier == pytest.approx(ref["mu"], abs=REF_TOL)
+    np.testing.assert_allclose(result.dispatch.to_numpy(), ref.y_mw, rtol=0, atol=ref.tol)
+    assert result.multiplier == pytest.approx(ref.mu, abs=ref.tol)
     assert list(result.dispatch.index) == ["G1", "G2", "G3", "G4", "G5", "G6"]
     scenario = dispatch.load_scenario(name)
+    assert scenario.generators.loc["G5", "d"] == ref.d5_mw
     total = scenario.generators["d"].sum()
     assert result.price == pytest.approx(80.0 - 0.1 * total, abs=1e-12)
+    assert result.price == pytest.approx(ref.price, abs=1e-12)
+    assert {k: v for k, v in result.at_limit.items() if v} == ref.at_limit
     assert result.kkt_residual < 1e-12
     assert result.converged and result.method == "exact-dispatch"
     assert_kkt(scenario.generators, 80.0, 0.1, result.dispatch.to_numpy(), result.multiplier)
@@ -563,16 +554,17 @@ def test_infeasible_demand_names_the_three_totals(method: str) -> None:
         dispatch.equilibrium(demand_mw={"G1": 0.0, "G2": 0.0, "G3": 0.0, "G4": 22.0})
 
 
-def test_to_dict_is_json_with_dispatch_multiplier_price() -> None:
+def test_to_dict_is_json_with_dispatch_multiplier_price(references) -> None:
+    ref = references["seed"]
     result = dispatch.equilibrium()
     body = json.loads(json.dumps(result.to_dict()))
     assert set(body) >= {"dispatch", "multiplier", "price", "kkt_residual", "converged"}
     assert list(body["dispatch"]) == ["G1", "G2", "G3", "G4", "G5", "G6"]
     assert body["dispatch"]["G6"] == 37.0
-    np.testing.assert_allclose(list(body["dispatch"].values()), SEED_REFERENCE["y"], atol=REF_TOL)
-    assert body["multiplier"] == pytest.approx(SEED_REFERENCE["mu"], abs=REF_TOL)
-    assert body["price"] == pytest.approx(59.9, abs=1e-12)
-    assert body["at_limit"] == {"G6": "upper"}
+    np.testing.assert_allclose(list(body["dispatch"].values()), ref.y_mw, atol=ref.tol)
+    assert body["multiplier"] == pytest.approx(ref.mu, abs=ref.tol)
+    assert body["price"] == pytest.approx(ref.price, abs=1e-12)
+    assert body["at_limit"] == ref.at_limit
     assert body["converged"] is True
     assert body["least_cost"]["dispatch"]["G2"] == 50.0
 

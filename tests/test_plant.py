@@ -1,8 +1,6 @@
-"""Tests of dispatch.model.plant: the generator models of DESIGN 2.1 and their variants."""
+"""Tests of dispatch.model.plant: the generator model of the paper's Sec. V.B and its variants."""
 
 from __future__ import annotations
-
-import io
 
 import control
 import numpy as np
@@ -25,23 +23,8 @@ from dispatch.model.plant import (
     turbine_governor,
 )
 
-SEED_CSV = """\
-name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max
-G1,0.35,0.10,1.0,1.0,5.0,4.0,0.05,5,12,1.0,30,30,20,30
-G2,0.30,0.12,1.1,1.1,4.0,3.5,0.04,8,10,0.5,35,45,45,50
-G3,0.28,0.08,0.9,0.9,3.0,2.8,0.03,6,11,0.8,20,28,25,35
-G4,0.40,0.11,1.2,1.2,4.5,4.2,0.06,9,11,0.7,35,40,30,40
-G5,0.43,0.90,0.8,0.8,3.5,3.0,0.04,7,13,1.1,22,33,20,30
-G6,0.35,0.10,1.0,1.0,5.0,4.0,0.05,8,14,0.6,28,25,20,37
-"""
-
 S_BASE = 100.0
 W0 = 2 * np.pi * 50
-
-
-@pytest.fixture
-def seed() -> pd.DataFrame:
-    return pd.read_csv(io.StringIO(SEED_CSV))
 
 
 def _rows(table: pd.DataFrame):
@@ -49,12 +32,12 @@ def _rows(table: pd.DataFrame):
 
 
 # --------------------------------------------------------------------------- #
-# The seed family against DESIGN 2.1
+# The seed family against the paper's Sec. V.B equations (with the power base)
 # --------------------------------------------------------------------------- #
 
 
-def test_g1_matrices_equal_design_equations_entry_by_entry(seed):
-    p = turbine_governor(seed.iloc[0])
+def test_g1_matrices_equal_the_model_equations_entry_by_entry(seed_table):
+    p = turbine_governor(seed_table.iloc[0])
     # Hand-computed for G1 (T_m=0.35, T_e=0.1, K_m=K_e=1, D=5, H=4, R=0.05),
     # S_base = 100, w0 = 100π:  K_e S/(R w0 T_e) = 100/(0.05·100π·0.1) = 200/π,
     # w0/(2 H S) = 100π/800 = π/8, D/(2H) = 5/8.
@@ -73,8 +56,8 @@ def test_g1_matrices_equal_design_equations_entry_by_entry(seed):
     np.testing.assert_array_equal(np.asarray(p.sys.D), np.zeros((1, 2)))
 
 
-def test_seed_family_names_and_dimensions(seed):
-    p = turbine_governor(seed.iloc[1])
+def test_seed_family_names_and_dimensions(seed_table):
+    p = turbine_governor(seed_table.iloc[1])
     assert isinstance(p, Plant)
     assert p.sys.state_labels == ["P", "X_e", "omega"]
     assert p.sys.input_labels == ["u", "d"]
@@ -85,33 +68,33 @@ def test_seed_family_names_and_dimensions(seed):
     assert p.family == "turbine-governor"
 
 
-def test_rest_state_values(seed):
-    for row in _rows(seed):
+def test_rest_state_values(seed_table):
+    for row in _rows(seed_table):
         p = turbine_governor(row)
         np.testing.assert_array_equal(p.x0, [row.P0, row.P0 / row.K_m, 0.0])
         assert p.u0 == row.P0 / row.K_m
 
 
 @pytest.mark.parametrize("family", sorted(PLANT_FAMILIES))
-def test_rest_state_is_equilibrium_when_demand_equals_power(seed, family):
-    for row in _rows(seed):
+def test_rest_state_is_equilibrium_when_demand_equals_power(seed_table, family):
+    for row in _rows(seed_table):
         p = build_plant(family, row)
         xdot = p.A @ p.x0 + p.B * p.u0 + p.E * row.P0
         # Cancellation of terms of size ‖A‖·P0 ≈ 64·50: a few ulps of 3e3.
         np.testing.assert_allclose(xdot, 0.0, atol=1e-11)
 
 
-def test_rest_state_is_not_equilibrium_with_table_demand(seed):
+def test_rest_state_is_not_equilibrium_with_table_demand(seed_table):
     # G2 has d = 45 ≠ P0 = 35: the frequency must start to fall (dω/dt < 0).
-    row = seed.iloc[1]
+    row = seed_table.iloc[1]
     p = turbine_governor(row)
     xdot = p.A @ p.x0 + p.B * p.u0 + p.E * row.d
     assert xdot[2] == pytest.approx(W0 / (2 * row.H) * (row.P0 - row.d) / S_BASE, rel=1e-14)
     assert xdot[2] < 0
 
 
-def test_power_base_and_speed_are_parameters(seed):
-    p = turbine_governor(seed.iloc[0], s_base_mva=50.0, w0_rad_s=2 * np.pi * 60)
+def test_power_base_and_speed_are_parameters(seed_table):
+    p = turbine_governor(seed_table.iloc[0], s_base_mva=50.0, w0_rad_s=2 * np.pi * 60)
     assert p.A[1, 2] == pytest.approx(-1.0 * 50 / (0.05 * 2 * np.pi * 60 * 0.1), rel=1e-14)
     assert p.A[2, 0] == pytest.approx(2 * np.pi * 60 / (8 * 50), rel=1e-14)
 
@@ -138,8 +121,8 @@ def _state_space_tf(p: Plant, s):
 S_POINTS = [0.3j, 1.0 + 2.0j, 5.0j, -0.2 + 0.7j, 20.0]
 
 
-def test_seed_transfer_function(seed):
-    for row in _rows(seed):
+def test_seed_transfer_function(seed_table):
+    for row in _rows(seed_table):
         p = turbine_governor(row)
         for s in S_POINTS:
             turbine = row.K_m / (1 + s * row.T_m)
@@ -149,9 +132,9 @@ def test_seed_transfer_function(seed):
             )
 
 
-def test_reheat_transfer_function_is_kundurs(seed):
+def test_reheat_transfer_function_is_kundurs(seed_table):
     F_hp, T_rh = 0.3, 7.0
-    for row in _rows(seed):
+    for row in _rows(seed_table):
         p = reheat_turbine(row, F_hp=F_hp, T_rh=T_rh)
         for s in S_POINTS:
             turbine = row.K_m * (1 + s * F_hp * T_rh) / ((1 + s * row.T_m) * (1 + s * T_rh))
@@ -160,9 +143,9 @@ def test_reheat_transfer_function_is_kundurs(seed):
             )
 
 
-def test_hydro_transfer_function_is_the_penstock(seed):
+def test_hydro_transfer_function_is_the_penstock(seed_table):
     T_w = 2.0
-    for row in _rows(seed):
+    for row in _rows(seed_table):
         p = hydro_turbine(row, T_w=T_w)
         for s in S_POINTS:
             turbine = row.K_m * (1 - T_w * s) / (1 + 0.5 * T_w * s)
@@ -171,8 +154,8 @@ def test_hydro_transfer_function_is_the_penstock(seed):
             )
 
 
-def test_reheat_structure(seed):
-    p = reheat_turbine(seed.iloc[0])
+def test_reheat_structure(seed_table):
+    p = reheat_turbine(seed_table.iloc[0])
     assert p.state_names == ("P_ch", "P_rh", "X_e", "omega")
     assert p.sys.output_labels == ["P"]
     np.testing.assert_array_equal(p.C, [0.3, 0.7, 0.0, 0.0])
@@ -182,8 +165,8 @@ def test_reheat_structure(seed):
     np.testing.assert_allclose(z, [-0.625, -1 / 2.1], rtol=1e-9)
 
 
-def test_hydro_has_right_half_plane_zero(seed):
-    p = hydro_turbine(seed.iloc[0], T_w=4.0)
+def test_hydro_has_right_half_plane_zero(seed_table):
+    p = hydro_turbine(seed_table.iloc[0], T_w=4.0)
     z = np.sort(control.zeros(p.sys[0, 0]).real)
     np.testing.assert_allclose(z, [-0.625, 0.25], rtol=1e-9)
     # Water hammer: the instantaneous response to u has the wrong sign.
@@ -203,19 +186,19 @@ def test_registry():
     }
 
 
-def test_unknown_family_refused(seed):
+def test_unknown_family_refused(seed_table):
     with pytest.raises(ModelError) as info:
-        build_plant("gas-turbine", seed.iloc[0])
+        build_plant("gas-turbine", seed_table.iloc[0])
     err = info.value
     assert err.field == "plant.model"
     for known in PLANT_FAMILIES:
         assert known in str(err)
     with pytest.raises(ModelError, match="known families"):
-        plant_matrices(seed, family="gas-turbine")
+        plant_matrices(seed_table, family="gas-turbine")
 
 
-def test_build_plant_passes_options(seed):
-    p = build_plant("reheat", seed.iloc[0], F_hp=0.25, T_rh=5.0, s_base_mva=200.0)
+def test_build_plant_passes_options(seed_table):
+    p = build_plant("reheat", seed_table.iloc[0], F_hp=0.25, T_rh=5.0, s_base_mva=200.0)
     np.testing.assert_array_equal(p.C, [0.25, 0.75, 0.0, 0.0])
     assert p.A[1, 1] == -1 / 5.0
 
@@ -229,37 +212,37 @@ def test_missing_parameter_refused():
 
 
 @pytest.mark.parametrize("key", ["T_m", "T_e", "K_m", "H", "R"])
-def test_non_positive_parameter_refused(seed, key):
-    row = seed.iloc[2].copy()
+def test_non_positive_parameter_refused(seed_table, key):
+    row = seed_table.iloc[2].copy()
     row[key] = 0.0
     with pytest.raises(ModelError, match="positive") as info:
         turbine_governor(row)
     assert info.value.field == key and info.value.generator == "G3"
-    table = seed.copy()
+    table = seed_table.copy()
     table.loc[2, key] = -1.0
     with pytest.raises(ModelError, match="positive") as info:
         plant_matrices(table)
     assert info.value.generator == "G3"
 
 
-def test_non_finite_parameter_refused(seed):
-    row = seed.iloc[0].copy()
+def test_non_finite_parameter_refused(seed_table):
+    row = seed_table.iloc[0].copy()
     row["D"] = np.nan
     with pytest.raises(ModelError, match="finite"):
         turbine_governor(row)
 
 
-def test_bad_family_options_refused(seed):
+def test_bad_family_options_refused(seed_table):
     with pytest.raises(ModelError, match="F_hp"):
-        reheat_turbine(seed.iloc[0], F_hp=1.5)
+        reheat_turbine(seed_table.iloc[0], F_hp=1.5)
     with pytest.raises(ModelError, match="T_w"):
-        hydro_turbine(seed.iloc[0], T_w=0.0)
+        hydro_turbine(seed_table.iloc[0], T_w=0.0)
     with pytest.raises(ModelError, match="do not apply"):
-        plant_matrices(seed, family="turbine-governor", T_w=1.0)
+        plant_matrices(seed_table, family="turbine-governor", T_w=1.0)
 
 
-def test_plant_is_immutable(seed):
-    p = turbine_governor(seed.iloc[0])
+def test_plant_is_immutable(seed_table):
+    p = turbine_governor(seed_table.iloc[0])
     with pytest.raises(ValueError):
         p.x0[0] = 1.0
     with pytest.raises(AttributeError):
@@ -280,15 +263,15 @@ def test_plant_is_immutable(seed):
         ("hydro", {"T_w": 1.5}),
     ],
 )
-def test_batch_equals_per_row_builders(seed, family, options):
+def test_batch_equals_per_row_builders(seed_table, family, options):
     batch = plant_matrices(
-        seed, family=family, s_base_mva=120.0, w0_rad_s=2 * np.pi * 60, **options
+        seed_table, family=family, s_base_mva=120.0, w0_rad_s=2 * np.pi * 60, **options
     )
     assert isinstance(batch, PlantBatch)
-    assert len(batch) == len(seed)
-    assert batch.names == tuple(seed["name"])
+    assert len(batch) == len(seed_table)
+    assert batch.names == tuple(seed_table["name"])
     assert batch.family == family
-    for i, row in enumerate(_rows(seed)):
+    for i, row in enumerate(_rows(seed_table)):
         p = build_plant(family, row, s_base_mva=120.0, w0_rad_s=2 * np.pi * 60, **options)
         assert batch.state_names == p.state_names
         # Same formulas evaluated elementwise: equal to rounding (1e-12 relative).
@@ -303,8 +286,8 @@ def test_batch_equals_per_row_builders(seed, family, options):
         assert batch.u0[i] == pytest.approx(p.u0, rel=1e-12)
 
 
-def test_batch_shapes_on_a_large_table(seed):
-    big = pd.concat([seed] * 20_000, ignore_index=True)  # 120 000 units
+def test_batch_shapes_on_a_large_table(seed_table):
+    big = pd.concat([seed_table] * 20_000, ignore_index=True)  # 120 000 units
     batch = plant_matrices(big, family="reheat")
     assert batch.A.shape == (120_000, 4, 4)
     assert batch.B.shape == batch.E.shape == batch.C.shape == batch.x0.shape == (120_000, 4)
@@ -313,8 +296,8 @@ def test_batch_shapes_on_a_large_table(seed):
     assert not batch.A.flags.writeable
 
 
-def test_batch_without_name_column(seed):
-    batch = plant_matrices(seed.drop(columns="name"))
+def test_batch_without_name_column(seed_table):
+    batch = plant_matrices(seed_table.drop(columns="name"))
     assert batch.names is None
 
 
@@ -327,9 +310,9 @@ def test_batch_without_name_column(seed):
     ("family", "options"),
     [("turbine-governor", {}), ("reheat", {"F_hp": 0.2, "T_rh": 9.0}), ("hydro", {"T_w": 1.5})],
 )
-def test_per_row_plant_is_the_batch_unit_exactly(seed, family, options):
-    batch = plant_matrices(seed, family=family, **options)
-    for i, row in enumerate(_rows(seed)):
+def test_per_row_plant_is_the_batch_unit_exactly(seed_table, family, options):
+    batch = plant_matrices(seed_table, family=family, **options)
+    for i, row in enumerate(_rows(seed_table)):
         p = build_plant(family, row, **options)
         for mine, theirs in [
             (p.A, batch.A[i]),
@@ -346,10 +329,11 @@ def test_per_row_plant_is_the_batch_unit_exactly(seed, family, options):
         assert q.name == p.name and q.sys.state_labels == p.sys.state_labels
 
 
-def test_seed_matrices_are_design_equations_bit_for_bit(seed):
-    """Without S_n the matrices are DESIGN 2.1's expressions, evaluated as written."""
-    b = plant_matrices(seed)
-    for i, row in enumerate(_rows(seed)):
+def test_seed_matrices_are_the_model_equations_bit_for_bit(seed_table):
+    """Without S_n the matrices are the model's expressions (paper Sec. V.B with the power
+    base, as :func:`turbine_governor` writes them), evaluated as written."""
+    b = plant_matrices(seed_table)
+    for i, row in enumerate(_rows(seed_table)):
         Tm, Te, Km, Ke, D, H, R = (
             float(row[k]) for k in ("T_m", "T_e", "K_m", "K_e", "D", "H", "R")
         )
@@ -364,24 +348,24 @@ def test_seed_matrices_are_design_equations_bit_for_bit(seed):
 
 
 @pytest.mark.parametrize("family", sorted(PLANT_FAMILIES))
-def test_machine_base_equal_to_system_base_changes_nothing_bit_for_bit(seed, family):
-    without = plant_matrices(seed, family=family, s_base_mva=120.0)
-    with_sn = plant_matrices(seed.assign(S_n=120.0), family=family, s_base_mva=120.0)
+def test_machine_base_equal_to_system_base_changes_nothing_bit_for_bit(seed_table, family):
+    without = plant_matrices(seed_table, family=family, s_base_mva=120.0)
+    with_sn = plant_matrices(seed_table.assign(S_n=120.0), family=family, s_base_mva=120.0)
     for k in ("A", "B", "E", "C", "x0", "u0"):
         np.testing.assert_array_equal(getattr(with_sn, k), getattr(without, k), err_msg=k)
 
 
 # --------------------------------------------------------------------------- #
-# Machine bases (DESIGN 8.1): H, D, R per unit on S_n
+# Machine bases: H, D, R per unit on S_n (README, "The generator table")
 # --------------------------------------------------------------------------- #
 
 
-def test_machine_base_scales_swing_and_droop_by_hand(seed):
+def test_machine_base_scales_swing_and_droop_by_hand(seed_table):
     # G1 (T_e=0.1, K_e=1, D=5, H=4, R=0.05) on a 250 MVA machine base, S_base = 100:
     # H_sys = 4·2.5 = 10 s, D_sys = 12.5, 1/R_sys = 2.5/0.05 = 50, so
     # w0/(2 H_sys S_base) = 100π/2000 = π/20, D_sys/(2 H_sys) = 5/8 (unchanged),
     # K_e S_base/(R_sys w0 T_e) = 100·50/(100π·0.1) = 500/π.
-    row = seed.iloc[0].copy()
+    row = seed_table.iloc[0].copy()
     row["S_n"] = 250.0
     p = turbine_governor(row)
     assert p.A[2, 0] == pytest.approx(np.pi / 20, rel=1e-14)
@@ -389,20 +373,20 @@ def test_machine_base_scales_swing_and_droop_by_hand(seed):
     assert p.A[2, 2] == pytest.approx(-5 / 8, rel=1e-14)
     assert p.A[1, 2] == pytest.approx(-500 / np.pi, rel=1e-14)
     # The rest of the model does not depend on the base.
-    base = turbine_governor(seed.iloc[0])
+    base = turbine_governor(seed_table.iloc[0])
     np.testing.assert_array_equal(p.A[:2, :2], base.A[:2, :2])
     np.testing.assert_array_equal(p.B, base.B)
     np.testing.assert_array_equal(p.x0, base.x0)
 
 
 @pytest.mark.parametrize("family", sorted(PLANT_FAMILIES))
-def test_steady_speed_deviation_on_a_machine_base(seed, family):
+def test_steady_speed_deviation_on_a_machine_base(seed_table, family):
     # Hand derivation: at rest with u fixed, P = K_m (u − K_e S_n ω/(R w0)) and
     # D S_n ω/w0 = P − d (H, D, R on S_n), hence
     #     ω = w0 (K_m u − d) / (S_n (D + K_m K_e / R)),
     # the textbook Δω/w0 = −ΔP/(S_n (D + 1/R)) for K_m = K_e = 1.
     s_n = np.array([250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
-    table = seed.assign(S_n=s_n)
+    table = seed_table.assign(S_n=s_n)
     b = plant_matrices(table, family=family)
     for i, row in enumerate(_rows(table)):
         u = row.P0 / row.K_m
@@ -413,28 +397,30 @@ def test_steady_speed_deviation_on_a_machine_base(seed, family):
         assert b.C[i] @ x == pytest.approx(row.d + row.D * row.S_n * x[-1] / W0, rel=1e-12)
 
 
-def test_machine_base_equals_hand_converted_data(seed):
+def test_machine_base_equals_hand_converted_data(seed_table):
     # Data on S_n, or the same data converted to S_base by hand (H·S_n/S_base,
     # D·S_n/S_base, R·S_base/S_n): the same plant.
     s_n = np.array([250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
     ratio = s_n / S_BASE
-    on_machine = plant_matrices(seed.assign(S_n=s_n), family="reheat")
-    converted = seed.assign(H=seed.H * ratio, D=seed.D * ratio, R=seed.R / ratio)
+    on_machine = plant_matrices(seed_table.assign(S_n=s_n), family="reheat")
+    converted = seed_table.assign(
+        H=seed_table.H * ratio, D=seed_table.D * ratio, R=seed_table.R / ratio
+    )
     on_system = plant_matrices(converted, family="reheat")
     np.testing.assert_allclose(on_machine.A, on_system.A, rtol=1e-14, atol=0)
     np.testing.assert_allclose(on_machine.E, on_system.E, rtol=1e-14, atol=0)
 
 
-def test_machine_base_in_a_row_and_in_a_table_agree(seed):
-    table = seed.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
+def test_machine_base_in_a_row_and_in_a_table_agree(seed_table):
+    table = seed_table.assign(S_n=[250.0, 40.0, 100.0, 600.0, 75.0, 1000.0])
     b = plant_matrices(table, family="hydro")
     for i, row in enumerate(_rows(table)):
         np.testing.assert_array_equal(hydro_turbine(row).A, b.A[i])
 
 
 @pytest.mark.parametrize("value", [0.0, -100.0, np.inf, np.nan])
-def test_bad_machine_base_refused(seed, value):
-    table = seed.assign(S_n=100.0)
+def test_bad_machine_base_refused(seed_table, value):
+    table = seed_table.assign(S_n=100.0)
     table.loc[3, "S_n"] = value
     with pytest.raises(ModelError) as info:
         plant_matrices(table)
@@ -487,61 +473,61 @@ def test_per_row_defaults_are_the_declared_ones():
         ("hydro", "T_w", [1e-3], [0.0, -2.0]),
     ],
 )
-def test_declared_option_ranges_are_enforced_at_the_bounds(seed, family, option, good, bad):
+def test_declared_option_ranges_are_enforced_at_the_bounds(seed_table, family, option, good, bad):
     for value in good:
-        plant_matrices(seed, family=family, **{option: value})
-        build_plant(family, seed.iloc[0], **{option: value})
+        plant_matrices(seed_table, family=family, **{option: value})
+        build_plant(family, seed_table.iloc[0], **{option: value})
     for value in bad:
         for build in (
-            lambda v: plant_matrices(seed, family=family, **{option: v}),
-            lambda v: build_plant(family, seed.iloc[0], **{option: v}),
+            lambda v: plant_matrices(seed_table, family=family, **{option: v}),
+            lambda v: build_plant(family, seed_table.iloc[0], **{option: v}),
         ):
             with pytest.raises(ModelError, match=option) as info:
                 build(value)
             assert info.value.field == f"plant.{option}"
 
 
-def test_option_of_another_family_refused_per_row(seed):
+def test_option_of_another_family_refused_per_row(seed_table):
     with pytest.raises(ModelError, match="do not apply") as info:
-        build_plant("hydro", seed.iloc[0], F_hp=0.3)
+        build_plant("hydro", seed_table.iloc[0], F_hp=0.3)
     assert info.value.field == "plant.options"
     assert "T_w" in str(info.value)  # says what the family does take
 
 
-def test_bases_refused_with_their_field(seed):
+def test_bases_refused_with_their_field(seed_table):
     for field, value in (("s_base_mva", 0.0), ("w0_rad_s", -1.0), ("s_base_mva", np.nan)):
         with pytest.raises(ModelError) as info:
-            plant_matrices(seed, **{field: value})
+            plant_matrices(seed_table, **{field: value})
         assert info.value.field == field
         with pytest.raises(ModelError) as info:
-            build_plant("turbine-governor", seed.iloc[0], **{field: value})
+            build_plant("turbine-governor", seed_table.iloc[0], **{field: value})
         assert info.value.field == field
 
 
-def test_non_numeric_value_named_with_its_unit(seed):
-    table = seed.astype(object)
+def test_non_numeric_value_named_with_its_unit(seed_table):
+    table = seed_table.astype(object)
     table.loc[4, "H"] = "four"
     with pytest.raises(ModelError, match="must be a number, got 'four'") as info:
         plant_matrices(table)
     assert (info.value.field, info.value.generator) == ("H", "G5")
-    row = dict(seed.iloc[1])
+    row = dict(seed_table.iloc[1])
     row["T_e"] = None
     with pytest.raises(ModelError, match="must be a number, got None") as info:
         turbine_governor(row)
     assert (info.value.field, info.value.generator) == ("T_e", "G2")
 
 
-def test_batch_error_counts_the_affected_units(seed):
-    table = seed.copy()
+def test_batch_error_counts_the_affected_units(seed_table):
+    table = seed_table.copy()
     table.loc[[1, 3], "R"] = 0.0
     with pytest.raises(ModelError, match=r"2 units affected") as info:
         plant_matrices(table)
     assert (info.value.field, info.value.generator) == ("R", "G2")
 
 
-def test_missing_column_refused_in_batch(seed):
+def test_missing_column_refused_in_batch(seed_table):
     with pytest.raises(ModelError, match="missing plant parameter") as info:
-        plant_matrices(seed.drop(columns=["H", "d"]))
+        plant_matrices(seed_table.drop(columns=["H", "d"]))
     assert info.value.field == "H"
     assert "'d'" in str(info.value)
 
@@ -551,7 +537,7 @@ def test_missing_column_refused_in_batch(seed):
 # --------------------------------------------------------------------------- #
 
 
-def test_batched_path_does_not_load_python_control(seed, tmp_path):
+def test_batched_path_does_not_load_python_control(seed_table, tmp_path):
     import subprocess
     import sys
 
@@ -570,6 +556,6 @@ def test_batched_path_does_not_load_python_control(seed, tmp_path):
         "turbine_governor(t.iloc[0])\n"
         "assert 'control' in sys.modules\n"
     )
-    seed.to_csv(tmp_path / "t.csv", index=False)
+    seed_table.to_csv(tmp_path / "t.csv", index=False)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr

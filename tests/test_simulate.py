@@ -1,7 +1,7 @@
 """Tests of dispatch.simulate and dispatch.result: the wrapped rule reaches the equilibrium.
 
-The reference values are those of the design brief (section 2.5), computed
-independently of this repository. Exactness checks compare two independent
+The reference values are those of ``data/README.md`` (``references`` in
+``conftest.py``). Exactness checks compare two independent
 integrations: the physical plants against bare integrator chains under the same
 rule, and exact piecewise-affine stepping against a tight implicit ODE solver.
 """
@@ -13,27 +13,12 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-from random_tables import random_table
 
 import dispatch
 from dispatch.simulate import build_closed_loop
 
 TOL_MW = 1e-4
 
-# Design brief, section 2.5 (p0 = 80 $/MWh, a = 0.1 $/MWh per MW), six decimals.
-REFERENCE = {
-    "seed": (
-        [24.988538, 49.523573, 31.456430, 35.650620, 22.380839, 37.000000],
-        -4.575930,
-        {"G6": "upper"},
-    ),
-    "seed-text-demand": (
-        [23.523418, 46.726526, 29.646576, 33.599452, 21.043121, 36.460907],
-        -0.499179,
-        {},
-    ),
-}
-NAMES = ["G1", "G2", "G3", "G4", "G5", "G6"]
 
 TRAJECTORY_COLUMNS = [
     "time_s", "unit", "P_mw", "X_e_mw", "omega_rad_s", "u_mw", "y_mw", "mu", "z",
@@ -81,16 +66,16 @@ def _check_rule_invariants(r, tol: float = TOL_MW) -> None:
 
 
 @pytest.mark.parametrize("name", ["seed", "seed-text-demand"])
-def test_final_dispatch_matches_reference(name, seed_run, text_run):
+def test_final_dispatch_matches_reference(name, seed_run, text_run, references):
     r = seed_run if name == "seed" else text_run
-    y_ref, mu_ref, limits = REFERENCE[name]
+    ref = references[name]
     final = r.final_dispatch
-    assert list(final.index) == NAMES
-    # The brief's values are rounded to 1e-6: well inside the tolerance.
-    np.testing.assert_allclose(final.to_numpy(), y_ref, rtol=0, atol=TOL_MW)
+    assert list(final.index) == list(ref.dispatch)
+    # The reference values are rounded to 1e-6: well inside the tolerance.
+    np.testing.assert_allclose(final.to_numpy(), ref.y_mw, rtol=0, atol=TOL_MW)
     np.testing.assert_allclose(final.to_numpy(), r.equilibrium.dispatch.to_numpy(), atol=TOL_MW)
-    assert r.equilibrium.multiplier == pytest.approx(mu_ref, abs=1e-6)
-    assert {k: v for k, v in r.equilibrium.at_limit.items() if v} == limits
+    assert r.equilibrium.multiplier == pytest.approx(ref.mu, abs=ref.tol)
+    assert {k: v for k, v in r.equilibrium.at_limit.items() if v} == ref.at_limit
     assert r.converged
     assert r.gains_source == "scenario"
     _check_rule_invariants(r)
@@ -99,7 +84,7 @@ def test_final_dispatch_matches_reference(name, seed_run, text_run):
 def test_seed_unit_on_limit_stays_in_box_while_ξ1_is_outside(seed_run):
     # G6 ends on its upper limit: y_6 = p_max while the plant's P_6 rests beyond it.
     r = seed_run
-    i = NAMES.index("G6")
+    i = r.names.index("G6")
     assert r.y[-1, i, 0] == 37.0
     assert r.plant_states[-1, i, 0] > 37.0 + 1.0
     # Every interior unit's output equals its plant's electrical power at the end.
@@ -121,7 +106,7 @@ def test_seed_converges_in_the_expected_time(seed_run):
 
 
 @pytest.mark.parametrize(("n", "seed"), [(8, 0), (13, 4), (21, 2), (30, 1)])
-def test_random_tables_with_many_limits_converge_with_automatic_gains(n, seed):
+def test_random_tables_with_many_limits_converge_with_automatic_gains(n, seed, random_table):
     table = random_table(n, seed)
     scenario = dispatch.load_scenario(table)
     assert scenario.controller is None
@@ -317,13 +302,13 @@ def test_bad_simulation_options_are_named():
 # --------------------------------------------------------------------------- #
 
 
-def test_trajectories_table(seed_run, tmp_path):
+def test_trajectories_table(seed_run, tmp_path, references):
     r = seed_run
     tr = r.trajectories
     assert list(tr.columns) == TRAJECTORY_COLUMNS
     T, N = r.time_s.size, 6
     assert len(tr) == T * N
-    assert tr["unit"].iloc[:N].tolist() == NAMES
+    assert tr["unit"].iloc[:N].tolist() == list(references["seed"].dispatch)
     last = tr[tr["time_s"] == r.time_s[-1]].set_index("unit")
     np.testing.assert_allclose(last["y_mw"].to_numpy(), r.final_dispatch.to_numpy(), atol=0)
     np.testing.assert_allclose(last["P_mw"].to_numpy(), r.plant_states[-1, :, 0], atol=0)
@@ -342,7 +327,7 @@ def test_trajectories_table(seed_run, tmp_path):
     np.testing.assert_allclose(back["y_mw"].to_numpy(), tr["y_mw"].to_numpy(), rtol=1e-9)
 
 
-def test_result_diagnostics(seed_run):
+def test_result_diagnostics(seed_run, references):
     r = seed_run
     assert r.final_dispatch.index.tolist() == r.equilibrium.dispatch.index.tolist()
     assert r.final_dispatch.name == "p_mw"
@@ -362,8 +347,7 @@ def test_result_diagnostics(seed_run):
     assert s["wall_time_s"] > 0
     body = r.to_dict()
     assert set(body) >= {"dispatch", "multiplier", "price", "converged", "equilibrium"}
-    assert body["dispatch"] == pytest.approx(dict(zip(NAMES, REFERENCE["seed"][0], strict=True)),
-                                             abs=TOL_MW)  # fmt: skip
+    assert body["dispatch"] == pytest.approx(references["seed"].dispatch, abs=TOL_MW)
     comparison = r.comparison()
     assert list(comparison.columns) == ["equilibrium_mw", "simulated_mw", "error_mw", "at_limit"]
     assert comparison["error_mw"].abs().max() <= TOL_MW
@@ -383,14 +367,14 @@ def test_stop_early_ends_once_converged():
     assert r.criterion["output_error"] <= 0.1 * TOL_MW
 
 
-def test_automatic_horizon_follows_the_stability_report():
+def test_automatic_horizon_follows_the_stability_report(random_table):
     scenario = dispatch.load_scenario(random_table(8, 0))
     r = dispatch.simulate(scenario, samples=101)
     assert r.time_s[-1] == pytest.approx(r.stability.suggested_horizon_s())
     assert r.converged
 
 
-def test_automatic_horizon_covers_the_multipliers_drift_under_a_steep_price():
+def test_automatic_horizon_covers_the_multipliers_drift_under_a_steep_price(random_table):
     # a = 2 $/MWh per MW: μ* ≈ −1e3, reached by a drift of the multipliers while the
     # units sit on their limits before the linearized decay sets in. Eight decades
     # of the slowest mode alone leave little margin here.

@@ -12,10 +12,8 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pandas as pd
 import pytest
 import scipy.linalg
-from random_tables import random_table
 
 import dispatch
 import dispatch.control.graph
@@ -99,7 +97,8 @@ def test_spectrum_matches_a_finite_difference_jacobian(seed_report):
 def test_paper_estimator_is_predicted_to_diverge_on_the_default_digraph():
     rep = dispatch.stability_report("seed", gains=PAPER)
     assert rep.verdict == "diverges"
-    # The boundary layer's unstable pair (design brief 2.3: growth like e^(0.1 t/ε)).
+    # The boundary layer's unstable pair, 0.0999 ± 1.379i in τ = t/ε (README, "The model,
+    # and where it departs from the paper"): growth like e^(0.1 t/ε).
     assert rep.boundary_layer_abscissa == pytest.approx(0.0999, abs=1e-3)
     assert rep.spectral_abscissa == pytest.approx(rep.boundary_layer_abscissa / 0.1, rel=0.05)
 
@@ -162,8 +161,8 @@ def _all_clipped_abscissa(loop) -> float:
 
 
 @pytest.mark.parametrize(("n", "alpha"), [(30, 1.0), (30, 10.0), (12, 3.0), (6, 1.0)])
-def test_frozen_limit_abscissa_is_the_clipped_spectrum(n, alpha):
-    table = _table(n)
+def test_frozen_limit_abscissa_is_the_clipped_spectrum(n, alpha, random_table):
+    table = random_table(n, 0)
     scenario = dispatch.load_scenario(table, graph={"builder": "directed-ring"})
     gains = Gains(3, (3.0, 3.0), alpha, 0.1)
     loop = build_closed_loop(scenario, gains, plant="chain")
@@ -196,10 +195,10 @@ def test_automatic_gains_for_the_seed_are_the_seed_gains():
 @pytest.mark.parametrize(
     ("n", "builder"), [(20, "directed-ring"), (20, "ring-plus-skip"), (30, "directed-ring")]
 )
-def test_automatic_gains_on_a_weakly_connected_graph(n, builder):
+def test_automatic_gains_on_a_weakly_connected_graph(n, builder, random_table):
     # Many units on limits and a long ring (λ2 ≈ 0.05 for 20 directed nodes, 0.02
     # for 30): the gentle gains diverge here, and the automatic choice must not.
-    scenario = dispatch.load_scenario(_table(n), graph={"builder": builder})
+    scenario = dispatch.load_scenario(random_table(n, 0), graph={"builder": builder})
     assert scenario.controller is None
     ref = dispatch.equilibrium(scenario)
     assert (ref.at_limit != "").sum() >= n / 3
@@ -218,14 +217,9 @@ def test_automatic_gains_on_a_weakly_connected_graph(n, builder):
     assert r.converged, r.criterion
 
 
-def test_report_with_automatic_gains_is_the_choice():
-    scenario = dispatch.load_scenario(_table(8))
+def test_report_with_automatic_gains_is_the_choice(random_table):
+    scenario = dispatch.load_scenario(random_table(8, 0))
     rep = dispatch.stability_report(scenario)
     assert rep.gains == choose_gains(scenario).gains
     # The horizon it suggests is long enough for its slowest mode to decay by 1e-8.
     assert rep.suggested_horizon_s() >= 8 * np.log(10) / rep.slowest_decay_rate - 1e-9
-
-
-def _table(n: int, seed: int = 0) -> pd.DataFrame:
-    """A seeded random table with wide cost spread: a third or more of the units end on a limit."""
-    return random_table(n, seed)

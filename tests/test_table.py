@@ -66,6 +66,11 @@ def test_seed_table_reads_as_printed() -> None:
     assert table["d"].sum() == 201.0
 
 
+def test_shipped_table_is_table_1_as_printed(seed_table: pd.DataFrame) -> None:
+    # conftest's copy is typed from the paper; the shipped file must say the same.
+    pd.testing.assert_frame_equal(pd.read_csv(SEED_CSV, comment="#"), seed_table)
+
+
 def test_sources_agree(raw: pd.DataFrame, tmp_path) -> None:
     expected = read_table(SEED_CSV)
     records = pd.read_csv(SEED_CSV, comment="#").to_dict(orient="records")

@@ -1,0 +1,126 @@
+"""Shared test data: Table 1 of the paper, the reference equilibria, a random-table factory.
+
+``SEED_CSV`` is Table 1 of the paper (Sec. V.B) typed from the paper as printed,
+d_5 = 33 MW; ``tests/test_table.py`` checks that the shipped
+``data/seed_table.csv`` says the same. ``REFERENCES`` are the reference
+equilibria tabulated in ``data/README.md`` (p0 = 80 $/MWh, a = 0.1 $/MWh per
+MW, the assumed market of the README), rounded to six decimals;
+``tests/test_equilibrium.py`` checks them against two solvers that share no
+code with ``dispatch`` (a ``brentq`` root of the dual and SciPy's BVLS on the
+primal QP).
+
+Fixtures: ``seed_table`` (a fresh DataFrame of Table 1, as pandas reads the
+CSV, not validated), ``references`` (by scenario name) and ``random_table``
+(the factory :func:`make_random_table`).
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import pytest
+
+SEED_CSV = """\
+name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max
+G1,0.35,0.10,1.0,1.0,5.0,4.0,0.05,5,12,1.0,30,30,20,30
+G2,0.30,0.12,1.1,1.1,4.0,3.5,0.04,8,10,0.5,35,45,45,50
+G3,0.28,0.08,0.9,0.9,3.0,2.8,0.03,6,11,0.8,20,28,25,35
+G4,0.40,0.11,1.2,1.2,4.5,4.2,0.06,9,11,0.7,35,40,30,40
+G5,0.43,0.90,0.8,0.8,3.5,3.0,0.04,7,13,1.1,22,33,20,30
+G6,0.35,0.10,1.0,1.0,5.0,4.0,0.05,8,14,0.6,28,25,20,37
+"""
+SEED_NAMES = ("G1", "G2", "G3", "G4", "G5", "G6")
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The reference equilibrium of a shipped six-unit scenario.
+
+    ``tol`` is the rounding of the tabulated values (six decimals, so at most
+    5e-7 off): compare within it, never tighter.
+    """
+
+    d5_mw: float
+    y_mw: tuple[float, ...]
+    mu: float  # $/MWh
+    price: float  # $/MWh, p0 − a·Σd
+    at_limit: dict[str, str]
+    tol: float = 1e-6
+
+    @property
+    def dispatch(self) -> dict[str, float]:
+        return dict(zip(SEED_NAMES, self.y_mw, strict=True))
+
+
+REFERENCES = {
+    "seed": Reference(
+        d5_mw=33.0,
+        y_mw=(24.988538, 49.523573, 31.456430, 35.650620, 22.380839, 37.000000),
+        mu=-4.575930,
+        price=59.9,  # 80 − 0.1·201
+        at_limit={"G6": "upper"},
+    ),
+    "seed-text-demand": Reference(
+        d5_mw=23.0,
+        y_mw=(23.523418, 46.726526, 29.646576, 33.599452, 21.043121, 36.460907),
+        mu=-0.499179,
+        price=60.9,  # 80 − 0.1·191
+        at_limit={},
+    ),
+}
+
+
+def make_random_table(n: int, seed: int, spread: float = 1.0) -> pd.DataFrame:
+    """A seeded random generator table, not validated, units named ``U01 …``.
+
+    Costs spread wide enough (``beta`` uniform in ``[5, 5 + 40·spread]`` $/MWh) that
+    about a third or more of the units end on a limit; the tests that rely on it
+    check it. The total demand lies between 30 % and 70 % of the way from
+    ``Σ p_min`` to ``Σ p_max``, shared unevenly among the units.
+    """
+    rng = np.random.default_rng(seed)
+    p_min = rng.uniform(10, 40, n).round(2)
+    p_max = (p_min + rng.uniform(5, 30, n)).round(2)
+    k = rng.uniform(0.8, 1.2, n).round(3)
+    total = p_min.sum() + rng.uniform(0.3, 0.7) * (p_max - p_min).sum()
+    share = rng.uniform(0.5, 1.5, n)
+    d = (total * share / share.sum()).round(4)
+    d[-1] = round(total - d[:-1].sum(), 4)
+    return pd.DataFrame(
+        {
+            "name": [f"U{i + 1:02d}" for i in range(n)],
+            "T_m": rng.uniform(0.2, 0.5, n).round(3),
+            "T_e": rng.uniform(0.05, 0.9, n).round(3),
+            "K_m": k,
+            "K_e": k,
+            "D": rng.uniform(2, 6, n).round(2),
+            "H": rng.uniform(2.5, 5, n).round(2),
+            "R": rng.uniform(0.03, 0.07, n).round(3),
+            "alpha": rng.uniform(5, 10, n).round(2),
+            "beta": rng.uniform(5, 5 + 40 * spread, n).round(3),
+            "xi": rng.uniform(0.05, 1.5, n).round(3),
+            "P0": rng.uniform(p_min, p_max).round(2),
+            "d": d,
+            "p_min": p_min,
+            "p_max": p_max,
+        }
+    )
+
+
+@pytest.fixture
+def seed_table() -> pd.DataFrame:
+    """Table 1 of the paper as printed, a fresh frame for each test."""
+    return pd.read_csv(io.StringIO(SEED_CSV))
+
+
+@pytest.fixture(scope="session")
+def references() -> dict[str, Reference]:
+    return REFERENCES
+
+
+@pytest.fixture(scope="session")
+def random_table():
+    return make_random_table
