@@ -129,11 +129,6 @@ class Gains:
         ------
         GainError
             ``body`` is not a mapping, has an unknown key or a bad value.
-
-        Examples
-        --------
-        >>> Gains.from_dict({"order": 2, "k": 5}).k
-        (5.0,)
         """
         if not isinstance(body, Mapping):
             raise GainError("must be an object", field="controller")
@@ -161,13 +156,7 @@ class Gains:
         )
 
     def to_dict(self) -> dict[str, Any]:
-        """The controller body of these gains (inverse of :meth:`from_dict`).
-
-        Examples
-        --------
-        >>> Gains().to_dict()
-        {'order': 3, 'k': [3.0, 3.0], 'alpha': 1.0, 'epsilon': 0.1, 'estimator': 'transpose'}
-        """
+        """The controller body of these gains (inverse of :meth:`from_dict`)."""
         return {
             "order": self.order,
             "k": list(self.k),
@@ -188,23 +177,15 @@ class Channels:
 
     Attributes
     ----------
-    A : numpy.ndarray, shape (C, nx, nx)
-    B, E, C : numpy.ndarray, shape (C, nx)
-        Input, disturbance and output vectors of each plant.
-    T : numpy.ndarray, shape (C, r, nx)
-        Chain coordinates of the plant states.
-    t_d : numpy.ndarray, shape (C, r)
-        Their disturbance part.
-    f_x : numpy.ndarray, shape (C, nx)
-        State part of the linearizing feedback (``C A^r``).
-    f_d : numpy.ndarray, shape (C,)
-        Disturbance part of the linearizing feedback.
-    g : numpy.ndarray, shape (C,)
-        High-frequency gain ``C A^(r−1) B`` (non-zero).
-    dist : numpy.ndarray, shape (C,)
-        The known constant disturbance (local demand, MW).
-    x0 : numpy.ndarray, shape (C, nx)
-        Initial plant states.
+    A, B, E, C : numpy.ndarray
+        The plants, shapes (C, nx, nx) and (C, nx).
+    T, t_d : numpy.ndarray
+        ``ξ = T x + t_d·dist``, shapes (C, r, nx) and (C, r).
+    f_x, f_d, g : numpy.ndarray
+        The linearizing feedback, shapes (C, nx), (C,) and (C,); ``g ≠ 0``.
+    dist, x0 : numpy.ndarray
+        The known constant disturbance (local demand, MW), shape (C,), and the
+        initial plant states, shape (C, nx).
     state_names : tuple of str
         Names of the nx plant states.
     """
@@ -248,12 +229,6 @@ class Channels:
         Returns
         -------
         Channels
-
-        Examples
-        --------
-        >>> ch = Channels.integrator_chains(2, [[1.0, 0.0], [2.0, 0.0]])
-        >>> ch.n_channels, ch.order, ch.state_names
-        (2, 2, ('xi1', 'xi2'))
         """
         xi0 = np.atleast_2d(np.asarray(xi0, dtype=float))
         n_ch = xi0.shape[0]
@@ -291,13 +266,6 @@ class Channels:
         Returns
         -------
         Channels
-
-        Examples
-        --------
-        >>> import dispatch
-        >>> s = dispatch.load_scenario()
-        >>> Channels.from_agents(s.agents(), s.generators["d"].to_numpy()).n_states
-        4
         """
         return cls(
             A=agents.A,
@@ -324,22 +292,9 @@ class StateLayout:
 
     Attributes
     ----------
-    n_channels : int
-        C, the number of channels (N·n).
-    n_states : int
-        nx, plant states per channel.
-    n_players : int
-        N.
-    n_rows : int
-        l, coupled rows.
-    n_aggregate : int
-        m, the dimension of the aggregate.
-
-    Examples
-    --------
-    >>> lay = StateLayout(n_channels=6, n_states=4, n_players=6, n_rows=1, n_aggregate=1)
-    >>> lay.mu, lay.size
-    (slice(24, 30, None), 48)
+    n_channels, n_states, n_players, n_rows, n_aggregate : int
+        C = N·n channels of nx plant states each, N players, l coupled rows and
+        an aggregate of dimension m.
     """
 
     n_channels: int
@@ -383,16 +338,11 @@ class AffineSplit:
 
     Attributes
     ----------
-    A0 : scipy.sparse.csr_array, shape (size, size)
-        The closed loop with every output held at zero.
-    G : scipy.sparse.csr_array, shape (size, C)
-        Where each channel's output enters.
-    C1 : scipy.sparse.csr_array, shape (C, size)
-        ``ξ_1`` of each channel.
-    c0 : numpy.ndarray, shape (size,)
-        The constant part.
-    lo, hi : numpy.ndarray, shape (C,)
-        Each channel's interval.
+    A0, G, C1 : scipy.sparse.csr_array
+        The loop with every output at zero, where each output enters and ``ξ_1`` of
+        each channel: shapes (size, size), (size, C) and (C, size).
+    c0, lo, hi : numpy.ndarray
+        The constant part, shape (size,), and each channel's interval, shape (C,).
     """
 
     A0: sp.csr_array  # (size, size)
@@ -469,15 +419,7 @@ class ClosedLoop:
 
     # -- state helpers ----------------------------------------------------------------
     def initial_state(self) -> np.ndarray:
-        """Plants at rest from the table, ``μ(0) = z(0) = 0``; ``η(0) = w(0) = 0``.
-
-        Examples
-        --------
-        >>> import dispatch
-        >>> from dispatch.simulate import build_closed_loop
-        >>> build_closed_loop(dispatch.load_scenario()).initial_state().shape
-        (48,)
-        """
+        """Plants at rest from the table, ``μ(0) = z(0) = 0``; ``η(0) = w(0) = 0``."""
         x = np.zeros(self.layout.size)
         x[self.layout.plant] = self.channels.x0.ravel()
         return x
@@ -542,14 +484,6 @@ class ClosedLoop:
         -------
         numpy.ndarray, shape (..., N, n)
             The strategies (MW for dispatch).
-
-        Examples
-        --------
-        >>> import dispatch
-        >>> from dispatch.simulate import build_closed_loop
-        >>> loop = build_closed_loop(dispatch.load_scenario())
-        >>> loop.output(loop.initial_state())[:, 0].tolist()
-        [30.0, 45.0, 25.0, 35.0, 22.0, 28.0]
         """
         parts = self.split(x)
         xi1 = np.einsum("ck,...ck->...c", self.channels.C, parts["plant"])
