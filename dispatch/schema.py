@@ -612,17 +612,25 @@ class ScenarioBody(_Section):
         None,
         description="The generator table, one object per unit (dispatch scenarios).",
     )
-    market: MarketSection | None = None
-    plant: PlantOptions | None = None
+    market: MarketSection | None = Field(None, description="The price law p(σ) = p0 − a·σ.")
+    plant: PlantOptions | None = Field(None, description="How each unit's model is built.")
     demand_mw: dict[str, Annotated[float, Strict()]] | None = Field(
         None,
         description="Demand overrides by unit name, in MW (checked as the table's `d`).",
         json_schema_extra=_unit("MW"),
     )
-    formation: FormationSection | None = None
-    graph: GraphSection | None = None
-    controller: ControllerSection | None = None
-    simulation: SimulationOptions | None = None
+    formation: FormationSection | None = Field(
+        None, description="The formation game of Sec. V.A (kind \"formation\")."
+    )
+    graph: GraphSection | None = Field(
+        None, description="The communication digraph; null: the default graph."
+    )
+    controller: ControllerSection | None = Field(
+        None, description="The rule's gains; null: chosen automatically."
+    )
+    simulation: SimulationOptions | None = Field(
+        None, description="Horizon and output sampling."
+    )
 
     @model_validator(mode="after")
     def _complete(self, info: ValidationInfo) -> ScenarioBody:

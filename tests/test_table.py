@@ -66,6 +66,11 @@ def test_seed_table_reads_as_printed() -> None:
     assert table["d"].sum() == 201.0
 
 
+def test_shipped_table_is_table_1_as_printed(seed_table: pd.DataFrame) -> None:
+    # conftest's copy is typed from the paper; the shipped file must say the same.
+    pd.testing.assert_frame_equal(pd.read_csv(SEED_CSV, comment="#"), seed_table)
+
+
 def test_sources_agree(raw: pd.DataFrame, tmp_path) -> None:
     expected = read_table(SEED_CSV)
     records = pd.read_csv(SEED_CSV, comment="#").to_dict(orient="records")
@@ -323,7 +328,7 @@ def test_describe_columns_covers_every_column_with_its_unit() -> None:
     doc = describe_columns()
     assert list(doc.index) == [*COLUMN_NAMES, *OPTIONAL_COLUMN_NAMES]
     assert list(doc.columns) == ["unit", "description", "valid range", "required", "default"]
-    # Units of DESIGN sections 2.1 and 2.4 ("" = dimensionless, "-" = text).
+    # Units of the README's "The generator table" ("" = dimensionless, "-" = text).
     expected = {
         "name": "-",
         "T_m": "s",
@@ -376,7 +381,7 @@ def test_machine_base_is_declared_optional_after_the_published_columns() -> None
     assert "system base" in s_n.default
     assert s_n.valid_range == "(0, inf)"
     assert OPTIONAL_COLUMN_NAMES == ("S_n",)
-    # DESIGN section 4's table, in its order, is the required part; S_n comes after it.
+    # Table 1's columns, in the paper's order, are the required part; S_n comes after it.
     assert COLUMN_NAMES == (
         "name", "T_m", "T_e", "K_m", "K_e", "D", "H", "R",
         "alpha", "beta", "xi", "P0", "d", "p_min", "p_max",

@@ -50,8 +50,9 @@ DENSE_EIGEN_LIMIT = 2000
 #: carry rounding, so exact equality would reject graphs that are balanced on paper.
 BALANCE_RTOL = 1e-9
 
-#: Names of the two aggregate estimators (design brief, section 2.3): the one
-#: declaration, read by the rule, the scenario schema and the command line.
+#: Names of the two aggregate estimators: ``"transpose"`` (``ε·dw/dt = Lᵀη``, the default)
+#: and ``"paper"`` (eq. 10 as printed, ``ε·dw/dt = Lη``); see :mod:`dispatch.control.estimator`;
+#: the one declaration, read by the rule, the scenario schema and the command line.
 Estimator = Literal["transpose", "paper"]
 ESTIMATORS: tuple[str, ...] = get_args(Estimator)
 

@@ -115,10 +115,31 @@ class Gains:
 
     @classmethod
     def from_dict(cls, body: Mapping[str, Any], n_players: int | None = None) -> Gains:
-        """Gains from a controller section; missing keys take the defaults for its order."""
+        """Gains from a controller section; missing keys take the defaults for its order.
+
+        Parameters
+        ----------
+        body : mapping
+            The scenario's ``controller`` section (:class:`dispatch.schema.ControllerSection`):
+            ``order`` (default 3), ``k`` (``order − 1`` gains, or one number for
+            all; default 3 each), ``consensus_gain`` (alias ``alpha``; default 1),
+            ``epsilon`` (s, default 0.1), ``estimator`` (default ``"transpose"``).
+        n_players : int, optional
+            Not used: the gains are shared by every player.
+
+        Returns
+        -------
+        Gains
+
+        Raises
+        ------
+        GainError
+            ``body`` is not a mapping, has an unknown key or a bad value.
+        """
         return cls(**validated(ControllerSection, body, at=("controller",)).resolved())
 
     def to_dict(self) -> dict[str, Any]:
+        """The controller body of these gains (inverse of :meth:`from_dict`)."""
         return {
             "order": self.order,
             "k": list(self.k),
@@ -136,6 +157,20 @@ class Channels:
     plant ``x' = A x + B v + E·dist`` of ``nx`` states whose output is
     ``ξ_1 = C x`` and whose exact linearizing feedback is
     ``v = (ν − f_x·x − f_d·dist)/g``; ``ξ = T x + t_d·dist``.
+
+    Attributes
+    ----------
+    A, B, E, C : numpy.ndarray
+        The plants, shapes (C, nx, nx) and (C, nx).
+    T, t_d : numpy.ndarray
+        ``ξ = T x + t_d·dist``, shapes (C, r, nx) and (C, r).
+    f_x, f_d, g : numpy.ndarray
+        The linearizing feedback, shapes (C, nx), (C,) and (C,); ``g ≠ 0``.
+    dist, x0 : numpy.ndarray
+        The known constant disturbance (local demand, MW), shape (C,), and the
+        initial plant states, shape (C, nx).
+    state_names : tuple of str
+        Names of the nx plant states.
     """
 
     A: np.ndarray  # (C, nx, nx)
@@ -165,7 +200,19 @@ class Channels:
 
     @classmethod
     def integrator_chains(cls, order: int, xi0: np.ndarray) -> Channels:
-        """Pure chains ``ξ^(r) = ν`` (the paper's agents), from ``ξ(0) = xi0`` (C, r)."""
+        """Pure chains ``ξ^(r) = ν`` (the paper's agents), from ``ξ(0) = xi0`` (C, r).
+
+        Parameters
+        ----------
+        order : int
+            Chain length r.
+        xi0 : array_like, shape (C, r)
+            Initial chain coordinates, one row per channel.
+
+        Returns
+        -------
+        Channels
+        """
         xi0 = np.atleast_2d(np.asarray(xi0, dtype=float))
         n_ch = xi0.shape[0]
         shift = np.eye(order, k=1)
@@ -190,7 +237,19 @@ class Channels:
 
     @classmethod
     def from_agents(cls, agents: Any, demand: np.ndarray) -> Channels:
-        """Channels of a batch of wrapped plants (:class:`dispatch.model.agent.AgentBatch`)."""
+        """Channels of a batch of wrapped plants (:class:`dispatch.model.agent.AgentBatch`).
+
+        Parameters
+        ----------
+        agents : AgentBatch
+            The wrapped units, one channel each.
+        demand : array_like, shape (C,)
+            Each unit's local demand in MW (the known constant disturbance).
+
+        Returns
+        -------
+        Channels
+        """
         return cls(
             A=agents.A,
             B=agents.B,
@@ -213,6 +272,12 @@ class StateLayout:
 
     Order: plant states of every channel (C·nx), then μ (N·l), z (N·l),
     η (N·m), w (N·m).
+
+    Attributes
+    ----------
+    n_channels, n_states, n_players, n_rows, n_aggregate : int
+        C = N·n channels of nx plant states each, N players, l coupled rows and
+        an aggregate of dimension m.
     """
 
     n_channels: int
@@ -252,7 +317,16 @@ class StateLayout:
 
 @dataclass(frozen=True, eq=False)
 class AffineSplit:
-    """``dx/dt = A0 x + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel."""
+    """``dx/dt = A0 x + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel.
+
+    Attributes
+    ----------
+    A0, G, C1 : scipy.sparse.csr_array
+        The loop with every output at zero, where each output enters and ``ξ_1`` of
+        each channel: shapes (size, size), (size, C) and (C, size).
+    c0, lo, hi : numpy.ndarray
+        The constant part, shape (size,), and each channel's interval, shape (C,).
+    """
 
     A0: sp.csr_array  # (size, size)
     G: sp.csr_array  # (size, C)
@@ -262,6 +336,17 @@ class AffineSplit:
     hi: np.ndarray  # (C,)
 
     def rhs(self, x: np.ndarray) -> np.ndarray:
+        """``dx/dt`` at the state ``x`` (three sparse products).
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (size,)
+            The closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+        """
         return self.A0 @ x + self.G @ np.clip(self.C1 @ x, self.lo, self.hi) + self.c0
 
 
@@ -323,7 +408,27 @@ class ClosedLoop:
         return x
 
     def split(self, x: np.ndarray) -> dict[str, np.ndarray]:
-        """Views of one state (or of a (T, size) array of states) by block, shaped."""
+        """Views of one state (or of a (T, size) array of states) by block, shaped.
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (..., size)
+            One state or a stack of states.
+
+        Returns
+        -------
+        dict of str to numpy.ndarray
+            ``"plant"`` (…, C, nx), ``"mu"`` and ``"z"`` (…, N, l), ``"eta"`` and
+            ``"w"`` (…, N, m).
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> from dispatch.simulate import build_closed_loop
+        >>> loop = build_closed_loop(dispatch.load_scenario())
+        >>> {k: v.shape for k, v in loop.split(loop.initial_state()).items()}
+        {'plant': (6, 4), 'mu': (6, 1), 'z': (6, 1), 'eta': (6, 1), 'w': (6, 1)}
+        """
         lay, N = self.layout, self.layout.n_players
         lead = x.shape[:-1]
         return {
@@ -335,26 +440,70 @@ class ClosedLoop:
         }
 
     def xi(self, plant: np.ndarray) -> np.ndarray:
-        """Chain coordinates ``ξ`` (…, C, r) of plant states (…, C, nx)."""
+        """Chain coordinates ``ξ`` (…, C, r) of plant states (…, C, nx).
+
+        Parameters
+        ----------
+        plant : numpy.ndarray, shape (..., C, nx)
+            Plant states per channel (the ``"plant"`` block of :meth:`split`).
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., C, r)
+            ``ξ = T x + t_d·dist``; ``ξ_1`` is the output (MW for dispatch).
+        """
         ch = self.channels
         return np.einsum("crk,...ck->...cr", ch.T, plant) + ch.t_d * ch.dist[:, None]
 
     def output(self, x: np.ndarray) -> np.ndarray:
-        """The projected strategies ``y = P_Ω(ξ_1)``, shape (…, N, n)."""
+        """The projected strategies ``y = P_Ω(ξ_1)``, shape (…, N, n).
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (..., size)
+            One closed-loop state or a stack of states.
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., N, n)
+            The strategies (MW for dispatch).
+        """
         parts = self.split(x)
         xi1 = np.einsum("ck,...ck->...c", self.channels.C, parts["plant"])
         y = np.clip(xi1, self._lo, self._hi)
         return y.reshape(*x.shape[:-1], self.game.n_players, self.game.n_strategy)
 
     def active_set(self, x: np.ndarray) -> np.ndarray:
-        """−1 / 0 / +1 per channel: ``ξ_1`` below, inside or above its interval."""
+        """−1 / 0 / +1 per channel: ``ξ_1`` below, inside or above its interval.
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (size,)
+            One closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray of int8, shape (C,)
+        """
         plant = x[self.layout.plant].reshape(self.layout.n_channels, -1)
         xi1 = np.einsum("ck,ck->c", self.channels.C, plant)
         return np.where(xi1 < self._lo, -1, np.where(xi1 > self._hi, 1, 0)).astype(np.int8)
 
     # -- right-hand side --------------------------------------------------------------
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
-        """``dx/dt``: plants under the linearizing feedback, multipliers, estimator."""
+        """``dx/dt``: plants under the linearizing feedback, multipliers, estimator.
+
+        Parameters
+        ----------
+        t : float
+            Time in seconds (the closed loop is autonomous: not used).
+        x : numpy.ndarray, shape (size,)
+            The closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+        """
         game, ch, lay, g = self.game, self.channels, self.layout, self.gains
         N, n = lay.n_players, game.n_strategy
         parts = self.split(x)
@@ -518,6 +667,21 @@ class ClosedLoop:
 
         ``active`` (per channel, −1/0/+1) fixes which projections clip: a free
         channel passes ``y = ξ_1``, a clipped one holds ``y`` at its bound.
+
+        Parameters
+        ----------
+        active : array_like of int, shape (C,)
+            The active set, as :meth:`active_set` gives it.
+
+        Returns
+        -------
+        M_S : scipy.sparse.csr_array, shape (size, size)
+        b_S : numpy.ndarray, shape (size,)
+
+        Raises
+        ------
+        GainError
+            The game is not affine.
         """
         split = self.affine_split
         active = np.asarray(active)
@@ -533,6 +697,27 @@ class ClosedLoop:
         balances with ``Σz = 0`` and ``Σw = 0`` (their conserved sums start at
         zero); each plant rests where ``ξ = (ξ_1*, 0, …, 0)``, with
         ``ξ_1* = y* − ∇J(y*, σ*) − A_iᵀμ*``, outside the box where a limit binds.
+
+        Parameters
+        ----------
+        y_star : array_like, shape (N, n) or (N·n,)
+            Equilibrium strategies (MW for dispatch).
+        mu_star : array_like, shape (l,) or (N, l)
+            Equilibrium multiplier ($/MWh for dispatch), the same for every agent.
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+
+        Examples
+        --------
+        >>> import numpy as np, dispatch
+        >>> from dispatch.simulate import build_closed_loop
+        >>> loop = build_closed_loop(dispatch.load_scenario())
+        >>> eq = dispatch.equilibrium()
+        >>> x = loop.equilibrium_state(eq.y, [eq.multiplier])
+        >>> bool(np.max(np.abs(loop.rhs(0.0, x))) < 1e-9)
+        True
         """
         game, ch, lay = self.game, self.channels, self.layout
         N, n, l, m = lay.n_players, game.n_strategy, lay.n_rows, lay.n_aggregate

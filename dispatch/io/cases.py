@@ -16,8 +16,8 @@ Sources
 - a pandapower network (converted by pandapower's own ``to_mpc``; needs the
   ``grid`` extra, ``pip install "dispatch[grid]"``).
 
-Mapping (DESIGN.md 7.1)
------------------------
+Mapping
+-------
 Generators
     Only in-service units (``GEN_STATUS > 0``, not at an isolated bus) become
     rows. ``p_min, p_max = PMIN, PMAX``; ``P0`` is ``PG`` clipped into
@@ -658,6 +658,21 @@ def least_cost_price(table: pd.DataFrame) -> float:
 
     The least-cost dispatch is the dispatch game's equilibrium with a = 0 and
     p0 = 0, where every unit's condition reads ``c_i′(y_i) = −μ``: λ = −μ*.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A validated generator table (its cost, demand and limit columns are used).
+
+    Returns
+    -------
+    float
+        λ in $/MWh.
+
+    Raises
+    ------
+    InfeasibleError
+        The total demand lies outside ``[Σ p_min, Σ p_max]``.
 
     Examples
     --------

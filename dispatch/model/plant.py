@@ -14,8 +14,8 @@ known constant disturbance), and one output, the mechanical power ``P`` (MW).
 Three families are provided:
 
 ``"turbine-governor"`` (:func:`turbine_governor`)
-    The seed model of DESIGN 2.1 (Guo, Hill and Wang 2000): governor, one
-    non-reheat turbine lag and the swing equation.
+    The seed model of the paper's Sec. V.B (after Guo, Hill and Wang 2000 [1]),
+    with a power base: governor, one non-reheat turbine lag and the swing equation.
 ``"reheat"`` (:func:`reheat_turbine`)
     A tandem-compound single-reheat steam unit (Kundur 1994, Sec. 9.2).
 ``"hydro"`` (:func:`hydro_turbine`)
@@ -43,10 +43,10 @@ parameter declarations are in :mod:`dispatch.model.parameters`.
 Machine bases
 -------------
 ``H``, ``D`` and ``R`` are per unit on the unit's machine base ``S_n`` (MVA, the
-optional table column; absent, ``S_n = S_base``). The equations of DESIGN 2.1 are
-written on the system base ``S_base``, so the three are converted first
-(:func:`to_system_base`): ``H_sys = H·S_n/S_base``, ``D_sys = D·S_n/S_base`` and
-``1/R_sys = (1/R)·S_n/S_base``.
+optional table column; absent, ``S_n = S_base``). The equations of
+:func:`turbine_governor` are written on the system base ``S_base``, so the three are
+converted first (:func:`to_system_base`): ``H_sys = H·S_n/S_base``,
+``D_sys = D·S_n/S_base`` and ``1/R_sys = (1/R)·S_n/S_base``.
 
 References
 ----------
@@ -165,11 +165,32 @@ class FamilyInputs:
         return self.P0 / self.K_m
 
     def matrix(self, rows: Sequence[Sequence[Any]]) -> np.ndarray:
-        """Stack a matrix written entry by entry (scalars or ``(N,)`` arrays) to ``(N, r, c)``."""
+        """Stack a matrix written entry by entry (scalars or ``(N,)`` arrays) to ``(N, r, c)``.
+
+        Parameters
+        ----------
+        rows : sequence of sequences
+            The r rows of c entries each; an entry is a scalar (the same for
+            every unit) or an ``(N,)`` array.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, r, c)
+        """
         return np.stack([self.vector(row) for row in rows], axis=1)
 
     def vector(self, entries: Sequence[Any]) -> np.ndarray:
-        """Stack a vector written entry by entry to ``(N, k)``."""
+        """Stack a vector written entry by entry to ``(N, k)``.
+
+        Parameters
+        ----------
+        entries : sequence
+            The k entries, each a scalar or an ``(N,)`` array.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, k)
+        """
         n = self.n
         return np.stack(
             [np.broadcast_to(np.asarray(e, dtype=float), (n,)) for e in entries], axis=-1
@@ -181,7 +202,7 @@ Matrices = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _turbine_governor_equations(p: FamilyInputs) -> Matrices:
-    """DESIGN 2.1, states ``(P, X_e, omega)``; see :func:`turbine_governor`."""
+    """The seed model, states ``(P, X_e, omega)``; see :func:`turbine_governor`."""
     A = p.matrix(
         [
             [-1.0 / p.T_m, p.K_m / p.T_m, 0.0],
@@ -262,14 +283,51 @@ class FamilySpec:
     equations: Callable[[FamilyInputs], Matrices]
 
     def option(self, name: str) -> Parameter:
-        """The declared option ``name`` (:class:`KeyError` if the family has none)."""
+        """The declared option ``name`` (:class:`KeyError` if the family has none).
+
+        Parameters
+        ----------
+        name : str
+            The option's name (``"F_hp"``, ``"T_rh"``, ``"T_w"``, …).
+
+        Returns
+        -------
+        Parameter
+
+        Raises
+        ------
+        KeyError
+            The family declares no such option.
+        """
         for opt in self.options:
             if opt.name == name:
                 return opt
         raise KeyError(name)
 
     def resolve(self, options: Mapping[str, Any]) -> dict[str, float]:
-        """The family's options with defaults filled in, checked against the declaration."""
+        """The family's options with defaults filled in, checked against the declaration.
+
+        Parameters
+        ----------
+        options : mapping of str to number
+            The options given (any subset of the declared ones).
+
+        Returns
+        -------
+        dict of str to float
+            Every declared option, given or default.
+
+        Raises
+        ------
+        ModelError
+            An option the family does not declare, or a value that is not a
+            number or lies outside its range.
+
+        Examples
+        --------
+        >>> FAMILY_SPECS["reheat"].resolve({"T_rh": 5})
+        {'F_hp': 0.3, 'T_rh': 5.0}
+        """
         known = {o.name for o in self.options}
         extra = sorted(set(options) - known)
         if extra:
@@ -543,7 +601,17 @@ class PlantBatch:
 
 
 def plant_columns(columns: Iterable[Any]) -> tuple[str, ...]:
-    """The table columns a plant reads, of those given: the nine, then ``S_n`` if present.
+    """The table columns a plant reads: the nine of every family, then ``S_n`` if present.
+
+    Parameters
+    ----------
+    columns : iterable
+        The columns of a table (or the keys of a row).
+
+    Returns
+    -------
+    tuple of str
+        :data:`PLANT_PARAMETERS`, followed by ``"S_n"`` when ``columns`` holds it.
 
     Examples
     --------
@@ -747,7 +815,7 @@ def turbine_governor(
     s_base_mva: float = _DEFAULT_S_BASE,
     w0_rad_s: float = _DEFAULT_W0,
 ) -> Plant:
-    """Turbine-governor-generator model of DESIGN 2.1 (the seed family).
+    """Turbine-governor-generator model of the paper's Sec. V.B (the seed family).
 
     .. math::
 
@@ -805,7 +873,7 @@ def reheat_turbine(
 ) -> Plant:
     """Tandem-compound single-reheat steam unit (Kundur 1994, Sec. 9.2).
 
-    The governor is that of DESIGN 2.1; ``T_m`` is the steam-chest (inlet
+    The governor is that of :func:`turbine_governor`; ``T_m`` is the steam-chest (inlet
     volume) time constant ``T_CH``, the high-pressure stage delivers the
     fraction ``F_hp`` of the power at once and the reheater, with time constant
     ``T_rh``, delivers the rest:
@@ -868,7 +936,7 @@ def hydro_turbine(
 ) -> Plant:
     """Hydro unit with the classic non-minimum-phase penstock (Kundur 1994, Sec. 9.1).
 
-    The gate ``X_e`` follows the governor of DESIGN 2.1 and the ideal lossless
+    The gate ``X_e`` follows the governor of :func:`turbine_governor` and the ideal lossless
     penstock gives ``P = K_m (1 − T_w s)/(1 + 0.5 T_w s) · X_e``: opening the gate
     first *lowers* the power (water hammer). Written as
     ``0.5 T_w Ṗ = −P + K_m X_e − K_m T_w Ẋ_e`` with ``Ẋ_e`` substituted:
