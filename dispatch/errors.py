@@ -60,6 +60,48 @@ class InfeasibleError(DispatchError):
     """
 
 
+class EventError(ScenarioError):
+    """An event or a demand profile is malformed: an unknown unit, a time outside the
+    run, events out of order, limits that cross.
+
+    ``index`` is the event's (or the profile row's) position in its list and
+    ``time_s`` its time; the field names both (``events[2].unit``).
+    """
+
+    def __init__(
+        self,
+        reason: str,
+        *,
+        field: str | None = None,
+        generator: str | None = None,
+        index: int | None = None,
+        time_s: float | None = None,
+    ):
+        self.index = index
+        self.time_s = time_s
+        super().__init__(reason, field=field, generator=generator)
+
+
+class InfeasibleEventError(EventError, InfeasibleError):
+    """After an event (or a profile row) the demand lies outside ``[Σ p_min, Σ p_max]``.
+
+    ``totals`` holds ``(Σ p_min, Σ d, Σ p_max)`` in MW, as the message does.
+    """
+
+    def __init__(
+        self,
+        reason: str,
+        *,
+        field: str | None = None,
+        generator: str | None = None,
+        index: int | None = None,
+        time_s: float | None = None,
+        totals: tuple[float, float, float] | None = None,
+    ):
+        self.totals = totals
+        super().__init__(reason, field=field, generator=generator, index=index, time_s=time_s)
+
+
 class GraphError(DispatchError):
     """A communication graph is unbalanced, not strongly connected or mis-sized."""
 

@@ -18,6 +18,11 @@ EXACT_MAX_STATES = 256
 EXPLICIT_RTOL = 1e-5
 #: A state larger than this times (1 + max|x0|) has left every bounded region.
 BLOW_UP = 1e8
+#: Runs with events (demand, limits that change) are stepped exactly in steps of at
+#: most this (s) between output samples: after an event units cross their limits,
+#: and a located crossing then costs one such step of careful stepping instead of a
+#: whole output interval (a day of 5-minute events on case39: see benchmarks/events.py).
+EVENT_STEP_S = 1.0
 
 # -- stability report and automatic gains -----------------------------------------------
 #: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.

@@ -15,13 +15,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from dispatch.events import Conditions, Segment
+
 if TYPE_CHECKING:
     from dispatch.control.rule import ClosedLoop, Gains
     from dispatch.control.stability import StabilityReport
     from dispatch.market.equilibrium import EquilibriumResult
     from dispatch.scenario import Scenario
 
-__all__ = ["SimulationResult"]
+__all__ = ["SimulationResult", "WarmStart"]
 
 # Units of the plant states of the shipped families, for column names.
 _STATE_UNITS = {
@@ -51,6 +53,12 @@ class SimulationResult:
         evaluations, wall time).
     tolerance : float
         The convergence tolerance (MW for outputs and balance, $/MWh for μ).
+    segments : tuple of Segment
+        Runs with events or a profile (or warm-started): the intervals of
+        constant demand and limits (:mod:`dispatch.events`); empty otherwise.
+        ``equilibrium`` and ``loop`` are then the last segment's.
+    segment_equilibria : tuple of EquilibriumResult
+        The reference equilibrium of every segment.
     """
 
     scenario: Scenario
@@ -63,6 +71,8 @@ class SimulationResult:
     stability: StabilityReport
     solver: dict[str, Any] = field(default_factory=dict)
     tolerance: float = 1e-4
+    segments: tuple[Segment, ...] = ()
+    segment_equilibria: tuple[EquilibriumResult, ...] = ()
 
     # -- named views ----------------------------------------------------------------
     @property
@@ -75,8 +85,12 @@ class SimulationResult:
 
     @cached_property
     def y(self) -> np.ndarray:
-        """Strategies ``y(t)`` (MW for dispatch), shape (T, N, n)."""
-        return self.loop.output(self.states)
+        """Strategies ``y(t)`` (MW for dispatch), shape (T, N, n), each in its segment's box."""
+        if not self.segments:
+            return self.loop.output(self.states)
+        xi1 = np.einsum("ck,tck->tc", self.loop.channels.C, self._parts["plant"])
+        lower, upper = self._boxes
+        return np.clip(xi1.reshape(lower.shape), lower, upper)
 
     @property
     def mu(self) -> np.ndarray:
@@ -115,7 +129,7 @@ class SimulationResult:
     def imbalance(self) -> np.ndarray:
         """``Σ A_i y_i − Σ d_i`` over time, shape (T, l) (MW for dispatch)."""
         rows = self.loop.game.rows
-        return np.einsum("iln,tin->tl", rows.A, self.y) - rows.rhs
+        return np.einsum("iln,tin->tl", rows.A, self.y) - self._demand_rhs
 
     @cached_property
     def price(self) -> np.ndarray | None:
@@ -136,8 +150,8 @@ class SimulationResult:
     @cached_property
     def errors(self) -> dict[str, np.ndarray]:
         """Distances to the reference over time: output, multiplier consensus, balance, estimate."""
-        y_star = self.equilibrium.y
-        mu_star = np.atleast_1d(self.equilibrium.multiplier)
+        y_star = self.reference_y
+        mu_star = self.reference_multiplier[:, None, :]
         return {
             "output": np.max(np.abs(self.y - y_star), axis=(1, 2)),
             "multiplier": np.max(np.abs(self.mu - mu_star), axis=(1, 2)),
@@ -186,8 +200,8 @@ class SimulationResult:
     @property
     def within_limits(self) -> bool:
         """Whether every sampled ``y(t)`` lies in its box (it must, by the projection)."""
-        box = self.loop.game.box
-        return bool(np.all(self.y >= box.lower) and np.all(self.y <= box.upper))
+        lower, upper = self._boxes
+        return bool(np.all(self.y >= lower) and np.all(self.y <= upper))
 
     # -- tables ----------------------------------------------------------------------
     def to_pandas(self) -> pd.DataFrame:
@@ -220,6 +234,8 @@ class SimulationResult:
                 cols[label if width == 1 else f"{label}_{j + 1}"] = arr[:, :, j].ravel()
 
         put("y_mw" if dispatch else "y", self.y)
+        if dispatch:
+            put("reference_mw", self.reference_y)
         put("mu", self.mu)
         put("z", self.z)
         put("eta_mw" if dispatch else "eta", self.eta)
@@ -285,4 +301,201 @@ class SimulationResult:
             "converged": self.converged,
             "equilibrium": {k: eq[k] for k in ("dispatch", "multiplier", "price", "kkt_residual")},
             **{k: v for k, v in self.diagnostics().items() if k != "converged"},
+            **self._varying_dict(),
         }
+
+    # -- time-varying operation: segments, reference, tracking, warm start ------------
+    @cached_property
+    def segment_of_sample(self) -> np.ndarray:
+        """Index of the segment each sample lies in (a sample at an event time: the new one)."""
+        if not self.segments:
+            return np.zeros(self.time_s.size, dtype=int)
+        starts = np.array([seg.start_s for seg in self.segments])
+        return np.clip(np.searchsorted(starts, self.time_s, side="right") - 1, 0, len(starts) - 1)
+
+    def _per_sample(self, values: list[np.ndarray]) -> np.ndarray:
+        return np.stack(values)[self.segment_of_sample]
+
+    @cached_property
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every unit's box at every sample, two arrays of shape (T, N, n)."""
+        box = self.loop.game.box
+        if not self.segments:
+            T = self.time_s.size
+            return (np.broadcast_to(box.lower, (T, *box.shape)),
+                    np.broadcast_to(box.upper, (T, *box.shape)))  # fmt: skip
+        lower = self._per_sample([seg.p_min[:, None] for seg in self.segments])
+        upper = self._per_sample([seg.p_max[:, None] for seg in self.segments])
+        return lower, upper
+
+    @cached_property
+    def _demand_rhs(self) -> np.ndarray:
+        """The coupled rows' right-hand side at every sample, shape (T, l)."""
+        if not self.segments:
+            return np.broadcast_to(self.loop.game.rows.rhs, (self.time_s.size, self.loop.game.n_rows))
+        return self._per_sample([np.array([seg.demand_mw.sum()]) for seg in self.segments])
+
+    @cached_property
+    def reference_y(self) -> np.ndarray:
+        """The reference trajectory: each sample's segment equilibrium ``y*``, shape (T, N, n)."""
+        if not self.segments:
+            return np.broadcast_to(self.equilibrium.y, (self.time_s.size, *self.equilibrium.y.shape))
+        return self._per_sample([eq.y for eq in self.segment_equilibria])
+
+    @cached_property
+    def reference_multiplier(self) -> np.ndarray:
+        """Each sample's segment multiplier ``μ*``, shape (T, l)."""
+        if not self.segments:
+            mu = np.atleast_1d(self.equilibrium.multiplier)
+            return np.broadcast_to(mu, (self.time_s.size, mu.size))
+        return self._per_sample([np.atleast_1d(eq.multiplier) for eq in self.segment_equilibria])
+
+    @cached_property
+    def reference_price(self) -> np.ndarray | None:
+        """Each sample's segment equilibrium price in $/MWh (dispatch games), shape (T,)."""
+        if self.equilibrium.price is None:
+            return None
+        if not self.segments:
+            return np.full(self.time_s.size, float(self.equilibrium.price))
+        return np.array([float(eq.price) for eq in self.segment_equilibria])[self.segment_of_sample]
+
+    @cached_property
+    def profit_per_h(self) -> np.ndarray | None:
+        """Each unit's simulated profit ``p(σ(t))·y_i − c_i(y_i)`` in $/h, shape (T, N)."""
+        market = self.loop.game.market
+        if market is None or self.price is None:
+            return None
+        y = self.y[:, :, 0]
+        return self.price[:, None] * y - market.cost.value(y)
+
+    @cached_property
+    def tracking(self) -> pd.DataFrame:
+        """The tracking error per segment and the time to re-converge after its start.
+
+        One row per segment: ``start_s``, ``end_s``, ``cause`` (what started it),
+        ``demand_mw`` (Σd), the segment's reference ``price`` and ``multiplier``,
+        ``max_error_mw`` and ``rms_error_mw`` (of ``max_i |y_i − y_i*|`` over the
+        segment's samples), ``final_error_mw`` (at its last sample) and
+        ``reconverge_s``: time from the segment's start to the first sample from
+        which output, multiplier and balance errors stay within the tolerance
+        until the segment ends (NaN if they do not), at the resolution of the
+        output samples.
+        """
+        segments = self.segments or (None,)
+        eqs = self.segment_equilibria or (self.equilibrium,)
+        e = self.errors
+        worst = np.maximum(np.maximum(e["output"], e["multiplier"]), e["balance"])
+        rows = []
+        for k, (seg, eq) in enumerate(zip(segments, eqs, strict=True)):
+            mask = self.segment_of_sample == k
+            idx = np.flatnonzero(mask)
+            start = float(self.time_s[0]) if seg is None else seg.start_s
+            end = float(self.time_s[-1]) if seg is None else seg.end_s
+            demand = float(self._demand_rhs[0].sum()) if seg is None else float(seg.demand_mw.sum())
+            row: dict[str, Any] = {
+                "start_s": start, "end_s": end,
+                "cause": "" if seg is None else ", ".join(seg.causes),
+                "demand_mw": demand,
+                "price": np.nan if eq.price is None else float(eq.price),
+                "multiplier": float(np.mean(eq.multiplier)),
+            }  # fmt: skip
+            if idx.size:
+                out = e["output"][idx]
+                outside = np.flatnonzero(~(worst[idx] <= self.tolerance))
+                if outside.size == 0:
+                    reconverge = float(self.time_s[idx[0]]) - start
+                elif outside[-1] == idx.size - 1:
+                    reconverge = np.nan
+                else:
+                    reconverge = float(self.time_s[idx[outside[-1] + 1]]) - start
+                row.update(max_error_mw=float(out.max()), rms_error_mw=float(np.sqrt(np.mean(out**2))),
+                           final_error_mw=float(out[-1]), reconverge_s=reconverge)  # fmt: skip
+            else:
+                row.update(max_error_mw=np.nan, rms_error_mw=np.nan, final_error_mw=np.nan,
+                           reconverge_s=np.nan)  # fmt: skip
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    @property
+    def reference(self) -> pd.DataFrame:
+        """Every segment's equilibrium dispatch (MW), one row per segment start, one column per unit."""
+        eqs = self.segment_equilibria or (self.equilibrium,)
+        starts = [seg.start_s for seg in self.segments] or [float(self.time_s[0])]
+        frame = pd.DataFrame([eq.y[:, 0] for eq in eqs], columns=list(self.names))
+        frame.index = pd.Index(starts, name="start_s")
+        return frame
+
+    @property
+    def final_state(self) -> WarmStart:
+        """What a later run needs to continue this one (``simulate(..., initial=result)``)."""
+        conditions = self.segments[-1].conditions if self.segments else None
+        if conditions is None and self.scenario.generators is not None:
+            conditions = Conditions.of_table(self.scenario.generators)
+        return WarmStart(
+            time_s=float(self.time_s[-1]),
+            state=np.array(self.states[-1], dtype=float),
+            names=tuple(self.names),
+            gains=self.gains.to_dict(),
+            conditions=conditions,
+        )
+
+    def _varying_dict(self) -> dict[str, Any]:
+        if not self.segments:
+            return {}
+        frame = self.tracking.astype(object).where(self.tracking.notna(), None)
+        return {"tracking": frame.to_dict(orient="records")}
+
+
+@dataclass(frozen=True, eq=False)
+class WarmStart:
+    """The final state of a run, from which another continues with nothing reset.
+
+    Attributes
+    ----------
+    time_s : float
+        The clock at the end of the run (the next run starts there).
+    state : numpy.ndarray
+        The closed loop's state: plants, μ, z, η, w.
+    names : tuple of str
+        The units, in order.
+    gains : dict
+        The controller gains the run used (the next uses them unless told otherwise).
+    conditions : Conditions or None
+        Demand and limits in force at the end (dispatch games).
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> first = dispatch.simulate(horizon_s=5, samples=6)
+    >>> again = WarmStart.from_dict(first.final_state.to_dict())
+    >>> again.time_s, bool((again.state == first.states[-1]).all())
+    (5.0, True)
+    """
+
+    time_s: float
+    state: np.ndarray
+    names: tuple[str, ...]
+    gains: dict[str, Any]
+    conditions: Conditions | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able (floats round-trip exactly through JSON)."""
+        return {
+            "time_s": self.time_s,
+            "state": [float(v) for v in self.state],
+            "names": list(self.names),
+            "gains": dict(self.gains),
+            "conditions": None if self.conditions is None else self.conditions.to_dict(self.names),
+        }
+
+    @classmethod
+    def from_dict(cls, body: dict[str, Any]) -> WarmStart:
+        names = tuple(body["names"])
+        cond = body.get("conditions")
+        return cls(
+            time_s=float(body["time_s"]),
+            state=np.array(body["state"], dtype=float),
+            names=names,
+            gains=dict(body["gains"]),
+            conditions=None if cond is None else Conditions.from_dict(cond, names),
+        )

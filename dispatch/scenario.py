@@ -6,10 +6,12 @@ A scenario file is JSON that maps one-to-one onto the HTTP body of
 
     {"name": ..., "generators": [rows] | "table.csv", "market": {"p0", "a"},
      "plant": {...}, "graph": {...}, "controller": {...} | null,
-     "simulation": {"horizon_s", "samples"}, "demand_mw": {name: MW}}
+     "simulation": {"horizon_s", "samples"}, "demand_mw": {name: MW},
+     "events": [{"time_s", "unit", "demand_mw" | "p_min" | "p_max"}], "profile": {...}}
 
-In a file, ``"generators"`` may name a CSV table beside it; ``"demand_mw"``
-overrides single units' demand. :meth:`Scenario.to_dict` gives the expanded
+In a file, ``"generators"`` and ``"profile"`` may name CSV tables beside it;
+``"demand_mw"`` overrides single units' demand; ``"events"`` and ``"profile"``
+make demand and limits move over time (:mod:`dispatch.events`). :meth:`Scenario.to_dict` gives the expanded
 body. The shipped cases live in ``data/`` (installed as ``dispatch/_data``).
 
 :func:`load_scenario` turns any source into a :class:`Scenario` without a
@@ -43,6 +45,7 @@ from dispatch.control.graph import Digraph
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
 from dispatch.errors import GainError, ScenarioError
+from dispatch.events import Conditions, Event, Profile, read_events, read_profile, schedule
 from dispatch.io.cases import GridCase, grid_case_names, read_case
 from dispatch.io.data import data_path, shipped_scenarios
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
@@ -153,6 +156,10 @@ class Scenario:
     grid : GridCase or None
         The grid case the scenario was read from (buses, branches, the notes on
         special units and every dynamic default used); None for a bare table.
+    events : tuple of Event
+        Changes of demand and limits at given times, sorted (:mod:`dispatch.events`).
+    profile : Profile or None
+        A demand profile (piecewise-constant local demands over time).
     """
 
     name: str = "custom"
@@ -166,6 +173,8 @@ class Scenario:
     simulation: SimulationOptions = field(default_factory=SimulationOptions)
     formation: FormationSpec | None = None
     grid: GridCase | None = None
+    events: tuple[Event, ...] = ()
+    profile: Profile | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -250,7 +259,16 @@ class Scenario:
         body["graph"] = self.graph
         body["controller"] = self.controller
         body["simulation"] = self.simulation.model_dump()
+        if self.events:
+            body["events"] = [ev.to_dict() for ev in self.events]
+        if self.profile is not None:
+            body["profile"] = self.profile.to_dict()
         return body
+
+    @property
+    def varies(self) -> bool:
+        """Whether demand or limits move over time (events or a profile)."""
+        return bool(self.events) or self.profile is not None
 
 
 def _with_demand(table: pd.DataFrame, demand_mw: Mapping[str, float]) -> pd.DataFrame:
@@ -292,6 +310,14 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         assert body.formation is not None
         formation = FormationSpec.from_section(body.formation)
     market = body.market or MarketSection()
+    profile = None
+    if body.profile is not None:
+        if isinstance(body.profile, str) and base_dir is None:
+            raise ScenarioError(
+                f"{body.profile!r} names a profile beside a scenario file: load the file's path",
+                field="profile",
+            )
+        profile = read_profile(body.profile, base_dir)
     return Scenario(
         name=body.name,
         description=body.description,
@@ -303,6 +329,8 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         controller=_section_dict(body.controller),
         simulation=body.simulation or SimulationOptions(),
         formation=formation,
+        events=read_events(body.events),
+        profile=profile,
     )
 
 
@@ -315,6 +343,13 @@ def _check_sections(scenario: Scenario) -> None:
     wrapped (and so checked) when simulated, keeping their equilibrium fast.
     """
     scenario.digraph()
+    if scenario.varies:
+        if scenario.generators is None:
+            raise ScenarioError("a formation scenario has no demand to vary", field="events")
+        # Units, order and feasibility along the events from the table's conditions; the
+        # times against the run are checked when it is simulated (a warm start moves it).
+        schedule(scenario.names, Conditions.of_table(scenario.generators), scenario.events,
+                 scenario.profile, 0.0, None)  # fmt: skip
     order = None
     if scenario.kind == "dispatch" and (
         scenario.n_players <= LOAD_CHECK_MAX_UNITS or scenario.controller is not None
@@ -347,13 +382,22 @@ OVERRIDES: dict[str, tuple[str | None, str]] = {
     "controller": (None, "controller"),
     "name": (None, "name"),
     "demand_mw": (None, "demand_mw"),
+    "events": (None, "events"),
+    "profile": (None, "profile"),
 }
 
 
 def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
     """The scenario with keyword overrides applied, checked by the schema as a partial body."""
     patch: dict[str, Any] = {}
+    varying: dict[str, Any] = {}
+    if "events" in overrides:
+        varying["events"] = read_events(overrides["events"])
+    if "profile" in overrides:
+        varying["profile"] = None if overrides["profile"] is None else read_profile(overrides["profile"])
     for key, value in overrides.items():
+        if key in ("events", "profile"):
+            continue
         if value is None and key not in ("graph", "controller"):
             continue
         section, name = OVERRIDES[key]
@@ -381,7 +425,7 @@ def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenar
             changes["generators"] = _with_demand(scenario.generators, value)
         else:
             changes[key] = value
-    return scenario.replace(**changes)
+    return scenario.replace(**changes, **varying)
 
 
 def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
@@ -406,8 +450,10 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
     **overrides
         ``p0``, ``a``, ``horizon_s`` (or ``horizon``), ``samples``, ``s_base_mva``,
         ``w0_rad_s``, ``model``, ``load_reference_motor``, ``graph``,
-        ``controller``, ``name``, ``demand_mw``. None leaves a value as it is
-        (``graph=None`` and ``controller=None`` reset to the defaults).
+        ``controller``, ``name``, ``demand_mw``, ``events`` (a list of event dicts
+        or a JSON file), ``profile`` (a CSV file, a DataFrame or a profile
+        section). None leaves a value as it is (``graph=None``,
+        ``controller=None`` and ``profile=None`` reset to the defaults).
 
     Returns
     -------

@@ -93,7 +93,14 @@ from pydantic_core import PydanticCustomError
 
 from dispatch.control.builders import BUILDERS
 from dispatch.control.graph import ESTIMATORS, Estimator
-from dispatch.errors import DispatchError, GainError, GraphError, ScenarioError, TableError
+from dispatch.errors import (
+    DispatchError,
+    EventError,
+    GainError,
+    GraphError,
+    ScenarioError,
+    TableError,
+)
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
 from dispatch.model.plant import PLANT_FAMILIES
 from dispatch.model.table import COLUMNS, Column
@@ -108,12 +115,14 @@ __all__ = [
     "ESTIMATORS",
     "GAIN_RANGE",
     "ControllerSection",
+    "EventSection",
     "FormationSection",
     "GeneratorRow",
     "GraphSection",
     "MarketSection",
     "PlantOptions",
     "Problem",
+    "ProfileSection",
     "ScenarioBody",
     "ScenarioFile",
     "SimulationOptions",
@@ -596,6 +605,117 @@ class ControllerSection(_Options):
         }
 
 
+# ------------------------------------------------------------ events and profiles
+#: The quantities an event may set, each in MW.
+EVENT_QUANTITIES = ("demand_mw", "p_min", "p_max")
+
+
+class EventSection(_Options):
+    """A change at a given time: a unit's demand, or its limits (a derate; ``p_min =
+    p_max = 0`` is a forced outage, the unit staying in the communication graph).
+
+    What needs the table (the unit's name, the order of the events, the demand
+    staying feasible) is checked by :func:`dispatch.events.check_events`.
+
+    Examples
+    --------
+    >>> EventSection(time_s=60.0, unit="G2", demand_mw=50.0).p_max is None
+    True
+    >>> EventSection(time_s=60.0, unit="G2")
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.EventError: field 'events': an event sets one or more of demand_mw, p_min, p_max
+    """
+
+    _path = ("events",)
+
+    time_s: Finite = Field(
+        ..., ge=0, description="When the change takes effect, in s of the scenario's clock.",
+        json_schema_extra=_unit("s"),
+    )  # fmt: skip
+    unit: Annotated[str, Strict(), Field(min_length=1)] = Field(
+        ..., description="The generating unit concerned (a name of the table)."
+    )
+    demand_mw: Finite | None = Field(
+        None, description="The unit's new local demand, in MW.", json_schema_extra=_unit("MW")
+    )
+    p_min: Finite | None = Field(
+        None, description="The unit's new lower output limit, in MW.", json_schema_extra=_unit("MW")
+    )
+    p_max: Finite | None = Field(
+        None, description="The unit's new upper output limit, in MW (p_min = p_max = 0: a "
+        "forced outage).", json_schema_extra=_unit("MW"),
+    )  # fmt: skip
+
+    @model_validator(mode="after")
+    def _sets_something(self) -> EventSection:
+        if all(getattr(self, k) is None for k in EVENT_QUANTITIES):
+            raise _error(
+                "event_empty", "an event sets one or more of {keys}", keys=", ".join(EVENT_QUANTITIES)
+            )
+        return self
+
+
+class ProfileSection(_Options):
+    """A demand profile: piecewise-constant local demands over time.
+
+    Either ``demand_mw`` (a column of MW per unit; units left out keep their
+    demand) or ``total_mw`` (the system's demand) with ``shares`` (per unit,
+    normalised to sum 1; default: the table's demand shares). Row k holds from
+    ``time_s[k]`` until the next row (the last until the end of the run).
+
+    Examples
+    --------
+    >>> ProfileSection(time_s=[0, 300], total_mw=[190, 201]).shares is None
+    True
+    >>> ProfileSection(time_s=[0, 300], total_mw=[190])
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.EventError: field 'profile.total_mw': total_mw has 1 values for 2 times
+    """
+
+    _path = ("profile",)
+
+    time_s: Annotated[list[Annotated[Finite, Field(ge=0)]], Field(min_length=1)] = Field(
+        ..., description="Start of each row, in s, increasing.", json_schema_extra=_unit("s")
+    )
+    demand_mw: dict[str, list[Finite]] | None = Field(
+        None, description="Local demand per unit at each time, in MW.", json_schema_extra=_unit("MW")
+    )
+    total_mw: list[Finite] | None = Field(
+        None, description="System demand at each time, in MW.", json_schema_extra=_unit("MW")
+    )
+    shares: dict[str, Annotated[Finite, Field(ge=0)]] | None = Field(
+        None, description="Each unit's share of `total_mw` (normalised; default: the "
+        "table's demand shares).",
+    )  # fmt: skip
+
+    @model_validator(mode="after")
+    def _one_form(self) -> ProfileSection:
+        if (self.demand_mw is None) == (self.total_mw is None):
+            raise _error("profile_form", "give demand_mw (per unit) or total_mw, not both or neither")
+        if self.shares is not None and self.total_mw is None:
+            raise _error("profile_form", "shares apply to total_mw", ("shares",))
+        n = len(self.time_s)
+        for k in range(1, n):
+            if not self.time_s[k] > self.time_s[k - 1]:
+                raise _error(
+                    "profile_order", "time_s[{k}] = {t} s does not follow time_s[{j}] = {u} s",
+                    ("time_s", k), k=k, j=k - 1, t=_show(self.time_s[k]), u=_show(self.time_s[k - 1]),
+                )  # fmt: skip
+        columns = {"total_mw": self.total_mw} if self.total_mw is not None else self.demand_mw or {}
+        for name, values in columns.items():
+            if len(values) != n:
+                where = ("total_mw",) if self.total_mw is not None else ("demand_mw", name)
+                raise _error(
+                    "profile_length", "{name} has {m} values for {n} times", where,
+                    name=name, m=len(values), n=n,
+                )  # fmt: skip
+        if self.shares is not None and not sum(self.shares.values()) > 0:
+            raise _error("profile_shares", "the shares sum to zero", ("shares",))
+        return self
+
+
 class ScenarioBody(_Section):
     """A scenario: the players, the market, the dynamics and the run settings.
 
@@ -623,6 +743,12 @@ class ScenarioBody(_Section):
     graph: GraphSection | None = None
     controller: ControllerSection | None = None
     simulation: SimulationOptions | None = None
+    events: list[EventSection] | None = Field(
+        None, description="Changes at given times (demand, limits, outages), sorted by time."
+    )
+    profile: ProfileSection | None = Field(
+        None, description="A demand profile: piecewise-constant local demands over time."
+    )
 
     @model_validator(mode="after")
     def _complete(self, info: ValidationInfo) -> ScenarioBody:
@@ -650,6 +776,13 @@ class ScenarioFile(ScenarioBody):
         ]
         | None
     ) = Field(None, description="The generator rows, or the path of a CSV table.")
+    profile: (  # type: ignore[assignment]
+        Annotated[
+            Annotated[ProfileSection, Tag("<records>")] | Annotated[Text, Tag("<file>")],
+            Discriminator(_records_or_file),
+        ]
+        | None
+    ) = Field(None, description="A demand profile, or the path of its CSV table.")
 
 
 # ---------------------------------------------------------------------------- errors
@@ -686,6 +819,8 @@ _SECTION_ERRORS: dict[str, type[DispatchError]] = {
     "controller": GainError,
     "graph": GraphError,
     "generators": TableError,
+    "events": EventError,
+    "profile": EventError,
 }
 _CONTAINERS = {
     "dict_type": "an object",

@@ -17,18 +17,20 @@ from typing import Any
 import numpy as np
 
 from dispatch.control.gains import GainChoice, search_gains
-from dispatch.control.loop import closed_loop, convergence_check, typical_state
+from dispatch.control.loop import agent_channels, closed_loop, convergence_check, typical_state
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.control.stability import (
     DeferredStabilityReport,
     StabilityReport,
     stability_report_for_loop,
 )
-from dispatch.errors import DispatchError
-from dispatch.integrate import METHODS, choose_method, integrate
-from dispatch.market.equilibrium import equilibrium_of_game
+from dispatch.errors import DispatchError, ScenarioError
+from dispatch.events import Conditions, Segment, schedule
+from dispatch.integrate import METHODS, choose_method, integrate, integrate_segments
+from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
+from dispatch.market.game import dispatch_game
 from dispatch.options import TARGET_RATE
-from dispatch.result import SimulationResult
+from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
 __all__ = ["build_closed_loop", "choose_gains", "resolve_gains", "simulate"]
@@ -125,6 +127,9 @@ def build_closed_loop(
 def simulate(
     scenario: Any = None,
     *,
+    events: Any = None,
+    profile: Any = None,
+    initial: SimulationResult | WarmStart | dict[str, Any] | None = None,
     horizon_s: float | None = None,
     samples: int | None = None,
     estimator: str | None = None,
@@ -145,11 +150,24 @@ def simulate(
     ----------
     scenario : Scenario, str, path, DataFrame or None
         Anything :func:`dispatch.load_scenario` accepts (None: the seed case).
+    events : list of dict, optional
+        Changes at given times, replacing the scenario's: each ``{"time_s",
+        "unit"}`` and one or more of ``"demand_mw"``, ``"p_min"``, ``"p_max"``
+        (MW; ``p_min = p_max = 0``: a forced outage, the unit staying in the
+        graph), sorted by time, within the run (:mod:`dispatch.events`).
+    profile : path, DataFrame or Profile, optional
+        A demand profile replacing the scenario's (:func:`dispatch.events.read_profile`).
+    initial : SimulationResult or WarmStart, optional
+        Continue from the end of an earlier run with nothing reset: its state
+        (plants, μ, z, η, w), its clock (this run covers ``[t0, t0 + horizon_s]``),
+        its demand and limits at the end and, unless ``gains`` are given, its gains.
+        The scenario must have the same units.
     horizon_s : float, optional
         Simulated time; default: the scenario's, else the stability report's
-        :meth:`~dispatch.control.stability.StabilityReport.suggested_horizon_s`.
+        :meth:`~dispatch.control.stability.StabilityReport.suggested_horizon_s`
+        (with events: after the last of them).
     samples : int, optional
-        Output samples, evenly spaced from 0 to the horizon (default 1001).
+        Output samples, evenly spaced over the run (default 1001).
     estimator : {"transpose", "paper"}, optional
         Overrides the controller's aggregate estimator.
     gains : Gains or dict, optional
@@ -186,7 +204,17 @@ def simulate(
     -------
     SimulationResult
         Its stability report is computed on first access (the run does not wait
-        for it), unless the horizon is taken from it.
+        for it), unless the horizon is taken from it. With events, a profile or
+        an initial state it carries the segments, their equilibria and the
+        tracking (:attr:`~dispatch.result.SimulationResult.tracking`);
+        ``.equilibrium`` is the last segment's.
+
+    Raises
+    ------
+    EventError
+        An event names an unknown unit, lies outside the run or out of order;
+        :class:`~dispatch.errors.InfeasibleEventError` when the demand after an
+        event lies outside ``[Σ p_min, Σ p_max]``.
 
     Examples
     --------
@@ -194,13 +222,33 @@ def simulate(
     >>> r = dispatch.simulate(horizon_s=60, samples=61)
     >>> r.converged
     True
+    >>> step = dispatch.simulate(events=[{"time_s": 30, "unit": "G5", "demand_mw": 23}],
+    ...                          horizon_s=120, samples=121)
+    >>> round(step.equilibrium.multiplier, 6), step.converged
+    (-0.499179, True)
+    >>> later = dispatch.simulate(initial=step, horizon_s=10, samples=11)
+    >>> float(later.time_s[0]), float(later.time_s[-1])
+    (120.0, 130.0)
     """
     if method != "auto" and method not in METHODS:
         raise DispatchError(
             f"unknown method {method!r}; use auto or one of {', '.join(METHODS)}", field="method"
         )
+    if events is not None:
+        overrides["events"] = events
+    if profile is not None:
+        overrides["profile"] = profile
     if not isinstance(scenario, Scenario) or overrides:
         scenario = load_scenario(scenario, **overrides)
+    warm = _warm_start(initial)
+    if warm is not None and gains is None:
+        gains = warm.gains
+    if scenario.varies or warm is not None:
+        return _simulate_segments(
+            scenario, warm, horizon_s=horizon_s, samples=samples, estimator=estimator,
+            gains=gains, method=method, rtol=rtol, atol=atol, max_step_s=max_step_s,
+            stop_early=stop_early, tolerance=tolerance, plant=plant, progress=progress,
+        )  # fmt: skip
     choice_report: StabilityReport | None = None
     if gains is None and scenario.controller is None:
         choice = choose_gains(scenario)
@@ -222,9 +270,7 @@ def simulate(
     if horizon is None:
         horizon = report.suggested_horizon_s(tolerance=tolerance)
     n_samples = samples if samples is not None else scenario.simulation.samples or 1001
-    for name, value in (("horizon_s", horizon), ("samples", n_samples)):
-        if not np.isfinite(value) or value <= 0 or (name == "samples" and value < 2):
-            raise DispatchError(f"{value!r} is not a valid {name}", field=f"simulation.{name}")
+    _check_run(horizon, n_samples)
     t_eval = np.linspace(0.0, float(horizon), int(n_samples))
     mu_star = np.atleast_1d(reference.multiplier)
     chosen = choose_method(loop) if method == "auto" else method
@@ -254,3 +300,173 @@ def simulate(
         solver=stats,
         tolerance=tolerance,
     )
+
+
+def _check_run(horizon: float, n_samples: int) -> None:
+    for name, value in (("horizon_s", horizon), ("samples", n_samples)):
+        if not np.isfinite(value) or value <= 0 or (name == "samples" and value < 2):
+            raise DispatchError(f"{value!r} is not a valid {name}", field=f"simulation.{name}")
+
+
+def _warm_start(initial: Any) -> WarmStart | None:
+    """The warm start of ``initial``: a result, a warm start or its dict (None: none)."""
+    if initial is None or isinstance(initial, WarmStart):
+        return initial
+    if isinstance(initial, SimulationResult):
+        return initial.final_state
+    if isinstance(initial, dict):
+        try:
+            return WarmStart.from_dict(initial)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ScenarioError(f"not the final state of a run: {exc}", field="initial") from None
+    raise ScenarioError(
+        f"initial must be an earlier result or its final state, not {type(initial).__name__}",
+        field="initial",
+    )
+
+
+def _segment_loops(
+    scenario: Scenario, segments: tuple[Segment, ...], gains: Gains, plant: str
+) -> tuple[list[ClosedLoop], list[EquilibriumResult]]:
+    """Each segment's closed loop and reference equilibrium (equal conditions share both)."""
+    market = scenario.market_model()
+    agents = scenario.agents()
+    laplacian = scenario.digraph().laplacian
+    made: dict[bytes, tuple[ClosedLoop, EquilibriumResult]] = {}
+    loops, eqs = [], []
+    for seg in segments:
+        key = np.concatenate([seg.demand_mw, seg.p_min, seg.p_max]).tobytes()
+        if key not in made:
+            game = dispatch_game(market, seg.p_min, seg.p_max, seg.demand_mw)
+            channels = agent_channels(agents, seg.demand_mw, plant)
+            loop = closed_loop(game, channels, laplacian, gains)
+            made[key] = (loop, equilibrium_of_game(game))
+        loops.append(made[key][0])
+        eqs.append(made[key][1])
+    return loops, eqs
+
+
+def _simulate_segments(
+    scenario: Scenario, warm: WarmStart | None, *, horizon_s: float | None, samples: int | None,
+    estimator: str | None, gains: Gains | dict[str, Any] | None, method: str,
+    rtol: float | None, atol: float | None, max_step_s: float | None, stop_early: bool,
+    tolerance: float, plant: str, progress: Callable[[float, float], None] | None,
+) -> SimulationResult:  # fmt: skip
+    """A run whose demand and limits move (events, a profile) or that continues another."""
+    gains_used, source = resolve_gains(scenario, gains)
+    if warm is not None and gains is not None and not isinstance(gains, Gains):
+        source = "initial" if gains == warm.gains else source
+    if estimator is not None and estimator != gains_used.estimator:
+        gains_used = Gains(
+            gains_used.order, gains_used.k, gains_used.consensus_gain, gains_used.epsilon, estimator
+        )
+    t0 = 0.0 if warm is None else warm.time_s
+    if warm is not None and tuple(warm.names) != tuple(scenario.names):
+        raise ScenarioError(
+            f"the earlier run has units {', '.join(warm.names)}; this scenario "
+            f"{', '.join(scenario.names)}",
+            field="initial",
+        )
+    if scenario.kind != "dispatch":
+        return _continue_formation(scenario, warm, gains_used, source, horizon_s, samples,
+                                   method, rtol, atol, max_step_s, tolerance, progress, plant)  # fmt: skip
+    assert scenario.generators is not None
+    table = Conditions.of_table(scenario.generators)
+    base = warm.conditions if (warm is not None and warm.conditions is not None) else table
+    horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
+    # Without a horizon the run lasts until the last change plus the time to settle.
+    changes = [ev.time_s for ev in scenario.events]
+    if scenario.profile is not None:
+        changes += [float(t) for t in scenario.profile.time_s if t >= t0]
+    first = schedule(scenario.names, base, scenario.events, scenario.profile, t0,
+                     None if horizon is None else t0 + float(horizon), table.demand_mw)  # fmt: skip
+    loops, eqs = _segment_loops(scenario, first, gains_used, plant)
+    last_loop, last_eq = loops[-1], eqs[-1]
+    report: StabilityReport = DeferredStabilityReport(
+        lambda: stability_report_for_loop(last_loop, last_eq)
+    )
+    if horizon is None:
+        settle = report.suggested_horizon_s(tolerance=tolerance)
+        horizon = max([c - t0 for c in changes if c >= t0] + [0.0]) + settle
+        first = schedule(scenario.names, base, scenario.events, scenario.profile, t0,
+                         t0 + float(horizon), table.demand_mw)  # fmt: skip
+        loops, eqs = _segment_loops(scenario, first, gains_used, plant)
+    n_samples = samples if samples is not None else scenario.simulation.samples or 1001
+    _check_run(horizon, n_samples)
+    segments = first
+    if warm is not None and warm.state.size != loops[0].layout.size:
+        raise ScenarioError(
+            f"the earlier run's state has {warm.state.size} entries, this closed loop "
+            f"{loops[0].layout.size} (other plants or gains)",
+            field="initial",
+        )
+    t_end = t0 + float(horizon)
+    t_eval = np.linspace(t0, t_end, int(n_samples))
+    x0 = loops[0].initial_state() if warm is None else warm.state
+    chosen = choose_method(loops[0]) if method == "auto" else method
+    mu_last = np.atleast_1d(eqs[-1].multiplier)
+    started = time.perf_counter()
+    run = integrate_segments(
+        loops,
+        np.array([seg.start_s for seg in segments]),
+        x0,
+        t_eval,
+        chosen,
+        rtol=rtol,
+        atol=atol,
+        max_step_s=max_step_s,
+        x_ref=typical_state(loops[-1], eqs[-1].y, mu_last) if chosen == "explicit" else None,
+        stop=convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance) if stop_early else None,
+        progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))),
+    )
+    stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loops[0].layout.size}
+    reached = run.time_s[-1] if run.time_s.size else t0
+    kept = tuple(seg for seg in segments if seg.start_s <= reached)
+    return SimulationResult(
+        scenario=scenario,
+        loop=loops[len(kept) - 1],
+        time_s=run.time_s,
+        states=run.states,
+        equilibrium=eqs[len(kept) - 1],
+        gains=gains_used,
+        gains_source=source,
+        stability=DeferredStabilityReport(
+            lambda: stability_report_for_loop(loops[len(kept) - 1], eqs[len(kept) - 1])
+        ),
+        solver=stats,
+        tolerance=tolerance,
+        segments=kept,
+        segment_equilibria=tuple(eqs[: len(kept)]),
+    )
+
+
+def _continue_formation(
+    scenario: Scenario, warm: WarmStart | None, gains: Gains, source: str,
+    horizon_s: float | None, samples: int | None, method: str, rtol: float | None,
+    atol: float | None, max_step_s: float | None, tolerance: float,
+    progress: Callable[[float, float], None] | None, plant: str,
+) -> SimulationResult:  # fmt: skip
+    """A formation run continued from an earlier one (formations have no events)."""
+    assert warm is not None
+    loop = build_closed_loop(scenario, gains, plant)
+    reference = equilibrium_of_game(loop.game)
+    report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
+    horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
+    if horizon is None:
+        horizon = report.suggested_horizon_s(tolerance=tolerance)
+    n_samples = samples if samples is not None else scenario.simulation.samples or 1001
+    _check_run(horizon, n_samples)
+    if warm.state.size != loop.layout.size:
+        raise ScenarioError(
+            f"the earlier run's state has {warm.state.size} entries, this closed loop "
+            f"{loop.layout.size}", field="initial",
+        )  # fmt: skip
+    t0 = warm.time_s
+    t_eval = np.linspace(t0, t0 + float(horizon), int(n_samples))
+    chosen = choose_method(loop) if method == "auto" else method
+    started = time.perf_counter()
+    run = integrate(loop, warm.state, t_eval, chosen, rtol=rtol, atol=atol, max_step_s=max_step_s,
+                    progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))))  # fmt: skip
+    stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loop.layout.size}
+    return SimulationResult(scenario, loop, run.time_s, run.states, reference, gains, source,
+                            report, stats, tolerance)  # fmt: skip

@@ -42,12 +42,12 @@ import numpy as np
 from dispatch.control.rule import ClosedLoop
 from dispatch.errors import DispatchError
 from dispatch.integrate.base import Integration
-from dispatch.integrate.exact import integrate_exact
+from dispatch.integrate.exact import integrate_exact, integrate_exact_segments
 from dispatch.integrate.explicit import integrate_explicit
 from dispatch.integrate.ode import integrate_ode
 from dispatch.options import EXACT_MAX_STATES
 
-__all__ = ["EXACT_MAX_STATES", "METHODS", "choose_method", "integrate"]
+__all__ = ["EXACT_MAX_STATES", "METHODS", "choose_method", "integrate", "integrate_segments"]
 
 METHODS: dict[str, Callable[..., Integration]] = {
     "exact": integrate_exact,
@@ -118,3 +118,90 @@ def integrate(
     if chosen in AFFINE_ONLY and not loop.game.affine:
         raise DispatchError(f"the {chosen} method needs an affine game", field="method")
     return METHODS[chosen](loop, x0, t_eval, **options)
+
+
+def integrate_segments(
+    loops: list[ClosedLoop],
+    starts: np.ndarray,
+    x0: np.ndarray,
+    t_eval: np.ndarray,
+    method: str = "auto",
+    **options: Any,
+) -> Integration:
+    """Integrate a run whose demand and limits change: one closed loop per segment.
+
+    The state carries over from one segment to the next. ``"exact"`` keeps one
+    stepper and switches its affine term and boxes at each segment start,
+    reusing every propagator (:meth:`~dispatch.integrate.exact.PiecewiseAffineStepper.bind`);
+    the other methods start anew in each segment from the state reached (the
+    right-hand side jumps there).
+
+    Parameters
+    ----------
+    loops : list of ClosedLoop
+        One per segment, equal but for demand and limits.
+    starts : numpy.ndarray
+        Segment start times; ``starts[0] = t_eval[0]``, the others inside the run.
+    x0 : numpy.ndarray
+        State at ``t_eval[0]``.
+    t_eval : numpy.ndarray
+        Output times, increasing.
+    method : str
+        As for :func:`integrate`.
+    **options
+        As for :func:`integrate`; ``stop`` applies in the last segment only.
+
+    Returns
+    -------
+    Integration
+
+    Examples
+    --------
+    >>> import numpy as np, dispatch
+    >>> from dispatch.simulate import build_closed_loop
+    >>> s = dispatch.load_scenario()
+    >>> a = build_closed_loop(s)
+    >>> b = build_closed_loop(s.replace(generators=s.generators.assign(d=s.generators.d - 1)))
+    >>> run = integrate_segments([a, b], np.array([0.0, 0.5]), a.initial_state(), np.linspace(0, 1, 3))
+    >>> run.stats["segments"], run.states.shape
+    (2, (3, 48))
+    """
+    chosen = choose_method(loops[0]) if method == "auto" else method
+    if chosen not in METHODS:
+        raise DispatchError(
+            f"unknown method {method!r}; use auto or one of {', '.join(METHODS)}", field="method"
+        )
+    if chosen in AFFINE_ONLY and not loops[0].game.affine:
+        raise DispatchError(f"the {chosen} method needs an affine game", field="method")
+    if chosen == "exact":
+        return integrate_exact_segments(loops, starts, x0, t_eval, **options)
+    stop = options.pop("stop", None)
+    bounds = [*np.asarray(starts, dtype=float)[1:], float(t_eval[-1])]
+    times: list[np.ndarray] = [t_eval[:1]]
+    states: list[np.ndarray] = [np.asarray(x0, dtype=float)[None, :]]
+    x = np.asarray(x0, dtype=float)
+    stats: dict[str, Any] = {"method": chosen, "segments": len(loops)}
+    done = 0
+    for k, loop in enumerate(loops):
+        a, b = float(starts[k]), bounds[k]
+        last = k == len(loops) - 1
+        top = t_eval.size - 1 if last else int(np.searchsorted(t_eval, b, side="right")) - 1
+        inner = t_eval[done + 1 : top + 1]
+        grid = np.concatenate([[a], inner, [] if (last or (inner.size and inner[-1] == b)) else [b]])
+        if grid.size < 2:
+            continue
+        run = METHODS[chosen](loop, x, grid, **options, stop=stop if last else None)
+        for key, value in run.stats.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and key in stats:
+                stats[key] += value
+            else:
+                stats.setdefault(key, value)
+        reached = run.time_s.size
+        keep = min(reached - 1, inner.size)
+        times.append(run.time_s[1 : 1 + keep])
+        states.append(run.states[1 : 1 + keep])
+        done += keep
+        if "diverged" in run.stats or reached < grid.size:
+            break
+        x = run.states[-1]
+    return Integration(np.concatenate(times), np.concatenate(states), stats)

@@ -16,7 +16,7 @@ from scipy import optimize
 
 from dispatch.control.rule import ClosedLoop
 from dispatch.integrate.base import Diverged, Integration, Progress, Stop
-from dispatch.options import BLOW_UP
+from dispatch.options import BLOW_UP, EVENT_STEP_S
 
 # Check intervals are at most THETA / ρ long, ρ ≥ the spectral radius of M_S: every
 # mode of the flow turns by at most THETA radians between two nodes.
@@ -26,18 +26,32 @@ REFINE = 4  # a suspect interval is split into this many for a closer look
 MAX_DEPTH = 4  # ... this many times (the error term shrinks by REFINE**4 each time)
 FOURTH_SAFETY = 4.0  # margin on the sampled bound of |d⁴ξ_1/dt⁴| inside an interval
 _STACK_BYTES = 256 * 2**20  # cached propagators kept at most, per closed loop
-_PROPAGATORS: dict[bytes, tuple[dict, OrderedDict, list[int]]] = {}
+_REGIMES_MAX = 512  # (active set, affine term) pairs kept, per closed loop
+_PROPAGATORS: dict[bytes, tuple[OrderedDict, OrderedDict, list[int], dict]] = {}
 _PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
 _CACHE_LOCK = threading.Lock()  # runs in threads (Dask, the HTTP service) share the cache
+_CHUNK = 4096  # steps of a segment stepped per call (run_segments), bounding its memory
 
 
 def _loop_key(split: Any, max_step_s: float) -> bytes:
-    """A digest of the assembled closed loop: equal digests, equal propagators."""
+    """A digest of the closed loop's linear part (``A0``, ``G``, ``C1``) and check spacing.
+
+    Loops that differ only in their affine term and boxes (``c0``, ``lo``, ``hi``:
+    demand and limits, which events change) share it, and with it the cache
+    of active sets and propagators; :func:`_terms_key` tells those apart.
+    """
     h = hashlib.blake2b(digest_size=20)
     for M in (split.A0, split.G, split.C1):
         for part in (M.data, M.indices, M.indptr, np.asarray(M.shape)):
             h.update(np.ascontiguousarray(part).tobytes())
-    for v in (split.c0, split.lo, split.hi, np.array([max_step_s])):
+    h.update(np.array([max_step_s], dtype=float).tobytes())
+    return h.digest()
+
+
+def _terms_key(split: Any) -> bytes:
+    """A digest of the affine term and the boxes: with the active set, it fixes ``b_S``."""
+    h = hashlib.blake2b(digest_size=16)
+    for v in (split.c0, split.lo, split.hi):
         h.update(np.ascontiguousarray(v, dtype=float).tobytes())
     return h.digest()
 
@@ -79,7 +93,7 @@ def _spectral_bound(B: np.ndarray) -> float:
 class _Regime:
     """One active set: its augmented matrix, check rows and watched bounds."""
 
-    key: bytes
+    key: bytes  # active set and affine term
     act: np.ndarray
     aug: np.ndarray  # [[M_S, b_S], [0, 0]]
     rows: np.ndarray  # (3C, n+1): ξ_1, dξ_1/dt and d⁴ξ_1/dt⁴ of the augmented state
@@ -90,6 +104,7 @@ class _Regime:
     sign: np.ndarray  # (2, C): the watched functions are sign·(ξ_1 − bound) ≥ 0
     bound: np.ndarray  # (2, C)
     tol: np.ndarray  # (2, C)
+    act_key: bytes = b""  # the active set alone
 
 
 @dataclass(eq=False)
@@ -144,9 +159,6 @@ class PiecewiseAffineStepper:
         self._A0 = split.A0.toarray()
         self._G = split.G.toarray()
         self._C1 = split.C1.toarray()
-        self._c0 = split.c0
-        self._lo = split.lo
-        self._hi = split.hi
         self._n = self._A0.shape[0]
         lay = loop.layout
         self._C = loop.channels.C
@@ -155,21 +167,27 @@ class PiecewiseAffineStepper:
         # Active sets and propagators are shared by every stepper of the same closed
         # loop (same assembled system and check spacing), within and across runs.
         key = _loop_key(split, self.max_step_s)
+        self._structure = key
         with _CACHE_LOCK:
             shared = _PROPAGATORS.pop(key, None)
             if shared is None:
-                shared = ({}, OrderedDict(), [0])
+                shared = (OrderedDict(), OrderedDict(), [0], {})
             _PROPAGATORS[key] = shared
             while len(_PROPAGATORS) > _PROPAGATORS_MAX:
                 _PROPAGATORS.pop(next(iter(_PROPAGATORS)))
-        self._systems: dict[bytes, _Regime] = shared[0]
-        self._stacks: OrderedDict[tuple[bytes, float, int], _Stack] = shared[1]
+        self._systems: OrderedDict[bytes, _Regime] = shared[0]
+        self._stacks: OrderedDict[tuple[bytes, float, int], Any] = shared[1]
         self._stack_size = shared[2]  # bytes held, in a list shared with the cache
+        # Per active set: ρ (it does not depend on the affine term), and per step the
+        # affine term its propagator was first built for (see _stack).
+        self._per_set: dict[Any, Any] = shared[3]
+        self._bind_terms(loop)
         self._nudge = 1e-12
         self.n_switches = 0
         self.n_expm = 0
         self.n_refined = 0
         self.n_reused = 0
+        self.n_reused_terms = 0  # stacks derived for a new affine term without an exponential
         self._seen: set[bytes] = set()  # active sets this stepper met
         self._used: set[tuple[bytes, float, int]] = set()  # propagators it used
 
@@ -207,9 +225,10 @@ class PiecewiseAffineStepper:
         return act
 
     def _regime(self, act: np.ndarray) -> _Regime:
-        key = act.tobytes()
+        act_key = act.tobytes()
+        key = act_key + self._bkey
         reg = self._systems.get(key)
-        self._seen.add(key)
+        self._seen.add(act_key)
         if reg is not None:
             return reg
         n, C = self._n, self._nch
@@ -223,7 +242,10 @@ class PiecewiseAffineStepper:
         r1 = r0 @ aug
         r4 = r1 @ aug @ aug @ aug
         balanced, (scale, _) = scipy.linalg.matrix_balance(aug, permute=False, separate=True)
-        rho = _spectral_bound(balanced[:n, :n])
+        rho = self._per_set.get(act_key)
+        if rho is None:  # of M_S alone, so that every affine term gets the same steps
+            rho = _spectral_bound(scipy.linalg.matrix_balance(aug[:n, :n], permute=False)[0])
+            self._per_set[act_key] = rho
         # Free channels watch both bounds; a clipped one the bound it sits beyond.
         sign = np.empty((2, C))
         bnd = np.empty((2, C))
@@ -243,8 +265,12 @@ class PiecewiseAffineStepper:
             sign=sign,
             bound=bnd,
             tol=1e-12 * np.maximum(1.0, np.abs(bnd)),
+            act_key=act_key,
         )
-        self._systems[key] = reg
+        with _CACHE_LOCK:
+            self._systems[key] = reg
+            while len(self._systems) > _REGIMES_MAX:
+                self._systems.popitem(last=False)
         return reg
 
     # -- propagators ------------------------------------------------------------------
@@ -272,17 +298,19 @@ class PiecewiseAffineStepper:
                     self.n_reused += 1
                 return st
             self._used.add(key)
-        delta = length / m
-        E = _expm(reg.balanced * delta, reg.scale)
-        E[-1] = 0.0
-        E[-1, -1] = 1.0  # the augmented coordinate stays exactly 1
-        self.n_expm += 1
-        blocks = [np.linalg.matrix_power(E, m)]
-        rows = reg.rows
-        for _ in range(m):
-            rows = rows @ E
-            blocks.append(rows)
-        st = _Stack(length=float(length), m=m, delta=delta, P=np.vstack(blocks), E=E)
+        st = self._stack_for_terms(reg, float(length), m) if cache else None
+        if st is None:
+            delta = length / m
+            E = _expm(reg.balanced * delta, reg.scale)
+            E[-1] = 0.0
+            E[-1, -1] = 1.0  # the augmented coordinate stays exactly 1
+            self.n_expm += 1
+            blocks = [np.linalg.matrix_power(E, m)]
+            rows = reg.rows
+            for _ in range(m):
+                rows = rows @ E
+                blocks.append(rows)
+            st = _Stack(length=float(length), m=m, delta=delta, P=np.vstack(blocks), E=E)
         if cache:
             with _CACHE_LOCK:
                 if key not in self._stacks:
@@ -292,6 +320,97 @@ class PiecewiseAffineStepper:
                     _, old = self._stacks.popitem(last=False)
                     self._stack_size[0] -= old.P.nbytes + old.E.nbytes
         return st
+
+    # -- events: a new affine term on the same linear part -----------------------------
+    def _bind_terms(self, loop: ClosedLoop) -> None:
+        split = loop.affine_split
+        self.loop = loop
+        self._c0 = split.c0
+        self._lo = split.lo
+        self._hi = split.hi
+        self._bkey = _terms_key(split)
+
+    def bind(self, loop: ClosedLoop) -> None:
+        """Continue with ``loop``: the same linear part, another affine term and boxes.
+
+        An event (a unit's demand, its limits) changes ``b_S`` (demand enters the
+        multiplier dynamics and the plants' disturbance; a limit, the clipped
+        outputs) but neither ``M_S`` nor the active sets: every propagator
+        already computed for an active set and step serves the new term at the
+        cost of one matrix-vector product (:meth:`_stack_for_terms`).
+
+        Raises
+        ------
+        ValueError
+            ``loop`` differs in more than its affine term and boxes.
+        """
+        if _loop_key(loop.affine_split, self.max_step_s) != self._structure:
+            raise ValueError("the closed loop differs in more than its demand and limits")
+        self._bind_terms(loop)
+
+    def _stack_for_terms(self, reg: _Regime, length: float, m: int) -> _Stack | None:
+        """The stack for ``reg``'s affine term from one that holds every term, or None.
+
+        The first affine term met for an active set and step gets its own stack
+        (None here: the caller builds it as usual). From the second on, the step
+        is propagated once for the augmented state ``[x; b]``,
+        ``d/dt [x; b] = [[M_S, I], [0, 0]] [x; b]``, stacked with the check rows
+        like any other; a term's stack is then its ``x`` columns and its ``b``
+        columns times ``b``, with no further matrix exponential.
+        """
+        first_key = (reg.act_key, length, m)
+        with _CACHE_LOCK:
+            first = self._per_set.setdefault(first_key, self._bkey)
+            if first == self._bkey:
+                return None
+            pkey = (b"[x;b]" + reg.act_key, length, m)
+            par = self._stacks.get(pkey)
+            if par is not None:
+                self._stacks.move_to_end(pkey)
+        if par is None:
+            par = self._stack_all_terms(reg, length, m)
+            with _CACHE_LOCK:
+                if pkey not in self._stacks:
+                    self._stack_size[0] += par.P.nbytes + par.E.nbytes
+                self._stacks[pkey] = par
+        n = self._n
+        b = reg.aug[:n, n]
+        P = np.empty((par.P.shape[0] + 1, n + 1))
+        P[:n, :n] = par.P[:n, :n]
+        P[:n, n] = par.P[:n, n:] @ b
+        P[n, :n] = 0.0
+        P[n, n] = 1.0
+        P[n + 1 :, :n] = par.P[n:, :n]
+        P[n + 1 :, n] = par.P[n:, n:] @ b
+        E = np.zeros((n + 1, n + 1))
+        E[:n, :n] = par.E[:n, :n]
+        E[:n, n] = par.E[:n, n:] @ b
+        E[n, n] = 1.0
+        self.n_reused_terms += 1
+        return _Stack(length=length, m=m, delta=length / m, P=P, E=E)
+
+    def _stack_all_terms(self, reg: _Regime, length: float, m: int) -> _Stack:
+        """The stacked propagator of ``[x; b]`` (rows: ``n + 3·C·m``, columns ``2n``)."""
+        n, C = self._n, self._nch
+        aug = np.zeros((2 * n, 2 * n))
+        aug[:n, :n] = reg.aug[:n, :n]
+        aug[:n, n:] = np.eye(n)
+        balanced, (scale, _) = scipy.linalg.matrix_balance(aug, permute=False, separate=True)
+        delta = length / m
+        E = _expm(balanced * delta, scale)
+        E[n:] = 0.0
+        E[n:, n:] = np.eye(n)  # b stays exactly constant
+        self.n_expm += 1
+        r0 = np.zeros((C, 2 * n))
+        r0[:, :n] = self._C1
+        r1 = r0 @ aug
+        r4 = r1 @ aug @ aug @ aug
+        rows = np.vstack([r0, r1, r4])
+        blocks = [np.linalg.matrix_power(E, m)[:n]]
+        for _ in range(m):
+            rows = rows @ E
+            blocks.append(rows)
+        return _Stack(length=length, m=m, delta=delta, P=np.vstack(blocks), E=E)
 
     # -- checks -----------------------------------------------------------------------
     @staticmethod
@@ -498,8 +617,12 @@ class PiecewiseAffineStepper:
         self, x0: np.ndarray, t_eval: np.ndarray, limit: float,
         stop: Callable[[np.ndarray, np.ndarray], int | None] | None = None,
         progress: Callable[[float], None] | None = None,
+        steps: np.ndarray | None = None,
     ) -> tuple[int, np.ndarray, str | None]:  # fmt: skip
-        """States at ``t_eval`` from ``x0``: ``(samples done, states, divergence message)``."""
+        """States at ``t_eval`` from ``x0``: ``(samples done, states, divergence message)``.
+
+        ``steps``: the step lengths to take (default: the spacings of ``t_eval``).
+        """
         n = self._n
         n1 = n + 1
         T = t_eval.size
@@ -508,8 +631,8 @@ class PiecewiseAffineStepper:
         xa = np.empty(n1)
         xa[:n] = x0
         xa[n] = 1.0
-        dts = np.diff(t_eval)
-        if T > 1 and np.allclose(dts, dts[0], rtol=1e-9, atol=0.0):
+        dts = np.diff(t_eval) if steps is None else np.array(steps, dtype=float)
+        if steps is None and T > 1 and np.allclose(dts, dts[0], rtol=1e-9, atol=0.0):
             # An even grid: one step length for all (linspace's spacings differ in the
             # last bits), so that every active set needs one propagator.
             dts[:] = (t_eval[-1] - t_eval[0]) / (T - 1)
@@ -576,6 +699,130 @@ class PiecewiseAffineStepper:
                 block = min(2 * block, 1024)
         return T, states, None
 
+    def run_segments(
+        self, x0: np.ndarray, t_eval: np.ndarray, loops: list[ClosedLoop], starts: np.ndarray,
+        limit: float, stop: Callable[[np.ndarray, np.ndarray], int | None] | None = None,
+        progress: Callable[[float], None] | None = None, step_s: float = EVENT_STEP_S,
+    ) -> tuple[int, np.ndarray, str | None]:  # fmt: skip
+        """States at ``t_eval`` from ``x0``, the loop switching to ``loops[k]`` at ``starts[k]``.
+
+        An event is a switch of the affine term and the boxes (:meth:`bind`): the
+        state carries over, the propagators of every active set are reused.
+        Between two output samples or event times the flow advances in equal
+        steps of at most ``step_s``, so that a projection switch (which the
+        careful path locates) costs one such step rather than a whole output
+        interval: after an event the units cross their limits often.
+
+        Parameters
+        ----------
+        x0 : numpy.ndarray
+            State at ``t_eval[0]``.
+        t_eval : numpy.ndarray
+            Output times, increasing.
+        loops : list of ClosedLoop
+            One per segment, equal but for their demand and limits; ``loops[0]``
+            is the stepper's own.
+        starts : numpy.ndarray
+            Segment start times, ``starts[0] = t_eval[0]``, increasing, before ``t_eval[-1]``.
+        limit : float
+            A state beyond this in magnitude has diverged.
+        stop : callable, optional
+            The convergence test, applied in the last segment only.
+        progress : callable, optional
+            Called with each output time reached.
+        step_s : float
+            Longest step between two switch checks of the stepping grid.
+
+        Returns
+        -------
+        (samples done, states, divergence message or None)
+        """
+        n, T = self._n, t_eval.size
+        self._step_s = float(step_s)
+        states = np.empty((T, n))
+        states[0] = x0
+        spacing = np.diff(t_eval)
+        if T > 1 and np.allclose(spacing, spacing[0], rtol=1e-9, atol=0.0):
+            spacing[:] = (t_eval[-1] - t_eval[0]) / (T - 1)  # one step length, as in run()
+        x = np.asarray(x0, dtype=float).copy()
+        done = 0  # the last output sample filled
+        ends = [*starts[1:], t_eval[-1]]
+        for k, loop in enumerate(loops):
+            if k:
+                self.bind(loop)
+            a, b = float(starts[k]), float(ends[k])
+            last = k == len(loops) - 1
+            tol = 1e-12 * max(1.0, abs(b))
+            top = T - 1 if last else int(np.searchsorted(t_eval, b + tol, side="right")) - 1
+            lengths: list[float] = []
+            outputs: list[int] = []  # output sample at each knot, or -1
+            at_sample = abs(a - t_eval[done]) <= 1e-12 * max(1.0, abs(a))
+            prev = a
+            for j in range(done + 1, top + 1):
+                lengths.append(float(spacing[j - 1]) if at_sample else float(t_eval[j] - prev))
+                outputs.append(j)
+                prev, at_sample = float(t_eval[j]), True
+            if not last and (top <= done or abs(t_eval[top] - b) > tol):
+                lengths.append(b - prev)
+                outputs.append(-1)
+            result = self._knots(x, a, lengths, outputs, states, limit, stop if last else None,
+                                 t_eval, progress)  # fmt: skip
+            x, n_out, stopped, diverged = result
+            done = max(done, n_out)
+            if stopped is not None:
+                return stopped + 1, states, None
+            if diverged is not None:
+                return done + 1, states, diverged
+        return T, states, None
+
+    def _knots(
+        self, x: np.ndarray, t: float, lengths: list[float], outputs: list[int],
+        states: np.ndarray, limit: float,
+        stop: Callable[[np.ndarray, np.ndarray], int | None] | None,
+        t_eval: np.ndarray, progress: Callable[[float], None] | None,
+    ) -> tuple[np.ndarray, int, int | None, str | None]:  # fmt: skip
+        """Advance ``x`` through knot intervals of ``lengths``, filling the output samples.
+
+        Returns the final state, the last output sample filled, the converged
+        sample (if ``stop`` fired) and a divergence message (or None).
+        """
+        n_out = 0
+        pos = 0
+        while pos < len(lengths):
+            # At most _CHUNK steps per call, so that long segments need little memory.
+            steps: list[float] = []
+            ends: list[int] = []
+            end = pos
+            while end < len(lengths) and (not steps or len(steps) < _CHUNK):
+                L = lengths[end]
+                q = max(1, math.ceil(L / self._step_s - 1e-9))
+                steps.extend([L / q] * q)
+                ends.append(len(steps))
+                end += 1
+            times = t + np.concatenate([[0.0], np.cumsum(steps)])
+            k_done, sub, diverged = self.run(x, times, limit, steps=np.array(steps))
+            picked = [(outputs[pos + i], e) for i, e in enumerate(ends) if e < k_done and outputs[pos + i] >= 0]
+            if picked:
+                rows = np.array([o for o, _ in picked])
+                states[rows] = sub[[e for _, e in picked]]
+                if stop is not None:
+                    hit = stop(t_eval[rows], states[rows])
+                    if hit is not None:
+                        if progress is not None:
+                            for r in rows[: hit + 1]:
+                                progress(float(t_eval[r]))
+                        return x, int(rows[hit]), int(rows[hit]), None
+                if progress is not None:
+                    for r in rows:
+                        progress(float(t_eval[r]))
+                n_out = int(rows[-1])
+            if diverged is not None:
+                return x, n_out, None, diverged
+            x = sub[-1].copy()
+            t = float(times[-1])
+            pos = end
+        return x, n_out, None, None
+
     @staticmethod
     def _report(
         t_eval: np.ndarray, states: np.ndarray, start: int, stop_at: int,
@@ -633,6 +880,55 @@ def integrate_exact(
         "switches": stepper.n_switches,
         "matrix_exponentials": stepper.n_expm + stepper.n_reused,
         "reused_propagators": stepper.n_reused,
+        "active_sets": len(stepper._seen),
+        "refined_intervals": stepper.n_refined,
+    }
+    if diverged is not None:
+        stats["diverged"] = diverged
+    return Integration(t_eval[:n_done], states[:n_done], stats)
+
+
+def integrate_exact_segments(
+    loops: list[ClosedLoop],
+    starts: np.ndarray,
+    x0: np.ndarray,
+    t_eval: np.ndarray,
+    *,
+    max_step_s: float | None = 0.05,
+    stop: Stop | None = None,
+    progress: Progress | None = None,
+    **_: Any,
+) -> Integration:
+    """Step a run with events exactly: one stepper, its loop switched at each segment.
+
+    Parameters
+    ----------
+    loops : list of ClosedLoop
+        One per segment (equal but for demand and limits).
+    starts : numpy.ndarray
+        Segment start times (``starts[0] = t_eval[0]``).
+    x0, t_eval, max_step_s, stop, progress
+        As for :func:`integrate_exact`; ``stop`` applies in the last segment.
+
+    Returns
+    -------
+    Integration
+        ``stats`` adds ``segments`` and ``term_stacks`` (propagators derived for a
+        new affine term without a matrix exponential).
+    """
+    stepper = PiecewiseAffineStepper(loops[0], max_step_s)
+    limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
+    n_done, states, diverged = stepper.run_segments(
+        np.asarray(x0, dtype=float), t_eval, loops, np.asarray(starts, dtype=float), limit,
+        stop, progress,
+    )  # fmt: skip
+    stats: dict[str, Any] = {
+        "method": "exact",
+        "segments": len(loops),
+        "switches": stepper.n_switches,
+        "matrix_exponentials": stepper.n_expm + stepper.n_reused,
+        "reused_propagators": stepper.n_reused,
+        "term_stacks": stepper.n_reused_terms,
         "active_sets": len(stepper._seen),
         "refined_intervals": stepper.n_refined,
     }

@@ -1,0 +1,563 @@
+"""Time-varying operation: events, demand profiles and the segments of a run.
+
+Demand moves, and units trip. A scenario (or a call of :func:`dispatch.simulate`)
+may carry
+
+- **events**: at ``time_s``, a unit's local demand (``demand_mw``) or its limits
+  (``p_min``, ``p_max``: a derate; ``p_min = p_max = 0`` is a forced outage, the
+  unit staying in the communication graph, so that it keeps relaying the
+  multiplier and the aggregate estimate);
+- a **demand profile** (:class:`Profile`): piecewise-constant local demands, a
+  table with ``time_s`` and one column per unit (MW), or a system total with
+  per-unit shares.
+
+:func:`schedule` turns them into the **segments** of a run: intervals on which
+demand and limits are constant. Within a segment the closed loop is the
+scenario's with that segment's demand and boxes; at a segment's start the
+state carries over unchanged (nothing is reset). Every segment has its own
+reference equilibrium, which the trajectory tracks.
+
+Checks, each with a named error (:class:`~dispatch.errors.EventError`, whose
+field gives the event's index: ``events[2].unit``): a unit the table does not
+have, events out of order, a time outside the run, limits that cross, and
+demand outside ``[Σ p_min, Σ p_max]`` after an event
+(:class:`~dispatch.errors.InfeasibleEventError`, giving the three totals).
+
+Examples
+--------
+>>> import dispatch
+>>> s = dispatch.load_scenario()
+>>> base = Conditions.of_table(s.generators)
+>>> events = [Event(30.0, "G5", demand_mw=20.0), Event(30.0, "G1", p_min=0.0, p_max=0.0)]
+>>> segs = schedule(s.names, base, events, None, 0.0, 60.0)
+>>> [(seg.start_s, seg.end_s, float(seg.p_max[0])) for seg in segs]
+[(0.0, 30.0, 30.0), (30.0, 60.0, 0.0)]
+>>> schedule(s.names, base, events[1:], None, 0.0, 60.0)
+Traceback (most recent call last):
+...
+dispatch.errors.InfeasibleEventError: generator 'G1', field 'events[0]': after events[0] at t = 30 s the demand is infeasible: Σ p_min = 140 MW, Σ d = 201 MW, Σ p_max = 192 MW
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import pandas as pd
+
+from dispatch.errors import EventError, InfeasibleEventError
+from dispatch.io.data import data_path
+from dispatch.schema import EVENT_QUANTITIES, EventSection, ProfileSection, validated
+
+__all__ = [
+    "Conditions",
+    "Event",
+    "Profile",
+    "Segment",
+    "check_events",
+    "read_events",
+    "read_profile",
+    "schedule",
+    "shipped_profile",
+    "table_with",
+]
+
+# A demand within this fraction of a bound counts as on it (a few ulps of the totals).
+_SLACK = 1e-12
+
+
+@dataclass(frozen=True)
+class Event:
+    """A change at ``time_s``: one unit's demand and/or limits (MW); None leaves a value.
+
+    Examples
+    --------
+    >>> Event.from_dict({"time_s": 10, "unit": "G1", "demand_mw": 35}).to_dict()
+    {'time_s': 10.0, 'unit': 'G1', 'demand_mw': 35.0}
+    """
+
+    time_s: float
+    unit: str
+    demand_mw: float | None = None
+    p_min: float | None = None
+    p_max: float | None = None
+
+    @classmethod
+    def from_section(cls, section: EventSection) -> Event:
+        """The event of a validated section."""
+        return cls(section.time_s, section.unit, section.demand_mw, section.p_min, section.p_max)
+
+    @classmethod
+    def from_dict(cls, body: Mapping[str, Any], index: int | None = None) -> Event:
+        """An event from its JSON form, checked by :class:`dispatch.schema.EventSection`."""
+        at: tuple[str | int, ...] = ("events",) if index is None else ("events", index)
+        return cls.from_section(validated(EventSection, body, at=at))
+
+    @property
+    def sets(self) -> tuple[str, ...]:
+        """The quantities the event sets."""
+        return tuple(k for k in EVENT_QUANTITIES if getattr(self, k) is not None)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"time_s": float(self.time_s), "unit": self.unit}
+        out.update({k: float(getattr(self, k)) for k in self.sets})
+        return out
+
+
+def read_events(events: Any) -> tuple[Event, ...]:
+    """Events from a list of dicts, :class:`Event` objects or sections, or a JSON file.
+
+    A bad entry raises :class:`~dispatch.errors.EventError` naming ``events[i]``.
+
+    Examples
+    --------
+    >>> read_events([{"time_s": 5, "unit": "G1", "p_max": 25}])[0].p_max
+    25.0
+    >>> read_events([{"time_s": 5, "unit": "G1"}])
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.EventError: field 'events[0]': an event sets one or more of demand_mw, p_min, p_max
+    """
+    if events is None:
+        return ()
+    if isinstance(events, (str, Path)):
+        path = Path(events)
+        try:
+            events = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise EventError(f"cannot read events from {str(path)!r}: {exc}", field="events") from None
+        if isinstance(events, Mapping) and "events" in events:
+            events = events["events"]
+    if isinstance(events, Mapping) or not isinstance(events, Iterable):
+        raise EventError("events must be a list of events", field="events")
+    out = []
+    for i, ev in enumerate(events):
+        if isinstance(ev, Event):
+            out.append(ev)
+        elif isinstance(ev, EventSection):
+            out.append(Event.from_section(ev))
+        else:
+            out.append(Event.from_dict(ev, i))
+    return tuple(out)
+
+
+# ------------------------------------------------------------------------- profiles
+@dataclass(frozen=True, eq=False)
+class Profile:
+    """Piecewise-constant local demands: row k holds from ``time_s[k]`` to the next row.
+
+    Attributes
+    ----------
+    time_s : numpy.ndarray, shape (K,)
+        Increasing start times (s).
+    demand_mw : pandas.DataFrame or None
+        Per-unit form: one column per unit (MW), K rows; units left out keep
+        their demand.
+    total_mw : numpy.ndarray or None
+        System form: the total demand at each time (MW), split by ``shares``.
+    shares : dict or None
+        Each unit's share of the total (normalised; None: the table's demand shares).
+
+    Examples
+    --------
+    >>> p = Profile.from_frame(pd.DataFrame({"time_s": [0, 300], "total_mw": [190, 201]}))
+    >>> p.per_unit(["a", "b"], np.array([10.0, 30.0])).tolist()
+    [[47.5, 142.5], [50.25, 150.75]]
+    """
+
+    time_s: np.ndarray
+    demand_mw: pd.DataFrame | None = None
+    total_mw: np.ndarray | None = None
+    shares: dict[str, float] | None = None
+
+    @classmethod
+    def from_section(cls, section: ProfileSection) -> Profile:
+        """The profile of a validated section."""
+        t = np.asarray(section.time_s, dtype=float)
+        if section.total_mw is not None:
+            return cls(t, None, np.asarray(section.total_mw, dtype=float), section.shares)
+        frame = pd.DataFrame({k: np.asarray(v, dtype=float) for k, v in (section.demand_mw or {}).items()})
+        return cls(t, frame)
+
+    @classmethod
+    def from_frame(cls, frame: pd.DataFrame, shares: Mapping[str, float] | None = None) -> Profile:
+        """A profile from a table: ``time_s`` and ``total_mw``, or ``time_s`` and unit columns."""
+        if "time_s" not in frame.columns:
+            raise EventError("a profile table needs a time_s column", field="profile.time_s")
+        body: dict[str, Any] = {"time_s": _floats(frame["time_s"], "profile.time_s")}
+        rest = [c for c in frame.columns if c != "time_s"]
+        if "total_mw" in rest:
+            if len(rest) > 1:
+                raise EventError(
+                    f"a profile gives total_mw or unit columns, not both (also: {', '.join(map(str, rest[1:]))})",
+                    field="profile",
+                )
+            body["total_mw"] = _floats(frame["total_mw"], "profile.total_mw")
+            if shares is not None:
+                body["shares"] = dict(shares)
+        else:
+            if not rest:
+                raise EventError("a profile table needs total_mw or unit columns", field="profile")
+            body["demand_mw"] = {str(c).strip(): _floats(frame[c], f"profile.demand_mw.{c}") for c in rest}
+        return cls.from_section(validated(ProfileSection, body, at=("profile",)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``"profile"`` section of a scenario body."""
+        out: dict[str, Any] = {"time_s": self.time_s.tolist()}
+        if self.total_mw is not None:
+            out["total_mw"] = self.total_mw.tolist()
+            if self.shares is not None:
+                out["shares"] = dict(self.shares)
+        else:
+            assert self.demand_mw is not None
+            out["demand_mw"] = {c: self.demand_mw[c].tolist() for c in self.demand_mw.columns}
+        return out
+
+    def check(self, names: Sequence[str]) -> None:
+        """Raise :class:`~dispatch.errors.EventError` for a unit the table does not have."""
+        known = set(names)
+        keys = list(self.demand_mw.columns) if self.demand_mw is not None else list(self.shares or {})
+        where = "demand_mw" if self.demand_mw is not None else "shares"
+        for name in keys:
+            if name not in known:
+                raise EventError(
+                    f"unknown unit {name!r}; units: {', '.join(names)}",
+                    field=f"profile.{where}.{name}", generator=name,
+                )  # fmt: skip
+
+    def per_unit(self, names: Sequence[str], table_demand_mw: np.ndarray) -> np.ndarray:
+        """Local demand per row and unit, shape (K, N); NaN where a unit keeps its demand."""
+        self.check(names)
+        K, N = self.time_s.size, len(names)
+        if self.total_mw is not None:
+            if self.shares is not None:
+                w = np.array([float(self.shares.get(n, 0.0)) for n in names])
+            else:
+                w = np.asarray(table_demand_mw, dtype=float).copy()
+                if not w.sum() > 0:
+                    raise EventError(
+                        "the table's demand sums to zero: give the profile's shares",
+                        field="profile.shares",
+                    )
+            w = w / w.sum()
+            return self.total_mw[:, None] * w[None, :]
+        assert self.demand_mw is not None
+        out = np.full((K, N), np.nan)
+        index = {n: j for j, n in enumerate(names)}
+        for c in self.demand_mw.columns:
+            out[:, index[c]] = self.demand_mw[c].to_numpy(float)
+        return out
+
+    def total(self, names: Sequence[str], table_demand_mw: np.ndarray) -> np.ndarray:
+        """System demand per row (MW), units left out of a per-unit profile at their table value."""
+        d = self.per_unit(names, table_demand_mw)
+        return np.where(np.isnan(d), np.asarray(table_demand_mw, float)[None, :], d).sum(axis=1)
+
+
+def _floats(column: Any, where: str) -> list[float]:
+    values = pd.to_numeric(pd.Series(column), errors="coerce")
+    bad = np.flatnonzero(~np.isfinite(values.to_numpy(float)))
+    if bad.size:
+        k = int(bad[0])
+        raise EventError(f"row {k} holds {pd.Series(column).iloc[k]!r}, not a finite number", field=f"{where}[{k}]")
+    return values.astype(float).tolist()
+
+
+def read_profile(
+    source: Any, base_dir: Path | None = None, shares: Mapping[str, float] | None = None
+) -> Profile:
+    """A demand profile from a CSV file or text, a DataFrame, a section or its dict.
+
+    A CSV table has ``time_s`` and either one column per unit (MW) or
+    ``total_mw`` (then ``shares`` splits it; default: the table's demand
+    shares); ``#`` starts a comment line. A relative path is taken from
+    ``base_dir`` (a scenario file's folder) when given.
+
+    Examples
+    --------
+    >>> read_profile(b"time_s,G1\\n0,30\\n60,28\\n").demand_mw["G1"].tolist()
+    [30.0, 28.0]
+    >>> read_profile(b"time_s,G1\\n60,30\\n0,28\\n")
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.EventError: field 'profile.time_s[1]': time_s[1] = 0 s does not follow time_s[0] = 60 s
+    """
+    if isinstance(source, Profile):
+        return source
+    if isinstance(source, ProfileSection):
+        return Profile.from_section(source)
+    if isinstance(source, Mapping):
+        return Profile.from_section(validated(ProfileSection, source, at=("profile",)))
+    if isinstance(source, pd.DataFrame):
+        return Profile.from_frame(source, shares)
+    if isinstance(source, (bytes, bytearray)):
+        return Profile.from_frame(_read_csv(io.BytesIO(bytes(source)), "the uploaded profile"), shares)
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if base_dir is not None and not path.is_absolute():
+            path = base_dir / path
+        if not path.is_file():
+            raise EventError(f"no profile file {str(path)!r}", field="profile")
+        return Profile.from_frame(_read_csv(path, str(path)), shares)
+    raise EventError(f"cannot read a profile from {type(source).__name__}", field="profile")
+
+
+def _read_csv(source: Any, what: str) -> pd.DataFrame:
+    try:
+        frame = pd.read_csv(source, comment="#", skipinitialspace=True)
+    except (ValueError, pd.errors.ParserError, UnicodeError) as exc:
+        raise EventError(f"cannot read {what} as CSV: {exc}", field="profile") from None
+    frame.columns = [str(c).strip() for c in frame.columns]
+    return frame
+
+
+def shipped_profile(case: str = "seed") -> Profile:
+    """One day of a standard load shape for a shipped case (``data/profiles/``).
+
+    ``"seed"`` and ``"case39"``: BDEW's household profile H0 at 5-minute steps,
+    scaled to the case's demand (see ``data/profiles/README.md``).
+
+    Examples
+    --------
+    >>> p = shipped_profile("seed")
+    >>> p.time_s.size, float(p.time_s[-1])
+    (288, 86100.0)
+    """
+    path = data_path(f"profiles/{case}-day.csv")
+    if not path.is_file():
+        raise EventError(f"no shipped profile for {case!r}", field="profile")
+    return read_profile(path)
+
+
+# ------------------------------------------------------------------------- segments
+@dataclass(frozen=True, eq=False)
+class Conditions:
+    """Local demand and limits of every unit (MW), in the table's order."""
+
+    demand_mw: np.ndarray
+    p_min: np.ndarray
+    p_max: np.ndarray
+
+    @classmethod
+    def of_table(cls, table: pd.DataFrame) -> Conditions:
+        """The table's own demand and limits."""
+        return cls(*(table[c].to_numpy(float).copy() for c in ("d", "p_min", "p_max")))
+
+    def to_dict(self, names: Sequence[str]) -> dict[str, dict[str, float]]:
+        return {
+            k: {n: float(v) for n, v in zip(names, getattr(self, k), strict=True)}
+            for k in ("demand_mw", "p_min", "p_max")
+        }
+
+    @classmethod
+    def from_dict(cls, body: Mapping[str, Mapping[str, float]], names: Sequence[str]) -> Conditions:
+        return cls(*(np.array([float(body[k][n]) for n in names]) for k in ("demand_mw", "p_min", "p_max")))
+
+    def totals(self) -> tuple[float, float, float]:
+        """``(Σ p_min, Σ d, Σ p_max)`` in MW."""
+        return float(self.p_min.sum()), float(self.demand_mw.sum()), float(self.p_max.sum())
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """An interval of a run on which demand and limits are constant.
+
+    Attributes
+    ----------
+    start_s, end_s : float
+        The interval (s, the scenario's clock).
+    demand_mw, p_min, p_max : numpy.ndarray, shape (N,)
+        Every unit's local demand and limits on it.
+    causes : tuple of str
+        What started it: ``"events[i]"``, ``"profile[k]"``; ``()`` for the first.
+    """
+
+    start_s: float
+    end_s: float
+    demand_mw: np.ndarray
+    p_min: np.ndarray
+    p_max: np.ndarray
+    causes: tuple[str, ...] = field(default=())
+
+    @property
+    def conditions(self) -> Conditions:
+        return Conditions(self.demand_mw, self.p_min, self.p_max)
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.start_s
+
+
+def check_events(events: Sequence[Event], names: Sequence[str]) -> None:
+    """Raise :class:`~dispatch.errors.EventError` for an unknown unit or events out of order.
+
+    Examples
+    --------
+    >>> check_events([Event(5.0, "G9", demand_mw=1.0)], ["G1", "G2"])
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.EventError: generator 'G9', field 'events[0].unit': unknown unit 'G9' (event 0 at t = 5 s); units: G1, G2
+    """
+    known = set(names)
+    for i, ev in enumerate(events):
+        if ev.unit not in known:
+            raise EventError(
+                f"unknown unit {ev.unit!r} (event {i} at t = {ev.time_s:g} s); units: {', '.join(names)}",
+                field=f"events[{i}].unit", generator=ev.unit, index=i, time_s=ev.time_s,
+            )  # fmt: skip
+        if i and ev.time_s < events[i - 1].time_s:
+            raise EventError(
+                f"event {i} at t = {ev.time_s:g} s comes before event {i - 1} at "
+                f"t = {events[i - 1].time_s:g} s: events must be sorted by time",
+                field=f"events[{i}].time_s", index=i, time_s=ev.time_s,
+            )  # fmt: skip
+
+
+def schedule(
+    names: Sequence[str],
+    base: Conditions,
+    events: Sequence[Event] = (),
+    profile: Profile | None = None,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+    table_demand_mw: np.ndarray | None = None,
+) -> tuple[Segment, ...]:
+    """The segments of a run over ``[start_s, end_s]`` from conditions ``base``.
+
+    Profile rows at times in ``[start_s, end_s)`` and every event apply in
+    time order (at equal times the profile's row first, then the events in
+    their order); the rows before ``start_s`` are the earlier runs' (a warm
+    start continues from their conditions). After each instant the demand
+    must lie in ``[Σ p_min, Σ p_max]`` and every ``p_min ≤ p_max``.
+
+    Parameters
+    ----------
+    names : sequence of str
+        The units, in the table's order.
+    base : Conditions
+        Demand and limits at ``start_s``.
+    events : sequence of Event
+        Sorted by time; each within ``[start_s, end_s)``.
+    profile : Profile, optional
+    start_s, end_s : float
+        The run (``end_s`` None: only the order and feasibility are checked,
+        and the last segment ends at the last change).
+    table_demand_mw : numpy.ndarray, optional
+        The table's demand, for a total profile without shares (default: ``base``'s).
+
+    Returns
+    -------
+    tuple of Segment
+        Covering ``[start_s, end_s]``, the first starting at ``start_s``.
+
+    Raises
+    ------
+    EventError
+        An unknown unit, events out of order or outside the run, limits that cross.
+    InfeasibleEventError
+        Demand outside ``[Σ p_min, Σ p_max]`` after an event or a profile row.
+    """
+    check_events(events, names)
+    index = {n: j for j, n in enumerate(names)}
+    changes: list[tuple[float, int, str, Any]] = []
+    if profile is not None:
+        table_d = base.demand_mw if table_demand_mw is None else table_demand_mw
+        rows = profile.per_unit(names, table_d)
+        for k, t in enumerate(profile.time_s):
+            if t >= start_s and (end_s is None or t < end_s):
+                changes.append((float(t), 0, f"profile[{k}]", rows[k]))
+    for i, ev in enumerate(events):
+        if ev.time_s < start_s or (end_s is not None and ev.time_s >= end_s):
+            window = f"[{start_s:g}, {end_s:g})" if end_s is not None else f"[{start_s:g}, ...)"
+            raise EventError(
+                f"event {i} at t = {ev.time_s:g} s lies outside the run {window} s",
+                field=f"events[{i}].time_s", generator=ev.unit, index=i, time_s=ev.time_s,
+            )  # fmt: skip
+        changes.append((float(ev.time_s), 1, f"events[{i}]", ev))
+    changes.sort(key=lambda c: (c[0], c[1]))  # stable: events keep their order
+    d, lo, hi = base.demand_mw.copy(), base.p_min.copy(), base.p_max.copy()
+    segments: list[Segment] = []
+    seg_start, causes = float(start_s), cast(tuple[str, ...], ())
+    k = 0
+    while k < len(changes):
+        t = changes[k][0]
+        group = []
+        while k < len(changes) and changes[k][0] == t:
+            group.append(changes[k])
+            k += 1
+        labels = tuple(g[2] for g in group)
+        if t > seg_start:
+            segments.append(Segment(seg_start, t, d.copy(), lo.copy(), hi.copy(), causes))
+            seg_start, causes = t, labels
+        else:  # changes at the start itself set the first segment's conditions
+            causes = causes + labels
+        for _, kind, _label, what in group:
+            if kind == 0:
+                keep = np.isnan(what)
+                d = np.where(keep, d, what)
+            else:
+                j = index[what.unit]
+                if what.demand_mw is not None:
+                    d[j] = what.demand_mw
+                if what.p_min is not None:
+                    lo[j] = what.p_min
+                if what.p_max is not None:
+                    hi[j] = what.p_max
+        _check_instant(names, group, t, d, lo, hi)
+    final_end = float(end_s) if end_s is not None else seg_start
+    segments.append(Segment(seg_start, final_end, d, lo, hi, causes))
+    return tuple(segments)
+
+
+def _check_instant(
+    names: Sequence[str], group: list[tuple[float, int, str, Any]], t: float,
+    d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+) -> None:  # fmt: skip
+    """Limits in order and demand feasible after the changes of one instant."""
+    label = group[-1][2]
+    last = group[-1][3]
+    i = int(label[label.index("[") + 1 : -1])
+    crossed = np.flatnonzero(lo > hi)
+    if crossed.size:
+        j = int(crossed[0])
+        culprit = next((g for g in reversed(group) if g[1] == 1 and g[3].unit == names[j]), group[-1])
+        lab = culprit[2]
+        quantity = "p_min" if (culprit[1] == 1 and culprit[3].p_min is not None) else "p_max"
+        raise EventError(
+            f"after {lab} at t = {t:g} s unit {names[j]!r} has p_min = {lo[j]:g} MW above "
+            f"p_max = {hi[j]:g} MW",
+            field=f"{lab}.{quantity}" if culprit[1] == 1 else lab, generator=names[j],
+            index=int(lab[lab.index("[") + 1 : -1]), time_s=t,
+        )  # fmt: skip
+    total_lo, total_d, total_hi = float(lo.sum()), float(d.sum()), float(hi.sum())
+    slack = _SLACK * max(1.0, abs(total_lo), abs(total_hi))
+    if total_d < total_lo - slack or total_d > total_hi + slack:
+        unit = last.unit if group[-1][1] == 1 else None
+        raise InfeasibleEventError(
+            f"after {label} at t = {t:g} s the demand is infeasible: Σ p_min = {total_lo:g} MW, "
+            f"Σ d = {total_d:g} MW, Σ p_max = {total_hi:g} MW",
+            field=label, generator=unit, index=i, time_s=t, totals=(total_lo, total_d, total_hi),
+        )  # fmt: skip
+
+
+def table_with(table: pd.DataFrame, conditions: Conditions) -> pd.DataFrame:
+    """The generator table with a segment's demand and limits (for :func:`dispatch.equilibrium`).
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> t = dispatch.load_scenario().generators
+    >>> c = Conditions.of_table(t)
+    >>> table_with(t, Conditions(c.demand_mw + 1, c.p_min, c.p_max))["d"].sum()
+    np.float64(207.0)
+    """
+    out = table.copy()
+    out["d"] = conditions.demand_mw
+    out["p_min"] = conditions.p_min
+    out["p_max"] = conditions.p_max
+    return out
