@@ -41,6 +41,10 @@ def _scenario_args(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--events", type=Path, metavar="FILE",
+                   help='events as JSON: [{"time_s", "unit", "demand_mw"|"p_min"|"p_max"}, ...]')
+    p.add_argument("--profile", type=Path, metavar="FILE",
+                   help="demand profile CSV: time_s and one column per unit (MW), or time_s,total_mw")
     p.add_argument("--horizon", type=float, help="simulated time in s")
     p.add_argument("--samples", type=int, help="output samples")
     p.add_argument("--estimator", choices=["transpose", "paper"], help="aggregate estimator")
@@ -75,7 +79,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(args: argparse.Namespace) -> Any:
-    overrides = {"p0": args.p0, "a": args.a}
+    overrides = {"p0": args.p0, "a": args.a, "events": getattr(args, "events", None),
+                 "profile": getattr(args, "profile", None)}  # fmt: skip
     return load_scenario(args.source, **{k: v for k, v in overrides.items() if v is not None})
 
 
@@ -168,6 +173,20 @@ def _print_comparison(result: Any) -> None:
     )
     print(f"stability report: {result.stability.verdict}, slowest decay rate "
           f"{result.stability.slowest_decay_rate:.4f} 1/s")  # fmt: skip
+    if result.segments:
+        _print_tracking(result)
+
+
+def _print_tracking(result: Any) -> None:
+    tr = result.tracking
+    done = tr["reconverge_s"].notna()
+    print(f"{len(tr)} segments (events and profile rows) from t = {tr['start_s'].iloc[0]:g} s to "
+          f"{tr['end_s'].iloc[-1]:g} s; re-converged within tolerance in {int(done.sum())} of them"
+          + (f", after at most {tr.loc[done, 'reconverge_s'].max():.1f} s" if done.any() else ""))  # fmt: skip
+    shown = tr if len(tr) <= 12 else tr.iloc[np.r_[0:5, -5:0]]
+    cols = ["start_s", "cause", "demand_mw", "price", "max_error_mw", "final_error_mw", "reconverge_s"]
+    with pd.option_context("display.width", 140, "display.max_colwidth", 30):
+        print(shown[cols].to_string(index=False, float_format=lambda v: f"{v:.6g}"))
 
 
 def _cmd_run(args: argparse.Namespace) -> None:

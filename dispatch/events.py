@@ -63,6 +63,7 @@ __all__ = [
     "read_events",
     "read_profile",
     "schedule",
+    "profile_from_shape",
     "shipped_profile",
     "table_with",
 ]
@@ -332,6 +333,57 @@ def shipped_profile(case: str = "seed") -> Profile:
     if not path.is_file():
         raise EventError(f"no shipped profile for {case!r}", field="profile")
     return read_profile(path)
+
+
+def profile_from_shape(
+    table: pd.DataFrame, time_s: np.ndarray, shape: np.ndarray, floor_share: float = 0.1
+) -> Profile:
+    """A per-unit profile that gives a load shape the demand of a table.
+
+    The shape's peak becomes the table's total demand ``D = Σd`` and its
+    trough ``L = max(D·f_min/f_max, Σp_min + floor_share·(D − Σp_min))``; in
+    between the map is affine, ``total(t) = L + (D − L)·(f(t) − f_min)/(f_max − f_min)``.
+    Where the units can follow the shape down to its own trough (``Σ p_min ≤
+    D·f_min/f_max``, as in case39 whose units have p_min = 0) this is plain
+    scaling, ``total = D·f/f_max``; a table with a narrow band (the seed: Σ p_min
+    = 160 MW for D = 201 MW) gets the shape compressed into the band, its
+    trough ``floor_share`` of the way from Σ p_min to D. Each unit keeps its
+    share of the table's demand, ``d_i(t) = total(t)·d_i/D``.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A validated generator table.
+    time_s : numpy.ndarray
+        Row start times (s).
+    shape : numpy.ndarray
+        The load shape at those times (any unit: only its form counts).
+    floor_share : float
+        Where the trough sits in a narrow band, between 0 (at Σ p_min) and 1 (at D).
+
+    Returns
+    -------
+    Profile
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> t = dispatch.load_scenario().generators
+    >>> p = profile_from_shape(t, np.array([0.0, 60.0, 120.0]), np.array([1.0, 2.0, 4.0]))
+    >>> p.total(list(t.index), t["d"].to_numpy()).round(2).tolist()
+    [164.1, 176.4, 201.0]
+    """
+    f = np.asarray(shape, dtype=float)
+    D = float(table["d"].sum())
+    lo = float(table["p_min"].sum())
+    f_min, f_max = float(f.min()), float(f.max())
+    if not (np.all(np.isfinite(f)) and f_max > 0 and f_max > f_min):
+        raise EventError("a load shape needs finite values with a positive peak above its trough", field="profile")
+    L = max(D * f_min / f_max, lo + floor_share * (D - lo))
+    total = L + (D - L) * (f - f_min) / (f_max - f_min)
+    shares = table["d"].to_numpy(float) / D
+    frame = pd.DataFrame(total[:, None] * shares[None, :], columns=[str(n) for n in table.index])
+    return Profile(np.asarray(time_s, dtype=float), frame)
 
 
 # ------------------------------------------------------------------------- segments

@@ -37,6 +37,13 @@ def _legend(ax: Axes, n: int) -> None:
     ax.legend(loc="best", fontsize="small", ncol=1 if n <= 6 else 2, framealpha=0.8)
 
 
+def _steps(result: Any, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A per-segment quantity as a step line over the run: times and values (``where="post"``)."""
+    t = [seg.start_s for seg in result.segments] + [result.segments[-1].end_s]
+    v = np.asarray(values)
+    return np.asarray(t), np.concatenate([v, v[-1:]])
+
+
 def plot_strategies(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
     """Strategies ``y_i(t)`` with their boxes and equilibrium values (the paper's Fig. 3).
 
@@ -52,7 +59,16 @@ def plot_strategies(result: Any, ax: Axes | None = None, max_units: int = 12) ->
     t = result.time_s
     y = result.y[:, :, 0]
     y_star = result.equilibrium.y[:, 0]
+    segments = getattr(result, "segments", ())
     for i, name in enumerate(result.names[:max_units]):
+        if segments:  # the reference moves: a step line through the segments' equilibria
+            (line,) = ax.plot(t, y[:, i], lw=1.4, label=name)
+            ts, ref = _steps(result, [eq.y[i, 0] for eq in result.segment_equilibria])
+            ax.step(ts, ref, where="post", color=line.get_color(), ls=":", lw=0.9)
+            _, lo = _steps(result, [seg.p_min[i] for seg in segments])
+            _, hi = _steps(result, [seg.p_max[i] for seg in segments])
+            ax.fill_between(ts, lo, hi, step="post", color=line.get_color(), alpha=0.06)
+            continue
         (line,) = ax.plot(t, y[:, i], lw=1.4, label=f"{name} (y* = {y_star[i]:.2f})")
         ax.axhline(y_star[i], color=line.get_color(), ls=":", lw=0.9)
         ax.fill_between(
@@ -61,7 +77,9 @@ def plot_strategies(result: Any, ax: Axes | None = None, max_units: int = 12) ->
         )  # fmt: skip
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("output y_i (MW)" if game.market is not None else "strategy y_i1")
-    ax.set_title("Strategies y_i = P_Ω(P_i) with boxes (shaded) and equilibrium (dotted)")
+    ax.set_title("Strategies y_i with boxes (shaded) and the moving equilibrium (dotted steps)"
+                 if segments else
+                 "Strategies y_i = P_Ω(P_i) with boxes (shaded) and equilibrium (dotted)")  # fmt: skip
     _legend(ax, min(len(result.names), max_units))
     return ax
 
@@ -74,7 +92,11 @@ def plot_multipliers(result: Any, ax: Axes | None = None, max_units: int = 12) -
     for i, name in enumerate(result.names[:max_units]):
         ax.plot(t, mu[:, i], lw=1.3, label=name)
     mu_star = np.atleast_1d(result.equilibrium.multiplier)[0]
-    ax.axhline(mu_star, color="k", ls="--", lw=1.0, label=f"μ* = {mu_star:.4f}")
+    if getattr(result, "segments", ()):
+        ts, ref = _steps(result, [np.mean(eq.multiplier) for eq in result.segment_equilibria])
+        ax.step(ts, ref, where="post", color="k", ls="--", lw=1.0, label="μ* of each segment")
+    else:
+        ax.axhline(mu_star, color="k", ls="--", lw=1.0, label=f"μ* = {mu_star:.4f}")
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("multiplier μ_i ($/MWh)" if result.loop.game.market is not None else "μ_i1")
     ax.set_title("Lagrange multipliers of the coupled constraint")
@@ -107,7 +129,11 @@ def plot_price(result: Any, ax: Axes | None = None) -> Axes:
         raise ValueError("this result has no market price")
     t = result.time_s
     ax.plot(t, result.price, color="C0", lw=1.5, label="price p(σ)")
-    ax.axhline(result.equilibrium.price, color="C0", ls=":", lw=1.0, label="equilibrium price")
+    if getattr(result, "segments", ()):
+        ts, ref = _steps(result, [eq.price for eq in result.segment_equilibria])
+        ax.step(ts, ref, where="post", color="C0", ls=":", lw=1.0, label="equilibrium price")
+    else:
+        ax.axhline(result.equilibrium.price, color="C0", ls=":", lw=1.0, label="equilibrium price")
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("price ($/MWh)", color="C0")
     twin = ax.twinx()

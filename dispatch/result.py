@@ -59,6 +59,9 @@ class SimulationResult:
         ``equilibrium`` and ``loop`` are then the last segment's.
     segment_equilibria : tuple of EquilibriumResult
         The reference equilibrium of every segment.
+    tracking_detail : dict or None
+        Per segment, ``max_error_mw`` and ``reconverge_s`` measured on the exact
+        stepper's grid (finer than the output samples), when it was used.
     """
 
     scenario: Scenario
@@ -73,6 +76,7 @@ class SimulationResult:
     tolerance: float = 1e-4
     segments: tuple[Segment, ...] = ()
     segment_equilibria: tuple[EquilibriumResult, ...] = ()
+    tracking_detail: dict[str, np.ndarray] | None = None
 
     # -- named views ----------------------------------------------------------------
     @property
@@ -414,7 +418,14 @@ class SimulationResult:
                 row.update(max_error_mw=np.nan, rms_error_mw=np.nan, final_error_mw=np.nan,
                            reconverge_s=np.nan)  # fmt: skip
             rows.append(row)
-        return pd.DataFrame(rows)
+        frame = pd.DataFrame(rows)
+        detail = self.tracking_detail
+        frame["resolution"] = "samples"
+        if detail is not None and len(detail["reconverge_s"]) == len(frame):
+            frame["max_error_mw"] = np.maximum(frame["max_error_mw"].fillna(0.0), detail["max_error_mw"])
+            frame["reconverge_s"] = detail["reconverge_s"]
+            frame["resolution"] = "stepping grid"
+        return frame
 
     @property
     def reference(self) -> pd.DataFrame:

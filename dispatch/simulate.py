@@ -405,6 +405,7 @@ def _simulate_segments(
     x0 = loops[0].initial_state() if warm is None else warm.state
     chosen = choose_method(loops[0]) if method == "auto" else method
     mu_last = np.atleast_1d(eqs[-1].multiplier)
+    tracker = _Tracker(loops, eqs, segments, tolerance)
     started = time.perf_counter()
     run = integrate_segments(
         loops,
@@ -418,6 +419,7 @@ def _simulate_segments(
         x_ref=typical_state(loops[-1], eqs[-1].y, mu_last) if chosen == "explicit" else None,
         stop=convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance) if stop_early else None,
         progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))),
+        watch=tracker,
     )
     stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loops[0].layout.size}
     reached = run.time_s[-1] if run.time_s.size else t0
@@ -437,7 +439,54 @@ def _simulate_segments(
         tolerance=tolerance,
         segments=kept,
         segment_equilibria=tuple(eqs[: len(kept)]),
+        tracking_detail=tracker.detail(len(kept)) if tracker.seen else None,
     )
+
+
+class _Tracker:
+    """Tracking error and re-convergence per segment, on the exact stepper's grid.
+
+    Called with the states of segment ``k`` as the stepper reaches them (a grid
+    of :data:`dispatch.options.EVENT_STEP_S` or finer, whatever the output
+    sampling): the largest output error and the first grid time from which
+    output, multiplier and balance errors stay within the tolerance.
+    """
+
+    def __init__(self, loops: list[ClosedLoop], eqs: list[EquilibriumResult],
+                 segments: tuple[Segment, ...], tolerance: float):  # fmt: skip
+        self.loops, self.eqs, self.segments, self.tol = loops, eqs, segments, tolerance
+        n = len(segments)
+        self.max_error = np.zeros(n)
+        self.after = np.full(n, np.nan)  # first grid time after the last one outside
+        self.pending = np.zeros(n, dtype=bool)  # outside at the last grid time seen
+        self.outside_ever = np.zeros(n, dtype=bool)
+        self.seen = False
+
+    def __call__(self, k: int, times: np.ndarray, states: np.ndarray) -> None:
+        if times.size == 0:
+            return
+        self.seen = True
+        loop, eq = self.loops[k], self.eqs[k]
+        y = loop.output(states)
+        out = np.max(np.abs(y - eq.y), axis=(1, 2))
+        mu = states[:, loop.layout.mu]
+        worst = np.maximum(out, np.max(np.abs(mu - np.mean(eq.multiplier)), axis=1))
+        worst = np.maximum(worst, np.abs(y.sum(axis=(1, 2)) - self.segments[k].demand_mw.sum()))
+        self.max_error[k] = max(self.max_error[k], float(out.max()))
+        outside = np.flatnonzero(~(worst <= self.tol))
+        if outside.size:
+            self.outside_ever[k] = True
+            j = int(outside[-1])
+            self.pending[k] = j == times.size - 1
+            self.after[k] = np.nan if self.pending[k] else float(times[j + 1])
+        elif self.pending[k]:
+            self.pending[k] = False
+            self.after[k] = float(times[0])
+
+    def detail(self, n: int) -> dict[str, np.ndarray]:
+        starts = np.array([seg.start_s for seg in self.segments[:n]])
+        reconverge = np.where(self.outside_ever[:n], self.after[:n] - starts, 0.0)
+        return {"max_error_mw": self.max_error[:n], "reconverge_s": reconverge}
 
 
 def _continue_formation(

@@ -149,7 +149,9 @@ def integrate_segments(
     method : str
         As for :func:`integrate`.
     **options
-        As for :func:`integrate`; ``stop`` applies in the last segment only.
+        As for :func:`integrate`; ``stop`` applies in the last segment only;
+        ``watch(k, times, states)`` (exact method only) sees the states of
+        segment ``k`` on the stepping grid, finer than the output.
 
     Returns
     -------
@@ -176,6 +178,7 @@ def integrate_segments(
     if chosen == "exact":
         return integrate_exact_segments(loops, starts, x0, t_eval, **options)
     stop = options.pop("stop", None)
+    options.pop("watch", None)
     bounds = [*np.asarray(starts, dtype=float)[1:], float(t_eval[-1])]
     times: list[np.ndarray] = [t_eval[:1]]
     states: list[np.ndarray] = [np.asarray(x0, dtype=float)[None, :]]

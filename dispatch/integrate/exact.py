@@ -703,6 +703,7 @@ class PiecewiseAffineStepper:
         self, x0: np.ndarray, t_eval: np.ndarray, loops: list[ClosedLoop], starts: np.ndarray,
         limit: float, stop: Callable[[np.ndarray, np.ndarray], int | None] | None = None,
         progress: Callable[[float], None] | None = None, step_s: float = EVENT_STEP_S,
+        watch: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
     ) -> tuple[int, np.ndarray, str | None]:  # fmt: skip
         """States at ``t_eval`` from ``x0``, the loop switching to ``loops[k]`` at ``starts[k]``.
 
@@ -732,6 +733,9 @@ class PiecewiseAffineStepper:
             Called with each output time reached.
         step_s : float
             Longest step between two switch checks of the stepping grid.
+        watch : callable, optional
+            Called as ``watch(k, times, states)`` with the states on the stepping
+            grid of segment ``k`` as they are reached (finer than the output).
 
         Returns
         -------
@@ -739,6 +743,7 @@ class PiecewiseAffineStepper:
         """
         n, T = self._n, t_eval.size
         self._step_s = float(step_s)
+        self._watch = watch
         states = np.empty((T, n))
         states[0] = x0
         spacing = np.diff(t_eval)
@@ -765,6 +770,7 @@ class PiecewiseAffineStepper:
             if not last and (top <= done or abs(t_eval[top] - b) > tol):
                 lengths.append(b - prev)
                 outputs.append(-1)
+            self._segment = k
             result = self._knots(x, a, lengths, outputs, states, limit, stop if last else None,
                                  t_eval, progress)  # fmt: skip
             x, n_out, stopped, diverged = result
@@ -801,6 +807,8 @@ class PiecewiseAffineStepper:
                 end += 1
             times = t + np.concatenate([[0.0], np.cumsum(steps)])
             k_done, sub, diverged = self.run(x, times, limit, steps=np.array(steps))
+            if self._watch is not None:
+                self._watch(self._segment, times[:k_done], sub[:k_done])
             picked = [(outputs[pos + i], e) for i, e in enumerate(ends) if e < k_done and outputs[pos + i] >= 0]
             if picked:
                 rows = np.array([o for o, _ in picked])
@@ -897,6 +905,7 @@ def integrate_exact_segments(
     max_step_s: float | None = 0.05,
     stop: Stop | None = None,
     progress: Progress | None = None,
+    watch: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
     **_: Any,
 ) -> Integration:
     """Step a run with events exactly: one stepper, its loop switched at each segment.
@@ -909,6 +918,8 @@ def integrate_exact_segments(
         Segment start times (``starts[0] = t_eval[0]``).
     x0, t_eval, max_step_s, stop, progress
         As for :func:`integrate_exact`; ``stop`` applies in the last segment.
+    watch : callable, optional
+        ``watch(k, times, states)`` on the stepping grid (:meth:`PiecewiseAffineStepper.run_segments`).
 
     Returns
     -------
@@ -920,7 +931,7 @@ def integrate_exact_segments(
     limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
     n_done, states, diverged = stepper.run_segments(
         np.asarray(x0, dtype=float), t_eval, loops, np.asarray(starts, dtype=float), limit,
-        stop, progress,
+        stop, progress, watch=watch,
     )  # fmt: skip
     stats: dict[str, Any] = {
         "method": "exact",
