@@ -48,6 +48,7 @@ class ParsedScenario:
     names: list[str]
     warnings: list[str] = field(default_factory=list)
     estimator: str | None = None
+    initial_run: str | None = None
 
 
 @dataclass
@@ -59,6 +60,9 @@ class RawInput:
     table: bytes | None = None
     filename: str | None = None
     fields: dict[str, str] = field(default_factory=dict)
+    profile: bytes | None = None
+    #: ``POST /v1/simulations``: the run to continue (a key beside the scenario, not in it).
+    initial_run: str | None = None
 
 
 async def read_request(request: Request, *, simulation: bool) -> RawInput:
@@ -66,12 +70,15 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "multipart/form-data":
         allowed = SimulationTableUpload if simulation else TableUpload
-        form = await request.form(max_files=2, max_fields=len(allowed.model_fields) + 2)
+        form = await request.form(max_files=3, max_fields=len(allowed.model_fields) + 2)
         table: bytes | None = None
+        profile: bytes | None = None
         filename = None
         fields: dict[str, str] = {}
         for key, value in form.multi_items():
-            if key == "table":
+            if key == "profile" and simulation:
+                profile = await value.read() if isinstance(value, UploadFile) else value.encode("utf-8")
+            elif key == "table":
                 if isinstance(value, UploadFile):
                     table = await value.read()
                     filename = value.filename
@@ -90,7 +97,9 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
                 [item(["body", "table"], "Field required: upload the CSV table as `table`",
                       "missing", field="table")]
             )  # fmt: skip
-        return RawInput("form", table=table, filename=filename, fields=fields)
+        initial_run = fields.pop("initial_run", None) if simulation else None
+        return RawInput("form", table=table, filename=filename, fields=fields, profile=profile,
+                        initial_run=_run_id(initial_run, ["body", "initial_run"]))  # fmt: skip
     if ctype == "application/json" or ctype.endswith("+json") or ctype == "":
         raw = await request.body()
         if not raw.strip():
@@ -110,11 +119,26 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
             raise InputError(
                 [item(["body", pos], f"JSON decode error: {reason}", "json_invalid")]
             ) from None
-        return RawInput("json", json_body=data)
+        initial_run = None
+        if simulation and isinstance(data, dict) and "initial_run" in data:
+            data = dict(data)
+            initial_run = _run_id(data.pop("initial_run"), ["body", "initial_run"])
+        return RawInput("json", json_body=data, initial_run=initial_run)
     raise HTTPException(
         415,
         "send a JSON scenario (application/json) or a CSV table upload (multipart/form-data)",
     )
+
+
+def _run_id(value: Any, loc: list[str | int]) -> str | None:
+    """A run id given as ``initial_run`` (text of at most 64 characters), or None."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not 0 < len(value) <= 64:
+        raise InputError(
+            [item(loc, f"initial_run = {value!r} is not a run id", "value_error", field="initial_run")]
+        )
+    return value
 
 
 def _validate(model: type[BaseModel], data: Any, prefix: list[str | int]) -> Any:
@@ -200,7 +224,7 @@ def _from_json(raw: RawInput, settings: Settings) -> ParsedScenario:
             raise _dispatch_failure(exc, "json", names) from None
     notes = _notes(caught)
     _check_limits(scenario, "json", settings)
-    return ParsedScenario(scenario, "json", list(scenario.names), notes)
+    return ParsedScenario(scenario, "json", list(scenario.names), notes, initial_run=raw.initial_run)
 
 
 def _notes(caught: list[warnings.WarningMessage]) -> list[str]:
@@ -216,7 +240,7 @@ def _notes(caught: list[warnings.WarningMessage]) -> list[str]:
 
 # Form fields given as text: the others are numbers or JSON objects in their text.
 _TEXT_FIELDS = ("name", "estimator")
-_JSON_FIELDS = ("controller", "graph")
+_JSON_FIELDS = ("controller", "graph", "events")
 
 
 def _form_value(key: str, text: str) -> Any:
@@ -240,7 +264,7 @@ def _form_value(key: str, text: str) -> Any:
 
 def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedScenario:
     upload = SimulationTableUpload if simulation else TableUpload
-    known = [k for k in upload.model_fields if k != "table"]
+    known = [k for k in upload.model_fields if k not in ("table", "profile")]
     unknown = [k for k in raw.fields if k not in known]
     if unknown:
         raise InputError(
@@ -265,6 +289,8 @@ def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedSce
     if "name" not in values and raw.filename:
         values["name"] = raw.filename.rsplit("/", 1)[-1].rsplit(".", 1)[0][:200] or "upload"
     values.setdefault("name", "upload")
+    if raw.profile is not None:
+        values["profile"] = raw.profile  # CSV bytes: load_scenario reads them as a profile
     estimator = values.pop("estimator", None)
     if estimator is not None:
         controller = values.get("controller")
@@ -283,7 +309,7 @@ def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedSce
     except DispatchError as exc:
         raise _dispatch_failure(exc, "form", names) from None
     _check_limits(scenario, "form", settings)
-    return ParsedScenario(scenario, "form", names, notes, estimator)
+    return ParsedScenario(scenario, "form", names, notes, estimator, raw.initial_run)
 
 
 def parse_scenario(raw: RawInput, settings: Settings, *, simulation: bool) -> ParsedScenario:

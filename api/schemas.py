@@ -99,6 +99,17 @@ SimulationTableUpload = create_model(
         str | None,
         Field(None, description="Communication graph as a JSON object (see `GraphSection`)."),
     ),
+    events=(
+        str | None,
+        Field(None, description="Events as a JSON list: `[{\"time_s\", \"unit\", "
+              "\"demand_mw\" | \"p_min\" | \"p_max\"}, ...]` (see `EventSection`)."),
+    ),
+    profile=(
+        bytes | None,
+        Field(None, description="A demand profile as CSV: `time_s` and one column per unit "
+              "(MW), or `time_s,total_mw` (split by the table's demand shares).",
+              json_schema_extra={"format": "binary"}),
+    ),
 )
 
 
@@ -258,6 +269,13 @@ class SimulationPublic(SimulationBase):
     error: RunError | None = None
     warnings: list[str] = Field(default_factory=list)
     links: Links
+    initial_run: str | None = Field(None, description="The run this one continues, if any.")
+    tracking: list[dict[str, Any]] | None = Field(
+        None,
+        description="Runs with events or a profile: per segment its start and end (s), cause, "
+        "demand (MW), reference price ($/MWh) and multiplier, the tracking error (MW: max, rms, "
+        "final) and the time to re-converge after its start (s; null if it did not).",
+    )
 
 
 class SimulationsPublic(BaseModel):
@@ -274,13 +292,20 @@ class TrajectoriesPublic(BaseModel):
     run_id: str
     rows: int = Field(..., description="Number of rows (samples × units).")
     samples: int = Field(..., description="Number of time samples.")
+    offset: int = Field(0, description="Index of the first selected sample returned.")
+    next_offset: int | None = Field(
+        None, description="Pass as `offset` for the next page; null on the last page."
+    )
+    total_samples: int | None = Field(
+        None, description="Selected samples in all pages together."
+    )
     units: list[str]
     variables: list[str]
     columns: dict[str, list[float | str | None]] = Field(
         ...,
         description="Tidy trajectories by column: time_s (s), unit, P_mw, X_e_mw, "
-        "omega_rad_s, u_mw, y_mw (MW), mu ($/MWh), z, eta_mw (MW), w, price ($/MWh), "
-        "imbalance_mw (MW).",
+        "omega_rad_s, u_mw, y_mw (MW), reference_mw (MW: the equilibrium of the sample's "
+        "segment), mu ($/MWh), z, eta_mw (MW), w, price ($/MWh), imbalance_mw (MW).",
     )
 
 

@@ -15,6 +15,7 @@ import time
 from typing import Any
 
 from dispatch import DispatchError, load_scenario, simulate
+from dispatch.result import WarmStart
 
 from .problems import dispatch_error_item, is_numerical, item, numerical_item, strict_numerics
 from .results import encode_trajectories, simulation_payload
@@ -94,14 +95,19 @@ def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
     """Simulate one run.
 
     ``job``: ``scenario`` (body), ``estimator`` (or None), ``source`` and
-    ``names`` (for error locations), ``max_horizon_s``, ``timeout_s``.
+    ``names`` (for error locations), ``max_horizon_s``, ``timeout_s``, and
+    ``initial`` (the final state of the run to continue, or None).
     Returns ``{"result": {...}, "trajectories": bytes}`` or ``{"error": {...}}``.
     """
     try:
         with strict_numerics():
             scenario = load_scenario(job["scenario"])
-            result = simulate(scenario, estimator=job.get("estimator"), progress=_limits(job))
+            initial = job.get("initial")
+            result = simulate(scenario, estimator=job.get("estimator"), progress=_limits(job),
+                              initial=None if initial is None else WarmStart.from_dict(initial))  # fmt: skip
             payload = simulation_payload(result)
+            payload["final_state"] = result.final_state.to_dict()
+            payload["tracking"] = result.tracking_records() or None
             blob = encode_trajectories(result.trajectories)
         return {"result": payload, "trajectories": blob}
     except _Stop as stop:
@@ -125,11 +131,13 @@ def render_plot(job: dict[str, Any]) -> dict[str, Any]:
         from dispatch.plots import render_png  # noqa: PLC0415 (after the Agg backend is set)
 
         with strict_numerics():
+            initial = job.get("initial")
             result = simulate(
                 load_scenario(job["scenario"]),
                 gains=job["gains"],
                 horizon_s=job["horizon_s"],
                 samples=job["samples"],
+                initial=None if initial is None else WarmStart.from_dict(initial),
             )
         with _PLOT_LOCK:
             return {"png": render_png(result, job["kind"])}

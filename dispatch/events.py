@@ -60,10 +60,10 @@ __all__ = [
     "Profile",
     "Segment",
     "check_events",
+    "profile_from_shape",
     "read_events",
     "read_profile",
     "schedule",
-    "profile_from_shape",
     "shipped_profile",
     "table_with",
 ]

@@ -277,7 +277,7 @@ class SimulationResult:
             "converged": self.converged,
             "criterion": self.criterion,
             "time_to_converge_s": self.time_to_converge_s,
-            "horizon_s": float(self.time_s[-1]),
+            "horizon_s": float(self.time_s[-1] - self.time_s[0]),
             "samples": int(self.time_s.size),
             "gains": self.gains.to_dict(),
             "gains_source": self.gains_source,
@@ -450,11 +450,17 @@ class SimulationResult:
             conditions=conditions,
         )
 
-    def _varying_dict(self) -> dict[str, Any]:
+    def tracking_records(self) -> list[dict[str, Any]]:
+        """:attr:`tracking` as JSON-able records (NaN as None); empty without segments."""
         if not self.segments:
-            return {}
+            return []
         frame = self.tracking.astype(object).where(self.tracking.notna(), None)
-        return {"tracking": frame.to_dict(orient="records")}
+        return [{k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in r.items()}
+                for r in frame.to_dict(orient="records")]  # fmt: skip
+
+    def _varying_dict(self) -> dict[str, Any]:
+        records = self.tracking_records()
+        return {"tracking": records} if records else {}
 
 
 @dataclass(frozen=True, eq=False)

@@ -9,9 +9,11 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import pandas as pd
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from dispatch import DispatchError, equilibrium
+from dispatch.events import Conditions, schedule
 
 from ..deps import RuntimeDep, require_api_key
 from ..errors import (
@@ -62,6 +64,7 @@ def _public(request: Request, record: RunRecord) -> SimulationPublic:
     keys = (
         "equilibrium", "dispatch", "strategies", "multiplier", "price", "converged",
         "time_to_converge_s", "gains", "gains_source", "criterion", "diagnostics", "stability",
+        "tracking",
     )  # fmt: skip
     fields = {k: result[k] for k in keys if result.get(k) is not None}
     return SimulationPublic(
@@ -76,6 +79,7 @@ def _public(request: Request, record: RunRecord) -> SimulationPublic:
         error=record.error,
         warnings=record.options.get("warnings", []),
         links=_links(request, record),
+        initial_run=record.options.get("initial_run"),
         **fields,
     )
 
@@ -109,11 +113,56 @@ def _succeeded(record: RunRecord) -> None:
         )
 
 
+def _initial_state(runtime: Runtime, parsed: Any) -> dict[str, Any] | None:
+    """The final state of the run named by ``initial_run``, checked against the scenario."""
+    run_id = parsed.initial_run
+    if run_id is None:
+        return None
+    loc = ["body", "initial_run"]
+    record = runtime.require_store().get(run_id) if len(run_id) <= 64 else None
+    if record is None:
+        raise InputError([item(loc, f"no simulation run {run_id!r}", "value_error", field="initial_run")])
+    final = (record.result or {}).get("final_state") if record.status == "succeeded" else None
+    if final is None:
+        raise InputError([item(loc, f"run {run_id} is {record.status}; a run continues only from a "
+                               "succeeded one", "value_error", field="initial_run")])  # fmt: skip
+    if list(final["names"]) != list(parsed.scenario.names):
+        raise InputError([item(loc, f"run {run_id} has units {', '.join(final['names'])}; this "
+                               f"scenario {', '.join(parsed.scenario.names)}", "value_error",
+                               field="initial_run")])  # fmt: skip
+    scenario = parsed.scenario
+    horizon = scenario.simulation.horizon_s
+    if scenario.varies and final.get("conditions") is not None:
+        try:  # the events against the continued run, before it is queued
+            base = Conditions.from_dict(final["conditions"], scenario.names)
+            end = None if horizon is None else final["time_s"] + horizon
+            schedule(scenario.names, base, scenario.events, scenario.profile, final["time_s"], end,
+                     Conditions.of_table(scenario.generators).demand_mw)  # fmt: skip
+        except DispatchError as exc:
+            raise InputError([dispatch_error_item(exc, source=parsed.source, names=parsed.names)]) from None
+    return final
+
+
+def _check_events(parsed: Any) -> None:
+    """Event times against the run (a fresh run starts at 0), so that a bad one is a 422 now."""
+    scenario = parsed.scenario
+    horizon = scenario.simulation.horizon_s
+    if parsed.initial_run is not None or not scenario.events or horizon is None:
+        return
+    try:
+        schedule(scenario.names, Conditions.of_table(scenario.generators), scenario.events,
+                 scenario.profile, 0.0, horizon)  # fmt: skip
+    except DispatchError as exc:
+        raise InputError([dispatch_error_item(exc, source=parsed.source, names=parsed.names)]) from None
+
+
 def _prepare(runtime: Runtime, raw: RawInput) -> tuple[RunRecord, Any]:
     settings = runtime.settings
     try:
         with strict_numerics():
             parsed = parse_scenario(raw, settings, simulation=True)
+            _check_events(parsed)
+            warm = _initial_state(runtime, parsed)
             try:
                 reference = equilibrium(parsed.scenario)  # infeasible input fails here: 422
             except DispatchError as exc:
@@ -130,9 +179,12 @@ def _prepare(runtime: Runtime, raw: RawInput) -> tuple[RunRecord, Any]:
         "source": parsed.source,
         "estimator": parsed.estimator,
         "warnings": parsed.warnings,
+        "initial_run": parsed.initial_run,
+        "initial": warm,
     }
     job = {
         "scenario": body,
+        "initial": warm,
         "estimator": parsed.estimator,
         "source": parsed.source,
         "names": parsed.names,
@@ -155,10 +207,12 @@ def _prepare(runtime: Runtime, raw: RawInput) -> tuple[RunRecord, Any]:
     status_code=201,
     response_model=SimulationPublic,
     summary="Start a simulation run",
-    description="Post a scenario as JSON (with optional `graph`, `controller` and "
-    "`simulation` sections) or upload a CSV table as the multipart field `table` with "
-    "optional form fields `p0`, `a`, `horizon_s`, `samples`, `estimator`, `controller` "
-    "and `graph` (the last two as JSON text). The server waits up to `wait_s` for the "
+    description="Post a scenario as JSON (with optional `graph`, `controller`, "
+    "`simulation`, `events` and `profile` sections, and beside them `initial_run`: the id of "
+    "a succeeded run to continue from its final state, nothing reset) or upload a CSV table as the multipart field `table` with optional form "
+    "fields `p0`, `a`, `horizon_s`, `samples`, `estimator`, `controller`, `graph` and "
+    "`events` (the last three as JSON text), `initial_run`, and a demand profile as the CSV "
+    "file `profile`. The server waits up to `wait_s` for the "
     "run: 201 with the finished run, else 202 with a `Location` to poll. Input errors "
     "found before the answer give 422 and store nothing.",
     dependencies=[Depends(require_api_key)],
@@ -306,6 +360,16 @@ def _variables(requested: list[str], available: list[str]) -> list[str]:
     return chosen
 
 
+_CSV_ROWS = 20_000  # rows per streamed piece
+
+
+def _csv_pieces(frame: pd.DataFrame) -> Any:
+    """The CSV of ``frame`` in pieces: header first, then blocks of rows."""
+    yield frame.iloc[:0].to_csv(index=False)
+    for start in range(0, len(frame), _CSV_ROWS):
+        yield frame.iloc[start : start + _CSV_ROWS].to_csv(index=False, header=False, float_format="%.12g")
+
+
 def _wants_csv(request: Request, fmt: str | None) -> bool:
     if fmt is not None:
         return fmt == "csv"
@@ -321,7 +385,8 @@ def _wants_csv(request: Request, fmt: str | None) -> bool:
     "`Accept: text/csv` gives CSV. Filter with `unit=` and `variable=` (both repeatable; a "
     "variable's base name selects its numbered columns); thin with `every=k` (every k-th "
     "sample) or `max_samples=m` (at most m evenly spread samples); the first and the last "
-    "sample are always kept.",
+    "sample are always kept. Page a long run with `offset` and `limit` (selected samples; "
+    "`next_offset` gives the next page); CSV is streamed in pieces.",
     responses={
         200: {
             "content": {"text/csv": {"schema": {"type": "string"}}},
@@ -341,6 +406,8 @@ def get_trajectories(
     variable: Annotated[list[str] | None, Query(description="Only these variables.")] = None,
     every: Annotated[int | None, Query(ge=1, le=10**9, description="Keep every k-th sample.")] = None,
     max_samples: Annotated[int | None, Query(ge=2, le=10**9, description="At most this many samples.")] = None,
+    offset: Annotated[int, Query(ge=0, le=10**9, description="Selected samples to skip.")] = 0,
+    limit: Annotated[int | None, Query(ge=1, le=10**9, description="At most this many selected samples (a page).")] = None,
 ) -> Any:  # fmt: skip
     record = _get(runtime, run_id)
     _succeeded(record)
@@ -359,21 +426,28 @@ def get_trajectories(
             )  # fmt: skip
     columns = _variables(variable, available) if variable else available
     codes, times = pd.factorize(frame["time_s"])
-    keep = _select_samples(len(times), every, max_samples)
+    selected = _select_samples(len(times), every, max_samples)
+    keep = selected[offset : None if limit is None else offset + limit]
+    following = offset + keep.size
+    next_offset = following if following < selected.size else None
     mask = np.isin(codes, keep)
     if unit:
         mask &= frame["unit"].isin(unit).to_numpy()
     out = frame.loc[mask, ["time_s", "unit", *columns]].reset_index(drop=True)
     if _wants_csv(request, format):
-        return Response(
-            out.to_csv(index=False, float_format="%.12g"),
-            media_type="text/csv; charset=utf-8",
-            headers={"Content-Disposition": f'attachment; filename="{run_id}-trajectories.csv"'},
+        headers = {"Content-Disposition": f'attachment; filename="{run_id}-trajectories.csv"'}
+        if next_offset is not None:
+            headers["X-Next-Offset"] = str(next_offset)
+        return StreamingResponse(
+            _csv_pieces(out), media_type="text/csv; charset=utf-8", headers=headers
         )
     return TrajectoriesPublic(
         run_id=run_id,
         rows=len(out),
         samples=int(keep.size),
+        offset=offset,
+        next_offset=next_offset,
+        total_samples=int(selected.size),
         units=[u for u in units if not unit or u in unit],
         variables=columns,
         columns={c: jsonable(out[c].tolist()) for c in out.columns},
@@ -412,6 +486,7 @@ async def get_plot(runtime: RuntimeDep, run_id: str, kind: PlotKind) -> Response
             "samples": diagnostics.get("samples"),
             "kind": kind,
             "source": record.options.get("source", "json"),
+            "initial": record.options.get("initial"),
         }
         future = runtime.render(job)
         if not await wait_future(future, runtime.settings.run_timeout_s):
