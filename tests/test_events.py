@@ -22,8 +22,8 @@ from scipy import optimize
 import dispatch
 from dispatch.errors import EventError, InfeasibleEventError
 from dispatch.events import Conditions, Event, read_profile, schedule, shipped_profile, table_with
-from dispatch.simulate import build_closed_loop
 from dispatch.integrate import integrate_segments
+from dispatch.simulate import build_closed_loop
 
 TOL = 1e-4  # MW
 
@@ -250,7 +250,7 @@ def test_bad_events_have_named_errors(events, error, field, text):
 
 
 def test_bad_profiles_have_named_errors():
-    with pytest.raises(EventError, match="profile.demand_mw.G9"):
+    with pytest.raises(EventError, match=r"profile\.demand_mw\.G9"):
         dispatch.simulate("seed", profile=pd.DataFrame({"time_s": [0], "G9": [1.0]}), horizon_s=5)
     with pytest.raises(InfeasibleEventError, match=r"profile\[1\].*Σ d = 300 MW"):
         dispatch.simulate("seed", profile=pd.DataFrame({"time_s": [0, 5], "total_mw": [201, 300]}))
