@@ -36,7 +36,7 @@ REFERENCE = {
 NAMES = ["G1", "G2", "G3", "G4", "G5", "G6"]
 
 TRAJECTORY_COLUMNS = [
-    "time_s", "unit", "P_mw", "X_e_mw", "omega_rad_s", "u_mw", "y_mw", "mu", "z",
+    "time_s", "unit", "P_mw", "X_e_mw", "omega_rad_s", "u_mw", "y_mw", "reference_mw", "mu", "z",
     "eta_mw", "w", "price", "imbalance_mw",
 ]  # fmt: skip
 

@@ -42,9 +42,10 @@ import numpy as np
 from dispatch.control.rule import ClosedLoop
 from dispatch.errors import DispatchError
 from dispatch.integrate.base import Integration
-from dispatch.integrate.exact import integrate_exact, integrate_exact_segments
+from dispatch.integrate.exact import integrate_exact
 from dispatch.integrate.explicit import integrate_explicit
 from dispatch.integrate.ode import integrate_ode
+from dispatch.integrate.segments import integrate_exact_segments
 from dispatch.options import EXACT_MAX_STATES
 
 __all__ = ["EXACT_MAX_STATES", "METHODS", "choose_method", "integrate", "integrate_segments"]
@@ -132,7 +133,7 @@ def integrate_segments(
 
     The state carries over from one segment to the next. ``"exact"`` keeps one
     stepper and switches its affine term and boxes at each segment start,
-    reusing every propagator (:meth:`~dispatch.integrate.exact.PiecewiseAffineStepper.bind`);
+    reusing every propagator (:mod:`~dispatch.integrate.segments`);
     the other methods start anew in each segment from the state reached (the
     right-hand side jumps there).
 
