@@ -21,7 +21,7 @@ TOL_MW = 1e-4
 
 
 TRAJECTORY_COLUMNS = [
-    "time_s", "unit", "P_mw", "X_e_mw", "omega_rad_s", "u_mw", "y_mw", "mu", "z",
+    "time_s", "unit", "P_mw", "X_e_mw", "omega_rad_s", "u_mw", "y_mw", "reference_mw", "mu", "z",
     "eta_mw", "w", "price", "imbalance_mw",
 ]  # fmt: skip
 
