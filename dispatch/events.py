@@ -76,6 +76,24 @@ _SLACK = 1e-12
 class Event:
     """A change at ``time_s``: one unit's demand and/or limits (MW); None leaves a value.
 
+    Constructed directly, an event is not checked; :meth:`from_dict` checks its
+    fields (:class:`dispatch.schema.EventSection`) and :func:`check_events` and
+    :func:`schedule` check it against the table and the run.
+
+    Attributes
+    ----------
+    time_s : float
+        When the change takes effect (s, the scenario's clock).
+    unit : str
+        The unit concerned, a name of the generator table.
+    demand_mw : float or None
+        The unit's new local demand (MW); None keeps it.
+    p_min : float or None
+        The unit's new lower output limit (MW); None keeps it.
+    p_max : float or None
+        The unit's new upper output limit (MW); None keeps it. ``p_min = p_max
+        = 0`` is a forced outage.
+
     Examples
     --------
     >>> Event.from_dict({"time_s": 10, "unit": "G1", "demand_mw": 35}).to_dict()
@@ -90,12 +108,41 @@ class Event:
 
     @classmethod
     def from_section(cls, section: EventSection) -> Event:
-        """The event of a validated section."""
+        """The event of a validated section.
+
+        Parameters
+        ----------
+        section : dispatch.schema.EventSection
+            A validated event.
+
+        Returns
+        -------
+        Event
+        """
         return cls(section.time_s, section.unit, section.demand_mw, section.p_min, section.p_max)
 
     @classmethod
     def from_dict(cls, body: Mapping[str, Any], index: int | None = None) -> Event:
-        """An event from its JSON form, checked by :class:`dispatch.schema.EventSection`."""
+        """An event from its JSON form, checked by :class:`dispatch.schema.EventSection`.
+
+        Parameters
+        ----------
+        body : mapping
+            ``time_s`` (s), ``unit`` and one or more of ``demand_mw``, ``p_min``,
+            ``p_max`` (MW).
+        index : int, optional
+            The event's position in its list, for the error's field
+            (``events[index]``; None: ``events``).
+
+        Returns
+        -------
+        Event
+
+        Raises
+        ------
+        EventError
+            A missing, extra or non-finite field, a negative time, or nothing set.
+        """
         at: tuple[str | int, ...] = ("events",) if index is None else ("events", index)
         return cls.from_section(validated(EventSection, body, at=at))
 
@@ -105,6 +152,7 @@ class Event:
         return tuple(k for k in EVENT_QUANTITIES if getattr(self, k) is not None)
 
     def to_dict(self) -> dict[str, Any]:
+        """The JSON form: ``time_s``, ``unit`` and the quantities the event sets."""
         out: dict[str, Any] = {"time_s": float(self.time_s), "unit": self.unit}
         out.update({k: float(getattr(self, k)) for k in self.sets})
         return out
@@ -114,6 +162,27 @@ def read_events(events: Any) -> tuple[Event, ...]:
     """Events from a list of dicts, :class:`Event` objects or sections, or a JSON file.
 
     A bad entry raises :class:`~dispatch.errors.EventError` naming ``events[i]``.
+    Only the entries themselves are checked here; their units and order against a
+    table, by :func:`check_events`.
+
+    Parameters
+    ----------
+    events : sequence, str, pathlib.Path or None
+        A list whose entries are :class:`Event` objects,
+        :class:`~dispatch.schema.EventSection` objects or dicts (``time_s`` in s,
+        ``unit``, and ``demand_mw``, ``p_min``, ``p_max`` in MW); or the path of a
+        JSON file holding such a list, or an object whose ``"events"`` key does.
+        None: no events.
+
+    Returns
+    -------
+    tuple of Event
+        In the given order.
+
+    Raises
+    ------
+    EventError
+        An unreadable file, something other than a list, or a bad entry.
 
     Examples
     --------
@@ -178,7 +247,17 @@ class Profile:
 
     @classmethod
     def from_section(cls, section: ProfileSection) -> Profile:
-        """The profile of a validated section."""
+        """The profile of a validated section.
+
+        Parameters
+        ----------
+        section : dispatch.schema.ProfileSection
+            A validated profile: ``time_s`` with ``demand_mw`` or ``total_mw``.
+
+        Returns
+        -------
+        Profile
+        """
         t = np.asarray(section.time_s, dtype=float)
         if section.total_mw is not None:
             return cls(t, None, np.asarray(section.total_mw, dtype=float), section.shares)
@@ -187,7 +266,27 @@ class Profile:
 
     @classmethod
     def from_frame(cls, frame: pd.DataFrame, shares: Mapping[str, float] | None = None) -> Profile:
-        """A profile from a table: ``time_s`` and ``total_mw``, or ``time_s`` and unit columns."""
+        """A profile from a table: ``time_s`` and ``total_mw``, or ``time_s`` and unit columns.
+
+        Parameters
+        ----------
+        frame : pandas.DataFrame
+            A ``time_s`` column (s, increasing) and either ``total_mw`` or one
+            column per unit (MW).
+        shares : mapping of str to float, optional
+            Each unit's share of ``total_mw`` (normalised; None: the table's
+            demand shares). Ignored for unit columns.
+
+        Returns
+        -------
+        Profile
+
+        Raises
+        ------
+        EventError
+            No ``time_s`` column, both or neither of ``total_mw`` and unit
+            columns, a value that is not a finite number, times out of order.
+        """
         if "time_s" not in frame.columns:
             raise EventError("a profile table needs a time_s column", field="profile.time_s")
         body: dict[str, Any] = {"time_s": _floats(frame["time_s"], "profile.time_s")}
@@ -220,7 +319,14 @@ class Profile:
         return out
 
     def check(self, names: Sequence[str]) -> None:
-        """Raise :class:`~dispatch.errors.EventError` for a unit the table does not have."""
+        """Raise :class:`~dispatch.errors.EventError` for a unit the table does not have.
+
+        Parameters
+        ----------
+        names : sequence of str
+            The table's units; every column of ``demand_mw`` and every key of
+            ``shares`` must be one of them.
+        """
         known = set(names)
         keys = list(self.demand_mw.columns) if self.demand_mw is not None else list(self.shares or {})
         where = "demand_mw" if self.demand_mw is not None else "shares"
@@ -232,7 +338,29 @@ class Profile:
                 )  # fmt: skip
 
     def per_unit(self, names: Sequence[str], table_demand_mw: np.ndarray) -> np.ndarray:
-        """Local demand per row and unit, shape (K, N); NaN where a unit keeps its demand."""
+        """Local demand per row and unit, shape (K, N); NaN where a unit keeps its demand.
+
+        Parameters
+        ----------
+        names : sequence of str
+            The table's units, in order (the N columns of the result).
+        table_demand_mw : numpy.ndarray, shape (N,)
+            The table's local demand (MW), whose shares split a total profile
+            given without ``shares``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (K, N)
+            Local demand (MW). For a total profile every entry is set (a unit
+            left out of ``shares`` gets 0); for a per-unit profile, the columns
+            of units it leaves out are NaN.
+
+        Raises
+        ------
+        EventError
+            An unknown unit, or a total profile without shares for a table
+            whose demand sums to zero.
+        """
         self.check(names)
         K, N = self.time_s.size, len(names)
         if self.total_mw is not None:
@@ -255,7 +383,20 @@ class Profile:
         return out
 
     def total(self, names: Sequence[str], table_demand_mw: np.ndarray) -> np.ndarray:
-        """System demand per row (MW), units left out of a per-unit profile at their table value."""
+        """System demand per row (MW), units left out of a per-unit profile at their table value.
+
+        Parameters
+        ----------
+        names : sequence of str
+            The table's units, in order.
+        table_demand_mw : numpy.ndarray, shape (N,)
+            The table's local demand (MW).
+
+        Returns
+        -------
+        numpy.ndarray, shape (K,)
+            Σ d at each row's time (MW).
+        """
         d = self.per_unit(names, table_demand_mw)
         return np.where(np.isnan(d), np.asarray(table_demand_mw, float)[None, :], d).sum(axis=1)
 
@@ -278,6 +419,28 @@ def read_profile(
     ``total_mw`` (then ``shares`` splits it; default: the table's demand
     shares); ``#`` starts a comment line. A relative path is taken from
     ``base_dir`` (a scenario file's folder) when given.
+
+    Parameters
+    ----------
+    source : Profile, ProfileSection, mapping, pandas.DataFrame, bytes, str or pathlib.Path
+        A profile (returned as is), a validated section or its dict (the
+        ``"profile"`` section of a scenario body), a table (as for
+        :meth:`Profile.from_frame`), CSV text as bytes, or the path of a CSV
+        file.
+    base_dir : pathlib.Path, optional
+        The folder a relative path is taken from (None: the working directory).
+    shares : mapping of str to float, optional
+        Each unit's share of a ``total_mw`` column (tables and CSV only).
+
+    Returns
+    -------
+    Profile
+
+    Raises
+    ------
+    EventError
+        No such file, CSV that cannot be parsed, a bad table or section, or a
+        source of another type.
 
     Examples
     --------
@@ -322,6 +485,21 @@ def shipped_profile(case: str = "seed") -> Profile:
 
     ``"seed"`` and ``"case39"``: BDEW's household profile H0 at 5-minute steps,
     scaled to the case's demand (see ``data/profiles/README.md``).
+
+    Parameters
+    ----------
+    case : str
+        The case: ``"seed"`` or ``"case39"``.
+
+    Returns
+    -------
+    Profile
+        A per-unit profile: one column per unit (MW), 288 rows from 0 s.
+
+    Raises
+    ------
+    EventError
+        No profile is shipped for ``case``.
 
     Examples
     --------
@@ -389,7 +567,23 @@ def profile_from_shape(
 # ------------------------------------------------------------------------- segments
 @dataclass(frozen=True, eq=False)
 class Conditions:
-    """Local demand and limits of every unit (MW), in the table's order."""
+    """Local demand and limits of every unit (MW), in the table's order.
+
+    Attributes
+    ----------
+    demand_mw : numpy.ndarray, shape (N,)
+        Every unit's local demand (MW).
+    p_min, p_max : numpy.ndarray, shape (N,)
+        Every unit's lower and upper output limits (MW).
+
+    Examples
+    --------
+    >>> c = Conditions(np.array([30.0, 20.0]), np.array([10.0, 0.0]), np.array([40.0, 30.0]))
+    >>> c.totals()
+    (10.0, 50.0, 70.0)
+    >>> Conditions.from_dict(c.to_dict(["a", "b"]), ["b", "a"]).demand_mw.tolist()
+    [20.0, 30.0]
+    """
 
     demand_mw: np.ndarray
     p_min: np.ndarray
@@ -397,10 +591,32 @@ class Conditions:
 
     @classmethod
     def of_table(cls, table: pd.DataFrame) -> Conditions:
-        """The table's own demand and limits."""
+        """The table's own demand and limits.
+
+        Parameters
+        ----------
+        table : pandas.DataFrame
+            A validated generator table (columns ``d``, ``p_min``, ``p_max``, MW).
+
+        Returns
+        -------
+        Conditions
+            Copies of those columns, in the table's order.
+        """
         return cls(*(table[c].to_numpy(float).copy() for c in ("d", "p_min", "p_max")))
 
     def to_dict(self, names: Sequence[str]) -> dict[str, dict[str, float]]:
+        """The JSON form: ``{"demand_mw": {unit: MW}, "p_min": {...}, "p_max": {...}}``.
+
+        Parameters
+        ----------
+        names : sequence of str
+            The units, in the order of the arrays.
+
+        Returns
+        -------
+        dict
+        """
         return {
             k: {n: float(v) for n, v in zip(names, getattr(self, k), strict=True)}
             for k in ("demand_mw", "p_min", "p_max")
@@ -408,6 +624,25 @@ class Conditions:
 
     @classmethod
     def from_dict(cls, body: Mapping[str, Mapping[str, float]], names: Sequence[str]) -> Conditions:
+        """The conditions of a JSON form written by :meth:`to_dict`.
+
+        Parameters
+        ----------
+        body : mapping
+            ``demand_mw``, ``p_min`` and ``p_max``, each a mapping of unit name
+            to MW.
+        names : sequence of str
+            The units, in the order the arrays take.
+
+        Returns
+        -------
+        Conditions
+
+        Raises
+        ------
+        KeyError
+            A quantity or a unit missing from ``body``.
+        """
         return cls(*(np.array([float(body[k][n]) for n in names]) for k in ("demand_mw", "p_min", "p_max")))
 
     def totals(self) -> tuple[float, float, float]:
@@ -438,18 +673,41 @@ class Segment:
 
     @property
     def conditions(self) -> Conditions:
+        """The segment's demand and limits."""
         return Conditions(self.demand_mw, self.p_min, self.p_max)
 
     @property
     def duration_s(self) -> float:
+        """``end_s − start_s`` (s)."""
         return self.end_s - self.start_s
 
 
 def check_events(events: Sequence[Event], names: Sequence[str]) -> None:
     """Raise :class:`~dispatch.errors.EventError` for an unknown unit or events out of order.
 
+    Times against the run and the feasibility of the demand need the run and
+    the conditions; :func:`schedule` checks them.
+
+    Parameters
+    ----------
+    events : sequence of Event
+        The events, which must be sorted by time (equal times allowed).
+    names : sequence of str
+        The table's units.
+
+    Raises
+    ------
+    EventError
+        The first event whose unit is unknown (field ``events[i].unit``) or that
+        comes before its predecessor (``events[i].time_s``).
+
     Examples
     --------
+    >>> check_events([Event(5.0, "G1", demand_mw=1.0), Event(5.0, "G2", p_max=0.0)], ["G1", "G2"])
+    >>> check_events([Event(5.0, "G1", demand_mw=1.0), Event(2.0, "G2", p_max=0.0)], ["G1", "G2"])
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.EventError: field 'events[1].time_s': event 1 at t = 2 s comes before event 0 at t = 5 s: events must be sorted by time
     >>> check_events([Event(5.0, "G9", demand_mw=1.0)], ["G1", "G2"])
     Traceback (most recent call last):
     ...
@@ -599,6 +857,18 @@ def _check_instant(
 
 def table_with(table: pd.DataFrame, conditions: Conditions) -> pd.DataFrame:
     """The generator table with a segment's demand and limits (for :func:`dispatch.equilibrium`).
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A validated generator table.
+    conditions : Conditions
+        Demand and limits (MW) in the table's order.
+
+    Returns
+    -------
+    pandas.DataFrame
+        A copy of ``table`` with ``d``, ``p_min`` and ``p_max`` replaced.
 
     Examples
     --------

@@ -574,6 +574,24 @@ class WarmStart:
 
     @classmethod
     def from_dict(cls, body: dict[str, Any]) -> WarmStart:
+        """The warm start of a JSON form written by :meth:`to_dict`.
+
+        Parameters
+        ----------
+        body : dict
+            ``time_s`` (s), ``state`` (a list of floats), ``names``, ``gains``
+            and ``conditions`` (None, or ``demand_mw``, ``p_min`` and ``p_max``,
+            each a mapping of unit name to MW).
+
+        Returns
+        -------
+        WarmStart
+
+        Raises
+        ------
+        KeyError
+            A key missing from ``body`` (or a unit from its conditions).
+        """
         names = tuple(body["names"])
         cond = body.get("conditions")
         return cls(

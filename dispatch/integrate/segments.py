@@ -27,7 +27,19 @@ _CHUNK = 4096  # steps of a segment stepped per call, bounding the memory of lon
 
 
 class SegmentStepper(PiecewiseAffineStepper):
-    """The exact stepper of a run whose demand and limits change at given times."""
+    """The exact stepper of a run whose demand and limits change at given times.
+
+    A :class:`~dispatch.integrate.exact.PiecewiseAffineStepper` built on the
+    first segment's loop; :meth:`run_segments` binds it to each later one.
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        The affine closed loop of the first segment.
+    max_step_s : float or None
+        Longest interval between two switch checks within a step (default
+        0.05 s); None: no limit beyond the spectral one.
+    """
 
     def run_segments(
         self, x0: np.ndarray, t_eval: np.ndarray, loops: list[ClosedLoop], starts: np.ndarray,
