@@ -10,23 +10,29 @@ share no code with ``dispatch``:
   root of the continuous non-increasing function ``Σ_i y_i(μ) − Σd``, found
   here by ``scipy.optimize.brentq`` on a bracket where it changes sign: no sort,
   no breakpoints, no active set. Works for any N (used up to N = 10^4).
-* ``bvls_reference``: the primal QP ``min Σ c_i(y_i) + (a/2)y_i² − (p0 − aΣd)y_i``
-  over the boxes with ``Σy = Σd``, as a bounded least-squares problem solved by
-  ``scipy.optimize.lsq_linear(method="bvls")``, an exact active-set method. The
-  balance enters as a row of weight W; its penalty leaves ``|Σy − Σd| = |μ|/W²``.
-  General NLP solvers (SLSQP, trust-constr) were tried and reach only 1e-4 to
-  1e-5 MW on these tables, so they cannot check 1e-6.
+* ``qp_reference``: the primal QP ``min Σ c_i(y_i) + (a/2)y_i² − (p0 − aΣd)y_i``
+  over the boxes with ``Σy = Σd``, with the balance eliminated exactly through
+  one unit and the rest solved by bounded least squares
+  (``scipy.optimize.lsq_linear(method="bvls")``, an exact active-set method);
+  the point is accepted only if the eliminated unit lands in its box, and its
+  KKT conditions are checked before it is compared. An earlier version kept
+  the balance as a penalty row of weight 1e5: on a unit whose box is 1e-30 MW
+  wide BVLS then returned a point 1 MW off the balance (the first ``@example``
+  below: Σd = Σp_min, so ``y = p_min`` is the only feasible point). General
+  NLP solvers (SLSQP, trust-constr) reach only 1e-4 to 1e-5 MW on these
+  tables, so they cannot check 1e-6.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
 
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy import optimize
 
@@ -132,28 +138,78 @@ def dual_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray
     return np.clip((c - mu) / s, lo, hi), float(mu)
 
 
-def bvls_reference(table: pd.DataFrame, p0: float, a: float) -> np.ndarray:
-    """Independent primal QP solve by bounded least squares (see the module docstring)."""
+NARROW_BOX = 1e-12  # relative to the table's largest limit
+
+
+def qp_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray, float]:
+    """Independent primal QP solve by bounded least squares (see the module docstring): ``(y, μ)``.
+
+    The balance is eliminated exactly through one free unit k,
+    ``y_k = R − Σ_(j≠k) y_j``, which leaves a bounded least-squares problem in
+    the others (``scipy.optimize.lsq_linear(method="bvls")``, an exact
+    active-set method) whose optimum is that of the QP with k's box dropped.
+    If ``y_k`` lands in its box, the point is feasible and optimal for a
+    relaxation, hence the QP's optimum, and ``μ = c_k − s_k·y_k`` (k is
+    stationary). Some k always qualifies (a unit inside its box, or the one
+    whose bound multiplier vanishes at an end of the interval of valid μ);
+    they are tried widest box first. A candidate is accepted only if the KKT
+    conditions of the QP hold at it (:func:`assert_kkt`), so a BVLS run that
+    stops early or cycles on degenerate ties is passed over, never used.
+    """
     beta, xi, lo, hi, d = columns(table)
     total = float(d.sum())
     c = p0 - a * total - beta
     s = 2 * xi + a
+    size = max(1.0, float(np.max(np.abs(hi))), abs(total))
+    # BVLS compares bounds with tolerances of its own and stops early on a box
+    # narrower than them (seen at 1e-180 MW). Such a unit is fixed here, at its
+    # lower end or as far up as the balance needs: that moves the optimum by at
+    # most the width (the others absorb the change monotonically), ≤ 1e-12 of
+    # the table's size, far below the 1e-6 MW compared.
+    narrow = (hi - lo) <= NARROW_BOX * size
     y = lo.copy()
-    free = lo < hi  # lsq_linear needs lb < ub: fixed units are known
-    n = int(free.sum())
-    if n == 0:
-        return y
-    r = np.sqrt(s[free])
-    W = 1e5  # penalty bias |μ|/W² ≲ 1e-8 MW; condition ~W·√N/√s keeps rounding < 1e-7 MW
-    # Σ (s_i/2) y_i² − c_i y_i = ½‖√s·y − c/√s‖² + const, plus ½W²(Σy − Σd)².
-    A = np.vstack([np.diag(r), W * np.ones((1, n))])
-    rhs = np.concatenate([c[free] / r, [W * (total - lo[~free].sum())]])
-    res = optimize.lsq_linear(
-        A, rhs, bounds=(lo[free], hi[free]), method="bvls", tol=1e-12, max_iter=50 * n
-    )
-    assert res.status >= 1, res.message
-    y[free] = res.x
-    return y
+    width = float(np.sum((hi - lo)[narrow]))
+    if width > 0:
+        need = total - float(hi[~narrow].sum()) - float(lo[narrow].sum())
+        y[narrow] += min(max(need / width, 0.0), 1.0) * (hi - lo)[narrow]
+    free = np.flatnonzero(~narrow)  # lsq_linear needs lb < ub: the rest are known
+    if free.size == 0:
+        return y, math.nan  # μ is not determined
+    rest = total - float(y[narrow].sum())
+    slack = 1e-13 * size  # the rounding of y_k's sum
+    for k in free[np.argsort(-(hi - lo)[free], kind="stable")]:
+        others = free[free != k]
+        x = np.empty(0)
+        if others.size:
+            r = np.sqrt(s[others])
+            rk = np.sqrt(s[k])
+            # Σ_j ½(√s_j·y_j − c_j/√s_j)² + ½(√s_k·Σ_j y_j − (√s_k·R − c_k/√s_k))²
+            A = np.vstack([np.diag(r), np.full((1, others.size), rk)])
+            rhs = np.concatenate([c[others] / r, [rk * rest - c[k] / rk]])
+            res = optimize.lsq_linear(
+                A, rhs, bounds=(lo[others], hi[others]), method="bvls", tol=1e-14,
+                max_iter=50 * others.size,
+            )  # fmt: skip
+            if res.status == 0:  # the iteration limit (BVLS can cycle on ties)
+                continue
+            # BVLS leaves a unit on a bound a few ulps off it: put it there.
+            x = np.where(res.active_mask < 0, lo[others], res.x)
+            x = np.where(res.active_mask > 0, hi[others], x)
+        yk = rest - float(x.sum())
+        if lo[k] - slack <= yk <= hi[k] + slack:
+            candidate = y.copy()
+            candidate[others] = x
+            candidate[k] = min(max(yk, lo[k]), hi[k])
+            mu = float(c[k] - s[k] * candidate[k])
+            # Accept only a point whose KKT conditions hold, on the problem solved
+            # (narrow boxes shrunk to their point; the same problem if there are none).
+            solved = table.assign(p_min=np.where(narrow, y, lo), p_max=np.where(narrow, y, hi))
+            try:
+                assert_kkt(solved, p0, a, candidate, mu)
+            except AssertionError:
+                continue
+            return candidate, mu
+    raise AssertionError("the QP reference found no KKT point")
 
 
 def random_table(rng: np.random.Generator, n: int, fixed_fraction: float = 0.0) -> pd.DataFrame:
@@ -389,7 +445,14 @@ unit = st.tuples(
 )
 
 
+# A unit 1e-30 MW wide with the demand at Σp_min (y = p_min is the only feasible point)
+# and at Σp_max: the penalised BVLS reference once returned a point 1 MW off the balance.
+TINY_BOX = [(0.0, 1.0, 0.0, 1.0), (0.0, 1.0, 4.0, 1.0), (3.0, 1.0, 0.0, 1e-30)]
+
+
 @settings(max_examples=60, deadline=None)
+@example(units=TINY_BOX, fraction=0.0, p0=0.0, a=0.0)
+@example(units=TINY_BOX, fraction=1.0, p0=0.0, a=0.0)
 @given(
     units=st.lists(unit, min_size=2, max_size=50),
     fraction=st.one_of(st.sampled_from([0.0, 1.0]), st.floats(0.0, 1.0)),
@@ -410,8 +473,10 @@ def test_exact_solver_agrees_with_independent_solvers(units, fraction, p0, a) ->
     interior = (y > table["p_min"].to_numpy() + 1e-6) & (y < table["p_max"].to_numpy() - 1e-6)
     if interior.any():
         assert result.multiplier == pytest.approx(mu_dual, abs=1e-6)
-    y_qp = bvls_reference(table, p0, a)
+    y_qp, mu_qp = qp_reference(table, p0, a)
     assert np.max(np.abs(y - y_qp)) <= 1e-6
+    if interior.any():
+        assert result.multiplier == pytest.approx(mu_qp, abs=1e-6)
 
 
 @settings(max_examples=60, deadline=None)
@@ -468,7 +533,7 @@ def test_moderate_tables_against_the_primal_qp(seed: int) -> None:
     table = random_table(rng, int(rng.integers(5, 60)), fixed_fraction=0.1)
     p0, a = float(rng.uniform(40, 150)), float(rng.uniform(0.0, 0.3))
     y = solve(table, p0, a).dispatch.to_numpy()
-    assert np.max(np.abs(y - bvls_reference(table, p0, a))) <= 1e-6
+    assert np.max(np.abs(y - qp_reference(table, p0, a)[0])) <= 1e-6
 
 
 # --------------------------------------------------------------------------- #
