@@ -13,14 +13,14 @@ share no code with ``dispatch``:
 * ``qp_reference``: the primal QP ``min Σ c_i(y_i) + (a/2)y_i² − (p0 − aΣd)y_i``
   over the boxes with ``Σy = Σd``, with the balance eliminated exactly through
   one unit and the rest solved by bounded least squares
-  (``scipy.optimize.lsq_linear(method="bvls")``, an exact active-set method);
-  the point is accepted only if the eliminated unit lands in its box, and its
-  KKT conditions are checked before it is compared. An earlier version kept
-  the balance as a penalty row of weight 1e5: on a unit whose box is 1e-30 MW
-  wide BVLS then returned a point 1 MW off the balance (the first ``@example``
-  below: Σd = Σp_min, so ``y = p_min`` is the only feasible point). General
-  NLP solvers (SLSQP, trust-constr) reach only 1e-4 to 1e-5 MW on these
-  tables, so they cannot check 1e-6.
+  (``scipy.optimize.lsq_linear(method="bvls")``); a point is used only once a
+  bound from its own KKT violations (``distance_bound``) puts it within 1e-9 MW
+  of the optimum. An earlier version kept the balance as a penalty row of
+  weight 1e5 and trusted BVLS: on a unit whose box is 1e-30 MW wide it then
+  returned a point 1 MW off the balance (the first ``@example`` below:
+  Σd = Σp_min, so ``y = p_min`` is the only feasible point). General NLP
+  solvers (SLSQP, trust-constr) reach only 1e-4 to 1e-5 MW on these tables, so
+  they cannot check 1e-6.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ from dispatch.market.equilibrium import (
     equilibrium_of_game,
     kkt_residual,
     solve_dispatch,
+    solve_dispatch_batch,
     solve_vi,
 )
 
@@ -138,7 +139,47 @@ def dual_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray
     return np.clip((c - mu) / s, lo, hi), float(mu)
 
 
-NARROW_BOX = 1e-12  # relative to the table's largest limit
+def distance_bound(
+    table: pd.DataFrame, p0: float, a: float, y, pinned: np.ndarray | None = None
+) -> tuple[float, float]:
+    """``(bound, μ)``: a bound on ``‖y − y*‖∞`` for a feasible ``y`` from its KKT violations.
+
+    With ``F`` the QP's objective (Hessian ``diag(s) ⪰ s_min·I``) and
+    ``g = ∇F(y) + μ·1`` for any μ (``Σ(y − y*) = 0`` makes μ free):
+    ``½·s_min‖y − y*‖² ≤ F(y) − F(y*) ≤ gᵀ(y − y*) ≤ Σ_i v_i·|y_i − y*_i|``, where
+    ``v_i`` is the part of ``g_i`` of the wrong sign (``|g_i|`` inside the box,
+    ``max(−g_i, 0)`` on the lower limit, ``max(g_i, 0)`` on the upper). Units
+    narrower than 1e-6 MW enter with ``|y_i − y*_i| ≤ width``: ``E = Σ v_i·w_i``;
+    the others through ``V = ‖v‖₂``; so ``‖y − y*‖ ≤ (V + √(V² + 2·s_min·E))/s_min``.
+    The least such bound over the μ that make some ``g_i`` vanish is taken,
+    with its μ (the multiplier, when the bound is at rounding level).
+
+    ``pinned`` units are held at their value in ``y``: the bound is then the
+    one to the optimum ``y*_t`` of the problem with them fixed, plus the sum of
+    their widths, since ``‖y*_t − y*‖∞`` is at most that (fixing them changes
+    the others' total by no more, and the others all move the same way with μ).
+    """
+    beta, xi, lo, hi, d = columns(table)
+    y = np.asarray(y, dtype=float)
+    total = float(d.sum())
+    base = beta + 2 * xi * y - (p0 - a * total) + a * y  # g without μ
+    g = base[None, :] - base[:, None]  # row j: μ = −base_j, unit j stationary
+    at_lo, at_hi = y <= lo, y >= hi
+    v = np.where(at_lo, np.maximum(-g, 0.0), np.where(at_hi, np.maximum(g, 0.0), np.abs(g)))
+    width = hi - lo
+    pinned = np.zeros(y.size, dtype=bool) if pinned is None else pinned
+    v[:, (at_lo & at_hi) | pinned] = 0.0  # fixed units
+    s_min = float(np.min(2 * xi + a))
+    small = width <= 1e-6
+    E = np.sum(v[:, small] * width[small], axis=1)
+    V = np.linalg.norm(v[:, ~small], axis=1)
+    bounds = (V + np.sqrt(V * V + 2 * s_min * E)) / s_min
+    best = int(np.argmin(bounds))
+    return float(bounds[best]) + float(np.sum(width[pinned])), float(-base[best])
+
+
+NARROW_BOX_MW = 1e-12
+CERTIFIED_MW = 1e-9  # the QP reference's distance to the optimum, at most
 
 
 def qp_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray, float]:
@@ -146,27 +187,28 @@ def qp_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray, 
 
     The balance is eliminated exactly through one free unit k,
     ``y_k = R − Σ_(j≠k) y_j``, which leaves a bounded least-squares problem in
-    the others (``scipy.optimize.lsq_linear(method="bvls")``, an exact
-    active-set method) whose optimum is that of the QP with k's box dropped.
-    If ``y_k`` lands in its box, the point is feasible and optimal for a
-    relaxation, hence the QP's optimum, and ``μ = c_k − s_k·y_k`` (k is
-    stationary). Some k always qualifies (a unit inside its box, or the one
-    whose bound multiplier vanishes at an end of the interval of valid μ);
-    they are tried widest box first. A candidate is accepted only if the KKT
-    conditions of the QP hold at it (:func:`assert_kkt`), so a BVLS run that
-    stops early or cycles on degenerate ties is passed over, never used.
+    the others (``scipy.optimize.lsq_linear(method="bvls")``, an active-set
+    method) whose optimum is that of the QP with k's box dropped. If ``y_k``
+    lands in its box, the point is feasible and optimal for a relaxation,
+    hence the QP's optimum (k is stationary: μ = c_k − s_k·y_k). Some k
+    always qualifies (a unit inside its box, or the one whose bound multiplier
+    vanishes at an end of the interval of valid μ); they are tried widest box
+    first. BVLS stops on a small relative change of its cost, which a unit
+    whose box is tiny, or whose multiplier is zero, hardly moves, so ``y_k``
+    may miss its box by about such a box: it is put on the box and the others
+    give or take the difference pro rata to their room. A candidate is
+    accepted only once :func:`distance_bound` certifies it within
+    ``CERTIFIED_MW`` of the optimum, whatever BVLS reported.
     """
     beta, xi, lo, hi, d = columns(table)
     total = float(d.sum())
     c = p0 - a * total - beta
     s = 2 * xi + a
     size = max(1.0, float(np.max(np.abs(hi))), abs(total))
-    # BVLS compares bounds with tolerances of its own and stops early on a box
-    # narrower than them (seen at 1e-180 MW). Such a unit is fixed here, at its
-    # lower end or as far up as the balance needs: that moves the optimum by at
-    # most the width (the others absorb the change monotonically), ≤ 1e-12 of
-    # the table's size, far below the 1e-6 MW compared.
-    narrow = (hi - lo) <= NARROW_BOX * size
+    # A box narrower than BVLS's own tolerances (seen at 1e-180 MW) is pinned for
+    # it, at the lower end or as far up as the balance needs; the certificate
+    # counts what that can cost (at most the widths, ≤ 5e-11 MW here).
+    narrow = (hi - lo) <= NARROW_BOX_MW
     y = lo.copy()
     width = float(np.sum((hi - lo)[narrow]))
     if width > 0:
@@ -190,26 +232,26 @@ def qp_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray, 
                 A, rhs, bounds=(lo[others], hi[others]), method="bvls", tol=1e-14,
                 max_iter=50 * others.size,
             )  # fmt: skip
-            if res.status == 0:  # the iteration limit (BVLS can cycle on ties)
-                continue
             # BVLS leaves a unit on a bound a few ulps off it: put it there.
             x = np.where(res.active_mask < 0, lo[others], res.x)
             x = np.where(res.active_mask > 0, hi[others], x)
         yk = rest - float(x.sum())
-        if lo[k] - slack <= yk <= hi[k] + slack:
-            candidate = y.copy()
-            candidate[others] = x
-            candidate[k] = min(max(yk, lo[k]), hi[k])
-            mu = float(c[k] - s[k] * candidate[k])
-            # Accept only a point whose KKT conditions hold, on the problem solved
-            # (narrow boxes shrunk to their point; the same problem if there are none).
-            solved = table.assign(p_min=np.where(narrow, y, lo), p_max=np.where(narrow, y, hi))
-            try:
-                assert_kkt(solved, p0, a, candidate, mu)
-            except AssertionError:
+        on_box = min(max(yk, lo[k]), hi[k])
+        if min(on_box - lo[k], hi[k] - on_box) <= slack:  # on a limit but for rounding
+            on_box = lo[k] if on_box - lo[k] <= hi[k] - on_box else hi[k]
+        excess = yk - on_box  # what the others must give (< 0) or take (> 0) to keep the balance
+        if abs(excess) > slack:
+            room = (x - lo[others]) if excess < 0 else (hi[others] - x)
+            if float(room.sum()) < abs(excess):
                 continue
+            x = x + excess * room / float(room.sum())  # pro rata: a unit on its limit stays
+        candidate = y.copy()
+        candidate[others] = x
+        candidate[k] = on_box
+        bound, mu = distance_bound(table, p0, a, candidate, pinned=narrow)
+        if bound <= CERTIFIED_MW:
             return candidate, mu
-    raise AssertionError("the QP reference found no KKT point")
+    raise AssertionError(f"the QP reference certified no point within {CERTIFIED_MW} MW")
 
 
 def random_table(rng: np.random.Generator, n: int, fixed_fraction: float = 0.0) -> pd.DataFrame:
@@ -525,6 +567,101 @@ def test_large_tables_against_the_dual_reference(n: int, seed: int) -> None:
     y_dual, mu_dual = dual_reference(table, p0, a)
     assert np.max(np.abs(y - y_dual)) <= 1e-6
     assert result.multiplier == pytest.approx(mu_dual, abs=1e-6)
+
+
+def tied_table(rng: np.random.Generator, n: int, step_units: bool = False) -> pd.DataFrame:
+    """A random table where half the units repeat a few (β, ξ, p_min, p_max): many equal breakpoints.
+
+    2 % of the units are fixed (p_min = p_max). With ``step_units`` a quarter have ξ = 0.
+    """
+    table = random_table(rng, n, fixed_fraction=0.02)
+    tied = rng.random(n) < 0.5
+    k = int(tied.sum())
+    table.loc[tied, "beta"] = rng.choice([10.0, 20.0, 30.0, 40.0], k)
+    table.loc[tied, "xi"] = rng.choice([0.1, 0.5], k)
+    p_min = rng.choice([0.0, 10.0, 20.0], k)
+    table.loc[tied, "p_min"] = p_min
+    table.loc[tied, "p_max"] = p_min + rng.choice([0.0, 5.0, 10.0], k)
+    if step_units:
+        table.loc[rng.random(n) < 0.25, "xi"] = 0.0
+    lo, hi = table["p_min"].to_numpy(), table["p_max"].to_numpy()
+    table["d"] = lo + rng.uniform(0.2, 0.8) * (hi - lo)
+    return table
+
+
+@pytest.mark.parametrize("seed", [31, 32])
+def test_1e5_units_with_ties_and_fixed_units_against_the_dual_reference(seed: int) -> None:
+    # 10^5 units take the O(N) path (sample, gallop, selection) of solve_dispatch.
+    rng = np.random.default_rng(seed)
+    n = 100_000
+    table = tied_table(rng, n)
+    assert (table["p_min"] == table["p_max"]).mean() > 0.1
+    p0, a = 120.0, float(rng.uniform(0.5, 5.0)) / n
+    result = solve(table, p0, a)
+    y = result.dispatch.to_numpy()
+    assert_kkt(table, p0, a, y, result.multiplier)
+    y_dual, mu_dual = dual_reference(table, p0, a)
+    assert np.max(np.abs(y - y_dual)) <= 1e-6
+    assert result.multiplier == pytest.approx(mu_dual, abs=1e-6)
+    assert result.kkt_residual < 1e-9
+
+
+def test_1e5_step_and_tied_units_give_a_kkt_point() -> None:
+    """a = 0 and ξ = 0 on a quarter of the units: S(μ) jumps, at prices shared by thousands."""
+    rng = np.random.default_rng(41)
+    table = tied_table(rng, 100_000, step_units=True)
+    beta, xi, lo, hi, d = columns(table)
+    market = Market(
+        tuple(f"U{i}" for i in range(beta.size)),
+        QuadraticCost(np.zeros_like(beta), beta, xi),
+        CournotPrice(80.0, 0.0),
+    )
+    y, mu = solve_dispatch(market, lo, hi, d)
+    assert_kkt(table, 80.0, 0.0, y, mu)
+
+
+def test_batch_solver_agrees_with_one_solve_per_variant() -> None:
+    rng = np.random.default_rng(7)
+    base = tied_table(rng, 40, step_units=False)
+    beta, xi, lo, hi, _ = columns(base)
+    B = 200
+    scale = rng.uniform(0.8, 1.2, (2, B, beta.size))
+    betas, xis = beta * scale[0], xi * scale[1]
+    xis[:20, :5] = 0.0  # some variants with step units
+    demand = lo + rng.uniform(0.0, 1.0, (B, 1)) * (hi - lo)  # from Σp_min to Σp_max
+    p0 = rng.uniform(40.0, 150.0, B)
+    a = np.where(np.arange(B) < 20, 0.0, rng.uniform(0.0, 0.3, B))
+    y, mu = solve_dispatch_batch(betas, xis, lo, hi, demand, p0, a)
+    assert y.shape == (B, beta.size) and mu.shape == (B,)
+    for b in range(B):
+        table = make_table(betas[b], xis[b], lo, hi, demand[b])
+        assert_kkt(table, p0[b], a[b], y[b], mu[b])
+        market = Market(
+            tuple(table["name"]), QuadraticCost(np.zeros(beta.size), betas[b], xis[b]),
+            CournotPrice(p0[b], a[b]),
+        )  # fmt: skip
+        y_one, _ = solve_dispatch(market, lo, hi, demand[b])
+        np.testing.assert_allclose(y[b], y_one, rtol=0, atol=1e-9)
+        if np.all(2 * xis[b] + a[b] > 0):
+            y_dual, _ = dual_reference(table, p0[b], a[b])
+            assert np.max(np.abs(y[b] - y_dual)) <= 1e-6
+
+
+def test_batch_solver_on_wide_variants_and_an_infeasible_one() -> None:
+    rng = np.random.default_rng(8)
+    table = random_table(rng, 600, fixed_fraction=0.05)  # wider than the sorting path takes
+    beta, xi, lo, hi, d = columns(table)
+    demand = np.stack([d, lo + 0.3 * (hi - lo)])
+    y, mu = solve_dispatch_batch(beta, xi, lo, hi, demand, 120.0, 0.01)
+    for b in range(2):
+        t = make_table(beta, xi, lo, hi, demand[b])
+        y_dual, mu_dual = dual_reference(t, 120.0, 0.01)
+        assert np.max(np.abs(y[b] - y_dual)) <= 1e-6
+        assert mu[b] == pytest.approx(mu_dual, abs=1e-6)
+    demand[1, 0] += float(np.sum(hi - demand[1])) + 1.0  # Σd beyond Σp_max
+    with pytest.raises(InfeasibleError, match=r"variant 1: .*Σ p_max") as exc:
+        solve_dispatch_batch(beta, xi, lo, hi, demand, 120.0, 0.01)
+    assert exc.value.field == "d"
 
 
 @pytest.mark.parametrize("seed", range(8))

@@ -3,9 +3,10 @@
 ``y* = P_Ω(y* − F(y*) − Aᵀμ*)`` and ``A·y* = d``. For the Cournot dispatch game
 the balance fixes ``σ* = Σd``, so each unit's best output is an explicit clipped
 affine function of the common multiplier μ, and μ* is the root of a monotone
-piecewise-linear scalar function, found exactly after one sort
-(:func:`solve_dispatch`). Any other strongly monotone game goes to a semismooth
-Newton method on the natural map of the KKT system (:func:`solve_vi`).
+piecewise-linear scalar function, found exactly in O(N) (:func:`solve_dispatch`;
+many variants at once: :func:`solve_dispatch_batch`). Any other strongly
+monotone game goes to a semismooth Newton method on the natural map of the KKT
+system (:func:`solve_vi`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.errors import DispatchError, SolverError
+from dispatch.errors import DispatchError, InfeasibleError, SolverError
 from dispatch.market.constraints import check_demand_feasible
 from dispatch.market.cournot import CournotPrice, Market, QuadraticCost
 from dispatch.market.game import Game
@@ -26,6 +27,7 @@ __all__ = [
     "LeastCostDispatch",
     "kkt_residual",
     "solve_dispatch",
+    "solve_dispatch_batch",
     "solve_vi",
 ]
 
@@ -47,6 +49,15 @@ class LeastCostDispatch:
     dispatch: pd.Series
     system_marginal_price: float
     total_cost_per_h: float
+
+
+class _OnFirstUse:
+    """A value of a result computed when it is first read."""
+
+    __slots__ = ("compute",)
+
+    def __init__(self, compute: Any):
+        self.compute = compute
 
 
 @dataclass(frozen=True)
@@ -79,6 +90,12 @@ class EquilibriumResult:
         The price-taking dispatch at the same demand, for comparison.
     aggregate : numpy.ndarray
         ``σ(y*)``.
+
+    Notes
+    -----
+    ``profit``, ``accounts`` and ``least_cost`` are computed on first use (a
+    second solve, and a frame of five columns per unit, that a caller who
+    wants only the dispatch need not wait for); pickling a result computes them.
     """
 
     dispatch: pd.Series | pd.DataFrame
@@ -91,10 +108,38 @@ class EquilibriumResult:
     message: str
     at_limit: pd.Series
     aggregate: np.ndarray
-    profit: pd.Series | None = None
-    accounts: pd.DataFrame | None = None
-    least_cost: LeastCostDispatch | None = None
     y: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)), repr=False)
+    # Values or _OnFirstUse thunks behind the properties of the same name.
+    _profit: Any = field(default=None, repr=False)
+    _accounts: Any = field(default=None, repr=False)
+    _least_cost: Any = field(default=None, repr=False)
+
+    def _resolved(self, name: str) -> Any:
+        value = getattr(self, name)
+        if isinstance(value, _OnFirstUse):
+            value = value.compute()
+            object.__setattr__(self, name, value)
+        return value
+
+    @property
+    def profit(self) -> pd.Series | None:
+        """``p(σ*)·y_i − c_i(y_i)`` in $/h per unit (dispatch games)."""
+        return self._resolved("_profit")
+
+    @property
+    def accounts(self) -> pd.DataFrame | None:
+        """Output, revenue, cost, profit and marginal cost per unit (dispatch games)."""
+        return self._resolved("_accounts")
+
+    @property
+    def least_cost(self) -> LeastCostDispatch | None:
+        """The price-taking dispatch at the same demand (quadratic dispatch games)."""
+        return self._resolved("_least_cost")
+
+    def __getstate__(self) -> dict[str, Any]:
+        for name in ("_profit", "_accounts", "_least_cost"):
+            self._resolved(name)
+        return dict(self.__dict__)
 
     def summary(self) -> pd.DataFrame:
         """One row per unit: equilibrium and least-cost output, limits and accounts."""
@@ -136,68 +181,314 @@ class EquilibriumResult:
         return out
 
 
+# --------------------------------------------------------------------------- #
+# The exact root of the balance
+#
+# S(μ) = Σ_i clip((c_i − μ)/s_i, lo_i, hi_i) is non-increasing and piecewise
+# linear in μ, with a kink where a unit leaves its upper limit (μ = c − s·hi)
+# or reaches its lower one (μ = c − s·lo); a unit with s = 0 (a linear cost in a
+# price-taking market) is a step at μ = c. μ* solves S(μ*) = target. Two ways
+# find the piece of S that holds the target: for one large problem, an O(N)
+# narrowing of a bracket (bisection on a sample of the breakpoints, then median
+# selection on the few units still undecided); for many small problems at once,
+# one sort of every row's breakpoints. Either hands a μ on the right piece to
+# the same finish, which recomputes μ from that piece's active set (the units
+# inside their limits), so the result is exact to rounding whichever way found it.
+# --------------------------------------------------------------------------- #
+
+# Breakpoints left strictly inside the bracket when the last, explicit search takes over.
+_FINAL_BREAKPOINTS = 32
+# Units whose breakpoints the first bisection runs on (a strided sample of the table).
+_SAMPLE_UNITS = 2048
+# First distance (in the sample's breakpoints) between the estimate of μ* and the
+# ends of the bracket; each side doubles it until S changes sides there.
+_GALLOP_KNOTS = 48
+
+
+@dataclass
+class _Pieces:
+    """The units still undecided on a bracket ``[a, b]`` of μ, and the sums of the rest.
+
+    A decided unit has no breakpoint in ``[a, b]``: it stays on a limit there
+    (summed in ``base``) or inside its limits (``lin_ci − μ·lin_inv``).
+    ``c, inv, lo, hi, u, l`` are the smooth units (``u``, ``l``: where each
+    leaves its upper and reaches its lower limit); ``step_*`` the step units.
+    """
+
+    c: np.ndarray
+    inv: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    u: np.ndarray
+    l: np.ndarray
+    step_c: np.ndarray
+    step_lo: np.ndarray
+    step_hi: np.ndarray
+    base: float = 0.0
+    lin_ci: float = 0.0
+    lin_inv: float = 0.0
+
+    def value(self, mu: float) -> tuple[float, float]:
+        """``(S⁺(μ), S⁻(μ))``: the right and left limits of S (they differ at a step's price)."""
+        total = self.base + self.lin_ci - mu * self.lin_inv
+        total += float(np.sum(np.clip((self.c - mu) * self.inv, self.lo, self.hi)))
+        if self.step_c.size == 0:
+            return total, total
+        above = self.step_c > mu
+        tie = self.step_c == mu
+        right = total + float(np.sum(np.where(above, self.step_hi, self.step_lo)))
+        return right, right + float(np.sum(np.where(tie, self.step_hi - self.step_lo, 0.0)))
+
+    def inner(self, a: float, b: float) -> np.ndarray:
+        """The breakpoints strictly inside ``(a, b)``."""
+        u, l, sc = self.u, self.l, self.step_c
+        return np.concatenate(
+            [u[(u > a) & (u < b)], l[(l > a) & (l < b)], sc[(sc > a) & (sc < b)]]
+        )
+
+    def decide(self, a: float, b: float) -> None:
+        """Sum up the units with no breakpoint in ``[a, b]`` and keep the others."""
+        u, l = self.u, self.l
+        below = l < a  # on the lower limit all over [a, b]
+        above = u > b  # on the upper limit
+        inside = (u < a) & (l > b)  # inside its limits all over [a, b]
+        keep = ~(below | above | inside)
+        if not keep.all():
+            # (the sums only steer the search: the finish recomputes μ from scratch)
+            # (np.dot, not @: matmul has no fast loop for a boolean operand)
+            self.base += float(np.dot(self.lo, below)) + float(np.dot(self.hi, above))
+            self.lin_ci += float(np.dot(self.c * self.inv, inside))
+            self.lin_inv += float(np.dot(self.inv, inside))
+            idx = np.flatnonzero(keep)
+            self.c, self.inv, self.lo, self.hi, self.u, self.l = (
+                x[idx] for x in (self.c, self.inv, self.lo, self.hi, self.u, self.l)
+            )
+        if self.step_c.size:
+            sc = self.step_c
+            keep = (sc >= a) & (sc <= b)
+            self.base += float(np.sum(np.where(sc < a, self.step_lo, 0.0)))
+            self.base += float(np.sum(np.where(sc > b, self.step_hi, 0.0)))
+            self.step_c, self.step_lo, self.step_hi = (
+                x[keep] for x in (self.step_c, self.step_lo, self.step_hi)
+            )
+
+
+def _narrow(pieces: _Pieces, a: float, b: float, p: float, target: float) -> tuple[float, float, bool]:
+    """One bracket step at the pivot ``p``: the new ``(a, b)``, or ``(p, p, True)`` at a root."""
+    right, left = pieces.value(p)
+    if right > target:
+        return p, b, False
+    if left < target:
+        return a, p, False
+    return p, p, True
+
+
+def _slopes(s: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """``(smooth, 1/s)``: the mask of units with ``s > 0`` (None if all are) and ``1/s`` (0 on steps)."""
+    smooth = s > 0
+    if smooth.all():
+        return None, 1.0 / s
+    return smooth, np.where(smooth, 1.0 / np.where(smooth, s, 1.0), 0.0)
+
+
+def _root_on_piece(
+    c: np.ndarray,
+    s: np.ndarray,
+    inv: np.ndarray,
+    smooth: np.ndarray | None,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    target: float,
+) -> float:
+    """A μ on the piece of S that holds ``target`` (or at the kink or jump that does); O(N).
+
+    Keeps a bracket ``[a, b]`` with ``S⁻(a) ≥ target ≥ S⁺(b)``. On a large
+    table the μ* of a strided sample first gives an estimate and a gallop
+    over the sample's breakpoints (S evaluated on the whole table) a bracket
+    around it; then the units with no breakpoint in the bracket are summed up
+    once, and the median of the remaining breakpoints halves the bracket until
+    few are left. S is linear between those, so one evaluation at each locates
+    the piece and the μ on it. ``inv = 1/s`` (0 on steps) and ``smooth`` as
+    :func:`_slopes` gives them.
+    """
+    if smooth is None:
+        cs, ss, invs, los, his = c, s, inv, lo, hi
+        step_c = step_lo = step_hi = np.empty(0)
+    else:
+        cs, ss, invs, los, his = (x[smooth] for x in (c, s, inv, lo, hi))
+        step = ~smooth
+        step_c, step_lo, step_hi = c[step], lo[step], hi[step]
+    pieces = _Pieces(
+        c=cs, inv=invs, lo=los, hi=his, u=cs - ss * his, l=cs - ss * los,
+        step_c=step_c, step_lo=step_lo, step_hi=step_hi,
+    )  # fmt: skip
+    a, b = -np.inf, np.inf
+    n = c.size
+    if n > 4 * _SAMPLE_UNITS:
+        # μ* of a strided sample of the table (its target scaled by K/N) estimates
+        # μ*; galloping outwards from it over the sample's breakpoints, with S
+        # evaluated on the whole table, brackets the true μ* in a few evaluations.
+        pick = np.linspace(0, n - 1, _SAMPLE_UNITS).astype(np.intp)
+        cp, sp, lp, hp = c[pick], s[pick], lo[pick], hi[pick]
+        knots = np.unique(np.concatenate([cp - sp * hp, cp - sp * lp]))  # s = 0: both c
+        share = np.array([target * _SAMPLE_UNITS / n])
+        sample_smooth, sample_inv = _slopes(sp)
+        estimate = _sorted_root_on_piece(
+            cp[None], sp[None], sample_inv[None], None if sample_smooth is None else sample_smooth[None],
+            lp[None], hp[None], share,
+        )[0]  # fmt: skip
+        centre = int(np.searchsorted(knots, estimate))
+        left, right = -1, knots.size  # a = knots[left], b = knots[right] (±inf off the ends)
+        for direction in (-1, 1):
+            step = _GALLOP_KNOTS
+            while True:
+                i = centre + direction * step if direction > 0 else centre - step
+                if not left < i < right:
+                    break
+                p = float(knots[i])
+                a, b, found = _narrow(pieces, a, b, p, target)
+                if found:
+                    return p
+                moved_left = a == p
+                if moved_left:
+                    left = i
+                else:
+                    right = i
+                if moved_left == (direction < 0):
+                    break  # found the side this gallop looks for
+                step *= 2
+    while True:
+        pieces.decide(a, b)
+        inner = pieces.inner(a, b)
+        if inner.size <= _FINAL_BREAKPOINTS:
+            break
+        k = inner.size // 2
+        a, b, found = _narrow(pieces, a, b, float(np.partition(inner, k)[k]), target)
+        if found:
+            return a
+    grid = np.unique(np.concatenate([inner, [x for x in (a, b) if np.isfinite(x)]]))
+    if grid.size == 0:
+        return 0.0  # no breakpoint at all: nothing to locate
+    values = np.array([pieces.value(float(g)) for g in grid])  # (K, 2): S⁺, S⁻
+    right, left = values[:, 0], values[:, 1]
+    j = int(np.argmax(right <= target)) if np.any(right <= target) else grid.size - 1
+    if left[j] >= target or j == 0:
+        return float(grid[j])  # at the kink or inside the jump at grid[j]
+    drop = right[j - 1] - left[j]
+    frac = (right[j - 1] - target) / drop if drop > 0 else 0.0
+    return float(grid[j - 1] + min(max(frac, 0.0), 1.0) * (grid[j] - grid[j - 1]))
+
+
+def _sorted_root_on_piece(
+    c: np.ndarray,
+    s: np.ndarray,
+    inv: np.ndarray,
+    smooth: np.ndarray | None,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    target: np.ndarray,
+) -> np.ndarray:
+    """:func:`_root_on_piece` for every row of (B, N) arrays at once, by sorting each row.
+
+    After sorting a row's 2N breakpoints, a cumulative sum gives S on both
+    sides of each; the first breakpoint whose right value is at most the target
+    ends the piece (or is the jump) that holds it. O(B·N log N) in a few
+    vectorised passes: the way for many small problems.
+    """
+    B, N = c.shape
+    # A smooth unit leaves its upper limit at c − s·hi and reaches its lower one at
+    # c − s·lo; a step unit jumps at c (its second breakpoint is a no-op there).
+    pos = np.concatenate([c - s * hi, c - s * lo], axis=1)
+    dslope = np.concatenate([-inv, inv], axis=1)
+    step_jump = np.zeros_like(c) if smooth is None else np.where(smooth, 0.0, lo - hi)
+    jump = np.concatenate([step_jump, np.zeros_like(c)], axis=1)
+    order = np.argsort(pos, axis=1, kind="stable")
+    pos, dslope, jump = (np.take_along_axis(x, order, axis=1) for x in (pos, dslope, jump))
+    slope_after = np.cumsum(dslope, axis=1)
+    gaps = np.diff(pos, axis=1)
+    before = np.sum(hi, axis=1, keepdims=True) + np.concatenate(
+        [np.zeros((B, 1)), np.cumsum(jump[:, :-1] + slope_after[:, :-1] * gaps, axis=1)], axis=1
+    )
+    after = before + jump
+    t = target[:, None]
+    hit = after <= t
+    k = np.where(hit.any(axis=1), np.argmax(hit, axis=1), 2 * N - 1)
+    rows = np.arange(B)
+    km = np.maximum(k - 1, 0)
+    slope = slope_after[rows, km]
+    at_point = (k == 0) | (before[rows, k] >= target) | (slope == 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        on_piece = pos[rows, km] + (target - after[rows, km]) / slope
+    return np.where(at_point, pos[rows, k], on_piece)
+
+
+def _finish(
+    mu: np.ndarray,
+    c: np.ndarray,
+    inv: np.ndarray,
+    smooth: np.ndarray | None,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    target: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The exact ``(μ (B,), y (B, N))`` from a μ on the right piece of every row.
+
+    μ is recomputed from the piece's active set ``I`` (the smooth units inside
+    their limits): ``Σ_I (c_i − μ)/s_i + Σ_rest y_i = target``. At a step unit's
+    price the target sits inside its jump: μ is that price exactly, and the
+    step units priced there share what the others leave, pro rata to range.
+    ``inv = 1/s`` (0 on steps) and ``smooth`` as :func:`_slopes` gives them.
+    """
+    any_step = smooth is not None
+
+    def outputs(m: np.ndarray) -> np.ndarray:
+        y = c - m[:, None]
+        y *= inv
+        if any_step:
+            y = np.where(smooth, y, np.where(c < m[:, None], lo, hi))
+        return np.clip(y, lo, hi, out=y)
+
+    y = outputs(mu)
+    interior = y > lo
+    interior &= y < hi  # (a step unit sits on a limit)
+    if any_step:
+        priced = ~smooth & (c == mu[:, None])
+        redo = interior.any(axis=1) & ~priced.any(axis=1)
+    else:
+        redo = interior.any(axis=1)
+    if redo.any():
+        rest = np.sum(np.where(interior, 0.0, y), axis=1)
+        num = np.sum(np.where(interior, c * inv, 0.0), axis=1) + rest - target
+        den = np.sum(np.where(interior, inv, 0.0), axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mu = np.where(redo, num / den, mu)
+        y = outputs(mu)
+    if any_step:
+        ties = ~smooth & (c == mu[:, None])
+        if ties.any():
+            others = np.sum(np.where(ties, 0.0, y), axis=1)
+            span = np.where(ties, hi - lo, 0.0)
+            room = np.sum(span, axis=1)
+            need = target - others - np.sum(np.where(ties, lo, 0.0), axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                share = np.where(room > 0, need / room, 0.0)
+            y = np.where(ties, lo + np.clip(share, 0.0, 1.0)[:, None] * span, y)
+    return mu, y
+
+
 def _clipped_linear_root(
     c: np.ndarray, s: np.ndarray, lo: np.ndarray, hi: np.ndarray, target: float
 ) -> tuple[float, np.ndarray]:
-    """Solve ``Σ_i clip((c_i − μ)/s_i, lo_i, hi_i) = target`` for μ, exactly.
+    """Solve ``Σ_i clip((c_i − μ)/s_i, lo_i, hi_i) = target`` for μ, exactly: ``(μ, y)``.
 
     ``s_i ≥ 0``; a unit with ``s_i = 0`` is a step: ``hi`` for μ < c_i, ``lo`` for
-    μ > c_i, and anything in between at μ = c_i. The sum ``S(μ)`` is
-    non-increasing and piecewise linear; after sorting its 2N breakpoints, a
-    cumulative sum gives S at every breakpoint, the segment (or jump) holding
-    the target is located by binary search, and μ* is then recomputed from
-    that segment's exact active set, so the result is exact to rounding.
+    μ > c_i, and anything in between at μ = c_i. O(N) (see the section above).
     """
-    smooth = s > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(smooth, 1.0 / np.where(smooth, s, 1.0), 0.0)
-    # Breakpoints: a smooth unit leaves its upper limit at c − s·hi and reaches
-    # its lower limit at c − s·lo; a step unit jumps at c.
-    pos = np.concatenate([np.where(smooth, c - s * hi, c), np.where(smooth, c - s * lo, np.inf)])
-    dslope = np.concatenate([-inv, inv])
-    jump = np.concatenate([np.where(smooth, 0.0, lo - hi), np.zeros_like(c)])
-    keep = np.isfinite(pos)
-    pos, dslope, jump = pos[keep], dslope[keep], jump[keep]
-    order = np.argsort(pos, kind="stable")
-    pos, dslope, jump = pos[order], dslope[order], jump[order]
-    slope_after = np.cumsum(dslope)
-    gaps = np.diff(pos)
-    # value just before breakpoint k (left limit) and just after it
-    before = float(np.sum(hi)) + np.concatenate(
-        [[0.0], np.cumsum(jump[:-1] + slope_after[:-1] * gaps)]
-    )
-    after = before + jump
-    # S is non-increasing: the first breakpoint whose right value is <= target.
-    k = int(np.searchsorted(-after, -target, side="left"))
-    k = min(k, pos.size - 1)
-    if k == 0 or before[k] >= target or slope_after[k - 1] == 0:
-        mu = float(pos[k])  # the target sits at breakpoint k (a kink or a jump)
-    else:
-        mu = float(pos[k - 1] + (target - after[k - 1]) / slope_after[k - 1])
-
-    def outputs(m: float) -> np.ndarray:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            y = np.clip(np.where(smooth, (c - m) * inv, np.where(c < m, lo, hi)), lo, hi)
-        return y
-
-    y = outputs(mu)
-    interior = smooth & (y > lo) & (y < hi)
-    # At a step unit's price the target sits inside its jump: μ* is that price
-    # exactly and the tied units absorb the rest, so μ must not be moved.
-    if interior.any() and not np.any(~smooth & (c == mu)):
-        # Recompute μ from the active set: Σ_I (c_i − μ)/s_i + Σ_rest y_i = target.
-        rest = float(np.sum(y[~interior]))
-        mu = float((np.sum(c[interior] * inv[interior]) + rest - target) / np.sum(inv[interior]))
-        y = outputs(mu)
-    ties = ~smooth & (c == mu)
-    if ties.any():
-        # Step units priced exactly at μ* share what the others leave, pro rata to range.
-        others = float(np.sum(y[~ties]))
-        span = hi[ties] - lo[ties]
-        need = target - others - float(np.sum(lo[ties]))
-        share = need / float(np.sum(span)) if np.sum(span) > 0 else 0.0
-        y[ties] = lo[ties] + np.clip(share, 0.0, 1.0) * span
-    return mu, y
+    c, s, lo, hi = (np.asarray(x, dtype=float) for x in (c, s, lo, hi))
+    smooth, inv = _slopes(s)
+    mu0 = _root_on_piece(c, s, inv, smooth, lo, hi, float(target))
+    mu, y = _finish(np.array([mu0]), c, inv, smooth, lo, hi, np.array([float(target)]))
+    return float(mu[0]), y[0]
 
 
 def solve_dispatch(
@@ -208,7 +499,7 @@ def solve_dispatch(
     With ``σ* = Σd`` fixed by the balance, unit i's stationarity
     ``β_i + 2ξ_i y + a·y − (p0 − a·Σd) + μ = 0`` gives
     ``y_i(μ) = clip((p0 − a·Σd − β_i − μ)/(2ξ_i + a), p_min_i, p_max_i)``, and μ*
-    solves ``Σ_i y_i(μ) = Σd``. O(N log N).
+    solves ``Σ_i y_i(μ) = Σd``. O(N): no sort of the breakpoints.
 
     Returns
     -------
@@ -240,6 +531,84 @@ def solve_dispatch(
     c = p0 - a * total - cost.beta
     s = 2.0 * cost.xi + a
     mu, y = _clipped_linear_root(c, s, lo, hi, total)
+    return y, mu
+
+
+# Rows at most this wide go to the sorting path of solve_dispatch_batch.
+_BATCH_SORT_MAX_UNITS = 512
+
+
+def solve_dispatch_batch(
+    beta: np.ndarray,
+    xi: np.ndarray,
+    p_min_mw: np.ndarray,
+    p_max_mw: np.ndarray,
+    demand_mw: np.ndarray,
+    p0: float | np.ndarray,
+    a: float | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve_dispatch` for many variants of one table at once.
+
+    Parameters
+    ----------
+    beta, xi : array_like, shape (B, N) or (N,)
+        Cost coefficients ($/MWh, $/MW²h) of every variant.
+    p_min_mw, p_max_mw : array_like, shape (B, N) or (N,)
+        Limits in MW.
+    demand_mw : array_like, shape (B, N)
+        Local demand of every variant (B variants of N units).
+    p0, a : float or array_like of shape (B,)
+        The Cournot price ``p(σ) = p0 − a·σ`` of every variant.
+
+    Returns
+    -------
+    (y, mu) : numpy.ndarray of shape (B, N) in MW, numpy.ndarray of shape (B,) in $/MWh
+        Each row exact as :func:`solve_dispatch` gives it. Variants of up to
+        512 units are solved together by one sort of every row's breakpoints;
+        wider ones one by one in O(N).
+
+    Raises
+    ------
+    InfeasibleError
+        A variant's ``Σd`` lies outside its ``[Σ p_min, Σ p_max]``; the message
+        names the variant (its row).
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> t = dispatch.load_scenario().generators
+    >>> d = np.stack([t.d, 0.9 * t.d + 0.1 * t.p_max])
+    >>> y, mu = solve_dispatch_batch(t.beta, t.xi, t.p_min, t.p_max, d, 80.0, 0.1)
+    >>> y.shape, round(float(mu[0]), 6)
+    ((2, 6), -4.57593)
+    """
+    d = np.atleast_2d(np.asarray(demand_mw, dtype=float))
+    B, N = d.shape
+    beta, xi, lo, hi = (
+        np.broadcast_to(np.asarray(x, dtype=float), (B, N)) for x in (beta, xi, p_min_mw, p_max_mw)
+    )
+    p0, a = (np.broadcast_to(np.asarray(x, dtype=float), (B,)) for x in (p0, a))
+    total = np.sum(d, axis=1)
+    low, high = np.sum(lo, axis=1), np.sum(hi, axis=1)
+    slack = 1e-12 * np.maximum(1.0, np.maximum(np.abs(low), np.abs(high)))
+    bad = np.flatnonzero((total < low - slack) | (total > high + slack))
+    if bad.size:
+        b = int(bad[0])
+        try:
+            check_demand_feasible(lo[b], hi[b], d[b])
+        except InfeasibleError as exc:
+            raise InfeasibleError(f"variant {b}: {exc.reason}", field=exc.field) from None
+    c = p0[:, None] - a[:, None] * total[:, None] - beta
+    s = 2.0 * xi + a[:, None]
+    if N <= _BATCH_SORT_MAX_UNITS:
+        smooth, inv = _slopes(s)
+        mu0 = _sorted_root_on_piece(c, s, inv, smooth, lo, hi, total)
+        mu, y = _finish(mu0, c, inv, smooth, lo, hi, total)
+        return y, mu
+    y = np.empty((B, N))
+    mu = np.empty(B)
+    for b in range(B):
+        mu[b], y[b] = _clipped_linear_root(c[b], s[b], lo[b], hi[b], float(total[b]))
     return y, mu
 
 
@@ -344,12 +713,40 @@ def solve_vi(
     return y.reshape(N, n), mu, max_iter, bool(ok), "iteration limit reached"
 
 
-def _limits(game: Game, y: np.ndarray) -> pd.Series:
+_LIMIT_LABELS = np.array(["lower", "", "upper"], dtype=object)
+
+
+def _names_index(game: Game) -> pd.Index:
+    """The players' names as one ``generator`` index, shared by every Series of a result."""
+    names = game.names
+    labels = np.fromiter(names, dtype=object, count=len(names))
+    return pd.Index(labels, name="generator", copy=False)
+
+
+def _limits(game: Game, y: np.ndarray, index: pd.Index) -> pd.Series:
+    """``"lower"``, ``"upper"`` or ``""`` per unit: the first coordinate on a limit."""
     act = game.box.active(y)
-    labels = np.where(act == -1, "lower", np.where(act == 1, "upper", ""))
-    # A unit is "on a limit" if any coordinate is.
-    per_unit = [next((x for x in row if x), "") for row in labels]
-    return pd.Series(per_unit, index=pd.Index(game.names, name="generator"), name="at_limit")
+    if act.shape[1] == 1:
+        first = act[:, 0]
+    else:
+        first = act[np.arange(act.shape[0]), np.argmax(act != 0, axis=1)]
+    return pd.Series(_LIMIT_LABELS[first + 1], index=index, name="at_limit")
+
+
+def _accounts(market: Market, y: np.ndarray, index: pd.Index) -> pd.DataFrame:
+    """:meth:`Market.accounts` on the result's index: output, revenue, cost, profit, marginal cost."""
+    revenue = market.revenue(y)
+    cost = market.cost.value(y)
+    return pd.DataFrame(
+        {
+            "p_mw": y,
+            "revenue_per_h": revenue,
+            "cost_per_h": cost,
+            "profit_per_h": revenue - cost,
+            "marginal_cost_per_mwh": market.cost.marginal(y),
+        },
+        index=index,
+    )
 
 
 def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
@@ -368,7 +765,7 @@ def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
     exact_ok = market is not None and isinstance(market.cost, QuadraticCost)
     if method == "exact" and not exact_ok:
         raise DispatchError("the exact solver needs a quadratic dispatch game", field="method")
-    index = pd.Index(game.names, name="generator")
+    index = _names_index(game)
     if market is not None:
         check_demand_feasible(game.box.lower, game.box.upper, game.rows.d)
     if exact_ok and method != "vi":
@@ -385,9 +782,13 @@ def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
     if market is not None:
         y = y2[:, 0]
         dispatch = pd.Series(y, index=index, name="p_mw")
-        accounts = market.accounts(y)
-        least = _least_cost(game) if isinstance(market.cost, QuadraticCost) else None
-        return EquilibriumResult(
+        accounts = _OnFirstUse(lambda: _accounts(market, y, index))
+        least = (
+            _OnFirstUse(lambda: _least_cost(game, index))
+            if isinstance(market.cost, QuadraticCost)
+            else None
+        )
+        result = EquilibriumResult(
             dispatch=dispatch,
             multiplier=float(mu_arr[0]),
             price=float(market.price(float(sigma[0]))),
@@ -396,13 +797,14 @@ def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
             method=used,
             iterations=iterations,
             message=message,
-            at_limit=_limits(game, y2),
+            at_limit=_limits(game, y2, index),
             aggregate=sigma,
-            profit=accounts["profit_per_h"],
-            accounts=accounts,
-            least_cost=least,
             y=y2,
+            _profit=_OnFirstUse(lambda: result.accounts["profit_per_h"]),
+            _accounts=accounts,
+            _least_cost=least,
         )
+        return result
     columns = [f"y{k + 1}" for k in range(game.n_strategy)]
     return EquilibriumResult(
         dispatch=pd.DataFrame(y2, index=index, columns=columns),
@@ -413,13 +815,13 @@ def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
         method=used,
         iterations=iterations,
         message=message,
-        at_limit=_limits(game, y2),
+        at_limit=_limits(game, y2, index),
         aggregate=sigma,
         y=y2,
     )
 
 
-def _least_cost(game: Game) -> LeastCostDispatch:
+def _least_cost(game: Game, index: pd.Index) -> LeastCostDispatch:
     """Least-cost dispatch: the same solver in a price-taking market (p0 = a = 0).
 
     With ``a = 0`` and ``p0 = 0`` unit i's condition reads ``c_i′(y) = −μ``, so the
@@ -430,7 +832,7 @@ def _least_cost(game: Game) -> LeastCostDispatch:
     taker = Market(market.names, market.cost, CournotPrice(0.0, 0.0))
     y, mu = solve_dispatch(taker, game.box.lower[:, 0], game.box.upper[:, 0], game.rows.d[:, 0])
     return LeastCostDispatch(
-        dispatch=pd.Series(y, index=pd.Index(game.names, name="generator"), name="p_mw"),
+        dispatch=pd.Series(y, index=index, name="p_mw"),
         system_marginal_price=float(-mu),
         total_cost_per_h=float(np.sum(market.cost.value(y))),
     )
