@@ -54,6 +54,8 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks import baselines
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 
@@ -112,9 +114,10 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
 
     s = dispatch.load_scenario("seed")
     loop = build_closed_loop(s)
+    lean = baselines.seed_closed_loop()
     T = np.linspace(0.0, 100.0, 1001)
     x0 = loop.initial_state()
-    pc, rk = _python_control(loop, T), _rk45(loop, T)
+    wrapped = _python_control(loop, T)
     # A new closed loop every call (p0 moves only μ*, the price and b_S): nothing cached
     # but the wrapped plants.
     fresh = iter(
@@ -125,8 +128,9 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
     )
     times = interleaved(
         {
-            "pc": pc,
-            "rk45": rk,
+            "pc": lambda: baselines.python_control_run(lean, T),
+            "rk45": lambda: baselines.solve_ivp_run(lean, T),
+            "pc_wrapped": wrapped,
             "simulate": lambda: dispatch.simulate(s),
             "simulate_cold": lambda: dispatch.simulate(next(fresh)),
             "simulate_load": lambda: dispatch.simulate(),
@@ -134,34 +138,51 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
         },
         repeats,
     )
-    # accuracy of each against the exact run
+    # The baselines must solve the same problem: final dispatch against dispatch's
+    # and against the exact equilibrium, trajectories against dispatch's.
     exact = dispatch.simulate(s)
-    y_exact = exact.y[-1].ravel()
-    import control  # noqa: F401  (imported by _python_control)
-
-    r_pc = pc()
-    r_rk = rk()
-    err_pc = float(np.max(np.abs(loop.output(r_pc.states.T[-1]).ravel() - y_exact)))
-    err_rk = float(np.max(np.abs(loop.output(r_rk.y.T[-1]).ravel() - y_exact)))
-    traj_pc = float(np.max(np.abs(loop.output(r_pc.states.T) - exact.y)))
-    traj_rk = float(np.max(np.abs(loop.output(r_rk.y.T) - exact.y)))
+    y_sim = exact.final_dispatch.to_numpy()
+    y_eq = dispatch.equilibrium(s).dispatch.to_numpy()
+    X_pc = baselines.python_control_run(lean, T)
+    X_rk = baselines.solve_ivp_run(lean, T)
+    checks = {}
+    for name, X in (("pc", X_pc), ("rk45", X_rk)):
+        checks[name] = {
+            "final_vs_simulate": float(np.max(np.abs(lean.dispatch(X[-1]) - y_sim))),
+            "final_vs_equilibrium": float(np.max(np.abs(lean.dispatch(X[-1]) - y_eq))),
+            "trajectory": float(np.max(np.abs(lean.dispatch(X) - exact.y[:, :, 0]))),
+        }
+    r_wrapped = wrapped()
+    err_wrapped = float(np.max(np.abs(loop.output(r_wrapped.states.T[-1]).ravel() - y_sim)))
     base_pc, base_rk = statistics.median(times["pc"]), statistics.median(times["rk45"])
 
     def ratios(name: str) -> dict[str, float]:
         m = statistics.median(times[name])
         return {"vs_python_control": base_pc / m, "vs_scipy_rk45": base_rk / m}
 
+    def note(name: str) -> str:
+        c = checks[name]
+        return (f"lean rhs (42 states); final dispatch vs dispatch.simulate {c['final_vs_simulate']:.1e} MW, "
+                f"vs the equilibrium {c['final_vs_equilibrium']:.1e} MW; trajectory {c['trajectory']:.1e} MW")  # fmt: skip
+
     solver = exact.solver
+    sim_err = float(np.max(np.abs(y_sim - y_eq)))
     return [
         row("seed", "python-control nlsys + input_output_response (rtol 1e-6)", times["pc"],
-            vs_python_control=1.0, vs_scipy_rk45=base_rk / base_pc,
-            notes=f"final |y - y_exact| {err_pc:.1e} MW, trajectory {traj_pc:.1e} MW"),
+            vs_python_control=1.0, vs_scipy_rk45=base_rk / base_pc, notes=note("pc"),
+            final_vs_simulate_mw=checks["pc"]["final_vs_simulate"],
+            final_vs_equilibrium_mw=checks["pc"]["final_vs_equilibrium"]),
         row("seed", "scipy solve_ivp RK45 (rtol 1e-6)", times["rk45"],
-            vs_python_control=base_pc / base_rk, vs_scipy_rk45=1.0,
-            notes=f"final |y - y_exact| {err_rk:.1e} MW, trajectory {traj_rk:.1e} MW"),
+            vs_python_control=base_pc / base_rk, vs_scipy_rk45=1.0, notes=note("rk45"),
+            final_vs_simulate_mw=checks["rk45"]["final_vs_simulate"],
+            final_vs_equilibrium_mw=checks["rk45"]["final_vs_equilibrium"]),
+        row("seed", "extra: python-control on dispatch's own ClosedLoop.rhs (the earlier baseline)",
+            times["pc_wrapped"], **ratios("pc_wrapped"),
+            notes=f"48 states, the project's right-hand side; final |y - y_sim| {err_wrapped:.1e} MW"),
         row("seed", "dispatch.simulate(scenario), end to end", times["simulate"], **ratios("simulate"),
+            final_vs_equilibrium_mw=sim_err,
             notes=f"exact; {solver['switches']} switches, {solver['active_sets']} active sets; "
-                  "propagators reused from the previous run of this loop"),
+                  f"propagators reused from the previous run of this loop; final |y - y*| {sim_err:.1e} MW"),
         row("seed", "dispatch.simulate(scenario), end to end, new loop each run", times["simulate_cold"],
             **ratios("simulate_cold"),
             notes=f"{solver['matrix_exponentials']} exponentials computed per run"),
@@ -246,43 +267,87 @@ def case_scale(units: int, repeats: int, baseline: bool) -> list[dict[str, Any]]
     return rows
 
 
-def case_equilibrium(repeats: int) -> list[dict[str, Any]]:
+def case_equilibrium(repeats: int, load: bool = True) -> list[dict[str, Any]]:
+    import pandas as pd
+
     import dispatch
     from dispatch.batch import random_table
     from dispatch.market.cournot import CournotPrice, market_from_table
-    from dispatch.market.equilibrium import solve_dispatch
+    from dispatch.market.equilibrium import equilibrium_of_game, solve_dispatch
     from dispatch.model.table import validate_table
     from dispatch.scenario import Scenario
 
     n = 10**6
     raw = random_table(n, seed=1)
     table = validate_table(raw)
-    market = market_from_table(table, 80.0, 0.6 / n)
-    lo, hi, d = (table[c].to_numpy(float) for c in ("p_min", "p_max", "d"))
-    scenario = Scenario(name="1e6", generators=table, market=CournotPrice(80.0, 0.6 / n),
+    p0, a = 80.0, 0.6 / n
+    market = market_from_table(table, p0, a)
+    lo, hi, d, beta, xi = (table[c].to_numpy(float) for c in ("p_min", "p_max", "d", "beta", "xi"))
+    scenario = Scenario(name="1e6", generators=table, market=CournotPrice(p0, a),
                         graph={"builder": "random-hamiltonian-cycles", "seed": 1})  # fmt: skip
+
+    def with_extras() -> Any:
+        r = dispatch.equilibrium(scenario)
+        return r, r.least_cost, r.accounts
+
     times = interleaved(
         {
+            "dual": lambda: baselines.dual_bisection(beta, xi, lo, hi, d, p0, a),
             "solve": lambda: solve_dispatch(market, lo, hi, d),
-            "validate": lambda: validate_table(raw),
             "full": lambda: dispatch.equilibrium(scenario),
+            "extras": with_extras,
+            "game": scenario.game,
+            "validate": lambda: validate_table(raw),
         },
         repeats,
     )
     res = dispatch.equilibrium(scenario)
-    return [
-        row("equilibrium-1e6", "solve_dispatch on the arrays", times["solve"],
-            notes="sort-based exact root of the balance"),
+    y_dual, mu_dual = baselines.dual_bisection(beta, xi, lo, hi, d, p0, a)
+    diff = float(np.max(np.abs(res.dispatch.to_numpy() - y_dual)))
+    base = statistics.median(times["dual"])
+
+    def vs(name: str) -> dict[str, float]:
+        return {"vs_dual_bisection": base / statistics.median(times[name])}
+
+    rows = [
+        row("equilibrium-1e6", "dual bisection: brentq on the clipped sum (numpy)", times["dual"],
+            vs_dual_bisection=1.0,
+            notes=f"same dispatch as dispatch.equilibrium to {diff:.1e} MW, μ to {abs(mu_dual - res.multiplier):.1e}"),
+        row("equilibrium-1e6", "solve_dispatch on the arrays", times["solve"], **vs("solve"),
+            notes="O(N): sample estimate, gallop, selection; μ from the active set"),
+        row("equilibrium-1e6", "dispatch.equilibrium(scenario), full path", times["full"], **vs("full"),
+            equilibrium_s=statistics.median(times["full"]),
+            notes=f"game, solve, KKT residual {res.kkt_residual:.1e}, at_limit; accounts and "
+                  "least-cost dispatch on first use"),
+        row("equilibrium-1e6", "dispatch.equilibrium(scenario) + .least_cost + .accounts", times["extras"],
+            **vs("extras"), notes="the least-cost dispatch (a second O(N) solve) and the accounts read"),
+        row("equilibrium-1e6", "scenario.game() alone (inside the full path)", times["game"], **vs("game"),
+            notes="market_from_table: a tuple of 10^6 names"),
         row("equilibrium-1e6", "validate_table (10^6 rows)", times["validate"]),
-        row("equilibrium-1e6", "dispatch.equilibrium(scenario), full path", times["full"],
-            notes=f"game, solve, KKT residual {res.kkt_residual:.1e}, accounts, least-cost dispatch"),
     ]  # fmt: skip
+    if load:
+        # load_scenario of a 10^6-row DataFrame is slow on this branch: timed once.
+        frame = pd.DataFrame(raw)
+        t_load = [_time(lambda: dispatch.load_scenario(frame, p0=80.0, a=1e-5))]
+        loaded = dispatch.load_scenario(frame, p0=80.0, a=1e-5)
+        t_eq = interleaved({"eq": lambda: dispatch.equilibrium(loaded)}, min(repeats, 3))["eq"]
+        game = loaded.game()
+        t_game_eq = interleaved({"g": lambda: equilibrium_of_game(game)}, min(repeats, 3))["g"]
+        total = t_load[0] + statistics.median(t_eq)
+        rows += [
+            row("equilibrium-1e6", "load_scenario(df, p0=80, a=1e-5), once", t_load,
+                notes="validation, defaults, graph spec"),
+            row("equilibrium-1e6", "dispatch.equilibrium(loaded scenario)", t_eq,
+                notes=f"load_scenario + equilibrium {total:.2f} s together"),
+            row("equilibrium-1e6", "equilibrium_of_game(loaded scenario's game)", t_game_eq),
+        ]  # fmt: skip
+        rows[-2]["load_plus_equilibrium_s"] = total
+    return rows
 
 
 def case_batch(repeats: int, dask: bool) -> list[dict[str, Any]]:
     import dispatch
     from dispatch.batch import _random_variants
-    from dispatch.simulate import build_closed_loop
 
     base = dispatch.load_scenario("seed")
     times = interleaved(
@@ -297,8 +362,8 @@ def case_batch(repeats: int, dask: bool) -> list[dict[str, Any]]:
         t["d"], t["beta"], t["xi"] = var.d[k], var.beta[k], var.xi[k]
         sample.append(base.replace(generators=t))
     T = np.linspace(0.0, 100.0, 1001)
-    pcs = [_python_control(build_closed_loop(s), T) for s in sample]
-    t_pc = [1000 / len(pcs) * _time(lambda: [f() for f in pcs])]
+    leans = [baselines.seed_closed_loop(s.generators, s.market.p0, s.market.a) for s in sample]
+    t_pc = [1000 / len(leans) * _time(lambda: [baselines.python_control_run(m, T) for m in leans])]
     dispatch.simulate(sample[0])
     t_sim = [
         1000 / len(sample) * _time(lambda: [dispatch.simulate(s) for s in sample])
@@ -306,7 +371,7 @@ def case_batch(repeats: int, dask: bool) -> list[dict[str, Any]]:
     ]
     m = statistics.median(times["batch"])
     rows = [
-        row("batch-1000", "1000 x python-control (10 timed, scaled)", t_pc, vs_python_control=1.0),
+        row("batch-1000", "1000 x python-control, lean rhs (10 timed, scaled)", t_pc, vs_python_control=1.0),
         row("batch-1000", "1000 x dispatch.simulate (10 timed, scaled)", t_sim,
             vs_python_control=t_pc[0] / statistics.median(t_sim)),
         row("batch-1000", "dispatch.simulate_batch, local", times["batch"], vs_python_control=t_pc[0] / m,
@@ -364,8 +429,8 @@ def machine() -> dict[str, str]:
     }
 
 
-COLUMNS = ["case", "method", "median_s", "vs_python_control", "vs_scipy_rk45", "peak_mem_mb",
-           "per_unit_ms", "repeats", "notes"]  # fmt: skip
+COLUMNS = ["case", "method", "median_s", "vs_python_control", "vs_scipy_rk45", "vs_dual_bisection",
+           "peak_mem_mb", "per_unit_ms", "repeats", "notes"]  # fmt: skip
 
 
 def table_text(rows: list[dict[str, Any]]) -> str:
@@ -374,7 +439,7 @@ def table_text(rows: list[dict[str, Any]]) -> str:
             return ""
         if col == "median_s":
             return f"{v:.4f}" if v < 1 else f"{v:.2f}"
-        if col in ("vs_python_control", "vs_scipy_rk45"):
+        if col in ("vs_python_control", "vs_scipy_rk45", "vs_dual_bisection"):
             return f"{v:.1f}x"
         if col in ("peak_mem_mb",):
             return f"{v:.0f}"
@@ -388,6 +453,72 @@ def table_text(rows: list[dict[str, Any]]) -> str:
     return "\n".join([head, sep, *body])
 
 
+def _find(rows: list[dict[str, Any]], case: str, method: str) -> dict[str, Any] | None:
+    return next((r for r in rows if r["case"] == case and r["method"].startswith(method)), None)
+
+
+def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The targets of the performance issue, each ``met`` or ``missed`` (or not measured)."""
+    out: list[dict[str, Any]] = []
+
+    def add(target: str, goal: str, measured: float | None, ok: bool | None, fmt: str) -> None:
+        out.append({"target": target, "goal": goal,
+                    "measured": "" if measured is None else format(measured, fmt),
+                    "status": "not measured" if ok is None else ("met" if ok else "missed")})  # fmt: skip
+
+    pc, rk = _find(rows, "seed", "python-control nlsys"), _find(rows, "seed", "scipy solve_ivp")
+    sim = _find(rows, "seed", "dispatch.simulate(scenario), end to end")
+    if pc and rk:
+        worst = max(r[k] for r in (pc, rk) for k in ("final_vs_simulate_mw", "final_vs_equilibrium_mw"))
+        add("1. fair baselines: lean python-control and solve_ivp end at dispatch's final dispatch "
+            "and the equilibrium", "<= 1e-6 MW", worst, worst <= 1e-6, ".1e")
+    if sim:
+        add("2. seed: dispatch.simulate vs lean python-control", ">= 100x",
+            sim["vs_python_control"], sim["vs_python_control"] >= 100, ".1f")
+        err = max(sim["final_vs_equilibrium_mw"], pc["final_vs_simulate_mw"] if pc else 0.0)
+        add("2. seed: same final dispatch (simulate vs equilibrium and vs the lean baseline)",
+            "<= 1e-8 MW", err, err <= 1e-8, ".1e")
+    full = _find(rows, "equilibrium-1e6", "dispatch.equilibrium(scenario), full path")
+    extras = _find(rows, "equilibrium-1e6", "dispatch.equilibrium(scenario) + .least_cost")
+    for r, label in ((full, "least-cost on first use"), (extras, "least-cost and accounts read")):
+        if r:
+            ratio = 1.0 / r["vs_dual_bisection"]
+            add(f"3. equilibrium of 10^6 units / dual bisection ({label})", "<= 5x", ratio,
+                ratio <= 5.0, ".1f")
+    loaded = _find(rows, "equilibrium-1e6", "dispatch.equilibrium(loaded scenario)")
+    add("3. load_scenario + equilibrium, 10^6 units", "<= 1 s",
+        None if loaded is None else loaded["load_plus_equilibrium_s"],
+        None if loaded is None else loaded["load_plus_equilibrium_s"] <= 1.0, ".2f")
+    s4 = _find(rows, "scale-10000", "dispatch.simulate")
+    s3 = _find(rows, "scale-1000", "dispatch.simulate")
+    add("4. scale: 10^4 units, 100 s", "<= 5 s", None if s4 is None else s4["median_s"],
+        None if s4 is None else s4["median_s"] <= 5.0, ".2f")
+    ok3 = None if s3 is None or s3.get("vs_scipy_rk45") is None else s3["vs_scipy_rk45"] >= 5.0
+    add("4. scale: 10^3 units vs plain RK45", ">= 5x",
+        None if ok3 is None else s3["vs_scipy_rk45"], ok3, ".1f")
+    if s3 and s4:
+        per = s4["per_unit_ms"] / s3["per_unit_ms"]
+        add("4. scale: cost per unit at 10^4 / at 10^3", "<= 1.5x", per, per <= 1.5, ".2f")
+        peak = max(s3["peak_mem_mb"], s4["peak_mem_mb"])
+        add("4. scale: peak memory (ru_maxrss)", "<= 1024 MB", peak, peak <= 1024, ".0f")
+    else:
+        add("4. scale: cost per unit, peak memory", "<= 1.5x, <= 1 GiB", None, None, "")
+    b = _find(rows, "batch-1000", "dispatch.simulate_batch, local")
+    add("5. batch: 1,000 seed variants, local", "<= 3 s", None if b is None else b["median_s"],
+        None if b is None else b["median_s"] <= 3.0, ".2f")
+    thr = next((r for r in rows if "one BLAS thread" in r["method"]), None)
+    add("6. threads: small kernels with one BLAS thread", "a row", None, None if thr is None else True, "")
+    svc = next((r for r in rows if r["case"].startswith("service")), None)
+    add("7. service: equilibria and runs per second", "rows", None, None if svc is None else True, "")
+    return out
+
+
+def targets_text(items: list[dict[str, Any]]) -> str:
+    lines = ["| target | goal | measured | status |", "|---|---|---|---|"]
+    lines += [f"| {t['target']} | {t['goal']} | {t['measured']} | {t['status']} |" for t in items]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -399,6 +530,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", default="seed,scale,equilibrium,batch",
                    help="comma-separated subset of seed, scale, equilibrium, batch")  # fmt: skip
     p.add_argument("--out", default=str(RESULTS / "latest.csv"), help="CSV file to write")
+    p.add_argument("--no-load", action="store_true",
+                   help="leave out load_scenario of the 10^6-unit table (slow on this branch)")  # fmt: skip
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
@@ -423,13 +556,16 @@ def main(argv: list[str] | None = None) -> int:
                 f"; cost per unit {per['scale-10000'] / per['scale-1000']:.2f}x that at 1000"
             )
     if "equilibrium" in cases:
-        rows += case_equilibrium(repeats)
+        rows += case_equilibrium(repeats, load=not args.no_load)
     if "batch" in cases:
         rows += case_batch(min(repeats, 5), dask=not args.quick)
     info["load_average_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     text = table_text(rows)
     print()
     print(text)
+    goals = targets(rows)
+    print()
+    print(targets_text(goals))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     import pandas as pd
@@ -441,7 +577,8 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in info.items():
             fh.write(f"# {k}: {v}\n")
         frame.to_csv(fh, index=False)
-    print(f"\nwritten to {out}")
+    pd.DataFrame(goals).to_csv(out.with_name(out.stem + "-targets.csv"), index=False)
+    print(f"\nwritten to {out} and {out.stem}-targets.csv")
     return 0
 
 

@@ -246,41 +246,70 @@ class _Pieces:
             [u[(u > a) & (u < b)], l[(l > a) & (l < b)], sc[(sc > a) & (sc < b)]]
         )
 
-    def decide(self, a: float, b: float) -> None:
-        """Sum up the units with no breakpoint in ``[a, b]`` and keep the others."""
+    def decide(self, br: _Bracket) -> None:
+        """Sum up the units with no breakpoint in ``[a, b]`` and keep the others.
+
+        The units dropped are affine in μ on ``[a, b]``; with both ends finite,
+        their sum is the line through ``S(a) − K(a)`` and ``S(b) − K(b)`` (K: the
+        units kept), from the values of S the bracket already holds, so that no
+        sum over the dropped units is needed. (The sums only steer the search:
+        the finish recomputes μ from the active set.)
+        """
+        a, b = br.a, br.b
         u, l = self.u, self.l
         below = l < a  # on the lower limit all over [a, b]
         above = u > b  # on the upper limit
         inside = (u < a) & (l > b)  # inside its limits all over [a, b]
         keep = ~(below | above | inside)
-        if not keep.all():
-            # (the sums only steer the search: the finish recomputes μ from scratch)
-            # (np.dot, not @: matmul has no fast loop for a boolean operand)
-            self.base += float(np.dot(self.lo, below)) + float(np.dot(self.hi, above))
-            self.lin_ci += float(np.dot(self.c * self.inv, inside))
-            self.lin_inv += float(np.dot(self.inv, inside))
-            idx = np.flatnonzero(keep)
-            self.c, self.inv, self.lo, self.hi, self.u, self.l = (
-                x[idx] for x in (self.c, self.inv, self.lo, self.hi, self.u, self.l)
-            )
-        if self.step_c.size:
-            sc = self.step_c
-            keep = (sc >= a) & (sc <= b)
+        sc = self.step_c
+        keep_steps = (sc >= a) & (sc <= b)
+        if keep.all() and keep_steps.all():
+            return
+        affine = bool(np.isfinite(a) and np.isfinite(b))
+        if not affine:
+            self.base += float(np.sum(np.where(below, self.lo, 0.0)))
+            self.base += float(np.sum(np.where(above, self.hi, 0.0)))
+            self.lin_ci += float(np.sum(np.where(inside, self.c * self.inv, 0.0)))
+            self.lin_inv += float(np.sum(np.where(inside, self.inv, 0.0)))
             self.base += float(np.sum(np.where(sc < a, self.step_lo, 0.0)))
             self.base += float(np.sum(np.where(sc > b, self.step_hi, 0.0)))
+        idx = np.flatnonzero(keep)
+        self.c, self.inv, self.lo, self.hi, self.u, self.l = (
+            x[idx] for x in (self.c, self.inv, self.lo, self.hi, self.u, self.l)
+        )
+        if sc.size:
             self.step_c, self.step_lo, self.step_hi = (
-                x[keep] for x in (self.step_c, self.step_lo, self.step_hi)
+                x[keep_steps] for x in (sc, self.step_lo, self.step_hi)
             )
+        if affine:
+            self.base = self.lin_ci = self.lin_inv = 0.0
+            dropped_a = br.s_a - self.value(a)[0]
+            dropped_b = br.s_b - self.value(b)[1]
+            self.lin_inv = (dropped_a - dropped_b) / (b - a)
+            self.base = dropped_a + a * self.lin_inv
 
 
-def _narrow(pieces: _Pieces, a: float, b: float, p: float, target: float) -> tuple[float, float, bool]:
-    """One bracket step at the pivot ``p``: the new ``(a, b)``, or ``(p, p, True)`` at a root."""
+@dataclass
+class _Bracket:
+    """``[a, b] ∋ μ*`` with ``s_a = S⁺(a) ≥ target ≥ s_b = S⁻(b)`` (±inf ends: no value)."""
+
+    a: float = -np.inf
+    b: float = np.inf
+    s_a: float = np.nan
+    s_b: float = np.nan
+
+
+def _narrow(pieces: _Pieces, br: _Bracket, p: float, target: float) -> bool:
+    """One bracket step at the pivot ``p``; True if ``p`` is a root (then ``a = b = p``)."""
     right, left = pieces.value(p)
     if right > target:
-        return p, b, False
-    if left < target:
-        return a, p, False
-    return p, p, True
+        br.a, br.s_a = p, right
+    elif left < target:
+        br.b, br.s_b = p, left
+    else:
+        br.a = br.b = p
+        return True
+    return False
 
 
 def _slopes(s: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -322,7 +351,7 @@ def _root_on_piece(
         c=cs, inv=invs, lo=los, hi=his, u=cs - ss * his, l=cs - ss * los,
         step_c=step_c, step_lo=step_lo, step_hi=step_hi,
     )  # fmt: skip
-    a, b = -np.inf, np.inf
+    br = _Bracket()
     n = c.size
     if n > 4 * _SAMPLE_UNITS:
         # μ* of a strided sample of the table (its target scaled by K/N) estimates
@@ -346,10 +375,9 @@ def _root_on_piece(
                 if not left < i < right:
                     break
                 p = float(knots[i])
-                a, b, found = _narrow(pieces, a, b, p, target)
-                if found:
+                if _narrow(pieces, br, p, target):
                     return p
-                moved_left = a == p
+                moved_left = br.a == p
                 if moved_left:
                     left = i
                 else:
@@ -358,14 +386,14 @@ def _root_on_piece(
                     break  # found the side this gallop looks for
                 step *= 2
     while True:
-        pieces.decide(a, b)
-        inner = pieces.inner(a, b)
+        pieces.decide(br)
+        inner = pieces.inner(br.a, br.b)
         if inner.size <= _FINAL_BREAKPOINTS:
             break
         k = inner.size // 2
-        a, b, found = _narrow(pieces, a, b, float(np.partition(inner, k)[k]), target)
-        if found:
-            return a
+        if _narrow(pieces, br, float(np.partition(inner, k)[k]), target):
+            return br.a
+    a, b = br.a, br.b
     grid = np.unique(np.concatenate([inner, [x for x in (a, b) if np.isfinite(x)]]))
     if grid.size == 0:
         return 0.0  # no breakpoint at all: nothing to locate
@@ -766,13 +794,13 @@ def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
     if method == "exact" and not exact_ok:
         raise DispatchError("the exact solver needs a quadratic dispatch game", field="method")
     index = _names_index(game)
-    if market is not None:
-        check_demand_feasible(game.box.lower, game.box.upper, game.rows.d)
-    if exact_ok and method != "vi":
+    if exact_ok and method != "vi":  # (solve_dispatch checks the demand)
         y, mu = solve_dispatch(market, game.box.lower[:, 0], game.box.upper[:, 0], game.rows.d[:, 0])
         y2, mu_arr = y[:, None], np.array([mu])
         iterations, converged, message, used = 1, True, "exact root of the balance", "exact-dispatch"
     else:
+        if market is not None:
+            check_demand_feasible(game.box.lower, game.box.upper, game.rows.d)
         y2, mu_arr, iterations, converged, message = solve_vi(game)
         used = "semismooth-newton"
         if not converged:
