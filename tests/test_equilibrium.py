@@ -242,9 +242,10 @@ def qp_reference(table: pd.DataFrame, p0: float, a: float) -> tuple[np.ndarray, 
         excess = yk - on_box  # what the others must give (< 0) or take (> 0) to keep the balance
         if abs(excess) > slack:
             room = (x - lo[others]) if excess < 0 else (hi[others] - x)
-            if float(room.sum()) < abs(excess):
+            if not float(room.sum()) >= abs(excess) - slack:  # (False on NaN too)
                 continue
             x = x + excess * room / float(room.sum())  # pro rata: a unit on its limit stays
+            x = np.clip(x, lo[others], hi[others])
         candidate = y.copy()
         candidate[others] = x
         candidate[k] = on_box

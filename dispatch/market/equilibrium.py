@@ -514,7 +514,13 @@ def _clipped_linear_root(
     """
     c, s, lo, hi = (np.asarray(x, dtype=float) for x in (c, s, lo, hi))
     smooth, inv = _slopes(s)
-    mu0 = _root_on_piece(c, s, inv, smooth, lo, hi, float(target))
+    if c.size <= _FINAL_BREAKPOINTS // 2:  # a handful of units: one small sort is cheaper
+        mask = None if smooth is None else smooth[None]
+        mu0 = float(_sorted_root_on_piece(
+            c[None], s[None], inv[None], mask, lo[None], hi[None], np.array([float(target)])
+        )[0])  # fmt: skip
+    else:
+        mu0 = _root_on_piece(c, s, inv, smooth, lo, hi, float(target))
     mu, y = _finish(np.array([mu0]), c, inv, smooth, lo, hi, np.array([float(target)]))
     return float(mu[0]), y[0]
 
