@@ -532,7 +532,7 @@ def test_exact_solver_agrees_with_independent_solvers(units, fraction, p0, a) ->
             st.integers(0, 20),
         ),
         min_size=1,
-        max_size=12,
+        max_size=40,  # above 16 units: the selection path of solve_dispatch
     ),
     fraction=st.floats(0.0, 1.0),
     integral=st.booleans(),

@@ -769,18 +769,15 @@ def _limits(game: Game, y: np.ndarray, index: pd.Index) -> pd.Series:
 
 def _accounts(market: Market, y: np.ndarray, index: pd.Index) -> pd.DataFrame:
     """:meth:`Market.accounts` on the result's index: output, revenue, cost, profit, marginal cost."""
-    revenue = market.revenue(y)
-    cost = market.cost.value(y)
-    return pd.DataFrame(
-        {
-            "p_mw": y,
-            "revenue_per_h": revenue,
-            "cost_per_h": cost,
-            "profit_per_h": revenue - cost,
-            "marginal_cost_per_mwh": market.cost.marginal(y),
-        },
-        index=index,
-    )
+    # One (5, N) block that the frame wraps as it is (a dict of columns is copied twice).
+    block = np.empty((5, y.size))
+    block[0] = y
+    block[1] = market.revenue(y)
+    block[2] = market.cost.value(y)
+    np.subtract(block[1], block[2], out=block[3])
+    block[4] = market.cost.marginal(y)
+    columns = ["p_mw", "revenue_per_h", "cost_per_h", "profit_per_h", "marginal_cost_per_mwh"]
+    return pd.DataFrame(block.T, index=index, columns=columns, copy=False)
 
 
 def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
