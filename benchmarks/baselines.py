@@ -70,7 +70,13 @@ def seed_table() -> pd.DataFrame:
 
 
 def ring_plus_skip_laplacian(n: int) -> np.ndarray:
-    """``L = D − W`` with ``w_(i,i+1) = 1`` and ``w_(i,i+2) = 0.5`` (indices mod n)."""
+    """``L = D − W`` with ``w_(i,i+1) = 1`` and ``w_(i,i+2) = 0.5`` (indices mod n).
+
+    Examples
+    --------
+    >>> ring_plus_skip_laplacian(4)[0].tolist()
+    [1.5, -1.0, -0.5, 0.0]
+    """
     W = np.zeros((n, n))
     idx = np.arange(n)
     W[idx, (idx + 1) % n] += 1.0
@@ -86,7 +92,14 @@ def seed_closed_loop(
     consensus_gain: float = 1.0,
     epsilon: float = 0.1,
 ) -> LeanLoop:
-    """The closed loop of the module docstring, for the seed's table by default."""
+    """The closed loop of the module docstring, for the seed's table by default.
+
+    Examples
+    --------
+    >>> loop = seed_closed_loop()
+    >>> loop.x0.size, loop.rhs(0.0, loop.x0).shape
+    (42, (42,))
+    """
     t = seed_table() if table is None else table
     beta, xi = t["beta"].to_numpy(float), t["xi"].to_numpy(float)
     p_min, p_max = t["p_min"].to_numpy(float), t["p_max"].to_numpy(float)
@@ -156,7 +169,16 @@ def dual_bisection(
     p0: float,
     a: float,
 ) -> tuple[np.ndarray, float]:
-    """The equilibrium ``(y MW, μ $/MWh)`` by ``brentq`` on the clipped sum (strictly convex units)."""
+    """The equilibrium ``(y MW, μ $/MWh)`` by ``brentq`` on the clipped sum (strictly convex units).
+
+    Examples
+    --------
+    >>> t = seed_table()
+    >>> y, mu = dual_bisection(*(t[c].to_numpy(float) for c in ("beta", "xi", "p_min", "p_max", "d")),
+    ...                        SEED_P0, SEED_A)
+    >>> round(mu, 6)
+    -4.57593
+    """
     total = float(np.sum(d))
     c = p0 - a * total - beta
     s = 2.0 * xi + a
