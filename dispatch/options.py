@@ -18,6 +18,11 @@ EXACT_MAX_STATES = 256
 EXPLICIT_RTOL = 1e-5
 #: A state larger than this times (1 + max|x0|) has left every bounded region.
 BLOW_UP = 1e8
+#: BLAS threads while an integrator runs (None: leave them as they are). Its kernels are
+#: small (48 × 48 exponentials and products, dot products of one state): a second thread
+#: only waits for a core, and on a loaded machine such waits slowed the seed case and the
+#: 10^4-unit case several-fold (benchmarks/simulation.py, case "threads").
+INTEGRATOR_BLAS_THREADS: int | None = 1
 
 # -- stability report and automatic gains -----------------------------------------------
 #: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.

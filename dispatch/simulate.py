@@ -10,7 +10,11 @@ carries the trajectory, the reference equilibrium and the stability report.
 
 from __future__ import annotations
 
+import hashlib
+import json
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -26,7 +30,7 @@ from dispatch.control.stability import (
 )
 from dispatch.errors import DispatchError
 from dispatch.integrate import METHODS, choose_method, integrate
-from dispatch.market.equilibrium import equilibrium_of_game
+from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.options import TARGET_RATE
 from dispatch.result import SimulationResult
 from dispatch.scenario import Scenario, load_scenario
@@ -122,6 +126,56 @@ def build_closed_loop(
     return closed_loop(scenario.game(), channels, scenario.digraph().laplacian, gains)
 
 
+#: Closed loops and reference equilibria of recent runs, by the content they were built
+#: from: a run of a scenario simulated before skips the assembly and the reference.
+_RUN_CACHE: OrderedDict[tuple[bytes, Gains, str], tuple[ClosedLoop, EquilibriumResult]] = OrderedDict()
+_RUN_CACHE_MAX = 16
+_RUN_CACHE_LOCK = threading.Lock()
+
+
+def _content_key(scenario: Scenario) -> bytes:
+    """A digest of everything in a scenario that its closed loop depends on."""
+    h = hashlib.blake2b(digest_size=20)
+    t = scenario.generators
+    if t is not None:
+        h.update(repr((tuple(t.index), tuple(t.columns))).encode())
+        for column in t.columns:
+            values = t[column].to_numpy()
+            numeric = values.dtype.kind in "fiub"
+            h.update(values.tobytes() if numeric else repr(values.tolist()).encode())
+    f = scenario.formation
+    if f is not None:
+        h.update(repr((f.agents, f.beta, f.box)).encode())
+        for arr in (f.landmarks, f.offsets, f.y0):
+            h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+    h.update(repr((scenario.kind, scenario.market, scenario.plant)).encode())
+    h.update(json.dumps(scenario.graph, sort_keys=True, default=repr).encode())
+    return h.digest()
+
+
+def _loop_and_reference(
+    scenario: Scenario, gains: Gains, plant: str
+) -> tuple[ClosedLoop, EquilibriumResult]:
+    """The closed loop and its reference equilibrium, shared by runs of equal content.
+
+    Both are read-only for a run; a scenario whose table was changed in place
+    has another digest.
+    """
+    key = (_content_key(scenario), gains, plant)
+    with _RUN_CACHE_LOCK:
+        hit = _RUN_CACHE.get(key)
+        if hit is not None:
+            _RUN_CACHE.move_to_end(key)
+            return hit
+    loop = build_closed_loop(scenario, gains, plant)
+    built = (loop, equilibrium_of_game(loop.game))
+    with _RUN_CACHE_LOCK:
+        _RUN_CACHE[key] = built
+        while len(_RUN_CACHE) > _RUN_CACHE_MAX:
+            _RUN_CACHE.popitem(last=False)
+    return built
+
+
 def simulate(
     scenario: Any = None,
     *,
@@ -212,8 +266,7 @@ def simulate(
             gains_used.order, gains_used.k, gains_used.alpha, gains_used.epsilon, estimator
         )
         choice_report = None
-    loop = build_closed_loop(scenario, gains_used, plant)
-    reference = equilibrium_of_game(loop.game)
+    loop, reference = _loop_and_reference(scenario, gains_used, plant)
     if choice_report is not None and plant == "physical":
         report: StabilityReport = choice_report
     else:

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.linalg  # noqa: F401  (loads SciPy's BLAS before the thread controller looks)
+from threadpoolctl import ThreadpoolController
 
-__all__ = ["Diverged", "Integration", "Progress", "Stop"]
+from dispatch import options
+
+__all__ = ["Diverged", "Integration", "Progress", "Stop", "blas_threads"]
 
 #: ``stop(t, X)``: index of the first row of ``X`` (states at times ``t``) at which
 #: the run may stop (converged), or None.
@@ -38,3 +44,40 @@ class Integration:
     time_s: np.ndarray
     states: np.ndarray
     stats: dict[str, Any] = field(default_factory=dict)
+
+
+_BLAS_LOCK = threading.Lock()
+_BLAS: dict[str, Any] = {"controller": None, "limiter": None, "depth": 0}
+
+
+@contextmanager
+def blas_threads(limit: int | None = None) -> Iterator[None]:
+    """Hold BLAS at ``limit`` threads (default :data:`~dispatch.options.INTEGRATOR_BLAS_THREADS`).
+
+    Process-wide (BLAS has one thread pool per library) and re-entrant: runs in
+    several threads share one limit, set by the first to enter and restored by
+    the last to leave. ``None`` leaves the thread pools alone.
+
+    Examples
+    --------
+    >>> with blas_threads(1):
+    ...     pass
+    """
+    limit = options.INTEGRATOR_BLAS_THREADS if limit is None else limit
+    if limit is None:
+        yield
+        return
+    with _BLAS_LOCK:
+        if _BLAS["depth"] == 0:
+            if _BLAS["controller"] is None:
+                _BLAS["controller"] = ThreadpoolController()
+            _BLAS["limiter"] = _BLAS["controller"].limit(limits=limit, user_api="blas")
+        _BLAS["depth"] += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS["depth"] -= 1
+            if _BLAS["depth"] == 0 and _BLAS["limiter"] is not None:
+                _BLAS["limiter"].restore_original_limits()
+                _BLAS["limiter"] = None

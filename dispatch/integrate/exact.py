@@ -12,10 +12,9 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-from scipy import optimize
 
 from dispatch.control.rule import ClosedLoop
-from dispatch.integrate.base import Diverged, Integration, Progress, Stop
+from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
 from dispatch.options import BLOW_UP
 
 # Check intervals are at most THETA / ρ long, ρ ≥ the spectral radius of M_S: every
@@ -25,7 +24,10 @@ MAX_NODES = 16  # check intervals per step; longer sample spacings take several 
 REFINE = 4  # a suspect interval is split into this many for a closer look
 MAX_DEPTH = 4  # ... this many times (the error term shrinks by REFINE**4 each time)
 FOURTH_SAFETY = 4.0  # margin on the sampled bound of |d⁴ξ_1/dt⁴| inside an interval
+TAYLOR_TERMS = 40  # powers kept per active set for the series of a careful step (ρ·h ≤ 4)
+TAYLOR_MAX_STATES = 112  # ... for systems up to this size (41 powers: at most 4 MiB)
 _STACK_BYTES = 256 * 2**20  # cached propagators kept at most, per closed loop
+_POWERS_BYTES = 2 * 2**20  # powers of one step's propagator kept at most
 _PROPAGATORS: dict[bytes, tuple[dict, OrderedDict, list[int]]] = {}
 _PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
 _CACHE_LOCK = threading.Lock()  # runs in threads (Dask, the HTTP service) share the cache
@@ -85,22 +87,68 @@ class _Regime:
     rows: np.ndarray  # (3C, n+1): ξ_1, dξ_1/dt and d⁴ξ_1/dt⁴ of the augmented state
     r0_balanced: np.ndarray  # ξ_1 rows acting on balanced coordinates
     balanced: np.ndarray  # D⁻¹·aug·D
+    unit: np.ndarray  # D⁻¹·aug·D / ρ: the Taylor terms of the flow stay of the state's size
     scale: np.ndarray  # D
     rho: float  # an upper bound of the spectral radius of M_S
     sign: np.ndarray  # (2, C): the watched functions are sign·(ξ_1 − bound) ≥ 0
     bound: np.ndarray  # (2, C)
     tol: np.ndarray  # (2, C)
+    taylor: np.ndarray | None = None  # unit^k, k = 0 … TAYLOR_TERMS, stacked (on first use)
 
 
 @dataclass(eq=False)
 class _Stack:
-    """Propagator over ``length`` stacked with the check rows at its m interior nodes."""
+    """Propagators of one active set over a step of ``length`` with ``m`` check intervals.
+
+    ``nodes`` stacks the check rows at the m interior nodes of a step
+    (``rows·E^i``, i = 1 … m), so that the checks of many steps are one matrix
+    product; ``powers[j]`` is the step's propagator to the power j + 1, so that
+    the states after many steps are one product too (grown on demand).
+    """
 
     length: float
     m: int
     delta: float
-    P: np.ndarray  # (n+1 + 3·C·m, n+1)
     E: np.ndarray  # (n+1, n+1): one check interval
+    nodes: np.ndarray  # (m·3C, n+1)
+    powers: np.ndarray  # (k, n+1, n+1)
+
+    @property
+    def nbytes(self) -> int:
+        return self.E.nbytes + self.nodes.nbytes + self.powers.nbytes
+
+
+_FACTORIAL = np.array([float(math.factorial(k)) for k in range(171)])
+_GRID = np.arange(33.0)
+
+
+def _polish_root(rev: list[float], x0: float, x1: float, f0: float, f1: float, xtol: float) -> float:
+    """The zero of the polynomial ``rev`` (highest power first) in ``[x0, x1]``, ``f0 > 0 > f1``.
+
+    Newton's method from the secant point, on Horner's scheme for the value
+    and the slope, each iterate kept inside the shrinking bracket.
+    """
+    x = x0 + (x1 - x0) * f0 / (f0 - f1)
+    for _ in range(100):
+        value, slope = 0.0, 0.0
+        for c_k in rev:
+            slope = slope * x + value
+            value = value * x + c_k
+        if value > 0.0:
+            x0 = x
+        elif value < 0.0:
+            x1 = x
+        else:
+            return x
+        step = value / slope if slope != 0.0 else math.inf
+        new = x - step
+        if not x0 < new < x1:
+            new = 0.5 * (x0 + x1)
+        if abs(new - x) <= xtol or x1 - x0 <= xtol:
+            return new
+        x = new
+    return x
+
 
 
 class PiecewiseAffineStepper:
@@ -108,11 +156,12 @@ class PiecewiseAffineStepper:
 
     Between switches the flow is ``x(t+h) = e^{M h} x + ∫_0^h e^{M s} ds · b``,
     one exponential of the augmented matrix ``[[M, b], [0, 0]]`` (exact also
-    for the singular ``M`` of the conserved sums). The propagator of a step is
-    computed once per active set and step length and stacked with the rows that
-    give ``ξ_1`` and its first and fourth time derivatives at ``m`` interior
-    nodes, so one matrix-vector product advances the state *and* samples every
-    projection's argument inside the step.
+    for the singular ``M`` of the conserved sums). The propagator of a check
+    interval is computed once per active set and step length; its powers give
+    the states after many steps, and the rows that give ``ξ_1`` and its first
+    and fourth time derivatives at every interior node of those steps, in two
+    matrix products, so the cost per output sample is a few hundred flops and
+    no Python.
 
     A step is accepted when no watched function ``ξ_1 − bound`` (free channels:
     both bounds; clipped channels: the one they sit beyond) can have crossed
@@ -121,12 +170,11 @@ class PiecewiseAffineStepper:
     slopes in Bernstein form, minus the interpolation error term with the
     sampled fourth derivative times :data:`FOURTH_SAFETY`). The nodes are at
     most ``THETA/ρ`` apart (ρ ≥ the spectral radius of ``M_S``), so no mode
-    turns by more than a radian between two of them. An interval
-    that fails the bound without a sign change is split (:data:`REFINE`,
+    turns by more than a radian between two of them. A step that fails is
+    taken again on the Taylor series of the exact flow: an interval that fails
+    the bound without a sign change is split (:data:`REFINE`,
     :data:`MAX_DEPTH`); a sign change is located by Brent's method on the
-    Taylor series of the exact flow, and the step restarts there under the new
-    active set. Many steps of one active set are advanced before their nodes
-    are checked together, so the per-step cost is one small matrix product.
+    series, and the step restarts there under the new active set.
 
     Parameters
     ----------
@@ -149,9 +197,19 @@ class PiecewiseAffineStepper:
         self._hi = split.hi
         self._n = self._A0.shape[0]
         lay = loop.layout
-        self._C = loop.channels.C
+        ch = loop.channels
         self._plant = lay.plant
         self._nch = lay.n_channels
+        self._T = ch.T
+        self._t_off = ch.t_d * ch.dist[:, None]
+        # ν = dξ_r/dt, from the flow with every channel free: on a bound, where it is
+        # asked for, every active set gives the same value.
+        n, C, nx = self._n, self._nch, lay.n_states
+        free_aug = np.zeros((n + 1, n + 1))
+        free_aug[:n, :n] = self._A0 + self._G @ self._C1
+        free_aug[:n, n] = self._c0
+        plant_rows = free_aug[: C * nx].reshape(C, nx, n + 1)
+        self._nu_rows = np.einsum("ck,ckj->cj", ch.T[:, -1, :], plant_rows)
         # Active sets and propagators are shared by every stepper of the same closed
         # loop (same assembled system and check spacing), within and across runs.
         key = _loop_key(split, self.max_step_s)
@@ -165,6 +223,10 @@ class PiecewiseAffineStepper:
         self._systems: dict[bytes, _Regime] = shared[0]
         self._stacks: OrderedDict[tuple[bytes, float, int], _Stack] = shared[1]
         self._stack_size = shared[2]  # bytes held, in a list shared with the cache
+        # Powers of a step's propagator kept per stack: at most _POWERS_BYTES of them.
+        self._kmax = 1
+        while 2 * self._kmax * (n + 1) ** 2 * 8 <= _POWERS_BYTES and self._kmax < 64:
+            self._kmax *= 2
         self._nudge = 1e-12
         self.n_switches = 0
         self.n_expm = 0
@@ -175,7 +237,7 @@ class PiecewiseAffineStepper:
 
     # -- active sets ------------------------------------------------------------------
     def xi1(self, x: np.ndarray) -> np.ndarray:
-        return np.einsum("ck,ck->c", self._C, x[self._plant].reshape(self._nch, -1))
+        return self._C1 @ x
 
     def active(self, x: np.ndarray) -> np.ndarray:
         """The active set the flow enters from ``x``.
@@ -185,25 +247,27 @@ class PiecewiseAffineStepper:
         flow moves to: the sign of the first non-zero derivative ``ξ_2 … ξ_r``,
         then ``ν = ξ_r'``, which the clipped output fixes at that instant.
         """
-        xi1 = self.xi1(x)
-        act = np.where(xi1 < self._lo, -1, np.where(xi1 > self._hi, 1, 0)).astype(np.int8)
-        scale = 1e-13 * np.maximum(1.0, np.abs(xi1))
-        on_lo = np.abs(xi1 - self._lo) <= scale
-        on_hi = np.abs(xi1 - self._hi) <= scale
+        xi1 = self._C1 @ x
+        lo, hi = self._lo, self._hi
+        act = (xi1 > hi).view(np.int8) - (xi1 < lo).view(np.int8)
+        scale = np.abs(xi1)
+        np.maximum(scale, 1.0, out=scale)
+        scale *= 1e-13
+        on_lo = np.abs(xi1 - lo) <= scale
+        on_hi = np.abs(xi1 - hi) <= scale
+        if not (on_lo.any() or on_hi.any()):
+            return act
         edge = np.flatnonzero(on_lo | on_hi)
-        if edge.size:
-            loop = self.loop
-            plant = x[self._plant].reshape(self._nch, -1)
-            xi = loop.xi(plant)[edge]
-            dplant = loop.rhs(0.0, x)[self._plant].reshape(self._nch, -1)[edge]
-            nu = np.einsum("ck,ck->c", loop.channels.T[edge, -1, :], dplant)
-            derivs = np.column_stack([xi[:, 1:], nu])
-            tiny = 1e-12 * np.maximum(1.0, np.abs(derivs))
-            first = np.argmax(np.abs(derivs) > tiny, axis=1)
-            direction = np.sign(derivs[np.arange(edge.size), first])
-            up = on_hi[edge] & (direction > 0)
-            down = on_lo[edge] & (direction < 0)
-            act[edge] = np.where(up, 1, np.where(down, -1, 0))
+        plant = x[self._plant].reshape(self._nch, -1)[edge]
+        xi = np.einsum("crk,ck->cr", self._T[edge], plant) + self._t_off[edge]
+        nu = self._nu_rows[edge, :-1] @ x + self._nu_rows[edge, -1]
+        derivs = np.column_stack([xi[:, 1:], nu])
+        tiny = 1e-12 * np.maximum(1.0, np.abs(derivs))
+        first = np.argmax(np.abs(derivs) > tiny, axis=1)
+        direction = np.sign(derivs[np.arange(edge.size), first])
+        up = on_hi[edge] & (direction > 0)
+        down = on_lo[edge] & (direction < 0)
+        act[edge] = np.where(up, 1, np.where(down, -1, 0))
         return act
 
     def _regime(self, act: np.ndarray) -> _Regime:
@@ -223,7 +287,7 @@ class PiecewiseAffineStepper:
         r1 = r0 @ aug
         r4 = r1 @ aug @ aug @ aug
         balanced, (scale, _) = scipy.linalg.matrix_balance(aug, permute=False, separate=True)
-        rho = _spectral_bound(balanced[:n, :n])
+        rho = max(_spectral_bound(balanced[:n, :n]), 1e-12)
         # Free channels watch both bounds; a clipped one the bound it sits beyond.
         sign = np.empty((2, C))
         bnd = np.empty((2, C))
@@ -238,8 +302,9 @@ class PiecewiseAffineStepper:
             rows=np.ascontiguousarray(np.vstack([r0, r1, r4])),
             r0_balanced=r0 * scale[None, :],
             balanced=balanced,
+            unit=balanced / rho,
             scale=scale,
-            rho=max(rho, 1e-12),
+            rho=rho,
             sign=sign,
             bound=bnd,
             tol=1e-12 * np.maximum(1.0, np.abs(bnd)),
@@ -255,119 +320,213 @@ class PiecewiseAffineStepper:
     def _substeps(self, reg: _Regime, dt: float) -> int:
         return max(1, math.ceil(self._nodes_for(reg, dt) / MAX_NODES - 1e-9))
 
-    def _stack(
-        self, reg: _Regime, length: float, m: int | None = None, cache: bool = True
-    ) -> _Stack:
-        if m is None:
-            m = self._nodes_for(reg, length)
+    def _stack(self, reg: _Regime, length: float) -> _Stack:
+        m = self._nodes_for(reg, length)
         key = (reg.key, float(length), m)
-        if cache:
-            with _CACHE_LOCK:
-                st = self._stacks.get(key)
-                if st is not None:
-                    self._stacks.move_to_end(key)
+        with _CACHE_LOCK:
+            st = self._stacks.get(key)
             if st is not None:
-                if key not in self._used:
-                    self._used.add(key)
-                    self.n_reused += 1
-                return st
-            self._used.add(key)
+                self._stacks.move_to_end(key)
+        if st is not None:
+            if key not in self._used:
+                self._used.add(key)
+                self.n_reused += 1
+            return st
+        self._used.add(key)
         delta = length / m
         E = _expm(reg.balanced * delta, reg.scale)
         E[-1] = 0.0
         E[-1, -1] = 1.0  # the augmented coordinate stays exactly 1
         self.n_expm += 1
-        blocks = [np.linalg.matrix_power(E, m)]
+        blocks = []
         rows = reg.rows
         for _ in range(m):
             rows = rows @ E
             blocks.append(rows)
-        st = _Stack(length=float(length), m=m, delta=delta, P=np.vstack(blocks), E=E)
-        if cache:
-            with _CACHE_LOCK:
-                if key not in self._stacks:
-                    self._stack_size[0] += st.P.nbytes + st.E.nbytes
-                self._stacks[key] = st
-                while self._stack_size[0] > _STACK_BYTES and len(self._stacks) > 1:
-                    _, old = self._stacks.popitem(last=False)
-                    self._stack_size[0] -= old.P.nbytes + old.E.nbytes
+        step = np.linalg.matrix_power(E, m)
+        st = _Stack(length=float(length), m=m, delta=delta, E=E, nodes=np.vstack(blocks),
+                    powers=step[None].copy())  # fmt: skip
+        with _CACHE_LOCK:
+            if key not in self._stacks:
+                self._stack_size[0] += st.nbytes
+            self._stacks[key] = st
+            self._evict()
         return st
 
-    # -- checks -----------------------------------------------------------------------
-    @staticmethod
-    def _flags(reg: _Regime, V: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
-        """Per interval between consecutive nodes of ``V`` (nodes, 3, C): sign change, suspect.
+    def _evict(self) -> None:
+        while self._stack_size[0] > _STACK_BYTES and len(self._stacks) > 1:
+            _, old = self._stacks.popitem(last=False)
+            self._stack_size[0] -= old.nbytes
 
-        Returns two boolean arrays (intervals, 2, C). Channels whose watched
-        functions stay clear of zero over all of ``V`` by the same bounds taken
-        over the whole block (smallest value, largest slope, largest fourth
-        derivative) are passed without the per-interval test.
+    def _powers(self, st: _Stack, need: int) -> np.ndarray:
+        """``st.powers`` with at least ``min(need, kmax)`` powers (doubled as needed)."""
+        P = st.powers
+        want = min(need, self._kmax)
+        if P.shape[0] >= want:
+            return P
+        n1 = P.shape[1]
+        while P.shape[0] < want:
+            k = P.shape[0]
+            more = (P.reshape(k * n1, n1) @ P[k - 1]).reshape(k, n1, n1)  # E^(j+1)·E^k
+            P = np.concatenate([P, more])
+        with _CACHE_LOCK:
+            grown = P.nbytes - st.powers.nbytes
+            st.powers = P
+            if any(s is st for s in self._stacks.values()):
+                self._stack_size[0] += grown
+                self._evict()
+        return P
+
+    def _block(
+        self, reg: _Regime, st: _Stack, xa: np.ndarray, nsteps: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """States after 1 … ``nsteps`` steps from ``xa`` and the check values at every node.
+
+        Returns ``Z`` (nsteps, n+1), ``R`` (m, 3, C, nsteps): the check rows at
+        interior node i of each step, and ``v0`` (3, C) at ``xa``. (Nodes last: the
+        reductions over them then run along contiguous memory.)
         """
-        xi, dxi, d4 = V[:, 0], np.abs(V[:, 1]), np.abs(V[:, 2])
-        shape = (V.shape[0] - 1, 2, V.shape[2])
-        sign, bound, tol = reg.sign, reg.bound, reg.tol
-        margin = np.where(sign > 0, xi.min(axis=0) - bound, bound - xi.max(axis=0))
-        margin -= dxi.max(axis=0) * (delta / 3.0) + FOURTH_SAFETY * d4.max(axis=0) * (
-            delta**4 / 144.0
-        )
-        near = np.flatnonzero(np.any(margin < -tol, axis=0))
-        neg_all = np.zeros(shape, dtype=bool)
-        sus_all = np.zeros(shape, dtype=bool)
-        if near.size == 0:
-            return neg_all, sus_all
-        V = V[:, :, near]
-        sign, bound, tol = sign[:, near], bound[:, near], tol[:, near]
-        xi, dxi, d4 = V[:, 0, None, :], V[:, 1, None, :], np.abs(V[:, 2, None, :])
-        F = sign * (xi - bound)
-        D = sign * dxi
-        Fa, Fb, Da, Db = F[:-1], F[1:], D[:-1], D[1:]
+        n1 = xa.size
+        P = self._powers(st, nsteps)
+        k = P.shape[0]
+        if nsteps <= k:
+            Z = (P[:nsteps].reshape(nsteps * n1, n1) @ xa).reshape(nsteps, n1)
+        else:
+            q = -(-nsteps // k)
+            S = np.empty((q, n1))
+            S[0] = xa
+            last = P[k - 1]
+            for i in range(1, q):
+                np.dot(last, S[i - 1], out=S[i])
+            Z = (S @ P.reshape(k * n1, n1).T).reshape(q * k, n1)[:nsteps]
+        starts = np.empty((n1, nsteps))
+        starts[:, 0] = xa
+        starts[:, 1:] = Z[:-1].T
+        C = self._nch
+        R = (st.nodes @ starts).reshape(st.m, 3, C, nsteps)
+        return Z, R, (reg.rows @ xa).reshape(3, C)
+
+    # -- checks -----------------------------------------------------------------------
+    # Check values come as V (3, C, nodes): ξ_1, dξ_1/dt and d⁴ξ_1/dt⁴ of every channel
+    # at consecutive nodes δ apart; flags as (2, C, intervals), one row per watched bound.
+    @staticmethod
+    def _margin(
+        reg: _Regime, low: np.ndarray, high: np.ndarray, d1: np.ndarray, d4: np.ndarray,
+        delta: float,
+    ) -> np.ndarray:  # fmt: skip
+        """Channels whose watched functions may come near zero, from block-wide bounds.
+
+        ``low``, ``high``: smallest and largest ``ξ_1`` over the nodes; ``d1``,
+        ``d4``: largest ``|dξ_1/dt|`` and ``|d⁴ξ_1/dt⁴|``. The others stay clear
+        of zero by these bounds and pass without the per-interval test.
+        """
+        pad = d1 * (delta / 3.0) + (FOURTH_SAFETY * delta**4 / 144.0) * d4
+        margin = np.where(reg.sign > 0, (low - pad) - reg.bound, reg.bound - (high + pad))
+        return np.flatnonzero(np.any(margin < -reg.tol, axis=0))
+
+    @classmethod
+    def _near(cls, reg: _Regime, V: np.ndarray, delta: float) -> np.ndarray:
+        xi = V[0]
+        return cls._margin(reg, xi.min(axis=1), xi.max(axis=1), np.abs(V[1]).max(axis=1),
+                           np.abs(V[2]).max(axis=1), delta)  # fmt: skip
+
+    @staticmethod
+    def _interval_flags(
+        reg: _Regime, V: np.ndarray, delta: float, near: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sign change and suspect flags (2, near, intervals) of the channels ``near``.
+
+        ``V`` holds the check values of those channels only: (3, near, nodes).
+        """
+        sign = reg.sign[:, near, None]
+        bound = reg.bound[:, near, None]
+        tol = reg.tol[:, near, None]
+        F = sign * (V[0] - bound)
+        D = sign * V[1]
+        d4 = np.abs(V[2])
+        Fa, Fb, Da, Db = F[..., :-1], F[..., 1:], D[..., :-1], D[..., 1:]
         neg = Fb < -tol
         # Quartic Bernstein coefficients of Hermite(s) − K·s²(δ−s)²/24 on [0, δ]:
         # their minimum bounds the function from below on the interval.
-        K = FOURTH_SAFETY * np.maximum(d4[:-1], d4[1:])
+        K = FOURTH_SAFETY * np.maximum(d4[:, :-1], d4[:, 1:])
         c1 = Fa + Da * (0.25 * delta)
         c3 = Fb - Db * (0.25 * delta)
         c2 = 0.5 * (Fa + Fb) + (Da - Db) * (delta / 6.0) - K * (delta**4 / 144.0)
         low = np.minimum(np.minimum(c1, c3), c2)
-        neg_all[:, :, near] = neg
-        sus_all[:, :, near] = (low < -tol) & ~neg
-        return neg_all, sus_all
+        return neg, (low < -tol) & ~neg
 
-    def _node_values(
-        self, reg: _Regime, xa: np.ndarray, tail: np.ndarray, m_total: int
-    ) -> np.ndarray:
-        first = (reg.rows @ xa).reshape(1, 3, -1)
-        return np.concatenate([first, tail.reshape(m_total, 3, -1)])
+    def _first_bad(self, reg: _Regime, R: np.ndarray, v0: np.ndarray, delta: float) -> int:
+        """Index of the first interval between the nodes of a block that fails the check, or −1."""
+        xi = R[:, 0]
+        low = np.minimum(xi.min(axis=(0, 2)), v0[0])
+        high = np.maximum(xi.max(axis=(0, 2)), v0[0])
+        d1 = np.maximum(np.abs(R[:, 1]).max(axis=(0, 2)), np.abs(v0[1]))
+        d4 = np.maximum(np.abs(R[:, 2]).max(axis=(0, 2)), np.abs(v0[2]))
+        near = self._margin(reg, low, high, d1, d4, delta)
+        if near.size == 0:
+            return -1
+        m, _, _, nsteps = R.shape
+        V = np.empty((3, near.size, nsteps * m + 1))
+        V[:, :, 0] = v0[:, near]
+        V[:, :, 1:] = R[:, :, near, :].transpose(1, 2, 3, 0).reshape(3, near.size, nsteps * m)
+        neg, sus = self._interval_flags(reg, V, delta, near)
+        bad = np.logical_or.reduce(neg | sus, axis=(0, 1))
+        return int(np.argmax(bad)) if bad.any() else -1
+
+    @classmethod
+    def _flags(cls, reg: _Regime, V: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per interval between consecutive nodes of ``V`` (3, C, nodes): sign change, suspect.
+
+        Returns two boolean arrays (2, C, intervals).
+        """
+        shape = (2, V.shape[1], V.shape[2] - 1)
+        neg_all = np.zeros(shape, dtype=bool)
+        sus_all = np.zeros(shape, dtype=bool)
+        near = cls._near(reg, V, delta)
+        if near.size:
+            neg_all[:, near], sus_all[:, near] = cls._interval_flags(reg, V[:, near], delta, near)
+        return neg_all, sus_all
 
     # -- one step, carefully: on the Taylor series of the exact flow ------------------------
     def _series(self, reg: _Regime, xa: np.ndarray, length: float) -> np.ndarray:
-        """Taylor coefficients ``aug^k x / k!`` of the flow from ``xa``, balanced coordinates.
+        """Terms ``(B/ρ)^k x`` of the flow from ``xa`` (balanced coordinates B, x).
 
-        In balanced coordinates the terms stay of the state's size for
-        ``ρ·length`` up to a few (checked by the caller); the series is summed
-        until two consecutive terms fall below 10⁻¹⁸ of it.
+        The flow is ``x(s) = Σ_k (ρs)^k/k! · terms[k]``; the terms stay of the
+        state's size for ``ρ·length`` up to a few (checked by the caller), and
+        are summed until the last one weighs less than 10⁻¹⁸ of the state.
         """
         z = reg.rho * length
-        # Terms needed if ‖B^k‖ grew like ρ^k (k with z^k/k! < 1e-18), then checked.
         K, term = 1, z
         while term > 1e-18 or K < 4:
             K += 1
             term *= z / K
-        terms = np.empty((K + 1, xa.size))
-        terms[0] = xa / reg.scale
-        top = max(float(np.abs(terms[0]).max()), 1e-300)
-        B = reg.balanced
-        done = 0
-        while True:
-            for k in range(done + 1, K + 1):
-                np.dot(B, terms[k - 1], out=terms[k])
-                terms[k] *= 1.0 / k
-            done = K
-            tail = float(np.abs(terms[K]).max()) * length**K
-            if tail <= 1e-18 * top or K >= 400:
+        xb = xa / reg.scale
+        top = max(float(np.abs(xb).max()), 1e-300)
+        if K <= TAYLOR_TERMS and xa.size <= TAYLOR_MAX_STATES:
+            if reg.taylor is None:
+                n1 = xa.size
+                powers = np.empty((TAYLOR_TERMS + 1, n1, n1))
+                powers[0] = np.eye(n1)
+                for j in range(1, TAYLOR_TERMS + 1):
+                    np.dot(reg.unit, powers[j - 1], out=powers[j])
+                reg.taylor = powers
+            terms = (reg.taylor[: K + 1].reshape(-1, xa.size) @ xb).reshape(K + 1, xa.size)
+            if float(np.abs(terms[K]).max()) * z**K / _FACTORIAL[K] <= 1e-18 * top:
                 return terms
-            more = np.empty((K + 9, xa.size))  # the transient grew: more terms
+        else:
+            terms = np.empty((K + 1, xa.size))
+            terms[0] = xb
+            for k in range(1, K + 1):
+                np.dot(reg.unit, terms[k - 1], out=terms[k])
+        B = reg.unit
+        while True:  # the transient grew: more terms
+            tail = float(np.abs(terms[K]).max()) * z**K / _FACTORIAL[K]
+            if tail <= 1e-18 * top or K >= 160:
+                return terms
+            more = np.empty((K + 9, xa.size))
             more[: K + 1] = terms
+            for k in range(K + 1, K + 9):
+                np.dot(B, more[k - 1], out=more[k])
             terms, K = more, K + 8
 
     def _walk(self, reg: _Regime, xa: np.ndarray, length: float) -> tuple[float | None, np.ndarray]:
@@ -375,31 +534,34 @@ class PiecewiseAffineStepper:
 
         The flow over the step is one Taylor series, so ``ξ_1`` of every channel
         is a polynomial in time: nodes, refinement and the root of a crossing
-        cost no further matrix exponential.
+        cost no further matrix exponential. The polynomials are in ``u = ρ·s``.
         """
+        rho = reg.rho
         W = self._series(reg, xa, length)
-        coef = reg.r0_balanced @ W.T  # (C, K+1): ξ_1(s) = Σ_k coef_k s^k
-        k = np.arange(coef.shape[1], dtype=float)
-        d1 = coef[:, 1:] * k[1:]
-        d4 = (
-            coef[:, 4:] * (k * (k - 1) * (k - 2) * (k - 3))[4:]
-            if coef.shape[1] > 4
-            else coef[:, :1] * 0
-        )
+        nk = W.shape[0]
+        k = np.arange(nk, dtype=float)
+        coef = (reg.r0_balanced @ W.T) / _FACTORIAL[:nk]  # (C, K+1): ξ_1 = Σ_k coef_k u^k
+        d1 = coef[:, 1:] * (k[1:] * rho)
+        d4 = coef[:, 4:] * ((k * (k - 1) * (k - 2) * (k - 3))[4:] * rho**4)
 
         def values(s: np.ndarray) -> np.ndarray:
-            powers = s[:, None] ** np.arange(coef.shape[1])[None, :]
-            out = np.empty((s.size, 3, coef.shape[0]))
-            out[:, 0] = powers @ coef.T
-            out[:, 1] = powers[:, : d1.shape[1]] @ d1.T
-            out[:, 2] = powers[:, : d4.shape[1]] @ d4.T
+            powers = (s * rho)[:, None] ** k[None, :]
+            out = np.empty((3, coef.shape[0], s.size))
+            out[0] = coef @ powers.T
+            out[1] = d1 @ powers[:, : nk - 1].T
+            out[2] = d4 @ powers[:, : nk - 4].T
             return out
 
         def scan(a: float, b: float, m: int, depth: int) -> float | None:
-            s = np.linspace(a, b, m + 1)
-            neg, sus = self._flags(reg, values(s), (b - a) / m)
-            bad_neg = neg.reshape(m, -1).any(axis=1)
-            bad_sus = sus.reshape(m, -1).any(axis=1)
+            s = a + (b - a) / m * np.arange(m + 1.0)
+            s[-1] = b
+            V = values(s)
+            near = self._near(reg, V, (b - a) / m)
+            if near.size == 0:
+                return None
+            neg, sus = self._interval_flags(reg, V[:, near], (b - a) / m, near)
+            bad_neg = neg.any(axis=(0, 1))
+            bad_sus = sus.any(axis=(0, 1))
             for j in np.flatnonzero(bad_neg | bad_sus):
                 if bad_sus[j] and depth < MAX_DEPTH:
                     self.n_refined += 1
@@ -407,46 +569,43 @@ class PiecewiseAffineStepper:
                     if t is not None:
                         return t
                 if bad_neg[j]:
-                    t = self._root(reg, coef, neg[j], float(s[j]), float(s[j + 1]))
+                    crossing = np.zeros((2, coef.shape[0]), dtype=bool)
+                    crossing[:, near] = neg[:, :, j]
+                    t = self._root(reg, coef, crossing, float(s[j]), float(s[j + 1]))
                     if t is not None:
                         return t
             return None
 
         tau = scan(0.0, length, self._nodes_for(reg, length), 0)
         t = length if tau is None else min(tau + self._nudge, length)
-        out = (t ** np.arange(W.shape[0]) @ W) * reg.scale
+        out = (((t * rho) ** k / _FACTORIAL[:nk]) @ W) * reg.scale
         out[-1] = 1.0
         return (None if tau is None else t), out
 
     @staticmethod
     def _root(reg: _Regime, coef: np.ndarray, neg: np.ndarray, a: float, b: float) -> float | None:
-        """The earliest zero in (a, b] of the watched functions flagged in ``neg`` (2, C).
+        """The earliest zero in (a, b] (seconds) of the watched functions flagged in ``neg`` (2, C).
 
-        The polynomial is sampled on a grid first, so the earliest of several
-        crossings is taken and a function that starts on its bound (``F(a) = 0``,
-        moving to the side ``active`` chose) is followed until it returns.
+        ``coef`` are polynomials in ``u = ρ·s``. The polynomial is sampled on a
+        grid first, so the earliest of several crossings is taken and a function
+        that starts on its bound (``F(a) = 0``, moving to the side ``active``
+        chose) is followed until it returns; the zero inside the grid interval
+        where the sign changes is then polished by Newton's method, kept inside
+        the bracket (bisection where a Newton step would leave it).
         """
-        best, found = b, False
+        rho = reg.rho
+        best, found = b * rho, False
         for f, c in zip(*np.nonzero(neg), strict=True):
             p = reg.sign[f, c] * coef[c]
             p[0] -= reg.sign[f, c] * reg.bound[f, c]
             rev = p[::-1].copy()
-            rev_list = rev.tolist()
-
-            def poly(x: Any, rev: np.ndarray = rev, rev_list: list[float] = rev_list) -> Any:
-                if isinstance(x, float):  # Horner on floats, for the root finder
-                    acc = 0.0
-                    for c_k in rev_list:
-                        acc = acc * x + c_k
-                    return acc
-                return np.polyval(rev, x)
-
             tol = float(reg.tol[f, c])
-            lo, hi = a, best
+            lo, hi = a * rho, best
             tau = None
             for _ in range(6):
-                grid = np.linspace(lo, hi, 33)
-                v = poly(grid)
+                grid = lo + (hi - lo) / 32.0 * _GRID
+                grid[-1] = hi
+                v = np.polyval(rev, grid)
                 if v[0] < -tol:
                     tau = lo  # already beyond the bound: the switch is now
                     break
@@ -455,16 +614,15 @@ class PiecewiseAffineStepper:
                     break  # no crossing before the earliest one found so far
                 j = int(below[0])
                 if v[j - 1] > 0.0:
-                    tau = optimize.brentq(
-                        poly, grid[j - 1], grid[j], xtol=1e-14 * max(b, 1.0), rtol=1e-15
-                    )
+                    tau = _polish_root(rev.tolist(), float(grid[j - 1]), float(grid[j]),
+                                       float(v[j - 1]), float(v[j]), 1e-14 * max(b * rho, 1.0))  # fmt: skip
                     break
                 lo, hi = grid[j - 1], grid[j]  # starts on the bound and dips at once: look closer
             else:
                 tau = lo
             if tau is not None and (tau < best or not found):
                 best, found = tau, True
-        return best if found else None
+        return best / rho if found else None
 
     def _finish(self, xa: np.ndarray, h: float) -> np.ndarray:
         """``xa`` advanced by ``h`` through any number of switches (the careful path)."""
@@ -509,12 +667,13 @@ class PiecewiseAffineStepper:
         xa[:n] = x0
         xa[n] = 1.0
         dts = np.diff(t_eval)
-        if T > 1 and np.allclose(dts, dts[0], rtol=1e-9, atol=0.0):
+        even = T > 1 and np.allclose(dts, dts[0], rtol=1e-9, atol=0.0)
+        if even:
             # An even grid: one step length for all (linspace's spacings differ in the
             # last bits), so that every active set needs one propagator.
             dts[:] = (t_eval[-1] - t_eval[0]) / (T - 1)
         k = 0
-        block = 32
+        block = 8
         while k < T - 1:
             dt = float(dts[k])
             reg = self._regime(self.active(xa[:n]))
@@ -522,18 +681,15 @@ class PiecewiseAffineStepper:
             h = dt / sub
             self._nudge = 1e-12 * max(h, 1.0)
             st = self._stack(reg, h)
-            same = np.abs(dts[k : k + block] - dt) <= 1e-9 * dt
-            nsamp = int(np.argmin(same)) if not same.all() else int(same.size)
+            if even:
+                nsamp = min(block, T - 1 - k)
+            else:
+                same = np.abs(dts[k : k + block] - dt) <= 1e-9 * dt
+                nsamp = int(np.argmin(same)) if not same.all() else int(same.size)
             nsteps = nsamp * sub
-            Z = np.empty((nsteps, st.P.shape[0]))
-            prev = xa
-            for j in range(nsteps):
-                np.dot(st.P, prev, out=Z[j])
-                prev = Z[j, :n1]
-            V = self._node_values(reg, xa, Z[:, n1:], nsteps * st.m)
-            neg, sus = self._flags(reg, V, st.delta)
-            bad = (neg | sus).reshape(nsteps * st.m, -1).any(axis=1)
-            ok_steps = int(np.argmax(bad)) // st.m if bad.any() else nsteps
+            Z, R, v0 = self._block(reg, st, xa, nsteps)
+            bad = self._first_bad(reg, R, v0, st.delta)
+            ok_steps = nsteps if bad < 0 else bad // st.m
             big = ~np.all(np.abs(Z[:ok_steps, :n]) < limit, axis=1)
             blown = int(np.argmax(big)) if big.any() else None
             if blown is not None:
@@ -541,7 +697,7 @@ class PiecewiseAffineStepper:
             ok = ok_steps // sub
             if ok:
                 states[k + 1 : k + 1 + ok] = Z[sub - 1 : ok * sub : sub, :n]
-                xa = Z[ok * sub - 1, :n1].copy()
+                xa = Z[ok * sub - 1].copy()
                 stopped = self._report(t_eval, states, k + 1, k + 1 + ok, stop, progress)
                 if stopped is not None:
                     return stopped + 1, states, None
@@ -551,17 +707,25 @@ class PiecewiseAffineStepper:
                     return (
                         k + 1,
                         states,
-                        (
-                            f"stopped at t = {t_eval[k]:.6g} s: the state exceeded {limit:.3g} in magnitude"
-                        ),
+                        f"stopped at t = {t_eval[k]:.6g} s: the state exceeded {limit:.3g} in magnitude",
                     )
             if k >= T - 1:
                 break
             if ok < nsamp:
                 # A flagged (or diverging) step in the next sample: take it carefully.
+                # Steps and check intervals before the flagged one passed: start there.
                 try:
-                    for _ in range(sub):
-                        xa = self._finish(xa, h)
+                    for q in range(sub):
+                        step = ok * sub + q
+                        if blown is None and step < ok_steps:
+                            xa = Z[step].copy()
+                            continue
+                        if blown is None and step == ok_steps and bad % st.m:
+                            for _ in range(bad % st.m):
+                                xa = st.E @ xa
+                            xa = self._finish(xa, h - (bad % st.m) * st.delta)
+                        else:
+                            xa = self._finish(xa, h)
                         if not np.all(np.abs(xa[:n]) < limit):
                             raise Diverged(f"the state exceeded {limit:.3g} in magnitude")
                 except Diverged as exc:
@@ -571,7 +735,7 @@ class PiecewiseAffineStepper:
                 if stopped is not None:
                     return stopped + 1, states, None
                 k += 1
-                block = 32
+                block = 8
             else:
                 block = min(2 * block, 1024)
         return T, states, None
@@ -627,7 +791,8 @@ def integrate_exact(
     """
     stepper = PiecewiseAffineStepper(loop, max_step_s)
     limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
-    n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
+    with blas_threads():
+        n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
     stats: dict[str, Any] = {
         "method": "exact",
         "switches": stepper.n_switches,
