@@ -35,8 +35,8 @@ import pandas as pd
 from dispatch.control.rule import Gains
 from dispatch.control.stability import stability_report_for_loop
 from dispatch.errors import DispatchError, ScenarioError
-from dispatch.integrate.base import Diverged
-from dispatch.integrate.explicit import ChainSystem, bs3
+from dispatch.integrate.base import Diverged, blas_threads
+from dispatch.integrate.explicit import ChainSystem, bs3, chain_function
 from dispatch.market.constraints import check_demand_feasible
 from dispatch.market.cournot import CournotPrice
 from dispatch.market.equilibrium import _clipped_linear_root, equilibrium_of_game
@@ -357,9 +357,11 @@ def _run_chunk(
             return True
         return False
 
+    fun, _ = chain_function(chain)
     started = time.perf_counter()
     try:
-        info = bs3(chain.rhs, X0, t_eval, rtol, atol, observe, groups=(B, N))
+        with blas_threads():
+            info = bs3(fun, X0, t_eval, rtol, atol, observe, groups=(B, N))
     except Diverged as exc:
         info = {"nfev": -1}
         status["diverged"] = str(exc)

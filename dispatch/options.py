@@ -23,6 +23,11 @@ BLOW_UP = 1e8
 #: only waits for a core, and on a loaded machine such waits slowed the seed case and the
 #: 10^4-unit case several-fold (benchmarks/simulation.py, case "threads").
 INTEGRATOR_BLAS_THREADS: int | None = 1
+#: The explicit chain integration evaluates its right-hand side and the vector arithmetic
+#: of its steps with compiled kernels when numba is installed (the ``fast`` extra):
+#: 2-4x fewer seconds on 10^3 units and on batches of variants (benchmarks/simulation.py,
+#: case "compiled"). False: numpy only.
+COMPILED_KERNELS = True
 
 # -- stability report and automatic gains -----------------------------------------------
 #: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.

@@ -198,3 +198,16 @@ def test_dask_scheduler_address(cluster):
     remote = dispatch.simulate_batch("seed", variants=3, seed=5, horizon_s=20, samples=21,
                                      scheduler=cluster.scheduler_address)  # fmt: skip
     pd.testing.assert_frame_equal(local, remote)
+
+
+def test_compiled_and_numpy_kernels_give_the_same_sweep(seed, monkeypatch):
+    pytest.importorskip("numba")
+    from dispatch import options
+
+    compiled = dispatch.simulate_batch(seed, variants=5, seed=2, horizon_s=30, samples=31)
+    monkeypatch.setattr(options, "COMPILED_KERNELS", False)
+    plain = dispatch.simulate_batch(seed, variants=5, seed=2, horizon_s=30, samples=31)
+    units = _units(plain)
+    # the same equations and steps; the error norms are summed in another order
+    np.testing.assert_allclose(compiled[units].to_numpy(), plain[units].to_numpy(), rtol=0, atol=1e-7)
+    assert (compiled["converged"] == plain["converged"]).all()

@@ -18,6 +18,7 @@ import pytest
 from scipy import integrate
 
 import dispatch
+from dispatch import options
 from dispatch.batch import random_scenario
 from dispatch.control.stability import StabilityReport, stability_report_for_loop
 from dispatch.integrate.exact import PiecewiseAffineStepper
@@ -105,12 +106,52 @@ def test_exact_stepper_advance_matches_run():
 
 
 @pytest.mark.parametrize(("units", "method"), [(40, "explicit"), (120, "auto")])
-def test_explicit_path_matches_tight_reference(units, method):
+@pytest.mark.parametrize("compiled", [True, False])
+def test_explicit_path_matches_tight_reference(units, method, compiled, monkeypatch):
+    if compiled:
+        pytest.importorskip("numba")
+    monkeypatch.setattr(options, "COMPILED_KERNELS", compiled)
     s = random_scenario(units, seed=2)
     r = dispatch.simulate(s, method=method)
     assert r.solver["method"] == "explicit" and r.solver["form"] == "chain"
+    assert r.solver["compiled"] is compiled
     assert r.converged
     assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s))
+
+
+@pytest.mark.parametrize("variants", [1, 7])
+def test_compiled_chain_rhs_reproduces_numpy(variants):
+    pytest.importorskip("numba")
+    from dispatch.integrate.compiled import chain_evaluator
+
+    loop = build_closed_loop(random_scenario(30, seed=4))
+    rng = np.random.default_rng(1)
+    N = loop.game.n_players
+    demand = loop.channels.dist * rng.uniform(0.9, 1.1, (variants, N))
+    chain = ChainSystem(loop, demand=demand, g0=rng.uniform(-70, -60, (variants, N)),
+                        gy=rng.uniform(1.0, 2.0, (variants, N)), row_d=demand)  # fmt: skip
+    fun = chain_evaluator(chain)
+    assert fun is not None
+    for _ in range(3):
+        X = rng.standard_normal(chain.size) * 30.0
+        want = chain.rhs(X)
+        np.testing.assert_allclose(fun(X), want, rtol=1e-13, atol=1e-13 * np.max(np.abs(want)))
+
+
+def test_compiled_rhs_is_refused_when_it_disagrees():
+    pytest.importorskip("numba")
+    from dispatch.integrate.compiled import chain_evaluator
+
+    chain = ChainSystem(build_closed_loop(random_scenario(12, seed=4)))
+    chain.inv_eps *= 1.0 + 1e-6  # the numpy right-hand side reads it too: still agrees
+    assert chain_evaluator(chain) is not None
+
+    class Changed(ChainSystem):
+        def rhs(self, X, out=None):
+            return 1.5 * super().rhs(X, out)
+
+    changed = Changed(build_closed_loop(random_scenario(12, seed=4)))
+    assert chain_evaluator(changed) is None
 
 
 def test_explicit_path_on_the_seed_matches_exact():

@@ -1,4 +1,14 @@
-"""Exact stepping of piecewise-affine closed loops with located projection switches."""
+"""Exact stepping of piecewise-affine closed loops with located projection switches.
+
+Many steps of one active set cost two matrix products (:meth:`PiecewiseAffineStepper._block`);
+a step whose checks fail is taken again on the Taylor series of the flow, where
+the switch is located (:meth:`PiecewiseAffineStepper._walk`).
+
+Why one module: the fast path and the careful path are two evaluations of the
+same check (the Hermite lower bound between nodes spaced by the spectral
+bound); the careful path takes over exactly where the fast path's check fails,
+so both must read the same active sets, node spacing and watched bounds.
+"""
 
 from __future__ import annotations
 
@@ -200,8 +210,6 @@ class PiecewiseAffineStepper:
         ch = loop.channels
         self._plant = lay.plant
         self._nch = lay.n_channels
-        self._T = ch.T
-        self._t_off = ch.t_d * ch.dist[:, None]
         # ν = dξ_r/dt, from the flow with every channel free: on a bound, where it is
         # asked for, every active set gives the same value.
         n, C, nx = self._n, self._nch, lay.n_states
@@ -209,7 +217,13 @@ class PiecewiseAffineStepper:
         free_aug[:n, :n] = self._A0 + self._G @ self._C1
         free_aug[:n, n] = self._c0
         plant_rows = free_aug[: C * nx].reshape(C, nx, n + 1)
-        self._nu_rows = np.einsum("ck,ckj->cj", ch.T[:, -1, :], plant_rows)
+        # Rows giving (ξ_2 … ξ_r, ν) of each channel from the augmented state.
+        r = ch.order
+        self._derivs = np.zeros((C, r, n + 1))
+        for c in range(C):
+            self._derivs[c, : r - 1, c * nx : (c + 1) * nx] = ch.T[c, 1:, :]
+        self._derivs[:, : r - 1, n] = (ch.t_d * ch.dist[:, None])[:, 1:]
+        self._derivs[:, r - 1, :] = np.einsum("ck,ckj->cj", ch.T[:, -1, :], plant_rows)
         # Active sets and propagators are shared by every stepper of the same closed
         # loop (same assembled system and check spacing), within and across runs.
         key = _loop_key(split, self.max_step_s)
@@ -258,10 +272,8 @@ class PiecewiseAffineStepper:
         if not (on_lo.any() or on_hi.any()):
             return act
         edge = np.flatnonzero(on_lo | on_hi)
-        plant = x[self._plant].reshape(self._nch, -1)[edge]
-        xi = np.einsum("crk,ck->cr", self._T[edge], plant) + self._t_off[edge]
-        nu = self._nu_rows[edge, :-1] @ x + self._nu_rows[edge, -1]
-        derivs = np.column_stack([xi[:, 1:], nu])
+        rows = self._derivs[edge]
+        derivs = rows[:, :, :-1] @ x + rows[:, :, -1]
         tiny = 1e-12 * np.maximum(1.0, np.abs(derivs))
         first = np.argmax(np.abs(derivs) > tiny, axis=1)
         direction = np.sign(derivs[np.arange(edge.size), first])
@@ -599,13 +611,14 @@ class PiecewiseAffineStepper:
             p = reg.sign[f, c] * coef[c]
             p[0] -= reg.sign[f, c] * reg.bound[f, c]
             rev = p[::-1].copy()
+            kp = np.arange(p.size, dtype=float)
             tol = float(reg.tol[f, c])
             lo, hi = a * rho, best
             tau = None
             for _ in range(6):
                 grid = lo + (hi - lo) / 32.0 * _GRID
                 grid[-1] = hi
-                v = np.polyval(rev, grid)
+                v = (grid[:, None] ** kp[None, :]) @ p
                 if v[0] < -tol:
                     tau = lo  # already beyond the bound: the switch is now
                     break

@@ -10,9 +10,10 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
+from dispatch import options
 from dispatch.control.rule import ClosedLoop
 from dispatch.errors import DispatchError
-from dispatch.integrate.base import Diverged, Integration, Progress, Stop
+from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
 from dispatch.options import BLOW_UP, EXPLICIT_RTOL
 
 
@@ -207,6 +208,24 @@ class ChainSystem:
         return flat
 
 
+def compiled_kernels() -> Any:
+    """The compiled kernels (:mod:`dispatch.integrate.compiled`), or None without numba."""
+    if not options.COMPILED_KERNELS:
+        return None
+    try:
+        from dispatch.integrate import compiled  # noqa: PLC0415 (numba: heavy and optional)
+    except ImportError:
+        return None
+    return compiled
+
+
+def chain_function(chain: ChainSystem) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], bool]:
+    """``(chain.rhs or its compiled evaluation where that reproduces it, compiled?)``."""
+    kernels = compiled_kernels()
+    fun = None if kernels is None else kernels.chain_evaluator(chain)
+    return (chain.rhs, False) if fun is None else (fun, True)
+
+
 CHUNK = 16384  # vector operations of a step run chunk by chunk, in cache
 
 
@@ -228,6 +247,7 @@ def bs3(
     norms (each system as accurate as on its own).
     """
     n = x0.size
+    kernels = compiled_kernels()
     x = np.array(x0, dtype=float)
     x_new, tmp, xs, dx = (np.empty(n) for _ in range(4))
     k1, k2, k3, k4 = (np.empty(n) for _ in range(4))
@@ -262,41 +282,52 @@ def bs3(
         last = t + h >= t_end - 1e-12 * max(1.0, abs(t_end))
         if last:
             h = t_end - t
-        for c in chunks:
-            np.multiply(k1[c], 0.5 * h, out=tmp[c])
-            tmp[c] += x[c]
-        fun(tmp, k2)
-        for c in chunks:
-            np.multiply(k2[c], 0.75 * h, out=tmp[c])
-            tmp[c] += x[c]
-        fun(tmp, k3)
-        for c in chunks:  # dx = h (2/9 k1 + 1/3 k2 + 4/9 k3), x_new = x + dx
-            d, w = dx[c], e_buf[: c.stop - c.start]
-            np.multiply(k1[c], 2.0 / 9.0 * h, out=d)
-            np.multiply(k2[c], h / 3.0, out=w)
-            d += w
-            np.multiply(k3[c], 4.0 / 9.0 * h, out=w)
-            d += w
-            np.add(x[c], d, out=x_new[c])
-        fun(x_new, k4)
-        nfev += 3
-        # err = h(5/72 k1 − 1/12 k2 − 1/9 k3 + 1/8 k4) = [h/2 (k1 + k4) − dx] / 4
-        acc = 0.0
-        for c in chunks:
-            e = e_buf[: c.stop - c.start]
-            np.add(k1[c], k4[c], out=e)
-            e *= 0.5 * h
-            e -= dx[c]
-            e *= inv_scale[c]
-            if e_all is None:
-                acc += float(np.dot(e, e))
-            else:
-                np.multiply(e, e, out=e_all[c])
-        if e_all is None or groups is None:
-            en = 0.25 * math.sqrt(acc / n)
+        if kernels is not None:  # the same arithmetic, fused into one pass each
+            kernels.bs3_stage(x, k1, 0.5 * h, tmp)
+            fun(tmp, k2)
+            kernels.bs3_stage(x, k2, 0.75 * h, tmp)
+            fun(tmp, k3)
+            kernels.bs3_solution(x, k1, k2, k3, h, dx, x_new)
+            fun(x_new, k4)
+            nfev += 3
+            g, width = (1, n) if groups is None else groups
+            en = kernels.bs3_error(k1, k4, dx, h, inv_scale, g, width)
         else:
-            per = e_all.reshape(-1, groups[0], groups[1]).sum(axis=(0, 2))
-            en = 0.25 * math.sqrt(float(np.max(per)) * groups[0] / n)
+            for c in chunks:
+                np.multiply(k1[c], 0.5 * h, out=tmp[c])
+                tmp[c] += x[c]
+            fun(tmp, k2)
+            for c in chunks:
+                np.multiply(k2[c], 0.75 * h, out=tmp[c])
+                tmp[c] += x[c]
+            fun(tmp, k3)
+            for c in chunks:  # dx = h (2/9 k1 + 1/3 k2 + 4/9 k3), x_new = x + dx
+                d, w = dx[c], e_buf[: c.stop - c.start]
+                np.multiply(k1[c], 2.0 / 9.0 * h, out=d)
+                np.multiply(k2[c], h / 3.0, out=w)
+                d += w
+                np.multiply(k3[c], 4.0 / 9.0 * h, out=w)
+                d += w
+                np.add(x[c], d, out=x_new[c])
+            fun(x_new, k4)
+            nfev += 3
+            # err = h(5/72 k1 − 1/12 k2 − 1/9 k3 + 1/8 k4) = [h/2 (k1 + k4) − dx] / 4
+            acc = 0.0
+            for c in chunks:
+                e = e_buf[: c.stop - c.start]
+                np.add(k1[c], k4[c], out=e)
+                e *= 0.5 * h
+                e -= dx[c]
+                e *= inv_scale[c]
+                if e_all is None:
+                    acc += float(np.dot(e, e))
+                else:
+                    np.multiply(e, e, out=e_all[c])
+            if e_all is None or groups is None:
+                en = 0.25 * math.sqrt(acc / n)
+            else:
+                per = e_all.reshape(-1, groups[0], groups[1]).sum(axis=(0, 2))
+                en = 0.25 * math.sqrt(float(np.max(per)) * groups[0] / n)
         if not math.isfinite(en):
             en = math.inf
         if en <= 1.0:
@@ -404,7 +435,7 @@ def integrate_explicit(
                 chain = None
                 break
     if chain is not None:
-        fun: Callable[[np.ndarray, np.ndarray], np.ndarray] = chain.rhs
+        fun, compiled = chain_function(chain)
         y0 = chain.from_loop_state(x0)
         yref = None if x_ref is None else chain.from_loop_state(x_ref)
 
@@ -424,7 +455,7 @@ def integrate_explicit(
         def to_state(y: np.ndarray) -> np.ndarray:
             return y
 
-        form = "split"
+        form, compiled = "split", False
         lay = loop.layout
         blocks = np.concatenate(
             [np.tile(np.arange(lay.n_states), lay.n_channels)]
@@ -454,12 +485,14 @@ def integrate_explicit(
         )
 
     try:
-        run = bs3(fun, y0, t_eval, rtol, atol_v, observe)
+        with blas_threads():
+            run = bs3(fun, y0, t_eval, rtol, atol_v, observe)
     except Diverged as exc:
         run = {"nfev": -1}
         info["diverged"] = str(exc)
     n = info["done"]
     stats: dict[str, Any] = {"method": "explicit", "scheme": "Bogacki-Shampine 3(2)", "form": form,
+                             "compiled": form == "chain" and compiled,
                              "rtol": rtol, **{k: v for k, v in run.items() if k != "stopped_at"}}  # fmt: skip
     if "diverged" in info:
         stats["diverged"] = info["diverged"]
