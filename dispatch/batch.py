@@ -280,6 +280,20 @@ def _structure_key(s: Scenario) -> Any:
 # --------------------------------------------------------------------------- #
 
 
+def _row_max_abs(a: np.ndarray) -> np.ndarray:
+    """``max(|a|, axis=1)`` of a (B, N) array; column by column when N is small.
+
+    (Reducing a short last axis row by row costs numpy far more than N
+    element-wise maxima over whole columns.)
+    """
+    if a.shape[1] > 32:
+        return np.abs(a).max(axis=1)
+    out = np.abs(a[:, 0])
+    for j in range(1, a.shape[1]):
+        np.maximum(out, np.abs(a[:, j]), out=out)
+    return out
+
+
 def _references(var: _Variants, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact variational GNE of every variant: ``(y* (B, N), μ* (B,))``."""
 
@@ -341,16 +355,20 @@ def _run_chunk(
     limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
     status = {"done": 0, "diverged": ""}
 
+    ones = np.ones(N)
+
     def observe(i: int, X: np.ndarray) -> bool:
         y = chain.outputs(X)
         mu = chain.block(X, "mu")
-        out_err[:, i] = np.max(np.abs(y - y_ref), axis=1)
-        mu_err[:, i] = np.max(np.abs(mu - mu_ref[:, None]), axis=1)
-        bal_err[:, i] = np.abs(y.sum(axis=1) - demand_total)
+        np.subtract(y, y_ref, out=final)
+        out_err[:, i] = _row_max_abs(final)
+        np.subtract(mu, mu_ref[:, None], out=final_mu)
+        mu_err[:, i] = _row_max_abs(final_mu)
+        bal_err[:, i] = np.abs(y @ ones - demand_total)
         final[:] = y
         final_mu[:] = mu
         status["done"] = i + 1
-        if not np.all(np.abs(X) < limit):
+        if not np.abs(X).max() < limit:
             status["diverged"] = (
                 f"the state exceeded {limit:.3g} in magnitude at t = {t_eval[i]:.6g} s"
             )

@@ -248,6 +248,7 @@ class PiecewiseAffineStepper:
         self.n_reused = 0
         self._seen: set[bytes] = set()  # active sets this stepper met
         self._used: set[tuple[bytes, float, int]] = set()  # propagators it used
+        self._mine: dict[tuple[bytes, float], _Stack] = {}  # ... by active set and length
 
     # -- active sets ------------------------------------------------------------------
     def xi1(self, x: np.ndarray) -> np.ndarray:
@@ -333,6 +334,14 @@ class PiecewiseAffineStepper:
         return max(1, math.ceil(self._nodes_for(reg, dt) / MAX_NODES - 1e-9))
 
     def _stack(self, reg: _Regime, length: float) -> _Stack:
+        mine = self._mine.get((reg.key, length))
+        if mine is not None:  # met by this stepper before: no lock, no bookkeeping
+            return mine
+        st = self._shared_stack(reg, length)
+        self._mine[(reg.key, length)] = st
+        return st
+
+    def _shared_stack(self, reg: _Regime, length: float) -> _Stack:
         m = self._nodes_for(reg, length)
         key = (reg.key, float(length), m)
         with _CACHE_LOCK:
@@ -637,14 +646,18 @@ class PiecewiseAffineStepper:
                 best, found = tau, True
         return best / rho if found else None
 
-    def _finish(self, xa: np.ndarray, h: float) -> np.ndarray:
-        """``xa`` advanced by ``h`` through any number of switches (the careful path)."""
+    def _finish(self, xa: np.ndarray, h: float, reg: _Regime | None = None) -> np.ndarray:
+        """``xa`` advanced by ``h`` through any number of switches (the careful path).
+
+        ``reg``: the active set at ``xa`` where the caller knows it (inside a block).
+        """
         t = 0.0
         for _ in range(10_000):
             rest = h - t
             if rest <= 1e-15 * max(h, 1.0):
                 return xa
-            reg = self._regime(self.active(xa[:-1]))
+            if reg is None:
+                reg = self._regime(self.active(xa[:-1]))
             piece = min(rest, 4.0 / reg.rho)
             tau, xa = self._walk(reg, xa, piece)
             if tau is None:
@@ -652,6 +665,7 @@ class PiecewiseAffineStepper:
             else:
                 self.n_switches += 1
                 t += tau
+                reg = None
         raise Diverged("the projections switch without end within one step")
 
     def advance(self, x: np.ndarray, h: float) -> np.ndarray:
@@ -703,8 +717,10 @@ class PiecewiseAffineStepper:
             Z, R, v0 = self._block(reg, st, xa, nsteps)
             bad = self._first_bad(reg, R, v0, st.delta)
             ok_steps = nsteps if bad < 0 else bad // st.m
-            big = ~np.all(np.abs(Z[:ok_steps, :n]) < limit, axis=1)
-            blown = int(np.argmax(big)) if big.any() else None
+            blown = None
+            if ok_steps and not np.abs(Z[:ok_steps, :n]).max() < limit:
+                big = ~np.all(np.abs(Z[:ok_steps, :n]) < limit, axis=1)
+                blown = int(np.argmax(big))
             if blown is not None:
                 ok_steps = blown
             ok = ok_steps // sub
@@ -736,7 +752,7 @@ class PiecewiseAffineStepper:
                         if blown is None and step == ok_steps and bad % st.m:
                             for _ in range(bad % st.m):
                                 xa = st.E @ xa
-                            xa = self._finish(xa, h - (bad % st.m) * st.delta)
+                            xa = self._finish(xa, h - (bad % st.m) * st.delta, reg)
                         else:
                             xa = self._finish(xa, h)
                         if not np.all(np.abs(xa[:n]) < limit):
