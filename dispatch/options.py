@@ -28,6 +28,10 @@ INTEGRATOR_BLAS_THREADS: int | None = 1
 #: 2-4x fewer seconds on 10^3 units and on batches of variants (benchmarks/simulation.py,
 #: case "compiled"). False: numpy only.
 COMPILED_KERNELS = True
+#: dispatch.simulate keeps the closed loops (and reference equilibria) of its last runs
+#: for runs of equal content, up to this many states each: small studies run again and
+#: again (sweeps, the service) skip the assembly; a 10^4-unit loop (tens of MB) is not kept.
+RUN_CACHE_MAX_STATES = 20_000
 
 # -- stability report and automatic gains -----------------------------------------------
 #: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.

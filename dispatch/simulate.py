@@ -31,7 +31,7 @@ from dispatch.control.stability import (
 from dispatch.errors import DispatchError
 from dispatch.integrate import METHODS, choose_method, integrate
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
-from dispatch.options import TARGET_RATE
+from dispatch.options import RUN_CACHE_MAX_STATES, TARGET_RATE
 from dispatch.result import SimulationResult
 from dispatch.scenario import Scenario, load_scenario
 
@@ -169,6 +169,8 @@ def _loop_and_reference(
             return hit
     loop = build_closed_loop(scenario, gains, plant)
     built = (loop, equilibrium_of_game(loop.game))
+    if loop.layout.size > RUN_CACHE_MAX_STATES:
+        return built
     with _RUN_CACHE_LOCK:
         _RUN_CACHE[key] = built
         while len(_RUN_CACHE) > _RUN_CACHE_MAX:

@@ -20,6 +20,7 @@ import math
 
 import numba
 import numpy as np
+import scipy.sparse as sp
 
 _JIT = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
@@ -148,8 +149,6 @@ def chain_evaluator(chain: object) -> object | None:
             return np.ascontiguousarray(np.broadcast_to(a.reshape(*head, -1, N), (*head, B, N))).reshape(*head, B * N)
 
         def csr(M: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            import scipy.sparse as sp  # noqa: PLC0415 (loaded with this optional module)
-
             A = sp.csr_array(np.asarray(M).T if isinstance(M, np.ndarray) else M)
             return A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data.astype(float)
 
