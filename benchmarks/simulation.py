@@ -47,26 +47,39 @@ HERE = Path(__file__).resolve().parent
 # --------------------------------------------------------------------------- #
 
 
-def _time(fn: Callable[[], Any]) -> float:
-    t = time.perf_counter()
+#: CPU seconds of the last call to :func:`_time`, by function (process time: all threads).
+CPU: dict[str, list[float]] = {}
+
+
+def _time(fn: Callable[[], Any], name: str | None = None) -> float:
+    t, c = time.perf_counter(), time.process_time()
     fn()
+    if name is not None:
+        CPU.setdefault(name, []).append(time.process_time() - c)
     return time.perf_counter() - t
 
 
 def interleaved(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, list[float]]:
-    """Warm every function up, then time them in turn ``repeats`` times."""
+    """Warm every function up, then time them in turn ``repeats`` times (wall; CPU in ``CPU``)."""
     for fn in fns.values():
         fn()
     times: dict[str, list[float]] = {k: [] for k in fns}
+    for k in fns:
+        CPU.pop(k, None)
     for _ in range(repeats):
         for k, fn in fns.items():
-            times[k].append(_time(fn))
+            times[k].append(_time(fn, k))
     return times
 
 
-def row(case: str, method: str, times: list[float], **extra: Any) -> dict[str, Any]:
-    return {"case": case, "method": method, "median_s": statistics.median(times),
-            "repeats": len(times), "min_s": min(times), **extra}  # fmt: skip
+def row(case: str, method: str, times: list[float], cpu: list[float] | None = None,
+        **extra: Any) -> dict[str, Any]:  # fmt: skip
+    """One table row: medians of wall and (where measured) CPU seconds."""
+    out = {"case": case, "method": method, "median_s": statistics.median(times),
+           "repeats": len(times), "min_s": min(times), **extra}  # fmt: skip
+    if cpu:
+        out["cpu_s"] = statistics.median(cpu)
+    return out
 
 
 def load_average() -> str:
@@ -215,20 +228,23 @@ def case_seed(repeats: int = 7) -> list[dict[str, Any]]:
     sv = r.solver
     target = base_pc / statistics.median(times["simulate"])
     return [
-        row("seed", "lean python-control: nlsys + input_output_response (rtol 1e-6)", times["pc"],
+        row("seed", "lean python-control: nlsys + input_output_response (rtol 1e-6)", times["pc"], CPU["pc"],
             vs_python_control=1.0, vs_scipy_rk45=base_rk / base_pc,
             notes=f"42-state numpy rhs from the table; final dispatch {d_pc:.1e} MW from dispatch's"),
-        row("seed", "lean solve_ivp RK45 (rtol 1e-6)", times["rk45"],
+        row("seed", "lean solve_ivp RK45 (rtol 1e-6)", times["rk45"], CPU["rk45"],
             vs_python_control=base_pc / base_rk, vs_scipy_rk45=1.0,
             notes=f"same rhs; final dispatch {d_rk:.1e} MW from dispatch's"),
-        row("seed", "dispatch.simulate(scenario), end to end", times["simulate"], **ratios("simulate"),
+        row("seed", "dispatch.simulate(scenario), end to end", times["simulate"], CPU["simulate"],
+            **ratios("simulate"),
             notes=f"exact, {sv['switches']} switches, {sv['active_sets']} active sets; final dispatch "
                   f"{d_ref:.1e} MW from DOP853 rtol 1e-10; target >= 100x: "
                   f"{'met' if target >= 100 else 'missed'} ({target:.0f}x)"),
         row("seed", "dispatch.simulate, a new closed loop each run", times["simulate_new_loop"],
+            CPU["simulate_new_loop"],
             **ratios("simulate_new_loop"),
             notes=f"assembly, reference and {sv['matrix_exponentials']} exponentials every run"),
-        row("seed", "integration core alone (integrate_exact)", times["core"], **ratios("core")),
+        row("seed", "integration core alone (integrate_exact)", times["core"], CPU["core"],
+            **ratios("core")),
     ]  # fmt: skip
 
 
@@ -243,9 +259,10 @@ def _scale_child(units: int, rk45: bool, compiled: bool) -> dict[str, Any]:
     s = random_scenario(units, seed=1)
     dispatch.simulate(s, horizon_s=1.0, samples=3)  # warm-up: imports, kernels, caches
     out: dict[str, Any] = {"units": units, "compiled": compiled}
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     r = dispatch.simulate(s)
     out["simulate_s"] = time.perf_counter() - t
+    out["simulate_cpu_s"] = time.process_time() - c
     out["core_s"] = r.solver["wall_time_s"]
     out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["solver"] = {k: v for k, v in r.solver.items() if isinstance(v, (int, float, str, bool))}
@@ -253,12 +270,16 @@ def _scale_child(units: int, rk45: bool, compiled: bool) -> dict[str, Any]:
     if rk45:
         from scipy.integrate import solve_ivp
 
+        from dispatch.integrate.base import blas_threads
+
         loop = build_closed_loop(s)
         x0 = loop.initial_state()
-        t = time.perf_counter()
-        sol = solve_ivp(loop.rhs, (0.0, float(r.time_s[-1])), x0, method="RK45",
-                        t_eval=r.time_s, rtol=1e-6)  # fmt: skip
+        t, c = time.perf_counter(), time.process_time()
+        with blas_threads(1):  # the same BLAS threads as dispatch's run
+            sol = solve_ivp(loop.rhs, (0.0, float(r.time_s[-1])), x0, method="RK45",
+                            t_eval=r.time_s, rtol=1e-6)  # fmt: skip
         out["rk45_s"] = time.perf_counter() - t
+        out["rk45_cpu_s"] = time.process_time() - c
         out["rk45_nfev"] = int(sol.nfev)
         out["rk45_final_diff_mw"] = float(
             np.max(np.abs(loop.output(sol.y[:, -1]).ravel() - r.y[-1].ravel()))
@@ -291,7 +312,7 @@ def case_scale(repeats: int = 3) -> list[dict[str, Any]]:
             rk = [r["rk45_s"] for r in runs]
             ratio = statistics.median([r["rk45_s"] / r["simulate_s"] for r in runs])
             rows.append(row("scale-1000", "solve_ivp RK45 (rtol 1e-6) on the assembled system", rk,
-                            vs_scipy_rk45=1.0,
+                            [r["rk45_cpu_s"] for r in runs], vs_scipy_rk45=1.0,
                             notes=f"{runs[0]['rk45_nfev']} evaluations; final dispatch "
                                   f"{runs[0]['rk45_final_diff_mw']:.1e} MW from dispatch's"))  # fmt: skip
             extra = {"vs_scipy_rk45": ratio}
@@ -299,11 +320,13 @@ def case_scale(repeats: int = 3) -> list[dict[str, Any]]:
         else:
             ratio_unit = per_unit[10_000] / per_unit[1000]
             peak = max(r["maxrss_mb"] for r in runs)
-            verdict = (f"target <= 5 s: {'met' if med <= 5 else 'missed'}; cost per unit "
+            cpu = statistics.median([r["simulate_cpu_s"] for r in runs])
+            verdict = (f"target <= 5 s: {'met' if med <= 5 else 'missed'} (wall; CPU {cpu:.1f} s); cost per unit "
                        f"{ratio_unit:.2f}x that at 10^3 (target <= 1.5x: "
                        f"{'met' if ratio_unit <= 1.5 else 'missed'}); peak {peak:.0f} MB "
                        f"(target <= 1024: {'met' if peak <= 1024 else 'missed'})")  # fmt: skip
-        rows.append(row(f"scale-{units}", "dispatch.simulate(scenario), end to end", sim, **extra,
+        rows.append(row(f"scale-{units}", "dispatch.simulate(scenario), end to end", sim,
+                        [r["simulate_cpu_s"] for r in runs], **extra,
                         peak_mem_mb=max(r["maxrss_mb"] for r in runs), per_unit_ms=1e3 * med / units,
                         notes=f"{sv['method']} ({sv.get('form')}, compiled={sv.get('compiled')}), "
                               f"{sv.get('nfev')} evaluations, {sv.get('steps')} steps, "
@@ -315,14 +338,21 @@ def case_compiled(repeats: int = 3) -> list[dict[str, Any]]:
     """What the compiled kernels buy: 10^3 and 10^4 units end to end, with and without."""
     rows: list[dict[str, Any]] = []
     for units in (1000, 10_000):
-        runs = {c: [] for c in (True, False)}
+        runs: dict[bool, list[dict[str, Any]]] = {True: [], False: []}
         for _ in range(repeats):
             for c in (True, False):
-                runs[c].append(_child(f"scale:{units}:0:{int(c)}")["simulate_s"])
-        on, off = statistics.median(runs[True]), statistics.median(runs[False])
-        rows.append(row(f"compiled-{units}", "explicit path, numpy kernels", runs[False]))
-        rows.append(row(f"compiled-{units}", "explicit path, compiled kernels (numba)", runs[True],
-                        notes=f"{off / on:.2f}x the numpy kernels"))  # fmt: skip
+                runs[c].append(_child(f"scale:{units}:0:{int(c)}"))
+
+        def wall(c: bool) -> list[float]:
+            return [r["simulate_s"] for r in runs[c]]  # noqa: B023 (used at once)
+
+        def cpu(c: bool) -> list[float]:
+            return [r["simulate_cpu_s"] for r in runs[c]]  # noqa: B023 (used at once)
+
+        on, off = statistics.median(cpu(True)), statistics.median(cpu(False))
+        rows.append(row(f"compiled-{units}", "explicit path, numpy kernels", wall(False), cpu(False)))
+        rows.append(row(f"compiled-{units}", "explicit path, compiled kernels (numba)", wall(True),
+                        cpu(True), notes=f"{off / on:.2f}x the numpy kernels (CPU)"))  # fmt: skip
     import dispatch
     from dispatch import options
 
@@ -331,16 +361,19 @@ def case_compiled(repeats: int = 3) -> list[dict[str, Any]]:
     for c in (True, False):
         options.COMPILED_KERNELS = c
         dispatch.simulate_batch(base, variants=20, seed=3)
+    CPU.pop("True", None)
+    CPU.pop("False", None)
     for _ in range(repeats):
         for c in (True, False):
             options.COMPILED_KERNELS = c
             times.setdefault(str(c), []).append(
-                _time(lambda: dispatch.simulate_batch(base, variants=1000, seed=3)))
+                _time(lambda: dispatch.simulate_batch(base, variants=1000, seed=3), str(c)))
     options.COMPILED_KERNELS = True
-    on, off = statistics.median(times["True"]), statistics.median(times["False"])
-    rows.append(row("compiled-batch", "simulate_batch 1000 seed variants, numpy kernels", times["False"]))
+    on, off = statistics.median(CPU["True"]), statistics.median(CPU["False"])
+    rows.append(row("compiled-batch", "simulate_batch 1000 seed variants, numpy kernels", times["False"],
+                    CPU["False"]))
     rows.append(row("compiled-batch", "simulate_batch 1000 seed variants, compiled kernels", times["True"],
-                    notes=f"{off / on:.2f}x the numpy kernels"))  # fmt: skip
+                    CPU["True"], notes=f"{off / on:.2f}x the numpy kernels (CPU)"))  # fmt: skip
     return rows
 
 
@@ -411,11 +444,11 @@ def case_batch(repeats: int = 3) -> list[dict[str, Any]]:
     times = interleaved({"batch": lambda: dispatch.simulate_batch(base, variants=1000, seed=3)},
                         repeats)  # fmt: skip
     df = dispatch.simulate_batch(base, variants=1000, seed=3)
-    med = statistics.median(times["batch"])
-    return [row("batch-1000", "dispatch.simulate_batch, local", times["batch"],
+    med, cpu = statistics.median(times["batch"]), statistics.median(CPU["batch"])
+    return [row("batch-1000", "dispatch.simulate_batch, local", times["batch"], CPU["batch"],
                 notes=f"all converged={bool(df.converged.all())}, largest error against each "
                       f"variant's reference {df.error_mw.max():.1e} MW; target <= 3 s: "
-                      f"{'met' if med <= 3 else 'missed'}")]  # fmt: skip
+                      f"{'met' if med <= 3 else 'missed'} (wall; CPU {cpu:.2f} s)")]  # fmt: skip
 
 
 _SPIN = "import time\nt = time.time()\nwhile time.time() - t < {seconds}:\n    sum(range(1000))\n"
@@ -460,8 +493,9 @@ def case_threads(repeats: int = 7) -> list[dict[str, Any]]:
     one, dflt = statistics.median(times["one"]), statistics.median(times["default"])
     return [
         row("threads", f"exact stepper, BLAS threads as found ({default}), other core loaded",
-            times["default"]),
+            times["default"], CPU["default"]),
         row("threads", "exact stepper, one BLAS thread (threadpoolctl), other core loaded", times["one"],
+            CPU["one"],
             notes=f"{dflt / one:.2f}x the run without the limit"),
     ]  # fmt: skip
 
@@ -475,15 +509,15 @@ CASES: dict[str, Callable[[int], list[dict[str, Any]]]] = {
     "compiled": case_compiled,
 }
 
-COLUMNS = ["case", "method", "median_s", "vs_python_control", "vs_scipy_rk45", "peak_mem_mb",
-           "per_unit_ms", "repeats", "notes"]  # fmt: skip
+COLUMNS = ["case", "method", "median_s", "cpu_s", "vs_python_control", "vs_scipy_rk45",
+           "peak_mem_mb", "per_unit_ms", "repeats", "notes"]  # fmt: skip
 
 
 def table_text(rows: list[dict[str, Any]]) -> str:
     def fmt(v: Any, col: str) -> str:
         if v is None or (isinstance(v, float) and not np.isfinite(v)):
             return ""
-        if col == "median_s":
+        if col in ("median_s", "cpu_s"):
             return f"{v:.4f}" if v < 1 else f"{v:.2f}"
         if col in ("vs_python_control", "vs_scipy_rk45"):
             return f"{v:.1f}x"

@@ -18,8 +18,15 @@ exact chain coordinates of the wrapped plants, with the Laplacian applied to
 whole blocks (:class:`~dispatch.integrate.explicit.ChainSystem`). Its step is bounded by the estimator's
 fast modes (|λ| ≈ (1 + deg)/ε), not by the size, so the cost per unit stays
 flat from 10³ to 10⁴ units; implicit methods would need a sparse LU that fills
-in on well-connected random graphs. Non-affine games use
-``scipy.integrate.solve_ivp`` (``"BDF"`` by default, given the sparse Jacobian).
+in on well-connected random graphs. With numba installed (the ``fast`` extra)
+the chain right-hand side and the arithmetic of a step run as compiled kernels
+(:mod:`~dispatch.integrate.compiled`), where they reproduce the numpy
+evaluation. Non-affine games use ``scipy.integrate.solve_ivp`` (``"BDF"`` by
+default, given the sparse Jacobian).
+
+The exact and explicit integrators hold BLAS at one thread while they run
+(:func:`~dispatch.integrate.base.blas_threads`): their dense kernels are small,
+and a second BLAS thread only waits for a core on a loaded machine.
 
 ============  ============================================================
 ``exact``     piecewise matrix exponentials, each projection switch located
