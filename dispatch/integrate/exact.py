@@ -34,10 +34,8 @@ MAX_NODES = 16  # check intervals per step; longer sample spacings take several 
 REFINE = 4  # a suspect interval is split into this many for a closer look
 MAX_DEPTH = 4  # ... this many times (the error term shrinks by REFINE**4 each time)
 FOURTH_SAFETY = 4.0  # margin on the sampled bound of |d⁴ξ_1/dt⁴| inside an interval
-TAYLOR_TERMS = 40  # powers kept per active set for the series of a careful step (ρ·h ≤ 4)
-TAYLOR_MAX_STATES = 112  # ... for systems up to this size (41 powers: at most 4 MiB)
 _STACK_BYTES = 256 * 2**20  # cached propagators kept at most, per closed loop
-_POWERS_BYTES = 2 * 2**20  # powers of one step's propagator kept at most
+_POWERS_BYTES = 2**20  # powers of one step's propagator kept at most
 _PROPAGATORS: dict[bytes, tuple[dict, OrderedDict, list[int]]] = {}
 _PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
 _CACHE_LOCK = threading.Lock()  # runs in threads (Dask, the HTTP service) share the cache
@@ -103,7 +101,6 @@ class _Regime:
     sign: np.ndarray  # (2, C): the watched functions are sign·(ξ_1 − bound) ≥ 0
     bound: np.ndarray  # (2, C)
     tol: np.ndarray  # (2, C)
-    taylor: np.ndarray | None = None  # unit^k, k = 0 … TAYLOR_TERMS, stacked (on first use)
 
 
 @dataclass(eq=False)
@@ -419,7 +416,9 @@ class PiecewiseAffineStepper:
             last = P[k - 1]
             for i in range(1, q):
                 np.dot(last, S[i - 1], out=S[i])
-            Z = (S @ P.reshape(k * n1, n1).T).reshape(q * k, n1)[:nsteps]
+            # (k·n1, q): all powers times all block starts in one product
+            Z = (P.reshape(k * n1, n1) @ S.T).reshape(k, n1, q).transpose(2, 0, 1)
+            Z = Z.reshape(q * k, n1)[:nsteps]
         starts = np.empty((n1, nsteps))
         starts[:, 0] = xa
         starts[:, 1:] = Z[:-1].T
@@ -523,22 +522,10 @@ class PiecewiseAffineStepper:
             term *= z / K
         xb = xa / reg.scale
         top = max(float(np.abs(xb).max()), 1e-300)
-        if K <= TAYLOR_TERMS and xa.size <= TAYLOR_MAX_STATES:
-            if reg.taylor is None:
-                n1 = xa.size
-                powers = np.empty((TAYLOR_TERMS + 1, n1, n1))
-                powers[0] = np.eye(n1)
-                for j in range(1, TAYLOR_TERMS + 1):
-                    np.dot(reg.unit, powers[j - 1], out=powers[j])
-                reg.taylor = powers
-            terms = (reg.taylor[: K + 1].reshape(-1, xa.size) @ xb).reshape(K + 1, xa.size)
-            if float(np.abs(terms[K]).max()) * z**K / _FACTORIAL[K] <= 1e-18 * top:
-                return terms
-        else:
-            terms = np.empty((K + 1, xa.size))
-            terms[0] = xb
-            for k in range(1, K + 1):
-                np.dot(reg.unit, terms[k - 1], out=terms[k])
+        terms = np.empty((K + 1, xa.size))
+        terms[0] = xb
+        for k in range(1, K + 1):
+            np.dot(reg.unit, terms[k - 1], out=terms[k])
         B = reg.unit
         while True:  # the transient grew: more terms
             tail = float(np.abs(terms[K]).max()) * z**K / _FACTORIAL[K]
