@@ -242,7 +242,9 @@ def simulate(
     -------
     SimulationResult
         Its stability report is computed on first access (the run does not wait
-        for it), unless the horizon is taken from it.
+        for it), unless the horizon is taken from it. Its closed loop and
+        reference equilibrium are shared with other runs of equal content
+        (assembled once): read them, do not change them in place.
 
     Examples
     --------
