@@ -425,14 +425,17 @@ def _rk23_rows(units: int, repeats: int) -> list[dict[str, Any]]:
         info["rk23"] = {"nfev": sol.nfev, "steps": sol.t.size}
         finals["rk23"] = chain.outputs(sol.y[:, -1]).ravel()
 
-    times = interleaved({"bs3": run_bs3, "rk23": run_rk23}, repeats)
+    from dispatch.integrate.base import blas_threads
+
+    with blas_threads(1):  # both with the BLAS threads of dispatch's own runs
+        times = interleaved({"bs3": run_bs3, "rk23": run_rk23}, repeats)
     diff = float(np.max(np.abs(finals["bs3"] - finals["rk23"])))
-    b, r = statistics.median(times["bs3"]), statistics.median(times["rk23"])
+    b, r = statistics.median(CPU["bs3"]), statistics.median(CPU["rk23"])
     rows.append(row(f"rk23-{units}", "solve_ivp(method='RK23') on the chain rhs", times["rk23"],
-                    notes=f"{info['rk23']['nfev']} evaluations"))  # fmt: skip
-    rows.append(row(f"rk23-{units}", "dispatch's bs3 on the chain rhs", times["bs3"],
-                    notes=f"{info['bs3']['nfev']} evaluations; {r / b:.2f}x RK23; final dispatch "
-                          f"{diff:.1e} MW apart (compiled rhs: {compiled})"))  # fmt: skip
+                    CPU["rk23"], notes=f"{info['rk23']['nfev']} evaluations"))  # fmt: skip
+    rows.append(row(f"rk23-{units}", "dispatch's bs3 on the chain rhs", times["bs3"], CPU["bs3"],
+                    notes=f"{info['bs3']['nfev']} evaluations; {r / b:.2f}x RK23 (CPU); final "
+                          f"dispatch {diff:.1e} MW apart (compiled kernels: {compiled})"))  # fmt: skip
     return rows
 
 
@@ -547,9 +550,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average at start: {load_average()} ({os.cpu_count()} cores)", flush=True)
     rows: list[dict[str, Any]] = []
     for name in (c.strip() for c in args.cases.split(",")):
-        rows += CASES[name](args.repeats) if args.repeats else CASES[name]()
-        print(table_text(rows), flush=True)
-    print(f"load average at end: {load_average()}")
+        new = CASES[name](args.repeats) if args.repeats else CASES[name]()
+        print(table_text(new), flush=True)
+        rows += new
+    print(f"load average at end: {load_average()}\n")
+    print(table_text(rows))
     return 0
 
 
