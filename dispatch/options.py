@@ -23,6 +23,16 @@ BLOW_UP = 1e8
 #: and a located crossing then costs one such step of careful stepping instead of a
 #: whole output interval (a day of 5-minute events on case39: see benchmarks/events.py).
 EVENT_STEP_S = 1.0
+#: BLAS threads while an integrator runs (None: leave them as they are). Its kernels are
+#: small (48 × 48 exponentials and products, dot products of one state): a second thread
+#: only waits for a core, and on a loaded machine such waits slowed the seed case and the
+#: 10^4-unit case several-fold (benchmarks/simulation.py, case "threads").
+INTEGRATOR_BLAS_THREADS: int | None = 1
+#: The explicit chain integration evaluates its right-hand side and the vector arithmetic
+#: of its steps with compiled kernels when numba is installed (the ``fast`` extra):
+#: 2-4x fewer seconds on 10^3 units and on batches of variants (benchmarks/simulation.py,
+#: case "compiled"). False: numpy only.
+COMPILED_KERNELS = True
 
 # -- stability report and automatic gains -----------------------------------------------
 #: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.
