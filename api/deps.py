@@ -9,7 +9,6 @@ from fastapi import Depends, HTTPException, Request
 from fastapi.security import APIKeyHeader
 
 from .runtime import Runtime
-from .settings import Settings
 
 __all__ = ["RuntimeDep", "require_api_key"]
 
@@ -27,10 +26,6 @@ def get_runtime(request: Request) -> Runtime:
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
-
-
-def get_settings(request: Request) -> Settings:
-    return request.app.state.runtime.settings
 
 
 def require_api_key(

@@ -6,42 +6,21 @@ Only reshaping happens here: every number is computed by ``dispatch``.
 from __future__ import annotations
 
 import io
-import math
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from dispatch.result import jsonable
+
 __all__ = [
     "decode_trajectories",
     "encode_trajectories",
     "equilibrium_payload",
-    "jsonable",
+
     "simulation_payload",
 ]
-
-
-def jsonable(value: Any) -> Any:
-    """Plain JSON values: numpy scalars and arrays unpacked, NaN and ±inf as null."""
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return [jsonable(v) for v in value.tolist()]
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        number = float(value)
-        return number if math.isfinite(number) else None
-    if isinstance(value, complex):
-        return [jsonable(value.real), jsonable(value.imag)]
-    if value is None or isinstance(value, str):
-        return None if value is None else str(value)
-    return str(value)
 
 
 def _entries(values: Mapping[str, Any], **extra: Mapping[str, Any]) -> list[dict[str, Any]]:

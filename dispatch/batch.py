@@ -37,9 +37,8 @@ from dispatch.control.stability import stability_report_for_loop
 from dispatch.errors import DispatchError, ScenarioError
 from dispatch.integrate.base import Diverged, blas_threads
 from dispatch.integrate.explicit import ChainSystem, bs3, chain_function
-from dispatch.market.constraints import check_demand_feasible
 from dispatch.market.cournot import CournotPrice
-from dispatch.market.equilibrium import _clipped_linear_root, equilibrium_of_game
+from dispatch.market.equilibrium import equilibrium_of_game, solve_dispatch_batch
 from dispatch.model.table import validate_table
 from dispatch.options import BLOW_UP
 from dispatch.scenario import Scenario, SimulationOptions, load_scenario
@@ -337,16 +336,7 @@ def _row_max_abs(a: np.ndarray) -> np.ndarray:
 
 def _references(var: _Variants, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact variational GNE of every variant: ``(y* (B, N), μ* (B,))``."""
-
-    B = var.size
-    y = np.empty(var.d.shape)
-    mu = np.empty(B)
-    for b in range(B):
-        check_demand_feasible(lo, hi, var.d[b])
-        total = float(np.sum(var.d[b]))
-        c = var.p0[b] - var.a[b] * total - var.beta[b]
-        mu[b], y[b] = _clipped_linear_root(c, 2.0 * var.xi[b] + var.a[b], lo, hi, total)
-    return y, mu
+    return solve_dispatch_batch(var.beta, var.xi, lo, hi, var.d, var.p0, var.a)
 
 
 _LOOPS: dict[Any, Any] = {}

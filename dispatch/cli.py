@@ -22,6 +22,7 @@ import uvicorn
 from dispatch.analysis import equilibrium
 from dispatch.errors import DispatchError
 from dispatch.io.cases import dc_opf_dispatch, grid_case_names, read_case
+from dispatch.result import jsonable
 from dispatch.scenario import load_scenario, shipped_scenarios
 from dispatch.simulate import simulate
 
@@ -132,17 +133,9 @@ def _progress_printer(quiet: bool) -> Any:
 def _cmd_simulate(args: argparse.Namespace) -> None:
     result = simulate(_load(args), **_sim_options(args))
     if args.json:
-        print(json.dumps(result.to_dict(), default=_json_default))
+        print(json.dumps(jsonable(result.to_dict())))
         return
     _print_comparison(result)
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(type(value).__name__)
 
 
 def _print_comparison(result: Any) -> None:
@@ -199,7 +192,7 @@ def _cmd_run(args: argparse.Namespace) -> None:
     out = args.out if args.out is not None else Path("dispatch-output") / scenario.name
     out.mkdir(parents=True, exist_ok=True)
     csv = result.to_csv(out / "trajectories.csv")
-    (out / "summary.json").write_text(json.dumps(result.to_dict(), default=_json_default, indent=2))
+    (out / "summary.json").write_text(json.dumps(jsonable(result.to_dict()), indent=2))
     pngs = save_all(result, out)
     print(f"wrote {csv}, {out / 'summary.json'} and {len(pngs)} plots to {out}/")
 

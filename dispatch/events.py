@@ -17,6 +17,11 @@ scenario's with that segment's demand and boxes; at a segment's start the
 state carries over unchanged (nothing is reset). Every segment has its own
 reference equilibrium, which the trajectory tracks.
 
+Why one module: events, profiles and segments are three views of one schedule
+of demand and limits; the checks of each (unit names, times, feasibility of
+the demand after every change) are worded together so that an error names the
+event, its time and the three totals the same way whatever the input.
+
 Checks, each with a named error (:class:`~dispatch.errors.EventError`, whose
 field gives the event's index: ``events[2].unit``): a unit the table does not
 have, events out of order, a time outside the run, limits that cross, and

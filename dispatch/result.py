@@ -7,6 +7,8 @@ like SciPy's result objects: ``.converged``, the criterion, solver statistics.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -23,7 +25,7 @@ if TYPE_CHECKING:
     from dispatch.market.equilibrium import EquilibriumResult
     from dispatch.scenario import Scenario
 
-__all__ = ["SimulationResult", "WarmStart"]
+__all__ = ["SimulationResult", "WarmStart", "jsonable"]
 
 # Units of the plant states of the shipped families, for column names.
 _STATE_UNITS = {
@@ -601,3 +603,44 @@ class WarmStart:
             gains=dict(body["gains"]),
             conditions=None if cond is None else Conditions.from_dict(cond, names),
         )
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON values: numpy scalars and arrays unpacked, NaN and ±inf as null.
+
+    The one encoder of results for ``summary.json``, the command line and HTTP.
+
+    Parameters
+    ----------
+    value : any
+        A result's ``to_dict()`` or any part of it.
+
+    Returns
+    -------
+    object
+        Built of dict, list, str, int, float, bool and None only.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> jsonable({"y": np.array([1.5, np.inf]), "ok": np.bool_(True)})
+    {'y': [1.5, None], 'ok': True}
+    """
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return [jsonable(v) for v in value.tolist()]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        number = float(value)
+        return number if math.isfinite(number) else None
+    if isinstance(value, complex):
+        return [jsonable(value.real), jsonable(value.imag)]
+    if value is None or isinstance(value, str):
+        return None if value is None else str(value)
+    return str(value)

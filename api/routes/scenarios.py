@@ -9,8 +9,8 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import JSONResponse
 
 from dispatch import load_scenario, shipped_scenarios
+from dispatch.result import jsonable
 
-from ..results import jsonable
 from ..schemas import Message, ScenarioPublic, ScenariosPublic, ScenarioSummary
 
 router = APIRouter(prefix="/v1/scenarios", tags=["scenarios"])

@@ -34,7 +34,7 @@ from typing import Any, Literal, get_args
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components, reverse_cuthill_mckee
+from scipy.sparse.csgraph import connected_components, laplacian, reverse_cuthill_mckee
 from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, LinearOperator, eigsh
 
 from dispatch.errors import GraphError, SolverError
@@ -577,7 +577,8 @@ class Digraph:
         [[1.0, -1.0, 0.0], [0.0, 1.0, -1.0], [-1.0, 0.0, 1.0]]
         """
         if "L" not in self._cache:
-            L = sp.csr_array(sp.diags_array(self.in_weight, format="csr") - self._weights)
+            # diag(W·1) − W: scipy's "out-degree" is the row sum, our in-weight
+            L = sp.csr_array(laplacian(self._weights, use_out_degree=True))
             L.eliminate_zeros()
             L.sum_duplicates()
             L.sort_indices()

@@ -531,48 +531,6 @@ class ClosedLoop:
 
     # -- affine assembly --------------------------------------------------------------
     @cached_property
-    def _affine_parts(self) -> dict[str, Any]:
-        """The constant blocks of the affine closed loop (affine games only)."""
-        game, ch, lay = self.game, self.channels, self.layout
-        if not game.affine:
-            raise GainError("the game is not affine", field="game")
-        N, n, l, m = lay.n_players, game.n_strategy, lay.n_rows, lay.n_aggregate
-        C, nx = lay.n_channels, lay.n_states
-        y0 = np.zeros((N, n))
-        e0 = np.zeros((N, m))
-        Gy = game.grad_y(y0, e0)  # (N, n, n)
-        Ge = game.grad_eta(y0, e0)  # (N, n, m)
-        g0 = game.grad(y0, e0).ravel()  # (N·n)
-        Phi = game.phi_y(y0)  # (N, m, n)
-        phi0 = game.phi(y0).ravel()  # (N·m)
-        Gy_b = sp.block_diag(list(Gy), format="csr") if n > 1 else sp.diags(Gy[:, 0, 0])
-        Ge_b = sp.block_diag(list(Ge), format="csr") if (n > 1 or m > 1) else sp.diags(Ge[:, 0, 0])
-        Phi_b = sp.block_diag(list(Phi), format="csr") if (n > 1 or m > 1) else sp.diags(Phi[:, 0, 0])
-        A_b = (
-            sp.block_diag(list(game.rows.A), format="csr")
-            if (n > 1 or l > 1)
-            else sp.diags(game.rows.A[:, 0, 0])
-        )
-        # Per-channel rows: ξ = T x (+ t_d·dist); the row K·T gives K·ξ.
-        KT = np.einsum("r,crk->ck", self._K, ch.T)
-        rows = np.repeat(np.arange(C), nx)
-        cols = np.arange(C * nx)
-        KT_b = sp.csr_array((KT.ravel(), (rows, cols)), shape=(C, C * nx))
-        C1_b = sp.csr_array((ch.C.ravel(), (rows, cols)), shape=(C, C * nx))
-        F_b = sp.csr_array((ch.f_x.ravel(), (rows, cols)), shape=(C, C * nx))
-        A_pl = sp.block_diag(list(ch.A), format="csr")
-        Bg_b = sp.csr_array(((ch.B / ch.g[:, None]).ravel(), (cols, rows)), shape=(C * nx, C))
-        const_nu = -np.einsum("r,cr->c", self._K, ch.t_d) * ch.dist
-        const_plant = (
-            ch.E * ch.dist[:, None] - (ch.B / ch.g[:, None]) * (ch.f_d * ch.dist)[:, None]
-        ).ravel()
-        return {
-            "Gy": Gy_b, "Ge": Ge_b, "g0": g0, "Phi": Phi_b, "phi0": phi0, "A": A_b,
-            "KT": KT_b, "C1": C1_b, "F": F_b, "A_pl": A_pl, "Bg": Bg_b,
-            "const_nu": const_nu, "const_plant": const_plant,
-        }  # fmt: skip
-
-    @cached_property
     def affine_split(self) -> AffineSplit:
         """The closed loop as ``dx/dt = A0 x + G·P_Ω(C1 x) + c0`` (affine games only).
 

@@ -58,6 +58,11 @@ def blas_threads(limit: int | None = None) -> Iterator[None]:
     several threads share one limit, set by the first to enter and restored by
     the last to leave. ``None`` leaves the thread pools alone.
 
+    Parameters
+    ----------
+    limit : int, optional
+        Threads per BLAS pool while the context is held; default the option.
+
     Examples
     --------
     >>> with blas_threads(1):

@@ -7,6 +7,11 @@ piecewise-linear scalar function, found exactly in O(N) (:func:`solve_dispatch`;
 many variants at once: :func:`solve_dispatch_batch`). Any other strongly
 monotone game goes to a semismooth Newton method on the natural map of the KKT
 system (:func:`solve_vi`).
+
+Why one module: the exact solver, its many-variant form, the general VI solver
+and the result they all return share the KKT residual and the accounts; the
+result's lazily computed parts (profit, least-cost dispatch) call the solvers
+again, so splitting would make the result import its own producers.
 """
 
 from __future__ import annotations
