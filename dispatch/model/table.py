@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -24,10 +25,14 @@ from dispatch.errors import TableError
 
 __all__ = [
     "COLUMNS",
+    "NAME_MAX_LENGTH",
     "Column",
     "ExtraColumnsWarning",
+    "check_name",
     "describe_columns",
+    "preview",
     "read_table",
+    "strip_comment_lines",
     "validate_table",
 ]
 
@@ -91,6 +96,104 @@ COLUMNS: tuple[Column, ...] = (
 )
 COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
 NUMERIC_COLUMNS: tuple[Column, ...] = tuple(c for c in COLUMNS if c.unit != "-")
+
+
+#: Longest name of a unit (or agent), in characters.
+NAME_MAX_LENGTH = 100
+#: Characters no name may hold: the C0 and C1 control characters (NUL, tab, newline, …).
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+#: Characters of a value echoed in a message, at most.
+PREVIEW_LENGTH = 40
+
+
+def preview(value: object, limit: int = PREVIEW_LENGTH) -> str:
+    """A value as messages show it: its ``repr``, cut to ``limit`` characters.
+
+    Examples
+    --------
+    >>> preview("G1")
+    "'G1'"
+    >>> preview("x" * 100_000, limit=8)
+    "'xxxxxxxx'… (100000 characters)"
+    """
+    text = value if isinstance(value, str) else str(value)
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}… ({len(text)} characters)"
+
+
+def check_name(value: object, *, row: int) -> str:
+    """The rule for the name of a unit (or agent), in every input path.
+
+    A name is text (numbers read from CSV count as their text), stripped of
+    surrounding blanks, not empty, at most :data:`NAME_MAX_LENGTH` characters,
+    with no control character (NUL, tab, newline, …). ``#`` is an ordinary
+    character in a name: only a line that *starts* with ``#`` is a comment in a
+    CSV table. Messages show at most :data:`PREVIEW_LENGTH` characters of it.
+
+    Parameters
+    ----------
+    value : object
+        The raw name.
+    row : int
+        Its 1-based row, named in the error (the name itself may be the problem).
+
+    Returns
+    -------
+    str
+        The stripped name.
+
+    Raises
+    ------
+    TableError
+        Naming ``row <row>`` and the field ``name``.
+
+    Examples
+    --------
+    >>> check_name("  G#1 ", row=1)
+    'G#1'
+    >>> check_name("G\\x001", row=3)
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.TableError: generator 'row 3', field 'name': the name 'G\\x001' contains a control character (U+0000); names are printable text
+    """
+    where = f"row {row}"
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        raise TableError("the name is missing", field="name", generator=where)
+    text = (value if isinstance(value, str) else str(value)).strip()
+    if not text:
+        raise TableError("the name is empty", field="name", generator=where)
+    bad = _CONTROL.search(text)
+    if bad is not None:
+        raise TableError(
+            f"the name {preview(text)} contains a control character "
+            f"(U+{ord(bad.group()):04X}); names are printable text",
+            field="name",
+            generator=where,
+        )
+    if len(text) > NAME_MAX_LENGTH:
+        raise TableError(
+            f"the name {preview(text)} is longer than {NAME_MAX_LENGTH} characters",
+            field="name",
+            generator=where,
+        )
+    return text
+
+
+def strip_comment_lines(text: str) -> str:
+    """CSV text with its comment lines (first non-blank character ``#``) blanked.
+
+    The lines stay (empty), so that a parser's line numbers still count the
+    lines of the file; a ``#`` anywhere else is data.
+
+    Examples
+    --------
+    >>> strip_comment_lines("# note\\nname\\nG#1\\n  # indented note").split("\\n")
+    ['', 'name', 'G#1', '']
+    """
+    return "\n".join(
+        "" if line.lstrip().startswith("#") else line for line in text.split("\n")
+    )
 
 
 def describe_columns() -> pd.DataFrame:
@@ -172,17 +275,20 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     raw_names = frame["name"]
     names: list[str] = []
     seen: dict[str, int] = {}
-    # Vectorised check of the names; the row loop below only runs to word an error.
+    # Vectorised check of the names (check_name's rule); the row loop below only runs
+    # to word an error.
     fast = None if raw_names.isna().any() else raw_names.astype(str).str.strip()
-    if fast is not None and not (fast == "").any() and not fast.duplicated().any():
+    if (
+        fast is not None
+        and not (fast == "").any()
+        and not (fast.str.len() > NAME_MAX_LENGTH).any()
+        and not fast.str.contains(_CONTROL).any()
+        and not fast.duplicated().any()
+    ):
         names = fast.tolist()
         raw_names = raw_names.iloc[:0]
     for pos, value in enumerate(raw_names):
-        if value is None or (isinstance(value, float) and math.isnan(value)):
-            raise TableError("the name is missing", field="name", generator=f"row {pos + 1}")
-        text = str(value).strip()
-        if not text:
-            raise TableError("the name is empty", field="name", generator=f"row {pos + 1}")
+        text = check_name(value, row=pos + 1)
         if text in seen:
             raise TableError(
                 f"duplicate name (also row {seen[text] + 1}); names must be unique",
@@ -246,8 +352,17 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
 
 
 def _read_csv_text(text: str, origin: str) -> pd.DataFrame:
+    nul = text.find("\x00")
+    if nul >= 0:
+        # pandas' parser would silently cut the cell there ("G\x001" -> "G").
+        line = text.count("\n", 0, nul) + 1
+        raise TableError(
+            f"the CSV table contains a NUL character (line {line}); names are printable text",
+            field=origin,
+        )
+    text = strip_comment_lines(text)
     try:
-        frame = pd.read_csv(io.StringIO(text), skipinitialspace=True, comment="#")
+        frame = pd.read_csv(io.StringIO(text), skipinitialspace=True, dtype={"name": str})
     except pd.errors.ParserError as exc:
         # pandas says "Expected 15 fields in line 4, saw 16": keep its line number.
         raise TableError(f"cannot parse CSV: {exc}".strip(), field=origin) from exc
@@ -258,7 +373,7 @@ def _read_csv_text(text: str, origin: str) -> pd.DataFrame:
     if not isinstance(frame.index, pd.RangeIndex):
         # The first data row has more fields than the header: pandas would silently take
         # the first column(s) as the index and shift every value one column left.
-        lines = (k for k, line in enumerate(text.splitlines(), 1) if line.split("#")[0].strip())
+        lines = (k for k, line in enumerate(text.splitlines(), 1) if line.strip())
         next(lines)  # the header
         fields = len(frame.columns) + frame.index.nlevels
         raise TableError(
