@@ -1,8 +1,8 @@
-"""Dependencies shared by the routers: the runtime and the optional API key."""
+"""Dependencies shared by the routers: the runtime and the caller (by API key)."""
 
 from __future__ import annotations
 
-import secrets
+from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
@@ -11,13 +11,30 @@ from fastapi.security import APIKeyHeader
 from .runtime import Runtime
 from .settings import Settings
 
-__all__ = ["RuntimeDep", "require_api_key"]
+__all__ = ["Caller", "CallerDep", "RuntimeDep", "optional_caller", "require_caller"]
 
 _api_key_header = APIKeyHeader(
     name="X-API-Key",
     auto_error=False,
-    description="Required on POST and DELETE when the server sets `DISPATCH_API_KEY`.",
+    description="Required on every `/v1/equilibrium` and `/v1/simulations` request when the "
+    "server sets `DISPATCH_API_KEYS` (or `DISPATCH_ADMIN_KEYS`).",
 )
+
+
+@dataclass(frozen=True)
+class Caller:
+    """Who is asking: the owner id of their key (None on a server without keys)."""
+
+    owner: str | None
+    admin: bool
+
+    @property
+    def sees(self) -> str | None:
+        """The owner whose runs this caller sees (None: every run)."""
+        return None if self.admin else self.owner
+
+
+OPEN = Caller(owner=None, admin=True)
 
 
 def get_runtime(request: Request) -> Runtime:
@@ -33,16 +50,26 @@ def get_settings(request: Request) -> Settings:
     return request.app.state.runtime.settings
 
 
-def require_api_key(
+def optional_caller(
     request: Request, key: Annotated[str | None, Depends(_api_key_header)] = None
-) -> None:
-    """401 unless the server has no API key or the header carries it."""
-    expected = request.app.state.runtime.settings.api_key
-    if expected is None:
-        return
-    if key is None or not secrets.compare_digest(
-        key.encode("utf-8"), expected.get_secret_value().encode("utf-8")
-    ):
+) -> Caller | None:
+    """The caller, or None when the server has keys and the request carries none that fits."""
+    settings: Settings = request.app.state.runtime.settings
+    if not settings.keys():
+        return OPEN
+    found = settings.identify(key)
+    return None if found is None else Caller(owner=found[0], admin=found[1])
+
+
+def require_caller(
+    caller: Annotated[Caller | None, Depends(optional_caller)],
+) -> Caller:
+    """401 unless the server has no keys or the header carries one of them."""
+    if caller is None:
         raise HTTPException(
             401, "a valid X-API-Key header is required", headers={"WWW-Authenticate": "X-API-Key"}
         )
+    return caller
+
+
+CallerDep = Annotated[Caller, Depends(require_caller)]

@@ -3,13 +3,17 @@
 Errors from request validation (pydantic) and errors raised by ``dispatch``
 (:class:`dispatch.DispatchError`) come out alike, as the items of
 :mod:`api.problems`; other errors are ``{"detail": "message"}`` as for
-FastAPI's ``HTTPException``. The middlewares here refuse oversized bodies
-before anything parses them and turn a genuine bug into one log line and a 500.
+FastAPI's ``HTTPException``. Storage faults are 503 with the reason and one
+log line; a full queue is 429 with ``Retry-After``. The middlewares here
+refuse oversized or too slow bodies before anything parses them, turn a
+failed startup into one line, and turn a genuine bug into one log line and a 500.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import time
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -29,12 +33,16 @@ from .problems import (
     pydantic_items,
     strict_numerics,
 )
+from .runtime import Busy
+from .store import StoreError
+from .workers import PoolBusy
 
 __all__ = [
     "BodyLimitMiddleware",
     "InputError",
     "InternalErrorMiddleware",
     "Source",
+    "StartupMessageMiddleware",
     "dispatch_error_item",
     "install_handlers",
     "is_numerical",
@@ -62,11 +70,41 @@ async def _dispatch_error(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": [dispatch_error_item(exc)]}, status_code=422)
 
 
+def _retry_after(request: Request) -> dict[str, str]:
+    return {"Retry-After": str(request.app.state.runtime.settings.retry_after_s)}
+
+
+async def _store_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StoreError)
+    request.app.state.runtime.storage_failure(f"{request.method} {request.url.path}", exc)
+    return JSONResponse(
+        {"detail": f"the run store is unavailable: {exc.reason}"},
+        status_code=503,
+        headers=_retry_after(request),
+    )
+
+
+async def _busy(request: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse({"detail": str(exc)}, status_code=429, headers=_retry_after(request))
+
+
+async def _pool_busy(request: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse(
+        {"detail": f"the workers are busy: {exc}; retry later"},
+        status_code=503,
+        headers=_retry_after(request),
+    )
+
+
 def install_handlers(app: FastAPI) -> None:
-    """Register the 422 handlers (validation, ``DispatchError``, :class:`InputError`)."""
+    """Register the 422 handlers (validation, ``DispatchError``, :class:`InputError`), the
+    503 of storage faults and busy workers, and the 429 of a full queue."""
     app.add_exception_handler(InputError, _input_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(DispatchError, _dispatch_error)
+    app.add_exception_handler(StoreError, _store_error)
+    app.add_exception_handler(Busy, _busy)
+    app.add_exception_handler(PoolBusy, _pool_busy)
 
 
 async def _send_json(
@@ -84,22 +122,29 @@ async def _send_json(
 
 
 class BodyLimitMiddleware:
-    """Refuse request bodies over ``max_bytes`` with 413, before anything parses them.
+    """Refuse request bodies over ``max_bytes`` (413) or slower than ``timeout_s`` (408).
 
     A declared ``Content-Length`` over the limit is refused at once; otherwise
     the body is read (counting the bytes actually received, so a chunked or
-    mis-declared body cannot slip through) and then replayed to the app.
+    mis-declared body cannot slip through) and then replayed to the app. The
+    whole body must arrive within ``timeout_s`` of the request's start: a
+    client sending a byte a second holds its connection for that long at most
+    (uvicorn's own timeouts cover idle keep-alive connections only).
     """
 
-    def __init__(self, app: ASGIApp, max_bytes: int):
+    def __init__(self, app: ASGIApp, max_bytes: int, timeout_s: float = 30.0):
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout_s = timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
             await self.app(scope, receive, send)
             return
-        too_large = {"detail": f"the request body exceeds the limit of {self.max_bytes} bytes"}
+        too_large = {
+            "detail": f"the request body exceeds the limit of {self.max_bytes} bytes "
+            "(raise DISPATCH_MAX_BODY_BYTES)"
+        }
         declared = None
         for key, value in scope.get("headers", []):
             if key == b"content-length":
@@ -113,8 +158,18 @@ class BodyLimitMiddleware:
             return
         chunks: list[bytes] = []
         size = 0
+        deadline = time.monotonic() + self.timeout_s
         while True:
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                await _send_json(
+                    send,
+                    408,
+                    {"detail": f"the request body did not arrive within {self.timeout_s:g} s"},
+                    {"Connection": "close"},
+                )
+                return
             if message["type"] == "http.disconnect":
                 return
             chunk = message.get("body", b"")
@@ -136,6 +191,32 @@ class BodyLimitMiddleware:
             return await receive()
 
         await self.app(scope, replay, send)
+
+
+class StartupMessageMiddleware:
+    """A failed startup reported as its one-line reason, not as a traceback.
+
+    Starlette reports an exception in the lifespan with its whole traceback
+    as the ``lifespan.startup.failed`` message, which uvicorn logs; the
+    runtime keeps the reason of a failed start (``startup_error``), and this
+    middleware sends that instead.
+    """
+
+    def __init__(self, app: ASGIApp, runtime: Any):
+        self.app = app
+        self.runtime = runtime
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "lifespan":
+            await self.app(scope, receive, send)
+            return
+
+        async def one_line(message: Message) -> None:
+            if message["type"] == "lifespan.startup.failed" and self.runtime.startup_error:
+                message = {**message, "message": self.runtime.startup_error}
+            await send(message)
+
+        await self.app(scope, receive, one_line)
 
 
 class InternalErrorMiddleware:

@@ -21,10 +21,11 @@ from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
 from dispatch import DispatchError, Scenario, load_scenario, read_table
+from dispatch.model.table import check_name, strip_comment_lines
 
 from .errors import InputError, Source, dispatch_error_item, item, pydantic_items
 from .schemas import ScenarioCreate, SimulationTableFields, TableFields
-from .settings import Settings
+from .settings import Settings, env_name
 
 __all__ = ["ParsedScenario", "RawInput", "parse_scenario", "read_request"]
 
@@ -127,22 +128,45 @@ def _dispatch_failure(exc: DispatchError, source: Source, names: list[str] | Non
 def _csv_names(data: bytes) -> list[str] | None:
     """Best-effort unit names of a CSV table, to locate an error in it."""
     try:
-        frame = pd.read_csv(io.BytesIO(data), comment="#", skipinitialspace=True, dtype=str)
+        text = strip_comment_lines(data.decode("utf-8-sig"))
+        frame = pd.read_csv(io.StringIO(text), skipinitialspace=True, dtype=str)
         return [str(x).strip() for x in frame["name"]]
     except Exception:
         return None
 
 
-def _check_limits(scenario: Scenario, source: Source, settings: Settings) -> None:
+def _unit_limit(settings: Settings, simulation: bool) -> tuple[int, str]:
+    field_ = "max_simulation_units" if simulation else "max_units"
+    return getattr(settings, field_), env_name(field_)
+
+
+def _check_limits(
+    scenario: Scenario, source: Source, settings: Settings, simulation: bool = False
+) -> None:
     errors = []
     sim = scenario.simulation
     where = ["body"] if source == "form" else ["body", "simulation"]
+    limit, _ = _unit_limit(settings, simulation)
+    if scenario.n_players > limit:
+        loc = ["body", "table"] if source == "form" else (
+            ["body", "generators"] if scenario.kind == "dispatch" else ["body", "formation", "agents"]
+        )  # fmt: skip
+        raise _too_many_units(scenario.n_players, loc, settings, simulation)
+    if scenario.formation is not None:
+        for k, agent in enumerate(scenario.formation.agents):
+            try:
+                check_name(agent, row=k + 1)
+            except DispatchError as exc:
+                raise InputError(
+                    [item(["body", "formation", "agents", k], exc.reason, "table_error",
+                          field="formation.agents", generator=exc.generator)]
+                ) from None  # fmt: skip
     if sim.horizon_s is not None and sim.horizon_s > settings.max_horizon_s:
         errors.append(
             item(
                 [*where, "horizon_s"],
                 f"horizon_s = {sim.horizon_s:g} s exceeds the limit of "
-                f"{settings.max_horizon_s:g} s",
+                f"{settings.max_horizon_s:g} s (raise {env_name('max_horizon_s')})",
                 "too_large",
                 field="simulation.horizon_s",
             )
@@ -151,7 +175,8 @@ def _check_limits(scenario: Scenario, source: Source, settings: Settings) -> Non
         errors.append(
             item(
                 [*where, "samples"],
-                f"samples = {sim.samples} exceeds the limit of {settings.max_samples}",
+                f"samples = {sim.samples} exceeds the limit of {settings.max_samples} "
+                f"(raise {env_name('max_samples')})",
                 "too_large",
                 field="simulation.samples",
             )
@@ -160,12 +185,16 @@ def _check_limits(scenario: Scenario, source: Source, settings: Settings) -> Non
         raise InputError(errors)
 
 
-def _too_many_units(n: int, loc: list[str | int], settings: Settings) -> InputError:
+def _too_many_units(
+    n: int, loc: list[str | int], settings: Settings, simulation: bool = False
+) -> InputError:
+    limit, setting = _unit_limit(settings, simulation)
+    what = "simulation" if simulation else "equilibrium"
     return InputError(
         [
             item(
                 loc,
-                f"{n} units exceed the limit of {settings.max_units} per scenario",
+                f"{n} units are more than the limit of {limit} per {what} (raise {setting})",
                 "too_long",
                 field=str(loc[-1]),
             )
@@ -173,15 +202,19 @@ def _too_many_units(n: int, loc: list[str | int], settings: Settings) -> InputEr
     )
 
 
-def _from_json(raw: RawInput, settings: Settings) -> ParsedScenario:
+def _from_json(raw: RawInput, settings: Settings, simulation: bool = False) -> ParsedScenario:
     data = raw.json_body
+    limit, _ = _unit_limit(settings, simulation)
     if isinstance(data, dict) and isinstance(data.get("generators"), list):
-        if len(data["generators"]) > settings.max_units:
-            raise _too_many_units(len(data["generators"]), ["body", "generators"], settings)
+        if len(data["generators"]) > limit:
+            raise _too_many_units(
+                len(data["generators"]), ["body", "generators"], settings, simulation
+            )
     if isinstance(data, dict) and isinstance(data.get("formation"), dict):
         agents = data["formation"].get("agents")
-        if isinstance(agents, list) and len(agents) > settings.max_units:
-            raise _too_many_units(len(agents), ["body", "formation", "agents"], settings)
+        if isinstance(agents, list) and len(agents) > limit:
+            raise _too_many_units(len(agents), ["body", "formation", "agents"], settings,
+                                  simulation)  # fmt: skip
     model = _validate(ScenarioCreate, data, ["body"])
     body, notes = model.to_body()
     names = [str(r["name"]).strip() for r in body.get("generators") or []]
@@ -189,7 +222,7 @@ def _from_json(raw: RawInput, settings: Settings) -> ParsedScenario:
         scenario = load_scenario(body)
     except DispatchError as exc:
         raise _dispatch_failure(exc, "json", names) from None
-    _check_limits(scenario, "json", settings)
+    _check_limits(scenario, "json", settings, simulation)
     return ParsedScenario(scenario, "json", list(scenario.names), notes)
 
 
@@ -205,8 +238,8 @@ def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedSce
             raise _dispatch_failure(exc, "form", _csv_names(raw.table)) from None
     notes = [str(w.message) for w in caught]
     names = [str(n) for n in table.index]
-    if len(table) > settings.max_units:
-        raise _too_many_units(len(table), ["body", "table"], settings)
+    if len(table) > _unit_limit(settings, simulation)[0]:
+        raise _too_many_units(len(table), ["body", "table"], settings, simulation)
     name = fields.name
     if name is None and raw.filename:
         name = raw.filename.rsplit("/", 1)[-1].rsplit(".", 1)[0][:200] or None
@@ -228,12 +261,12 @@ def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedSce
         scenario = load_scenario(table, **{k: v for k, v in overrides.items() if v is not None})
     except DispatchError as exc:
         raise _dispatch_failure(exc, "form", names) from None
-    _check_limits(scenario, "form", settings)
+    _check_limits(scenario, "form", settings, simulation)
     return ParsedScenario(scenario, "form", names, notes, estimator)
 
 
 def parse_scenario(raw: RawInput, settings: Settings, *, simulation: bool) -> ParsedScenario:
     """Validate a read request into a scenario (blocking: run it in a thread)."""
     if raw.source == "json":
-        return _from_json(raw, settings)
+        return _from_json(raw, settings, simulation)
     return _from_form(raw, settings, simulation)

@@ -1,27 +1,67 @@
 """The FastAPI application of ``dispatch``: ``create_app()``.
 
-Run it with ``dispatch serve [--host H] [--port P]`` or
-``uvicorn --factory api.main:create_app``. Settings come from ``DISPATCH_*``
-environment variables (see :class:`api.settings.Settings`).
+Run it with ``dispatch serve [--host H] [--port P] [--<setting> …]`` or
+``uvicorn --factory api.main:create_app``. Settings come from flags of
+``dispatch serve`` and from ``DISPATCH_*`` environment variables (see
+:class:`api.settings.Settings`). Log lines carry a timestamp and a level.
 """
 
 from __future__ import annotations
 
+import logging
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 import dispatch
 
-from .errors import BodyLimitMiddleware, InternalErrorMiddleware, install_handlers
+from .errors import (
+    BodyLimitMiddleware,
+    InternalErrorMiddleware,
+    StartupMessageMiddleware,
+    install_handlers,
+)
 from .openapi import install_openapi
 from .routes import equilibrium, health, scenarios, simulations
 from .runtime import Runtime
 from .settings import Settings
+from .worker import LOG_FORMAT
 
-__all__ = ["create_app"]
+__all__ = ["LOG_FORMAT", "create_app", "log_config"]
+
+_HANDLER_NAME = "dispatch-stderr"
+
+
+def log_config(level: str = "info") -> dict[str, Any]:
+    """uvicorn's ``log_config`` for ``dispatch serve``: one format (time, level, logger,
+    message) for uvicorn's lines and the service's."""
+    handler = {"class": "logging.StreamHandler", "formatter": "plain", "stream": "ext://sys.stderr"}
+    return {
+        "version": 1,
+        "disable_existing_loggers": False,
+        "formatters": {"plain": {"format": LOG_FORMAT}},
+        "handlers": {"stderr": handler},
+        "loggers": {
+            name: {"handlers": ["stderr"], "level": level.upper(), "propagate": False}
+            for name in ("uvicorn", "uvicorn.access", "api")
+        } | {"uvicorn.error": {"level": level.upper()}},
+    }
+
+
+def _configure_logging() -> None:
+    """Give the ``api`` logger a timestamped handler unless logging is configured already."""
+    logger = logging.getLogger("api")
+    if logger.handlers or logging.getLogger().handlers:
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.set_name(_HANDLER_NAME)
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
 
 DESCRIPTION = """\
 Economic dispatch as an aggregative game, over HTTP.
@@ -35,8 +75,9 @@ Bad input gets 422 naming the field and the generator.
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """Build the application; the run store and worker pool start with it."""
+    """Build the application; the run store and worker pools start with it."""
     settings = settings if settings is not None else Settings()
+    _configure_logging()
     runtime = Runtime(settings)
 
     @asynccontextmanager
@@ -67,7 +108,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_openapi(app)
     # Added innermost first: the body limit sees requests before any parsing, CORS
     # wraps its answers too, and the last resort wraps everything.
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware, max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s
+    )
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -77,4 +120,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             expose_headers=["Location", "Retry-After"],
         )
     app.add_middleware(InternalErrorMiddleware, counter=runtime)
+    app.add_middleware(StartupMessageMiddleware, runtime=runtime)
     return app

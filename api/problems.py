@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 
 from dispatch import DispatchError
-from dispatch.model.table import COLUMN_NAMES
+from dispatch.model.table import COLUMN_NAMES, check_name
 
 __all__ = [
     "InputError",
@@ -176,11 +176,15 @@ def dispatch_error_item(
 
 
 def _generator_name(body: Any, index: int) -> str | None:
+    """The name of generator ``index`` as errors show it: a valid name, else its row."""
     try:
         name = body["generators"][index]["name"]
     except (KeyError, IndexError, TypeError):
         return None
-    return name.strip() if isinstance(name, str) else None
+    try:
+        return check_name(name, row=index + 1) if isinstance(name, str) else None
+    except DispatchError:
+        return f"row {index + 1}"
 
 
 def _dotted(parts: Sequence[Any]) -> str | None:

@@ -1,35 +1,55 @@
-"""The service's moving parts: the run store, the worker pool and the run slots.
+"""The service's moving parts: the run store, the worker pools, the slots.
 
-Simulations never run on the event loop. Each run is handed to a *runner*
-thread, which marks it running, executes the job and stores the outcome. With
-``executor="process"`` (the default) the runner hands the job on to a process
-pool of the same size and waits for it: the numerical work (Python-level
-stepping around numpy/scipy calls, largely GIL-bound) then competes neither
-with the server nor with other runs for the GIL. Jobs and results are plain
-dicts and bytes (see :mod:`api.worker`), so pickling is trivial, and workers
-are started with ``spawn`` so that no server thread or database connection is
-forked. ``executor="thread"`` runs jobs in the runner threads themselves:
-cheaper to start, suitable for tests and single-user use.
+The server process parses and checks requests; it never computes a scenario.
+Every computation runs in a worker of one of two pools (:mod:`api.workers`):
+
+``runs``
+    ``workers`` processes for simulation runs and plot renderings, each job
+    under the run's time limit.
+``requests``
+    ``request_workers`` processes for the equilibria of ``POST
+    /v1/equilibrium`` and the check of a run before it is stored, each under
+    ``equilibrium_timeout_s``; runs never hold them up.
+
+A simulation run is handed to a *runner* thread (one per run worker), which
+marks it running, hands the job to the ``runs`` pool, waits and stores the
+outcome. Storage faults are logged and remembered: a run whose outcome could
+not be stored is reported as such (503), never as finished.
+
+With ``executor="thread"`` the pools run jobs in the calling threads
+(:class:`api.workers.InlinePool`): no memory limit and no hard deadline, for
+tests and single-user embedding.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import multiprocessing
 import threading
-from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from collections import OrderedDict
+from collections.abc import AsyncIterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import asynccontextmanager
 from typing import Any
 
-from . import worker
-from .settings import Settings
-from .store import INTERRUPTED, RunRecord, RunStore
+from .settings import Settings, env_name
+from .store import INTERRUPTED, RunRecord, RunStore, StoreError
+from .workers import InlinePool, PoolBusy, ProcessPool
 
-__all__ = ["Runtime", "wait_future"]
+__all__ = ["Busy", "Runtime", "StartupError", "wait_future"]
 
 log = logging.getLogger("api")
+
+#: Runs whose outcome could not be stored, remembered (at most this many) to answer 503.
+_UNSTORED_MAX = 10_000
+
+
+class StartupError(Exception):
+    """The service cannot start (its store cannot be opened, read and written)."""
+
+
+class Busy(Exception):
+    """Too many requests are waiting; answered with 429 and ``Retry-After``."""
 
 
 async def wait_future(future: Future[Any], timeout: float | None) -> bool:
@@ -53,6 +73,12 @@ async def wait_future(future: Future[Any], timeout: float | None) -> bool:
     return True
 
 
+def hard_deadline(timeout_s: float) -> float:
+    """The wall-clock deadline after which a worker is killed: the job's own limit
+    (checked by the job) plus a grace of 10 s and 10 %."""
+    return 1.1 * timeout_s + 10.0
+
+
 class Runtime:
     """Store, pools and bookkeeping of one server process."""
 
@@ -61,40 +87,75 @@ class Runtime:
         self.store: RunStore | None = None
         self.recovered = 0
         self.internal_errors = 0
+        self.storage_errors = 0
+        self.startup_error: str | None = None
         self._lock = threading.Lock()
         self._runner: ThreadPoolExecutor | None = None
-        self._pool: ProcessPoolExecutor | None = None
+        self.runs: ProcessPool | InlinePool | None = None
+        self.requests: ProcessPool | InlinePool | None = None
         self._active: dict[str, Future[Any]] = {}
+        self._unstored: OrderedDict[str, str] = OrderedDict()
         self._reserved = 0
         self._stopping = False
+        self._admission: asyncio.Semaphore | None = None
+        self._waiting = 0
 
     # -- life cycle -------------------------------------------------------------------
+    def open_store(self) -> RunStore:
+        """Open the store and check that it can be written and read back.
+
+        Raises :class:`StartupError` with one line naming the store and the reason.
+        """
+        s = self.settings
+        where = s.database_url or str(s.data_dir / "runs.sqlite3")
+        hint = env_name("database_url") if s.database_url else env_name("data_dir")
+        try:
+            if not s.database_url:
+                s.data_dir.mkdir(parents=True, exist_ok=True)
+            store = RunStore(s.resolved_database_url())
+        except (StoreError, OSError) as exc:
+            reason = exc.reason if isinstance(exc, StoreError) else str(exc)
+            raise StartupError(f"cannot open the run store at {where}: {reason} "
+                               f"(check {hint})") from None  # fmt: skip
+        try:
+            store.check()
+        except StoreError as exc:
+            store.close()
+            raise StartupError(f"cannot write to the run store at {where}: {exc.reason} "
+                               f"(check {hint})") from None  # fmt: skip
+        return store
+
     def start(self) -> Runtime:
         """Open the store, fail runs a stopped server left behind, start the pools."""
         with self._lock:
             if self.store is not None:
                 return self
             s = self.settings
-            if not s.database_url:
-                s.data_dir.mkdir(parents=True, exist_ok=True)
-            store = RunStore(s.resolved_database_url())
-            self.recovered = store.recover_interrupted()
+            try:
+                store = self.open_store()
+                self.recovered = store.recover_interrupted()
+            except StoreError as exc:
+                self.startup_error = f"cannot use the run store: {exc.reason}"
+                raise StartupError(self.startup_error) from None
+            except StartupError as exc:
+                self.startup_error = str(exc)
+                raise
             if self.recovered:
                 log.warning("marked %d interrupted run(s) as failed", self.recovered)
             self._runner = ThreadPoolExecutor(s.workers, thread_name_prefix="dispatch-run")
             if s.executor == "process":
-                self._pool = self._new_pool()
+                self.runs = ProcessPool("runs", s.workers, s.worker_memory_mb).start()
+                self.requests = ProcessPool(
+                    "requests", s.request_workers, s.worker_memory_mb
+                ).start()
+            else:
+                self.runs = InlinePool("runs", s.workers)
+                self.requests = InlinePool("requests", s.request_workers)
+            self._admission = asyncio.Semaphore(s.max_concurrent_requests)
+            self._waiting = 0
             self._stopping = False
             self.store = store
             return self
-
-    def _new_pool(self) -> ProcessPoolExecutor:
-        pool = ProcessPoolExecutor(
-            self.settings.workers, mp_context=multiprocessing.get_context("spawn")
-        )
-        for _ in range(self.settings.workers):
-            pool.submit(worker.warm)
-        return pool
 
     def stop(self) -> None:
         """Stop the pools; runs still in progress are marked failed."""
@@ -105,27 +166,66 @@ class Runtime:
             active = list(self._active)
             store, self.store = self.store, None
             runner, self._runner = self._runner, None
-            pool, self._pool = self._pool, None
+            pools = [p for p in (self.runs, self.requests) if p is not None]
+            self.runs = self.requests = None
         for run_id in active:
-            store.finish(
-                run_id, error={"kind": "interrupted", "message": INTERRUPTED, "detail": []}
-            )
+            try:
+                store.finish(
+                    run_id, error={"kind": "interrupted", "message": INTERRUPTED, "detail": []}
+                )
+            except StoreError as exc:
+                log.error("run %s: could not be marked interrupted: %s", run_id, exc.reason)
+        for pool in pools:
+            pool.stop()
         if runner is not None:
             runner.shutdown(wait=False, cancel_futures=True)
-        if pool is not None:
-            # Neither a long run (already marked failed) nor a worker still importing
-            # the numerical stack may hold the shutdown.
-            for process in list((getattr(pool, "_processes", None) or {}).values()):
-                if process.is_alive():
-                    process.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
         store.close()
 
     def require_store(self) -> RunStore:
-        if self.store is None:
+        store = self.store
+        if store is None:
             self.start()
-        assert self.store is not None
-        return self.store
+            store = self.store
+        assert store is not None
+        return store
+
+    @property
+    def worker_pids(self) -> list[int]:
+        return [pid for p in (self.runs, self.requests) if p is not None for pid in p.pids]
+
+    def memory_headroom_bytes(self) -> int | None:
+        """What a job may allocate in a worker (None: no limit)."""
+        limit = self.settings.worker_memory_mb
+        if self.settings.executor != "process" or limit <= 0:
+            return None
+        baseline = max(
+            [p.baseline_bytes for p in (self.runs, self.requests) if p is not None] + [0]
+        )
+        # Before any worker has reported its size, assume the measured 0.4 GiB of a
+        # worker with the numerical stack loaded.
+        return limit * 2**20 - (baseline or 400 * 2**20)
+
+    # -- admission of expensive requests ---------------------------------------------
+    @asynccontextmanager
+    async def admit(self) -> AsyncIterator[None]:
+        """Hold one of ``max_concurrent_requests`` places while a request is parsed and
+        computed; at most ``max_queued_requests`` wait for one (else :class:`Busy`)."""
+        if self._admission is None:
+            self._admission = asyncio.Semaphore(self.settings.max_concurrent_requests)
+        if self._waiting >= self.settings.max_queued_requests:
+            raise Busy(
+                f"{self._waiting} requests are waiting for the workers; retry later "
+                f"(raise {env_name('max_queued_requests')})"
+            )
+        self._waiting += 1
+        try:
+            await self._admission.acquire()
+        finally:
+            self._waiting -= 1
+        try:
+            yield
+        finally:
+            self._admission.release()
 
     # -- run slots --------------------------------------------------------------------
     @property
@@ -149,7 +249,37 @@ class Runtime:
         with self._lock:
             return self._active.get(run_id)
 
+    def unstored(self, run_id: str) -> str | None:
+        """Why the outcome of ``run_id`` could not be stored (None if it was, or is pending)."""
+        with self._lock:
+            return self._unstored.get(run_id)
+
+    def storage_failure(self, what: str, exc: StoreError) -> None:
+        """Log a storage fault (one line) and count it."""
+        with self._lock:
+            self.storage_errors += 1
+        log.error("run store failure (%s): %s", what, exc.reason)
+
+    def _lost(self, run_id: str, exc: StoreError) -> None:
+        self.storage_failure(f"run {run_id}: its outcome could not be stored", exc)
+        with self._lock:
+            self._unstored[run_id] = exc.reason
+            while len(self._unstored) > _UNSTORED_MAX:
+                self._unstored.popitem(last=False)
+
     # -- execution --------------------------------------------------------------------
+    def compute(self, kind: str, job: dict[str, Any], label: str) -> dict[str, Any]:
+        """Run an equilibrium-sized job on the ``requests`` pool (blocking).
+
+        Raises :class:`api.workers.PoolBusy` when no worker is free within the
+        equilibrium time limit.
+        """
+        self.require_store()
+        pool = self.requests
+        assert pool is not None
+        limit = self.settings.equilibrium_timeout_s
+        return pool.call(kind, job, timeout_s=limit, wait_s=limit, label=label)
+
     def submit_run(
         self,
         scenario: dict[str, Any],
@@ -158,10 +288,14 @@ class Runtime:
         n_units: int,
         initial: dict[str, Any] | None,
         job: dict[str, Any],
+        owner: str | None = None,
     ) -> tuple[RunRecord, Future[Any]]:
-        """Store a new queued run and start it (uses the slot taken by :meth:`reserve`)."""
+        """Store a new queued run and start it (uses the slot taken by :meth:`reserve`).
+
+        Raises :class:`StoreError` when the run cannot be stored (nothing runs then).
+        """
         store = self.require_store()
-        record = store.create(scenario, options, name, n_units, result=initial)
+        record = store.create(scenario, options, name, n_units, result=initial, owner=owner)
         assert self._runner is not None
         with self._lock:
             self._reserved = max(0, self._reserved - 1)
@@ -174,45 +308,46 @@ class Runtime:
         with self._lock:
             self._active.pop(run_id, None)
 
-    def _call(
-        self, fn: Callable[[dict[str, Any]], dict[str, Any]], job: dict[str, Any]
-    ) -> dict[str, Any]:
-        pool = self._pool
-        if pool is None:
-            return fn(job)
-        try:
-            return pool.submit(fn, job).result()
-        except BrokenProcessPool:
-            with self._lock:
-                if self._pool is pool and not self._stopping:
-                    self._pool = self._new_pool()
-            log.error("a worker process stopped unexpectedly; the pool was restarted")
-            return {
-                "error": {
-                    "kind": "internal",
-                    "message": "the worker process stopped unexpectedly",
-                    "detail": [],
-                }
-            }
-
     def _execute(self, run_id: str, job: dict[str, Any]) -> None:
         store = self.store
-        if store is None or not store.mark_running(run_id):
-            return  # stopped, or deleted before it started
+        pool = self.runs
+        if store is None or pool is None:
+            return
         try:
-            outcome = self._call(worker.run_simulation, job)
+            if not store.mark_running(run_id):
+                return  # deleted before it started
+        except StoreError as exc:
+            self._lost(run_id, exc)
+            return
+        try:
+            outcome = pool.call(
+                "simulation", job, timeout_s=hard_deadline(float(job["timeout_s"])),
+                label=f"run {run_id}",
+            )  # fmt: skip
         except Exception as exc:  # the pool itself failed
             log.error("run %s: %s: %s", run_id, type(exc).__name__, exc)
             outcome = {"error": {"kind": "internal", "message": "internal error", "detail": []}}
         if self._stopping:
             return
-        if "error" in outcome:
-            store.finish(run_id, error=outcome["error"])
-        else:
-            store.finish(run_id, result=outcome["result"], trajectories=outcome["trajectories"])
+        try:
+            if "error" in outcome:
+                store.finish(run_id, error=outcome["error"])
+            else:
+                store.finish(
+                    run_id, result=outcome["result"], trajectories=outcome["trajectories"]
+                )
+        except StoreError as exc:
+            self._lost(run_id, exc)
 
-    def render(self, job: dict[str, Any]) -> Future[Any]:
-        """Render a plot in the pool; the future gives ``{"png"}`` or ``{"error"}``."""
+    def render(self, job: dict[str, Any], label: str) -> Future[Any]:
+        """Render a plot on the ``runs`` pool; the future gives ``{"png"}`` or ``{"error"}``."""
         self.require_store()
-        assert self._runner is not None
-        return self._runner.submit(self._call, worker.render_plot, job)
+        assert self._runner is not None and self.runs is not None
+        pool = self.runs
+        deadline = hard_deadline(self.settings.run_timeout_s)
+        return self._runner.submit(
+            lambda: pool.call("plot", job, timeout_s=deadline, label=label)
+        )
+
+
+__all__ += ["PoolBusy", "hard_deadline"]

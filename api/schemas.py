@@ -434,7 +434,10 @@ class Diagnostics(BaseModel):
 
 
 class RunError(BaseModel):
-    kind: str = Field(..., description="`input`, `timeout`, `interrupted` or `internal`.")
+    kind: str = Field(
+        ..., description="`input`, `timeout`, `interrupted`, `worker` (its worker process "
+        "died) or `internal`."
+    )
     message: str
     detail: list[ErrorItem] = Field(default_factory=list)
 
@@ -515,9 +518,12 @@ class TrajectoriesPublic(BaseModel):
 
 
 class Health(BaseModel):
+    """``status`` for everyone; the details only for a caller with a valid key (or any
+    caller, on a server without keys)."""
+
     status: Literal["ok"]
-    version: str
-    store: str
-    executor: str
-    workers: int
-    active_runs: int
+    version: str | None = None
+    store: str | None = None
+    executor: str | None = None
+    workers: int | None = None
+    active_runs: int | None = None

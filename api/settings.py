@@ -1,31 +1,58 @@
-"""Settings of the HTTP service, read from ``DISPATCH_*`` environment variables.
+"""Settings of the HTTP service, from ``DISPATCH_*`` environment variables or flags.
 
 Every field below can be set as ``DISPATCH_<NAME>`` (for example
-``DISPATCH_DATA_DIR=/var/lib/dispatch``, ``DISPATCH_WAIT_S=0``) or passed to
-:func:`api.main.create_app` as ``Settings(...)``.
+``DISPATCH_DATA_DIR=/var/lib/dispatch``, ``DISPATCH_WAIT_S=0``), as the flag
+``--<name>`` of ``dispatch serve`` (``--data-dir``, ``--wait-s``: the flags are
+generated from this model), or passed to :func:`api.main.create_app` as
+``Settings(...)``. Every limit's error message names the variable that raises it.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import secrets
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-__all__ = ["Settings"]
+__all__ = ["ENV_PREFIX", "Settings", "env_name", "key_id"]
+
+ENV_PREFIX = "DISPATCH_"
+
+
+def env_name(field: str) -> str:
+    """The environment variable of a setting: ``env_name("max_units") == "DISPATCH_MAX_UNITS"``."""
+    return f"{ENV_PREFIX}{field.upper()}"
+
+
+def key_id(key: str) -> str:
+    """The owner id of an API key: a digest, so that no key is ever stored."""
+    return hashlib.sha256(key.encode("utf-8")).hexdigest()[:24]
 
 
 def _default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
+def _split(value: object) -> object:
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            return json.loads(text)
+        return [part.strip() for part in text.split(",") if part.strip()]
+    return value
+
+
 class Settings(BaseSettings):
-    """Configuration of the service: storage, worker pool, limits, access."""
+    """Configuration of the service: storage, workers, limits, access, the HTTP server."""
 
-    model_config = SettingsConfigDict(env_prefix="DISPATCH_", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore")
 
+    # -- storage ----------------------------------------------------------------------
     data_dir: Path = Field(
         Path("dispatch-data"),
         description="Folder of the default SQLite run store (created if missing).",
@@ -35,17 +62,33 @@ class Settings(BaseSettings):
         description="SQLAlchemy URL of the run store; default: SQLite file "
         "`<data_dir>/runs.sqlite3` in WAL mode.",
     )
+    # -- workers ----------------------------------------------------------------------
     executor: Literal["process", "thread"] = Field(
         "process",
-        description="Where simulations run: `process` (a pool of worker processes, no GIL "
-        "contention with the server) or `thread` (a thread pool in the server process).",
+        description="Where computations run: `process` (worker processes with a memory and "
+        "a time limit; the server computes nothing itself) or `thread` (threads of the "
+        "server process, without those limits: for tests and single-user use).",
     )
     workers: int = Field(
         default_factory=_default_workers,
         ge=1,
         le=64,
-        description="Size of the worker pool (simulations running at the same time).",
+        description="Worker processes for simulation runs and plots (runs at the same time).",
     )
+    request_workers: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="Worker processes for equilibria and the checks before a run is stored.",
+    )
+    worker_memory_mb: int = Field(
+        2048,
+        ge=0,
+        description="Address-space limit of each worker process, in MiB, about 0.4 GiB of it "
+        "taken by the numerical libraries; requests estimated beyond it are refused (422). "
+        "0: no limit.",
+    )
+    # -- time -------------------------------------------------------------------------
     wait_s: float = Field(
         10.0,
         ge=0.0,
@@ -54,13 +97,36 @@ class Settings(BaseSettings):
         "202 with a `Location` to poll, in s.",
     )
     run_timeout_s: float = Field(
-        600.0, gt=0.0, description="Wall-clock limit of one simulation run, in s."
+        600.0,
+        gt=0.0,
+        description="Wall-clock limit of one simulation run, in s: runs estimated beyond it "
+        "are refused (422), a run that reaches it (or whose pace shows it would pass it "
+        "twice over) fails, and its worker is killed 10 % + 10 s after it.",
     )
+    equilibrium_timeout_s: float = Field(
+        60.0,
+        gt=0.0,
+        description="Wall-clock limit of one equilibrium (and of the wait for a free worker), "
+        "in s; equilibria estimated beyond it are refused (422).",
+    )
+    # -- limits -----------------------------------------------------------------------
     max_body_bytes: int = Field(
-        2_000_000, ge=1024, description="Largest accepted request body, in bytes (else 413)."
+        4_000_000, ge=1024, description="Largest accepted request body, in bytes (else 413)."
+    )
+    body_timeout_s: float = Field(
+        30.0,
+        gt=0.0,
+        description="Longest time a client may take to send a request body, in s (else 408).",
     )
     max_units: int = Field(
-        50, ge=1, description="Most generators (or agents) per scenario (else 422)."
+        10_000,
+        ge=1,
+        description="Most generators (or agents) per scenario for an equilibrium (else 422).",
+    )
+    max_simulation_units: int = Field(
+        100,
+        ge=1,
+        description="Most generators (or agents) per simulation run (else 422).",
     )
     max_horizon_s: float = Field(
         3600.0, gt=0.0, description="Longest simulated horizon, in s (else 422)."
@@ -74,31 +140,68 @@ class Settings(BaseSettings):
         description="Most runs queued or running at once; beyond it POST answers 429 with "
         "`Retry-After`.",
     )
+    max_concurrent_requests: int = Field(
+        4,
+        ge=1,
+        description="Most POST requests parsed and computed at once (the others wait).",
+    )
+    max_queued_requests: int = Field(
+        256,
+        ge=0,
+        description="Most POST requests waiting for their turn; beyond it 429 with "
+        "`Retry-After`.",
+    )
     retry_after_s: int = Field(5, ge=1, description="The `Retry-After` value, in s, sent with 429.")
     page_size: int = Field(20, ge=1, le=1000, description="Default page size of run listings.")
     max_page_size: int = Field(100, ge=1, le=10_000, description="Largest page size.")
+    # -- access -----------------------------------------------------------------------
+    api_keys: Annotated[list[SecretStr], NoDecode] = Field(
+        default_factory=list,
+        description="API keys, comma-separated or a JSON list. When any key is set, every "
+        "`/v1/equilibrium` and `/v1/simulations` request needs the header `X-API-Key` (else "
+        "401), each run belongs to the key that created it and other keys get 404 for it.",
+    )
+    admin_keys: Annotated[list[SecretStr], NoDecode] = Field(
+        default_factory=list,
+        description="API keys that may also read, list and delete every run.",
+    )
     api_key: SecretStr | None = Field(
         None,
-        description="When set, POST and DELETE require the header `X-API-Key` with this value "
-        "(else 401).",
+        description="One admin key (kept for servers configured before `api_keys`).",
     )
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="Origins allowed by CORS, comma-separated or a JSON list; empty: "
         "cross-origin requests are refused (no CORS headers).",
     )
+    # -- the HTTP server (dispatch serve) -------------------------------------------
+    host: str = Field("127.0.0.1", description="Address `dispatch serve` listens on.")
+    port: int = Field(8000, ge=0, le=65535, description="Port `dispatch serve` listens on.")
+    keep_alive_s: float = Field(
+        5.0,
+        gt=0.0,
+        description="How long an idle keep-alive connection stays open, in s (uvicorn's "
+        "`timeout_keep_alive`).",
+    )
+    max_connections: int = Field(
+        512,
+        ge=1,
+        description="Most connections served at once; beyond it uvicorn answers 503 "
+        "(`limit_concurrency`).",
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = Field(
+        "info", description="Level of the server's log lines."
+    )
 
     @field_validator("cors_origins", mode="before")
     @classmethod
     def _split_origins(cls, value: object) -> object:
-        if isinstance(value, str):
-            text = value.strip()
-            if text.startswith("["):
-                import json
+        return _split(value)
 
-                return json.loads(text)
-            return [part.strip() for part in text.split(",") if part.strip()]
-        return value
+    @field_validator("api_keys", "admin_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        return _split(value)
 
     @field_validator("api_key", mode="before")
     @classmethod
@@ -110,3 +213,22 @@ class Settings(BaseSettings):
         if self.database_url:
             return self.database_url
         return f"sqlite:///{(self.data_dir / 'runs.sqlite3').resolve()}"
+
+    def keys(self) -> list[tuple[bytes, bool]]:
+        """Every configured key (UTF-8) with whether it is an admin key."""
+        out = [(k.get_secret_value().encode("utf-8"), False) for k in self.api_keys]
+        admins = [*self.admin_keys, *([self.api_key] if self.api_key is not None else [])]
+        out += [(k.get_secret_value().encode("utf-8"), True) for k in admins]
+        return [(k, admin) for k, admin in out if k]
+
+    def identify(self, key: str | None) -> tuple[str, bool] | None:
+        """``(owner id, admin)`` of a presented key, None if it is not configured.
+
+        Every configured key is compared (in constant time), whichever matches.
+        """
+        if key is None:
+            return None
+        presented = key.encode("utf-8")
+        matches = [admin for configured, admin in self.keys()
+                   if secrets.compare_digest(presented, configured)]  # fmt: skip
+        return (key_id(key), any(matches)) if matches else None

@@ -13,6 +13,20 @@ mode by default):
     of the run row so that listings and status polls stay light.
 ``plots``
     PNG renderings, cached on first request.
+``store_checks``
+    One row, written and read back by :meth:`RunStore.check` (the health check).
+
+Every run has an ``owner``: the digest of the API key that created it (None on
+a server without keys). Reads and deletes may be restricted to one owner.
+
+Storage faults never pass silently: any database or file-system error becomes
+:class:`StoreError` with a one-line reason. For SQLite files the store also
+notices a database file deleted or replaced while the server runs (an open
+connection would go on writing to the unlinked file, and a new one would
+create an empty database): connections open the file in ``mode=rw`` (never
+creating it), one per transaction (so that a store made read-only fails at
+once), and every transaction first checks that the path still names the file
+opened at start.
 
 Deleting a run deletes its trajectories and plots in the same transaction
 (and by ``ON DELETE CASCADE`` where the database enforces foreign keys).
@@ -21,6 +35,8 @@ Deleting a run deletes its trajectories and plots in the same transaction
 from __future__ import annotations
 
 import datetime as dt
+import os
+import sqlite3
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -38,18 +54,36 @@ from sqlalchemy import (
     delete,
     event,
     func,
+    inspect,
     select,
+    text,
     update,
 )
-from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.engine import URL, Engine, make_url
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
-from sqlalchemy.pool import StaticPool
+from sqlalchemy.pool import NullPool, StaticPool
 
-__all__ = ["ACTIVE", "STATUSES", "RunRecord", "RunStore"]
+__all__ = ["ACTIVE", "STATUSES", "RunRecord", "RunStore", "StoreError"]
 
 STATUSES = ("queued", "running", "succeeded", "failed")
 ACTIVE = ("queued", "running")
 INTERRUPTED = "the server stopped while the run was in progress"
+
+
+class StoreError(Exception):
+    """The run store cannot be read or written; ``reason`` says why, in one line."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(reason)
+
+
+def _reason(exc: BaseException) -> str:
+    """The first line of the database driver's message (not SQLAlchemy's wrapper)."""
+    orig = getattr(exc, "orig", None)
+    text_ = str(orig if orig is not None else exc).strip() or type(exc).__name__
+    return text_.splitlines()[0][:300]
 
 
 class Base(DeclarativeBase):
@@ -67,6 +101,7 @@ class Run(Base):
     started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
     finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
     scenario_name: Mapped[str] = mapped_column(String(200))
+    owner: Mapped[str | None] = mapped_column(String(64), index=True, nullable=True)
     n_units: Mapped[int] = mapped_column(Integer)
     scenario: Mapped[dict[str, Any]] = mapped_column(JSON)
     options: Mapped[dict[str, Any]] = mapped_column(JSON)
@@ -94,6 +129,14 @@ class Plot(Base):
     png: Mapped[bytes] = mapped_column(LargeBinary)
 
 
+class StoreCheck(Base):
+    __tablename__ = "store_checks"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    token: Mapped[str] = mapped_column(String(32))
+    checked_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+
+
 @dataclass(frozen=True)
 class RunRecord:
     """A run as stored (detached from any session)."""
@@ -110,6 +153,7 @@ class RunRecord:
     options: dict[str, Any]
     result: dict[str, Any] | None
     error: dict[str, Any] | None
+    owner: str | None = None
 
     @classmethod
     def of(cls, run: Run) -> RunRecord:
@@ -126,6 +170,7 @@ class RunRecord:
             options=run.options,
             result=run.result,
             error=run.error,
+            owner=run.owner,
         )
 
 
@@ -140,16 +185,37 @@ def _aware(value: dt.datetime | None) -> Any:
     return value
 
 
+def sqlite_file(url: str | URL) -> str | None:
+    """The database file of a SQLite URL (None for other databases and in-memory SQLite)."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite":
+        return None
+    database = parsed.database
+    if database in (None, "", ":memory:") or str(database).startswith("file:"):
+        return None
+    return str(database)
+
+
 def _engine(url: str) -> Engine:
     parsed = make_url(url)
     kwargs: dict[str, Any] = {}
     sqlite = parsed.get_backend_name() == "sqlite"
+    path = sqlite_file(parsed)
     if sqlite:
         kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
         if parsed.database in (None, "", ":memory:"):
             # One shared connection, or every thread would see its own empty database.
             kwargs["poolclass"] = StaticPool
-    engine = create_engine(url, **kwargs)
+    if path is not None:
+        # Create the file once, here; connections then open it read-write without ever
+        # creating it, so that a deleted database is an error, not a new empty one. Each
+        # transaction opens its own connection (a few hundred µs): a pooled one would go on
+        # writing through a descriptor opened before the store became read-only.
+        sqlite3.connect(path).close()
+        kwargs["poolclass"] = NullPool
+        parsed = parsed.set(database=f"file:{path}", query={**parsed.query, "mode": "rw",
+                                                           "uri": "true"})  # fmt: skip
+    engine = create_engine(parsed, **kwargs)
     if sqlite:
 
         @event.listens_for(engine, "connect")
@@ -174,22 +240,71 @@ class RunStore:
 
     def __init__(self, url: str):
         self.url = url
-        self.engine = _engine(url)
-        Base.metadata.create_all(self.engine)
+        self.path = sqlite_file(url)
+        self._identity: tuple[int, int] | None = None
+        try:
+            self.engine = _engine(url)
+            Base.metadata.create_all(self.engine)
+            self._migrate()
+        except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
+            raise StoreError(_reason(exc)) from None
+        if self.path is not None:
+            st = os.stat(self.path)
+            self._identity = (st.st_dev, st.st_ino)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+
+    def _migrate(self) -> None:
+        """Add what older stores lack (the ``owner`` column)."""
+        columns = {c["name"] for c in inspect(self.engine).get_columns("runs")}
+        if "owner" not in columns:
+            with self.engine.begin() as conn:
+                conn.execute(text("ALTER TABLE runs ADD COLUMN owner VARCHAR(64)"))
+
+    @property
+    def where(self) -> str:
+        """The store for messages: its file, or its URL without a password."""
+        if self.path is not None:
+            return self.path
+        return make_url(self.url).render_as_string(hide_password=True)
+
+    def _check_file(self) -> None:
+        if self._identity is None or self.path is None:
+            return
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            raise StoreError(f"the database file {self.path} is missing") from None
+        except OSError as exc:
+            raise StoreError(f"the database file {self.path} cannot be read: {exc}") from None
+        if (st.st_dev, st.st_ino) != self._identity:
+            raise StoreError(f"the database file {self.path} was replaced")
 
     @contextmanager
     def _session(self) -> Iterator[Session]:
-        with self._sessions.begin() as session:
-            yield session
+        self._check_file()
+        try:
+            with self._sessions.begin() as session:
+                yield session
+        except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
+            raise StoreError(_reason(exc)) from None
 
     def close(self) -> None:
         self.engine.dispose()
 
     def ping(self) -> None:
-        """Raise unless the database answers."""
+        """Raise :class:`StoreError` unless the database answers."""
         with self._session() as s:
             s.execute(select(1))
+
+    def check(self) -> None:
+        """Write a value and read it back in a new transaction; :class:`StoreError` if not."""
+        token = uuid.uuid4().hex
+        with self._session() as s:
+            s.merge(StoreCheck(id=1, token=token, checked_at=_now()))
+        with self._session() as s:
+            got = s.scalar(select(StoreCheck.token).where(StoreCheck.id == 1))
+        if got != token:
+            raise StoreError("a value written to the store did not read back")
 
     # -- life cycle -------------------------------------------------------------------
     def recover_interrupted(self, reason: str = INTERRUPTED) -> int:
@@ -213,12 +328,14 @@ class RunStore:
         name: str,
         n_units: int,
         result: dict[str, Any] | None = None,
+        owner: str | None = None,
     ) -> RunRecord:
         """A new queued run (``result`` may hold what is known up front)."""
         run = Run(
             id=uuid.uuid4().hex,
             status="queued",
             created_at=_now(),
+            owner=owner,
             scenario_name=name[:200],
             n_units=n_units,
             scenario=scenario,
@@ -262,9 +379,13 @@ class RunStore:
             return True
 
     # -- reading ----------------------------------------------------------------------
-    def get(self, run_id: str) -> RunRecord | None:
+    def get(self, run_id: str, owner: str | None = None) -> RunRecord | None:
+        """The run ``run_id`` (only if ``owner`` owns it, when ``owner`` is given)."""
+        query = select(Run).where(Run.id == run_id)
+        if owner is not None:
+            query = query.where(Run.owner == owner)
         with self._session() as s:
-            run = s.scalar(select(Run).where(Run.id == run_id))
+            run = s.scalar(query)
             return None if run is None else RunRecord.of(run)
 
     def page(
@@ -274,10 +395,14 @@ class RunStore:
         offset: int = 0,
         before_seq: int | None = None,
         status: str | None = None,
+        owner: str | None = None,
     ) -> tuple[list[RunRecord], int, bool]:
         """Runs newest first: the page, the total count and whether more follow."""
         query = select(Run)
         count = select(func.count()).select_from(Run)
+        if owner is not None:
+            query = query.where(Run.owner == owner)
+            count = count.where(Run.owner == owner)
         if status is not None:
             query = query.where(Run.status == status)
             count = count.where(Run.status == status)
@@ -313,9 +438,12 @@ class RunStore:
             if seq is not None:
                 s.merge(Plot(run_seq=seq, kind=kind, png=png))
 
-    def delete(self, run_id: str) -> bool:
+    def delete(self, run_id: str, owner: str | None = None) -> bool:
+        query = select(Run.seq).where(Run.id == run_id)
+        if owner is not None:
+            query = query.where(Run.owner == owner)
         with self._session() as s:
-            seq = s.scalar(select(Run.seq).where(Run.id == run_id))
+            seq = s.scalar(query)
             if seq is None:
                 return False
             s.execute(delete(Plot).where(Plot.run_seq == seq))

@@ -1,30 +1,49 @@
-"""The jobs that run in the worker pool: a simulation and a plot.
+"""The jobs the workers run, and the worker process itself.
 
-They are plain module-level functions of JSON-able arguments returning
-JSON-able dicts and bytes, so that a process pool can pickle them. They never
-raise for bad input: an error comes back as ``{"error": {...}}`` with the same
-items as a 422 response, marked ``"kind": "input"`` when the input is to blame.
+Jobs are plain module-level functions of a dict returning a dict: an
+equilibrium, a simulation and a plot. They never raise for bad input: an error
+comes back as ``{"error": {...}}`` with the same items as a 422 response,
+marked ``"kind": "input"`` when the input is to blame.
+
+:func:`serve` is the main loop of a worker process (started by
+:class:`api.workers.ProcessPool`): it reads ``(kind, job)`` pairs from its
+socket and answers each with the job's dict. Before the first job it
+
+* dies with the server: ``PR_SET_PDEATHSIG`` (Linux) sends it SIGKILL when the
+  server thread that started it ends, and a watchdog thread checks every
+  quarter second that its parent is still the server (any POSIX system);
+* imports the numerical stack, so that the first job does not pay for it;
+* caps its address space (``RLIMIT_AS``): an allocation beyond the cap fails
+  with ``MemoryError`` inside the job, which answers with an error instead of
+  growing the machine into swap;
+* ignores SIGINT, so that a Ctrl-C at the server's terminal stops the server,
+  which then stops its workers, rather than every process at once.
+
+The worker imports no web framework.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import signal
+import sys
 import threading
 import time
 from typing import Any
 
-from dispatch import DispatchError, load_scenario, simulate
+from dispatch import DispatchError, equilibrium, simulate
 
 from .problems import dispatch_error_item, is_numerical, item, numerical_item, strict_numerics
-from .results import encode_trajectories, simulation_payload
+from .results import encode_trajectories, equilibrium_payload, simulation_payload
 
-__all__ = ["render_plot", "run_simulation", "warm"]
+__all__ = ["JOBS", "equilibrium_job", "render_plot", "run_simulation", "serve"]
 
 log = logging.getLogger("api.worker")
 
 # pyplot keeps global state: one figure at a time per process (thread pools share it).
 _PLOT_LOCK = threading.Lock()
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 
 class _Stop(Exception):
@@ -37,12 +56,6 @@ def _pyplot() -> None:
     import matplotlib
 
     matplotlib.use("Agg")  # the service only renders to PNG, often off the main thread
-
-
-def warm() -> int:
-    """Import the simulation stack ahead of the first run; returns the process id."""
-
-    return os.getpid()
 
 
 def _input_error(exc: DispatchError, job: dict[str, Any]) -> dict[str, Any]:
@@ -62,19 +75,33 @@ def _internal_error(exc: BaseException, what: str) -> dict[str, Any]:
     return {"kind": "internal", "message": f"internal error: {type(exc).__name__}", "detail": []}
 
 
+def _timeout(message: str, setting: str | None) -> dict[str, Any]:
+    hint = f" (raise {setting})" if setting else ""
+    return {"kind": "timeout", "message": message + hint, "detail": []}
+
+
 def _limits(job: dict[str, Any]) -> Any:
-    """A progress callback enforcing the horizon and wall-clock limits."""
+    """A progress callback enforcing the horizon and the wall-clock limit.
+
+    Besides stopping at the limit, it stops early a run whose pace says that
+    it cannot finish: after a twentieth of the limit has passed, a run whose
+    projected duration (elapsed time over the fraction simulated) is more
+    than twice the limit is refused then, not at the limit.
+    """
     max_horizon = float(job["max_horizon_s"])
     timeout = float(job["timeout_s"])
+    setting = job.get("timeout_setting")
+    horizon_setting = job.get("horizon_setting")
     started = time.perf_counter()
     source = job.get("source", "json")
     loc = ["body", "horizon_s"] if source == "form" else ["body", "simulation", "horizon_s"]
 
     def progress(t: float, horizon: float) -> None:
         if horizon > max_horizon:
+            hint = f" (raise {horizon_setting})" if horizon_setting else ""
             msg = (
-                f"the automatic horizon of {horizon:g} s exceeds the limit of {max_horizon:g} s;"
-                " give a shorter simulation.horizon_s"
+                f"the automatic horizon of {horizon:g} s exceeds the limit of {max_horizon:g} s"
+                f"{hint}; give a shorter simulation.horizon_s"
             )
             raise _Stop(
                 {
@@ -83,24 +110,56 @@ def _limits(job: dict[str, Any]) -> Any:
                     "detail": [item(loc, msg, "too_large", field="simulation.horizon_s")],
                 }
             )
-        if time.perf_counter() - started > timeout:
-            msg = f"the run exceeded the time limit of {timeout:g} s (at t = {t:g} s)"
-            raise _Stop({"kind": "timeout", "message": msg, "detail": []})
+        elapsed = time.perf_counter() - started
+        if elapsed > timeout:
+            raise _Stop(
+                _timeout(f"the run exceeded the time limit of {timeout:g} s (at t = {t:g} s)",
+                         setting)
+            )  # fmt: skip
+        if elapsed > 0.05 * timeout and t > 0:
+            projected = elapsed * horizon / t
+            if projected > 2.0 * timeout:
+                raise _Stop(
+                    _timeout(
+                        f"the run would take about {projected:.3g} s at its pace so far "
+                        f"({t:g} of {horizon:g} s simulated in {elapsed:.3g} s), beyond the "
+                        f"time limit of {timeout:g} s",
+                        setting,
+                    )
+                )
 
     return progress
+
+
+def equilibrium_job(job: dict[str, Any]) -> dict[str, Any]:
+    """The reference equilibrium of ``job["scenario"]`` (a loaded Scenario).
+
+    Returns ``{"result": payload}`` or ``{"error": {...}}``.
+    """
+    try:
+        with strict_numerics():
+            result = equilibrium(job["scenario"])
+            return {"result": equilibrium_payload(result)}
+    except DispatchError as exc:
+        return {"error": _input_error(exc, job)}
+    except Exception as exc:
+        if is_numerical(exc):
+            return {"error": _numerical_error(exc)}
+        return {"error": _internal_error(exc, "equilibrium")}
 
 
 def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
     """Simulate one run.
 
-    ``job``: ``scenario`` (body), ``estimator`` (or None), ``source`` and
-    ``names`` (for error locations), ``max_horizon_s``, ``timeout_s``.
+    ``job``: ``scenario`` (a loaded Scenario), ``estimator`` (or None),
+    ``source`` and ``names`` (for error locations), ``max_horizon_s``,
+    ``timeout_s`` and the settings that raise them (for messages).
     Returns ``{"result": {...}, "trajectories": bytes}`` or ``{"error": {...}}``.
     """
     try:
         with strict_numerics():
-            scenario = load_scenario(job["scenario"])
-            result = simulate(scenario, estimator=job.get("estimator"), progress=_limits(job))
+            result = simulate(job["scenario"], estimator=job.get("estimator"),
+                              progress=_limits(job))  # fmt: skip
             payload = simulation_payload(result)
             blob = encode_trajectories(result.trajectories)
         return {"result": payload, "trajectories": blob}
@@ -117,11 +176,12 @@ def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
 def render_plot(job: dict[str, Any]) -> dict[str, Any]:
     """Render one plot of a stored run by simulating it again, exactly as it ran.
 
-    ``job``: ``scenario``, ``gains`` (those used), ``horizon_s``, ``samples``,
-    ``kind``. Returns ``{"png": bytes}`` or ``{"error": {...}}``.
+    ``job``: ``scenario`` (body), ``gains`` (those used), ``horizon_s``,
+    ``samples``, ``kind``. Returns ``{"png": bytes}`` or ``{"error": {...}}``.
     """
     try:
         _pyplot()
+        from dispatch import load_scenario
         from dispatch.plots import render_png
 
         with strict_numerics():
@@ -139,3 +199,108 @@ def render_plot(job: dict[str, Any]) -> dict[str, Any]:
         if is_numerical(exc):
             return {"error": _numerical_error(exc)}
         return {"error": _internal_error(exc, "plot")}
+
+
+JOBS = {"equilibrium": equilibrium_job, "simulation": run_simulation, "plot": render_plot}
+
+
+# ------------------------------------------------------------------ worker process
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent: int) -> None:
+    """Exit when ``parent`` does: the kernel's parent-death signal and a watchdog."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the watchdog alone
+            pass
+    if os.getppid() != parent:  # the server died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.25)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+def _address_space() -> int:
+    """The process's virtual memory size, in bytes (0 where /proc is missing)."""
+    try:
+        with open(f"/proc/{os.getpid()}/statm") as f:
+            return int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _warm() -> None:
+    """Import what the jobs need, ahead of the first job (in the worker only: the server
+    never needs matplotlib)."""
+    # Function-level on purpose: heavy imports for the worker processes alone.
+    import dispatch.control.stability
+    import dispatch.plots  # noqa: F401 - heavy, workers only
+
+    _pyplot()
+    import matplotlib.pyplot  # noqa: F401
+
+
+def _limit_memory(megabytes: int) -> None:
+    if megabytes <= 0:
+        return
+    import resource
+
+    limit = int(megabytes) * 2**20
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+
+def serve(argv: list[str]) -> None:
+    """Main loop of a worker process: ``serve([fd, parent_pid, memory_mb, name])``.
+
+    ``fd`` is this end of a socket pair to the server; each message is
+    ``(kind, job)`` with ``kind`` a key of :data:`JOBS`, each answer the job's
+    dict. The first message sent is ``("ready", pid, address_space_bytes)``.
+    The loop ends when the server closes the socket.
+    """
+    from multiprocessing.connection import Connection
+
+    fd, parent, memory_mb = int(argv[0]), int(argv[1]), int(argv[2])
+    name = argv[3] if len(argv) > 3 else "worker"
+    _die_with_parent(parent)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=logging.WARNING, format=LOG_FORMAT, stream=sys.stderr)
+    conn = Connection(fd)
+    _warm()
+    baseline = _address_space()
+    _limit_memory(memory_mb)
+    conn.send(("ready", os.getpid(), baseline))
+    while True:
+        try:
+            kind, job = conn.recv()
+        except (EOFError, OSError):
+            os._exit(0)
+        except MemoryError:
+            outcome: dict[str, Any] = {
+                "error": {"kind": "input", "message": "the job does not fit in the worker's "
+                          "memory", "detail": []}
+            }  # fmt: skip
+            conn.send(outcome)
+            continue
+        try:
+            outcome = JOBS[kind](job)
+        except MemoryError as exc:
+            outcome = {"error": _numerical_error(exc)}
+        except BaseException as exc:  # a job never raises; if it does, the worker lives on
+            outcome = {"error": _internal_error(exc, f"{name} {kind}")}
+        del job
+        try:
+            conn.send(outcome)
+        except MemoryError as exc:
+            conn.send({"error": _numerical_error(exc)})
+        except (OSError, EOFError):
+            os._exit(0)

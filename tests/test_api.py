@@ -22,7 +22,7 @@ import pytest
 
 import dispatch
 from api.main import create_app
-from api.settings import Settings
+from api.settings import Settings, key_id
 from api.store import RunStore
 
 with warnings.catch_warnings():
@@ -328,6 +328,43 @@ def test_absurd_magnitudes_are_422_not_500(client: TestClient, seed_body: dict[s
     assert only_error(r)["loc"] == ["body", "controller", "k"]
 
 
+def test_one_rule_for_names_in_every_input_path(
+    client: TestClient, seed_body: dict[str, Any]
+) -> None:
+    def names(r: Any) -> list[str]:
+        assert r.status_code == 200, r.text
+        return [e["name"] for e in r.json()["dispatch"]]
+
+    # "#" is part of a name; only a line that starts with it is a comment.
+    csv = SEED_CSV.decode().replace("\nG1,", "\nG#1,", 1).encode()
+    assert names(client.post("/v1/equilibrium", **upload(csv)))[0] == "G#1"
+    b = body(seed_body)
+    b["generators"][0]["name"] = "G#1"
+    assert names(client.post("/v1/equilibrium", json=b))[0] == "G#1"
+    # NUL and other control characters are refused, in CSV and in JSON.
+    e = only_error(client.post("/v1/equilibrium", **upload(csv.replace(b"G#1", b"G\x001"))))
+    assert e["loc"] == ["body", "table"] and "NUL" in e["msg"]
+    for bad in ("G\x001", "G\n1", "G\t1"):
+        b["generators"][0]["name"] = bad
+        e = only_error(client.post("/v1/equilibrium", json=b))
+        assert e["loc"] == ["body", "generators", 0, "name"] and "control character" in e["msg"]
+    # A length limit, and errors that echo a bounded prefix only.
+    long = "x" * 100_000
+    for r in (
+        client.post("/v1/equilibrium", **upload(csv.replace(b"G#1", long.encode()))),
+        client.post("/v1/simulations", **upload(csv.replace(b"G#1", long.encode()))),
+        client.post("/v1/equilibrium", json=body(b, generators=[
+            {**b["generators"][0], "name": long, "T_m": -1}, *b["generators"][1:]])),
+    ):  # fmt: skip
+        e = only_error(r)
+        assert e["loc"][:2] in (["body", "table"], ["body", "generators"])
+        assert len(r.text) < 1000 and long[:200] not in r.text
+    formation = client.get("/v1/scenarios/formation").json()
+    formation["formation"]["agents"][2] = "A\x003"
+    e = only_error(client.post("/v1/equilibrium", json=formation))
+    assert e["loc"] == ["body", "formation", "agents", 2] and "control character" in e["msg"]
+
+
 # --------------------------------------------------------------------------- limits
 def test_body_size_limit(make_client: Callable[..., TestClient], seed_body: dict[str, Any]) -> None:
     c = make_client(max_body_bytes=4096)
@@ -355,21 +392,53 @@ def test_body_size_limit(make_client: Callable[..., TestClient], seed_body: dict
 def test_unit_horizon_and_sample_limits(
     make_client: Callable[..., TestClient], seed_body: dict[str, Any]
 ) -> None:
-    c = make_client(max_units=5, max_horizon_s=50, max_samples=500)
+    c = make_client(max_units=5, max_simulation_units=4, max_horizon_s=50, max_samples=500)
     e = only_error(c.post("/v1/equilibrium", json=seed_body))
     assert e["loc"] == ["body", "generators"] and "limit of 5" in e["msg"]
-    e = only_error(c.post("/v1/simulations", **upload()))
-    assert e["loc"] == ["body", "table"]
+    assert e["msg"].endswith("(raise DISPATCH_MAX_UNITS)")
+    e = only_error(c.post("/v1/equilibrium", **upload()))
+    assert e["loc"] == ["body", "table"] and "(raise DISPATCH_MAX_UNITS)" in e["msg"]
+    for request in ({"json": short(seed_body)}, upload(horizon_s=20)):
+        e = only_error(c.post("/v1/simulations", **request))
+        assert e["loc"][:2] in (["body", "generators"], ["body", "table"])
+        assert "limit of 4 per simulation (raise DISPATCH_MAX_SIMULATION_UNITS)" in e["msg"]
     c = make_client(max_horizon_s=50, max_samples=500)
     r = c.post(
         "/v1/simulations", json=body(seed_body, simulation={"horizon_s": 60, "samples": 600})
     )
-    locs = [e["loc"] for e in r.json()["detail"]]
+    detail = r.json()["detail"]
     assert r.status_code == 422
-    assert locs == [["body", "simulation", "horizon_s"], ["body", "simulation", "samples"]]
+    assert [e["loc"] for e in detail] == [
+        ["body", "simulation", "horizon_s"],
+        ["body", "simulation", "samples"],
+    ]
+    assert "(raise DISPATCH_MAX_HORIZON_S)" in detail[0]["msg"]
+    assert "(raise DISPATCH_MAX_SAMPLES)" in detail[1]["msg"]
     e = only_error(c.post("/v1/simulations", **upload(horizon_s=60)))
     assert e["loc"] == ["body", "horizon_s"]
+    # An automatic horizon beyond the limit is found by the run itself: still 422.
+    e = only_error(c.post("/v1/simulations", **upload()))
+    assert e["loc"] == ["body", "horizon_s"] and "(raise DISPATCH_MAX_HORIZON_S)" in e["msg"]
     assert c.get("/v1/simulations").json()["count"] == 0
+
+
+def test_estimated_cost_beyond_the_limits_is_422_naming_the_setting(
+    make_client: Callable[..., TestClient], seed_body: dict[str, Any]
+) -> None:
+    c = make_client(run_timeout_s=30, equilibrium_timeout_s=5)
+    stiff = body(seed_body, controller={"order": 3, "k": [1e6, 1e6]},
+                 simulation={"horizon_s": 3600, "samples": 101})  # fmt: skip
+    e = only_error(c.post("/v1/simulations", json=stiff))
+    assert e["type"] == "too_large" and e["msg"].endswith("(raise DISPATCH_RUN_TIMEOUT_S)")
+    assert "48 states" in e["msg"] and "1e+06 1/s" in e["msg"]
+    formation = c.get("/v1/scenarios/formation").json()
+    agents = len(formation["formation"]["agents"])
+    for key in ("landmarks", "offsets", "y0"):
+        formation["formation"][key] = [[0.0] * 300 for _ in range(agents)]
+    e = only_error(c.post("/v1/equilibrium", json=formation))
+    assert e["msg"].endswith("(raise DISPATCH_EQUILIBRIUM_TIMEOUT_S)")
+    assert c.post("/v1/simulations", json=short(seed_body)).status_code == 201
+    assert c.get("/v1/simulations").json()["count"] == 1
 
 
 def test_concurrent_run_limit(
@@ -380,21 +449,52 @@ def test_concurrent_run_limit(
     assert first.status_code == 202
     second = c.post("/v1/simulations", json=short(seed_body))
     assert second.status_code == 429 and second.headers["retry-after"] == "7"
+    assert "(raise DISPATCH_MAX_CONCURRENT_RUNS)" in second.json()["detail"]
     assert poll(c, first.headers["location"])["status"] == "succeeded"
     assert c.post("/v1/simulations", json=short(seed_body)).status_code in (201, 202)
 
 
-def test_api_key(make_client: Callable[..., TestClient], seed_body: dict[str, Any]) -> None:
+KEYS = {"X-API-Key": "alice-key"}, {"X-API-Key": "bob-key"}, {"X-API-Key": "root-key"}
+
+
+def test_api_keys_and_run_ownership(
+    make_client: Callable[..., TestClient], seed_body: dict[str, Any]
+) -> None:
+    alice, bob, root = KEYS
+    c = make_client(api_keys="alice-key, bob-key", admin_keys=["root-key"])
+    tiny = body(seed_body, simulation={"horizon_s": 1, "samples": 2})
+    for method, url in (("post", "/v1/equilibrium"), ("post", "/v1/simulations"),
+                        ("get", "/v1/simulations"), ("get", "/v1/simulations/abc"),
+                        ("delete", "/v1/simulations/abc")):  # fmt: skip
+        kwargs = {"json": tiny} if method == "post" else {}
+        for headers in ({}, {"X-API-Key": "wrong"}, {"X-API-Key": "alice-key "}):
+            r = getattr(c, method)(url, headers=headers, **kwargs)
+            assert r.status_code == 401, (method, url, headers)
+    assert c.post("/v1/equilibrium", json=seed_body, headers=alice).status_code == 200
+    assert c.get("/v1/scenarios").status_code == 200  # the shipped cases are public
+    mine = c.post("/v1/simulations", json=tiny, headers=alice).json()
+    theirs = c.post("/v1/simulations", json=tiny, headers=bob).json()
+    url = mine["links"]["self"]
+    for path in (url, mine["links"]["trajectories"], mine["links"]["plots"]["price"]):
+        assert c.get(path, headers=alice).status_code == 200
+        assert c.get(path, headers=bob).status_code == 404
+    assert [r["id"] for r in c.get("/v1/simulations", headers=alice).json()["data"]] == [mine["id"]]
+    assert c.get("/v1/simulations", headers=bob).json()["count"] == 1
+    assert c.delete(url, headers=bob).status_code == 404
+    assert c.get("/v1/simulations", headers=root).json()["count"] == 2
+    assert c.get(theirs["links"]["self"], headers=root).status_code == 200
+    assert c.delete(theirs["links"]["self"], headers=root).status_code == 204
+    assert c.get("/v1/simulations", headers=root).json()["count"] == 1
+    assert c.delete(url, headers=alice).status_code == 204
+    assert c.post("/v1/simulations", json=tiny, headers=alice).status_code == 201
+    # /health tells only the status to a caller without a key.
+    assert c.get("/health").json() == {"status": "ok"}
+    assert c.get("/health", headers=bob).json()["workers"] == 2
+    # The key of servers configured before several keys: an admin key.
     c = make_client(api_key="s3cret")
-    assert c.post("/v1/equilibrium", json=seed_body).status_code == 401
-    assert (
-        c.post("/v1/equilibrium", json=seed_body, headers={"X-API-Key": "wrong"}).status_code == 401
-    )
-    assert c.delete("/v1/simulations/abc").status_code == 401
-    ok = c.post("/v1/equilibrium", json=seed_body, headers={"X-API-Key": "s3cret"})
-    assert ok.status_code == 200
-    assert c.get("/v1/simulations").status_code == 200 and c.get("/health").status_code == 200
-    assert c.delete("/v1/simulations/abc", headers={"X-API-Key": "s3cret"}).status_code == 404
+    assert c.post("/v1/simulations", json=tiny).status_code == 401
+    assert c.post("/v1/simulations", json=tiny, headers={"X-API-Key": "s3cret"}).status_code == 201
+    assert c.get("/v1/simulations", headers={"X-API-Key": "s3cret"}).json()["count"] == 2
 
 
 def test_cors_only_when_configured(make_client: Callable[..., TestClient]) -> None:
@@ -419,10 +519,16 @@ def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path
     monkeypatch.setenv("DISPATCH_WAIT_S", "0.5")
     monkeypatch.setenv("DISPATCH_CORS_ORIGINS", "https://a.example, https://b.example")
     monkeypatch.setenv("DISPATCH_API_KEY", "k")
+    monkeypatch.setenv("DISPATCH_API_KEYS", '["a", "b,c"]')
+    monkeypatch.setenv("DISPATCH_ADMIN_KEYS", "z")
     s = Settings()
     assert s.data_dir == tmp_path and s.wait_s == 0.5
     assert s.cors_origins == ["https://a.example", "https://b.example"]
     assert s.api_key is not None and s.api_key.get_secret_value() == "k"
+    assert [k.get_secret_value() for k in s.api_keys] == ["a", "b,c"]
+    assert s.identify("b,c") == (key_id("b,c"), False)
+    assert s.identify("z") == (key_id("z"), True) and s.identify("k") == (key_id("k"), True)
+    assert s.identify("zz") is None and "b,c" not in repr(s)
     assert s.resolved_database_url() == f"sqlite:///{tmp_path.resolve() / 'runs.sqlite3'}"
 
 
@@ -668,6 +774,35 @@ def test_any_sqlalchemy_url(
     assert run.status_code == 201
     assert c.get("/v1/simulations").json()["count"] == 1
     assert not (tmp_path / "unused").exists()
+
+
+def test_a_deleted_database_gives_503_with_the_reason_and_a_log_line(
+    make_client: Callable[..., TestClient],
+    tmp_path: Path,
+    seed_body: dict[str, Any],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    c = make_client()
+    run = c.post("/v1/simulations", json=short(seed_body))
+    assert run.status_code == 201 and c.get("/health").status_code == 200
+    database = tmp_path / "data" / "runs.sqlite3"
+    database.unlink()
+    r = c.get("/health")
+    assert r.status_code == 503 and r.headers["retry-after"] == "5"
+    assert r.json()["detail"] == (
+        f"the run store cannot be written and read back: the database file {database} is missing"
+    )
+    r = c.post("/v1/simulations", json=short(seed_body))
+    assert r.status_code == 503 and "is missing" in r.json()["detail"]
+    assert c.get(run.json()["links"]["self"]).status_code == 503
+    assert c.get("/v1/simulations").status_code == 503
+    assert c.post("/v1/equilibrium", json=seed_body).status_code == 200  # no store needed
+    lines = [rec.getMessage() for rec in caplog.records if rec.levelno == logging.ERROR]
+    assert lines[0] == f"run store failure (health check): the database file {database} is missing"
+    assert lines[1].startswith("run store failure (POST /v1/simulations): ")
+    assert len(lines) == 4 and not any(rec.exc_info for rec in caplog.records)
+    assert c.app.state.runtime.storage_errors == 4
+    caplog.clear()  # the errors were the point; the fixture checks the other tests' logs
 
 
 # ------------------------------------------------------------------ the last resort

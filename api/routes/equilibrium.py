@@ -1,17 +1,22 @@
-"""``POST /v1/equilibrium``: the reference equilibrium of a scenario or a table."""
+"""``POST /v1/equilibrium``: the reference equilibrium of a scenario or a table.
+
+The request is parsed and its cost estimated here; the equilibrium itself is
+computed by a worker (:meth:`api.runtime.Runtime.compute`).
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
-from dispatch import DispatchError, equilibrium
-
-from ..deps import RuntimeDep, require_api_key
-from ..errors import InputError, dispatch_error_item, is_numerical, numerical_item, strict_numerics
-from ..inputs import RawInput, parse_scenario, read_request
+from ..deps import CallerDep, RuntimeDep
+from ..errors import InputError, is_numerical, item, numerical_item, strict_numerics
+from ..inputs import ParsedScenario, RawInput, parse_scenario, read_request
+from ..limits import check_equilibrium
 from ..openapi import request_body
-from ..results import equilibrium_payload
+from ..runtime import Runtime
 from ..schemas import (
     EquilibriumPublic,
     Message,
@@ -19,34 +24,65 @@ from ..schemas import (
     TableUpload,
     ValidationErrorResponse,
 )
-from ..settings import Settings
+from ..settings import env_name
 
 router = APIRouter(prefix="/v1", tags=["equilibrium"])
 
 ERRORS = {
     400: {"model": Message, "description": "Malformed request (multipart framing, headers)."},
-    401: {"model": Message, "description": "Missing or wrong X-API-Key (when the server sets one)."},
+    401: {"model": Message, "description": "Missing or wrong X-API-Key (when the server sets keys)."},
+    408: {"model": Message, "description": "The body did not arrive within `body_timeout_s`."},
     413: {"model": Message, "description": "The body exceeds `max_body_bytes`."},
     415: {"model": Message, "description": "Neither JSON nor multipart/form-data."},
-    422: {"model": ValidationErrorResponse, "description": "Bad input, naming the field and the generator."},
+    422: {"model": ValidationErrorResponse, "description": "Bad input, naming the field and the generator, or a request whose estimated cost exceeds a limit (naming the setting that raises it)."},
+    429: {"model": Message, "description": "Too many requests waiting; see Retry-After."},
+    503: {"model": Message, "description": "The run store or the workers are unavailable; see Retry-After."},
 }  # fmt: skip
 
 
-def _solve(raw: RawInput, settings: Settings) -> EquilibriumPublic:
+def parse(raw: RawInput, runtime: Runtime, *, simulation: bool) -> ParsedScenario:
+    """Validate a request into a scenario (blocking: run it in a thread)."""
     try:
         with strict_numerics():
-            parsed = parse_scenario(raw, settings, simulation=False)
-            try:
-                result = equilibrium(parsed.scenario)
-            except DispatchError as exc:
-                raise InputError(
-                    [dispatch_error_item(exc, source=parsed.source, names=parsed.names)]
-                ) from None
-            payload = equilibrium_payload(result)
+            return parse_scenario(raw, runtime.settings, simulation=simulation)
     except Exception as exc:
         if not is_numerical(exc):
             raise
         raise InputError([numerical_item(exc)]) from None
+
+
+def job_error(error: dict[str, Any], runtime: Runtime, what: str) -> Exception:
+    """The HTTP error of a failed equilibrium job."""
+    kind = error.get("kind")
+    if kind == "input":
+        return InputError(error.get("detail") or [item(["body"], error["message"], "value_error")])
+    if kind == "timeout":
+        limit = runtime.settings.equilibrium_timeout_s
+        return InputError(
+            [item(["body"], f"the {what} did not finish within its time limit of {limit:g} s "
+                  f"(raise {env_name('equilibrium_timeout_s')})", "too_large")]
+        )  # fmt: skip
+    if kind == "worker":
+        return HTTPException(
+            503, f"the {what} could not be computed: {error['message']}",
+            headers={"Retry-After": str(runtime.settings.retry_after_s)},
+        )  # fmt: skip
+    return RuntimeError(f"the {what} failed: {error.get('message')}")
+
+
+def solve(runtime: Runtime, parsed: ParsedScenario, what: str) -> dict[str, Any]:
+    """The equilibrium payload of a parsed request, computed by a worker (blocking)."""
+    check_equilibrium(parsed, runtime.settings, runtime.memory_headroom_bytes())
+    job = {"scenario": parsed.scenario, "source": parsed.source, "names": parsed.names}
+    outcome = runtime.compute("equilibrium", job, label=f"{what} of {parsed.scenario.name!r:.60}")
+    if "error" in outcome:
+        raise job_error(outcome["error"], runtime, what)
+    return dict(outcome["result"])
+
+
+def _solve(runtime: Runtime, raw: RawInput) -> EquilibriumPublic:
+    parsed = parse(raw, runtime, simulation=False)
+    payload = solve(runtime, parsed, "equilibrium")
     return EquilibriumPublic(
         **payload,
         scenario_name=parsed.scenario.name,
@@ -61,11 +97,15 @@ def _solve(raw: RawInput, settings: Settings) -> EquilibriumPublic:
     summary="Compute the reference equilibrium",
     description="Post a scenario as JSON (`GET /v1/scenarios/seed` gives one) or upload a "
     "CSV generator table as the multipart field `table`, with optional form fields `p0` "
-    "and `a`. The equilibrium is exact (the variational generalized Nash equilibrium).",
-    dependencies=[Depends(require_api_key)],
+    "and `a`. The equilibrium is exact (the variational generalized Nash equilibrium). "
+    "A request whose estimated cost exceeds the server's limits is refused with 422 "
+    "before any work starts.",
     responses=ERRORS,
     openapi_extra=request_body(ScenarioCreate, TableUpload),
 )
-async def post_equilibrium(request: Request, runtime: RuntimeDep) -> EquilibriumPublic:
+async def post_equilibrium(
+    request: Request, runtime: RuntimeDep, caller: CallerDep
+) -> EquilibriumPublic:
     raw = await read_request(request, simulation=False)
-    return await run_in_threadpool(_solve, raw, runtime.settings)
+    async with runtime.admit():
+        return await run_in_threadpool(_solve, runtime, raw)

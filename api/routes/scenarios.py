@@ -9,6 +9,7 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import JSONResponse
 
 from dispatch import load_scenario, shipped_scenarios
+from dispatch.model.table import preview
 
 from ..results import jsonable
 from ..schemas import Message, ScenarioPublic, ScenariosPublic, ScenarioSummary
@@ -51,6 +52,6 @@ def get_scenario(name: str) -> JSONResponse:
     bodies = _bodies()
     if name not in bodies:  # never hand a client's string to the loader as a path
         raise HTTPException(
-            404, f"no shipped scenario {name!r}; shipped: {', '.join(sorted(bodies))}"
+            404, f"no shipped scenario {preview(name)}; shipped: {', '.join(sorted(bodies))}"
         )
     return JSONResponse(bodies[name])

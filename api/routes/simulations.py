@@ -1,4 +1,10 @@
-"""``/v1/simulations``: stored simulation runs, their trajectories and plots."""
+"""``/v1/simulations``: stored simulation runs, their trajectories and plots.
+
+Each run belongs to the API key that created it (on a server with keys): other
+keys get 404 for it, admin keys see every run. A run is stored only after its
+check (the equilibrium, computed by a worker) passed; a run whose outcome
+could not be stored is answered 503, never as finished.
+"""
 
 from __future__ import annotations
 
@@ -8,23 +14,17 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import pandas as pd
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi import APIRouter, HTTPException, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from dispatch import DispatchError, equilibrium
+from dispatch.model.table import NAME_MAX_LENGTH, preview
 
-from ..deps import RuntimeDep, require_api_key
-from ..errors import (
-    InputError,
-    dispatch_error_item,
-    is_numerical,
-    item,
-    numerical_item,
-    strict_numerics,
-)
-from ..inputs import RawInput, parse_scenario, read_request
+from ..deps import Caller, CallerDep, RuntimeDep
+from ..errors import InputError, item
+from ..inputs import RawInput, read_request
+from ..limits import check_simulation, describe
 from ..openapi import request_body
-from ..results import decode_trajectories, equilibrium_payload, jsonable
+from ..results import decode_trajectories, jsonable
 from ..runtime import Runtime, wait_future
 from ..schemas import (
     Message,
@@ -37,12 +37,16 @@ from ..schemas import (
     Status,
     TrajectoriesPublic,
 )
+from ..settings import env_name
 from ..store import RunRecord
-from .equilibrium import ERRORS
+from .equilibrium import ERRORS, parse, solve
 
 router = APIRouter(prefix="/v1/simulations", tags=["simulations"])
 
-NOT_FOUND = {404: {"model": Message, "description": "No run with this id."}}
+NOT_FOUND = {404: {"model": Message, "description": "No run with this id (for this key)."}}
+UNAVAILABLE = {503: ERRORS[503]}
+#: Units named in a message, at most.
+_LISTED = 10
 NOT_READY = {409: {"model": Message, "description": "The run has not succeeded (yet)."}}
 
 
@@ -95,10 +99,16 @@ def _summary(request: Request, record: RunRecord) -> SimulationSummary:
     )
 
 
-def _get(runtime: Runtime, run_id: str) -> RunRecord:
-    record = runtime.require_store().get(run_id) if len(run_id) <= 64 else None
+def _get(runtime: Runtime, run_id: str, caller: Caller) -> RunRecord:
+    record = runtime.require_store().get(run_id, caller.sees) if len(run_id) <= 64 else None
     if record is None:
-        raise HTTPException(404, f"no simulation run {run_id!r}")
+        raise HTTPException(404, f"no simulation run {preview(run_id)}")
+    lost = runtime.unstored(record.id)
+    if lost is not None:
+        raise HTTPException(
+            503, f"run {record.id} finished but its outcome could not be stored: {lost}",
+            headers={"Retry-After": str(runtime.settings.retry_after_s)},
+        )  # fmt: skip
     return record
 
 
@@ -109,35 +119,28 @@ def _succeeded(record: RunRecord) -> None:
         )
 
 
-def _prepare(runtime: Runtime, raw: RawInput) -> tuple[RunRecord, Any]:
+def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord, Any]:
     settings = runtime.settings
-    try:
-        with strict_numerics():
-            parsed = parse_scenario(raw, settings, simulation=True)
-            try:
-                reference = equilibrium(parsed.scenario)  # infeasible input fails here: 422
-            except DispatchError as exc:
-                raise InputError(
-                    [dispatch_error_item(exc, source=parsed.source, names=parsed.names)]
-                ) from None
-            initial = {"equilibrium": equilibrium_payload(reference)}
-    except Exception as exc:
-        if not is_numerical(exc):
-            raise
-        raise InputError([numerical_item(exc)]) from None
+    parsed = parse(raw, runtime, simulation=True)
+    _, cost = check_simulation(parsed, settings, runtime.memory_headroom_bytes())
+    # The check before the run is stored: infeasible input fails here (422).
+    initial = {"equilibrium": solve(runtime, parsed, "check of the run")}
     body = jsonable(parsed.scenario.to_dict())
     options = {
         "source": parsed.source,
         "estimator": parsed.estimator,
         "warnings": parsed.warnings,
+        "estimate": describe(cost),
     }
     job = {
-        "scenario": body,
+        "scenario": parsed.scenario,
         "estimator": parsed.estimator,
         "source": parsed.source,
         "names": parsed.names,
         "max_horizon_s": settings.max_horizon_s,
         "timeout_s": settings.run_timeout_s,
+        "horizon_setting": env_name("max_horizon_s"),
+        "timeout_setting": env_name("run_timeout_s"),
     }
     return runtime.submit_run(
         body,
@@ -146,6 +149,7 @@ def _prepare(runtime: Runtime, raw: RawInput) -> tuple[RunRecord, Any]:
         parsed.scenario.n_players,
         initial,
         job,
+        owner=caller.owner,
     )
 
 
@@ -160,8 +164,8 @@ def _prepare(runtime: Runtime, raw: RawInput) -> tuple[RunRecord, Any]:
     "optional form fields `p0`, `a`, `horizon_s`, `samples`, `estimator`, `controller` "
     "and `graph` (the last two as JSON text). The server waits up to `wait_s` for the "
     "run: 201 with the finished run, else 202 with a `Location` to poll. Input errors "
-    "found before the answer give 422 and store nothing.",
-    dependencies=[Depends(require_api_key)],
+    "found before the answer give 422 and store nothing, and so does a run whose "
+    "estimated cost exceeds the server's limits.",
     responses={
         **ERRORS,
         201: {"description": "The run finished (succeeded or failed) within `wait_s`."},
@@ -172,22 +176,30 @@ def _prepare(runtime: Runtime, raw: RawInput) -> tuple[RunRecord, Any]:
     openapi_extra=request_body(ScenarioCreate, SimulationTableUpload),
 )
 async def create_simulation(
-    request: Request, response: Response, runtime: RuntimeDep
+    request: Request, response: Response, runtime: RuntimeDep, caller: CallerDep
 ) -> SimulationPublic:
     settings = runtime.settings
     if not runtime.reserve():
         raise HTTPException(
             429,
-            f"{settings.max_concurrent_runs} runs are in progress; retry later",
+            f"{settings.max_concurrent_runs} runs are in progress; retry later "
+            f"(raise {env_name('max_concurrent_runs')})",
             headers={"Retry-After": str(settings.retry_after_s)},
         )
     try:
         raw = await read_request(request, simulation=True)
-        record, future = await run_in_threadpool(_prepare, runtime, raw)
+        async with runtime.admit():
+            record, future = await run_in_threadpool(_prepare, runtime, raw, caller)
     except BaseException:
         runtime.release()
         raise
     await wait_future(future, settings.wait_s)
+    lost = runtime.unstored(record.id)
+    if lost is not None:
+        raise HTTPException(
+            503, f"run {record.id} finished but its outcome could not be stored: {lost}",
+            headers={"Retry-After": str(settings.retry_after_s)},
+        )  # fmt: skip
     store = runtime.require_store()
     current = await run_in_threadpool(store.get, record.id)
     if current is None:
@@ -204,12 +216,15 @@ async def create_simulation(
 
 
 def _cursor(value: str | None) -> int | None:
+    """The ``seq`` of a listing cursor; 422 for anything this listing did not give."""
     if value is None:
         return None
     try:
         text = base64.urlsafe_b64decode(value.encode("ascii") + b"==").decode("ascii")
         kind, number = text.split(":", 1)
-        if kind != "seq":
+        # A seq is a positive 64-bit integer: anything longer cannot be one (and would
+        # overflow the database's integers).
+        if kind != "seq" or not (number.isascii() and number.isdigit()) or len(number) > 18:
             raise ValueError(kind)
         return int(number)
     except (ValueError, UnicodeError, binascii.Error):
@@ -227,11 +242,12 @@ def _encode_cursor(seq: int) -> str:
     "",
     response_model=SimulationsPublic,
     summary="List runs, newest first",
-    responses={422: ERRORS[422]},
+    responses={401: ERRORS[401], 422: ERRORS[422], **UNAVAILABLE},
 )
 def list_simulations(
     request: Request,
     runtime: RuntimeDep,
+    caller: CallerDep,
     limit: Annotated[int | None, Query(ge=1, le=10_000, description="Page size.")] = None,
     offset: Annotated[int, Query(ge=0, le=10**9, description="Runs to skip.")] = 0,
     cursor: Annotated[
@@ -243,7 +259,7 @@ def list_simulations(
     size = min(limit or settings.page_size, settings.max_page_size)
     before = _cursor(cursor)
     rows, total, more = runtime.require_store().page(
-        limit=size, offset=offset, before_seq=before, status=status
+        limit=size, offset=offset, before_seq=before, status=status, owner=caller.sees
     )
     return SimulationsPublic(
         data=[_summary(request, r) for r in rows],
@@ -258,26 +274,29 @@ def list_simulations(
     "/{run_id}",
     response_model=SimulationPublic,
     summary="A run: status, equilibrium, final dispatch, gains, diagnostics, stability",
-    responses=NOT_FOUND,
+    responses={**NOT_FOUND, 401: ERRORS[401], **UNAVAILABLE},
 )
-def get_simulation(request: Request, runtime: RuntimeDep, run_id: str) -> SimulationPublic:
-    return _public(request, _get(runtime, run_id))
+def get_simulation(
+    request: Request, runtime: RuntimeDep, caller: CallerDep, run_id: str
+) -> SimulationPublic:
+    return _public(request, _get(runtime, run_id, caller))
 
 
 @router.delete(
     "/{run_id}",
     status_code=204,
     summary="Delete a run with its trajectories and plots",
-    dependencies=[Depends(require_api_key)],
-    responses={**NOT_FOUND, 401: ERRORS[401]},
+    responses={**NOT_FOUND, 401: ERRORS[401], **UNAVAILABLE},
 )
-def delete_simulation(runtime: RuntimeDep, run_id: str) -> Response:
-    _get(runtime, run_id)
+def delete_simulation(runtime: RuntimeDep, caller: CallerDep, run_id: str) -> Response:
+    record = runtime.require_store().get(run_id, caller.sees) if len(run_id) <= 64 else None
+    if record is None:
+        raise HTTPException(404, f"no simulation run {preview(run_id)}")
     future = runtime.future(run_id)
     if future is not None:
         future.cancel()  # a queued run never starts; a running one is discarded when done
-    if not runtime.require_store().delete(run_id):
-        raise HTTPException(404, f"no simulation run {run_id!r}")
+    if not runtime.require_store().delete(run_id, caller.sees):
+        raise HTTPException(404, f"no simulation run {preview(run_id)}")
     return Response(status_code=204)
 
 
@@ -299,7 +318,7 @@ def _variables(requested: list[str], available: list[str]) -> list[str]:
         )
         if not matches:
             raise InputError(
-                [item(["query", "variable"], f"unknown variable {name!r}; available: "
+                [item(["query", "variable"], f"unknown variable {preview(name)}; available: "
                       f"{', '.join(available)}", "value_error", field="variable")]
             )  # fmt: skip
         chosen.extend(m for m in matches if m not in chosen)
@@ -329,12 +348,15 @@ def _wants_csv(request: Request, fmt: str | None) -> bool:
         },
         **NOT_FOUND,
         **NOT_READY,
+        401: ERRORS[401],
         422: ERRORS[422],
+        **UNAVAILABLE,
     },
 )
 def get_trajectories(
     request: Request,
     runtime: RuntimeDep,
+    caller: CallerDep,
     run_id: str,
     format: Annotated[Literal["json", "csv"] | None, Query(description="Output format.")] = None,
     unit: Annotated[list[str] | None, Query(description="Only these units.")] = None,
@@ -342,7 +364,7 @@ def get_trajectories(
     every: Annotated[int | None, Query(ge=1, le=10**9, description="Keep every k-th sample.")] = None,
     max_samples: Annotated[int | None, Query(ge=2, le=10**9, description="At most this many samples.")] = None,
 ) -> Any:  # fmt: skip
-    record = _get(runtime, run_id)
+    record = _get(runtime, run_id, caller)
     _succeeded(record)
     stored = runtime.require_store().trajectories(run_id)
     if stored is None:
@@ -353,9 +375,11 @@ def get_trajectories(
     if unit:
         unknown = [u for u in unit if u not in units]
         if unknown:
+            listed = ", ".join(units[:_LISTED]) + (", …" if len(units) > _LISTED else "")
             raise InputError(
-                [item(["query", "unit"], f"unknown unit {unknown[0]!r}; units: {', '.join(units)}",
-                      "value_error", field="unit", generator=unknown[0])]
+                [item(["query", "unit"], f"unknown unit {preview(unknown[0])}; units: {listed}",
+                      "value_error", field="unit",
+                      generator=unknown[0] if len(unknown[0]) <= NAME_MAX_LENGTH else None)]
             )  # fmt: skip
     columns = _variables(variable, available) if variable else available
     codes, times = pd.factorize(frame["time_s"])
@@ -389,11 +413,12 @@ def get_trajectories(
               "description": "The plot."},
         404: {"model": Message, "description": "No such run, or the plot does not apply."},
         **NOT_READY,
-        503: {"model": Message, "description": "The workers are busy; see Retry-After."},
+        401: ERRORS[401],
+        503: {"model": Message, "description": "The workers are busy or the store is unavailable; see Retry-After."},
     },
 )  # fmt: skip
-async def get_plot(runtime: RuntimeDep, run_id: str, kind: PlotKind) -> Response:
-    record = await run_in_threadpool(_get, runtime, run_id)
+async def get_plot(runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: PlotKind) -> Response:
+    record = await run_in_threadpool(_get, runtime, run_id, caller)
     _succeeded(record)
     result = record.result or {}
     available = result.get("plots", [])
@@ -413,7 +438,7 @@ async def get_plot(runtime: RuntimeDep, run_id: str, kind: PlotKind) -> Response
             "kind": kind,
             "source": record.options.get("source", "json"),
         }
-        future = runtime.render(job)
+        future = runtime.render(job, label=f"plot {kind} of run {run_id}")
         if not await wait_future(future, runtime.settings.run_timeout_s):
             raise HTTPException(
                 503, "the plot is not ready; retry later",
@@ -421,7 +446,13 @@ async def get_plot(runtime: RuntimeDep, run_id: str, kind: PlotKind) -> Response
             )  # fmt: skip
         outcome = future.result()
         if "png" not in outcome:
-            raise HTTPException(409, f"the plot cannot be rendered: {outcome['error']['message']}")
+            error = outcome["error"]
+            if error.get("kind") == "worker":
+                raise HTTPException(
+                    503, f"the plot could not be rendered: {error['message']}; retry later",
+                    headers={"Retry-After": str(runtime.settings.retry_after_s)},
+                )  # fmt: skip
+            raise HTTPException(409, f"the plot cannot be rendered: {error['message']}")
         png = outcome["png"]
         await run_in_threadpool(store.save_plot, run_id, kind, png)
     return Response(png, media_type="image/png")

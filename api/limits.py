@@ -1,0 +1,73 @@
+"""The service's cost guard: a request's estimated cost against the settings.
+
+The estimate is :mod:`dispatch.budget` (arithmetic on the loaded scenario,
+nothing computed); this module compares it with the time and memory a worker
+may spend and words the refusal, naming the setting that raises the limit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from dispatch.budget import Cost, equilibrium_cost, simulation_cost
+
+from .errors import InputError, item
+from .inputs import ParsedScenario
+from .settings import Settings, env_name
+
+__all__ = ["check_equilibrium", "check_simulation"]
+
+
+def _what(cost: Cost) -> str:
+    size = f"{cost.units} players"
+    if cost.dimension > 1:
+        size += f" in dimension {cost.dimension} with {cost.rows} coupled rows"
+    if cost.kind == "simulation":
+        size += (
+            f", a closed loop of {cost.states} states at rates up to {cost.rate_per_s:.3g} 1/s "
+            f"over {cost.horizon_s:g} s ({cost.steps:.3g} {cost.method} steps, "
+            f"{cost.samples} samples)"
+        )
+    return size
+
+
+def _refusal(message: str) -> InputError:
+    return InputError([item(["body"], message, "too_large")])
+
+
+def _check(cost: Cost, seconds: float, setting: str, headroom: int | None) -> None:
+    assumed = f"; assumed: {', '.join(cost.assumptions)}" if cost.assumptions else ""
+    if headroom is not None and cost.bytes > headroom:
+        raise _refusal(
+            f"this {cost.kind} needs an estimated {cost.megabytes:,.0f} MiB ({_what(cost)}), "
+            f"more than the {headroom / 2**20:,.0f} MiB a worker may use "
+            f"(raise {env_name('worker_memory_mb')}){assumed}"
+        )
+    if cost.seconds > seconds:
+        raise _refusal(
+            f"this {cost.kind} would take an estimated {cost.seconds:.3g} s ({_what(cost)}), "
+            f"more than the limit of {seconds:g} s (raise {setting}){assumed}"
+        )
+
+
+def check_equilibrium(parsed: ParsedScenario, settings: Settings, headroom: int | None) -> Cost:
+    """The estimate of an equilibrium; :class:`InputError` (422) if it cannot finish."""
+    cost = equilibrium_cost(parsed.scenario)
+    _check(cost, settings.equilibrium_timeout_s, env_name("equilibrium_timeout_s"), headroom)
+    return cost
+
+
+def check_simulation(
+    parsed: ParsedScenario, settings: Settings, headroom: int | None
+) -> tuple[Cost, Cost]:
+    """The estimates of a run's check (its equilibrium) and of the run itself."""
+    first = check_equilibrium(parsed, settings, headroom)
+    cost = simulation_cost(parsed.scenario, max_horizon_s=settings.max_horizon_s)
+    _check(cost, settings.run_timeout_s, env_name("run_timeout_s"), headroom)
+    return first, cost
+
+
+def describe(cost: Cost) -> dict[str, Any]:
+    """The estimate as stored with a run (its options)."""
+    return {k: v for k, v in cost.to_dict().items() if k in ("seconds", "bytes", "steps",
+                                                            "states", "method", "assumptions")}  # fmt: skip

@@ -1,0 +1,312 @@
+"""Worker pools: where every computation of the service runs.
+
+:class:`ProcessPool` keeps a fixed number of worker processes (``python -c
+"… api.worker.serve(…)"``), each connected to the server by its own socket
+pair and running one job at a time. A job is sent to an idle worker and its
+answer awaited with a deadline; so
+
+* a worker that dies (killed, crashed, out of memory) fails only the job it
+  held: that worker is replaced, the others carry on;
+* a job that passes its deadline is stopped by killing its worker, which is
+  then replaced;
+* workers cap their own memory (``RLIMIT_AS``) and exit when the server dies
+  (see :func:`api.worker.serve`); no other process (no resource tracker, no
+  manager) is involved.
+
+Workers are started (and restarted) by one long-lived thread of the pool, the
+thread their parent-death signal is tied to. :class:`InlinePool` runs jobs in
+the calling thread instead: no isolation and no hard deadline, for tests and
+single-user embedding (``executor="thread"``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from typing import Any
+
+from . import worker
+
+__all__ = ["InlinePool", "PoolBusy", "ProcessPool"]
+
+log = logging.getLogger("api")
+
+#: How long a new worker may take to import the numerical stack, in s.
+STARTUP_TIMEOUT_S = 120.0
+#: Threads of the numerical libraries per worker: one, so that workers share the cores.
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+_BOOT = "import sys; from api.worker import serve; serve(sys.argv[1:])"
+
+
+class PoolBusy(Exception):
+    """No worker became free in time."""
+
+
+def _died(returncode: int | None) -> str:
+    if returncode is None:
+        return "stopped answering"
+    if returncode < 0:
+        try:
+            return f"was killed by signal {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"was killed by signal {-returncode}"
+    return f"exited with status {returncode}"
+
+
+def _internal(message: str, kind: str = "internal") -> dict[str, Any]:
+    return {"error": {"kind": kind, "message": message, "detail": []}}
+
+
+@dataclass(eq=False)
+class _Worker:
+    slot: int
+    proc: subprocess.Popen[bytes]
+    conn: Connection
+    ready: bool = False
+    baseline_bytes: int = 0
+    started: float = field(default_factory=time.monotonic)
+
+    @property
+    def pid(self) -> int:
+        return int(self.proc.pid)
+
+
+class ProcessPool:
+    """A fixed set of worker processes, one job each at a time.
+
+    Parameters
+    ----------
+    name : str
+        For log lines (``"runs"``, ``"requests"``).
+    size : int
+        Number of worker processes.
+    memory_mb : int
+        Address-space limit of each worker, in MiB (0: none).
+    """
+
+    def __init__(self, name: str, size: int, memory_mb: int):
+        self.name = name
+        self.size = size
+        self.memory_mb = memory_mb
+        self._idle: queue.Queue[_Worker] = queue.Queue()
+        self._workers: dict[int, _Worker] = {}
+        self._lock = threading.Lock()
+        self._stopping = False
+        self._spawner = ThreadPoolExecutor(1, thread_name_prefix=f"dispatch-{name}-spawn")
+        self.baseline_bytes = 0
+        self.restarts = 0
+
+    # -- life cycle -------------------------------------------------------------------
+    def start(self) -> ProcessPool:
+        for slot in range(self.size):
+            self._idle.put(self._spawn(slot))
+        return self
+
+    def _spawn(self, slot: int) -> _Worker:
+        """Start the worker of ``slot`` from the pool's own long-lived thread."""
+        return self._spawner.submit(self._start_process, slot).result()
+
+    def _start_process(self, slot: int) -> _Worker:
+        ours, theirs = socket.socketpair()
+        env = dict(os.environ)
+        for key in _THREAD_ENV:
+            env.setdefault(key, "1")
+        label = f"{self.name}-{slot}"
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-c", _BOOT, str(theirs.fileno()), str(os.getpid()),
+                 str(self.memory_mb), label],
+                pass_fds=(theirs.fileno(),),
+                env=env,
+                stdin=subprocess.DEVNULL,
+            )  # fmt: skip
+        finally:
+            theirs.close()
+        conn = Connection(ours.detach())
+        w = _Worker(slot, proc, conn)
+        with self._lock:
+            self._workers[slot] = w
+        return w
+
+    def stop(self) -> None:
+        """Stop every worker (a job in progress is abandoned)."""
+        with self._lock:
+            self._stopping = True
+            workers = list(self._workers.values())
+            self._workers.clear()
+        for w in workers:
+            try:
+                w.conn.close()
+            except OSError:
+                pass
+            if w.proc.poll() is None:
+                w.proc.terminate()
+        deadline = time.monotonic() + 5.0
+        for w in workers:
+            try:
+                w.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                w.proc.kill()
+                w.proc.wait(timeout=5.0)
+        self._spawner.shutdown(wait=True)
+
+    @property
+    def pids(self) -> list[int]:
+        with self._lock:
+            return [w.pid for w in self._workers.values()]
+
+    # -- jobs -------------------------------------------------------------------------
+    def _acquire(self, wait_s: float | None) -> _Worker:
+        try:
+            return self._idle.get(timeout=wait_s)
+        except queue.Empty:
+            raise PoolBusy(f"no {self.name} worker became free within {wait_s:g} s") from None
+
+    def _await_ready(self, w: _Worker) -> None:
+        remaining = STARTUP_TIMEOUT_S - (time.monotonic() - w.started)
+        if not w.conn.poll(max(0.0, remaining)):
+            raise TimeoutError(f"the worker did not start within {STARTUP_TIMEOUT_S:g} s")
+        hello = w.conn.recv()
+        if not (isinstance(hello, tuple) and hello and hello[0] == "ready"):
+            raise RuntimeError(f"unexpected first message from the worker: {hello!r:.80}")
+        w.ready = True
+        w.baseline_bytes = int(hello[2])
+        self.baseline_bytes = max(self.baseline_bytes, w.baseline_bytes)
+
+    def _replace(self, w: _Worker, why: str, label: str) -> _Worker | None:
+        """Kill ``w`` (if still running), log why, and start its successor."""
+        if w.proc.poll() is None:
+            w.proc.kill()
+        try:
+            w.proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            w.conn.close()
+        except OSError:
+            pass
+        with self._lock:
+            stopping = self._stopping
+            if self._workers.get(w.slot) is w:
+                del self._workers[w.slot]
+        if stopping:
+            return None
+        try:
+            successor = self._spawn(w.slot)
+        except Exception as exc:
+            log.error(
+                "worker %s-%d (pid %d) %s during %s; it could not be restarted: %s: %s",
+                self.name, w.slot, w.pid, why, label, type(exc).__name__, exc,
+            )  # fmt: skip
+            return None
+        self.restarts += 1
+        log.error(
+            "worker %s-%d (pid %d) %s during %s; restarted as pid %d",
+            self.name, w.slot, w.pid, why, label, successor.pid,
+        )  # fmt: skip
+        return successor
+
+    def call(
+        self,
+        kind: str,
+        job: dict[str, Any],
+        *,
+        timeout_s: float,
+        label: str,
+        wait_s: float | None = None,
+    ) -> dict[str, Any]:
+        """Run one job on a free worker; its answer, or ``{"error"}`` for a timeout or a death.
+
+        Raises :class:`PoolBusy` when no worker is free within ``wait_s``.
+        """
+        w = self._acquire(wait_s)
+        back: _Worker | None = w
+        try:
+            try:
+                if not w.ready:
+                    self._await_ready(w)
+                w.conn.send((kind, job))
+                finished = w.conn.poll(timeout_s)
+                if finished:
+                    return dict(w.conn.recv())
+            except (EOFError, OSError, TimeoutError, RuntimeError) as exc:
+                if self._stopping:
+                    back = None
+                    return _internal("the server stopped during the job")
+                code = w.proc.poll()
+                detail = _died(code if code is not None else _wait(w))
+                if isinstance(exc, (TimeoutError, RuntimeError)):
+                    detail = f"failed to start ({exc})"
+                back = self._replace(w, detail, label)
+                return _internal(f"the worker process running this job {detail}", "worker")
+            if self._stopping:
+                back = None
+                return _internal("the server stopped during the job")
+            back = self._replace(w, f"exceeded the time limit of {timeout_s:g} s", label)
+            return {
+                "error": {
+                    "kind": "timeout",
+                    "message": f"the job exceeded the time limit of {timeout_s:g} s and was "
+                    "stopped",
+                    "detail": [],
+                }
+            }
+        finally:
+            if back is not None and not self._stopping:
+                self._idle.put(back)
+
+
+def _wait(w: _Worker) -> int | None:
+    try:
+        return w.proc.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+class InlinePool:
+    """Jobs run in the calling thread: no isolation, deadlines only where the job checks them."""
+
+    def __init__(self, name: str, size: int):
+        self.name = name
+        self.size = size
+        self.baseline_bytes = 0
+        self.restarts = 0
+        self._slots = threading.BoundedSemaphore(size)
+
+    def start(self) -> InlinePool:
+        return self
+
+    def stop(self) -> None:
+        return None
+
+    @property
+    def pids(self) -> list[int]:
+        return []
+
+    def call(
+        self,
+        kind: str,
+        job: dict[str, Any],
+        *,
+        timeout_s: float,
+        label: str,
+        wait_s: float | None = None,
+    ) -> dict[str, Any]:
+        if not self._slots.acquire(timeout=wait_s):
+            raise PoolBusy(f"no {self.name} worker became free within {wait_s:g} s")
+        try:
+            fn: Callable[[dict[str, Any]], dict[str, Any]] = worker.JOBS[kind]
+            return fn(job)
+        finally:
+            self._slots.release()
