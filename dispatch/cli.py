@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import time
+import typing
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -61,11 +62,59 @@ def _parser() -> argparse.ArgumentParser:
     _sim_args(p)
     p.add_argument("--out", type=Path, help="output folder (default: ./dispatch-output/NAME)")
     p.add_argument("--quiet", action="store_true", help="no progress")
-    p = sub.add_parser("serve", help="start the HTTP service")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p = sub.add_parser(
+        "serve",
+        help="start the HTTP service",
+        description="Start the HTTP service. Every setting is a flag here and an environment "
+        "variable (the flag wins); see the README's service section.",
+    )
+    _serve_args(p)
     sub.add_parser("scenarios", help="list the shipped scenarios")
     return parser
+
+
+def _setting_type(annotation: Any) -> tuple[Any, list[str] | None]:
+    """The argparse ``type`` and ``choices`` of a settings field (lists and keys as text)."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    origin = typing.get_origin(annotation)
+    if origin is typing.Literal:
+        return str, [str(a) for a in args]
+    if origin is typing.Annotated:
+        return _setting_type(args[0])
+    if args and origin is not list:  # X | None
+        return _setting_type(args[0])
+    if annotation in (int, float):
+        return annotation, None
+    if annotation is Path:
+        return Path, None
+    return str, None  # str, SecretStr, comma-separated lists
+
+
+def _serve_args(p: argparse.ArgumentParser) -> None:
+    """One flag per field of :class:`api.settings.Settings`, with its description."""
+    # The HTTP layer sits above the library: imported only to describe and run `serve`.
+    from api.settings import Settings, env_name
+
+    for name, info in Settings.model_fields.items():
+        kind, choices = _setting_type(info.annotation)
+        default = "" if info.is_required() else f" (default: {_default_text(info)})"
+        text = (info.description or "").replace("%", "%%")
+        p.add_argument(
+            f"--{name.replace('_', '-')}",
+            dest=name,
+            type=kind,
+            choices=choices,
+            default=argparse.SUPPRESS,
+            metavar=None if choices else name.split("_")[-1].upper(),
+            help=f"{text}{default} [env {env_name(name)}]",
+        )
+
+
+def _default_text(info: Any) -> str:
+    if info.default_factory is not None:
+        value = info.default_factory()
+        return ", ".join(map(str, value)) if isinstance(value, list) else str(value) or "none"
+    return "none" if info.default is None else str(info.default)
 
 
 def _load(args: argparse.Namespace) -> Any:
@@ -185,9 +234,36 @@ def _cmd_serve(args: argparse.Namespace) -> None:
         import uvicorn
     except ImportError as exc:  # pragma: no cover - uvicorn is a dependency
         raise DispatchError("uvicorn is not installed", field="serve") from exc
-    from api.main import create_app
+    from pydantic import ValidationError
 
-    uvicorn.run(create_app(), host=args.host, port=args.port)
+    from api.main import create_app, log_config
+    from api.runtime import Runtime, StartupError
+    from api.settings import Settings, env_name
+
+    given = {k: v for k, v in vars(args).items() if k in Settings.model_fields}
+    try:
+        settings = Settings(**given)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        name = str(first["loc"][0]) if first.get("loc") else "settings"
+        raise DispatchError(
+            f"invalid setting --{name.replace('_', '-')} / {env_name(name)}: {first['msg']}"
+        ) from None
+    # The store is checked before the server starts, so that a broken one stops it
+    # with one line rather than a traceback from inside the server's startup.
+    try:
+        Runtime(settings).open_store().close()
+    except StartupError as exc:
+        raise DispatchError(str(exc)) from None
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        timeout_keep_alive=int(max(1, round(settings.keep_alive_s))),
+        limit_concurrency=settings.max_connections,
+        log_config=log_config(settings.log_level),
+        log_level=settings.log_level,
+    )
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> None:
