@@ -28,10 +28,11 @@ The model follows the solvers of :mod:`dispatch.market.equilibrium` and
   (``(1 + 4·d_max)/ε``) and the zero dynamics' (``max|λ|``), plus the
   couplings between them (``√(N·|∂F/∂η|/ε)`` and ``‖A‖``).
 * **Steps.** The exact stepper checks the projections at least every
-  ``1/max(ρ, 20)`` s and advances its dense propagator once per check; the
-  explicit integrator (Bogacki–Shampine 3(2)) is held to ``h ≲ 2.5/ρ`` by
-  stability. Both are estimated at ``2·ρ̂`` steps per simulated second,
-  against a bound ``ρ̂`` that is already above the true rate.
+  ``1/max(ρ, 20)`` s (``ρ`` its own bound of the spectral radius, estimated
+  at ``2·ρ̂``) and holds the node values of a block of up to 1024 samples at
+  once; the explicit integrator (Bogacki–Shampine 3(2)) is held to
+  ``h ≲ 1.7/ρ`` by stability and by its tolerance, estimated at ``2·ρ̂``
+  steps per simulated second for dispatch games, ``8·ρ̂`` for the others.
 
 Automatic gains are not known before they are chosen: the estimate takes the
 default gains (the gentlest the choice may return) and counts the stability
@@ -46,7 +47,9 @@ factorizations (spectra, least squares, matrix exponentials, counted as
 ``25·n³``, ``4·n³`` and ``30·n³``) at :data:`DENSE_FLOP_RATE`, about half what
 a quiet core reaches (measured: ``numpy.linalg.eig`` of 800 × 800 in 0.47 s,
 ``lstsq`` in 0.15 s; the explicit integrator at 127 µs per step for 552
-states).
+states, under a load of 3 to 6 on the two cores). The time estimate is
+approximate, and meant to be on the safe side of it; steps and memory are
+checked against the solvers by ``tests/test_service_budget.py``.
 
 Examples
 --------
@@ -90,13 +93,31 @@ FLOP_RATE = 1.0e9
 DENSE_FLOP_RATE = 5.0e9
 #: Python-level overhead of one explicit step (s): its 15 vector passes and three
 #: right-hand sides are numpy calls of a few µs each.
-STEP_OVERHEAD_S = 30e-6
+STEP_OVERHEAD_S = 50e-6
 #: Overhead of one propagator step of the exact stepper (s): one matrix-vector product.
 EXACT_STEP_OVERHEAD_S = 5e-6
 #: Work of one explicit step per closed-loop state (flop).
-EXPLICIT_FLOPS_PER_STATE = 120.0
-#: Steps per simulated second per unit of the rate bound ρ̂ (both integrators).
+EXPLICIT_FLOPS_PER_STATE = 200.0
+#: Time of one located switch of the exact stepper (s): a careful walk of the step and a
+#: root of the flow's Taylor series, in Python.
+EXACT_SWITCH_S = 5e-3
+#: Switches the exact stepper locates, per channel (a unit reaching and leaving a limit).
+EXACT_SWITCHES_PER_CHANNEL = 4
+#: Check nodes of the exact stepper per simulated second per unit of ρ̂: it spaces
+#: them by its own bound of the spectral radius (``dispatch.simulate.THETA`` = 1 rad),
+#: which may exceed the true radius (and so ρ̂) by up to twice for non-normal matrices.
 STEPS_PER_RATE = 2.0
+#: Explicit steps per simulated second per unit of ρ̂: Bogacki–Shampine 3(2) is stable
+#: for ``h·|λ|`` up to 1.7 (imaginary axis) to 2.5 (real axis), and at its tolerance
+#: (1e-5) it resolves a mode it keeps excited with ``h·|λ|`` of about 0.15. Measured:
+#: up to 1.05·ρ̂ for dispatch games (random tables of 33 to 48 units), 6.4·ρ̂ for the
+#: lightly damped formation; the estimate takes twice the first and 8·ρ̂ for the others.
+EXPLICIT_STEPS_PER_RATE = 2.0
+EXPLICIT_STEPS_PER_RATE_OTHER = 8.0
+#: Steps of the explicit integrator's start (its first step is tiny) and first transient.
+EXPLICIT_TRANSIENT_STEPS = 1000
+#: Samples the exact stepper advances as one block (its node values held at once).
+EXACT_BLOCK_SAMPLES = 1024
 #: The exact stepper checks the projections at least this often (1/s): its default
 #: ``max_step_s`` of 0.05 s.
 EXACT_MIN_CHECK_RATE = 20.0
@@ -416,20 +437,33 @@ def simulation_cost(
         check_rate = max(rate, EXACT_MIN_CHECK_RATE)
         steps = STEPS_PER_RATE * horizon * check_rate + n_samples
         side = states + 1
+        # A block of samples is stepped at once, holding per check node the state's
+        # share of a propagator row and the 3·C checked values (twice: values, flags).
+        nodes_per_sample = max(1.0, STEPS_PER_RATE * check_rate * horizon / max(n_samples - 1, 1))
+        block_nodes = min(EXACT_BLOCK_SAMPLES, max(n_samples - 1, 1)) * nodes_per_sample
+        block_bytes = 2 * 8 * block_nodes * (side / EXACT_NODES_PER_STEP + 3 * channels)
         per_node = 2.0 * side * (side / EXACT_NODES_PER_STEP + 3.0 * channels) + 50.0 * channels
         regimes = min(2 * channels + 1, 64)
         # One exponential of the augmented matrix (about 30·side³) and its stacked check
         # rows per active set met.
         flops = steps * per_node
         dense = regimes * (30.0 * side**3 + EXACT_NODES_PER_STEP * 6.0 * channels * side**2)
-        work_bytes = min(
-            regimes * 8 * side * (side + 3 * channels * EXACT_NODES_PER_STEP) * 2,
-            EXACT_CACHE_BYTES,
-        ) + 8 * 8 * side**2
-        overhead = steps / EXACT_NODES_PER_STEP * EXACT_STEP_OVERHEAD_S
+        work_bytes = (
+            min(regimes * 8 * side * (side + 3 * channels * EXACT_NODES_PER_STEP) * 2,
+                EXACT_CACHE_BYTES)
+            + 8 * 8 * side**2
+            + block_bytes
+        )  # fmt: skip
+        overhead = (
+            steps / EXACT_NODES_PER_STEP * EXACT_STEP_OVERHEAD_S
+            + EXACT_SWITCHES_PER_CHANNEL * channels * EXACT_SWITCH_S
+        )
         method = "exact"
     else:
-        steps = STEPS_PER_RATE * horizon * rate + n_samples + 100
+        per_rate = (
+            EXPLICIT_STEPS_PER_RATE if scenario.kind == "dispatch" else EXPLICIT_STEPS_PER_RATE_OTHER
+        )
+        steps = per_rate * horizon * rate + n_samples + EXPLICIT_TRANSIENT_STEPS
         flops = steps * EXPLICIT_FLOPS_PER_STATE * states
         dense = 0.0
         work_bytes = 40 * 8 * states

@@ -1,0 +1,272 @@
+"""Load on the HTTP service: concurrent equilibria and simulations on loopback.
+
+:func:`load_test` sends ``equilibria`` ``POST /v1/equilibrium`` and
+``simulations`` ``POST /v1/simulations`` at once (one connection each) to a
+running server, retries every 429 after its ``Retry-After`` (capped), polls
+every accepted run until it is done, and stops by itself at ``deadline_s``.
+It reports every exchange's status and latency: the service passes when no
+answer is a 5xx, every 429 carries ``Retry-After`` and every accepted run
+succeeded.
+
+:func:`rows` starts ``dispatch serve`` on a free port of 127.0.0.1 with its
+defaults (two run workers on this machine, one request worker), runs the load
+(200 equilibria and 50 simulations of the seed case, 20 s simulated each)
+and returns rows for the benchmark table: median and p95 latency per kind.
+
+Run alone: ``python -m benchmarks.service [--equilibria N] [--simulations M]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+SERVE = [sys.executable, "-c", "import sys; from dispatch.cli import main; sys.exit(main())",
+         "serve"]  # fmt: skip
+
+__all__ = ["LoadResult", "load_test", "rows", "seed_bodies"]
+
+
+def seed_bodies(horizon_s: float = 20.0, samples: int = 201) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The seed case as an equilibrium body and as a short simulation body."""
+    import dispatch
+
+    seed = json.loads(json.dumps(dispatch.load_scenario("seed").to_dict()))
+    return seed, {**seed, "simulation": {"horizon_s": horizon_s, "samples": samples}}
+
+
+@dataclass
+class LoadResult:
+    """What the load saw: one entry per HTTP exchange."""
+
+    exchanges: list[tuple[str, int, float, bool]] = field(default_factory=list)
+    # (kind, status, latency in s, Retry-After present); status 0: transport error
+    runs: list[str] = field(default_factory=list)  # final status of each accepted run
+    unfinished: int = 0  # requests still without an answer at the deadline
+    wall_s: float = 0.0
+
+    def latencies(self, kind: str) -> list[float]:
+        return sorted(t for k, s, t, _ in self.exchanges if k == kind and s and s != 429)
+
+    def p95(self, kind: str) -> float:
+        values = self.latencies(kind)
+        return values[min(len(values) - 1, int(0.95 * len(values)))] if values else float("nan")
+
+    def count(self, predicate: Any) -> int:
+        return sum(1 for e in self.exchanges if predicate(e))
+
+    @property
+    def server_errors(self) -> int:
+        return self.count(lambda e: e[1] >= 500)
+
+    @property
+    def transport_errors(self) -> int:
+        return self.count(lambda e: e[1] == 0)
+
+    @property
+    def refusals_without_retry_after(self) -> int:
+        return self.count(lambda e: e[1] == 429 and not e[3])
+
+    def summary(self) -> str:
+        by_status: dict[int, int] = {}
+        for _, status, _, _ in self.exchanges:
+            by_status[status] = by_status.get(status, 0) + 1
+        parts = [f"{n}×{s or 'error'}" for s, n in sorted(by_status.items())]
+        return (
+            f"{len(self.exchanges)} exchanges in {self.wall_s:.1f} s ({', '.join(parts)}); "
+            f"p95 latency: equilibrium {self.p95('equilibrium'):.2f} s, "
+            f"simulation {self.p95('simulation'):.2f} s; runs: "
+            f"{self.runs.count('succeeded')}/{len(self.runs)} succeeded"
+        )
+
+
+async def _post(
+    client: httpx.AsyncClient, kind: str, url: str, body: dict[str, Any], result: LoadResult,
+    deadline: float, max_wait_s: float,
+) -> str | None:  # fmt: skip
+    """POST until accepted (retrying 429s); the Location of an accepted run."""
+    while time.monotonic() < deadline:
+        started = time.monotonic()
+        try:
+            r = await client.post(url, json=body, timeout=max(1.0, deadline - started))
+        except httpx.HTTPError:
+            result.exchanges.append((kind, 0, time.monotonic() - started, False))
+            return None
+        latency = time.monotonic() - started
+        retry = r.headers.get("retry-after")
+        result.exchanges.append((kind, r.status_code, latency, retry is not None))
+        if r.status_code == 429 and retry is not None:
+            await asyncio.sleep(min(float(retry), max_wait_s))
+            continue
+        if kind == "simulation" and r.status_code in (201, 202):
+            run = r.json()
+            if run["status"] in ("succeeded", "failed"):
+                result.runs.append(run["status"])
+                return None
+            return r.headers["location"]
+        return None
+    result.unfinished += 1
+    return None
+
+
+async def _poll(
+    client: httpx.AsyncClient, location: str, result: LoadResult, deadline: float
+) -> None:
+    while time.monotonic() < deadline:
+        started = time.monotonic()
+        try:
+            r = await client.get(location)
+        except httpx.HTTPError:
+            result.exchanges.append(("poll", 0, time.monotonic() - started, False))
+            return
+        result.exchanges.append(("poll", r.status_code, time.monotonic() - started, False))
+        if r.status_code == 200 and r.json()["status"] in ("succeeded", "failed"):
+            result.runs.append(r.json()["status"])
+            return
+        if r.status_code != 200:
+            return
+        await asyncio.sleep(0.2)
+    result.unfinished += 1
+
+
+async def _load(
+    base: str, equilibria: int, simulations: int, deadline_s: float, max_wait_s: float,
+    headers: dict[str, str] | None,
+) -> LoadResult:  # fmt: skip
+    equilibrium_body, simulation_body = seed_bodies()
+    result = LoadResult()
+    deadline = time.monotonic() + deadline_s
+    limits = httpx.Limits(max_connections=equilibria + simulations + 8, max_keepalive_connections=0)
+    started = time.monotonic()
+    async with httpx.AsyncClient(base_url=base, limits=limits, headers=headers,
+                                 timeout=deadline_s) as client:  # fmt: skip
+
+        async def simulation() -> None:
+            location = await _post(client, "simulation", "/v1/simulations", simulation_body,
+                                   result, deadline, max_wait_s)  # fmt: skip
+            if location is not None:
+                await _poll(client, location, result, deadline)
+
+        def equilibrium() -> Any:
+            return _post(client, "equilibrium", "/v1/equilibrium", equilibrium_body, result,
+                         deadline, max_wait_s)  # fmt: skip
+
+        tasks = [equilibrium() for _ in range(equilibria)]
+        tasks += [simulation() for _ in range(simulations)]
+        await asyncio.gather(*tasks)
+    result.wall_s = time.monotonic() - started
+    return result
+
+
+def load_test(
+    base: str,
+    *,
+    equilibria: int = 200,
+    simulations: int = 50,
+    deadline_s: float = 300.0,
+    max_wait_s: float = 2.0,
+    headers: dict[str, str] | None = None,
+) -> LoadResult:
+    """Concurrent equilibria and simulations against the server at ``base``.
+
+    Every request starts at once; a 429 is retried after its ``Retry-After``
+    (at most ``max_wait_s``); accepted runs are polled until done. Nothing
+    runs past ``deadline_s``: what has no answer by then is counted
+    ``unfinished``.
+    """
+    return asyncio.run(_load(base, equilibria, simulations, deadline_s, max_wait_s, headers))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[dict[str, Any]]:
+    """Start ``dispatch serve`` (defaults plus ``settings``), load it, stop it: table rows."""
+    data = Path(tempfile.mkdtemp(prefix="dispatch-load-"))
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DISPATCH_")}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env.update({"DISPATCH_DATA_DIR": str(data / "data"), "DISPATCH_PORT": str(port),
+                "DISPATCH_LOG_LEVEL": "warning"})  # fmt: skip
+    env.update({f"DISPATCH_{k.upper()}": str(v) for k, v in settings.items()})
+    log = (data / "server.log").open("wb")
+    proc = subprocess.Popen(SERVE, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"the server exited with {proc.returncode}")
+            try:
+                if httpx.get(f"{base}/health", timeout=5).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("the server did not start within 120 s")
+            time.sleep(0.2)
+        # One request of each kind first, so that the workers have started.
+        load_test(base, equilibria=1, simulations=1)
+        result = load_test(base, equilibria=equilibria, simulations=simulations)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+        log.close()
+        shutil.rmtree(data, ignore_errors=True)
+    out = []
+    for kind, n in (("equilibrium", equilibria), ("simulation", simulations)):
+        latencies = result.latencies(kind)
+        refused = result.count(lambda e, k=kind: e[0] == k and e[1] == 429)
+        out.append(
+            {
+                "case": "service-load",
+                "method": f"{n} concurrent POST /v1/{kind}{'s' if kind == 'simulation' else ''}"
+                " (seed), loopback",
+                "median_s": statistics.median(latencies) if latencies else float("nan"),
+                "p95_s": result.p95(kind),
+                "repeats": len(latencies),
+                "min_s": min(latencies) if latencies else float("nan"),
+                "notes": f"p95 {result.p95(kind):.2f} s; {refused}×429 (all with Retry-After: "
+                f"{result.refusals_without_retry_after == 0}); 5xx: {result.server_errors}; "
+                f"runs succeeded: {result.runs.count('succeeded')}/{len(result.runs)}; "
+                f"wall {result.wall_s:.1f} s",
+            }
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.service", description=__doc__.split("\n\n")[0])
+    p.add_argument("--equilibria", type=int, default=200)
+    p.add_argument("--simulations", type=int, default=50)
+    args = p.parse_args(argv)
+    for r in rows(args.equilibria, args.simulations):
+        print(f"{r['method']}: median {r['median_s']:.3f} s, {r['notes']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
