@@ -212,7 +212,7 @@ class Runtime:
         computed; at most ``max_queued_requests`` wait for one (else :class:`Busy`)."""
         if self._admission is None:
             self._admission = asyncio.Semaphore(self.settings.max_concurrent_requests)
-        if self._waiting >= self.settings.max_queued_requests:
+        if self._admission.locked() and self._waiting >= self.settings.max_queued_requests:
             raise Busy(
                 f"{self._waiting} requests are waiting for the workers; retry later "
                 f"(raise {env_name('max_queued_requests')})"

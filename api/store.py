@@ -14,7 +14,7 @@ mode by default):
 ``plots``
     PNG renderings, cached on first request.
 ``store_checks``
-    One row, written and read back by :meth:`RunStore.check` (the health check).
+    Rows written, read back and deleted by :meth:`RunStore.check` (the health check).
 
 Every run has an ``owner``: the digest of the API key that created it (None on
 a server without keys). Reads and deletes may be restricted to one owner.
@@ -132,8 +132,8 @@ class Plot(Base):
 class StoreCheck(Base):
     __tablename__ = "store_checks"
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    token: Mapped[str] = mapped_column(String(32))
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    token: Mapped[str] = mapped_column(String(32), index=True)
     checked_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
 
 
@@ -297,12 +297,17 @@ class RunStore:
             s.execute(select(1))
 
     def check(self) -> None:
-        """Write a value and read it back in a new transaction; :class:`StoreError` if not."""
+        """Write a value, read it back in a new transaction and delete it.
+
+        Raises :class:`StoreError` if any of it fails. Concurrent checks write rows of
+        their own (a fresh token each), so that they never conflict.
+        """
         token = uuid.uuid4().hex
         with self._session() as s:
-            s.merge(StoreCheck(id=1, token=token, checked_at=_now()))
+            s.add(StoreCheck(token=token, checked_at=_now()))
         with self._session() as s:
-            got = s.scalar(select(StoreCheck.token).where(StoreCheck.id == 1))
+            got = s.scalar(select(StoreCheck.token).where(StoreCheck.token == token))
+            s.execute(delete(StoreCheck).where(StoreCheck.token == token))
         if got != token:
             raise StoreError("a value written to the store did not read back")
 

@@ -454,6 +454,24 @@ def test_concurrent_run_limit(
     assert c.post("/v1/simulations", json=short(seed_body)).status_code in (201, 202)
 
 
+def test_requests_beyond_the_queue_get_429_with_retry_after(
+    make_client: Callable[..., TestClient], seed_body: dict[str, Any]
+) -> None:
+    c = make_client(max_concurrent_requests=1, max_queued_requests=0, retry_after_s=3)
+    assert c.post("/v1/equilibrium", json=seed_body).status_code == 200
+    admission = c.app.state.runtime._admission
+    c.portal.call(admission.acquire)  # another request holds the only place
+    try:
+        r = c.post("/v1/equilibrium", json=seed_body)
+        assert r.status_code == 429 and r.headers["retry-after"] == "3"
+        assert "(raise DISPATCH_MAX_QUEUED_REQUESTS)" in r.json()["detail"]
+        assert c.post("/v1/simulations", json=short(seed_body)).status_code == 429
+        assert c.get("/v1/simulations").status_code == 200  # reads are not queued
+    finally:
+        c.portal.call(admission.release)
+    assert c.post("/v1/simulations", json=short(seed_body)).status_code == 201
+
+
 KEYS = {"X-API-Key": "alice-key"}, {"X-API-Key": "bob-key"}, {"X-API-Key": "root-key"}
 
 

@@ -62,7 +62,7 @@ APP = create_app(Settings(data_dir=_DATA / "schema", wait_s=0, max_concurrent_ru
 CONFIG = schemathesis.Config.from_dict(
     {
         "phases": {"stateful": {"enabled": False}},
-        "generation": {"max-examples": 25, "mode": "all"},
+        "generation": {"max-examples": 200, "mode": "all"},
         # The coverage phase enumerates every boundary of the request bodies: hundreds
         # of scenarios per POST. The mutation tests below cover those bodies instead.
         "operations": [{"include-method": "POST", "phases": {"coverage": {"enabled": False}}}],

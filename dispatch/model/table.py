@@ -69,7 +69,7 @@ class Column:
     def valid_range(self) -> str:
         """The valid range in interval notation, for messages and documentation."""
         if self.unit == "-":
-            return "non-empty text"
+            return f"non-empty text of at most {NAME_MAX_LENGTH} characters, no control characters"
         if self.lower == -math.inf:
             return "any finite number"
         bracket = "(" if self.lower_strict else "["
