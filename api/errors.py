@@ -166,7 +166,8 @@ class BodyLimitMiddleware:
                 await _send_json(
                     send,
                     408,
-                    {"detail": f"the request body did not arrive within {self.timeout_s:g} s"},
+                    {"detail": f"the request body did not arrive within {self.timeout_s:g} s "
+                     "(raise DISPATCH_BODY_TIMEOUT_S)"},
                     {"Connection": "close"},
                 )
                 return

@@ -278,7 +278,8 @@ class Runtime:
         pool = self.requests
         assert pool is not None
         limit = self.settings.equilibrium_timeout_s
-        return pool.call(kind, job, timeout_s=limit, wait_s=limit, label=label)
+        return pool.call(kind, job, timeout_s=limit, wait_s=limit, label=label,
+                         setting=env_name("equilibrium_timeout_s"))  # fmt: skip
 
     def submit_run(
         self,
@@ -322,7 +323,7 @@ class Runtime:
         try:
             outcome = pool.call(
                 "simulation", job, timeout_s=hard_deadline(float(job["timeout_s"])),
-                label=f"run {run_id}",
+                label=f"run {run_id}", setting=env_name("run_timeout_s"),
             )  # fmt: skip
         except Exception as exc:  # the pool itself failed
             log.error("run %s: %s: %s", run_id, type(exc).__name__, exc)
@@ -346,7 +347,8 @@ class Runtime:
         pool = self.runs
         deadline = hard_deadline(self.settings.run_timeout_s)
         return self._runner.submit(
-            lambda: pool.call("plot", job, timeout_s=deadline, label=label)
+            lambda: pool.call("plot", job, timeout_s=deadline, label=label,
+                              setting=env_name("run_timeout_s"))
         )
 
 

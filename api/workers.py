@@ -53,6 +53,11 @@ class PoolBusy(Exception):
     """No worker became free in time."""
 
 
+def _busy(name: str, wait_s: float | None) -> str:
+    setting = "DISPATCH_WORKERS" if name == "runs" else "DISPATCH_REQUEST_WORKERS"
+    return f"no {name} worker became free within {wait_s:g} s (raise {setting})"
+
+
 def _died(returncode: int | None) -> str:
     if returncode is None:
         return "stopped answering"
@@ -171,7 +176,7 @@ class ProcessPool:
         try:
             return self._idle.get(timeout=wait_s)
         except queue.Empty:
-            raise PoolBusy(f"no {self.name} worker became free within {wait_s:g} s") from None
+            raise PoolBusy(_busy(self.name, wait_s)) from None
 
     def _await_ready(self, w: _Worker) -> None:
         remaining = STARTUP_TIMEOUT_S - (time.monotonic() - w.started)
@@ -225,10 +230,12 @@ class ProcessPool:
         timeout_s: float,
         label: str,
         wait_s: float | None = None,
+        setting: str | None = None,
     ) -> dict[str, Any]:
         """Run one job on a free worker; its answer, or ``{"error"}`` for a timeout or a death.
 
-        Raises :class:`PoolBusy` when no worker is free within ``wait_s``.
+        ``setting`` names what raises ``timeout_s``, for the message. Raises
+        :class:`PoolBusy` when no worker is free within ``wait_s``.
         """
         w = self._acquire(wait_s)
         back: _Worker | None = w
@@ -254,11 +261,12 @@ class ProcessPool:
                 back = None
                 return _internal("the server stopped during the job")
             back = self._replace(w, f"exceeded the time limit of {timeout_s:g} s", label)
+            hint = f" (raise {setting})" if setting else ""
             return {
                 "error": {
                     "kind": "timeout",
                     "message": f"the job exceeded the time limit of {timeout_s:g} s and was "
-                    "stopped",
+                    f"stopped{hint}",
                     "detail": [],
                 }
             }
@@ -302,9 +310,10 @@ class InlinePool:
         timeout_s: float,
         label: str,
         wait_s: float | None = None,
+        setting: str | None = None,
     ) -> dict[str, Any]:
         if not self._slots.acquire(timeout=wait_s):
-            raise PoolBusy(f"no {self.name} worker became free within {wait_s:g} s")
+            raise PoolBusy(_busy(self.name, wait_s))
         try:
             fn: Callable[[dict[str, Any]], dict[str, Any]] = worker.JOBS[kind]
             return fn(job)
