@@ -104,7 +104,7 @@ class ProcessPool:
         self.name = name
         self.size = size
         self.memory_mb = memory_mb
-        self._idle: queue.Queue[_Worker] = queue.Queue()
+        self._idle: queue.Queue[_Worker | None] = queue.Queue()  # None: the pool stopped
         self._workers: dict[int, _Worker] = {}
         self._lock = threading.Lock()
         self._stopping = False
@@ -165,6 +165,8 @@ class ProcessPool:
                 w.proc.kill()
                 w.proc.wait(timeout=5.0)
         self._spawner.shutdown(wait=True)
+        for _ in range(self.size + 64):  # wake every caller still waiting for a worker
+            self._idle.put(None)
 
     @property
     def pids(self) -> list[int]:
@@ -172,11 +174,14 @@ class ProcessPool:
             return [w.pid for w in self._workers.values()]
 
     # -- jobs -------------------------------------------------------------------------
-    def _acquire(self, wait_s: float | None) -> _Worker:
+    def _acquire(self, wait_s: float | None) -> _Worker | None:
         try:
-            return self._idle.get(timeout=wait_s)
+            w = self._idle.get(timeout=wait_s)
         except queue.Empty:
             raise PoolBusy(_busy(self.name, wait_s)) from None
+        if w is None:
+            self._idle.put(None)  # for the next caller
+        return w
 
     def _await_ready(self, w: _Worker) -> None:
         remaining = STARTUP_TIMEOUT_S - (time.monotonic() - w.started)
@@ -238,6 +243,8 @@ class ProcessPool:
         :class:`PoolBusy` when no worker is free within ``wait_s``.
         """
         w = self._acquire(wait_s)
+        if w is None or self._stopping:
+            return _internal("the server stopped before the job started")
         back: _Worker | None = w
         try:
             try:

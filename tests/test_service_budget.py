@@ -55,8 +55,11 @@ def dispatch_scenarios(draw: Any, units: tuple[int, int] = (2, 12)) -> dispatch.
         "alpha": draw(log_uniform),
         "epsilon": draw(st.floats(-3.0, 0.5).map(lambda e: float(10.0**e))),
     }
+    graph = draw(graphs)
+    if n < 3 and graph == {"builder": "ring-plus-skip"}:
+        graph = None  # the ring with a skip ring needs three nodes; two get the default edge
     return dispatch.load_scenario(
-        table, a=draw(st.sampled_from([0.0, 0.01, 0.1, 1.0, 10.0])), graph=draw(graphs),
+        table, a=draw(st.sampled_from([0.0, 0.01, 0.1, 1.0, 10.0])), graph=graph,
         controller=controller,
     )  # fmt: skip
 
