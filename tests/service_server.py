@@ -131,11 +131,12 @@ def start(
 ) -> subprocess.Popen[bytes]:  # fmt: skip
     """Start ``dispatch serve`` (not waiting for it); its output is appended to ``log``."""
     port = settings.pop("port", None) or free_port()
-    env = settings_env(data_dir, port=port, **settings)
+    env = settings_env(data_dir, **settings)
     prefix = UNPRIVILEGED if unprivileged and os.geteuid() == 0 else []
+    address = ["--host", "127.0.0.1", "--port", str(port)]
     with log.open("ab") as out:
         return subprocess.Popen(
-            [*prefix, *SERVE, *(extra or [])], cwd=ROOT, env=env, stdout=out,
+            [*prefix, *SERVE, *address, *(extra or [])], cwd=ROOT, env=env, stdout=out,
             stderr=subprocess.STDOUT,
         )  # fmt: skip
 
