@@ -11,13 +11,12 @@ import json
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
-import uvicorn
 
 from dispatch.analysis import equilibrium
 from dispatch.errors import DispatchError
@@ -52,7 +51,9 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stop-early", action="store_true", help="stop once converged")
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(
+    *extensions: Callable[[argparse._SubParsersAction], None],
+) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dispatch",
         description="Economic dispatch as an aggregative game: exact Cournot equilibria and "
@@ -71,9 +72,8 @@ def _parser() -> argparse.ArgumentParser:
     _sim_args(p)
     p.add_argument("--out", type=Path, help="output folder (default: ./dispatch-output/NAME)")
     p.add_argument("--quiet", action="store_true", help="no progress")
-    p = sub.add_parser("serve", help="start the HTTP service")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    for add in extensions:  # commands of the layers above (``serve``: :mod:`api.cli`)
+        add(sub)
     sub.add_parser("scenarios", help="list the shipped scenarios")
     sub.add_parser("cases", help="list the shipped grid cases")
     return parser
@@ -197,12 +197,6 @@ def _cmd_run(args: argparse.Namespace) -> None:
     print(f"wrote {csv}, {out / 'summary.json'} and {len(pngs)} plots to {out}/")
 
 
-def _cmd_serve(args: argparse.Namespace) -> None:
-    # The service lives above the library (api/ imports dispatch, never the reverse):
-    # uvicorn loads its application factory by name.
-    uvicorn.run("api.main:create_app", factory=True, host=args.host, port=args.port)
-
-
 def _cmd_scenarios(args: argparse.Namespace) -> None:
     for name in shipped_scenarios():
         s = load_scenario(name)
@@ -217,23 +211,34 @@ def _cmd_cases(args: argparse.Namespace) -> None:
     print("units: in-service generators; demand: PD + GS of the buses (MW)")
 
 
-COMMANDS = {
+Command = Callable[[argparse.Namespace], None]
+
+COMMANDS: dict[str, Command] = {
     "equilibrium": _cmd_equilibrium,
     "simulate": _cmd_simulate,
     "run": _cmd_run,
-    "serve": _cmd_serve,
     "scenarios": _cmd_scenarios,
     "cases": _cmd_cases,
 }
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``dispatch`` console script; returns the exit status.
+def main(
+    argv: Sequence[str] | None = None,
+    commands: Mapping[str, tuple[Callable[[argparse._SubParsersAction], None], Command]]
+    | None = None,
+) -> int:
+    """The library's commands; returns the exit status.
+
+    The ``dispatch`` console script is :func:`api.cli.main`, which adds ``serve``
+    (the HTTP service lives above the library, which never imports it).
 
     Parameters
     ----------
     argv : sequence of str, optional
         The arguments after the program name (default: ``sys.argv[1:]``).
+    commands : mapping, optional
+        More commands by name: ``(add_parser, run)``, where ``add_parser(sub)``
+        declares the command on the subparsers and ``run(args)`` runs it.
 
     Returns
     -------
@@ -249,12 +254,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     >>> main(["equilibrium", "no-such-table.csv"])
     2
     """
-    args = _parser().parse_args(argv)
+    extra = dict(commands or {})
+    args = _parser(*(add for add, _ in extra.values())).parse_args(argv)
+    run = extra[args.command][1] if args.command in extra else COMMANDS[args.command]
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")
             warnings.showwarning = _warning_line  # type: ignore[assignment]
-            COMMANDS[args.command](args)
+            run(args)
     except DispatchError as exc:
         print(f"dispatch: error: {exc}", file=sys.stderr)
         return 2

@@ -75,7 +75,7 @@ def server(command: list[str], data_dir: Path, log: Path) -> Iterator[str]:
 
 UVICORN = [sys.executable, "-m", "uvicorn", "--factory", "api.main:create_app",
            "--host", "127.0.0.1", "--port", "{port}"]  # fmt: skip
-DISPATCH_SERVE = [sys.executable, "-c", "import sys; from dispatch.cli import main; sys.exit(main())",
+DISPATCH_SERVE = [sys.executable, "-c", "import sys; from api.cli import main; sys.exit(main())",
                   "serve", "--host", "127.0.0.1", "--port", "{port}"]  # fmt: skip
 
 
