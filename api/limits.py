@@ -15,7 +15,7 @@ from .errors import InputError, item
 from .inputs import ParsedScenario
 from .settings import Settings, env_name
 
-__all__ = ["check_equilibrium", "check_simulation"]
+__all__ = ["check_equilibrium", "check_simulation", "describe"]
 
 
 def _what(cost: Cost) -> str:

@@ -36,7 +36,7 @@ from .settings import Settings, env_name
 from .store import INTERRUPTED, RunRecord, RunStore, StoreError
 from .workers import InlinePool, PoolBusy, ProcessPool
 
-__all__ = ["Busy", "Runtime", "StartupError", "wait_future"]
+__all__ = ["Busy", "PoolBusy", "Runtime", "StartupError", "hard_deadline", "wait_future"]
 
 log = logging.getLogger("api")
 
@@ -351,5 +351,3 @@ class Runtime:
                               setting=env_name("run_timeout_s"))
         )
 
-
-__all__ += ["PoolBusy", "hard_deadline"]
