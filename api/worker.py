@@ -32,6 +32,7 @@ import signal
 import sys
 import threading
 import time
+from multiprocessing.connection import Connection
 from typing import Any
 
 from dispatch import DispatchError, equilibrium, load_scenario, simulate
