@@ -324,14 +324,14 @@ def fastest_rate(scenario: Scenario, gains: Gains | dict[str, Any] | None = None
     else:
         table = scenario.generators
         assert table is not None
-        a = float(scenario.market.a)
+        a = float(scenario.price.a)
         curvature = float(np.max(2.0 * table["xi"].to_numpy(float))) + a
         coupling = a
         row_norm = 1.0
         zd = scenario.agents().zero_dynamics_eigenvalues
         zero_dynamics = float(np.max(np.abs(zd))) if zd.size else 0.0
     chain = 1.0 + max(max(g.k, default=1.0), curvature, 1.0)
-    consensus = 2.0 * g.alpha * degree
+    consensus = 2.0 * g.consensus_gain * degree
     estimator = (1.0 + 4.0 * degree) / g.epsilon
     couplings = math.sqrt(N * n * coupling / g.epsilon) + row_norm + 1.0
     return max(chain, consensus, estimator, zero_dynamics) + couplings

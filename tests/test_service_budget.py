@@ -24,12 +24,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import make_random_table as random_table
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from random_tables import random_table
 
 import dispatch
-from dispatch import budget
+from dispatch import budget, options
 from dispatch.control import stability
 from dispatch.simulate import build_closed_loop
 
@@ -155,9 +155,8 @@ def test_the_estimate_of_a_huge_request_costs_nothing() -> None:
 
 
 def test_the_estimate_mirrors_the_solvers_thresholds() -> None:
-    # ``dispatch.simulate`` is the function; the module holds the integrators' constants.
-    module = importlib.import_module("dispatch.simulate")
-    assert budget.EXACT_MAX_STATES == module.EXACT_MAX_STATES
+    module = importlib.import_module("dispatch.integrate.exact")
+    assert budget.EXACT_MAX_STATES == options.EXACT_MAX_STATES
     assert budget.EXACT_NODES_PER_STEP == module.MAX_NODES
     assert budget.EXACT_CACHE_BYTES == module._STACK_BYTES
     assert module.THETA == 1.0  # ρ/THETA check nodes per second: the estimate's count

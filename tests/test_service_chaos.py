@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-from random_tables import random_table
+from conftest import make_random_table as random_table
 from service_server import alive, children, cmdline, serve, wait_gone, wait_status
 
 import dispatch
@@ -35,7 +35,7 @@ SHORT = {**SEED, "simulation": {"horizon_s": 5.0, "samples": 51}}
 # About ten seconds of explicit integration: 40 units (320 states) for 1200 s.
 LONG = json.loads(json.dumps(dispatch.load_scenario(
     random_table(40, 5),
-    controller={"order": 3, "k": [3.0, 3.0], "alpha": 10.0, "epsilon": 0.03},
+    controller={"order": 3, "k": [3.0, 3.0], "consensus_gain": 300.0, "epsilon": 0.03},
     horizon_s=1200.0, samples=601,
 ).to_dict()))  # fmt: skip
 DONE = ("succeeded", "failed")

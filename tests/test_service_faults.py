@@ -30,17 +30,17 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from random_tables import random_table
+from conftest import make_random_table as random_table
 from service_server import can_drop_privileges, serve, start, wait_status
 
 import dispatch
 
 SEED = json.loads(json.dumps(dispatch.load_scenario("seed").to_dict()))
 SHORT = {**SEED, "simulation": {"horizon_s": 5.0, "samples": 51}}
-# About ten seconds of explicit integration: 40 units (320 states) for 1200 s.
+# Several seconds of explicit integration: 40 units (320 states) for 1200 s, converging.
 LONG = json.loads(json.dumps(dispatch.load_scenario(
     random_table(40, 5),
-    controller={"order": 3, "k": [3.0, 3.0], "alpha": 10.0, "epsilon": 0.03},
+    controller={"order": 3, "k": [3.0, 3.0], "consensus_gain": 300.0, "epsilon": 0.03},
     horizon_s=1200.0, samples=601,
 ).to_dict()))  # fmt: skip
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (INFO|WARNING|ERROR) [\w.]+: ")

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from random_tables import random_table
+from conftest import make_random_table as random_table
 
 import dispatch
 from api.worker import run_simulation
@@ -24,7 +24,7 @@ from api.workers import ProcessPool
 # About ten seconds of explicit integration (40 units, 1200 s).
 LONG = dispatch.load_scenario(
     random_table(40, 5),
-    controller={"order": 3, "k": [3.0, 3.0], "alpha": 10.0, "epsilon": 0.03},
+    controller={"order": 3, "k": [3.0, 3.0], "consensus_gain": 300.0, "epsilon": 0.03},
     horizon_s=1200.0, samples=601,
 )  # fmt: skip
 SEED = dispatch.load_scenario("seed")
