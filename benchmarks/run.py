@@ -528,8 +528,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--repeats", type=int, default=None, help="repeats per timing (default 7, quick 3)"
     )
-    p.add_argument("--cases", default="seed,scale,equilibrium,batch",
-                   help="comma-separated subset of seed, scale, equilibrium, batch")  # fmt: skip
+    p.add_argument("--cases", default="seed,scale,equilibrium,batch,load,day,service",
+                   help="comma-separated subset of seed, scale, equilibrium, batch, load "
+                   "(load_scenario at 10^6 units), day (a day of 5-minute events), service "
+                   "(a running server under load); benchmarks/simulation.py has the "
+                   "simulation-core cases")  # fmt: skip
     p.add_argument("--out", default=str(RESULTS / "latest.csv"), help="CSV file to write")
     p.add_argument("--no-load", action="store_true",
                    help="leave out load_scenario of the 10^6-unit table (slow on this branch)")  # fmt: skip
@@ -560,6 +563,18 @@ def main(argv: list[str] | None = None) -> int:
         rows += case_equilibrium(repeats, load=not args.no_load)
     if "batch" in cases:
         rows += case_batch(min(repeats, 5), dask=not args.quick)
+    if "load" in cases:
+        from benchmarks.load import bench_load_scenario
+
+        rows += bench_load_scenario(repeats=min(repeats, 3))
+    if "day" in cases:
+        from benchmarks.events import bench_day
+
+        rows += bench_day(repeats=min(repeats, 2))
+    if "service" in cases:
+        from benchmarks.service import rows as service_rows
+
+        rows += service_rows()
     info["load_average_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     text = table_text(rows)
     print()
