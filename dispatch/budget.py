@@ -240,6 +240,11 @@ def problem_size(scenario: Scenario) -> tuple[int, int, int, int]:
     output as aggregate; the formation game of ``N`` agents in ``R^n`` has the
     ``N·n`` rows of ``(L ⊗ I_n)(y − h) = 0`` and an aggregate of ``N·n``.
 
+    Parameters
+    ----------
+    scenario : Scenario
+        A loaded scenario.
+
     Examples
     --------
     >>> import dispatch
@@ -339,6 +344,11 @@ def fastest_rate(scenario: Scenario, gains: Gains | dict[str, Any] | None = None
 
 def equilibrium_cost(scenario: Scenario) -> Cost:
     """The estimated cost of :func:`dispatch.equilibrium` on a scenario.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A loaded scenario.
 
     Examples
     --------

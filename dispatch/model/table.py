@@ -125,6 +125,13 @@ PREVIEW_LENGTH = 40
 def preview(value: object, limit: int = PREVIEW_LENGTH) -> str:
     """A value as messages show it: its ``repr``, cut to ``limit`` characters.
 
+    Parameters
+    ----------
+    value : object
+        What a message quotes (a name, a value).
+    limit : int
+        Longest text shown, in characters.
+
     Examples
     --------
     >>> preview("G1")
@@ -201,6 +208,11 @@ def strip_comment_lines(text: str) -> str:
 
     The lines stay (empty), so that a parser's line numbers still count the
     lines of the file; a ``#`` anywhere else is data.
+
+    Parameters
+    ----------
+    text : str
+        The CSV text.
 
     Examples
     --------
