@@ -123,7 +123,7 @@ def test_disturbance_enters_the_coordinates_for_long_chains(seed_table):
 def test_xi_and_linearizing_input_broadcast(seed_table):
     a = wrap(turbine_governor(seed_table.iloc[1]))
     xs = np.vstack([a.x0, 2 * a.x0, 0 * a.x0])
-    xi = a.xi(xs, 45.0)
+    xi = a.chain_coordinates(xs, 45.0)
     assert xi.shape == (3, 3)
     np.testing.assert_allclose(xi[1], a.T @ (2 * a.x0) + a.t_d * 45.0, rtol=1e-12, atol=1e-9)
     v = a.linearizing_input(xs, 45.0, np.array([0.0, 1.0, 2.0]))
@@ -155,7 +155,7 @@ def test_linearizing_feedback_is_exact(seed_table, family, q):
             dxi = np.append(xi[1:], nu)  # the chain ξ^(r) = ν
             return np.concatenate([dx, dxi])
 
-        z0 = np.concatenate([a.x0, a.xi(a.x0, d)])
+        z0 = np.concatenate([a.x0, a.chain_coordinates(a.x0, d)])
         sol = solve_ivp(rhs, (0.0, 10.0), z0, method="DOP853", rtol=1e-10, atol=1e-12)
         assert sol.success
         x, xi_chain = sol.y[:ne].T, sol.y[ne:].T
@@ -165,7 +165,7 @@ def test_linearizing_feedback_is_exact(seed_table, family, q):
         scale = np.max(np.abs(P))
         np.testing.assert_allclose(P, xi_chain[:, 0], rtol=0, atol=1e-7 * scale)
         # All the coordinates, not only P, follow the chain.
-        xi_plant = a.xi(x, d)
+        xi_plant = a.chain_coordinates(x, d)
         for k in range(r):
             s = max(1.0, np.max(np.abs(xi_chain[:, k])))
             np.testing.assert_allclose(xi_plant[:, k], xi_chain[:, k], rtol=0, atol=1e-7 * s)
@@ -334,11 +334,11 @@ def test_batch_xi_and_input_match_per_unit(seed_table):
     x = ab.x0 + rng.normal(size=ab.x0.shape)
     d = seed_table["d"].to_numpy(float)
     nu = rng.normal(size=len(seed_table))
-    xi, v = ab.xi(x, d), ab.linearizing_input(x, d, nu)
+    xi, v = ab.chain_coordinates(x, d), ab.linearizing_input(x, d, nu)
     assert xi.shape == (6, 3) and v.shape == (6,)
     for i, row in enumerate(_rows(seed_table)):
         a = wrap(turbine_governor(row))
-        np.testing.assert_allclose(xi[i], a.xi(x[i], d[i]), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(xi[i], a.chain_coordinates(x[i], d[i]), rtol=1e-12, atol=1e-12)
         assert v[i] == pytest.approx(a.linearizing_input(x[i], d[i], nu[i]), rel=1e-12)
 
 

@@ -44,7 +44,7 @@ def test_lean_right_hand_side_is_the_closed_loop_in_chain_coordinates() -> None:
     for _ in range(20):
         x = loop.initial_state() + rng.normal(0.0, 5.0, lay.size)
         parts = loop.split(x)
-        xi = loop.xi(parts["plant"])  # (N, 3)
+        xi = loop.chain_coordinates(parts["plant"])  # (N, 3)
         dx = loop.rhs(0.0, x)
         dxi = np.einsum("crk,ck->cr", loop.channels.T, loop.split(dx)["plant"])
         state = np.concatenate(
@@ -56,7 +56,7 @@ def test_lean_right_hand_side_is_the_closed_loop_in_chain_coordinates() -> None:
         np.testing.assert_allclose(lean.rhs(0.0, state), expected, rtol=1e-9, atol=1e-9)
     # and it starts where the loop starts
     x0 = loop.initial_state()
-    np.testing.assert_allclose(lean.x0[:N], loop.xi(loop.split(x0)["plant"])[:, 0], atol=1e-12)
+    np.testing.assert_allclose(lean.x0[:N], loop.chain_coordinates(loop.split(x0)["plant"])[:, 0], atol=1e-12)
     np.testing.assert_allclose(lean.x0[N:3 * N], 0.0, atol=1e-9)
 
 

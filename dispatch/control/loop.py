@@ -57,7 +57,7 @@ def agent_channels(agents: AgentBatch, demand_mw: np.ndarray, plant: str = "phys
     """
     demand = np.asarray(demand_mw, dtype=float)
     if plant == "chain":
-        return Channels.integrator_chains(agents.order, agents.xi(agents.x0, demand))
+        return Channels.integrator_chains(agents.order, agents.chain_coordinates(agents.x0, demand))
     if plant != "physical":
         raise DispatchError(f"unknown plant {plant!r}; use physical or chain", field="plant")
     return Channels.from_agents(agents, demand)

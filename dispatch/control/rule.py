@@ -439,7 +439,7 @@ class ClosedLoop:
             "w": x[..., lay.w].reshape(*lead, N, lay.n_aggregate),
         }
 
-    def xi(self, plant: np.ndarray) -> np.ndarray:
+    def chain_coordinates(self, plant: np.ndarray) -> np.ndarray:
         """Chain coordinates ``ξ`` (…, C, r) of plant states (…, C, nx).
 
         Parameters
@@ -508,7 +508,7 @@ class ClosedLoop:
         N, n = lay.n_players, game.n_strategy
         parts = self.split(x)
         plant, mu, z, eta, w = parts["plant"], parts["mu"], parts["z"], parts["eta"], parts["w"]
-        xi = self.xi(plant)
+        xi = self.chain_coordinates(plant)
         y = np.clip(xi[:, 0], self._lo, self._hi).reshape(N, n)
         grad = game.grad(y, eta)
         nu = (-(xi @ self._K) + (y - grad - game.rows.transpose_times(mu)).ravel())

@@ -211,7 +211,7 @@ class PiecewiseAffineStepper:
         if edge.size:
             loop = self.loop
             plant = x[self._plant].reshape(self._nch, -1)
-            xi = loop.xi(plant)[edge]
+            xi = loop.chain_coordinates(plant)[edge]
             dplant = loop.rhs(0.0, x)[self._plant].reshape(self._nch, -1)[edge]
             nu = np.einsum("ck,ck->c", loop.channels.T[edge, -1, :], dplant)
             derivs = np.column_stack([xi[:, 1:], nu])

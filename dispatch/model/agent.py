@@ -294,7 +294,7 @@ class Agent:
     zero_dynamics_eigenvalues: np.ndarray
     plant: Plant
 
-    def xi(self, x: np.ndarray, d: float | np.ndarray) -> np.ndarray:
+    def chain_coordinates(self, x: np.ndarray, d: float | np.ndarray) -> np.ndarray:
         """Integrator-chain coordinates ``ξ = T x + t_d d``.
 
         Parameters
@@ -314,7 +314,7 @@ class Agent:
         >>> from dispatch.model.plant import turbine_governor
         >>> a = wrap(turbine_governor(dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5,
         ...          H=4, R=0.05, P0=30, d=30)))
-        >>> a.xi(a.x0, 30.0).round(12).tolist()   # at rest: P = 30, no motion
+        >>> a.chain_coordinates(a.x0, 30.0).round(12).tolist()   # at rest: P = 30, no motion
         [30.0, 0.0, 0.0]
         """
         x = np.asarray(x, dtype=float)
@@ -511,7 +511,7 @@ class AgentBatch:
     def __len__(self) -> int:
         return int(self.A.shape[0])
 
-    def xi(self, x: np.ndarray, d: float | np.ndarray) -> np.ndarray:
+    def chain_coordinates(self, x: np.ndarray, d: float | np.ndarray) -> np.ndarray:
         """Integrator-chain coordinates of every unit.
 
         Parameters
@@ -532,7 +532,7 @@ class AgentBatch:
         >>> t = pd.DataFrame([dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
         ...                        R=0.05, P0=30, d=30)] * 2)
         >>> ab = wrap_batch(plant_matrices(t))
-        >>> ab.xi(ab.x0, [30.0, 30.0]).round(12).tolist()
+        >>> ab.chain_coordinates(ab.x0, [30.0, 30.0]).round(12).tolist()
         [[30.0, 0.0, 0.0], [30.0, 0.0, 0.0]]
         """
         x = np.asarray(x, dtype=float)
