@@ -266,9 +266,9 @@ def _gains(scenario: Scenario, gains: Gains | dict[str, Any] | None) -> tuple[Ga
     if isinstance(gains, Gains):
         return gains, False
     if isinstance(gains, dict):
-        return Gains.from_dict(gains, scenario.n_players), False
+        return Gains.from_dict(gains), False
     if scenario.controller is not None:
-        return Gains.from_dict(scenario.controller, scenario.n_players), False
+        return Gains.from_dict(scenario.controller), False
     order = 2 if scenario.kind == "formation" else int(scenario.agents().order)
     return Gains(order=order, k=(3.0,) * (order - 1)), True
 

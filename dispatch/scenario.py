@@ -446,7 +446,7 @@ def _check_sections(scenario: Scenario) -> None:
     ):
         order = scenario.agents().order
     if scenario.controller is not None:
-        gains = Gains.from_dict(scenario.controller, n_players=scenario.n_players)
+        gains = Gains.from_dict(scenario.controller)
         if order is not None and gains.order != order:
             motor = "with" if scenario.plant.load_reference_motor else "without"
             raise GainError(

@@ -86,9 +86,9 @@ def resolve_gains(
     if isinstance(gains, Gains):
         return gains, "given"
     if isinstance(gains, dict):
-        return Gains.from_dict(gains, scenario.n_players), "given"
+        return Gains.from_dict(gains), "given"
     if scenario.controller is not None:
-        return Gains.from_dict(scenario.controller, scenario.n_players), "scenario"
+        return Gains.from_dict(scenario.controller), "scenario"
     return choose_gains(scenario).gains, "automatic"
 
 

@@ -114,7 +114,7 @@ class Gains:
         return np.concatenate([[1.0], self.k])
 
     @classmethod
-    def from_dict(cls, body: Mapping[str, Any], n_players: int | None = None) -> Gains:
+    def from_dict(cls, body: Mapping[str, Any]) -> Gains:
         """Gains from a controller section; missing keys take the defaults for its order.
 
         Parameters
@@ -124,8 +124,6 @@ class Gains:
             ``order`` (default 3), ``k`` (``order − 1`` gains, or one number for
             all; default 3 each), ``consensus_gain`` (alias ``alpha``; default 1),
             ``epsilon`` (s, default 0.1), ``estimator`` (default ``"transpose"``).
-        n_players : int, optional
-            Not used: the gains are shared by every player.
 
         Returns
         -------
