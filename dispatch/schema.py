@@ -110,10 +110,16 @@ __all__ = [
     "DEFAULT_CONSENSUS_GAIN",
     "DEFAULT_EPSILON",
     "DEFAULT_ESTIMATOR",
+    "DEFAULT_GRADIENT_GAIN",
     "DEFAULT_K",
+    "DEFAULT_MULTIPLIER_STEP",
+    "DEFAULT_NORMALIZATION",
     "DEFAULT_ORDER",
+    "DEFAULT_OUTPUT",
     "ESTIMATORS",
     "GAIN_RANGE",
+    "NORMALIZATIONS",
+    "OUTPUTS",
     "ControllerSection",
     "EventSection",
     "FormationSection",
@@ -139,6 +145,18 @@ DEFAULT_K = 3.0
 DEFAULT_CONSENSUS_GAIN = 1.0
 DEFAULT_EPSILON = 0.1
 DEFAULT_ESTIMATOR: Estimator = "transpose"
+#: The rule's output form: ``"in-box"`` (ν = −Kξ + P_Ω(ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)); the
+#: physical output ends inside its box) or ``"paper"`` (ν = −Kξ + P_Ω(ξ_1) − Γ(∇J + Aᵀμ)
+#: as printed, with Γ = 1 under ``normalization="none"``).
+OUTPUTS = ("in-box", "paper")
+DEFAULT_OUTPUT = "in-box"
+#: ``"curvature"``: Γ_i = γ / c_i and κ = ρ·c_ref (c_i the unit's own cost curvature,
+#: c_ref their harmonic mean: the rule's speed does not depend on the units of power
+#: and money); ``"none"``: Γ_i = γ, κ = ρ (the paper's rule for γ = ρ = 1).
+NORMALIZATIONS = ("curvature", "none")
+DEFAULT_NORMALIZATION = "curvature"
+DEFAULT_GRADIENT_GAIN = 1.0
+DEFAULT_MULTIPLIER_STEP = 0.3
 # More integrators than any plant family has relative degree plus motor, with room.
 MAX_ORDER = 8
 # A union of this many random Hamiltonian cycles is already an excellent expander.
@@ -566,6 +584,30 @@ class ControllerSection(_Options):
         description="Aggregate estimator: `transpose` (stable on every balanced digraph, "
         "default) or `paper` (as printed).",
     )
+    output: Literal[OUTPUTS] | None = Field(  # type: ignore[valid-type]
+        None,
+        description="Output form of the rule: `in-box` (default; nu = -K xi + P(xi_1 - "
+        "Gamma (grad J(xi_1) + A^T mu)), the physical output ends inside its box) or `paper` "
+        "(nu = -K xi + P(xi_1) - Gamma (grad J + A^T mu), as printed).",
+    )
+    gradient_gain: Gain | None = Field(
+        None,
+        description="Gradient gain gamma (default 1): Gamma_i = gamma / c_i under "
+        "`curvature` normalization (c_i the unit's own cost curvature), gamma under `none`.",
+    )
+    multiplier_step: Gain | None = Field(
+        None,
+        description="Multiplier step rho (default 0.3): the multiplier update's gain on the "
+        "imbalance is rho * c_ref under `curvature` normalization (c_ref the harmonic mean of "
+        "the curvatures; the mean multiplier mode then decays at about rho per second), rho "
+        "under `none`.",
+    )
+    normalization: Literal[NORMALIZATIONS] | None = Field(  # type: ignore[valid-type]
+        None,
+        description="`curvature` (default: gains in units of each unit's cost curvature, so "
+        "that rescaling MW and $ changes nothing) or `none` (gains as given; the paper's rule "
+        "with output `paper`, gradient_gain = multiplier_step = 1).",
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -602,6 +644,16 @@ class ControllerSection(_Options):
             ),
             "epsilon": DEFAULT_EPSILON if self.epsilon is None else self.epsilon,
             "estimator": DEFAULT_ESTIMATOR if self.estimator is None else self.estimator,
+            "output": DEFAULT_OUTPUT if self.output is None else self.output,
+            "gradient_gain": (
+                DEFAULT_GRADIENT_GAIN if self.gradient_gain is None else self.gradient_gain
+            ),
+            "multiplier_step": (
+                DEFAULT_MULTIPLIER_STEP if self.multiplier_step is None else self.multiplier_step
+            ),
+            "normalization": (
+                DEFAULT_NORMALIZATION if self.normalization is None else self.normalization
+            ),
         }
 
 

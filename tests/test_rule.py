@@ -17,7 +17,8 @@ from dispatch.simulate import build_closed_loop
 
 @pytest.fixture(scope="module")
 def seed_loop() -> ClosedLoop:
-    return build_closed_loop(dispatch.load_scenario("seed"))
+    # The printed rule (eqs. 8-10, 17): tests/test_units.py covers the in-box form.
+    return build_closed_loop(dispatch.load_scenario("seed"), Gains.paper())
 
 
 @pytest.fixture(scope="module")
@@ -32,9 +33,11 @@ def seed_star(seed_loop):
 
 
 def test_default_gains_are_the_documented_defaults():
-    # data/README.md, "Gaps in the source": r = 3, k = 3, α = 1, ε = 0.1, transposed estimator.
+    # data/README.md, "Gaps in the source": r = 3, k = 3, α = 1, ε = 0.1, transposed estimator;
+    # the in-box output with gains normalised by the units' curvatures (DESIGN.md 7.2, 8.3).
     g = Gains()
     assert (g.order, g.k, g.consensus_gain, g.epsilon, g.estimator) == (3, (3.0, 3.0), 1.0, 0.1, "transpose")
+    assert (g.output, g.normalization) == ("in-box", "curvature")
     np.testing.assert_array_equal(g.K, [1.0, 3.0, 3.0])
     assert ESTIMATORS == ("transpose", "paper")
 
@@ -137,9 +140,12 @@ def test_equilibrium_state_is_a_rest_point(seed_loop, seed_star):
     np.testing.assert_allclose(parts["plant"][:, 2], omega, rtol=1e-9)
 
 
+@pytest.mark.parametrize("output", ["in-box", "paper"])
 @pytest.mark.parametrize("estimator", ESTIMATORS)
-def test_affine_pieces_reproduce_the_right_hand_side(seed_star, estimator):
-    loop = build_closed_loop(dispatch.load_scenario("seed"), Gains(estimator=estimator))
+def test_affine_pieces_reproduce_the_right_hand_side(seed_star, estimator, output):
+    loop = build_closed_loop(
+        dispatch.load_scenario("seed"), Gains(estimator=estimator, output=output)
+    )
     rng = np.random.default_rng(7)
     _, x_star = seed_star
     for _ in range(8):
@@ -161,7 +167,7 @@ def test_conserved_sums(seed_loop):
 
 
 def test_paper_and_transpose_estimators_differ_only_in_w(seed_loop):
-    paper = build_closed_loop(dispatch.load_scenario("seed"), Gains(estimator="paper"))
+    paper = build_closed_loop(dispatch.load_scenario("seed"), Gains.paper(estimator="paper"))
     act = np.zeros(6, dtype=np.int8)
     Mt, bt = seed_loop.affine_system(act)
     Mp, bp = paper.affine_system(act)

@@ -25,20 +25,22 @@ from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.options import TARGET_RATE
 from dispatch.simulate import build_closed_loop, choose_gains
 
-SEED_GAINS = {"order": 3, "k": [3.0, 3.0], "alpha": 1.0, "epsilon": 0.1}
+# The paper's gains and rule as printed (the seed scenario's gains under the printed form).
+SEED_GAINS = {"order": 3, "k": [3.0, 3.0], "alpha": 1.0, "epsilon": 0.1, "output": "paper",
+              "normalization": "none", "gradient_gain": 1.0, "multiplier_step": 1.0}  # fmt: skip
 PAPER = {**SEED_GAINS, "estimator": "paper"}
 UNDIRECTED = [{"builder": "complete"}, {"builder": "path"}]
 
 
 @pytest.fixture(scope="module")
 def seed_report():
-    return dispatch.stability_report("seed")
+    return dispatch.stability_report("seed", gains=SEED_GAINS)
 
 
 def test_seed_report(seed_report):
     rep = seed_report
     assert rep.verdict == "converges" and rep.converges
-    assert rep.gains == Gains(3, (3.0, 3.0), 1.0, 0.1, "transpose")
+    assert rep.gains == Gains.paper()
     # Σz and Σw are the two conserved sums; nothing else is neutral.
     assert rep.conserved_modes == 2 and rep.neutral_modes == 0
     assert rep.eigenvalues.size == 48 - 2
@@ -65,10 +67,13 @@ def test_paper_conditions_are_reported_but_certify_nothing(seed_report):
     assert form.verdict == "converges"
 
 
-def test_spectrum_matches_a_finite_difference_jacobian(seed_report):
+@pytest.mark.parametrize("output", ["in-box", "paper"])
+def test_spectrum_matches_a_finite_difference_jacobian(output):
     # Independent of the affine assembly: central differences of rhs at the
     # closed loop's equilibrium, away from every switching surface.
-    loop = build_closed_loop(dispatch.load_scenario("seed"))
+    gains = {**SEED_GAINS, "output": output}
+    seed_report = dispatch.stability_report("seed", gains=gains)
+    loop = build_closed_loop(dispatch.load_scenario("seed"), Gains.from_dict(gains))
     ref = equilibrium_of_game(loop.game)
     x_star = loop.equilibrium_state(ref.y, np.atleast_1d(ref.multiplier))
     n = x_star.size

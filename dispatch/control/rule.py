@@ -3,12 +3,21 @@
 Agent i drives the integrator chain ``ξ_i^(r) = ν_i`` of each strategy
 coordinate with
 
-    ν_i     = −K·ξ_i + y_i − ∇_{y_i}J_i(y_i, η_i) − A_iᵀ μ_i,   K = [1, k_1, …, k_(r−1)]
-    y_i     = P_Ωi(ξ_i1)
-    μ_i'    = −α (Lμ)_i − z_i + A_i y_i − d_i,                 μ_i(0) = 0
+    ν_i     = −K·ξ_i + P_Ωi(ξ_i1 − Γ_i(∇_{y_i}J_i(ξ_i1, η_i) + A_iᵀ μ_i)),  K = [1, k_1, …, k_(r−1)]
+    μ_i'    = −α (Lμ)_i − z_i + κ(A_i ξ_i1 − d_i),             μ_i(0) = 0
     z_i'    =  α (Lμ)_i,                                       z_i(0) = 0
-    ε η_i'  = −η_i − (Lη)_i − (Lw)_i + N φ_i(y_i)
+    ε η_i'  = −η_i − (Lη)_i − (Lw)_i + N φ_i(ξ_i1)
     ε w_i'  =  (Lᵀη)_i   (``estimator="transpose"``, default)  or  (Lη)_i  (``"paper"``)
+
+in the in-box form (``output="in-box"``, the default): at rest ``ξ_i1 =
+P_Ωi(ξ_i1 − Γ_i(∇J_i + A_iᵀμ_i))``, the variational GNE with every physical
+output inside its box. The printed form (``output="paper"``) is
+
+    ν_i     = −K·ξ_i + y_i − Γ_i(∇_{y_i}J_i(y_i, η_i) + A_iᵀ μ_i),   y_i = P_Ωi(ξ_i1)
+
+with ``y_i`` in place of ``ξ_i1`` in the multiplier and estimator updates; with
+``normalization="none"`` and γ = ρ = 1 (Γ_i = 1, κ = 1) it is the paper's rule.
+Γ_i and κ come from :mod:`dispatch.control.normalize`.
 
 The chain is not simulated on its own: each coordinate is a physical plant
 whose exact linearizing feedback (:mod:`dispatch.model.agent`) turns ``ν`` into the
@@ -19,6 +28,7 @@ pattern ``S`` of active projections, which the simulation core steps exactly.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -29,14 +39,19 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import gmres, splu
 
 from dispatch.control.graph import ESTIMATORS
+from dispatch.control.normalize import channel_curvatures, normalization_gains
 from dispatch.errors import GainError, GraphError
 from dispatch.market.game import Game
 from dispatch.schema import (
     DEFAULT_CONSENSUS_GAIN,
     DEFAULT_EPSILON,
     DEFAULT_ESTIMATOR,
+    DEFAULT_GRADIENT_GAIN,
     DEFAULT_K,
+    DEFAULT_MULTIPLIER_STEP,
+    DEFAULT_NORMALIZATION,
     DEFAULT_ORDER,
+    DEFAULT_OUTPUT,
     GAIN_RANGE,
     ControllerSection,
     validated,
@@ -76,11 +91,25 @@ class Gains:
     estimator : {"transpose", "paper"}
         ``"transpose"``: ``ε w' = Lᵀη`` (stable on every balanced digraph);
         ``"paper"``: ``ε w' = Lη`` as printed.
+    output : {"in-box", "paper"}
+        ``"in-box"``: ``ν = −Kξ + P_Ω(ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ))``, the physical
+        output ``ξ_1`` entering the gradient, the coupled rows and the aggregate
+        (at rest ``ξ_1 ∈ Ω``); ``"paper"``: ``ν = −Kξ + y − Γ(∇J(y, η) + Aᵀμ)``
+        with ``y = P_Ω(ξ_1)``, as printed (Γ = 1).
+    gradient_gain : float
+        γ in ``Γ_i = γ / c_i`` (``normalization="curvature"``) or ``Γ_i = γ``.
+    multiplier_step : float
+        ρ in the multiplier update's gain ``κ = ρ·c_ref`` (``"curvature"``) or ``κ = ρ``.
+    normalization : {"curvature", "none"}
+        How Γ and κ follow the agents' cost curvatures (:mod:`dispatch.control.normalize`).
 
     Examples
     --------
-    >>> Gains.from_dict({"order": 3, "k": [3, 3], "alpha": 1, "epsilon": 0.1})
-    Gains(order=3, k=(3.0, 3.0), consensus_gain=1.0, epsilon=0.1, estimator='transpose')
+    >>> g = Gains.from_dict({"order": 3, "k": [3, 3], "alpha": 1, "epsilon": 0.1})
+    >>> g.k, g.consensus_gain, g.output, g.normalization
+    ((3.0, 3.0), 1.0, 'in-box', 'curvature')
+    >>> Gains.from_dict(g.to_dict()) == g
+    True
     >>> Gains(k=(3.0, 0.0))
     Traceback (most recent call last):
     ...
@@ -92,6 +121,10 @@ class Gains:
     consensus_gain: float = DEFAULT_CONSENSUS_GAIN
     epsilon: float = DEFAULT_EPSILON
     estimator: str = DEFAULT_ESTIMATOR
+    output: str = DEFAULT_OUTPUT
+    gradient_gain: float = DEFAULT_GRADIENT_GAIN
+    multiplier_step: float = DEFAULT_MULTIPLIER_STEP
+    normalization: str = DEFAULT_NORMALIZATION
 
     def __post_init__(self) -> None:
         k = self.k
@@ -103,6 +136,10 @@ class Gains:
             "consensus_gain": self.consensus_gain,
             "epsilon": self.epsilon,
             "estimator": self.estimator,
+            "output": self.output,
+            "gradient_gain": self.gradient_gain,
+            "multiplier_step": self.multiplier_step,
+            "normalization": self.normalization,
         }
         section = validated(ControllerSection, values, at=("controller",))
         for name, value in section.resolved().items():
@@ -123,7 +160,9 @@ class Gains:
             The scenario's ``controller`` section (:class:`dispatch.schema.ControllerSection`):
             ``order`` (default 3), ``k`` (``order − 1`` gains, or one number for
             all; default 3 each), ``consensus_gain`` (alias ``alpha``; default 1),
-            ``epsilon`` (s, default 0.1), ``estimator`` (default ``"transpose"``).
+            ``epsilon`` (s, default 0.1), ``estimator`` (default ``"transpose"``),
+            ``output`` (default ``"in-box"``), ``gradient_gain`` and
+            ``multiplier_step`` (default 1 and 0.3), ``normalization`` (default ``"curvature"``).
 
         Returns
         -------
@@ -144,7 +183,52 @@ class Gains:
             "consensus_gain": self.consensus_gain,
             "epsilon": self.epsilon,
             "estimator": self.estimator,
+            "output": self.output,
+            "gradient_gain": self.gradient_gain,
+            "multiplier_step": self.multiplier_step,
+            "normalization": self.normalization,
         }
+
+    @classmethod
+    def paper(cls, **changes: Any) -> Gains:
+        """The rule exactly as printed: output ``"paper"``, no normalisation, γ = ρ = 1.
+
+        Parameters
+        ----------
+        **changes
+            Other fields (``k``, ``consensus_gain``, …).
+
+        Returns
+        -------
+        Gains
+
+        Examples
+        --------
+        >>> Gains.paper(consensus_gain=2.0).output
+        'paper'
+        """
+        base = {"output": "paper", "normalization": "none", "gradient_gain": 1.0,
+                "multiplier_step": 1.0}  # fmt: skip
+        return cls(**{**base, **changes})
+
+    def with_changes(self, **changes: Any) -> Gains:
+        """A copy with some fields changed (checked like any other gains).
+
+        Parameters
+        ----------
+        **changes
+            Fields and their new values.
+
+        Returns
+        -------
+        Gains
+
+        Examples
+        --------
+        >>> Gains().with_changes(estimator="paper").estimator
+        'paper'
+        """
+        return dataclasses.replace(self, **changes)
 
 
 @dataclass(frozen=True)
@@ -315,15 +399,19 @@ class StateLayout:
 
 @dataclass(frozen=True, eq=False)
 class AffineSplit:
-    """``dx/dt = A0 x + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel.
+    """``dx/dt = A0 x + G·clip(C1 x + c1, lo, hi) + c0``, one projection per channel.
 
     Attributes
     ----------
     A0, G, C1 : scipy.sparse.csr_array
-        The loop with every output at zero, where each output enters and ``ξ_1`` of
-        each channel: shapes (size, size), (size, C) and (C, size).
+        The loop with every projection at zero, where each projection enters and
+        the linear part of each channel's argument: shapes (size, size), (size, C)
+        and (C, size).
     c0, lo, hi : numpy.ndarray
         The constant part, shape (size,), and each channel's interval, shape (C,).
+    c1 : numpy.ndarray
+        The constant part of each channel's argument, shape (C,) (0 for the
+        printed form, whose argument is ``ξ_1``).
     """
 
     A0: sp.csr_array  # (size, size)
@@ -332,6 +420,21 @@ class AffineSplit:
     c0: np.ndarray  # (size,)
     lo: np.ndarray  # (C,)
     hi: np.ndarray  # (C,)
+    c1: np.ndarray  # (C,)
+
+    def argument(self, x: np.ndarray) -> np.ndarray:
+        """Each projection's argument ``C1 x + c1`` (C,).
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (size,)
+            The closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (C,)
+        """
+        return self.C1 @ x + self.c1
 
     def rhs(self, x: np.ndarray) -> np.ndarray:
         """``dx/dt`` at the state ``x`` (three sparse products).
@@ -345,7 +448,7 @@ class AffineSplit:
         -------
         numpy.ndarray, shape (size,)
         """
-        return self.A0 @ x + self.G @ np.clip(self.C1 @ x, self.lo, self.hi) + self.c0
+        return self.A0 @ x + self.G @ np.clip(self.C1 @ x + self.c1, self.lo, self.hi) + self.c0
 
 
 class ClosedLoop:
@@ -397,6 +500,14 @@ class ClosedLoop:
         self._K = gains.K
         self._lo = game.box.lower.ravel()
         self._hi = game.box.upper.ravel()
+        self.inbox = gains.output == "in-box"
+        gamma, kappa = normalization_gains(
+            channel_curvatures(game), gains.gradient_gain, gains.multiplier_step,
+            gains.normalization,
+        )  # fmt: skip
+        #: Per-channel gradient gains Γ and the multiplier update's gain κ on the imbalance.
+        self.gradient_gains = gamma
+        self.multiplier_gain = float(kappa)
 
     # -- state helpers ----------------------------------------------------------------
     def initial_state(self) -> np.ndarray:
@@ -471,8 +582,32 @@ class ClosedLoop:
         y = np.clip(xi1, self._lo, self._hi)
         return y.reshape(*x.shape[:-1], self.game.n_players, self.game.n_strategy)
 
+    def projection_argument(self, x: np.ndarray) -> np.ndarray:
+        """What each channel's projection acts on, shape (C,).
+
+        ``ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)`` in the in-box form, ``ξ_1`` in the printed one.
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (size,)
+            One closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (C,)
+        """
+        game, lay = self.game, self.layout
+        parts = self.split(x)
+        xi1 = np.einsum("ck,ck->c", self.channels.C, parts["plant"])
+        xi1 = xi1 + self.channels.t_d[:, 0] * self.channels.dist
+        if not self.inbox:
+            return xi1
+        q = xi1.reshape(lay.n_players, game.n_strategy)
+        grad = game.grad(q, parts["eta"]) + game.rows.transpose_times(parts["mu"])
+        return xi1 - self.gradient_gains * grad.ravel()
+
     def active_set(self, x: np.ndarray) -> np.ndarray:
-        """−1 / 0 / +1 per channel: ``ξ_1`` below, inside or above its interval.
+        """−1 / 0 / +1 per channel: the projection's argument below, inside or above its box.
 
         Parameters
         ----------
@@ -483,9 +618,8 @@ class ClosedLoop:
         -------
         numpy.ndarray of int8, shape (C,)
         """
-        plant = x[self.layout.plant].reshape(self.layout.n_channels, -1)
-        xi1 = np.einsum("ck,ck->c", self.channels.C, plant)
-        return np.where(xi1 < self._lo, -1, np.where(xi1 > self._hi, 1, 0)).astype(np.int8)
+        arg = self.projection_argument(x)
+        return np.where(arg < self._lo, -1, np.where(arg > self._hi, 1, 0)).astype(np.int8)
 
     # -- right-hand side --------------------------------------------------------------
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
@@ -507,14 +641,20 @@ class ClosedLoop:
         parts = self.split(x)
         plant, mu, z, eta, w = parts["plant"], parts["mu"], parts["z"], parts["eta"], parts["w"]
         xi = self.chain_coordinates(plant)
-        y = np.clip(xi[:, 0], self._lo, self._hi).reshape(N, n)
-        grad = game.grad(y, eta)
-        nu = (-(xi @ self._K) + (y - grad - game.rows.transpose_times(mu)).ravel())
+        gamma = self.gradient_gains
+        if self.inbox:
+            y = xi[:, 0].reshape(N, n)  # the physical output drives the rule
+            grad = (game.grad(y, eta) + game.rows.transpose_times(mu)).ravel()
+            nu = -(xi @ self._K) + np.clip(xi[:, 0] - gamma * grad, self._lo, self._hi)
+        else:
+            y = np.clip(xi[:, 0], self._lo, self._hi).reshape(N, n)
+            grad = (game.grad(y, eta) + game.rows.transpose_times(mu)).ravel()
+            nu = -(xi @ self._K) + y.ravel() - gamma * grad
         v = (nu - np.einsum("ck,ck->c", ch.f_x, plant) - ch.f_d * ch.dist) / ch.g
         dplant = np.einsum("cjk,ck->cj", ch.A, plant) + ch.B * v[:, None] + ch.E * ch.dist[:, None]
         Lmu = self.L @ mu
         Ay = np.einsum("iln,in->il", game.rows.A, y)
-        dmu = -g.consensus_gain * Lmu - z + Ay - game.rows.d
+        dmu = -g.consensus_gain * Lmu - z + self.multiplier_gain * (Ay - game.rows.d)
         dz = g.consensus_gain * Lmu
         deta = (-eta - self.L @ eta - self.L @ w + N * game.phi(y)) / g.epsilon
         coupling = self.LT if g.estimator == "transpose" else self.L
@@ -530,20 +670,24 @@ class ClosedLoop:
     # -- affine assembly --------------------------------------------------------------
     @cached_property
     def affine_split(self) -> AffineSplit:
-        """The closed loop as ``dx/dt = A0 x + G·P_Ω(C1 x) + c0`` (affine games only).
+        """The closed loop as ``dx/dt = A0 x + G·clip(C1 x + c1, lo, hi) + c0`` (affine games only).
 
-        Only the projection depends on the active set, so every ``(M_S, b_S)``
-        follows from these constant parts by :meth:`affine_system`, and the
-        right-hand side costs three sparse products (the fast path of the
-        simulation core). Assembled entry by entry (one COO list per matrix),
-        which for small systems is far cheaper than block-matrix algebra.
+        Printed form: ``C1 x + c1 = ξ_1`` and the clipped outputs enter the
+        plants, the multipliers and the estimator. In-box form: the argument is
+        ``ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)`` and its projection enters the plants only;
+        ``ξ_1`` enters the rest linearly (in ``A0``). Only the projection
+        depends on the active set, so every ``(M_S, b_S)`` follows from these
+        constant parts by :meth:`affine_system`, and the right-hand side costs
+        three sparse products (the fast path of the simulation core). Assembled
+        entry by entry (one COO list per matrix), which for small systems is far
+        cheaper than block-matrix algebra.
         """
         game, ch, lay, g = self.game, self.channels, self.layout, self.gains
         if not game.affine:
             raise GainError("the game is not affine", field="game")
         N, n, l, m = lay.n_players, game.n_strategy, lay.n_rows, lay.n_aggregate
         C, nx, size = lay.n_channels, lay.n_states, lay.size
-        eps = g.epsilon
+        eps, kappa, gamma = g.epsilon, self.multiplier_gain, self.gradient_gains
         y0, e0 = np.zeros((N, n)), np.zeros((N, m))
         Gy = game.grad_y(y0, e0)  # (N, n, n)
         Ge = game.grad_eta(y0, e0)  # (N, n, m)
@@ -552,28 +696,48 @@ class ClosedLoop:
         phi0 = game.phi(y0).ravel()  # (N·m)
         Arow = game.rows.A  # (N, l, n)
         bg = ch.B / ch.g[:, None]  # (C, nx): where the plant input enters, over g
-        p0, mu0, z0, eta0, w0 = 0, lay.mu.start, lay.z.start, lay.eta.start, lay.w.start
+        mu0, eta0, w0, z0 = lay.mu.start, lay.eta.start, lay.w.start, lay.z.start
         ci = np.arange(C)
         player, coord = ci // n, ci % n
         px = np.arange(nx)
         # plant row (c, p) of channel c; player i = c // n, coordinate j = c % n
         prow = (ci[:, None] * nx + px[None, :])  # (C, nx)
+        k_l, q_m, jn, ip = np.arange(l), np.arange(m), np.arange(n), np.arange(N)
+        cols_i = player[:, None] * n + jn[None, :]  # channels of the same player
+        mu_cols = mu0 + player[:, None] * l + k_l[None, :]  # (C, l): the player's μ
+        eta_cols = eta0 + player[:, None] * m + q_m[None, :]  # (C, m): the player's η
         parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
         def put(r: np.ndarray, c: np.ndarray, v: np.ndarray) -> None:
             r, c, v = np.broadcast_arrays(r, c, v)
             parts.append((r.ravel(), c.ravel(), v.ravel()))
 
+        def assemble(shape: tuple[int, int]) -> sp.csr_array:
+            rows, cols, vals = (np.concatenate(a) for a in zip(*parts, strict=True))
+            parts.clear()
+            M = sp.csr_array(sp.coo_array((vals, (rows, cols)), shape=shape))
+            M.sum_duplicates()
+            return M
+
+        # ξ_1 of each channel: Sel x + xi1_const
+        sel = sp.csr_array((ch.C.ravel(), (np.repeat(ci, nx), prow.ravel())), shape=(C, size))
+        xi1_const = ch.t_d[:, 0] * ch.dist
+        # Where the output q (ξ_1 in-box, y printed) enters the multipliers and the estimator.
+        put((mu0 + ip[:, None, None] * l + k_l[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
+            kappa * Arow)
+        put((eta0 + ip[:, None, None] * m + q_m[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
+            (N / eps) * Phi)
+        rule_q = assemble((size, C))
+        # Γ(∇J + Aᵀμ) per channel: its ξ_1/y part (C × C) and its μ, η part (C × size)
+        put(ci[:, None], cols_i, gamma[:, None] * Gy[player, coord, :])
+        grad_q = assemble((C, C))
+        put(ci[:, None], mu_cols, gamma[:, None] * Arow[player, :, coord])
+        put(ci[:, None], eta_cols, gamma[:, None] * Ge[player, coord, :])
+        grad_x = assemble((C, size))
         # plants under the feedback: A_c − (B_c/g_c)(K·T_c + f_x,c), block diagonal
         KT = np.einsum("r,crk->ck", self._K, ch.T)
         blocks = ch.A - np.einsum("cp,ck->cpk", bg, KT + ch.f_x)
         put(prow[:, :, None], prow[:, None, :], blocks)
-        # −(B_c/g_c)·(A_iᵀ μ_i)_j and −(B_c/g_c)·(Ge_i η_i)_j
-        k_l, q_m = np.arange(l), np.arange(m)
-        put(prow[:, :, None], (mu0 + player[:, None] * l + k_l[None, :])[:, None, :],
-            -bg[:, :, None] * Arow[player, :, coord][:, None, :])
-        put(prow[:, :, None], (eta0 + player[:, None] * m + q_m[None, :])[:, None, :],
-            -bg[:, :, None] * Ge[player, coord, :][:, None, :])
         # the rule: Laplacian blocks (L ⊗ I)
         Lc = self.L.tocoo()
         coupling = (self.LT if g.estimator == "transpose" else self.L).tocoo()
@@ -590,39 +754,41 @@ class ClosedLoop:
         kron(eta0, eta0, Lc, m, -1.0 / eps)
         kron(eta0, w0, Lc, m, -1.0 / eps)
         kron(w0, eta0, coupling, m, 1.0 / eps)
-        rows, cols, vals = (np.concatenate(a) for a in zip(*parts, strict=True))
-        A0 = sp.csr_array(sp.coo_array((vals, (rows, cols)), shape=(size, size)))
-        A0.sum_duplicates()
-        # G: where y enters, per channel column c' = (i, j')
-        parts.clear()
-        jn = np.arange(n)
-        cols_i = player[:, None] * n + jn[None, :]  # channels of the same player
-        ImG = (coord[:, None] == jn[None, :]).astype(float) - Gy[player, coord, :]  # (C, n)
-        put(prow[:, :, None], cols_i[:, None, :], bg[:, :, None] * ImG[:, None, :])
-        ip = np.arange(N)
-        put((mu0 + ip[:, None, None] * l + k_l[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]), Arow)
-        put((eta0 + ip[:, None, None] * m + q_m[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
-            (N / eps) * Phi)
-        rows, cols, vals = (np.concatenate(a) for a in zip(*parts, strict=True))
-        G = sp.csr_array(sp.coo_array((vals, (rows, cols)), shape=(size, C)))
-        G.sum_duplicates()
-        C1 = sp.csr_array(
-            (ch.C.ravel(), (np.repeat(ci, nx), prow.ravel())), shape=(C, size)
-        )
+        A0 = assemble((size, size))
+        # the plant input per unit of ν: column c of B_S (C columns)
+        put(prow, ci[:, None], bg)
+        to_plant = assemble((size, C))
         const_nu = -np.einsum("r,cr->c", self._K, ch.t_d) * ch.dist
         c0 = np.zeros(size)
-        c0[p0 : lay.plant.stop] = (
-            bg * (const_nu - g0)[:, None] + ch.E * ch.dist[:, None] - bg * (ch.f_d * ch.dist)[:, None]
+        c0[lay.plant] = (
+            bg * const_nu[:, None] + ch.E * ch.dist[:, None] - bg * (ch.f_d * ch.dist)[:, None]
         ).ravel()
-        c0[lay.mu] = -game.rows.d.ravel()
+        c0[lay.mu] = -kappa * game.rows.d.ravel()
         c0[lay.eta] = (N / eps) * phi0
-        return AffineSplit(A0, G, C1, c0, self._lo, self._hi)
+        if self.inbox:
+            # ν = −Kξ + clip(ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)); ξ_1 enters μ and η linearly.
+            A0 = sp.csr_array(A0 + rule_q @ sel)
+            A0.sum_duplicates()
+            C1 = sp.csr_array(sel - grad_q @ sel - grad_x)
+            c1 = xi1_const - grad_q @ xi1_const - gamma * g0
+            c0 += rule_q @ xi1_const
+            G = to_plant
+        else:
+            # ν = −Kξ + y − Γ(∇J(y, η) + Aᵀμ), y = clip(ξ_1): y enters the plants, μ and η.
+            A0 = sp.csr_array(A0 - to_plant @ grad_x)
+            G = sp.csr_array(to_plant @ (sp.eye_array(C) - grad_q) + rule_q)
+            C1 = sel
+            c1 = xi1_const
+            c0 -= to_plant @ (gamma * g0)
+        G.sum_duplicates()
+        C1.sum_duplicates()
+        return AffineSplit(A0, G, C1, c0, self._lo, self._hi, np.asarray(c1, dtype=float))
 
     def affine_system(self, active: np.ndarray) -> tuple[sp.csr_array, np.ndarray]:
         """``(M_S, b_S)`` with ``dx/dt = M_S x + b_S`` while the active set is ``S``.
 
         ``active`` (per channel, −1/0/+1) fixes which projections clip: a free
-        channel passes ``y = ξ_1``, a clipped one holds ``y`` at its bound.
+        channel passes its argument ``C1 x + c1``, a clipped one holds it at its bound.
 
         Parameters
         ----------
@@ -644,15 +810,16 @@ class ClosedLoop:
         free = (active == 0).astype(float)
         bound = np.where(active < 0, self._lo, np.where(active > 0, self._hi, 0.0))
         M = split.A0 + split.G @ sp.diags_array(free) @ split.C1
-        return sp.csr_array(M), split.c0 + split.G @ bound
+        return sp.csr_array(M), split.c0 + split.G @ (bound + free * split.c1)
 
     def equilibrium_state(self, y_star: np.ndarray, mu_star: np.ndarray) -> np.ndarray:
         """The closed loop's equilibrium for a reference ``(y*, μ*)`` (Lemma 3).
 
         ``μ_i = μ*``, ``η_i = σ(y*)``; ``z`` and ``w`` solve the consensus
         balances with ``Σz = 0`` and ``Σw = 0`` (their conserved sums start at
-        zero); each plant rests where ``ξ = (ξ_1*, 0, …, 0)``, with
-        ``ξ_1* = y* − ∇J(y*, σ*) − A_iᵀμ*``, outside the box where a limit binds.
+        zero); each plant rests where ``ξ = (ξ_1*, 0, …, 0)``: ``ξ_1* = y*`` in the
+        in-box form; ``ξ_1* = y* − Γ(∇J(y*, σ*) + A_iᵀμ*)`` in the printed one,
+        outside the box where a limit binds.
 
         Parameters
         ----------
@@ -681,9 +848,13 @@ class ClosedLoop:
         mu = np.broadcast_to(np.atleast_1d(np.asarray(mu_star, dtype=float)), (N, l))
         sigma = game.sigma(y)
         eta = np.broadcast_to(sigma, (N, m))
-        xi1 = (y - game.grad(y, eta) - game.rows.transpose_times(mu)).ravel()
-        # z_i = A_i y_i − d_i (μ in consensus); w from −η − Lw + Nφ = 0 with Σw = 0.
-        z = np.einsum("iln,in->il", game.rows.A, y) - game.rows.d
+        if self.inbox:
+            xi1 = y.ravel().copy()
+        else:
+            grad = game.grad(y, eta) + game.rows.transpose_times(mu)
+            xi1 = y.ravel() - self.gradient_gains * grad.ravel()
+        # z_i = κ(A_i y_i − d_i) (μ in consensus); w from −η − Lw + Nφ = 0 with Σw = 0.
+        z = self.multiplier_gain * (np.einsum("iln,in->il", game.rows.A, y) - game.rows.d)
         rhs_w = N * game.phi(y) - eta
         w = _solve_laplacian(self.L, rhs_w)
         w = w - w.mean(axis=0)

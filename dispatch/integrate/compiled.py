@@ -27,8 +27,8 @@ _JIT = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
 
 @numba.njit(**_JIT)
 def chain_rhs(
-    X, out, lo, hi, K, gy1, g0, ge, row, row_d, phi, phi0, alpha, inv_eps, hz, cz, Fz, fz_mask,
-    L_ptr, L_idx, L_val, Lc_ptr, Lc_idx, Lc_val, r, nx, nz, N,
+    X, out, lo, hi, K, gy1, g0, ge, row_nu, row, row_d, phi, phi0, alpha, inv_eps, hz, cz, Fz,
+    fz_mask, L_ptr, L_idx, L_val, Lc_ptr, Lc_idx, Lc_val, r, nx, nz, N, inbox,
 ):  # fmt: skip
     """``dX/dt`` of the chain system, ``X`` and ``out`` of shape (nx + 4, B·N).
 
@@ -36,7 +36,9 @@ def chain_rhs(
     and the coefficients (B·N,), ``hz`` and ``cz`` (nz, B·N), ``Fz``
     (nz, nx, B·N) with ``fz_mask`` (nz, nx) marking the non-vanishing terms;
     the Laplacian ``L`` and the estimator's coupling ``Lc`` (N × N) as CSR
-    arrays, applied to each variant's block of N units.
+    arrays, applied to each variant's block of N units. ``inbox``: the in-box
+    output form (the projection acts on ``gy1·ξ_1 − …`` and ``ξ_1`` drives the
+    multipliers and the estimator), else the printed one.
     """
     M = X.shape[1]
     imu = nx
@@ -63,9 +65,14 @@ def chain_rhs(
             lc[base + i] = s_c
     # the rest, unit by unit without branches (vectorisable)
     for i in range(M):
-        y = min(max(X[0, i], lo[i]), hi[i])
         eta = X[ieta, i]
-        nu = gy1[i] * y - g0[i] - ge[i] * eta - row[i] * X[imu, i]
+        if inbox:
+            y = X[0, i]
+            nu = gy1[i] * y - g0[i] - ge[i] * eta - row_nu[i] * X[imu, i]
+            nu = min(max(nu, lo[i]), hi[i])
+        else:
+            y = min(max(X[0, i], lo[i]), hi[i])
+            nu = gy1[i] * y - g0[i] - ge[i] * eta - row_nu[i] * X[imu, i]
         for k in range(r):
             nu -= X[k, i] * K[k]
         out[r - 1, i] = nu
@@ -161,11 +168,11 @@ def chain_evaluator(chain: object) -> object | None:
         Lc = csr(chain._Lc)  # type: ignore[attr-defined]
         args = (
             wide(chain.lo), wide(chain.hi), np.asarray(chain.K, dtype=float),  # type: ignore[attr-defined]
-            wide(chain.gy1), wide(chain.g0), wide(chain.ge),  # type: ignore[attr-defined]
+            wide(chain.gy1), wide(chain.g0), wide(chain.ge), wide(chain.row_nu),  # type: ignore[attr-defined]
             wide(chain.row), wide(chain.row_d), wide(chain.phi), wide(chain.phi0),  # type: ignore[attr-defined]
             float(chain.consensus_gain), float(chain.inv_eps),  # type: ignore[attr-defined]
             wide(chain.hz_t, 1), wide(chain.cz, 1), wide(chain.Fz_t, 2), mask, *L, *Lc,  # type: ignore[attr-defined]
-            int(chain.r), int(nx), int(nz), int(N),  # type: ignore[attr-defined]
+            int(chain.r), int(nx), int(nz), int(N), bool(chain.inbox),  # type: ignore[attr-defined]
         )  # fmt: skip
     except (AttributeError, TypeError, ValueError):
         return None

@@ -48,9 +48,13 @@ def _loop_key(split: Any, max_step_s: float) -> bytes:
 
 
 def _terms_key(split: Any) -> bytes:
-    """A digest of the affine term and the boxes: with the active set, it fixes ``b_S``."""
+    """A digest of the affine terms and the boxes: with the active set, they fix ``b_S``.
+
+    The projections' arguments ``C1 x + c1`` carry a constant too (the in-box
+    form's ``−Γ·∇J(0)``): it moves the switches and enters ``b_S`` of free channels.
+    """
     h = hashlib.blake2b(digest_size=16)
-    for v in (split.c0, split.lo, split.hi):
+    for v in (split.c0, split.c1, split.lo, split.hi):
         h.update(np.ascontiguousarray(v, dtype=float).tobytes())
     return h.digest()
 
@@ -95,12 +99,12 @@ class _Regime:
     key: bytes  # active set and affine term
     act: np.ndarray
     aug: np.ndarray  # [[M_S, b_S], [0, 0]]
-    rows: np.ndarray  # (3C, n+1): ξ_1, dξ_1/dt and d⁴ξ_1/dt⁴ of the augmented state
-    r0_balanced: np.ndarray  # ξ_1 rows acting on balanced coordinates
+    rows: np.ndarray  # (3C, n+1): s, ds/dt and d⁴s/dt⁴ of the augmented state (s = C1 x + c1)
+    r0_balanced: np.ndarray  # s rows acting on balanced coordinates
     balanced: np.ndarray  # D⁻¹·aug·D
     scale: np.ndarray  # D
     rho: float  # an upper bound of the spectral radius of M_S
-    sign: np.ndarray  # (2, C): the watched functions are sign·(ξ_1 − bound) ≥ 0
+    sign: np.ndarray  # (2, C): the watched functions are sign·(s − bound) ≥ 0
     bound: np.ndarray  # (2, C)
     tol: np.ndarray  # (2, C)
     act_key: bytes = b""  # the active set alone
@@ -160,7 +164,6 @@ class PiecewiseAffineStepper:
         self._C1 = split.C1.toarray()
         self._n = self._A0.shape[0]
         lay = loop.layout
-        self._C = loop.channels.C
         self._plant = lay.plant
         self._nch = lay.n_channels
         # Active sets and propagators are shared by every stepper of the same closed
@@ -191,30 +194,35 @@ class PiecewiseAffineStepper:
         self._used: set[tuple[bytes, float, int]] = set()  # propagators it used
 
     # -- active sets ------------------------------------------------------------------
-    def xi1(self, x: np.ndarray) -> np.ndarray:
-        return np.einsum("ck,ck->c", self._C, x[self._plant].reshape(self._nch, -1))
+    def argument(self, x: np.ndarray) -> np.ndarray:
+        """Each projection's argument ``s = C1 x + c1`` (ξ_1 for the printed rule)."""
+        return self._C1 @ x + self._c1
 
     def active(self, x: np.ndarray) -> np.ndarray:
         """The active set the flow enters from ``x``.
 
         Strictly outside the box a channel is clipped. Exactly on a bound (as at
         a switch, or when a unit starts at its limit) the side is the one the
-        flow moves to: the sign of the first non-zero derivative ``ξ_2 … ξ_r``,
-        then ``ν = ξ_r'``, which the clipped output fixes at that instant.
+        flow moves to: the sign of the first non-zero time derivative of the
+        argument ``s`` (for the printed rule ``ξ_2 … ξ_r``, then ``ν``). While
+        the lower derivatives of an edge channel vanish its projection does not
+        move, so the derivatives follow from the flow with that channel held.
         """
-        xi1 = self.xi1(x)
-        act = np.where(xi1 < self._lo, -1, np.where(xi1 > self._hi, 1, 0)).astype(np.int8)
-        scale = 1e-13 * np.maximum(1.0, np.abs(xi1))
-        on_lo = np.abs(xi1 - self._lo) <= scale
-        on_hi = np.abs(xi1 - self._hi) <= scale
+        arg = self.argument(x)
+        act = np.where(arg < self._lo, -1, np.where(arg > self._hi, 1, 0)).astype(np.int8)
+        scale = 1e-13 * np.maximum(1.0, np.abs(arg))
+        on_lo = np.abs(arg - self._lo) <= scale
+        on_hi = np.abs(arg - self._hi) <= scale
         edge = np.flatnonzero(on_lo | on_hi)
         if edge.size:
-            loop = self.loop
-            plant = x[self._plant].reshape(self._nch, -1)
-            xi = loop.chain_coordinates(plant)[edge]
-            dplant = loop.rhs(0.0, x)[self._plant].reshape(self._nch, -1)[edge]
-            nu = np.einsum("ck,ck->c", loop.channels.T[edge, -1, :], dplant)
-            derivs = np.column_stack([xi[:, 1:], nu])
+            free = (act == 0).astype(float)
+            free[edge] = 0.0
+            v = self.loop.affine_split.rhs(x)
+            derivs = np.empty((edge.size, self.loop.channels.order + 1))
+            for k in range(derivs.shape[1]):
+                ds = self._C1 @ v
+                derivs[:, k] = ds[edge]
+                v = self._A0 @ v + self._G @ (free * ds)
             tiny = 1e-12 * np.maximum(1.0, np.abs(derivs))
             first = np.argmax(np.abs(derivs) > tiny, axis=1)
             direction = np.sign(derivs[np.arange(edge.size), first])
@@ -236,8 +244,10 @@ class PiecewiseAffineStepper:
         aug = np.zeros((n + 1, n + 1))
         aug[:n, :n] = self._A0 + (self._G * free) @ self._C1
         aug[:n, n] = self._c0 + self._G @ bound
+        aug[:n, n] += self._G @ (free * self._c1)
         r0 = np.zeros((C, n + 1))
         r0[:, :n] = self._C1
+        r0[:, n] = self._c1
         r1 = r0 @ aug
         r4 = r1 @ aug @ aug @ aug
         balanced, (scale, _) = scipy.linalg.matrix_balance(aug, permute=False, separate=True)
@@ -325,6 +335,7 @@ class PiecewiseAffineStepper:
         split = loop.affine_split
         self.loop = loop
         self._c0 = split.c0
+        self._c1 = split.c1
         self._lo = split.lo
         self._hi = split.hi
         self._bkey = _terms_key(split)
@@ -372,7 +383,7 @@ class PiecewiseAffineStepper:
                 if pkey not in self._stacks:
                     self._stack_size[0] += par.P.nbytes + par.E.nbytes
                 self._stacks[pkey] = par
-        n = self._n
+        n, C = self._n, self._nch
         b = reg.aug[:n, n]
         P = np.empty((par.P.shape[0] + 1, n + 1))
         P[:n, :n] = par.P[:n, :n]
@@ -380,7 +391,10 @@ class PiecewiseAffineStepper:
         P[n, :n] = 0.0
         P[n, n] = 1.0
         P[n + 1 :, :n] = par.P[n:, :n]
-        P[n + 1 :, n] = par.P[n:, n:] @ b
+        # the check rows of [x; b] leave out the arguments' constant c1: add it at every node
+        col = par.P[n:, n:] @ b
+        col.reshape(m, 3, C)[:, 0, :] += self._c1
+        P[n + 1 :, n] = col
         E = np.zeros((n + 1, n + 1))
         E[:n, :n] = par.E[:n, :n]
         E[:n, n] = par.E[:n, n:] @ b

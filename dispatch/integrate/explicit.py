@@ -11,6 +11,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from dispatch import options
+from dispatch.control.normalize import normalization_gains
 from dispatch.control.rule import ClosedLoop
 from dispatch.errors import DispatchError
 from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
@@ -31,7 +32,19 @@ class ChainSystem:
     share the plants' dynamics, the limits, the graph and the gains (demand and
     cost coefficients may differ) are integrated as one system.
 
-    Coefficient arrays have shape (N,) or (B, N).
+    Both output forms: with ``q`` the output that drives the rule (``ξ_1`` in
+    the in-box form, ``y = clip(ξ_1)`` in the printed one) and
+    ``h = Γ(g0 + ge·η + row·μ)``,
+
+        ν = −K·ξ + clip(gy1·ξ_1 − h)      (in-box)
+        ν = −K·ξ + gy1·y − h              (printed)
+        μ' = κ(row·q − row_d) − z − αLμ,   ε η' = phi·q + phi0 − η − L(η + w)
+
+    with ``gy1 = 1 − Γ·gy``; Γ and κ follow each variant's own curvatures
+    ``gy`` (:func:`dispatch.control.normalize.normalization_gains`).
+
+    Coefficient arrays have shape (N,) or (B, N); given ones (``g0``, ``gy``,
+    ``ge``, ``row``, ``row_d``, ``phi``, ``phi0``) are the game's, before Γ and κ.
     """
 
     def __init__(
@@ -53,11 +66,19 @@ class ChainSystem:
         def coef(value: np.ndarray | None, default: np.ndarray) -> np.ndarray:
             return np.asarray(default if value is None else value, dtype=float)
 
-        self.g0 = coef(g0, game.grad(y0, e0)[:, 0])
-        self.gy1 = 1.0 - coef(gy, game.grad_y(y0, e0)[:, 0, 0])
-        self.ge = coef(ge, game.grad_eta(y0, e0)[:, 0, 0])
-        self.row = coef(row, game.rows.A[:, 0, 0])
-        self.row_d = coef(row_d, game.rows.d[:, 0])
+        curvature = coef(gy, game.grad_y(y0, e0)[:, 0, 0])
+        gamma, kappa = normalization_gains(
+            curvature, gains.gradient_gain, gains.multiplier_step, gains.normalization
+        )
+        kappa = np.asarray(kappa)[..., None]
+        self.inbox = gains.output == "in-box"
+        self.g0 = gamma * coef(g0, game.grad(y0, e0)[:, 0])
+        self.gy1 = 1.0 - gamma * curvature
+        self.ge = gamma * coef(ge, game.grad_eta(y0, e0)[:, 0, 0])
+        row_a = coef(row, game.rows.A[:, 0, 0])
+        self.row_nu = gamma * row_a
+        self.row = kappa * row_a
+        self.row_d = kappa * coef(row_d, game.rows.d[:, 0])
         self.phi = N * coef(phi, game.phi_y(y0)[:, 0, 0])
         self.phi0 = N * coef(phi0, game.phi(y0)[:, 0])
         self.lo, self.hi = loop._lo, loop._hi
@@ -151,7 +172,7 @@ class ChainSystem:
         return np.concatenate([plant.reshape(self.B, -1), rest.reshape(self.B, -1)], axis=1)
 
     def outputs(self, X: np.ndarray) -> np.ndarray:
-        """``y`` of every variant, (B, N)."""
+        """``y = P_Ω(ξ_1)`` of every variant, (B, N)."""
         return np.clip(X.reshape(self.nb, self.B, self.N)[0], self.lo, self.hi)
 
     def block(self, X: np.ndarray, name: str) -> np.ndarray:
@@ -167,19 +188,31 @@ class ChainSystem:
         tmp = self._tmp
         xi1 = X[0]
         mu, z, eta, w = X[nx], X[nx + 1], X[nx + 2], X[nx + 3]
-        y = np.maximum(xi1, self.lo)
-        np.minimum(y, self.hi, out=y)
-        # ν = −K·ξ + y − (g0 + gy·y + ge·η) − A_i μ
         nu = out[r - 1]
-        np.multiply(self.gy1, y, out=nu)
-        nu -= self.g0
+        if self.inbox:
+            # ν = −K·ξ + clip(ξ_1 − Γ(g0 + gy·ξ_1 + ge·η + A_i μ)); ξ_1 drives the rest
+            y = xi1
+            np.multiply(self.gy1, xi1, out=nu)
+            nu -= self.g0
+            np.multiply(self.ge, eta, out=tmp)
+            nu -= tmp
+            np.multiply(self.row_nu, mu, out=tmp)
+            nu -= tmp
+            np.maximum(nu, self.lo, out=nu)
+            np.minimum(nu, self.hi, out=nu)
+        else:
+            # ν = −K·ξ + y − Γ(g0 + gy·y + ge·η + A_i μ), y = clip(ξ_1)
+            y = np.maximum(xi1, self.lo)
+            np.minimum(y, self.hi, out=y)
+            np.multiply(self.gy1, y, out=nu)
+            nu -= self.g0
+            np.multiply(self.ge, eta, out=tmp)
+            nu -= tmp
+            np.multiply(self.row_nu, mu, out=tmp)
+            nu -= tmp
         for k in range(r):
             np.multiply(X[k], self.K[k], out=tmp)
             nu -= tmp
-        np.multiply(self.ge, eta, out=tmp)
-        nu -= tmp
-        np.multiply(self.row, mu, out=tmp)
-        nu -= tmp
         if r > 1:
             out[: r - 1] = X[1:r]
         for j in range(self.nz):

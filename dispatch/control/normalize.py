@@ -1,0 +1,127 @@
+"""Per-unit normalisation of the rule: gradient gains Γ_i and the multiplier gain κ.
+
+The chain of an interior unit under the rule settles at a rate set by its cost
+curvature ``c_i = ∂∇J_i/∂y_i`` (``2·xi_i + a`` for the dispatch game): with
+gains fixed in $/MWh per MW, a case whose curvatures are a hundred times smaller
+is a hundred times slower. Under ``normalization="curvature"`` each agent scales
+its own gradient by ``Γ_i = γ / c_i`` (it knows its cost), and the multiplier
+update's gain on the imbalance is ``κ = ρ·c_ref`` with ``c_ref`` the harmonic
+mean of the curvatures (a design constant fixed once, like the graph's weights).
+Then the interior chain has the characteristic polynomial
+``s^r + k_(r−1)s^(r−1) + … + k_1 s + γ`` and the mean multiplier mode decays at
+about ``ρ / (1 + a·Σ_i 1/c_i)`` (ρ for a price-taking market), whatever the units
+of power and money: scaling every power by s scales every curvature by 1/s², Γ
+by s² and κ by 1/s², which leaves every time constant unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dispatch.market.game import Game
+from dispatch.options import CURVATURE_FLOOR_SHARE
+
+__all__ = ["channel_curvatures", "floored_curvatures", "normalization_gains"]
+
+
+def channel_curvatures(game: Game) -> np.ndarray:
+    """Each channel's own curvature ``∂∇J_i/∂y_ij`` (the diagonal of the gradient's Jacobian).
+
+    Affine games have constant Jacobians; others are evaluated at the middle of
+    each box (at 0 where a bound is infinite).
+
+    Parameters
+    ----------
+    game : Game
+        The aggregative game.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N·n,)
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> s = dispatch.load_scenario()
+    >>> c = channel_curvatures(s.game())
+    >>> bool(np.allclose(c, 2 * s.generators["xi"].to_numpy() + s.price.a))
+    True
+    """
+    lo, hi = game.box.lower, game.box.upper
+    mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), np.clip(0.0, lo, hi))
+    eta = np.broadcast_to(game.sigma(mid), (game.n_players, game.n_aggregate))
+    jac = game.grad_y(mid, eta)  # (N, n, n)
+    return np.diagonal(jac, axis1=1, axis2=2).reshape(-1).astype(float)
+
+
+def floored_curvatures(curvature: np.ndarray) -> np.ndarray:
+    """Curvatures floored at :data:`~dispatch.options.CURVATURE_FLOOR_SHARE` of their positive median.
+
+    Along the last axis (one game per leading index). A game without any
+    positive curvature (every cost linear, a price-taking market) keeps a floor
+    of 1 in its own units: such a game is not strongly monotone, and no scaling
+    makes its rule's speed free of units.
+
+    Parameters
+    ----------
+    curvature : array_like, shape (..., C)
+        The channels' curvatures (≥ 0).
+
+    Returns
+    -------
+    numpy.ndarray, shape (..., C)
+
+    Examples
+    --------
+    >>> floored_curvatures([0.02, 0.04, 0.0]).tolist()
+    [0.02, 0.04, 0.0003]
+    """
+    c = np.asarray(curvature, dtype=float)
+    positive = np.where(c > 0, c, np.nan)
+    with np.errstate(all="ignore"):
+        median = np.nanmedian(positive, axis=-1, keepdims=True) if c.size else np.ones(c.shape)
+    median = np.where(np.isfinite(median), median, 1.0)
+    return np.maximum(c, CURVATURE_FLOOR_SHARE * median)
+
+
+def normalization_gains(
+    curvature: np.ndarray, gradient_gain: float, multiplier_step: float, normalization: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(Γ, κ)``: per-channel gradient gains and the multiplier update's gain.
+
+    Parameters
+    ----------
+    curvature : array_like, shape (..., C)
+        The channels' curvatures (:func:`channel_curvatures`); leading axes are
+        independent games (a batch of variants).
+    gradient_gain : float
+        γ.
+    multiplier_step : float
+        ρ.
+    normalization : {"curvature", "none"}
+        ``"curvature"``: ``Γ = γ / c`` (floored, :func:`floored_curvatures`) and
+        ``κ = ρ·c_ref``, ``c_ref`` the harmonic mean of the floored curvatures;
+        ``"none"``: ``Γ = γ``, ``κ = ρ``.
+
+    Returns
+    -------
+    gamma : numpy.ndarray, shape (..., C)
+    kappa : numpy.ndarray, shape (...)
+
+    Examples
+    --------
+    >>> g, k = normalization_gains([1.0, 3.0], 1.0, 0.5, "curvature")
+    >>> g.tolist(), float(k)
+    ([1.0, 0.3333333333333333], 0.75)
+    >>> g, k = normalization_gains([1.0, 3.0], 1.0, 1.0, "none")
+    >>> g.tolist(), float(k)
+    ([1.0, 1.0], 1.0)
+    """
+    c = np.asarray(curvature, dtype=float)
+    if normalization == "none":
+        return np.full(c.shape, float(gradient_gain)), np.full(c.shape[:-1], float(multiplier_step))
+    if normalization != "curvature":
+        raise ValueError(f"unknown normalization {normalization!r}")
+    c_eff = floored_curvatures(c)
+    c_ref = c.shape[-1] / np.sum(1.0 / c_eff, axis=-1)
+    return gradient_gain / c_eff, multiplier_step * c_ref
