@@ -34,6 +34,13 @@ INTEGRATOR_BLAS_THREADS: int | None = 1
 #: case "compiled"). False: numpy only.
 COMPILED_KERNELS = True
 
+# -- normalisation of the rule ----------------------------------------------------------
+#: A unit's curvature c_i = ∂∇J_i/∂y_i is floored at this share of the median positive
+#: curvature of the game (units with linear or zero cost have c_i = a, 0 when
+#: price-taking; Γ_i = γ/c_i would be infinite). A relative floor keeps the rule free
+#: of units: scaling every power by s scales every curvature, and the floor, by 1/s².
+CURVATURE_FLOOR_SHARE = 0.01
+
 # -- stability report and automatic gains -----------------------------------------------
 #: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.
 DENSE_MAX_STATES = 2500
@@ -43,7 +50,22 @@ MARGIN = 1e-7
 TARGET_RATE = 0.05
 #: The longest horizon the report suggests (s).
 MAX_HORIZON_S = 10_000.0
+#: Candidate (gradient gain γ, multiplier step ρ) pairs, in the units of each agent's own
+#: curvature (``normalization="curvature"``, dimensionless and 1/s): the first is the
+#: default controller's; γ = 2 settles a case's interior units faster (case30: 0.25/s
+#: against 0.15/s); ρ = 1 where a steep price slows the mean multiplier mode (it decays
+#: at about ρ/(1 + a·Σ 1/c_i)); ρ = 0.1 where it couples to slow chains.
+CANDIDATE_GRADIENT = ((1.0, 0.3), (2.0, 0.3), (1.0, 1.0), (1.0, 0.1))
 #: Candidate chain gains, estimator time scales (s) and consensus gains, gentle to stiff.
 CANDIDATE_K = (3.0, 5.0, 10.0)
 CANDIDATE_EPSILON = (0.1, 0.03, 0.01)
 CANDIDATE_ALPHA = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
+#: Closed loops up to this many states get a dense spectrum per candidate gain; larger
+#: ones shift-invert ARPACK on the sparse linearization (the slow modes near 0).
+CANDIDATE_DENSE_MAX_STATES = 600
+#: The search scores at most this many candidates by their local spectrum (a directed
+#: ring needs large α, and every (γ, ρ, k, ε) then costs three spectra).
+GAIN_SEARCH_MAX_SCORED = 12
+#: Automatic gains are confirmed by the run itself: a run that does not converge is
+#: repeated with the next candidate, at most this many times.
+GAIN_RETRIES = 3

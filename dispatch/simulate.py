@@ -10,6 +10,8 @@ carries the trajectory, the reference equilibrium and the stability report.
 
 from __future__ import annotations
 
+import json
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -23,13 +25,14 @@ from dispatch.control.stability import (
     DeferredStabilityReport,
     StabilityReport,
     stability_report_for_loop,
+    transient_estimate,
 )
 from dispatch.errors import DispatchError, ScenarioError
 from dispatch.events import Conditions, Segment, schedule
 from dispatch.integrate import METHODS, choose_method, integrate, integrate_segments
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
-from dispatch.options import TARGET_RATE
+from dispatch.options import GAIN_RETRIES, MAX_HORIZON_S, TARGET_RATE
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
@@ -249,17 +252,57 @@ def simulate(
             gains=gains, method=method, rtol=rtol, atol=atol, max_step_s=max_step_s,
             stop_early=stop_early, tolerance=tolerance, plant=plant, progress=progress,
         )  # fmt: skip
-    choice_report: StabilityReport | None = None
-    if gains is None and scenario.controller is None:
-        choice = choose_gains(scenario)
-        gains_used, source, choice_report = choice.gains, "automatic", choice.report
-    else:
+    run_options = {
+        "horizon_s": horizon_s, "samples": samples, "method": method, "rtol": rtol,
+        "atol": atol, "max_step_s": max_step_s, "stop_early": stop_early,
+        "tolerance": tolerance, "plant": plant, "progress": progress,
+    }  # fmt: skip
+    if not (gains is None and scenario.controller is None):
         gains_used, source = resolve_gains(scenario, gains)
-    if estimator is not None and estimator != gains_used.estimator:
-        gains_used = Gains(
-            gains_used.order, gains_used.k, gains_used.consensus_gain, gains_used.epsilon, estimator
-        )
-        choice_report = None
+        if estimator is not None and estimator != gains_used.estimator:
+            gains_used = gains_used.with_changes(estimator=estimator)
+        return _run(scenario, gains_used, source, None, None, **run_options)
+    # Automatic gains, confirmed by this run: a candidate whose run does not converge
+    # gives way to the next one (at most GAIN_RETRIES times).
+    started = time.perf_counter()
+    choice = choose_gains(scenario)
+    choice_s = time.perf_counter() - started
+    candidates = list(choice.candidates or (choice.gains,))
+    if estimator is not None:
+        candidates = [g.with_changes(estimator=estimator) for g in candidates]
+    rates = {json.dumps(t["gains"], sort_keys=True): t["rate_per_s"] for t in choice.tried}
+    attempts: list[dict[str, Any]] = []
+    result = None
+    for i, cand in enumerate(candidates[: GAIN_RETRIES + 1]):
+        rate = rates.get(json.dumps(cand.to_dict(), sort_keys=True))
+        report = choice.report if (i == 0 and estimator is None) else None
+        result = _run(scenario, cand, "automatic", report, rate, **run_options)
+        attempts.append({
+            "gains": cand.to_dict(), "rate_per_s": rate, "converged": result.converged,
+            "time_to_converge_s": result.time_to_converge_s,
+            "wall_time_s": result.solver["wall_time_s"],
+        })  # fmt: skip
+        if result.converged:
+            break
+    assert result is not None
+    confirmed = bool(result.converged)
+    result.solver["gain_choice"] = {
+        "basis": "simulation" if confirmed else "local spectrum (not confirmed by the run)",
+        "verdict": "converged in this run" if confirmed else "did not converge in this run",
+        "search_wall_time_s": choice_s,
+        "candidates_scored": sum(t["rate_per_s"] is not None for t in choice.tried),
+        "attempts": attempts,
+    }
+    return result
+
+
+def _run(
+    scenario: Scenario, gains_used: Gains, source: str, choice_report: StabilityReport | None,
+    rate: float | None, *, horizon_s: float | None, samples: int | None, method: str,
+    rtol: float | None, atol: float | None, max_step_s: float | None, stop_early: bool,
+    tolerance: float, plant: str, progress: Callable[[float, float], None] | None,
+) -> SimulationResult:  # fmt: skip
+    """One run of a scenario without events under given gains."""
     loop = build_closed_loop(scenario, gains_used, plant)
     reference = equilibrium_of_game(loop.game)
     if choice_report is not None and plant == "physical":
@@ -268,7 +311,14 @@ def simulate(
         report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
     horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
     if horizon is None:
-        horizon = report.suggested_horizon_s(tolerance=tolerance)
+        if rate is not None and rate > 0:
+            # The candidate's local rate is known: no full report for the horizon.
+            est = transient_estimate(loop, reference)
+            decades = max(8.0, math.log10(max(est["initial_error"], tolerance) / tolerance) + 2.0)
+            horizon = float(np.clip(est["transient_s"] + decades * math.log(10.0) / rate,
+                                    10.0, MAX_HORIZON_S))  # fmt: skip
+        else:
+            horizon = report.suggested_horizon_s(tolerance=tolerance)
     n_samples = samples if samples is not None else scenario.simulation.samples or 1001
     _check_run(horizon, n_samples)
     t_eval = np.linspace(0.0, float(horizon), int(n_samples))
@@ -357,9 +407,7 @@ def _simulate_segments(
     if warm is not None and gains is not None and not isinstance(gains, Gains):
         source = "initial" if gains == warm.gains else source
     if estimator is not None and estimator != gains_used.estimator:
-        gains_used = Gains(
-            gains_used.order, gains_used.k, gains_used.consensus_gain, gains_used.epsilon, estimator
-        )
+        gains_used = gains_used.with_changes(estimator=estimator)
     t0 = 0.0 if warm is None else warm.time_s
     if warm is not None and tuple(warm.names) != tuple(scenario.names):
         raise ScenarioError(

@@ -20,6 +20,7 @@ from scipy import integrate
 import dispatch
 from dispatch import options
 from dispatch.batch import random_scenario
+from dispatch.control.rule import Gains
 from dispatch.control.stability import StabilityReport, stability_report_for_loop
 from dispatch.integrate.exact import PiecewiseAffineStepper
 from dispatch.integrate.explicit import ChainSystem
@@ -111,7 +112,9 @@ def test_explicit_path_matches_tight_reference(units, method, compiled, monkeypa
     if compiled:
         pytest.importorskip("numba")
     monkeypatch.setattr(options, "COMPILED_KERNELS", compiled)
-    s = random_scenario(units, seed=2)
+    # In-box gains on the curvature scale, with the multiplier step that suits these tables'
+    # steep price (a = 0.6/N; the library default ρ = 0.3 is tuned for price-taking cases).
+    s = random_scenario(units, seed=2, gains=Gains(multiplier_step=1.0))
     r = dispatch.simulate(s, method=method)
     assert r.solver["method"] == "explicit" and r.solver["form"] == "chain"
     assert r.solver["compiled"] is compiled

@@ -81,9 +81,20 @@ def test_final_dispatch_matches_reference(name, seed_run, text_run, references):
     _check_rule_invariants(r)
 
 
-def test_seed_unit_on_limit_stays_in_box_while_ξ1_is_outside(seed_run):
-    # G6 ends on its upper limit: y_6 = p_max while the plant's P_6 rests beyond it.
+def test_seed_unit_on_limit_ends_inside_its_box(seed_run):
+    # In-box form (the seed's default): G6 ends on its upper limit with its physical
+    # output P_6 there too, not beyond it.
     r = seed_run
+    i = r.names.index("G6")
+    assert r.y[-1, i, 0] == pytest.approx(37.0, abs=1e-6)
+    assert abs(r.plant_states[-1, i, 0] - 37.0) <= 1e-6
+
+
+def test_printed_rule_unit_on_limit_stays_in_box_while_ξ1_is_outside():
+    # The printed rule: y_6 = p_max while the plant's P_6 rests beyond it (DESIGN.md 8.3).
+    gains = {"order": 3, "k": [3.0, 3.0], "alpha": 1.0, "epsilon": 0.1, "output": "paper",
+             "normalization": "none", "gradient_gain": 1.0, "multiplier_step": 1.0}  # fmt: skip
+    r = dispatch.simulate("seed", gains=gains)
     i = r.names.index("G6")
     assert r.y[-1, i, 0] == 37.0
     assert r.plant_states[-1, i, 0] > 37.0 + 1.0
@@ -156,15 +167,20 @@ def test_physical_plant_equals_integrator_chain(name):
     assert np.max(np.abs(phys.mu - chain.mu)) <= tol * mu_scale / scale + 1e-12
 
 
-def test_exact_stepping_agrees_with_radau():
-    # 4 s covers the first five switches of the projections on the seed.
+@pytest.mark.parametrize(("output", "switches"), [("paper", 4), ("in-box", 3)])
+def test_exact_stepping_agrees_with_radau(output, switches):
+    # 4 s covers the first switches of the projections on the seed (five for the
+    # printed rule, three for the in-box form, whose arguments carry the gradient).
     horizon, samples = 4.0, 17
-    exact = dispatch.simulate("seed", horizon_s=horizon, samples=samples, method="exact")
+    gains = {**dispatch.load_scenario("seed").controller, "output": output}
+    exact = dispatch.simulate("seed", horizon_s=horizon, samples=samples, method="exact",
+                              gains=gains)  # fmt: skip
     rtol, atol = 1e-10, 1e-12
     radau = dispatch.simulate(
-        "seed", horizon_s=horizon, samples=samples, method="Radau", rtol=rtol, atol=atol
-    )
-    assert exact.solver["method"] == "exact" and exact.solver["switches"] >= 4
+        "seed", horizon_s=horizon, samples=samples, method="Radau", rtol=rtol, atol=atol,
+        gains=gains,
+    )  # fmt: skip
+    assert exact.solver["method"] == "exact" and exact.solver["switches"] >= switches
     assert radau.solver["method"] == "Radau" and radau.solver["nfev"] > 0
     # The exact flow is the truth to rounding; Radau's global error is a modest
     # multiple of its local tolerance per unit of the state's scale.

@@ -13,22 +13,37 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from dispatch.control.loop import closed_loop
-from dispatch.control.rule import Channels, Gains
-from dispatch.control.stability import StabilityReport, stability_report_for_loop
+from dispatch.control.rule import Channels, ClosedLoop, Gains
+from dispatch.control.stability import (
+    DeferredStabilityReport,
+    StabilityReport,
+    stability_report_for_loop,
+)
 from dispatch.errors import GainError
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.market.game import Game
 from dispatch.options import (
     CANDIDATE_ALPHA,
+    CANDIDATE_DENSE_MAX_STATES,
     CANDIDATE_EPSILON,
+    CANDIDATE_GRADIENT,
     CANDIDATE_K,
     DENSE_MAX_STATES,
+    GAIN_SEARCH_MAX_SCORED,
+    MARGIN,
     TARGET_RATE,
 )
 
-__all__ = ["TARGET_RATE", "GainChoice", "frozen_limit_abscissa", "search_gains"]
+__all__ = [
+    "TARGET_RATE",
+    "GainChoice",
+    "frozen_limit_abscissa",
+    "local_decay_rate",
+    "search_gains",
+]
 
 
 
@@ -46,7 +61,10 @@ def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> fl
     linearization at the equilibrium does not see this when only some units sit
     on limits there, yet a trajectory far from the equilibrium passes through
     such states. The drift of ``Σμ`` (``λ = 0``), which moves the units off their
-    limits, is left out.
+    limits, is left out. The same blocks hold for both output forms and every
+    normalisation: with every projection clipped neither Γ nor κ enters them
+    (in the in-box form the clipped argument holds ``ξ_1`` at its bound through
+    ``K``'s first entry 1, as the printed form's clipped output does).
 
     Parameters
     ----------
@@ -82,30 +100,90 @@ def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> fl
     return max(consensus, chain)
 
 
-# Full reports per (k, ε) beyond the gentlest α that passes the frozen-limit test.
+# Local spectra per (k, ε) beyond the gentlest α that passes the frozen-limit test.
 _ALPHA_STEPS = 3
 
 
 @dataclass(frozen=True)
 class GainChoice:
-    """The automatic gains and the candidates tried.
+    """The automatic gains, the candidates behind them and what the choice rests on.
 
     Attributes
     ----------
     gains : Gains
         The gains taken.
     report : StabilityReport
-        Their stability report.
+        Their stability report (computed on first use).
     tried : list of dict
         Every candidate in the order tried: its ``gains`` (as a dict), its
         ``rate_per_s`` (slowest linearized decay rate, 1/s; None when the
-        frozen-limit test ruled it out before a report) and its
-        ``frozen_limit_abscissa`` (1/s).
+        frozen-limit test ruled it out, or the spectrum could not be computed)
+        and its ``frozen_limit_abscissa`` (1/s).
+    candidates : tuple of Gains
+        The converging candidates, best first (``gains`` is the first): a run
+        that does not confirm one goes on with the next.
+    basis : str
+        What the choice rests on: ``"local spectrum"`` here; a run that
+        confirms it says ``"simulation"`` (:func:`dispatch.simulate.simulate`).
     """
 
     gains: Gains
     report: StabilityReport
     tried: list[dict[str, Any]]
+    candidates: tuple[Gains, ...] = ()
+    basis: str = "local spectrum"
+
+
+def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
+    """The slowest decay rate of the closed loop linearized at its equilibrium (1/s).
+
+    The linearization is the affine piece of the equilibrium's active set
+    (sparse). Up to :data:`~dispatch.options.CANDIDATE_DENSE_MAX_STATES` states
+    its eigenvalues are computed densely; beyond, the modes nearest the origin by
+    shift-invert ARPACK (the slow ones: the decay of a well-damped fast mode
+    does not limit convergence). The conserved sums' zero modes (one per
+    coupled row and aggregate) are left out. A failure of ARPACK gives None
+    (no rate; the run decides).
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        An affine closed loop.
+    reference : EquilibriumResult
+        Its equilibrium.
+
+    Returns
+    -------
+    float or None
+        ``−max Re λ``; negative when a mode grows.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> from dispatch.simulate import build_closed_loop
+    >>> loop = build_closed_loop(dispatch.load_scenario())
+    >>> ref = equilibrium_of_game(loop.game)
+    >>> round(local_decay_rate(loop, ref), 4) == round(dispatch.stability_report().slowest_decay_rate, 4)
+    True
+    """
+    x_star = loop.equilibrium_state(reference.y, np.atleast_1d(reference.multiplier))
+    M = loop.affine_system(loop.active_set(x_star))[0]
+    n = M.shape[0]
+    conserved = loop.layout.n_rows + loop.layout.n_aggregate
+    if n <= CANDIDATE_DENSE_MAX_STATES:
+        ev = scipy.linalg.eigvals(M.toarray())
+    else:
+        k = min(n - 2, conserved + 12)
+        try:
+            ev = spla.eigs(
+                sp.csc_array(M), k=k, sigma=1e-3, which="LM", return_eigenvectors=False,
+                tol=1e-8, maxiter=50 * k,
+            )  # fmt: skip
+        except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError):
+            return None
+    order = np.argsort(np.abs(ev))
+    ev = ev[order[conserved:]]
+    return -float(np.max(ev.real)) if ev.size else math.inf
 
 
 def search_gains(
@@ -113,25 +191,29 @@ def search_gains(
 ) -> GainChoice:
     """Gains whose linearized closed loop decays at ``target_rate`` (1/s) or faster.
 
-    Candidates run from gentle to stiff: for each chain gain k (3, 5, 10; a
-    better damped chain) and estimator time scale ε (0.1, 0.03, 0.01; a faster
-    estimator), the consensus gains α from 1 to 3000 that pass the frozen-limit
-    test are tried, the gentlest three of them. The frozen-limit test
-    (:func:`frozen_limit_abscissa`) asks the closed loop with every unit on a
-    limit to decay at ``target_rate`` too: weakly connected digraphs (a directed
-    ring of 30 units has ``λ2 ≈ 0.02``) need α of order N there. Of the
-    candidates that pass it, the first whose stability report says
-    ``"converges"`` with a slowest decay rate of at least ``target_rate`` is
-    taken, else the fastest converging one (some tables cannot reach the
-    target: with many interior units and a steep price ``a`` the multiplier's
-    mean mode decays at about ``1/(N·a)`` whatever the gains). Only when no
-    candidate passes the test are the others considered.
+    The candidates are in normalised units (``normalization="curvature"``,
+    in-box output): the gradient gain γ and multiplier step ρ are fractions of
+    each agent's own curvature, so a table in kW and cents gets the same
+    candidates, the same spectra and the same choice as in MW and $. For each
+    (γ, ρ) of :data:`~dispatch.options.CANDIDATE_GRADIENT`, chain gain k (3, 5,
+    10; a better damped chain) and estimator time scale ε (0.1, 0.03, 0.01; a
+    faster estimator), the consensus gains α from 1 to 3000 that pass the
+    frozen-limit test are tried, the gentlest three of them. The frozen-limit
+    test (:func:`frozen_limit_abscissa`) asks the closed loop with every unit on
+    a limit to decay at ``target_rate`` too: weakly connected digraphs (a
+    directed ring of 30 units has ``λ2 ≈ 0.02``) need α of order N there. Each
+    candidate that passes is scored by its local decay rate
+    (:func:`local_decay_rate`: sparse, no dense eigen-decomposition of a large
+    loop). The search stops at the first candidate that reaches the target (or
+    after :data:`~dispatch.options.GAIN_SEARCH_MAX_SCORED` converging ones);
+    the converging ones are returned best first, so that a run that does not
+    confirm the first goes on with the next. Only when no candidate passes the
+    frozen-limit test are the others considered.
 
-    The stability report linearizes at the equilibrium, so it certifies local
-    convergence only: from far away the trajectory crosses other active sets
+    The rate is local: from far away the trajectory crosses other active sets
     of the projections (the frozen-limit test covers the extreme one of them
     all clipped, not every mixture), and the simulation itself is the check of
-    global convergence.
+    global convergence (:attr:`GainChoice.basis`).
 
     Parameters
     ----------
@@ -159,68 +241,85 @@ def search_gains(
     >>> import dispatch
     >>> s = dispatch.load_scenario("seed", controller=None)
     >>> choice = search_gains(s.game(), s.channels(), s.digraph().laplacian)
-    >>> choice.report.converges
-    True
+    >>> choice.report.converges, choice.basis
+    (True, 'local spectrum')
     """
     order = channels.order
-    reference = None
+    reference = equilibrium_of_game(game)
     lam = (
         scipy.linalg.eigvals(laplacian.toarray())
         if laplacian.shape[0] <= DENSE_MAX_STATES
         else np.zeros(0, dtype=complex)  # too large for a dense spectrum: the test is skipped
     )
     tried: list[dict[str, Any]] = []
-    best: tuple[float, Gains, StabilityReport] | None = None
-    fallback: tuple[float, Gains, StabilityReport] | None = None
+    scored: list[tuple[float, int, Gains]] = []
     deferred: list[Gains] = []
-    previous_best = -math.inf
-    for k in CANDIDATE_K:
-        for epsilon in CANDIDATE_EPSILON:
-            steps = 0
-            for alpha in CANDIDATE_ALPHA:
-                gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose")
-                frozen = frozen_limit_abscissa(lam, gains)
-                if frozen > -target_rate:
-                    tried.append({"gains": gains.to_dict(), "rate_per_s": None,
-                                  "frozen_limit_abscissa": frozen})  # fmt: skip
-                    if alpha <= 10.0:
-                        deferred.append(gains)
-                    continue
-                loop = closed_loop(game, channels, laplacian, gains)
-                if reference is None:
-                    reference = equilibrium_of_game(loop.game)
-                report = stability_report_for_loop(loop, reference)
-                rate = report.slowest_decay_rate
-                tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
-                              "frozen_limit_abscissa": frozen})  # fmt: skip
-                # A stiffer candidate replaces a gentler one only for a clear gain.
-                if report.converges and (best is None or rate > 1.05 * best[0]):
-                    best = (rate, gains, report)
-                if report.converges and rate >= target_rate:
-                    return GainChoice(gains, report, tried)
-                steps += 1
-                if steps >= _ALPHA_STEPS:
+
+    def score(gains: Gains, frozen: float) -> float | None:
+        loop = closed_loop(game, channels, laplacian, gains)
+        rate = local_decay_rate(loop, reference)
+        tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
+                      "frozen_limit_abscissa": frozen})  # fmt: skip
+        if rate is not None and rate > MARGIN:
+            scored.append((rate, len(scored), gains))
+        return rate
+
+    done = False
+    for gamma, rho in CANDIDATE_GRADIENT:
+        previous_best = -math.inf
+        for k in CANDIDATE_K:
+            best_here = -math.inf
+            for epsilon in CANDIDATE_EPSILON:
+                steps = 0
+                for alpha in CANDIDATE_ALPHA:
+                    gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose",
+                                  "in-box", gamma, rho, "curvature")  # fmt: skip
+                    frozen = frozen_limit_abscissa(lam, gains)
+                    if frozen > -target_rate:
+                        tried.append({"gains": gains.to_dict(), "rate_per_s": None,
+                                      "frozen_limit_abscissa": frozen})  # fmt: skip
+                        if alpha <= 10.0:
+                            deferred.append(gains)
+                        continue
+                    rate = score(gains, frozen)
+                    if len(scored) >= GAIN_SEARCH_MAX_SCORED:
+                        done = True
+                        break
+                    if rate is not None:
+                        best_here = max(best_here, rate)
+                        if rate >= target_rate:
+                            done = True
+                            break
+                    steps += 1
+                    if steps >= _ALPHA_STEPS:
+                        break
+                if done:
                     break
-        # A stiffer chain that gains nothing is not worth trying further.
-        if best is not None and best[0] <= 1.05 * previous_best:
+            if done:
+                break
+            # A stiffer chain that gains nothing is not worth trying further.
+            if best_here <= 1.05 * previous_best:
+                break
+            previous_best = max(previous_best, best_here)
+        if done:
             break
-        previous_best = best[0] if best is not None else previous_best
-    if best is None:
+    if not scored:
         # No candidate passes the frozen-limit test and converges: fall back to the
         # local verdict alone for the gentle candidates.
         for gains in deferred:
-            loop = closed_loop(game, channels, laplacian, gains)
-            if reference is None:
-                reference = equilibrium_of_game(loop.game)
-            report = stability_report_for_loop(loop, reference)
-            tried.append({"gains": gains.to_dict(), "rate_per_s": report.slowest_decay_rate,
-                          "frozen_limit_abscissa": frozen_limit_abscissa(lam, gains)})  # fmt: skip
-            if report.converges and (fallback is None or report.slowest_decay_rate > fallback[0]):
-                fallback = (report.slowest_decay_rate, gains, report)
-        best = fallback
-    if best is None:
+            score(gains, frozen_limit_abscissa(lam, gains))
+    if not scored:
         raise GainError(
             "no candidate gains make the linearized closed loop converge; give gains explicitly",
             field="controller",
         )
-    return GainChoice(best[1], best[2], tried)
+    # Best first; a stiffer candidate (found later) ranks above a gentler one only
+    # for a clear gain.
+    ranked = sorted(scored, key=lambda item: (-min(item[0], target_rate), item[1]))
+    best_rate = ranked[0][0]
+    clear = [g for r, _, g in scored if r > 1.05 * best_rate]
+    candidates = tuple(clear[:1]) + tuple(g for _, _, g in ranked if g not in clear[:1])
+    chosen = candidates[0]
+    loop = closed_loop(game, channels, laplacian, chosen)
+    report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
+    return GainChoice(chosen, report, tried, candidates)

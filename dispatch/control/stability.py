@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -27,7 +27,12 @@ from dispatch.control.graph import Digraph
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.options import DENSE_MAX_STATES, MARGIN, MAX_HORIZON_S
 
-__all__ = ["DeferredStabilityReport", "StabilityReport", "stability_report_for_loop"]
+__all__ = [
+    "DeferredStabilityReport",
+    "StabilityReport",
+    "stability_report_for_loop",
+    "transient_estimate",
+]
 
 
 
@@ -315,18 +320,31 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
         frozen_limits=frozen,
         verdict=verdict,
         notes=notes,
-        **_transient(loop, reference),
+        **transient_estimate(loop, reference),
     )
 
 
-def _transient(loop: ClosedLoop, reference: Any) -> dict[str, float]:
+def transient_estimate(loop: ClosedLoop, reference: Any) -> dict[str, float]:
     """The initial distance to the reference and the multipliers' drift time.
 
     From ``μ(0) = 0`` the mean multiplier integrates the imbalance,
-    ``d(mean μ)/dt = (Σy − Σd)/N``. Far from the equilibrium of a dispatch game
+    ``d(mean μ)/dt = κ(Σy − Σd)/N``. Far from the equilibrium of a dispatch game
     every unit sits on the limit on the side of ``μ*`` (all low when ``μ* < 0``),
-    so the drift to ``μ*`` takes about ``N·|μ*| / |Σ limit − Σd|`` seconds before
-    the linearized decay sets in (hundreds of seconds for a steep price ``a``).
+    so the drift to ``μ*`` takes about ``N·|μ*| / (κ·|Σ limit − Σd|)`` seconds
+    before the linearized decay sets in (hundreds of seconds for a steep price
+    ``a`` under the paper's κ = 1).
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        The closed loop.
+    reference : EquilibriumResult
+        Its equilibrium.
+
+    Returns
+    -------
+    dict
+        ``initial_error`` (MW or $/MWh) and ``transient_s`` (s).
     """
     game = loop.game
     y_star = np.asarray(reference.y, dtype=float)
@@ -342,11 +360,15 @@ def _transient(loop: ClosedLoop, reference: Any) -> dict[str, float]:
         side = game.box.lower if mu_star[0] < 0 else game.box.upper
         gap = float(abs(np.sum(side) - np.sum(game.rows.rhs)))
         if gap > 0:
-            drift = loop.layout.n_players * abs(float(mu_star[0])) / gap
+            drift = loop.layout.n_players * abs(float(mu_star[0])) / (gap * loop.multiplier_gain)
     return {"initial_error": initial, "transient_s": min(drift, MAX_HORIZON_S)}
 
 
 _REPORT_FIELDS = tuple(f.name for f in fields(StabilityReport))
+# Fields with a default are class attributes, which __getattr__ never sees.
+_DEFAULTED = frozenset(
+    f.name for f in fields(StabilityReport) if f.default is not MISSING or f.default_factory is not MISSING
+)
 
 
 class DeferredStabilityReport(StabilityReport):
@@ -364,6 +386,11 @@ class DeferredStabilityReport(StabilityReport):
 
     def __init__(self, compute: Callable[[], StabilityReport]):  # not the dataclass __init__
         object.__setattr__(self, "_compute", compute)
+
+    def __getattribute__(self, name: str) -> Any:
+        if name in _DEFAULTED and "_compute" in object.__getattribute__(self, "__dict__"):
+            return self.__getattr__(name)
+        return object.__getattribute__(self, name)
 
     def __getattr__(self, name: str) -> Any:
         if name.startswith("__") or name == "_compute":
