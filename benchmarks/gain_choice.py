@@ -14,7 +14,8 @@ import time
 from typing import Any
 
 CASES = ("case14", "case30", "case39", "case57", "case118", "case300")
-GRAPHS = {"default": None, "random-hamiltonian-cycles": {"builder": "random-hamiltonian-cycles"}}
+GRAPHS = {"default": None,
+          "random-hamiltonian-cycles": {"builder": "random-hamiltonian-cycles", "seed": 0}}
 
 
 def bench_case(source: Any, label: str, graph: dict[str, Any] | None) -> dict[str, Any]:
@@ -22,9 +23,8 @@ def bench_case(source: Any, label: str, graph: dict[str, Any] | None) -> dict[st
 
     overrides = {"controller": None} if graph is None else {"controller": None, "graph": graph}
     scenario = dispatch.load_scenario(source, **overrides)
-    tolerance = 1e-4 * float(scenario.generators["p_max"].abs().max())
     started = time.perf_counter()
-    result = dispatch.simulate(scenario, tolerance=tolerance, samples=601)
+    result = dispatch.simulate(scenario, samples=601)  # tolerance: 1e-4 of the largest unit
     total = time.perf_counter() - started
     info = result.solver.get("gain_choice", {})
     search = float(info.get("search_wall_time_s", float("nan")))

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from dispatch.control.normalize import criterion_scales, curvature_reference
 from dispatch.control.rule import Gains
 from dispatch.control.stability import stability_report_for_loop
 from dispatch.errors import DispatchError, ScenarioError
@@ -416,7 +417,10 @@ def _run_chunk(
         status["diverged"] = str(exc)
     elapsed = time.perf_counter() - started
     done = status["done"]
-    worst = np.maximum(np.maximum(out_err, mu_err), bal_err)[:, :done]
+    # relative, as SimulationResult.criterion: each variant's own c_ref (its xi, a)
+    power, _ = criterion_scales(game)
+    price = curvature_reference(2.0 * var.xi + a) * power
+    worst = np.maximum(np.maximum(out_err, bal_err) / power, mu_err / price[:, None])[:, :done]
     converged = np.isfinite(final).all(axis=1) & (worst[:, -1] <= tolerance) & (done == T)
     outside = worst > tolerance
     # first sample from which every later sample is within the tolerance
@@ -502,7 +506,7 @@ def simulate_batch(
         Default: the base's controller, else chosen automatically for the base
         (and used for every variant).
     tolerance : float
-        Convergence criterion, as in :func:`dispatch.simulate` (MW, $/MWh).
+        Convergence criterion, as in :func:`dispatch.simulate` (relative to the largest unit).
     rtol : float
         Relative tolerance of the integration (one step size per chunk, set by
         its least accurate variant).

@@ -46,23 +46,28 @@ CURVATURE_FLOOR_SHARE = 0.01
 DENSE_MAX_STATES = 2500
 #: A mode counts as decaying when its real part is below −MARGIN (1/s).
 MARGIN = 1e-7
-#: The automatic gains ask for a slowest decay rate of at least this (1/s).
-TARGET_RATE = 0.05
+#: The automatic gains ask for a slowest decay rate of at least this (1/s): from an
+#: initial error of the order of the largest unit, 1e-4 of it takes ln(1e4)/0.2 ≈ 46 s.
+TARGET_RATE = 0.2
 #: The longest horizon the report suggests (s).
 MAX_HORIZON_S = 10_000.0
-#: Candidate (gradient gain γ, multiplier step ρ) pairs, in the units of each agent's own
-#: curvature (``normalization="curvature"``, dimensionless and 1/s): the first is the
-#: default controller's; γ = 2 settles a case's interior units faster (case30: 0.25/s
-#: against 0.15/s); ρ = 1 where a steep price slows the mean multiplier mode (it decays
-#: at about ρ/(1 + a·Σ 1/c_i)); ρ = 0.1 where it couples to slow chains.
-CANDIDATE_GRADIENT = ((1.0, 0.3), (2.0, 0.3), (1.0, 1.0), (1.0, 0.1))
-#: Candidate chain gains, estimator time scales (s) and consensus gains, gentle to stiff.
-CANDIDATE_K = (3.0, 5.0, 10.0)
-CANDIDATE_EPSILON = (0.1, 0.03, 0.01)
+#: Candidate designs (gradient gain γ, chain gain k, mean multiplier rate r), in the units
+#: of each agent's own curvature (``normalization="curvature"``; γ dimensionless, r in
+#: 1/s). The multiplier step ρ is set so that the mean multiplier mode alone would decay
+#: at r given the units interior at the equilibrium (dispatch.control.gains.
+#: multiplier_step_for); with the interior chain ``s³ + k s² + k s + γ`` that mode
+#: follows ``s·(s³ + k s² + k s + γ) + r·γ = 0``, whose slowest root decays at 0.34/s
+#: for (2, 3, 0.25), 0.37/s for (2, 5, 0.15), 0.22/s for (1, 3, 0.15), and stays
+#: above 0.2/s from 0.75 to 1.5 times the designed r for the first.
+CANDIDATE_DESIGN = ((2.0, 3.0, 0.25), (2.0, 5.0, 0.15), (1.0, 3.0, 0.15), (2.0, 3.0, 0.1))
+#: Candidate estimator time scales (s) and consensus gains, gentle to stiff.
+CANDIDATE_EPSILON = (0.1, 0.03)
 CANDIDATE_ALPHA = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
+#: The multiplier step's correction for units on limits is capped at this factor.
+MULTIPLIER_STEP_MAX_FACTOR = 1000.0
 #: Closed loops up to this many states get a dense spectrum per candidate gain; larger
 #: ones shift-invert ARPACK on the sparse linearization (the slow modes near 0).
-CANDIDATE_DENSE_MAX_STATES = 600
+CANDIDATE_DENSE_MAX_STATES = 150
 #: The search scores at most this many candidates by their local spectrum (a directed
 #: ring needs large α, and every (γ, ρ, k, ε) then costs three spectra).
 GAIN_SEARCH_MAX_SCORED = 12

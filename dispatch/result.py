@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from dispatch.control.normalize import criterion_scales
 from dispatch.events import Conditions, Segment
 
 if TYPE_CHECKING:
@@ -60,7 +61,9 @@ class SimulationResult:
         Method and statistics (switches, matrix exponentials or function
         evaluations, wall time).
     tolerance : float
-        The convergence tolerance (MW for outputs and balance, $/MWh for μ).
+        The convergence tolerance, relative: output and balance errors are read
+        against the largest unit (:attr:`scales`), the multiplier error against
+        ``c_ref`` times it (see :attr:`criterion`).
     segments : tuple of Segment
         Runs with events or a profile (or warm-started): the intervals of
         constant demand and limits (:mod:`dispatch.events`); empty otherwise.
@@ -180,20 +183,51 @@ class SimulationResult:
             "estimate": np.max(np.abs(self.eta - self.sigma[:, None, :]), axis=(1, 2)),
         }
 
+    @cached_property
+    def scales(self) -> dict[str, float]:
+        """The criterion's scales: the largest unit (MW) and ``c_ref`` times it ($/MWh).
+
+        :func:`dispatch.control.normalize.criterion_scales`: errors divided by
+        them are free of units, so a table in kW and cents converges at the same
+        time as in MW and $.
+        """
+        largest = None
+        if self.segments:  # the largest unit over the run (an outage sets p_max = 0)
+            largest = max(float(np.max(np.abs(np.concatenate([seg.p_min, seg.p_max]))))
+                          for seg in self.segments)  # fmt: skip
+        power, multiplier = criterion_scales(self.loop.game, largest)
+        return {"power": power, "multiplier": multiplier}
+
+    @cached_property
+    def _relative_worst(self) -> np.ndarray:
+        """The largest of the three relative errors at every sample."""
+        e, sc = self.errors, self.scales
+        return np.maximum(
+            np.maximum(e["output"], e["balance"]) / sc["power"], e["multiplier"] / sc["multiplier"]
+        )
+
     @property
     def criterion(self) -> dict[str, Any]:
-        """The convergence criterion and its values at the last sample."""
+        """The convergence criterion and its values at the last sample.
+
+        The errors are in their own units (MW, $/MWh); the tolerance is relative
+        to :attr:`scales` (1e-4 of the largest unit by default).
+        """
         e = self.errors
         return {
             "statement": (
-                "converged when, at the last sample, max|y - y*| (MW), max|mu_i - mu*| "
-                "($/MWh) and |sum y - sum d| (MW) are all at most the tolerance"
+                "converged when, at the last sample, max|y - y*| and |sum y - sum d| are at "
+                "most tolerance x the largest unit's p_max (MW), and max|mu_i - mu*| at most "
+                "tolerance x c_ref x that p_max ($/MWh; c_ref the harmonic mean cost curvature)"
             ),
             "tolerance": self.tolerance,
+            "power_scale": self.scales["power"],
+            "multiplier_scale": self.scales["multiplier"],
             "output_error": float(e["output"][-1]),
             "multiplier_error": float(e["multiplier"][-1]),
             "balance_error": float(e["balance"][-1]),
             "estimate_error": float(e["estimate"][-1]),
+            "relative_error": float(self._relative_worst[-1]),
         }
 
     @property
@@ -201,16 +235,12 @@ class SimulationResult:
         """Whether the run ends within ``tolerance`` of the reference (see :attr:`criterion`)."""
         if not np.all(np.isfinite(self.states[-1])):
             return False
-        c = self.criterion
-        return bool(
-            max(c["output_error"], c["multiplier_error"], c["balance_error"]) <= self.tolerance
-        )
+        return bool(self._relative_worst[-1] <= self.tolerance)
 
     @property
     def time_to_converge_s(self) -> float | None:
-        """First sample time from which all three errors stay within the tolerance."""
-        e = self.errors
-        worst = np.maximum(np.maximum(e["output"], e["multiplier"]), e["balance"])
+        """First sample time from which the relative error stays within the tolerance."""
+        worst = self._relative_worst
         outside = np.flatnonzero(~(worst <= self.tolerance))
         if outside.size == 0:
             return float(self.time_s[0])
@@ -451,13 +481,13 @@ class SimulationResult:
         segment's samples), ``final_error_mw`` (at its last sample) and
         ``reconverge_s``: time from the segment's start to the first sample from
         which output, multiplier and balance errors stay within the tolerance
-        until the segment ends (NaN if they do not), at the resolution of the
+        (relative, :attr:`criterion`) until the segment ends (NaN if they do not), at the resolution of the
         output samples.
         """
         segments = self.segments or (None,)
         eqs = self.segment_equilibria or (self.equilibrium,)
         e = self.errors
-        worst = np.maximum(np.maximum(e["output"], e["multiplier"]), e["balance"])
+        worst = self._relative_worst
         rows = []
         for k, (seg, eq) in enumerate(zip(segments, eqs, strict=True)):
             mask = self.segment_of_sample == k

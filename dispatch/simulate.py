@@ -20,6 +20,7 @@ import numpy as np
 
 from dispatch.control.gains import GainChoice, search_gains
 from dispatch.control.loop import agent_channels, closed_loop, convergence_check, typical_state
+from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.control.stability import (
     DeferredStabilityReport,
@@ -194,8 +195,11 @@ def simulate(
     stop_early : bool
         Stop once converged (see ``tolerance``).
     tolerance : float
-        Convergence criterion: ``max|y(T) − y*|``, ``max|μ_i(T) − μ*|`` and
-        ``|Σy − Σd|`` all at most this (MW, $/MWh, MW).
+        Convergence criterion, relative: ``max|y(T) − y*|`` and ``|Σy − Σd|`` at
+        most this times the largest unit's ``p_max`` (MW), ``max|μ_i(T) − μ*|`` at
+        most this times ``c_ref·p_max`` ($/MWh, ``c_ref`` the harmonic mean cost
+        curvature): :attr:`~dispatch.result.SimulationResult.criterion`. Free of
+        units: a table in kW and cents converges at the same time.
     plant : {"physical", "chain"}
         Simulate the physical plants (default) or bare integrator chains.
     progress : callable, optional
@@ -453,7 +457,8 @@ def _simulate_segments(
     x0 = loops[0].initial_state() if warm is None else warm.state
     chosen = choose_method(loops[0]) if method == "auto" else method
     mu_last = np.atleast_1d(eqs[-1].multiplier)
-    tracker = _Tracker(loops, eqs, segments, tolerance)
+    largest = max(float(np.max(np.abs(np.concatenate([seg.p_min, seg.p_max])))) for seg in segments)
+    tracker = _Tracker(loops, eqs, segments, tolerance, criterion_scales(loops[-1].game, largest))
     started = time.perf_counter()
     run = integrate_segments(
         loops,
@@ -497,12 +502,15 @@ class _Tracker:
     Called with the states of segment ``k`` as the stepper reaches them (a grid
     of :data:`dispatch.options.EVENT_STEP_S` or finer, whatever the output
     sampling): the largest output error and the first grid time from which
-    output, multiplier and balance errors stay within the tolerance.
+    output, multiplier and balance errors stay within the tolerance (relative to
+    ``scales``, as in :attr:`~dispatch.result.SimulationResult.criterion`).
     """
 
     def __init__(self, loops: list[ClosedLoop], eqs: list[EquilibriumResult],
-                 segments: tuple[Segment, ...], tolerance: float):  # fmt: skip
+                 segments: tuple[Segment, ...], tolerance: float,
+                 scales: tuple[float, float]):  # fmt: skip
         self.loops, self.eqs, self.segments, self.tol = loops, eqs, segments, tolerance
+        self.power, self.price = scales
         n = len(segments)
         self.max_error = np.zeros(n)
         self.after = np.full(n, np.nan)  # first grid time after the last one outside
@@ -518,8 +526,11 @@ class _Tracker:
         y = loop.output(states)
         out = np.max(np.abs(y - eq.y), axis=(1, 2))
         mu = states[:, loop.layout.mu]
-        worst = np.maximum(out, np.max(np.abs(mu - np.mean(eq.multiplier)), axis=1))
-        worst = np.maximum(worst, np.abs(y.sum(axis=(1, 2)) - self.segments[k].demand_mw.sum()))
+        balance = np.abs(y.sum(axis=(1, 2)) - self.segments[k].demand_mw.sum())
+        worst = np.maximum(
+            np.maximum(out, balance) / self.power,
+            np.max(np.abs(mu - np.mean(eq.multiplier)), axis=1) / self.price,
+        )
         self.max_error[k] = max(self.max_error[k], float(out.max()))
         outside = np.flatnonzero(~(worst <= self.tol))
         if outside.size:

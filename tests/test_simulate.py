@@ -124,7 +124,9 @@ def test_random_tables_with_many_limits_converge_with_automatic_gains(n, seed, r
     reference = dispatch.equilibrium(scenario)
     on_limit = int((reference.at_limit != "").sum())
     assert on_limit >= n / 3, f"only {on_limit} of {n} units on a limit: the case is too easy"
-    r = dispatch.simulate(scenario, samples=201, stop_early=True)
+    # The tolerance is relative to the largest unit: ask for TOL_MW in MW.
+    tolerance = TOL_MW / float(table["p_max"].max())
+    r = dispatch.simulate(scenario, samples=201, stop_early=True, tolerance=tolerance)
     assert r.gains_source == "automatic"
     assert r.stability.verdict == "converges"
     assert r.converged, r.criterion
@@ -355,7 +357,11 @@ def test_result_diagnostics(seed_run, references):
     ttc = r.time_to_converge_s
     # From the reported time on, every sample is within the tolerance; just before, not.
     k = int(np.searchsorted(r.time_s, ttc))
-    worst = np.maximum.reduce([r.errors["output"], r.errors["multiplier"], r.errors["balance"]])
+    # Relative errors (outputs and balance to the largest unit, μ to c_ref times it).
+    e, sc = r.errors, r.scales
+    worst = np.maximum(
+        np.maximum(e["output"], e["balance"]) / sc["power"], e["multiplier"] / sc["multiplier"]
+    )
     assert np.all(worst[k:] <= TOL_MW) and worst[k - 1] > TOL_MW
     s = r.solver
     assert s["method"] == "exact" and s["states"] == 48
@@ -380,7 +386,9 @@ def test_stop_early_ends_once_converged():
     r = dispatch.simulate("seed", horizon_s=200, samples=401, stop_early=True)
     assert r.converged
     assert r.time_s[-1] < 100
-    assert r.criterion["output_error"] <= 0.1 * TOL_MW
+    # The tolerance is relative to the largest unit (the seed's: 50 MW).
+    assert r.scales["power"] == 50.0
+    assert r.criterion["output_error"] <= 0.1 * r.tolerance * 50.0
 
 
 def test_automatic_horizon_follows_the_stability_report(random_table):
@@ -397,8 +405,11 @@ def test_automatic_horizon_covers_the_multipliers_drift_under_a_steep_price(rand
     scenario = dispatch.load_scenario(random_table(10, 0), a=2.0)
     r = dispatch.simulate(scenario, samples=401)
     rep = r.stability
-    assert rep.transient_s > 50.0
-    assert rep.initial_error == pytest.approx(abs(r.equilibrium.multiplier), rel=1e-12)
+    # The multiplier step is set for the few interior units (multiplier_step_for), so
+    # the drift is shorter than under a fixed step, but still longer than the decay.
+    assert rep.transient_s > 2.0 / rep.slowest_decay_rate
+    mu_scale = r.scales["multiplier"]
+    assert rep.initial_error == pytest.approx(abs(r.equilibrium.multiplier) / mu_scale, rel=1e-12)
     eight_decades = 8 * math.log(10) / rep.slowest_decay_rate
     assert r.time_s[-1] >= rep.transient_s + eight_decades - 1e-9
     assert r.converged, r.criterion

@@ -189,9 +189,20 @@ def test_frozen_limit_abscissa_on_directed_rings():
     assert frozen_limit_abscissa(np.linalg.eigvals(lam), Gains()) < -0.4
 
 
-def test_automatic_gains_for_the_seed_are_the_seed_gains():
-    choice = choose_gains(dispatch.load_scenario("seed", controller=None))
-    assert choice.gains == Gains()
+def test_automatic_gains_for_the_seed_are_the_first_design():
+    scenario = dispatch.load_scenario("seed", controller=None)
+    choice = choose_gains(scenario)
+    # The first design (γ = 2, k = 3, mean multiplier rate 0.25/s) passes at once.
+    # ρ by hand: 0.25·(S_all/S_int)·(1 + a·S_int), S = Σ 1/c_i, c_i = 2ξ_i + a, over
+    # all units and over those interior at the equilibrium.
+    table, a = scenario.generators, scenario.price.a
+    c = 2 * table["xi"].to_numpy() + a
+    interior = (dispatch.equilibrium(scenario).at_limit == "").to_numpy()
+    s_all, s_int = np.sum(1 / c), np.sum(1 / c[interior])
+    rho = 0.25 * s_all / s_int * (1 + a * s_int)
+    assert choice.gains.multiplier_step == pytest.approx(rho, rel=1e-12)
+    assert choice.gains == Gains(3, (3.0, 3.0), 1.0, 0.1, "transpose", "in-box", 2.0,
+                                 choice.gains.multiplier_step, "curvature")  # fmt: skip
     assert choice.report.converges
     assert choice.report.slowest_decay_rate >= TARGET_RATE
     assert len(choice.tried) == 1

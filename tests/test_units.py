@@ -183,7 +183,9 @@ def test_automatic_gains_do_not_depend_on_units(seed, s):
         scale = float(scenario.generators["p_max"].max())
         runs.append((r, _relative_ttc(r, scale, float(np.mean(c)) * scale)))
     (r1, t1), (r2, t2) = runs
-    assert r1.gains == r2.gains
+    # The same design; ρ is computed from the data, so equal up to rounding.
+    assert r1.gains.with_changes(multiplier_step=r2.gains.multiplier_step) == r2.gains
+    assert r1.gains.multiplier_step == pytest.approx(r2.gains.multiplier_step, rel=1e-12)
     assert r1.converged == r2.converged
     assert (t1 is None) == (t2 is None)
     if t1 is not None:
@@ -200,8 +202,9 @@ CASES = ["case14", "case30", "case39", "case57", "case118", "case300"]
 def test_shipped_cases_converge_with_automatic_gains(name, graph):
     overrides = {"controller": None} if graph is None else {"controller": None, "graph": graph}
     scenario = dispatch.load_scenario(name, **overrides)
-    tol = 1e-4 * float(scenario.generators["p_max"].abs().max())
-    r = dispatch.simulate(scenario, tolerance=tol, horizon_s=120.0, samples=241)
+    # the default tolerance: 1e-4 relative to the largest unit
+    r = dispatch.simulate(scenario, horizon_s=120.0, samples=241)
+    assert r.tolerance == 1e-4 and r.scales["power"] == float(scenario.generators["p_max"].max())
     assert r.gains_source == "automatic"
     assert r.converged
     assert r.solver["gain_choice"]["basis"] == "simulation"

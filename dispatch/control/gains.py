@@ -16,6 +16,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from dispatch.control.loop import closed_loop
+from dispatch.control.normalize import channel_curvatures, criterion_scales, floored_curvatures
 from dispatch.control.rule import Channels, ClosedLoop, Gains
 from dispatch.control.stability import (
     DeferredStabilityReport,
@@ -28,12 +29,12 @@ from dispatch.market.game import Game
 from dispatch.options import (
     CANDIDATE_ALPHA,
     CANDIDATE_DENSE_MAX_STATES,
+    CANDIDATE_DESIGN,
     CANDIDATE_EPSILON,
-    CANDIDATE_GRADIENT,
-    CANDIDATE_K,
     DENSE_MAX_STATES,
     GAIN_SEARCH_MAX_SCORED,
     MARGIN,
+    MULTIPLIER_STEP_MAX_FACTOR,
     TARGET_RATE,
 )
 
@@ -42,6 +43,7 @@ __all__ = [
     "GainChoice",
     "frozen_limit_abscissa",
     "local_decay_rate",
+    "multiplier_step_for",
     "search_gains",
 ]
 
@@ -186,29 +188,111 @@ def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
     return -float(np.max(ev.real)) if ev.size else math.inf
 
 
+def multiplier_step_for(game: Game, reference: Any, rate: float) -> float:
+    """The multiplier step ρ at which the mean multiplier mode alone decays at ``rate`` (1/s).
+
+    Under ``normalization="curvature"`` the mean multiplier integrates the
+    imbalance with gain ``κ/N = ρ·c_ref/N``, and the interior units answer a
+    multiplier change ``δμ`` at rest with ``δy = −J⁻¹Aᵀδμ`` (``J`` the pseudo-gradient's
+    Jacobian over the units interior at the equilibrium; ``y_i = c_i⁻¹(…)`` and the
+    price's slope through σ for dispatch). The mode's rate is therefore
+    ``ρ·c_ref·g/N`` with ``g = A J⁻¹ Aᵀ`` (``S/(1 + a·S)``, ``S = Σ_interior 1/c_i``,
+    for dispatch), and ``ρ = rate·N/(c_ref·g)``: units on limits do not answer, so
+    a case with most of its capacity on limits needs a larger step. Like α it is
+    a design constant, computed once from the game; each agent still uses only
+    its own data and its neighbours' messages. The ratio is free of units. One
+    strategy, aggregate and coupled row per unit only; otherwise, or without an
+    interior unit, ``ρ = rate``. The correction is capped at
+    :data:`~dispatch.options.MULTIPLIER_STEP_MAX_FACTOR`.
+
+    Parameters
+    ----------
+    game : Game
+        The aggregative game.
+    reference : EquilibriumResult
+        Its equilibrium (the interior units).
+    rate : float
+        The mean multiplier mode's designed rate (1/s).
+
+    Returns
+    -------
+    float
+        ρ (1/s).
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> s = dispatch.load_scenario("case30", controller=None)  # every unit interior
+    >>> game = s.game()
+    >>> round(multiplier_step_for(game, equilibrium_of_game(game), 0.25), 6)
+    0.25
+    """
+    if game.n_strategy != 1 or game.n_aggregate != 1 or game.n_rows != 1:
+        return float(rate)
+    y = np.asarray(reference.y, dtype=float).reshape(game.n_players, 1)
+    power, _ = criterion_scales(game)
+    lo, hi = game.box.lower.reshape(y.shape), game.box.upper.reshape(y.shape)
+    interior = ((y > lo + 1e-9 * power) & (y < hi - 1e-9 * power)).ravel()
+    if not interior.any():
+        return float(rate)
+    c_all = floored_curvatures(channel_curvatures(game))
+    c_ref = c_all.size / float(np.sum(1.0 / c_all))
+    eta = np.broadcast_to(game.sigma(y), (game.n_players, 1))
+    u = game.grad_eta(y, eta).reshape(-1)[interior]  # ∂∇J_i/∂η
+    v = game.phi_y(y).reshape(-1)[interior]  # ∂φ_i/∂y_i
+    a_row = game.rows.A.reshape(-1)[interior]
+    inv_c = 1.0 / c_all[interior]
+    # Woodbury on J = diag(c) + u vᵀ over the interior units.
+    g = float(np.sum(a_row * inv_c * a_row))
+    g -= float(np.sum(a_row * inv_c * u) * np.sum(v * inv_c * a_row)) / (1.0 + float(np.sum(v * inv_c * u)))
+    if not g > 0:
+        return float(rate)
+    factor = game.n_players / (c_ref * g)
+    return float(rate * min(max(factor, 1.0 / MULTIPLIER_STEP_MAX_FACTOR), MULTIPLIER_STEP_MAX_FACTOR))
+
+
+def _rank(scored: list[tuple[float, int, Gains]], target_rate: float) -> list[Gains]:
+    """Best first: the earliest candidate within 5 % of the fastest (rates capped at the target).
+
+    A stiffer candidate (found later) ranks above a gentler one only for a clear
+    gain; comparing with a relative margin keeps rounding (a table in other
+    units has the same spectrum up to it) from reordering near-ties.
+    """
+    left = sorted(scored, key=lambda item: item[1])
+    out: list[Gains] = []
+    while left:
+        best = max(min(r, target_rate) for r, _, _ in left)
+        pick = next(i for i, (r, _, _) in enumerate(left) if min(r, target_rate) >= best / 1.05)
+        out.append(left.pop(pick)[2])
+    return out
+
+
 def search_gains(
     game: Game, channels: Channels, laplacian: sp.csr_array, target_rate: float = TARGET_RATE
 ) -> GainChoice:
     """Gains whose linearized closed loop decays at ``target_rate`` (1/s) or faster.
 
     The candidates are in normalised units (``normalization="curvature"``,
-    in-box output): the gradient gain γ and multiplier step ρ are fractions of
-    each agent's own curvature, so a table in kW and cents gets the same
-    candidates, the same spectra and the same choice as in MW and $. For each
-    (γ, ρ) of :data:`~dispatch.options.CANDIDATE_GRADIENT`, chain gain k (3, 5,
-    10; a better damped chain) and estimator time scale ε (0.1, 0.03, 0.01; a
-    faster estimator), the consensus gains α from 1 to 3000 that pass the
-    frozen-limit test are tried, the gentlest three of them. The frozen-limit
-    test (:func:`frozen_limit_abscissa`) asks the closed loop with every unit on
-    a limit to decay at ``target_rate`` too: weakly connected digraphs (a
-    directed ring of 30 units has ``λ2 ≈ 0.02``) need α of order N there. Each
-    candidate that passes is scored by its local decay rate
-    (:func:`local_decay_rate`: sparse, no dense eigen-decomposition of a large
-    loop). The search stops at the first candidate that reaches the target (or
-    after :data:`~dispatch.options.GAIN_SEARCH_MAX_SCORED` converging ones);
-    the converging ones are returned best first, so that a run that does not
-    confirm the first goes on with the next. Only when no candidate passes the
-    frozen-limit test are the others considered.
+    in-box output): the gradient gain γ is a fraction of each agent's own
+    curvature, so a table in kW and cents gets the same candidates, the same
+    spectra and the same choice as in MW and $. For each design (γ, chain gain
+    k, mean multiplier rate r) of :data:`~dispatch.options.CANDIDATE_DESIGN`
+    the multiplier step ρ is set for r (:func:`multiplier_step_for`), and for
+    each estimator time scale ε the consensus gains α from 1 up that pass the
+    frozen-limit test are tried, the gentlest three of them (fewer when a
+    stiffer α gains nothing). The frozen-limit test
+    (:func:`frozen_limit_abscissa`) asks the closed loop with every unit on a
+    limit to decay at ``target_rate`` too: weakly connected digraphs (a directed
+    ring of 30 units has ``λ2 ≈ 0.02``) need α of order N there. Each candidate
+    that passes is scored by its local decay rate (:func:`local_decay_rate`:
+    sparse, no dense eigen-decomposition of a large loop). The search stops at
+    the first candidate that reaches the target (or after
+    :data:`~dispatch.options.GAIN_SEARCH_MAX_SCORED` converging ones); the
+    converging ones are returned best first (a later one first only when it is
+    clearly, 5 %, faster; rates compared relatively, so that rounding cannot
+    reorder them), so that a run that does not confirm the first goes on with
+    the next. Only when no candidate passes the frozen-limit test are the
+    others considered.
 
     The rate is local: from far away the trajectory crosses other active sets
     of the projections (the frozen-limit test covers the extreme one of them
@@ -264,43 +348,36 @@ def search_gains(
             scored.append((rate, len(scored), gains))
         return rate
 
+    # Rates within this relative margin of the target count as reaching it (rounding).
+    reached = target_rate * (1.0 - 1e-9)
     done = False
-    for gamma, rho in CANDIDATE_GRADIENT:
-        previous_best = -math.inf
-        for k in CANDIDATE_K:
-            best_here = -math.inf
-            for epsilon in CANDIDATE_EPSILON:
-                steps = 0
-                for alpha in CANDIDATE_ALPHA:
-                    gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose",
-                                  "in-box", gamma, rho, "curvature")  # fmt: skip
-                    frozen = frozen_limit_abscissa(lam, gains)
-                    if frozen > -target_rate:
-                        tried.append({"gains": gains.to_dict(), "rate_per_s": None,
-                                      "frozen_limit_abscissa": frozen})  # fmt: skip
-                        if alpha <= 10.0:
-                            deferred.append(gains)
-                        continue
-                    rate = score(gains, frozen)
-                    if len(scored) >= GAIN_SEARCH_MAX_SCORED:
-                        done = True
-                        break
-                    if rate is not None:
-                        best_here = max(best_here, rate)
-                        if rate >= target_rate:
-                            done = True
-                            break
-                    steps += 1
-                    if steps >= _ALPHA_STEPS:
-                        break
-                if done:
+    for gamma, k, mean_rate in CANDIDATE_DESIGN:
+        rho = multiplier_step_for(game, reference, mean_rate)
+        for epsilon in CANDIDATE_EPSILON:
+            steps, prev = 0, -math.inf
+            for alpha in CANDIDATE_ALPHA:
+                gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose",
+                              "in-box", gamma, rho, "curvature")  # fmt: skip
+                frozen = frozen_limit_abscissa(lam, gains)
+                if frozen > -reached:
+                    tried.append({"gains": gains.to_dict(), "rate_per_s": None,
+                                  "frozen_limit_abscissa": frozen})  # fmt: skip
+                    if alpha <= 10.0:
+                        deferred.append(gains)
+                    continue
+                rate = score(gains, frozen)
+                steps += 1
+                if len(scored) >= GAIN_SEARCH_MAX_SCORED or len(tried) >= 4 * GAIN_SEARCH_MAX_SCORED:
+                    done = True
+                elif rate is not None and rate >= reached:
+                    done = True
+                elif rate is not None and rate > MARGIN and steps >= 2 and rate <= 1.05 * prev:
+                    steps = _ALPHA_STEPS  # a stiffer consensus gains nothing here
+                if done or steps >= _ALPHA_STEPS:
                     break
+                prev = -math.inf if rate is None else rate
             if done:
                 break
-            # A stiffer chain that gains nothing is not worth trying further.
-            if best_here <= 1.05 * previous_best:
-                break
-            previous_best = max(previous_best, best_here)
         if done:
             break
     if not scored:
@@ -313,12 +390,7 @@ def search_gains(
             "no candidate gains make the linearized closed loop converge; give gains explicitly",
             field="controller",
         )
-    # Best first; a stiffer candidate (found later) ranks above a gentler one only
-    # for a clear gain.
-    ranked = sorted(scored, key=lambda item: (-min(item[0], target_rate), item[1]))
-    best_rate = ranked[0][0]
-    clear = [g for r, _, g in scored if r > 1.05 * best_rate]
-    candidates = tuple(clear[:1]) + tuple(g for _, _, g in ranked if g not in clear[:1])
+    candidates = tuple(_rank(scored, target_rate))
     chosen = candidates[0]
     loop = closed_loop(game, channels, laplacian, chosen)
     report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))

@@ -12,6 +12,7 @@ from collections.abc import Callable
 import numpy as np
 import scipy.sparse as sp
 
+from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import Channels, ClosedLoop, Gains
 from dispatch.errors import DispatchError, GainError
 from dispatch.market.game import Game
@@ -160,8 +161,10 @@ def convergence_check(
 ) -> Callable[[np.ndarray, np.ndarray], int | None]:
     """A stop test: the first state within ``0.1·tolerance`` of the equilibrium.
 
-    Outputs (MW), multipliers ($/MWh) and the coupled-constraint residual (MW)
-    must all be that close; the margin of 10 leaves room for the last samples.
+    Outputs and the coupled-constraint residual relative to the largest unit,
+    multipliers relative to ``c_ref`` times it
+    (:func:`~dispatch.control.normalize.criterion_scales`), must all be that
+    close; the margin of 10 leaves room for the last samples.
 
     Parameters
     ----------
@@ -172,13 +175,14 @@ def convergence_check(
     mu_star : numpy.ndarray
         Equilibrium multiplier.
     tolerance : float
-        The run's convergence tolerance.
+        The run's convergence tolerance (relative).
 
     Returns
     -------
     callable
         ``check(t, X) -> index or None`` over states ``X`` of shape (k, size).
     """
+    power, price = criterion_scales(loop.game)
     lay, rows = loop.layout, loop.game.rows
     C1 = loop.channels.C
     lo, hi = loop._lo, loop._hi
@@ -192,9 +196,9 @@ def convergence_check(
         m = X[:, lay.mu].reshape(X.shape[0], N, l)
         balance = np.einsum("iln,tin->tl", rows.A, y.reshape(-1, N, n)) - rows.rhs
         ok = (
-            (np.max(np.abs(y - y_flat), axis=1) <= 0.1 * tolerance)
-            & (np.max(np.abs(m - mu), axis=(1, 2)) <= 0.1 * tolerance)
-            & (np.max(np.abs(balance), axis=1) <= 0.1 * tolerance)
+            (np.max(np.abs(y - y_flat), axis=1) <= 0.1 * tolerance * power)
+            & (np.max(np.abs(m - mu), axis=(1, 2)) <= 0.1 * tolerance * price)
+            & (np.max(np.abs(balance), axis=1) <= 0.1 * tolerance * power)
         )
         return int(np.argmax(ok)) if ok.any() else None
 

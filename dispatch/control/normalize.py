@@ -21,7 +21,13 @@ import numpy as np
 from dispatch.market.game import Game
 from dispatch.options import CURVATURE_FLOOR_SHARE
 
-__all__ = ["channel_curvatures", "floored_curvatures", "normalization_gains"]
+__all__ = [
+    "channel_curvatures",
+    "criterion_scales",
+    "curvature_reference",
+    "floored_curvatures",
+    "normalization_gains",
+]
 
 
 def channel_curvatures(game: Game) -> np.ndarray:
@@ -123,5 +129,68 @@ def normalization_gains(
     if normalization != "curvature":
         raise ValueError(f"unknown normalization {normalization!r}")
     c_eff = floored_curvatures(c)
-    c_ref = c.shape[-1] / np.sum(1.0 / c_eff, axis=-1)
-    return gradient_gain / c_eff, multiplier_step * c_ref
+    return gradient_gain / c_eff, multiplier_step * curvature_reference(c)
+
+
+def curvature_reference(curvature: np.ndarray) -> np.ndarray:
+    """``c_ref``: the harmonic mean of the floored curvatures, along the last axis.
+
+    Parameters
+    ----------
+    curvature : array_like, shape (..., C)
+        The channels' curvatures (:func:`channel_curvatures`).
+
+    Returns
+    -------
+    numpy.ndarray, shape (...)
+
+    Examples
+    --------
+    >>> float(curvature_reference([1.0, 3.0]))
+    1.5
+    """
+    c_eff = floored_curvatures(np.asarray(curvature, dtype=float))
+    return c_eff.shape[-1] / np.sum(1.0 / c_eff, axis=-1)
+
+
+def criterion_scales(game: Game, largest_unit: float | None = None) -> tuple[float, float]:
+    """The scales that make the convergence criterion free of units: power and multiplier.
+
+    The power scale is the largest unit: the largest finite bound of any box
+    (``max p_max`` for dispatch; 1 when every bound is infinite or zero). Output
+    and balance errors are divided by it. The multiplier scale is ``c_ref`` times
+    the power scale: a multiplier error ``δμ`` moves an interior unit's stationary
+    output by ``δμ / c_i`` MW (``∇J_i + μ = 0`` with slope ``c_i``), so ``δμ / c_ref``
+    is the multiplier error read in MW, divided by the same power scale. Scaling
+    every power by s and every cost accordingly scales the errors and both scales
+    alike (powers by s, multipliers and ``c_ref·P`` by 1/s), so the criterion, the
+    time to converge and the verdict do not change.
+
+    Parameters
+    ----------
+    game : Game
+        The aggregative game.
+    largest_unit : float, optional
+        The power scale, when it is not the game's own (a run whose limits
+        change: the largest over its segments).
+
+    Returns
+    -------
+    (float, float)
+        ``(power_scale, multiplier_scale)``, in the units of the strategies and
+        of the multipliers.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> s = dispatch.load_scenario()
+    >>> power, price = criterion_scales(s.game())
+    >>> power == float(s.generators["p_max"].max())
+    True
+    """
+    bounds = np.concatenate([np.ravel(game.box.lower), np.ravel(game.box.upper)])
+    bounds = np.abs(bounds[np.isfinite(bounds)])
+    power = float(bounds.max()) if bounds.size and bounds.max() > 0 else 1.0
+    if largest_unit is not None and largest_unit > 0:
+        power = float(largest_unit)
+    return power, float(curvature_reference(channel_curvatures(game))) * power

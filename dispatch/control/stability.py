@@ -24,6 +24,7 @@ import scipy.sparse.linalg as spla
 
 from dispatch.control.estimator import boundary_layer_spectrum
 from dispatch.control.graph import Digraph
+from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.options import DENSE_MAX_STATES, MARGIN, MAX_HORIZON_S
 
@@ -68,7 +69,9 @@ class StabilityReport:
         What the spectrum computation had to decide (a large system's partial
         spectrum, neutral modes, a Jordan block at zero).
     initial_error : float
-        Largest initial distance to the reference (output, multiplier, balance).
+        Largest initial distance to the reference (output, multiplier, balance),
+        relative to the convergence criterion's scales
+        (:func:`~dispatch.control.normalize.criterion_scales`).
     transient_s : float
         Estimated drift time of the multipliers while the units sit on their
         limits, before the linearized decay applies (dispatch games; 0 otherwise).
@@ -110,7 +113,8 @@ class StabilityReport:
         decades : float, optional
             Decades of decay asked of the slowest mode (default: see above).
         tolerance : float, default 1e-4
-            The run's convergence tolerance (MW, $/MWh), for the default ``decades``.
+            The run's convergence tolerance (relative, as ``initial_error``), for
+            the default ``decades``.
 
         Returns
         -------
@@ -344,16 +348,18 @@ def transient_estimate(loop: ClosedLoop, reference: Any) -> dict[str, float]:
     Returns
     -------
     dict
-        ``initial_error`` (MW or $/MWh) and ``transient_s`` (s).
+        ``initial_error`` (relative to the criterion's scales) and
+        ``transient_s`` (s).
     """
     game = loop.game
     y_star = np.asarray(reference.y, dtype=float)
     mu_star = np.atleast_1d(np.asarray(reference.multiplier, dtype=float))
     y0 = loop.output(loop.initial_state())
+    power, price = criterion_scales(game)
     initial = max(
-        float(np.max(np.abs(y0 - y_star))),
-        float(np.max(np.abs(mu_star))),
-        float(np.max(np.abs(game.rows.residual(y0)))),
+        float(np.max(np.abs(y0 - y_star))) / power,
+        float(np.max(np.abs(mu_star))) / price,
+        float(np.max(np.abs(game.rows.residual(y0)))) / power,
     )
     drift = 0.0
     if game.market is not None and mu_star.size == 1:
