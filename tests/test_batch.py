@@ -203,11 +203,29 @@ def test_dask_scheduler_address(cluster):
 def test_compiled_and_numpy_kernels_give_the_same_sweep(seed, monkeypatch):
     pytest.importorskip("numba")
     from dispatch import options
+    from dispatch.integrate.compiled import chain_evaluator
+    from dispatch.integrate.explicit import ChainSystem
+    from dispatch.simulate import build_closed_loop
+
+    # The same equations: the compiled right-hand side equals the numpy one to
+    # rounding on states it was not probed with.
+    chain = ChainSystem(build_closed_loop(seed), demand=np.tile(seed.generators["d"].to_numpy(), (5, 1)))
+    fun = chain_evaluator(chain)
+    assert fun is not None
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        X = rng.standard_normal(chain.nb * chain.B * chain.N) * 50.0
+        want = chain.rhs(X)
+        np.testing.assert_allclose(fun(X), want, rtol=1e-12, atol=1e-12 * np.max(np.abs(want)))
 
     compiled = dispatch.simulate_batch(seed, variants=5, seed=2, horizon_s=30, samples=31)
     monkeypatch.setattr(options, "COMPILED_KERNELS", False)
     plain = dispatch.simulate_batch(seed, variants=5, seed=2, horizon_s=30, samples=31)
     units = _units(plain)
-    # the same equations and steps; the error norms are summed in another order
-    np.testing.assert_allclose(compiled[units].to_numpy(), plain[units].to_numpy(), rtol=0, atol=1e-7)
+    # The step-size control sees the rounding differences (error norms are summed
+    # in another order), so the two sweeps may take different steps: they agree
+    # to the integrator's own accuracy, not to rounding.
+    np.testing.assert_allclose(
+        compiled[units].to_numpy(), plain[units].to_numpy(), rtol=options.EXPLICIT_RTOL, atol=0
+    )
     assert (compiled["converged"] == plain["converged"]).all()
