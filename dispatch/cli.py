@@ -41,10 +41,18 @@ def _scenario_args(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--events", type=Path, metavar="FILE",
-                   help='events as JSON: [{"time_s", "unit", "demand_mw"|"p_min"|"p_max"}, ...]')
-    p.add_argument("--profile", type=Path, metavar="FILE",
-                   help="demand profile CSV: time_s and one column per unit (MW), or time_s,total_mw")
+    p.add_argument(
+        "--events",
+        type=Path,
+        metavar="FILE",
+        help='events as JSON: [{"time_s", "unit", "demand_mw"|"p_min"|"p_max"}, ...]',
+    )
+    p.add_argument(
+        "--profile",
+        type=Path,
+        metavar="FILE",
+        help="demand profile CSV: time_s and one column per unit (MW), or time_s,total_mw",
+    )
     p.add_argument("--horizon", type=float, help="simulated time in s")
     p.add_argument("--samples", type=int, help="output samples")
     p.add_argument("--estimator", choices=["transpose", "paper"], help="aggregate estimator")
@@ -164,8 +172,10 @@ def _print_comparison(result: Any) -> None:
         f" balance error {crit['balance_error']:.2e})"
         + (f", within tolerance from t = {ttc:.2f} s" if ttc is not None else "")
     )
-    print(f"stability report: {result.stability.verdict}, slowest decay rate "
-          f"{result.stability.slowest_decay_rate:.4f} 1/s")  # fmt: skip
+    failure = result.failure
+    if failure is not None:
+        print(f"not converged: {failure.reason}: {failure.message}")
+    print(f"stability report: {result.stability.summary()}")
     if result.segments:
         _print_tracking(result)
 
@@ -177,7 +187,15 @@ def _print_tracking(result: Any) -> None:
           f"{tr['end_s'].iloc[-1]:g} s; re-converged within tolerance in {int(done.sum())} of them"
           + (f", after at most {tr.loc[done, 'reconverge_s'].max():.1f} s" if done.any() else ""))  # fmt: skip
     shown = tr if len(tr) <= 12 else tr.iloc[np.r_[0:5, -5:0]]
-    cols = ["start_s", "cause", "demand_mw", "price", "max_error_mw", "final_error_mw", "reconverge_s"]
+    cols = [
+        "start_s",
+        "cause",
+        "demand_mw",
+        "price",
+        "max_error_mw",
+        "final_error_mw",
+        "reconverge_s",
+    ]
     with pd.option_context("display.width", 140, "display.max_colwidth", 30):
         print(shown[cols].to_string(index=False, float_format=lambda v: f"{v:.6g}"))
 
@@ -276,7 +294,9 @@ def main(
     return 0
 
 
-def _warning_line(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+def _warning_line(
+    message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None
+) -> None:
     print(f"dispatch: warning: {message}", file=sys.stderr)
 
 

@@ -120,3 +120,11 @@ class GainError(DispatchError):
 
 class SolverError(DispatchError):
     """A numerical solver failed to converge; the cause is chained."""
+
+
+class StabilityError(SolverError):
+    """The spectrum of the linearized closed loop could not be computed soundly.
+
+    Raised when ARPACK and its fallbacks (shift-invert, more Lanczos vectors, a
+    dense solve where the size allows it) all fail; the reason lists each attempt.
+    """

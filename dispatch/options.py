@@ -37,6 +37,36 @@ COMPILED_KERNELS = True
 # -- stability report and automatic gains -----------------------------------------------
 #: Closed loops up to this many states get a dense spectrum; larger ones ARPACK.
 DENSE_MAX_STATES = 2500
+
+# -- honest certificate: ARPACK fallbacks and why a run did not converge ---------------
+#: When ARPACK fails on a loop larger than DENSE_MAX_STATES, a dense solve is still tried
+#: up to this many states (an SVD of 5000 × 5000 takes about a minute on 2 cores);
+#: beyond it the report raises StabilityError.
+DENSE_FALLBACK_MAX_STATES = 5000
+#: Shift (1/s) of the shift-invert fallback: small and positive, so that the slow modes
+#: that decide the verdict (and the conserved zeros) are the ones nearest it, and
+#: M − σI stays invertible although M is singular.
+ARPACK_SHIFT = 1e-3
+#: ARPACK iterations allowed per state, and the Lanczos vectors added on the last try.
+ARPACK_MAXITER_PER_STATE = 20
+ARPACK_EXTRA_VECTORS = 20
+#: An ARPACK eigenpair is accepted when |Mv − λv| ≤ this × (‖M‖₁ + |λ|).
+ARPACK_RESIDUAL_TOL = 1e-6
+#: Why a run did not converge (dispatch/failure.py) is read from the last
+#: FAILURE_TAIL_FRACTION of its samples, cut into FAILURE_WINDOWS windows.
+FAILURE_TAIL_FRACTION = 0.25
+FAILURE_WINDOWS = 4
+#: "Oscillating between active sets": the set of units at a limit changes in every
+#: window of the tail and at least this many times over it.
+FAILURE_MIN_SWITCHES = 4
+#: A unit counts as at a limit when within this (relative to its box width) of it.
+FAILURE_LIMIT_TOL = 1e-6
+#: "Diverged": a state beyond BLOW_UP, or the error's envelope (maximum per window)
+#: growing by more than this factor from the first window of the tail to the last.
+FAILURE_GROWTH = 2.0
+#: "Horizon too short": the envelope is lowest in the last window and has fallen by more
+#: than this factor over the tail; otherwise, neither growing nor falling, "stalled".
+FAILURE_DECAY = 1.5
 #: A mode counts as decaying when its real part is below −MARGIN (1/s).
 MARGIN = 1e-7
 #: The automatic gains ask for a slowest decay rate of at least this (1/s).

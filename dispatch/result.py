@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from dispatch.events import Conditions, Segment
+from dispatch.failure import Failure, diagnose_failure
 
 if TYPE_CHECKING:
     from dispatch.control.rule import ClosedLoop, Gains
@@ -218,6 +219,35 @@ class SimulationResult:
             return None
         return float(self.time_s[outside[-1] + 1])
 
+    @cached_property
+    def failure(self) -> Failure | None:
+        """Why the run did not converge, with its evidence (:mod:`dispatch.failure`); None if it did."""
+        if self.converged:
+            return None
+        e = self.errors
+        worst = np.maximum(np.maximum(e["output"], e["multiplier"]), e["balance"])
+        lower, upper = self._boxes
+        return diagnose_failure(
+            self.time_s, worst, self.y, lower, upper, self.names, self.tolerance, self.states
+        )
+
+    @property
+    def failure_reason(self) -> str | None:
+        """None when converged, else ``"diverged"``, ``"oscillating between active sets"``,
+        ``"horizon too short"`` or ``"stalled"`` (:attr:`failure` says why).
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> dispatch.simulate(horizon_s=60, samples=61).failure_reason is None
+        True
+        >>> short = dispatch.simulate(horizon_s=30, samples=301)
+        >>> short.failure_reason
+        'horizon too short'
+        """
+        failure = self.failure
+        return None if failure is None else failure.reason
+
     @property
     def within_limits(self) -> bool:
         """Whether every sampled ``y(t)`` lies in its box (it must, by the projection)."""
@@ -334,15 +364,21 @@ class SimulationResult:
         >>> d["converged"], d["samples"], d["stability"]["verdict"]
         (True, 61, 'converges')
         """
+        failure = self.failure
         return {
             "converged": self.converged,
+            "failure_reason": None if failure is None else failure.reason,
+            "failure": None if failure is None else failure.to_dict(),
             "criterion": self.criterion,
             "time_to_converge_s": self.time_to_converge_s,
             "horizon_s": float(self.time_s[-1] - self.time_s[0]),
             "samples": int(self.time_s.size),
             "gains": self.gains.to_dict(),
             "gains_source": self.gains_source,
-            "solver": {k: (float(v) if isinstance(v, (np.floating,)) else v) for k, v in self.solver.items()},
+            "solver": {
+                k: (float(v) if isinstance(v, (np.floating,)) else v)
+                for k, v in self.solver.items()
+            },
             "within_limits": self.within_limits,
             "stability": self.stability.to_dict(),
         }
@@ -405,14 +441,18 @@ class SimulationResult:
     def _demand_rhs(self) -> np.ndarray:
         """The coupled rows' right-hand side at every sample, shape (T, l)."""
         if not self.segments:
-            return np.broadcast_to(self.loop.game.rows.rhs, (self.time_s.size, self.loop.game.n_rows))
+            return np.broadcast_to(
+                self.loop.game.rows.rhs, (self.time_s.size, self.loop.game.n_rows)
+            )
         return self._per_sample([np.array([seg.demand_mw.sum()]) for seg in self.segments])
 
     @cached_property
     def reference_y(self) -> np.ndarray:
         """The reference trajectory: each sample's segment equilibrium ``y*``, shape (T, N, n)."""
         if not self.segments:
-            return np.broadcast_to(self.equilibrium.y, (self.time_s.size, *self.equilibrium.y.shape))
+            return np.broadcast_to(
+                self.equilibrium.y, (self.time_s.size, *self.equilibrium.y.shape)
+            )
         return self._per_sample([eq.y for eq in self.segment_equilibria])
 
     @cached_property
@@ -491,7 +531,9 @@ class SimulationResult:
         detail = self.tracking_detail
         frame["resolution"] = "samples"
         if detail is not None and len(detail["reconverge_s"]) == len(frame):
-            frame["max_error_mw"] = np.maximum(frame["max_error_mw"].fillna(0.0), detail["max_error_mw"])
+            frame["max_error_mw"] = np.maximum(
+                frame["max_error_mw"].fillna(0.0), detail["max_error_mw"]
+            )
             frame["reconverge_s"] = detail["reconverge_s"]
             frame["resolution"] = "stepping grid"
         return frame

@@ -25,10 +25,40 @@ import scipy.sparse.linalg as spla
 from dispatch.control.estimator import boundary_layer_spectrum
 from dispatch.control.graph import Digraph
 from dispatch.control.rule import ClosedLoop, Gains
-from dispatch.options import DENSE_MAX_STATES, MARGIN, MAX_HORIZON_S
+from dispatch.errors import StabilityError
+from dispatch.options import (
+    ARPACK_EXTRA_VECTORS,
+    ARPACK_MAXITER_PER_STATE,
+    ARPACK_RESIDUAL_TOL,
+    ARPACK_SHIFT,
+    DENSE_FALLBACK_MAX_STATES,
+    DENSE_MAX_STATES,
+    MARGIN,
+    MAX_HORIZON_S,
+)
 
-__all__ = ["DeferredStabilityReport", "StabilityReport", "stability_report_for_loop"]
+__all__ = [
+    "BASIS_LOCAL",
+    "BASIS_SIMULATION",
+    "DeferredStabilityReport",
+    "StabilityReport",
+    "stability_report_for_loop",
+]
 
+#: What a verdict from the linearization rests on.
+BASIS_LOCAL = "local spectrum at the equilibrium, active set frozen"
+#: Added to the basis once a simulation from the initial state confirmed or refuted it.
+BASIS_SIMULATION = "simulation"
+#: The verdict a run's failure class gives (:meth:`StabilityReport.confirmed_by`): a run
+#: that blows up or keeps switching active sets does not converge whatever the spectrum;
+#: one that flattens out above the tolerance sits on a neutral mode; one still decaying
+#: at the end has not been shown to converge.
+_VERDICT_OF_FAILURE = {
+    "diverged": "diverges",
+    "oscillating between active sets": "diverges",
+    "stalled": "marginal",
+    "horizon too short": "unconfirmed",
+}
 
 
 @dataclass(frozen=True)
@@ -56,17 +86,26 @@ class StabilityReport:
     frozen_limits : dict
         Units whose projection is active at the equilibrium, and on which side.
     verdict : str
-        ``"converges"``, ``"diverges"`` or ``"marginal"``. It certifies local
-        convergence only (near the equilibrium, where the active set is that
-        of the equilibrium); the simulation is the check from the initial state.
+        ``"converges"``, ``"diverges"`` or ``"marginal"`` from the spectrum; it
+        certifies local convergence only (near the equilibrium, where the active
+        set is that of the equilibrium). Once a simulation confirmed it
+        (:meth:`confirmed_by`) also ``"unconfirmed"``: the spectrum says
+        converges, the run was still approaching the equilibrium at its end.
     notes : list of str
-        What the spectrum computation had to decide (a large system's partial
-        spectrum, neutral modes, a Jordan block at zero).
+        What the spectrum computation had to decide (which method produced the
+        eigenvalues, a large system's partial spectrum, neutral modes, a Jordan
+        block at zero) and what a confirming run showed.
     initial_error : float
         Largest initial distance to the reference (output, multiplier, balance).
     transient_s : float
         Estimated drift time of the multipliers while the units sit on their
         limits, before the linearized decay applies (dispatch games; 0 otherwise).
+    basis : tuple of str
+        What the verdict rests on: :data:`BASIS_LOCAL` and, once a run confirmed
+        or refuted it, :data:`BASIS_SIMULATION`.
+    simulation : dict or None
+        The confirming run's outcome: ``converged``, ``failure_reason``,
+        ``time_to_converge_s``, ``horizon_s``; None before confirmation.
     """
 
     gains: Gains
@@ -81,6 +120,8 @@ class StabilityReport:
     notes: list[str] = field(default_factory=list)
     initial_error: float = math.nan
     transient_s: float = 0.0
+    basis: tuple[str, ...] = (BASIS_LOCAL,)
+    simulation: dict[str, Any] | None = None
 
     @property
     def slowest_decay_rate(self) -> float:
@@ -90,6 +131,79 @@ class StabilityReport:
     @property
     def converges(self) -> bool:
         return self.verdict == "converges"
+
+    @property
+    def confirmed(self) -> bool:
+        """Whether a simulation from the initial state stands behind the verdict."""
+        return BASIS_SIMULATION in self.basis
+
+    def confirmed_by(self, result: Any) -> StabilityReport:
+        """A copy whose verdict also rests on a simulated run of the same loop.
+
+        The spectrum speaks for the neighbourhood of the equilibrium only; a run
+        from the initial state decides: it keeps ``"converges"`` only if the run
+        converged. A run that did not converge gives the verdict of its failure
+        class (``result.failure_reason``): ``"diverged"`` and ``"oscillating
+        between active sets"`` give ``"diverges"``, ``"stalled"`` ``"marginal"``,
+        ``"horizon too short"`` ``"unconfirmed"``. A run that converged while
+        the spectrum has a growing or neutral mode keeps the local verdict (the
+        run would leave or drift later), with a note.
+
+        Parameters
+        ----------
+        result : SimulationResult
+            A run of the loop this report describes: anything with ``converged``,
+            ``failure_reason``, ``time_to_converge_s`` and ``time_s``.
+
+        Returns
+        -------
+        StabilityReport
+            A new report with :data:`BASIS_SIMULATION` in its basis.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> run = dispatch.simulate(horizon_s=60, samples=61)
+        >>> report = run.stability.confirmed_by(run)
+        >>> report.verdict, report.basis[-1]
+        ('converges', 'simulation')
+        >>> short = dispatch.simulate(horizon_s=30, samples=301)
+        >>> short.stability.confirmed_by(short).verdict
+        'unconfirmed'
+        """
+        converged = bool(result.converged)
+        reason = None if converged else result.failure_reason
+        time_s = np.asarray(result.time_s, dtype=float)
+        horizon = float(time_s[-1] - time_s[0]) if time_s.size else 0.0
+        notes = list(self.notes)
+        verdict = self.verdict
+        if converged:
+            if self.verdict != "converges":
+                notes.append(
+                    f"the run ended within tolerance after {horizon:g} s, but the spectrum is "
+                    f"{self.verdict}: the verdict stays local"
+                )
+        else:
+            verdict = _VERDICT_OF_FAILURE.get(str(reason), "diverges")
+            if self.verdict == "converges":
+                notes.append(
+                    f"the local spectrum says converges, but the run did not converge "
+                    f"({reason}) within {horizon:g} s: the spectrum holds near the "
+                    "equilibrium only"
+                )
+        body = {key: getattr(self, key) for key in _REPORT_FIELDS}
+        body.update(
+            verdict=verdict,
+            notes=notes,
+            basis=tuple(dict.fromkeys((*self.basis, BASIS_SIMULATION))),
+            simulation={
+                "converged": converged,
+                "failure_reason": reason,
+                "time_to_converge_s": result.time_to_converge_s,
+                "horizon_s": horizon,
+            },
+        )
+        return StabilityReport(**body)
 
     def suggested_horizon_s(self, decades: float | None = None, tolerance: float = 1e-4) -> float:
         """A horizon long enough to converge from the initial state (10 s to 10⁴ s).
@@ -139,10 +253,14 @@ class StabilityReport:
         >>> body = dispatch.stability_report().to_dict()
         >>> body["verdict"], len(body["rightmost_eigenvalues"]) <= 12
         ('converges', True)
+        >>> body["basis"]
+        ['local spectrum at the equilibrium, active set frozen']
         """
         ev = self.eigenvalues[np.argsort(-self.eigenvalues.real)][:12]
         return {
             "verdict": self.verdict,
+            "basis": list(self.basis),
+            "simulation": self.simulation,
             "spectral_abscissa": self.spectral_abscissa,
             "slowest_decay_rate_per_s": self.slowest_decay_rate,
             "conserved_modes": self.conserved_modes,
@@ -157,13 +275,29 @@ class StabilityReport:
             "notes": self.notes,
         }
 
+    def summary(self) -> str:
+        """One line: the verdict, what it rests on and the slowest rate.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> dispatch.stability_report().summary()  # doctest: +ELLIPSIS
+        'converges (basis: local spectrum at the equilibrium, active set frozen); slowest decay rate 0.2638 1/s'
+        """
+        return (
+            f"{self.verdict} (basis: {' + '.join(self.basis)}); "
+            f"slowest decay rate {self.slowest_decay_rate:.4f} 1/s"
+        )
+
 
 def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
     game, gains = loop.game, loop.gains
     omega, theta = game.monotonicity()
     A = game.rows.matrix
-    norm_a2 = float(np.linalg.norm(A, 2) ** 2) if A.size <= 4_000_000 else float(
-        spla.svds(sp.csr_array(A), k=1, return_singular_vectors=False)[0] ** 2
+    norm_a2 = (
+        float(np.linalg.norm(A, 2) ** 2)
+        if A.size <= 4_000_000
+        else float(spla.svds(sp.csr_array(A), k=1, return_singular_vectors=False)[0] ** 2)
     )
     conds: list[dict[str, Any]] = []
     if gains.order == 2:
@@ -235,16 +369,93 @@ def _spectrum(M: sp.csr_array, expected_conserved: int) -> tuple[np.ndarray, int
     the number of neutral modes; a Jordan block at zero is reported in the notes
     and kept (it would drift).
     """
-    notes: list[str] = []
     n = M.shape[0]
+    notes = [f"eigenvalues by a dense solve ({n} states)"]
     if n > DENSE_MAX_STATES:
-        k = min(n - 2, expected_conserved + 8)
-        ev = spla.eigs(M.tocsc(), k=k, which="LR", return_eigenvectors=False, tol=1e-10, maxiter=n * 20)
+        sparse = _sparse_spectrum(M, expected_conserved)
+        if not isinstance(sparse, list):
+            return sparse
+        # Every ARPACK attempt failed; the dense solve is exact but O(n³).
+        notes = [*(f"failed: {f}" for f in sparse),
+                 f"eigenvalues by a dense solve ({n} states) after ARPACK failed"]  # fmt: skip
+    try:
+        return _dense_spectrum(M, notes)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise StabilityError(
+            f"the dense spectrum of the linearized loop ({n} states) failed: {exc}",
+            field="stability",
+        ) from exc
+
+
+def _arpack_attempts(n: int, k: int) -> list[tuple[str, dict[str, Any]]]:
+    """ARPACK calls to try in turn: rightmost, then shift-invert, then more Lanczos vectors.
+
+    ``which="LR"`` on a stiff loop can miss or fail to converge: the slow modes
+    that decide the verdict sit in a cluster near 0 beside fast modes of size
+    1/ε. Shift-invert around a small positive ``σ`` makes exactly those dominant
+    (the eigenvalues nearest σ, the conserved zeros among them).
+    """
+    base = {"k": k, "tol": 1e-10, "maxiter": max(1, n * ARPACK_MAXITER_PER_STATE)}
+    ncv_more = min(n - 1, max(2 * k + 1, 4 * k + ARPACK_EXTRA_VECTORS))
+    shift = f"ARPACK shift-invert around sigma = {ARPACK_SHIFT:g} 1/s"
+    return [
+        ("ARPACK, rightmost (which='LR')", {**base, "which": "LR"}),
+        (shift, {**base, "sigma": ARPACK_SHIFT, "which": "LM"}),
+        (f"{shift}, {ncv_more} Lanczos vectors",
+         {**base, "sigma": ARPACK_SHIFT, "which": "LM", "ncv": ncv_more}),
+    ]  # fmt: skip
+
+
+def _sparse_spectrum(
+    M: sp.csr_array, expected_conserved: int
+) -> tuple[np.ndarray, int, int, list[str]] | list[str]:
+    """The rightmost eigenvalues of a large loop by ARPACK, checked; else why each attempt failed.
+
+    Each attempt's eigenpairs are checked by their residual ``|Mv − λv|``
+    against ``ARPACK_RESIDUAL_TOL·(‖M‖₁ + |λ|)``: a partial or unconverged
+    answer is never used. Raises :class:`~dispatch.errors.StabilityError` when
+    every attempt failed and the loop is too large for a dense solve.
+    """
+    n = M.shape[0]
+    k = min(n - 2, expected_conserved + 8)
+    A = M.tocsc()
+    scale = float(spla.norm(A, 1)) or 1.0
+    failures: list[str] = []
+    for method, options in _arpack_attempts(n, k):
+        try:
+            ev, vecs = spla.eigs(A, return_eigenvectors=True, **options)
+        except (spla.ArpackNoConvergence, spla.ArpackError, np.linalg.LinAlgError,
+                RuntimeError, ValueError) as exc:  # fmt: skip
+            failures.append(f"{method}: {type(exc).__name__}: {exc}")
+            continue
+        residual = np.linalg.norm(A @ vecs - vecs * ev, axis=0)
+        worst = float(np.max(residual / (scale + np.abs(ev)))) if ev.size else math.inf
+        if not (np.all(np.isfinite(ev)) and worst <= ARPACK_RESIDUAL_TOL):
+            failures.append(f"{method}: relative residual {worst:.1e}")
+            continue
         order = np.argsort(np.abs(ev))
         keep = np.ones(ev.size, dtype=bool)
         keep[order[:expected_conserved]] = False
-        notes.append(f"large system ({n} states): the {k} rightmost eigenvalues by ARPACK")
+        notes = [*(f"failed: {f}" for f in failures),
+                 f"large system ({n} states): {k} eigenvalues by {method}, relative residual "
+                 f"at most {worst:.1e}"]  # fmt: skip
+        if "sigma" in options:
+            notes.append("shift-invert gives the eigenvalues nearest sigma: the slow modes, "
+                         "not a proof that no fast mode grows")  # fmt: skip
         return ev[keep], expected_conserved, 0, notes
+    if n > DENSE_FALLBACK_MAX_STATES:
+        raise StabilityError(
+            f"the spectrum of the linearized loop ({n} states) could not be computed: "
+            + "; ".join(failures)
+            + f"; a dense solve is limited to DENSE_FALLBACK_MAX_STATES = {DENSE_FALLBACK_MAX_STATES}",
+            field="stability",
+        )
+    return failures
+
+
+def _dense_spectrum(M: sp.csr_array, notes: list[str]) -> tuple[np.ndarray, int, int, list[str]]:
+    """The whole spectrum on the invariant subspace by dense SVD and eigenvalue solves."""
+    n = M.shape[0]
     dense = M.toarray()
     U, sv, _ = scipy.linalg.svd(dense)
     tol = 1e-10 * max(sv[0], 1.0)
@@ -303,7 +514,9 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
     for c in np.flatnonzero(act):
         unit = loop.game.names[c // loop.game.n_strategy]
         frozen[unit] = "upper" if act[c] > 0 else "lower"
-    verdict = "converges" if abscissa < -MARGIN else ("diverges" if abscissa > MARGIN else "marginal")
+    verdict = (
+        "converges" if abscissa < -MARGIN else ("diverges" if abscissa > MARGIN else "marginal")
+    )
     return StabilityReport(
         gains=loop.gains,
         paper=paper,
