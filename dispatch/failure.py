@@ -4,7 +4,8 @@ The heuristics look at the last ``FAILURE_TAIL_FRACTION`` of the samples, cut
 into ``FAILURE_WINDOWS`` windows, and at the worst of the output, multiplier
 and balance errors (the run's convergence criterion), in this order:
 
-1. ``"diverged"``: a state is not finite, or exceeds ``BLOW_UP·(1 + max|x(0)|)``.
+1. ``"diverged"``: the integrator stopped on a blow-up, a state is not finite, or
+   one exceeds ``BLOW_UP·(1 + max|x(0)|)``.
 2. ``"oscillating between active sets"``: the set of units at a limit (and on
    which side) changes in every window of the tail, at least
    ``FAILURE_MIN_SWITCHES`` times in all, and the error's envelope (its maximum
@@ -79,6 +80,7 @@ def diagnose_failure(
     names: Sequence[str],
     tolerance: float,
     states: np.ndarray,
+    stopped: str | None = None,
 ) -> Failure:
     """Classify a run that did not converge (see the module's docstring for the rules).
 
@@ -98,6 +100,9 @@ def diagnose_failure(
         The run's convergence tolerance.
     states : numpy.ndarray, shape (T, n_states)
         The closed loop's states (for non-finite values and blow-up).
+    stopped : str, optional
+        Why the integrator stopped before the horizon, if it did (its
+        ``stats["diverged"]``): the run diverged.
 
     Returns
     -------
@@ -117,6 +122,11 @@ def diagnose_failure(
     error = np.asarray(error, dtype=float)
     states = np.asarray(states, dtype=float)
     T = time_s.size
+    if stopped:
+        at = float(time_s[-1]) if T else 0.0
+        return Failure(
+            "diverged", f"the integration stopped at t = {at:g} s: {stopped}", {"at_s": at}
+        )
     finite = np.all(np.isfinite(states), axis=1)
     if not finite.all():
         first = int(np.argmin(finite))

@@ -228,7 +228,15 @@ class SimulationResult:
         worst = np.maximum(np.maximum(e["output"], e["multiplier"]), e["balance"])
         lower, upper = self._boxes
         return diagnose_failure(
-            self.time_s, worst, self.y, lower, upper, self.names, self.tolerance, self.states
+            self.time_s,
+            worst,
+            self.y,
+            lower,
+            upper,
+            self.names,
+            self.tolerance,
+            self.states,
+            stopped=self.solver.get("diverged"),
         )
 
     @property

@@ -59,6 +59,7 @@ _VERDICT_OF_FAILURE = {
     "stalled": "marginal",
     "horizon too short": "unconfirmed",
 }
+_PESSIMISM = ("converges", "unconfirmed", "marginal", "diverges")
 
 
 @dataclass(frozen=True)
@@ -145,7 +146,8 @@ class StabilityReport:
         converged. A run that did not converge gives the verdict of its failure
         class (``result.failure_reason``): ``"diverged"`` and ``"oscillating
         between active sets"`` give ``"diverges"``, ``"stalled"`` ``"marginal"``,
-        ``"horizon too short"`` ``"unconfirmed"``. A run that converged while
+        ``"horizon too short"`` ``"unconfirmed"``, or the local verdict where
+        that is worse (a growing local mode stays ``"diverges"``). A run that converged while
         the spectrum has a growing or neutral mode keeps the local verdict (the
         run would leave or drift later), with a note.
 
@@ -184,7 +186,13 @@ class StabilityReport:
                     f"{self.verdict}: the verdict stays local"
                 )
         else:
-            verdict = _VERDICT_OF_FAILURE.get(str(reason), "diverges")
+            # The more pessimistic of the two: a run that stalls far away does not
+            # make a growing local mode marginal.
+            verdict = max(
+                _VERDICT_OF_FAILURE.get(str(reason), "diverges"),
+                self.verdict,
+                key=_PESSIMISM.index,
+            )
             if self.verdict == "converges":
                 notes.append(
                     f"the local spectrum says converges, but the run did not converge "
