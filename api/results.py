@@ -97,6 +97,8 @@ def simulation_payload(result: Any) -> dict[str, Any]:
                 "samples": diagnostics["samples"],
                 "within_limits": diagnostics["within_limits"],
                 "solver": diagnostics["solver"],
+                "failure_reason": diagnostics["failure_reason"],
+                "failure": diagnostics["failure"],
             },
             "stability": d["stability"],
             "plots": available_plots(result),

@@ -212,6 +212,14 @@ class Diagnostics(BaseModel):
     samples: int
     within_limits: bool = Field(..., description="Whether every y(t) stayed in its box.")
     solver: dict[str, Any] = Field(..., description="Method and statistics of the solver.")
+    failure_reason: str | None = Field(
+        None,
+        description="Why the run did not converge (None when it did): `diverged`, `oscillating "
+        "between active sets`, `horizon too short` or `stalled`.",
+    )
+    failure: dict[str, Any] | None = Field(
+        None, description="The failure's message and the numbers behind it."
+    )
 
 
 class RunError(BaseModel):
