@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.control.builders import from_spec
+from dispatch.control.builders import from_spec, grid_links
 from dispatch.control.graph import Digraph
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
@@ -68,6 +68,7 @@ __all__ = [
     "Scenario",
     "SimulationOptions",
     "data_path",
+    "grid_graph_spec",
     "load_scenario",
     "shipped_scenarios",
 ]
@@ -165,8 +166,11 @@ class Scenario:
     plant : PlantOptions
     graph : dict or None
         ``{"builder": "ring-plus-skip" | "directed-ring" | "complete" | "path" |
-        "random-hamiltonian-cycles", ...}`` or ``{"edges": [[i, j, w], ...]}``
-        (``w_ij``: node i receives from node j); None: the default graph.
+        "random-hamiltonian-cycles" | "grid", ...}`` or ``{"edges": [[i, j, w], ...]}``
+        (``w_ij``: node i receives from node j); None: the default graph of a
+        bare table (:func:`dispatch.control.builders.default_graph`). A grid
+        case's scenario holds ``{"builder": "grid", "buses", "branches"}``
+        (:func:`grid_graph_spec`).
     controller : dict or None
         Gains ``{"order", "k", "consensus_gain", "epsilon", "estimator"}``; None:
         chosen automatically from the stability report.
@@ -507,6 +511,8 @@ def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenar
         value = getattr(body, key)
         if key == "market":
             changes["price"] = CournotPrice(value.p0, value.a)
+        elif key == "graph" and value is None and scenario.grid is not None:
+            changes[key] = grid_graph_spec(scenario.grid)  # a case's default graph
         elif key in ("graph", "controller"):
             changes[key] = _section_dict(value)
         elif key == "demand_mw":
@@ -594,14 +600,61 @@ def _is_case(source: Any) -> bool:
     return type(source).__name__ == "pandapowerNet"
 
 
+def grid_graph_spec(case: GridCase) -> dict[str, Any]:
+    """The ``"grid"`` graph section of a case: each unit's bus and the in-service branches.
+
+    Plain JSON, so that a scenario written to a file and read back builds the
+    same graph (:func:`dispatch.control.builders.grid_graph`) without the case.
+
+    Parameters
+    ----------
+    case : GridCase
+        The case read by :func:`dispatch.io.cases.read_case`.
+
+    Returns
+    -------
+    dict
+
+    Examples
+    --------
+    >>> spec = grid_graph_spec(load_scenario("case14").grid)
+    >>> spec["builder"], spec["buses"], spec["branches"][:2]
+    ('grid', [1, 2, 3, 6, 8], [[1, 2], [1, 5]])
+    """
+    br = case.branches[case.branches["in_service"].to_numpy(bool)]
+    pairs = np.stack([br["from_bus"].to_numpy(np.int64), br["to_bus"].to_numpy(np.int64)], axis=1)
+    return {
+        "builder": "grid",
+        "buses": case.generators["bus"].to_numpy(np.int64).tolist(),
+        "branches": pairs.tolist(),
+    }
+
+
 def _from_case(case: GridCase) -> Scenario:
-    """The scenario of a grid case: its table (with machine bases) and its market."""
+    """The scenario of a grid case: its table (with machine bases), market and grid graph.
+
+    When the in-service grid falls apart, the note of how the graph joined its
+    pieces goes to the case's notes.
+    """
     table = case.generators.drop(columns=["bus"])
+    spec = grid_graph_spec(case)
+    links = grid_links(spec["buses"], spec["branches"])
+    if links.joins.size:
+        names = case.generators.index
+        joined = ", ".join(f"{names[i]}–{names[j]}" for i, j in links.joins.tolist())
+        note = {
+            "unit": "",
+            "what": f"the units' grid graph has {links.components} connected components",
+            "action": f"communication graph made connected by the links {joined} "
+            "(components chained by their lowest unit bus number)",
+        }
+        case = replace(case, notes=pd.concat([case.notes, pd.DataFrame([note])], ignore_index=True))
     return Scenario(
         name=case.name,
         description=case.description,
         generators=validate_table(table),
         price=CournotPrice(case.market["p0"], case.market["a"]),
+        graph=spec,
         grid=case,
     )
 

@@ -453,9 +453,11 @@ class FormationSection(_Options):
 class GraphSection(_Options):
     """The communication digraph: a builder, an edge list or a weight matrix.
 
-    Absent or null: the default graph (ring plus skip ring for three or more
-    units). The graph must be weight-balanced and strongly connected; that is
-    checked against the players when the scenario loads.
+    Absent or null: the default graph (ring plus skip ring for 3 to 12 units,
+    three random Hamiltonian cycles with a fixed seed beyond; a grid case's
+    scenario holds the ``"grid"`` builder with its buses and branches). The
+    graph must be weight-balanced and strongly connected; that is checked
+    against the players when the scenario loads.
     """
 
     _path = ("graph",)
@@ -478,6 +480,14 @@ class GraphSection(_Options):
     )
     seed: Integer | None = Field(
         None, ge=0, le=2**63 - 1, description="`random-hamiltonian-cycles`: random seed."
+    )
+    buses: list[Integer] | None = Field(
+        None, description="`grid`: each unit's bus number, in the units' order."
+    )
+    branches: list[tuple[Integer, Integer]] | None = Field(
+        None,
+        description="`grid`: the in-service branches `[from_bus, to_bus]`; units talk "
+        "along them (see dispatch.control.builders.grid_links).",
     )
     edges: list[tuple[Node, Node, Finite]] | None = Field(
         None,

@@ -1,7 +1,11 @@
 """Builders of weight-balanced digraphs, and the graph section of a scenario.
 
-The product's default for N ≥ 3 units is :func:`ring_plus_skip` (Fig. 1 of the
-paper is empty; see ``data/README.md``, "Gaps in the source"); :func:`from_spec`
+Defaults (:func:`default_graph`, DESIGN.md 7.4): a bare table of 3 to
+:data:`RING_MAX_UNITS` units gets :func:`ring_plus_skip` (Fig. 1 of the paper is
+empty; see ``data/README.md``, "Gaps in the source"), a larger one the union of
+:data:`DEFAULT_CYCLES` random Hamiltonian cycles drawn with
+:data:`DEFAULT_GRAPH_SEED`, whose λ2 does not shrink with N; a grid case gets
+:func:`grid_graph`, which follows its in-service branches. :func:`from_spec`
 turns a scenario's ``"graph"`` section into a :class:`~dispatch.control.graph.Digraph`.
 
 Examples
@@ -14,11 +18,13 @@ Examples
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from numbers import Integral
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from dispatch.control.graph import (
     Digraph,
@@ -33,15 +39,38 @@ from dispatch.errors import GraphError
 
 __all__ = [
     "BUILDERS",
+    "DEFAULT_CYCLES",
+    "DEFAULT_GRAPH_SEED",
+    "RING_MAX_UNITS",
+    "GridLinks",
     "complete",
     "default_graph",
     "directed_ring",
     "from_spec",
+    "grid_graph",
+    "grid_links",
     "path",
     "random_hamiltonian_cycles",
     "ring_plus_skip",
     "undirected",
 ]
+
+#: Largest bare table that keeps the ring plus skip ring. The ring's λ2 (of the
+#: symmetric part) is ``1.5 − cos θ − 0.5·cos 2θ`` with θ = 2π/N: per unit of
+#: in-weight it is 0.256 at N = 12, the value the union of three random cycles
+#: keeps at every large N (0.765/3), and it falls like 1/N² beyond (0.22 at 13,
+#: 0.04 at 30). Up to 12 the ring is as well connected and keeps the seed's graph
+#: (and the paper's figures) unchanged.
+RING_MAX_UNITS = 12
+
+#: Cycles of the default graph of a bare table above :data:`RING_MAX_UNITS`
+#: units: three give every node in- and out-weight 3 and a λ2 of about 0.77 at
+#: every N from 100 to 10⁶ (two give 0.27, four 1.36 with a third more edges).
+DEFAULT_CYCLES = 3
+
+#: Seed of that default graph, fixed so that a table gives the same graph on
+#: every load (and a scenario written to a file and read back, too).
+DEFAULT_GRAPH_SEED = 0
 
 # --------------------------------------------------------------------------- #
 
@@ -310,12 +339,227 @@ def random_hamiltonian_cycles(
     return g.check()
 
 
-def default_graph(n: int, nodes: Iterable[str] | None = None) -> Digraph:
-    """The communication graph used when a scenario gives none.
+@dataclass(frozen=True)
+class GridLinks:
+    """Which units of a grid talk to each other, and how the islands were joined.
 
-    * n ≥ 3: :func:`ring_plus_skip` (weights 1 and 0.5, as ``data/README.md`` states);
+    Attributes
+    ----------
+    pairs : numpy.ndarray of int, shape (k, 2)
+        Unordered unit pairs ``(i, j)``, ``i < j``, sorted: the undirected
+        edges of the graph, joins included.
+    joins : numpy.ndarray of int, shape (m, 2)
+        The pairs among them that only join components (empty for a connected grid).
+    components : int
+        Connected components of the units' graph before the joins.
+    """
+
+    pairs: np.ndarray
+    joins: np.ndarray
+    components: int
+
+
+def _bus_numbers(values: list[Any], field: str) -> np.ndarray:
+    if not values:
+        return np.zeros(0, dtype=np.int64)
+    try:
+        a = np.asarray(values)
+    except (TypeError, ValueError):  # ragged: a branch that is not a pair
+        raise GraphError("each branch is a pair (from bus, to bus)", field=field) from None
+    if a.dtype.kind not in "iu":
+        raise GraphError(f"bus numbers must be integers, got dtype {a.dtype}", field=field)
+    return a.astype(np.int64)
+
+
+def grid_links(buses: Sequence[int], branches: Iterable[Sequence[int]]) -> GridLinks:
+    """The unit pairs of :func:`grid_graph`: units joined by the grid's branches.
+
+    Every bus belongs to its nearest unit bus, counted in branches (ties to the
+    lower bus number); that cuts the grid into one region per unit bus. Two
+    units talk when they sit on the same bus or when a branch joins their
+    regions: neighbours along the lines, with the buses without units between
+    them relayed, and never the clique of every unit around one load area.
+    A grid that falls apart (islands, a unit on an isolated bus) is made
+    connected by a chain: components ordered by their lowest unit bus number,
+    each joined to the next by an edge between their units of lowest bus
+    number (the first such unit in table order on a tie).
+
+    Parameters
+    ----------
+    buses : sequence of int
+        Each unit's bus number, in the units' order.
+    branches : iterable of (int, int)
+        The in-service branches as (from bus, to bus); a bus may appear that
+        no unit sits on; a branch from a bus to itself is ignored.
+
+    Returns
+    -------
+    GridLinks
+
+    Raises
+    ------
+    GraphError
+        For no unit, bus numbers that are not integers, or a branch that is not a pair.
+
+    Examples
+    --------
+    >>> links = grid_links([1, 3, 3, 7], [(1, 2), (2, 3), (5, 7)])
+    >>> links.pairs.tolist(), links.joins.tolist(), links.components
+    ([[0, 1], [0, 2], [0, 3], [1, 2]], [[0, 3]], 2)
+    """
+    unit_bus = _bus_numbers(list(buses), "graph.buses").ravel()
+    n = unit_bus.size
+    if n == 0:
+        raise GraphError("a grid graph needs at least one unit", field="graph.buses")
+    br = _bus_numbers([list(b) for b in branches], "graph.branches")
+    if br.size == 0:
+        br = np.zeros((0, 2), dtype=np.int64)
+    if br.ndim != 2 or br.shape[1] != 2:
+        raise GraphError("each branch is a pair (from bus, to bus)", field="graph.branches")
+    br = br[br[:, 0] != br[:, 1]]
+    numbers, index = np.unique(np.concatenate([unit_bus, br.ravel()]), return_inverse=True)
+    n_bus = numbers.size
+    at = index[:n]  # each unit's bus as an index into `numbers` (sorted bus numbers)
+    f, t = index[n:].reshape(-1, 2).T if br.size else (np.zeros(0, int), np.zeros(0, int))
+    adjacency = sp.csr_array(
+        (np.ones(2 * f.size), (np.concatenate([f, t]), np.concatenate([t, f]))),
+        shape=(n_bus, n_bus),
+    )
+    # Multi-source breadth-first search, one level at a time: a bus reached at
+    # level k takes the lowest owner among its neighbours of level k − 1, which
+    # is by induction the lowest-numbered unit bus among its nearest ones.
+    owner = np.full(n_bus, -1, dtype=np.int64)
+    frontier = np.unique(at)
+    owner[frontier] = frontier
+    while frontier.size:
+        sub = adjacency[frontier].tocoo()
+        new = owner[sub.col] < 0
+        if not new.any():
+            break
+        cols, src = sub.col[new], owner[frontier[sub.row[new]]]
+        best = np.full(n_bus, n_bus, dtype=np.int64)
+        np.minimum.at(best, cols, src)
+        frontier = np.unique(cols)
+        owner[frontier] = best[frontier]
+    # Regions joined by a branch, then unit pairs: units × regions incidence M,
+    # M·C·Mᵀ for neighbouring regions, M·Mᵀ for units on the same bus.
+    cross = (owner[f] >= 0) & (owner[t] >= 0) & (owner[f] != owner[t])
+    C = sp.csr_array(
+        (np.ones(int(cross.sum())), (owner[f[cross]], owner[t[cross]])), shape=(n_bus, n_bus)
+    )
+    M = sp.csr_array((np.ones(n), (np.arange(n), at)), shape=(n, n_bus))
+    A = sp.coo_array(M @ (C + C.T) @ M.T + M @ M.T)
+    keep = A.row < A.col
+    pairs = np.stack([A.row[keep], A.col[keep]], axis=1).astype(np.int64)
+    count, labels = connected_components(
+        sp.csr_array((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)),
+        directed=False,
+    )
+    joins = np.zeros((0, 2), dtype=np.int64)
+    if count > 1:
+        # The first unit (table order) of lowest bus number in each component.
+        order = np.lexsort((np.arange(n), unit_bus))
+        first = np.full(count, -1, dtype=np.int64)
+        for k in order[::-1]:  # the last write wins: the lowest in `order`
+            first[labels[k]] = k
+        first = first[np.argsort(unit_bus[first], kind="stable")]
+        joins = np.sort(np.stack([first[:-1], first[1:]], axis=1), axis=1)
+        pairs = np.concatenate([pairs, joins])
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
+    return GridLinks(pairs, joins[np.lexsort((joins[:, 1], joins[:, 0]))], int(count))
+
+
+def grid_graph(
+    buses: Sequence[int], branches: Iterable[Sequence[int]], nodes: Iterable[str] | None = None
+) -> Digraph:
+    """The communication graph that follows a grid: undirected, weight 1.
+
+    Units talk along the in-service branches as :func:`grid_links` says
+    (neighbouring regions, the same bus, and a chain joining islands); the
+    graph is undirected, hence balanced, and connected by construction.
+
+    Parameters
+    ----------
+    buses : sequence of int
+        Each unit's bus number, in the units' order.
+    branches : iterable of (int, int)
+        The in-service branches as (from bus, to bus).
+    nodes : sequence of str, optional
+        Node names (the generator names), default ``"0".."n−1"``.
+
+    Returns
+    -------
+    Digraph
+
+    Raises
+    ------
+    GraphError
+        As :func:`grid_links`, or for names that do not fit the units.
+
+    Examples
+    --------
+    >>> g = grid_graph([1, 2, 4], [(1, 2), (2, 3), (3, 4)], nodes=["a", "b", "c"])
+    >>> g.edges()
+    [('a', 'b', 1.0), ('b', 'a', 1.0), ('b', 'c', 1.0), ('c', 'b', 1.0)]
+    """
+    buses = list(buses)
+    links = grid_links(buses, branches)
+    size = len(buses)
+    names = _normalize_nodes(nodes, size)
+    if size == 1:
+        return _single_node(names)
+    i, j = links.pairs[:, 0], links.pairs[:, 1]
+    W = _csr_from_arrays(np.concatenate([i, j]), np.concatenate([j, i]), np.ones(2 * i.size), size)
+    return Digraph._trusted(W, names).check()
+
+
+def _grid(
+    n: int,
+    nodes: Iterable[str] | None = None,
+    buses: Sequence[int] | None = None,
+    branches: Sequence[Sequence[int]] | None = None,
+) -> Digraph:
+    """The ``"grid"`` builder of a scenario: :func:`grid_graph` from its plain-JSON options.
+
+    Parameters
+    ----------
+    n : int
+        Number of units.
+    nodes : sequence of str, optional
+        Their names.
+    buses : list of int
+        Each unit's bus number (required).
+    branches : list of [int, int], optional
+        The in-service branches (none: every unit on its own, joined in a chain).
+
+    Returns
+    -------
+    Digraph
+
+    Raises
+    ------
+    GraphError
+        No ``buses``, or not one per unit.
+    """
+    if buses is None:
+        raise GraphError("the grid builder needs each unit's bus", field="graph.buses")
+    if len(buses) != n:
+        raise GraphError(f"{len(buses)} buses given for {n} units", field="graph.buses")
+    return grid_graph(buses, branches or [], nodes)
+
+
+def default_graph(n: int, nodes: Iterable[str] | None = None) -> Digraph:
+    """The communication graph used when a bare table gives none.
+
+    * n > :data:`RING_MAX_UNITS` (12): :func:`random_hamiltonian_cycles` with
+      :data:`DEFAULT_CYCLES` (3) cycles and seed :data:`DEFAULT_GRAPH_SEED` (0):
+      λ2 ≈ 0.77 whatever n, where the ring's falls like 1/n²;
+    * 3 ≤ n ≤ 12: :func:`ring_plus_skip` (weights 1 and 0.5, as ``data/README.md`` states);
     * n = 2: the single undirected edge of weight 1;
     * n = 1: a single node without edges (L = 0; the rule needs no consensus).
+
+    A scenario read from a grid case defaults to :func:`grid_graph` instead
+    (:func:`dispatch.load_scenario`).
 
     Parameters
     ----------
@@ -332,12 +576,16 @@ def default_graph(n: int, nodes: Iterable[str] | None = None) -> Digraph:
     --------
     >>> default_graph(6) == ring_plus_skip(6)
     True
+    >>> default_graph(50) == random_hamiltonian_cycles(50, cycles=3, seed=0)
+    True
     >>> default_graph(2).edges()
     [('0', '1', 1.0), ('1', '0', 1.0)]
     >>> default_graph(1, nodes=["G1"]).laplacian.toarray().tolist()
     [[0.0]]
     """
     n = _check_count(n, 1, "default_graph")
+    if n > RING_MAX_UNITS:
+        return random_hamiltonian_cycles(n, DEFAULT_CYCLES, DEFAULT_GRAPH_SEED, nodes)
     if n >= 3:
         return ring_plus_skip(n, nodes)
     if n == 2:
@@ -359,6 +607,7 @@ BUILDERS: dict[str, Callable[..., Digraph]] = {
     "complete": complete,
     "path": path,
     "random-hamiltonian-cycles": random_hamiltonian_cycles,
+    "grid": _grid,
 }
 
 

@@ -27,6 +27,7 @@ Examples
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from numbers import Integral, Real
 from typing import Any, Literal, get_args
@@ -35,7 +36,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, laplacian, reverse_cuthill_mckee
-from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, LinearOperator, eigsh
+from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, LinearOperator, eigsh, lobpcg
 
 from dispatch.errors import GraphError, SolverError
 
@@ -60,6 +61,9 @@ ESTIMATORS: tuple[str, ...] = get_args(Estimator)
 # sparse λ2 path; ring- and path-like graphs fit easily, expander-like graphs do
 # not and go to plain Lanczos, which converges fast on them anyway.
 _BANDED_BUDGET = 10_000_000
+# Widest band worth factoring: the factor costs n·band² flops, and a graph that
+# stays this wide after reordering mixes fast enough for plain Lanczos.
+_BANDED_MAX_WIDTH = 256
 
 # How many offending nodes or components an error message lists before it
 # summarises the rest: a 10⁶-node graph must not produce a 10⁶-line message.
@@ -69,6 +73,10 @@ _MAX_LISTED = 10
 # null vector is not known: large enough for a stable factorisation, small
 # enough to keep the two smallest eigenvalues well separated after inversion.
 _SHIFT_RTOL = 1e-8
+
+# Residual tolerance of the iterative λ2 (relative): the value it gives is then
+# exact to far more digits than any gain choice or bound reads from it.
+_LANCZOS_RTOL = 1e-10
 
 
 # --------------------------------------------------------------------------- #
@@ -991,7 +999,7 @@ def _banded_cholesky(A: sp.csr_array) -> Callable[[np.ndarray], np.ndarray] | No
     n = A.shape[0]
     coo = A.tocoo()
     band = int(np.max(np.abs(coo.row - coo.col))) if coo.nnz else 0
-    if (band + 1) * n > _BANDED_BUDGET:
+    if (band + 1) * n > _BANDED_BUDGET or band > _BANDED_MAX_WIDTH:
         return None
     ab = np.zeros((band + 1, n))
     upper = coo.col >= coo.row
@@ -1050,8 +1058,16 @@ def _sparse_lambda2(S: sp.csr_array, exact_laplacian: bool) -> float:
                 op = LinearOperator((n, n), matvec=lambda x: solve(np.ravel(x)), dtype=float)
                 theta = eigsh(op, k=2, which="LA", v0=v0, tol=0, return_eigenvectors=False)
                 return float(np.sort(sigma + 1.0 / theta)[1])
-        # Too wide for a banded factor: such graphs mix fast, λ2 is well separated
-        # and plain Lanczos on the smallest eigenvalues converges quickly.
+        # Too wide for a banded factor: such graphs mix fast and Lanczos converges.
+        if exact_laplacian:
+            # The largest eigenvalue of c·I − S on 1⊥ is c − λ2 (c ≥ λ_max by
+            # Gershgorin): an extremal eigenvalue, which Lanczos finds in a few
+            # dozen steps even where λ3 crowds λ2 (random regular graphs).
+            c = 2.0 * float(Sp.diagonal().max())
+            shifted = LinearOperator((n, n), matvec=lambda x: _deflated(c, Sp, x), dtype=float)
+            theta = eigsh(shifted, k=1, which="LA", v0=v0 - v0.mean(), tol=_LANCZOS_RTOL,
+                          ncv=min(n - 1, 32), maxiter=1000, return_eigenvectors=False)  # fmt: skip
+            return float(c - theta[0])
         # The iteration cap bounds the cost on the rare graph that is both wide-banded
         # and slowly mixing: it gets a SolverError rather than an endless run.
         ev = eigsh(
@@ -1066,9 +1082,47 @@ def _sparse_lambda2(S: sp.csr_array, exact_laplacian: bool) -> float:
         )
         return float(np.sort(ev)[1])
     except (ArpackNoConvergence, ArpackError) as exc:
-        raise SolverError(
-            "the sparse eigensolver did not converge for lambda2", field="graph"
-        ) from exc
+        fallback = _lobpcg_lambda2(Sp, v0)
+        if fallback is None:
+            raise SolverError(
+                "the sparse eigensolver did not converge for lambda2 (ARPACK, then LOBPCG)",
+                field="graph",
+            ) from exc
+        return fallback
+
+
+def _deflated(c: float, S: sp.csr_array, x: np.ndarray) -> np.ndarray:
+    """``(c·I − S)·x`` on the complement of the constant vector."""
+    x = np.ravel(x)
+    x = x - x.mean()
+    y = c * x - S @ x
+    return y - y.mean()
+
+
+def _lobpcg_lambda2(S: sp.csr_array, v0: np.ndarray) -> float | None:
+    """λ2 by LOBPCG (Jacobi preconditioner), or None when it does not converge either.
+
+    For a true Laplacian the constant vector is passed as a constraint, so the
+    smallest eigenvalue found is λ2; otherwise the two smallest are sought.
+    """
+    n = S.shape[0]
+    d = S.diagonal()
+    precond = sp.diags_array(1.0 / np.where(d > 0, d, 1.0))
+    laplacian_rows = bool(np.allclose(S @ np.ones(n), 0.0, atol=1e-12 * max(float(d.max()), 1.0)))
+    rng = np.random.default_rng(1)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", UserWarning)  # "not reaching the tolerance"
+            if laplacian_rows:
+                X = np.column_stack([v0, rng.standard_normal(n)])
+                w = lobpcg(S, X, M=precond, Y=np.ones((n, 1)), largest=False,
+                           tol=_LANCZOS_RTOL, maxiter=2000)[0]  # fmt: skip
+                return float(np.min(w))
+            X = np.column_stack([v0, rng.standard_normal((n, 2))])
+            w = lobpcg(S, X, M=precond, largest=False, tol=_LANCZOS_RTOL, maxiter=2000)[0]
+            return float(np.sort(w)[1])
+    except (UserWarning, np.linalg.LinAlgError, ValueError):
+        return None
 
 
 # --------------------------------------------------------------------------- #

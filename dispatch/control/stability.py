@@ -67,6 +67,10 @@ class StabilityReport:
     transient_s : float
         Estimated drift time of the multipliers while the units sit on their
         limits, before the linearized decay applies (dispatch games; 0 otherwise).
+    lambda2 : float
+        Algebraic connectivity of the communication graph: the second smallest
+        eigenvalue of the symmetric part ``(L + Lᵀ)/2`` of its Laplacian
+        (:attr:`dispatch.control.graph.Digraph.lambda2`; 0 for one player).
     """
 
     gains: Gains
@@ -81,6 +85,7 @@ class StabilityReport:
     notes: list[str] = field(default_factory=list)
     initial_error: float = math.nan
     transient_s: float = 0.0
+    lambda2: float = math.nan
 
     @property
     def slowest_decay_rate(self) -> float:
@@ -152,6 +157,8 @@ class StabilityReport:
             "frozen_limits": self.frozen_limits,
             "initial_error": self.initial_error,
             "transient_s": self.transient_s,
+            "lambda2": self.lambda2,
+            "lambda2_of": "(L + L^T)/2",
             "paper": self.paper,
             "gains": self.gains.to_dict(),
             "notes": self.notes,
@@ -315,6 +322,7 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
         frozen_limits=frozen,
         verdict=verdict,
         notes=notes,
+        lambda2=lambda2,
         **_transient(loop, reference),
     )
 
