@@ -107,6 +107,10 @@ class StabilityReport:
     simulation : dict or None
         The confirming run's outcome: ``converged``, ``failure_reason``,
         ``time_to_converge_s``, ``horizon_s``; None before confirmation.
+    lambda2 : float
+        Algebraic connectivity of the communication graph: the second smallest
+        eigenvalue of the symmetric part ``(L + Lᵀ)/2`` of its Laplacian
+        (:attr:`dispatch.control.graph.Digraph.lambda2`; 0 for one player).
     """
 
     gains: Gains
@@ -123,6 +127,7 @@ class StabilityReport:
     transient_s: float = 0.0
     basis: tuple[str, ...] = (BASIS_LOCAL,)
     simulation: dict[str, Any] | None = None
+    lambda2: float = math.nan
 
     @property
     def slowest_decay_rate(self) -> float:
@@ -278,6 +283,8 @@ class StabilityReport:
             "frozen_limits": self.frozen_limits,
             "initial_error": self.initial_error,
             "transient_s": self.transient_s,
+            "lambda2": self.lambda2,
+            "lambda2_of": "(L + L^T)/2",
             "paper": self.paper,
             "gains": self.gains.to_dict(),
             "notes": self.notes,
@@ -536,6 +543,7 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
         frozen_limits=frozen,
         verdict=verdict,
         notes=notes,
+        lambda2=lambda2,
         **_transient(loop, reference),
     )
 
