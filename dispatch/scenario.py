@@ -51,10 +51,12 @@ from dispatch.io.data import data_path, shipped_scenarios
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
 from dispatch.market.game import Game, dispatch_game, formation_game
 from dispatch.model.agent import AgentBatch, wrap_table
+from dispatch.model.network import NetworkBlock, dc_network, single_area
 from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
 from dispatch.schema import (
     FormationSection,
     MarketSection,
+    NetworkSection,
     PlantOptions,
     ScenarioBody,
     ScenarioFile,
@@ -179,6 +181,8 @@ class Scenario:
         Changes of demand and limits at given times, sorted (:mod:`dispatch.events`).
     profile : Profile or None
         A demand profile (piecewise-constant local demands over time).
+    network : NetworkSection
+        The network swing model (``model`` None: :attr:`network_model` decides).
     """
 
     name: str = "custom"
@@ -194,6 +198,62 @@ class Scenario:
     grid: GridCase | None = None
     events: tuple[Event, ...] = ()
     profile: Profile | None = None
+    network: NetworkSection = field(default_factory=NetworkSection)
+
+    @property
+    def network_model(self) -> str:
+        """The network swing model in use: the section's, else ``"dc"`` for a case with
+        branches and ``"single-area"`` for a bare table.
+
+        Examples
+        --------
+        >>> load_scenario().network_model, load_scenario("case14").network_model
+        ('single-area', 'dc')
+        """
+        if self.network.model is not None:
+            return self.network.model
+        if self.grid is not None and len(self.grid.branches) > 0:
+            return "dc"
+        return "single-area"
+
+    def network_block(self, demand_mw: np.ndarray | None = None) -> NetworkBlock:
+        """The network model of the units (:mod:`dispatch.model.network`).
+
+        Parameters
+        ----------
+        demand_mw : array_like, optional
+            Local demands (MW) other than the table's (a segment between events).
+
+        Returns
+        -------
+        NetworkBlock
+
+        Raises
+        ------
+        ScenarioError
+            ``"dc"`` without a grid, or a formation scenario.
+
+        Examples
+        --------
+        >>> load_scenario().network_block().model
+        'single-area'
+        """
+        if self.generators is None:
+            raise ScenarioError("a formation scenario has no network", field="network")
+        model, p = self.network_model, self.plant
+        if model == "dc":
+            if self.grid is None:
+                raise ScenarioError(
+                    "the dc network model needs a grid case (buses and branches); a bare "
+                    "table has none: use 'single-area' or 'paper'", field="network.model",
+                )  # fmt: skip
+            block = dc_network(
+                self.generators, self.grid, p.s_base_mva, p.w0_rad_s,
+                self.network.transient_reactance_pu,
+            )  # fmt: skip
+        else:
+            block = single_area(self.generators, p.s_base_mva, p.w0_rad_s, model)
+        return block if demand_mw is None else block.with_demand(demand_mw)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -353,6 +413,8 @@ class Scenario:
             body["events"] = [ev.to_dict() for ev in self.events]
         if self.profile is not None:
             body["profile"] = self.profile.to_dict()
+        if self.kind == "dispatch":
+            body["network"] = self.network.model_dump()
         return body
 
     @property
@@ -421,6 +483,7 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         formation=formation,
         events=read_events(body.events),
         profile=profile,
+        network=body.network or NetworkSection(),
     )
 
 
@@ -433,6 +496,11 @@ def _check_sections(scenario: Scenario) -> None:
     wrapped (and so checked) when simulated, keeping their equilibrium fast.
     """
     scenario.digraph()
+    if scenario.kind == "dispatch" and scenario.network_model == "dc" and scenario.grid is None:
+        raise ScenarioError(
+            "the dc network model needs a grid case (buses and branches); a bare table has "
+            "none: use 'single-area' or 'paper'", field="network.model",
+        )  # fmt: skip
     if scenario.varies:
         if scenario.generators is None:
             raise ScenarioError("a formation scenario has no demand to vary", field="events")
@@ -474,6 +542,8 @@ OVERRIDES: dict[str, tuple[str | None, str]] = {
     "demand_mw": (None, "demand_mw"),
     "events": (None, "events"),
     "profile": (None, "profile"),
+    "network": ("network", "model"),
+    "transient_reactance_pu": ("network", "transient_reactance_pu"),
 }
 
 
@@ -498,7 +568,7 @@ def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenar
     # A section's other keys keep the scenario's values.
     if "market" in patch:
         patch["market"] = {"p0": scenario.price.p0, "a": scenario.price.a, **patch["market"]}
-    for section in ("plant", "simulation"):
+    for section in ("plant", "simulation", "network"):
         if section in patch:
             patch[section] = {**getattr(scenario, section).model_dump(), **patch[section]}
     body = validated(ScenarioBody, patch, partial=True)

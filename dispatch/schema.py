@@ -102,6 +102,7 @@ from dispatch.errors import (
     TableError,
 )
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
+from dispatch.model.network import DEFAULT_TRANSIENT_REACTANCE_PU, NETWORK_MODELS
 from dispatch.model.plant import PLANT_FAMILIES
 from dispatch.model.table import COLUMNS, Column
 
@@ -120,6 +121,7 @@ __all__ = [
     "GeneratorRow",
     "GraphSection",
     "MarketSection",
+    "NetworkSection",
     "PlantOptions",
     "Problem",
     "ProfileSection",
@@ -158,6 +160,7 @@ Text = Annotated[str, Strict()]
 Gain = Annotated[float, Strict(), Field(allow_inf_nan=False, ge=GAIN_RANGE[0], le=GAIN_RANGE[1])]
 PositiveWeight = Annotated[float, Strict(), Field(allow_inf_nan=False, gt=0)]
 PlantFamily = Literal[tuple(PLANT_FAMILIES)]  # type: ignore[valid-type]
+NetworkModel = Literal[NETWORK_MODELS]  # type: ignore[valid-type]
 Builder = Literal[tuple(BUILDERS)]  # type: ignore[valid-type]
 
 # Tags of the unions below; they appear in pydantic's error locations and are left out
@@ -379,6 +382,46 @@ class PlantOptions(_Options):
         True,
         description="Whether the load reference is driven by an integrating motor "
         "(adds one integrator: order r = 3 for the turbine-governor family).",
+    )
+
+
+class NetworkSection(_Options):
+    """How the units' rotor speeds are coupled (:mod:`dispatch.model.network`).
+
+    Attributes
+    ----------
+    model : {"paper", "single-area", "dc"} or None
+        ``"paper"``: each unit's own swing equation (the paper's speeds);
+        ``"single-area"``: one system frequency; ``"dc"``: the case's grid as a
+        lossless DC network behind transient reactances. None: ``"dc"`` for a
+        case with branches, ``"single-area"`` for a bare table.
+    transient_reactance_pu : float
+        ``x'_d`` on each machine's base for ``"dc"`` (default 0.3 pu, Kundur 1994,
+        Table 4.2).
+
+    Examples
+    --------
+    >>> NetworkSection(model="dc").transient_reactance_pu
+    0.3
+    >>> NetworkSection(model="ac")
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.ScenarioError: field 'network.model': unknown model 'ac'; use 'paper', 'single-area' or 'dc'
+    """
+
+    _path = ("network",)
+
+    model: NetworkModel | None = Field(
+        None,
+        description="Network swing model: `paper`, `single-area` or `dc`; null: `dc` for a "
+        "case with branches, `single-area` for a bare table.",
+    )
+    transient_reactance_pu: Finite = Field(
+        DEFAULT_TRANSIENT_REACTANCE_PU,
+        gt=0,
+        description="Transient reactance x'_d behind which each generator's internal node "
+        "sits (`dc`), in per unit on the machine base; > 0.",
+        json_schema_extra=_unit("pu"),
     )
 
 
@@ -750,6 +793,9 @@ class ScenarioBody(_Section):
     )
     simulation: SimulationOptions | None = Field(
         None, description="Horizon and output sampling."
+    )
+    network: NetworkSection | None = Field(
+        None, description="How the grid couples the units' speeds; null: the default model."
     )
     events: list[EventSection] | None = Field(
         None, description="Changes at given times (demand, limits, outages), sorted by time."

@@ -29,6 +29,7 @@ from dispatch.events import Conditions, Segment, schedule
 from dispatch.integrate import METHODS, choose_method, integrate, integrate_segments
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
+from dispatch.model.network import NetworkBlock
 from dispatch.options import TARGET_RATE
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
@@ -121,7 +122,18 @@ def build_closed_loop(
     if gains is None:
         gains, _ = resolve_gains(scenario)
     channels = scenario.channels(gains.order, plant)
-    return closed_loop(scenario.game(), channels, scenario.digraph().laplacian, gains)
+    network = _network(scenario, plant)
+    return closed_loop(scenario.game(), channels, scenario.digraph().laplacian, gains, network)
+
+
+def _network(
+    scenario: Scenario, plant: str, demand_mw: np.ndarray | None = None
+) -> NetworkBlock | None:
+    """The scenario's network model; none for formation games and bare integrator chains
+    (which have no speeds: their strategies are the same under every model)."""
+    if scenario.kind != "dispatch" or plant != "physical":
+        return None
+    return scenario.network_block(demand_mw)
 
 
 def simulate(
@@ -339,7 +351,8 @@ def _segment_loops(
         if key not in made:
             game = dispatch_game(market, seg.p_min, seg.p_max, seg.demand_mw)
             channels = agent_channels(agents, seg.demand_mw, plant)
-            loop = closed_loop(game, channels, laplacian, gains)
+            network = _network(scenario, plant, seg.demand_mw)
+            loop = closed_loop(game, channels, laplacian, gains, network)
             made[key] = (loop, equilibrium_of_game(game))
         loops.append(made[key][0])
         eqs.append(made[key][1])

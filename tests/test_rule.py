@@ -17,7 +17,8 @@ from dispatch.simulate import build_closed_loop
 
 @pytest.fixture(scope="module")
 def seed_loop() -> ClosedLoop:
-    return build_closed_loop(dispatch.load_scenario("seed"))
+    # the paper's swing equations: each unit rests where its own local imbalance puts it
+    return build_closed_loop(dispatch.load_scenario("seed", network="paper"))
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +131,7 @@ def test_equilibrium_state_is_a_rest_point(seed_loop, seed_star):
     # G6 rests beyond its upper limit.
     assert seed_loop.active_set(x_star).tolist() == [0, 0, 0, 0, 0, 1]
     # Each swing equation rests where D·ω = w0·(P − d)/S_base (its own local demand).
-    scenario = dispatch.load_scenario("seed")
+    scenario = dispatch.load_scenario("seed", network="paper")
     t, opts = scenario.generators, scenario.plant
     P = parts["plant"][:, 0]
     omega = opts.w0_rad_s * (P - t["d"].to_numpy()) / (t["D"].to_numpy() * opts.s_base_mva)
@@ -161,7 +162,7 @@ def test_conserved_sums(seed_loop):
 
 
 def test_paper_and_transpose_estimators_differ_only_in_w(seed_loop):
-    paper = build_closed_loop(dispatch.load_scenario("seed"), Gains(estimator="paper"))
+    paper = build_closed_loop(dispatch.load_scenario("seed", network="paper"), Gains(estimator="paper"))
     act = np.zeros(6, dtype=np.int8)
     Mt, bt = seed_loop.affine_system(act)
     Mp, bp = paper.affine_system(act)

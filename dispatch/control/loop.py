@@ -8,23 +8,29 @@ channels and the Laplacian, so none of them needs another.
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 
-from dispatch.control.rule import Channels, ClosedLoop, Gains
-from dispatch.errors import DispatchError, GainError
+from dispatch.control.rule import AffineSplit, Channels, ClosedLoop, Gains, StateLayout
+from dispatch.errors import DispatchError, GainError, ModelError
 from dispatch.market.game import Game
-from dispatch.model.agent import AgentBatch
+from dispatch.model.agent import ZERO_REAL_MAX, AgentBatch
+from dispatch.model.network import NetworkBlock
 
 __all__ = [
     "PLANTS",
+    "NetworkLoop",
     "agent_channels",
     "closed_loop",
     "convergence_check",
     "integrator_channels",
     "typical_state",
 ]
+
+#: Loops up to this size check their zero dynamics with the network when built (dense).
+ZERO_DYNAMICS_MAX_STATES = 2000
 
 #: ``"physical"``: the wrapped plant models; ``"chain"``: bare integrator chains.
 PLANTS = ("physical", "chain")
@@ -88,7 +94,13 @@ def integrator_channels(y0: np.ndarray, order: int = 2) -> Channels:
     return Channels.integrator_chains(order, xi0)
 
 
-def closed_loop(game: Game, channels: Channels, laplacian: sp.csr_array, gains: Gains) -> ClosedLoop:
+def closed_loop(
+    game: Game,
+    channels: Channels,
+    laplacian: sp.csr_array,
+    gains: Gains,
+    network: NetworkBlock | None = None,
+) -> ClosedLoop:
     """The closed loop of a game, its channels and a graph under given gains.
 
     Parameters
@@ -101,15 +113,21 @@ def closed_loop(game: Game, channels: Channels, laplacian: sp.csr_array, gains: 
         Laplacian of the communication digraph.
     gains : Gains
         The rule's gains; their order must be the channels'.
+    network : NetworkBlock, optional
+        The network swing model (:mod:`dispatch.model.network`); None or
+        ``"paper"``: each unit's own swing equation, the loop as it is.
 
     Returns
     -------
     ClosedLoop
+        A :class:`NetworkLoop` under a ``"single-area"`` or ``"dc"`` network.
 
     Raises
     ------
     GainError
         The gains' order differs from the channels'.
+    ModelError
+        A network model on channels without a speed state.
 
     Examples
     --------
@@ -124,7 +142,260 @@ def closed_loop(game: Game, channels: Channels, laplacian: sp.csr_array, gains: 
             f"load-reference motor) but the controller asks for order {gains.order}",
             field="controller.order",
         )
-    return ClosedLoop(game, channels, laplacian, gains)
+    if network is None or network.model == "paper":
+        return ClosedLoop(game, channels, laplacian, gains)
+    return NetworkLoop(game, channels, laplacian, gains, network)
+
+
+class NetworkLoop(ClosedLoop):
+    """A closed loop whose rotor speeds follow a network model instead of each unit's own.
+
+    The physics replaces channel c's ``ω'`` by ``ω'_net = ω'_paper + δ_c(x)``, with
+    ``δ_c`` affine in the whole state. The unit's linearizing feedback cancels how
+    ``ω'`` enters ``ξ_r'`` (``h_c = C A^(r−1) e_ω``; the unit measures its own speed
+    and power, so this stays local): ``v = (ν − f_x x − f_d d − h_c δ_c)/g``. So the
+    closed-loop rows of channel c gain ``(e_ω − (B_c/g_c) h_c)·δ_c(x)`` and nothing
+    else changes: the chains ``ξ^(r) = ν`` and hence the strategies and multipliers
+    are those of the paper's model; only the zero dynamics (the speeds, and on
+    ``"dc"`` the rotor angles appended to the state) differ. This is a correction of
+    the rule's ``rhs`` and ``affine_split``, kept apart from the rule's code.
+
+    Parameters
+    ----------
+    game, channels, laplacian, gains
+        As :class:`~dispatch.control.rule.ClosedLoop`.
+    network : NetworkBlock
+        A ``"single-area"`` or ``"dc"`` model of the same units.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> from dispatch.simulate import build_closed_loop
+    >>> loop = build_closed_loop(dispatch.load_scenario("case14"))
+    >>> loop.network.model, loop.layout.n_network
+    ('dc', 5)
+    """
+
+    def __init__(
+        self, game: Game, channels: Channels, laplacian: sp.csr_array, gains: Gains,
+        network: NetworkBlock,
+    ):  # fmt: skip
+        super().__init__(game, channels, laplacian, gains)
+        if "omega" not in channels.state_names:
+            raise ModelError(
+                f"the network model {network.model!r} needs plants with a speed state "
+                f"(these have {', '.join(channels.state_names)})", field="network.model",
+            )  # fmt: skip
+        if game.n_strategy != 1 or network.n_units != game.n_players:
+            raise ModelError(
+                f"the network model has {network.n_units} units for {game.n_players} players "
+                f"of dimension {game.n_strategy}", field="network.model",
+            )  # fmt: skip
+        self.network = network
+        self._iw = channels.state_names.index("omega")
+        r = channels.order
+        early = np.flatnonzero(np.any(channels.T[:, : r - 1, self._iw] != 0.0, axis=1))
+        if early.size:
+            raise ModelError(
+                "the speed enters the chain before its last coordinate, so the feedback "
+                "cannot cancel a network's coupling", field="network.model",
+                generator=game.names[int(early[0])],
+            )  # fmt: skip
+        self._h = channels.T[:, r - 1, self._iw]
+        bg = channels.B / channels.g[:, None]
+        k = -bg * self._h[:, None]
+        k[:, self._iw] += 1.0
+        self._k = k  # (C, nx): where δ_c enters channel c's closed-loop rows
+        lay = self.layout
+        self.layout = StateLayout(
+            lay.n_channels, lay.n_states, lay.n_players, lay.n_rows, lay.n_aggregate,
+            network.n_states,
+        )  # fmt: skip
+        if game.affine and self.layout.size <= ZERO_DYNAMICS_MAX_STATES:
+            zeros = self.zero_dynamics()
+            zeros = zeros[np.argsort(-zeros.real, kind="stable")]
+            # the dc angle reference mode is exactly zero and harmless (no power changes)
+            zeros = zeros[1:] if network.model == "dc" else zeros
+            if zeros.size and zeros[0].real >= ZERO_REAL_MAX:
+                raise ModelError(
+                    f"the zero dynamics under the {network.model!r} network are not stable "
+                    f"(eigenvalue {complex(zeros[0]):.4g})", field="network.model",
+                )  # fmt: skip
+
+    def initial_state(self) -> np.ndarray:
+        """As the paper's loop; on ``"dc"`` the rotor angles of the initial power flow."""
+        x = super().initial_state()
+        if self.network.n_states:
+            p0 = np.einsum("ck,ck->c", self.channels.C, self.channels.x0)
+            x[self.layout.network] = self.network.initial_angles(p0)
+        return x
+
+    def split(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """The blocks of :meth:`ClosedLoop.split` and ``"network"`` (…, n_network).
+
+        Parameters
+        ----------
+        x : numpy.ndarray, shape (..., size)
+            One state or a stack of states.
+
+        Returns
+        -------
+        dict of str to numpy.ndarray
+        """
+        parts = super().split(x)
+        parts["network"] = x[..., self.layout.network]
+        return parts
+
+    def _delta(self, x: np.ndarray) -> np.ndarray:
+        """``δ_c(x) = ω'_net − ω'_paper`` for every channel, shape (C,)."""
+        ch, lay = self.channels, self.layout
+        plant = x[lay.plant].reshape(lay.n_channels, lay.n_states)
+        p = np.einsum("ck,ck->c", ch.C, plant)
+        omega = plant[:, self._iw]
+        angles = x[lay.network] if lay.n_network else None
+        paper = np.einsum("ck,ck->c", ch.A[:, self._iw, :], plant) + ch.E[:, self._iw] * ch.dist
+        return self.network.omega_rate(p, omega, angles) - paper
+
+    def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
+        """``dx/dt`` of the paper's loop corrected by the network (and ``δ' = ω``).
+
+        Parameters
+        ----------
+        t : float
+            Time in seconds (not used).
+        x : numpy.ndarray, shape (size,)
+            The closed-loop state.
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+        """
+        lay = self.layout
+        out = super().rhs(t, x)
+        out[lay.plant] += (self._k * self._delta(x)[:, None]).ravel()
+        if lay.n_network:
+            out[lay.network] = x[lay.plant].reshape(lay.n_channels, lay.n_states)[:, self._iw]
+        return out
+
+    @cached_property
+    def affine_split(self) -> AffineSplit:
+        """The paper's split plus the network's affine correction (see the class notes).
+
+        On one area the ΣP coupling is kept as a rank-one term (``U``, ``V``), so
+        that the split stays O(N) for the explicit path.
+        """
+        base = super().affine_split
+        ch, lay, net = self.channels, self.layout, self.network
+        C, nx, size = lay.n_channels, lay.n_states, lay.size
+        iw = self._iw
+        ci = np.arange(C)
+        prow = ci[:, None] * nx + np.arange(nx)[None, :]  # (C, nx)
+        a, b = net.a, net.b
+        # δ_c on its own channel: a_c ω_c − (paper's ω row), and b_c P_c on "dc"
+        own = -ch.A[:, iw, :].copy()
+        own[:, iw] += a
+        if net.model == "dc":
+            own += b[:, None] * ch.C
+        rows = np.repeat(prow[:, :, None], nx, axis=2)  # row (c, p), column (c, q)
+        cols = np.repeat(prow[:, None, :], nx, axis=1)
+        vals = self._k[:, :, None] * own[:, None, :]
+        parts = [(rows.ravel(), cols.ravel(), vals.ravel())]
+        const = -ch.E[:, iw] * ch.dist
+        U = V = None
+        if net.model == "single-area":
+            const = const - b * float(np.sum(net.demand_mw))
+            U = sp.csr_array(
+                ((self._k * b[:, None]).ravel(), (prow.ravel(), np.zeros(C * nx, dtype=int))),
+                shape=(size, 1),
+            )
+            V = sp.csr_array(
+                (ch.C.ravel(), (np.zeros(C * nx, dtype=int), prow.ravel())), shape=(1, size)
+            )
+        else:  # "dc": −b_c·S·B_red δ on the angles, δ_i' = ω_i
+            assert net.b_red is not None and net.p_e0_mw is not None
+            const = const - b * net.p_e0_mw
+            coupling = -(b * net.s_base_mva)[:, None] * net.b_red  # (C, N)
+            n0 = lay.network.start
+            rr = np.repeat(prow[:, :, None], C, axis=2)
+            cc = np.broadcast_to(n0 + np.arange(C)[None, None, :], (C, nx, C))
+            vv = self._k[:, :, None] * coupling[:, None, :]
+            keep = vv != 0.0
+            parts.append((rr[keep], cc[keep], vv[keep]))
+            parts.append((n0 + ci, prow[:, iw], np.ones(C)))
+        r_, c_, v_ = (np.concatenate(p) for p in zip(*parts, strict=True))
+        correction = sp.csr_array(sp.coo_array((v_, (r_, c_)), shape=(size, size)))
+        c0 = base.c0.copy()
+        c0[lay.plant] += (self._k * const[:, None]).ravel()
+        A0 = sp.csr_array(base.A0 + correction)
+        A0.sum_duplicates()
+        return AffineSplit(A0, base.G, base.C1, c0, base.lo, base.hi, U, V)
+
+    def equilibrium_state(self, y_star: np.ndarray, mu_star: np.ndarray) -> np.ndarray:
+        """The paper's rule blocks at ``(y*, μ*)`` with the plants at rest under the network.
+
+        With ``ΣP* ≠ Σd`` (a unit held beyond its box) every speed rests at the
+        common ``ω*`` of :meth:`NetworkBlock.rest`; on ``"dc"`` the angles then
+        turn together and the state returned is that of the flow at ω*.
+
+        Parameters
+        ----------
+        y_star : array_like
+            Equilibrium strategies (MW).
+        mu_star : array_like
+            Equilibrium multiplier ($/MWh).
+
+        Returns
+        -------
+        numpy.ndarray, shape (size,)
+        """
+        ch, lay = self.channels, self.layout
+        x = super().equilibrium_state(y_star, mu_star)
+        plant = x[lay.plant].reshape(lay.n_channels, lay.n_states)
+        xi1 = self.chain_coordinates(plant)[:, 0]
+        p_star = np.einsum("ck,ck->c", ch.C, plant)
+        omega, angles = self.network.rest(p_star)
+        # per channel: ξ = (ξ_1*, 0, …), every row but ω's at rest, ω = ω*
+        target = np.zeros((lay.n_channels, ch.order))
+        target[:, 0] = xi1
+        A = ch.A.copy()
+        A[:, self._iw, :] = 0.0
+        A[:, self._iw, self._iw] = 1.0
+        rest = -ch.E * ch.dist[:, None]
+        rest[:, self._iw] = omega
+        stacked = np.concatenate([ch.T, A], axis=1)
+        rhs = np.concatenate([target - ch.t_d * ch.dist[:, None], rest], axis=1)
+        x[lay.plant] = np.einsum("ckj,cj->ck", np.linalg.pinv(stacked), rhs).ravel()
+        if lay.n_network:
+            x[lay.network] = angles
+        return x
+
+    def zero_dynamics(self) -> np.ndarray:
+        """Eigenvalues of the zero dynamics with the network (outputs held, ``ξ ≡ 0``).
+
+        The plant and network block of the loop, restricted to ``{T x = 0}`` (an
+        invariant subspace once ``ν = 0``): the speeds (and angles) of the network
+        model together with each unit's other zero dynamics. On ``"dc"`` one
+        eigenvalue is the angle reference mode, exactly zero.
+
+        Returns
+        -------
+        numpy.ndarray of complex
+        """
+        ch, lay = self.channels, self.layout
+        nx, r, C = lay.n_states, ch.order, lay.n_channels
+        # a basis of ker T_c per channel, then the angles
+        bases = [np.linalg.svd(ch.T[c])[2][r:].T for c in range(C)]  # (nx, nx − r) each
+        nz = nx - r
+        n_net = lay.n_network
+        W = np.zeros((C * nx + n_net, C * nz + n_net))
+        for c in range(C):
+            W[c * nx : (c + 1) * nx, c * nz : (c + 1) * nz] = bases[c]
+        W[C * nx :, C * nz :] = np.eye(n_net)
+        idx = np.concatenate([np.arange(C * nx), np.arange(lay.network.start, lay.network.stop)])
+        M = self.affine_split.linear.tocsr()[idx][:, idx].toarray()
+        # ν = 0 there: undo −(B/g)·(K·T) of the rule (zero on ker T anyway)
+        Z = np.linalg.pinv(W) @ M @ W
+        return np.linalg.eigvals(Z)
 
 
 def typical_state(loop: ClosedLoop, y_star: np.ndarray, mu_star: np.ndarray) -> np.ndarray:

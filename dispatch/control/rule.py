@@ -269,13 +269,15 @@ class StateLayout:
     """Where each block sits in the closed loop's state vector.
 
     Order: plant states of every channel (C·nx), then μ (N·l), z (N·l),
-    η (N·m), w (N·m).
+    η (N·m), w (N·m), and the network model's own states (rotor angles).
 
     Attributes
     ----------
     n_channels, n_states, n_players, n_rows, n_aggregate : int
         C = N·n channels of nx plant states each, N players, l coupled rows and
         an aggregate of dimension m.
+    n_network : int
+        States of the network model (:mod:`dispatch.model.network`; 0 but on ``"dc"``).
     """
 
     n_channels: int
@@ -283,6 +285,7 @@ class StateLayout:
     n_players: int
     n_rows: int
     n_aggregate: int
+    n_network: int = 0
 
     @property
     def plant(self) -> slice:
@@ -309,13 +312,18 @@ class StateLayout:
         return slice(s, s + self.n_players * self.n_aggregate)
 
     @property
+    def network(self) -> slice:
+        s = self.w.stop
+        return slice(s, s + self.n_network)
+
+    @property
     def size(self) -> int:
-        return self.w.stop
+        return self.network.stop
 
 
 @dataclass(frozen=True, eq=False)
 class AffineSplit:
-    """``dx/dt = A0 x + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel.
+    """``dx/dt = A0 x + U·(V x) + G·y + c0`` with ``y = clip(C1 x, lo, hi)``, per channel.
 
     Attributes
     ----------
@@ -324,6 +332,9 @@ class AffineSplit:
         each channel: shapes (size, size), (size, C) and (C, size).
     c0, lo, hi : numpy.ndarray
         The constant part, shape (size,), and each channel's interval, shape (C,).
+    U, V : scipy.sparse.csr_array or None
+        A low-rank part of the linear term, shapes (size, k) and (k, size) (the
+        single-area model's ΣP, which as a dense block would cost N² entries).
     """
 
     A0: sp.csr_array  # (size, size)
@@ -332,6 +343,15 @@ class AffineSplit:
     c0: np.ndarray  # (size,)
     lo: np.ndarray  # (C,)
     hi: np.ndarray  # (C,)
+    U: sp.csr_array | None = None  # (size, k)
+    V: sp.csr_array | None = None  # (k, size)
+
+    @property
+    def linear(self) -> sp.csr_array:
+        """The whole linear part ``A0 + U V`` (sparse; dense in its low-rank block)."""
+        if self.U is None or self.V is None:
+            return self.A0
+        return sp.csr_array(self.A0 + self.U @ self.V)
 
     def rhs(self, x: np.ndarray) -> np.ndarray:
         """``dx/dt`` at the state ``x`` (three sparse products).
@@ -345,7 +365,10 @@ class AffineSplit:
         -------
         numpy.ndarray, shape (size,)
         """
-        return self.A0 @ x + self.G @ np.clip(self.C1 @ x, self.lo, self.hi) + self.c0
+        out = self.A0 @ x + self.G @ np.clip(self.C1 @ x, self.lo, self.hi) + self.c0
+        if self.U is not None and self.V is not None:
+            out += self.U @ (self.V @ x)
+        return out
 
 
 class ClosedLoop:
@@ -643,7 +666,7 @@ class ClosedLoop:
         active = np.asarray(active)
         free = (active == 0).astype(float)
         bound = np.where(active < 0, self._lo, np.where(active > 0, self._hi, 0.0))
-        M = split.A0 + split.G @ sp.diags_array(free) @ split.C1
+        M = split.linear + split.G @ sp.diags_array(free) @ split.C1
         return sp.csr_array(M), split.c0 + split.G @ bound
 
     def equilibrium_state(self, y_star: np.ndarray, mu_star: np.ndarray) -> np.ndarray:

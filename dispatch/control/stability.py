@@ -223,6 +223,24 @@ def _linearization(loop: ClosedLoop, x_star: np.ndarray) -> sp.csr_array:
     return sp.csr_array(jac)
 
 
+def _without_angle_reference(M: sp.csr_array, angles: slice) -> sp.csr_array:
+    """``M`` in coordinates without the angle reference mode (relative angles ``δ_i − δ_last``).
+
+    Shifting every rotor angle together changes no power (``M·1_δ = 0``), so with
+    ``x̃ = L x`` (angles relative to the last one) and ``x = Q x̃`` (the last angle
+    at zero), ``L Q = I`` and ``L 1_δ = 0`` give the exact quotient ``x̃' = L M Q x̃``.
+    """
+    n = M.shape[0]
+    last = angles.stop - 1
+    keep = np.delete(np.arange(n), last)
+    Q = sp.csr_array((np.ones(n - 1), (keep, np.arange(n - 1))), shape=(n, n - 1))
+    rows = np.arange(angles.start, last)
+    L = sp.lil_array((n - 1, n))
+    L[np.arange(n - 1), keep] = 1.0
+    L[rows, np.full(rows.size, last)] = -1.0
+    return sp.csr_array(sp.csr_array(L) @ M @ Q)
+
+
 def _spectrum(M: sp.csr_array, expected_conserved: int) -> tuple[np.ndarray, int, int, list[str]]:
     """Spectrum on the invariant subspace, without its neutral (equilibrium-set) modes.
 
@@ -291,7 +309,11 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
     paper = _paper_conditions(loop, lambda2)
     M = _linearization(loop, x_star)
     expected = loop.layout.n_rows + loop.layout.n_aggregate
+    if loop.layout.n_network:
+        M = _without_angle_reference(M, loop.layout.network)
     ev, conserved, neutral, notes = _spectrum(M, expected)
+    if loop.layout.n_network:
+        notes.append("the rotor angles' reference mode (all shifted together) set aside")
     abscissa = float(np.max(ev.real)) if ev.size else -math.inf
     if loop.layout.n_players <= DENSE_MAX_STATES // 2:
         bl = boundary_layer_spectrum(digraph, loop.gains.estimator)

@@ -40,7 +40,7 @@ def _loop_key(split: Any, max_step_s: float) -> bytes:
     of active sets and propagators; :func:`_terms_key` tells those apart.
     """
     h = hashlib.blake2b(digest_size=20)
-    for M in (split.A0, split.G, split.C1):
+    for M in (split.linear, split.G, split.C1):
         for part in (M.data, M.indices, M.indptr, np.asarray(M.shape)):
             h.update(np.ascontiguousarray(part).tobytes())
     h.update(np.array([max_step_s], dtype=float).tobytes())
@@ -155,7 +155,7 @@ class PiecewiseAffineStepper:
         self.loop = loop
         self.max_step_s = math.inf if not max_step_s else float(max_step_s)
         split = loop.affine_split
-        self._A0 = split.A0.toarray()
+        self._A0 = split.linear.toarray()
         self._G = split.G.toarray()
         self._C1 = split.C1.toarray()
         self._n = self._A0.shape[0]

@@ -11,6 +11,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from dispatch import options
+from dispatch.control.loop import NetworkLoop
 from dispatch.control.rule import ClosedLoop
 from dispatch.errors import DispatchError
 from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
@@ -421,7 +422,12 @@ def integrate_explicit(
     rtol = EXPLICIT_RTOL if rtol is None else rtol
     game = loop.game
     chain = None
-    if game.n_strategy == 1 and game.n_rows == 1 and game.n_aggregate == 1:
+    fallback = None
+    if isinstance(loop, NetworkLoop):
+        # ChainSystem holds each unit's own swing equation as its zero dynamics; a
+        # network model couples them, so the split form (O(N) on one area) is used.
+        fallback = f"network model {loop.network.model!r}: the chain form holds the paper's swing equations"
+    elif game.n_strategy == 1 and game.n_rows == 1 and game.n_aggregate == 1:
         chain = ChainSystem(loop)
         # The chain form rests on the exactness of the wrapping; check it here.
         rng = np.random.default_rng(0)
@@ -461,7 +467,7 @@ def integrate_explicit(
             [np.tile(np.arange(lay.n_states), lay.n_channels)]
             + [
                 np.full(s.stop - s.start, lay.n_states + j)
-                for j, s in enumerate((lay.mu, lay.z, lay.eta, lay.w))
+                for j, s in enumerate((lay.mu, lay.z, lay.eta, lay.w, lay.network))
             ]
         )
     atol_v = _block_atol(y0, yref, rtol, blocks) if atol is None else np.full(y0.size, float(atol))
@@ -496,6 +502,8 @@ def integrate_explicit(
                              "rtol": rtol, **{k: v for k, v in run.items() if k != "stopped_at"}}  # fmt: skip
     if "diverged" in info:
         stats["diverged"] = info["diverged"]
+    if fallback is not None:
+        stats["split_form_reason"] = fallback
     return Integration(t_eval[:n], states[:n], stats)
 
 
