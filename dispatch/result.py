@@ -27,6 +27,9 @@ if TYPE_CHECKING:
 
 __all__ = ["SimulationResult", "WarmStart", "jsonable"]
 
+#: |Δf| (Hz) under which the frequency counts as settled in :attr:`SimulationResult.physics`.
+SETTLED_HZ = 0.01
+
 # Units of the plant states of the shipped families, for column names.
 _STATE_UNITS = {
     "P": "mw", "X_e": "mw", "omega": "rad_s", "u": "mw", "u_dot": "mw_s",
@@ -224,6 +227,100 @@ class SimulationResult:
         lower, upper = self._boxes
         return bool(np.all(self.y >= lower) and np.all(self.y <= upper))
 
+    # -- physics: frequency, boxes, balance, line flows (DESIGN 8.4) -------------------
+    @cached_property
+    def physical_p_mw(self) -> np.ndarray:
+        """Each unit's physical output ``P = C x`` (MW), shape (T, N); unlike ``y``, not clipped."""
+        return np.einsum("ck,tck->tc", self.loop.channels.C, self._parts["plant"])
+
+    @cached_property
+    def _inertia(self) -> np.ndarray:
+        network = getattr(self.loop, "network", None)
+        return (network if network is not None else self.scenario.network_block()).h_s
+
+    @cached_property
+    def frequency_hz(self) -> np.ndarray:
+        """Frequency deviation Δf (Hz) of the centre of inertia, ``Σ H_i ω_i / Σ H_i / 2π``."""
+        omega = self._parts["plant"][:, :, self.state_names.index("omega")]
+        return omega @ self._inertia / float(np.sum(self._inertia)) / (2 * math.pi)
+
+    @cached_property
+    def rocof_hz_s(self) -> np.ndarray:
+        """d(Δf)/dt (Hz/s) at every sample: from the loop's right-hand side, or (runs with
+        segments, whose earlier loops are not kept) by finite differences of the samples."""
+        if self.segments or self.time_s.size < 2:
+            if self.time_s.size < 2:
+                return np.zeros(self.time_s.size)
+            return np.gradient(self.frequency_hz, self.time_s)
+        lay, k = self.loop.layout, self.state_names.index("omega")
+        dw = np.stack([self.loop.rhs(0.0, x)[lay.plant].reshape(lay.n_channels, -1)[:, k]
+                       for x in self.states])  # fmt: skip
+        return dw @ self._inertia / float(np.sum(self._inertia)) / (2 * math.pi)
+
+    @cached_property
+    def physics(self) -> dict[str, Any] | None:
+        """What a power engineer reads first (None for a formation game).
+
+        ``model``; the frequency: ``nadir_hz`` (the deviation of largest magnitude,
+        signed) at ``nadir_time_s``, ``max_rocof_hz_s`` (largest |d(Δf)/dt|),
+        ``settle_time_s`` (from when |Δf| stays under 10 mHz; None if it does not by
+        the end), ``final_abs_deviation_hz``, ``max_unit_deviation_hz`` (the largest
+        |ω_i|/2π of any unit); ``box_excursion_mw`` (each unit's largest excursion of
+        its physical P outside its box); ``physical_balance_mw`` (ΣP − Σd at the end)
+        beside ``strategic_balance_mw`` (Σy − Σd); on ``"dc"``, ``lines``: the branch
+        labels, ratings, final and largest |flows| (MW) and the lines over their rating.
+        """
+        if self.scenario.kind != "dispatch" or "omega" not in self.state_names:
+            return None
+        t, f = self.time_s, self.frequency_hz
+        i = int(np.argmax(np.abs(f)))
+        outside = np.flatnonzero(~(np.abs(f) < SETTLED_HZ))
+        settle = (float(t[0]) if outside.size == 0 else
+                  None if outside[-1] == t.size - 1 else float(t[outside[-1] + 1]))  # fmt: skip
+        P = self.physical_p_mw
+        lower, upper = (b[:, :, 0] for b in self._boxes)
+        excursion = np.max(np.maximum(np.maximum(P - upper, lower - P), 0.0), axis=0)
+        omega = self._parts["plant"][:, :, self.state_names.index("omega")]
+        network = getattr(self.loop, "network", None)
+        model = network.model if network is not None else "paper"
+        out: dict[str, Any] = {
+            "model": model,
+            "nadir_hz": float(f[i]),
+            "nadir_time_s": float(t[i]),
+            "max_rocof_hz_s": float(np.max(np.abs(self.rocof_hz_s))),
+            "settle_time_s": settle,
+            "settled_below_hz": SETTLED_HZ,
+            "final_abs_deviation_hz": float(abs(f[-1])),
+            "max_unit_deviation_hz": float(np.max(np.abs(omega[-1])) / (2 * math.pi)),
+            "box_excursion_mw": {n: float(v) for n, v in zip(self.names, excursion, strict=True)},
+            "physical_balance_mw": float(P[-1].sum() - self._demand_rhs[-1, 0]),
+            "strategic_balance_mw": float(self.imbalance[-1, 0]),
+        }
+        if model == "dc":
+            out["lines"] = self._line_report(network)
+        return out
+
+    def _line_report(self, network: Any) -> dict[str, Any]:
+        """Flows of the dc network over the run (the last segment's loads, where events)."""
+        lay = self.loop.layout
+        last = self.segment_of_sample == self.segment_of_sample[-1]
+        flows = network.line_flows_mw(self.states[last][:, lay.network])
+        peak = np.max(np.abs(flows), axis=0)
+        rate = network.rate_mva
+        over = [
+            {"branch": b, "rate_mva": float(r), "max_abs_flow_mw": float(m),
+             "final_flow_mw": float(fl)}
+            for b, r, m, fl in zip(network.branch_names, rate, peak, flows[-1], strict=True)
+            if math.isfinite(r) and r > 0 and m > r
+        ]  # fmt: skip
+        return {
+            "branch": list(network.branch_names),
+            "rate_mva": [float(r) if math.isfinite(r) else None for r in rate],
+            "final_flow_mw": flows[-1].tolist(),
+            "max_abs_flow_mw": peak.tolist(),
+            "overloaded": over,
+        }
+
     # -- tables ----------------------------------------------------------------------
     def to_pandas(self) -> pd.DataFrame:
         """Tidy trajectories: one row per (time, unit).
@@ -375,6 +472,7 @@ class SimulationResult:
             "equilibrium": {k: eq[k] for k in ("dispatch", "multiplier", "price", "kkt_residual")},
             **{k: v for k, v in self.diagnostics().items() if k != "converged"},
             **self._varying_dict(),
+            **({} if self.physics is None else {"physics": self.physics}),
         }
 
     # -- time-varying operation: segments, reference, tracking, warm start ------------
