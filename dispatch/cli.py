@@ -166,8 +166,31 @@ def _print_comparison(result: Any) -> None:
     )
     print(f"stability report: {result.stability.verdict}, slowest decay rate "
           f"{result.stability.slowest_decay_rate:.4f} 1/s")  # fmt: skip
+    _print_physics(result)
     if result.segments:
         _print_tracking(result)
+
+
+def _print_physics(result: Any) -> None:
+    phys = result.physics
+    if phys is None:
+        return
+    settle = phys["settle_time_s"]
+    print(f"frequency ({phys['model']} model): nadir {phys['nadir_hz'] * 1e3:.4g} mHz at "
+          f"t = {phys['nadir_time_s']:.3g} s, largest RoCoF {phys['max_rocof_hz_s'] * 1e3:.4g} mHz/s, "
+          + (f"|df| < {phys['settled_below_hz'] * 1e3:g} mHz from t = {settle:.3g} s"
+             if settle is not None else f"|df| not under {phys['settled_below_hz'] * 1e3:g} mHz by the end")
+          + f", final |df| = {phys['final_abs_deviation_hz'] * 1e3:.3g} mHz")  # fmt: skip
+    out = {n: v for n, v in phys["box_excursion_mw"].items() if v > 1e-6}
+    worst = ", ".join(f"{n} {v:.4g} MW" for n, v in sorted(out.items(), key=lambda kv: -kv[1])[:5])
+    print(f"physical outputs outside their boxes: {len(out)} unit(s)" + (f" (largest: {worst})" if out else "")
+          + f"; physical balance sum P - sum d = {phys['physical_balance_mw']:.3e} MW, "
+          f"strategic sum y - sum d = {phys['strategic_balance_mw']:.3e} MW")  # fmt: skip
+    if "lines" in phys:
+        over = phys["lines"]["overloaded"]
+        print(f"lines over their rating during the run: {len(over)}"
+              + (" (" + ", ".join(f"branch {o['branch']} {o['max_abs_flow_mw']:.1f}/{o['rate_mva']:.0f} MW"
+                                 for o in over[:5]) + ")" if over else ""))  # fmt: skip
 
 
 def _print_tracking(result: Any) -> None:

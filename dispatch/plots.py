@@ -139,7 +139,7 @@ def plot_multipliers(result: Any, ax: Axes | None = None, max_units: int = 12) -
 
 
 def plot_frequency(result: Any, ax: Axes | None = None, max_units: int = 12) -> Axes:
-    """Speed deviations ``ω_i(t)`` of the units (physical plants with an ``omega`` state).
+    """Frequency deviation in Hz: the centre of inertia, each unit, the nadir marked.
 
     Parameters
     ----------
@@ -165,13 +165,64 @@ def plot_frequency(result: Any, ax: Axes | None = None, max_units: int = 12) -> 
         raise ValueError("this result has no speed state")
     k = names.index("omega")
     t = result.time_s
-    omega = result.plant_states[:, :, k]
+    hz = result.plant_states[:, :, k] / (2 * np.pi)
     for i, name in enumerate(result.names[:max_units]):
-        ax.plot(t, omega[:, i], lw=1.3, label=name)
+        ax.plot(t, hz[:, i], lw=0.9, alpha=0.6, label=name)
+    phys = result.physics
+    f = result.frequency_hz
+    ax.plot(t, f, color="black", lw=2.0, label="centre of inertia")
+    band = phys["settled_below_hz"]
+    ax.axhspan(-band, band, color="0.85", zorder=0, label=f"±{band * 1e3:g} mHz")
+    ax.plot([phys["nadir_time_s"]], [phys["nadir_hz"]], "v", color="crimson", ms=8,
+            label=f"nadir {phys['nadir_hz'] * 1e3:.3g} mHz at {phys['nadir_time_s']:.3g} s")  # fmt: skip
     ax.set_xlabel("time t (s)")
-    ax.set_ylabel("speed deviation ω_i (rad/s)")
-    ax.set_title("Rotor speed deviations")
-    _legend(ax, min(len(result.names), max_units))
+    ax.set_ylabel("frequency deviation Δf (Hz)")
+    ax.set_title(f"Frequency ({phys['model']} model): final |Δf| = "
+                 f"{phys['final_abs_deviation_hz'] * 1e3:.3g} mHz")  # fmt: skip
+    _legend(ax, min(len(result.names), max_units) + 3)
+    return ax
+
+
+def plot_line_loading(result: Any, ax: Axes | None = None, max_lines: int = 10) -> Axes:
+    """Loading |f|/rating (%) of the most loaded branches of a ``"dc"`` run.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run on the ``"dc"`` network model.
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (default: a new figure).
+    max_lines : int, default 10
+        Draw the branches with the highest peak loading, at most this many.
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+
+    Raises
+    ------
+    ValueError
+        The run is not on the ``"dc"`` model.
+    """
+    phys = result.physics
+    if phys is None or "lines" not in phys:
+        raise ValueError("line loading needs a run on the dc network model")
+    ax = _axes(ax)
+    net, lay = result.loop.network, result.loop.layout
+    last = result.segment_of_sample == result.segment_of_sample[-1]
+    t = result.time_s[last]
+    flows = np.abs(net.line_flows_mw(result.states[last][:, lay.network]))
+    rate = np.where(np.isfinite(net.rate_mva) & (net.rate_mva > 0), net.rate_mva, np.nan)
+    loading = 100.0 * flows / rate
+    peak = np.nan_to_num(np.nanmax(loading, axis=0, initial=0.0), nan=0.0)
+    for j in np.argsort(-peak)[:max_lines]:
+        ax.plot(t, loading[:, j], lw=1.3, label=f"branch {net.branch_names[j]}")
+    ax.axhline(100.0, color="crimson", ls="--", lw=1.2, label="rating")
+    n_over = len(phys["lines"]["overloaded"])
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("loading |f| / rate_a (%)")
+    ax.set_title(f"Line loading (dc model): {n_over} branch(es) over their rating")
+    _legend(ax, min(max_lines, len(peak)) + 1)
     return ax
 
 
@@ -261,14 +312,17 @@ PLOTS = {
     "frequency": plot_frequency,
     "price": plot_price,
     "formation": plot_formation,
+    "lines": plot_line_loading,
 }
 
 
 def available_plots(result: Any) -> list[str]:
     """The plot kinds that apply to a result."""
     kinds = ["strategies", "multipliers"]
-    if "omega" in result.state_names:
+    if "omega" in result.state_names and result.physics is not None:
         kinds.append("frequency")
+        if "lines" in result.physics:
+            kinds.append("lines")
     if result.price is not None:
         kinds.append("price")
     if result.y.shape[2] == 2:

@@ -18,7 +18,7 @@ import dispatch
 from dispatch import plots
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-UNIT = re.compile(r"\((s|MW|rad/s|\$/MWh|MW/s)\)")
+UNIT = re.compile(r"\((s|MW|rad/s|\$/MWh|MW/s|Hz|%)\)")
 
 
 @pytest.fixture(scope="module")

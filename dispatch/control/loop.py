@@ -171,7 +171,8 @@ class NetworkLoop(ClosedLoop):
     --------
     >>> import dispatch
     >>> from dispatch.simulate import build_closed_loop
-    >>> loop = build_closed_loop(dispatch.load_scenario("case14"))
+    >>> gains = {"order": 3, "k": [3, 3], "consensus_gain": 1, "epsilon": 0.1}
+    >>> loop = build_closed_loop(dispatch.load_scenario("case14", controller=gains))
     >>> loop.network.model, loop.layout.n_network
     ('dc', 5)
     """
@@ -231,7 +232,7 @@ class NetworkLoop(ClosedLoop):
         return x
 
     def split(self, x: np.ndarray) -> dict[str, np.ndarray]:
-        """The blocks of :meth:`ClosedLoop.split` and ``"network"`` (…, n_network).
+        """The blocks of :meth:`ClosedLoop.split` and, on ``"dc"``, ``"network"`` (…, N).
 
         Parameters
         ----------
@@ -243,7 +244,8 @@ class NetworkLoop(ClosedLoop):
         dict of str to numpy.ndarray
         """
         parts = super().split(x)
-        parts["network"] = x[..., self.layout.network]
+        if self.layout.n_network:
+            parts["network"] = x[..., self.layout.network]
         return parts
 
     def _delta(self, x: np.ndarray) -> np.ndarray:

@@ -103,8 +103,6 @@ class NetworkBlock:
         System base (MVA) and synchronous speed (rad/s).
     h_s, d_pu : numpy.ndarray, shape (N,)
         Each unit's inertia (s) and damping (pu) on ``S_base``.
-    a, b : numpy.ndarray, shape (N,)
-        The swing coefficients above (1/s and rad/s² per MW).
     demand_mw : numpy.ndarray, shape (N,)
         The local demands (their sum is the system load).
     b_red : numpy.ndarray, shape (N, N)
@@ -121,6 +119,11 @@ class NetworkBlock:
         ``"dc"``: each branch's rating (inf: unlimited).
     branch_names, buses : tuple
         ``"dc"``: labels of the branches and the bus numbers.
+    load_sensitivity : object
+        ``"dc"``: ``load_sensitivity @ Δd`` gives the changes of ``θ`` and ``P_e`` for
+        changes ``Δd`` of the local demands (put at each unit's bus).
+    gen_bus_index : numpy.ndarray of int
+        ``"dc"``: each unit's bus, as a position in ``buses``.
     """
 
     model: str
@@ -155,7 +158,7 @@ class NetworkBlock:
 
     @property
     def a(self) -> np.ndarray:
-        """``ω_i'`` per unit of ``ω_i`` (1/s): ``−D_sys/(2H_sys)`` on one area."""
+        """The swing coefficient ``a`` of ``ω_i`` (1/s): ``−D_sys/(2H_sys)`` on one area."""
         if self.model == "single-area":
             return np.full(
                 self.n_units, -float(np.sum(self.d_pu)) / (2.0 * float(np.sum(self.h_s)))
@@ -164,7 +167,7 @@ class NetworkBlock:
 
     @property
     def b(self) -> np.ndarray:
-        """``ω_i'`` per MW of imbalance (rad/s² per MW)."""
+        """The swing coefficient ``b``: ``ω_i'`` per MW of imbalance (rad/s² per MW)."""
         if self.model == "single-area":
             return np.full(
                 self.n_units, self.w0_rad_s / (2.0 * float(np.sum(self.h_s)) * self.s_base_mva)
