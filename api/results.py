@@ -99,6 +99,7 @@ def simulation_payload(result: Any) -> dict[str, Any]:
                 "solver": diagnostics["solver"],
             },
             "stability": d["stability"],
+            "physics": d.get("physics"),
             "plots": available_plots(result),
             "units": list(result.names),
             "variables": [c for c in result.trajectories.columns if c not in ("time_s", "unit")],
