@@ -347,7 +347,10 @@ def _base_loop(base: Scenario, gains: Gains) -> Any:
     key = (_structure_key(base), gains, base.price.p0, base.price.a)
     loop = _LOOPS.get(key)
     if loop is None:
-        loop = build_closed_loop(base, gains)
+        # A sweep reports strategies and convergence only, which no network model
+        # changes; ChainSystem holds the paper's swing equations, so build that loop.
+        paper = base.replace(network=base.network.model_copy(update={"model": "paper"}))
+        loop = build_closed_loop(paper, gains)
         _LOOPS.clear()  # one base per process at a time is the use case
         _LOOPS[key] = loop
     return loop

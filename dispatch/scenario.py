@@ -414,7 +414,7 @@ class Scenario:
         if self.profile is not None:
             body["profile"] = self.profile.to_dict()
         if self.kind == "dispatch":
-            body["network"] = self.network.model_dump()
+            body["network"] = self.network.model_dump(exclude_none=True)
         return body
 
     @property
