@@ -392,8 +392,11 @@ def test_steady_speed_deviation_on_a_machine_base(seed_table, family):
         u = row.P0 / row.K_m
         x = np.linalg.solve(b.A[i], -(b.B[i] * u + b.E[i] * row.d))
         omega = W0 * (row.K_m * u - row.d) / (row.S_n * (row.D + row.K_m * row.K_e / row.R))
-        # A 3×3 or 4×4 solve with entries up to ~1e2: a few ulps of |ω|.
-        assert x[-1] == pytest.approx(omega, rel=1e-12, abs=1e-15)
+        # A 3×3 or 4×4 solve with entries up to ~1e2: a few ulps of the terms that
+        # cancel in ω (K_m u against d), not of ω, which is 0 where they balance.
+        terms = max(row.K_m * u, abs(row.d))
+        scale = W0 * terms / (row.S_n * (row.D + row.K_m * row.K_e / row.R))
+        assert x[-1] == pytest.approx(omega, rel=1e-12, abs=1e-13 * scale)
         assert b.C[i] @ x == pytest.approx(row.d + row.D * row.S_n * x[-1] / W0, rel=1e-12)
 
 
