@@ -42,6 +42,7 @@ from dispatch.market.equilibrium import equilibrium_of_game, solve_dispatch_batc
 from dispatch.model.table import validate_table
 from dispatch.options import BLOW_UP
 from dispatch.scenario import Scenario, SimulationOptions, load_scenario
+from dispatch.schema import NetworkSection
 from dispatch.simulate import build_closed_loop, resolve_gains, simulate
 
 __all__ = ["random_scenario", "random_table", "simulate_batch"]
@@ -144,7 +145,7 @@ def random_table(n: int, seed: int | None = 0, load: float = 0.5) -> pd.DataFram
 
 def random_scenario(
     n: int, seed: int | None = 0, *, cycles: int = 3, gains: Gains | Mapping[str, Any] | None = "default",
-    horizon_s: float = 100.0, samples: int = 201, load: float = 0.5,
+    horizon_s: float = 100.0, samples: int = 201, load: float = 0.5, network: str = "paper",
 ) -> Scenario:  # fmt: skip
     """A synthetic study: :func:`random_table`, a union of random Hamiltonian cycles.
 
@@ -170,6 +171,10 @@ def random_scenario(
         Output samples over the horizon.
     load : float, default 0.5
         Position of the total demand between ``Σp_min`` and ``Σp_max`` (see :func:`random_table`).
+    network : {"paper", "single-area", "dc"}, default "paper"
+        The swing model (:class:`~dispatch.schema.NetworkSection`). The paper's
+        own swing equations keep the scalar chain form of the large-system
+        integrator; the network models couple the speeds and run in the split form.
 
     Returns
     -------
@@ -197,6 +202,7 @@ def random_scenario(
         graph={"builder": "random-hamiltonian-cycles", "cycles": cycles, "seed": seed},
         controller=controller,
         simulation=SimulationOptions(horizon_s=horizon_s, samples=samples),
+        network=NetworkSection(model=network),
     )
 
 
