@@ -41,10 +41,18 @@ def _scenario_args(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--events", type=Path, metavar="FILE",
-                   help='events as JSON: [{"time_s", "unit", "demand_mw"|"p_min"|"p_max"}, ...]')
-    p.add_argument("--profile", type=Path, metavar="FILE",
-                   help="demand profile CSV: time_s and one column per unit (MW), or time_s,total_mw")
+    p.add_argument(
+        "--events",
+        type=Path,
+        metavar="FILE",
+        help='events as JSON: [{"time_s", "unit", "demand_mw"|"p_min"|"p_max"}, ...]',
+    )
+    p.add_argument(
+        "--profile",
+        type=Path,
+        metavar="FILE",
+        help="demand profile CSV: time_s and one column per unit (MW), or time_s,total_mw",
+    )
     p.add_argument("--horizon", type=float, help="simulated time in s")
     p.add_argument("--samples", type=int, help="output samples")
     p.add_argument("--estimator", choices=["transpose", "paper"], help="aggregate estimator")
@@ -164,10 +172,39 @@ def _print_comparison(result: Any) -> None:
         f" balance error {crit['balance_error']:.2e})"
         + (f", within tolerance from t = {ttc:.2f} s" if ttc is not None else "")
     )
-    print(f"stability report: {result.stability.verdict}, slowest decay rate "
-          f"{result.stability.slowest_decay_rate:.4f} 1/s")  # fmt: skip
+    failure = result.failure
+    if failure is not None:
+        print(f"not converged: {failure.reason}: {failure.message}")
+    print(f"stability report: {result.stability.summary()}")
+    _print_physics(result)
     if result.segments:
         _print_tracking(result)
+
+
+def _print_physics(result: Any) -> None:
+    phys = result.physics
+    if phys is None:
+        return
+    settle = phys["settle_time_s"]
+    print(f"frequency ({phys['model']} model): nadir {phys['nadir_hz'] * 1e3:.4g} mHz at "
+          f"t = {phys['nadir_time_s']:.3g} s, largest RoCoF {phys['max_rocof_hz_s'] * 1e3:.4g} mHz/s, "
+          + (f"|df| < {phys['settled_below_hz'] * 1e3:g} mHz from t = {settle:.3g} s"
+             if settle is not None else f"|df| not under {phys['settled_below_hz'] * 1e3:g} mHz by the end")
+          + f", final |df| = {phys['final_abs_deviation_hz'] * 1e3:.3g} mHz")  # fmt: skip
+    # A unit may start outside its box (the table's P0): beyond that start is what counts.
+    start = phys["start_box_excursion_mw"]
+    out = {n: v for n, v in phys["box_excursion_mw"].items() if v > start[n] + 1e-6}
+    end = {n: v for n, v in phys["final_box_excursion_mw"].items() if v > 1e-6}
+    worst = ", ".join(f"{n} {v:.4g} MW" for n, v in sorted(out.items(), key=lambda kv: -kv[1])[:5])
+    print(f"physical outputs beyond their boxes (further out than at the start): {len(out)} unit(s)"
+          + (f" (largest: {worst})" if out else "") + f", outside at the end: {len(end)}"
+          + f"; physical balance sum P - sum d = {phys['physical_balance_mw']:.3e} MW, "
+          f"strategic sum y - sum d = {phys['strategic_balance_mw']:.3e} MW")  # fmt: skip
+    if "lines" in phys:
+        over = phys["lines"]["overloaded"]
+        print(f"lines over their rating during the run: {len(over)}"
+              + (" (" + ", ".join(f"branch {o['branch']} {o['max_abs_flow_mw']:.1f}/{o['rate_mva']:.0f} MW"
+                                 for o in over[:5]) + ")" if over else ""))  # fmt: skip
 
 
 def _print_tracking(result: Any) -> None:
@@ -177,7 +214,15 @@ def _print_tracking(result: Any) -> None:
           f"{tr['end_s'].iloc[-1]:g} s; re-converged within tolerance in {int(done.sum())} of them"
           + (f", after at most {tr.loc[done, 'reconverge_s'].max():.1f} s" if done.any() else ""))  # fmt: skip
     shown = tr if len(tr) <= 12 else tr.iloc[np.r_[0:5, -5:0]]
-    cols = ["start_s", "cause", "demand_mw", "price", "max_error_mw", "final_error_mw", "reconverge_s"]
+    cols = [
+        "start_s",
+        "cause",
+        "demand_mw",
+        "price",
+        "max_error_mw",
+        "final_error_mw",
+        "reconverge_s",
+    ]
     with pd.option_context("display.width", 140, "display.max_colwidth", 30):
         print(shown[cols].to_string(index=False, float_format=lambda v: f"{v:.6g}"))
 
@@ -276,7 +321,9 @@ def main(
     return 0
 
 
-def _warning_line(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+def _warning_line(
+    message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None
+) -> None:
     print(f"dispatch: warning: {message}", file=sys.stderr)
 
 

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.control.builders import from_spec
+from dispatch.control.builders import from_spec, grid_links
 from dispatch.control.graph import Digraph
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
@@ -51,10 +51,12 @@ from dispatch.io.data import data_path, shipped_scenarios
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
 from dispatch.market.game import Game, dispatch_game, formation_game
 from dispatch.model.agent import AgentBatch, wrap_table
+from dispatch.model.network import NetworkBlock, dc_network, single_area
 from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
 from dispatch.schema import (
     FormationSection,
     MarketSection,
+    NetworkSection,
     PlantOptions,
     ScenarioBody,
     ScenarioFile,
@@ -68,6 +70,7 @@ __all__ = [
     "Scenario",
     "SimulationOptions",
     "data_path",
+    "grid_graph_spec",
     "load_scenario",
     "shipped_scenarios",
 ]
@@ -165,8 +168,11 @@ class Scenario:
     plant : PlantOptions
     graph : dict or None
         ``{"builder": "ring-plus-skip" | "directed-ring" | "complete" | "path" |
-        "random-hamiltonian-cycles", ...}`` or ``{"edges": [[i, j, w], ...]}``
-        (``w_ij``: node i receives from node j); None: the default graph.
+        "random-hamiltonian-cycles" | "grid", ...}`` or ``{"edges": [[i, j, w], ...]}``
+        (``w_ij``: node i receives from node j); None: the default graph of a
+        bare table (:func:`dispatch.control.builders.default_graph`). A grid
+        case's scenario holds ``{"builder": "grid", "buses", "branches"}``
+        (:func:`grid_graph_spec`).
     controller : dict or None
         Gains ``{"order", "k", "consensus_gain", "epsilon", "estimator"}``; None:
         chosen automatically from the stability report.
@@ -179,6 +185,8 @@ class Scenario:
         Changes of demand and limits at given times, sorted (:mod:`dispatch.events`).
     profile : Profile or None
         A demand profile (piecewise-constant local demands over time).
+    network : NetworkSection
+        The network swing model (``model`` None: :attr:`network_model` decides).
     """
 
     name: str = "custom"
@@ -194,6 +202,62 @@ class Scenario:
     grid: GridCase | None = None
     events: tuple[Event, ...] = ()
     profile: Profile | None = None
+    network: NetworkSection = field(default_factory=NetworkSection)
+
+    @property
+    def network_model(self) -> str:
+        """The network swing model in use: the section's, else ``"dc"`` for a case with
+        branches and ``"single-area"`` for a bare table.
+
+        Examples
+        --------
+        >>> load_scenario().network_model, load_scenario("case14").network_model
+        ('single-area', 'dc')
+        """
+        if self.network.model is not None:
+            return self.network.model
+        if self.grid is not None and len(self.grid.branches) > 0:
+            return "dc"
+        return "single-area"
+
+    def network_block(self, demand_mw: np.ndarray | None = None) -> NetworkBlock:
+        """The network model of the units (:mod:`dispatch.model.network`).
+
+        Parameters
+        ----------
+        demand_mw : array_like, optional
+            Local demands (MW) other than the table's (a segment between events).
+
+        Returns
+        -------
+        NetworkBlock
+
+        Raises
+        ------
+        ScenarioError
+            ``"dc"`` without a grid, or a formation scenario.
+
+        Examples
+        --------
+        >>> load_scenario().network_block().model
+        'single-area'
+        """
+        if self.generators is None:
+            raise ScenarioError("a formation scenario has no network", field="network")
+        model, p = self.network_model, self.plant
+        if model == "dc":
+            if self.grid is None:
+                raise ScenarioError(
+                    "the dc network model needs a grid case (buses and branches); a bare "
+                    "table has none: use 'single-area' or 'paper'", field="network.model",
+                )  # fmt: skip
+            block = dc_network(
+                self.generators, self.grid, p.s_base_mva, p.w0_rad_s,
+                self.network.transient_reactance_pu,
+            )  # fmt: skip
+        else:
+            block = single_area(self.generators, p.s_base_mva, p.w0_rad_s, model)
+        return block if demand_mw is None else block.with_demand(demand_mw)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -353,6 +417,8 @@ class Scenario:
             body["events"] = [ev.to_dict() for ev in self.events]
         if self.profile is not None:
             body["profile"] = self.profile.to_dict()
+        if self.kind == "dispatch":
+            body["network"] = self.network.model_dump(exclude_none=True)
         return body
 
     @property
@@ -421,6 +487,7 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         formation=formation,
         events=read_events(body.events),
         profile=profile,
+        network=body.network or NetworkSection(),
     )
 
 
@@ -433,6 +500,11 @@ def _check_sections(scenario: Scenario) -> None:
     wrapped (and so checked) when simulated, keeping their equilibrium fast.
     """
     scenario.digraph()
+    if scenario.kind == "dispatch" and scenario.network_model == "dc" and scenario.grid is None:
+        raise ScenarioError(
+            "the dc network model needs a grid case (buses and branches); a bare table has "
+            "none: use 'single-area' or 'paper'", field="network.model",
+        )  # fmt: skip
     if scenario.varies:
         if scenario.generators is None:
             raise ScenarioError("a formation scenario has no demand to vary", field="events")
@@ -474,6 +546,8 @@ OVERRIDES: dict[str, tuple[str | None, str]] = {
     "demand_mw": (None, "demand_mw"),
     "events": (None, "events"),
     "profile": (None, "profile"),
+    "network": ("network", "model"),
+    "transient_reactance_pu": ("network", "transient_reactance_pu"),
 }
 
 
@@ -498,7 +572,7 @@ def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenar
     # A section's other keys keep the scenario's values.
     if "market" in patch:
         patch["market"] = {"p0": scenario.price.p0, "a": scenario.price.a, **patch["market"]}
-    for section in ("plant", "simulation"):
+    for section in ("plant", "simulation", "network"):
         if section in patch:
             patch[section] = {**getattr(scenario, section).model_dump(), **patch[section]}
     body = validated(ScenarioBody, patch, partial=True)
@@ -507,6 +581,8 @@ def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenar
         value = getattr(body, key)
         if key == "market":
             changes["price"] = CournotPrice(value.p0, value.a)
+        elif key == "graph" and value is None and scenario.grid is not None:
+            changes[key] = grid_graph_spec(scenario.grid)  # a case's default graph
         elif key in ("graph", "controller"):
             changes[key] = _section_dict(value)
         elif key == "demand_mw":
@@ -594,14 +670,61 @@ def _is_case(source: Any) -> bool:
     return type(source).__name__ == "pandapowerNet"
 
 
+def grid_graph_spec(case: GridCase) -> dict[str, Any]:
+    """The ``"grid"`` graph section of a case: each unit's bus and the in-service branches.
+
+    Plain JSON, so that a scenario written to a file and read back builds the
+    same graph (:func:`dispatch.control.builders.grid_graph`) without the case.
+
+    Parameters
+    ----------
+    case : GridCase
+        The case read by :func:`dispatch.io.cases.read_case`.
+
+    Returns
+    -------
+    dict
+
+    Examples
+    --------
+    >>> spec = grid_graph_spec(load_scenario("case14").grid)
+    >>> spec["builder"], spec["buses"], spec["branches"][:2]
+    ('grid', [1, 2, 3, 6, 8], [[1, 2], [1, 5]])
+    """
+    br = case.branches[case.branches["in_service"].to_numpy(bool)]
+    pairs = np.stack([br["from_bus"].to_numpy(np.int64), br["to_bus"].to_numpy(np.int64)], axis=1)
+    return {
+        "builder": "grid",
+        "buses": case.generators["bus"].to_numpy(np.int64).tolist(),
+        "branches": pairs.tolist(),
+    }
+
+
 def _from_case(case: GridCase) -> Scenario:
-    """The scenario of a grid case: its table (with machine bases) and its market."""
+    """The scenario of a grid case: its table (with machine bases), market and grid graph.
+
+    When the in-service grid falls apart, the note of how the graph joined its
+    pieces goes to the case's notes.
+    """
     table = case.generators.drop(columns=["bus"])
+    spec = grid_graph_spec(case)
+    links = grid_links(spec["buses"], spec["branches"])
+    if links.joins.size:
+        names = case.generators.index
+        joined = ", ".join(f"{names[i]}–{names[j]}" for i, j in links.joins.tolist())
+        note = {
+            "unit": "",
+            "what": f"the units' grid graph has {links.components} connected components",
+            "action": f"communication graph made connected by the links {joined} "
+            "(components chained by their lowest unit bus number)",
+        }
+        case = replace(case, notes=pd.concat([case.notes, pd.DataFrame([note])], ignore_index=True))
     return Scenario(
         name=case.name,
         description=case.description,
         generators=validate_table(table),
         price=CournotPrice(case.market["p0"], case.market["a"]),
+        graph=spec,
         grid=case,
     )
 
