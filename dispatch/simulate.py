@@ -10,6 +10,7 @@ carries the trajectory, the reference equilibrium and the stability report.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -354,7 +355,7 @@ def _run(
         progress=None if progress is None else (lambda t: progress(t, float(horizon))),
     )
     stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loop.layout.size}
-    return SimulationResult(
+    result = SimulationResult(
         scenario=scenario,
         loop=loop,
         time_s=run.time_s,
@@ -365,6 +366,14 @@ def _run(
         stability=report,
         solver=stats,
         tolerance=tolerance,
+    )
+    if plant != "physical":
+        return result
+    # The verdict rests on this run too (StabilityReport.confirmed_by), computed on
+    # first read like the report itself: a large loop's spectrum is not paid unasked.
+    local = report
+    return dataclasses.replace(
+        result, stability=DeferredStabilityReport(lambda: local.confirmed_by(result))
     )
 
 

@@ -178,7 +178,7 @@ class StabilityReport:
         >>> report = run.stability.confirmed_by(run)
         >>> report.verdict, report.basis[-1]
         ('converges', 'simulation')
-        >>> short = dispatch.simulate(horizon_s=30, samples=301)
+        >>> short = dispatch.simulate(horizon_s=15, samples=151)
         >>> short.stability.confirmed_by(short).verdict
         'unconfirmed'
         """
