@@ -488,7 +488,9 @@ def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenar
     if "events" in overrides:
         varying["events"] = read_events(overrides["events"])
     if "profile" in overrides:
-        varying["profile"] = None if overrides["profile"] is None else read_profile(overrides["profile"])
+        varying["profile"] = (
+            None if overrides["profile"] is None else read_profile(overrides["profile"])
+        )
     for key, value in overrides.items():
         if key in ("events", "profile"):
             continue

@@ -66,8 +66,10 @@ class CournotPrice:
 
     def __call__(self, sigma_mw: float | np.ndarray) -> float | np.ndarray:
         """Price in $/MWh at aggregate output ``sigma_mw``."""
-        return self.p0 - self.a * np.asarray(sigma_mw) if np.ndim(sigma_mw) else float(
-            self.p0 - self.a * sigma_mw
+        return (
+            self.p0 - self.a * np.asarray(sigma_mw)
+            if np.ndim(sigma_mw)
+            else float(self.p0 - self.a * sigma_mw)
         )
 
     def slope(self) -> float:
@@ -462,9 +464,7 @@ class Market:
         )
 
 
-def market_from_table(
-    table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DEFAULT_A
-) -> Market:
+def market_from_table(table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DEFAULT_A) -> Market:
     """The quadratic-cost Cournot market of a validated generator table.
 
     Parameters

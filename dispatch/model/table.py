@@ -219,9 +219,7 @@ def strip_comment_lines(text: str) -> str:
     >>> strip_comment_lines("# note\\nname\\nG#1\\n  # indented note").split("\\n")
     ['', 'name', 'G#1', '']
     """
-    return "\n".join(
-        "" if line.lstrip().startswith("#") else line for line in text.split("\n")
-    )
+    return "\n".join("" if line.lstrip().startswith("#") else line for line in text.split("\n"))
 
 
 def describe_columns() -> pd.DataFrame:
