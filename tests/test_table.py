@@ -13,11 +13,14 @@ import pytest
 import dispatch
 from dispatch.errors import TableError
 from dispatch.model.table import (
+    _BLANKS,
     ALL_COLUMN_NAMES,
     COLUMN_NAMES,
     COLUMNS,
     OPTIONAL_COLUMN_NAMES,
     ExtraColumnsWarning,
+    _clean_names,
+    check_name,
     describe_columns,
     read_table,
     validate_table,
@@ -430,3 +433,62 @@ def test_bad_machine_base_names_row_and_column(raw: pd.DataFrame, value, reason)
     with pytest.raises(TableError, match=reason) as exc:
         validate_table(raw)
     assert_names(exc, "G4", "S_n")
+
+
+class _Text(str):
+    """A str subclass: not plain text, so the name check goes row by row."""
+
+
+#: Names on the edge of check_name's rule: blanks, control characters, lengths, types.
+TRICKY_NAMES: list[object] = [
+    "G1", " G1", "G1 ", "\tG1", "G1\t", "G\t1", "G\x001", "\x00G", "G\x00", "G\n", "G\x7f",
+    "G\x85", "G\x9f", "G\xa0", "\xa0G", "\u3000G", "G\u2028", "\u2009G", "G\x1c", "é", "Gé ",
+    "\ud800", "😀", "", " ", "\t", "x" * 100, "x" * 101, " " + "x" * 100, "x" * 100 + "\u3000",
+    "#1", 1, 1.5, True, None, math.nan, np.float64("nan"), pd.NA, _Text("G1"), _Text(" G2"),
+]  # fmt: skip
+
+
+def _outcome(names: list[object], row_by_row: bool, monkeypatch: pytest.MonkeyPatch) -> object:
+    """The checked names of a table with these names, or its error's text."""
+    frame = pd.DataFrame({c: [1.0] * len(names) for c in COLUMN_NAMES if c != "name"})
+    frame["name"] = pd.Series(names, dtype=object)
+    with monkeypatch.context() as m:
+        if row_by_row:
+            m.setattr("dispatch.model.table._clean_names", lambda raw: None)
+        try:
+            table = validate_table(frame)
+        except TableError as exc:
+            return f"{type(exc).__name__}: {exc}"
+    assert table.index.tolist() == table["name"].tolist()
+    return [(type(x), x) for x in table.index]
+
+
+@pytest.mark.parametrize("name", TRICKY_NAMES, ids=repr)
+def test_fast_name_check_agrees_with_the_row_loop(name, monkeypatch) -> None:
+    names = ["A", name, "B"]
+    fast = _outcome(names, False, monkeypatch)
+    assert fast == _outcome(names, True, monkeypatch)
+
+
+def test_fast_name_check_agrees_on_pairs(monkeypatch) -> None:
+    # Pairs catch names equal only once stripped, and errors that come first.
+    for first in TRICKY_NAMES:
+        for second in ("G1", " G1", "x" * 100, "é", "\ud800", 1, "1"):
+            names = [first, "A", second]
+            assert _outcome(names, False, monkeypatch) == _outcome(names, True, monkeypatch)
+
+
+def test_fast_name_check_takes_only_clean_text() -> None:
+    clean = ["G1", "é", "x" * 100, "\ud800", "a b", "#"]
+    assert _clean_names(pd.Series(clean, dtype=object)).tolist() == clean
+    for name in TRICKY_NAMES:
+        names = pd.Series(["A", name], dtype=object)
+        out = _clean_names(names)
+        if out is not None:
+            assert type(name) is str and check_name(name, row=2) == name
+    assert _clean_names(pd.Series(["A", "B", "A"], dtype=object)) is None
+
+
+def test_blanks_are_what_strip_removes() -> None:
+    blanks = [c for c in range(0x110000) if not chr(c).strip()]
+    assert sorted(_BLANKS.tolist()) == blanks

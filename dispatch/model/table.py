@@ -118,6 +118,9 @@ NUMERIC_COLUMNS: tuple[Column, ...] = tuple(c for c in COLUMNS if c.unit != "-")
 NAME_MAX_LENGTH = 100
 #: Characters no name may hold: the C0 and C1 control characters (NUL, tab, newline, …).
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+#: The code points str.strip removes: Unicode's white space (tests check the list).
+_BLANKS = np.array([0x09, 0x0A, 0x0B, 0x0C, 0x0D, 0x1C, 0x1D, 0x1E, 0x1F, 0x20, 0x85, 0xA0, 0x1680,
+                    *range(0x2000, 0x200B), 0x2028, 0x2029, 0x202F, 0x205F, 0x3000])  # fmt: skip
 #: Characters of a value echoed in a message, at most.
 PREVIEW_LENGTH = 40
 
@@ -253,6 +256,46 @@ def _row_label(names: pd.Series, pos: int) -> str:
     return f"row {pos + 1}"
 
 
+def _clean_names(raw: pd.Series) -> np.ndarray | None:
+    """The names (an object array) when every one passes :func:`check_name` unchanged, else None.
+
+    The names are joined, NUL-separated, into one text read as an array of code
+    points: the lengths, the control characters and the blanks at either end of
+    each name are then array operations, a few milliseconds for a million names
+    where pandas' string methods make Python calls per name. Names that need
+    stripping, or that are not ``str``, go to the row loop, which applies the
+    rule one by one and words the error.
+    """
+    names = raw.tolist()
+    n = len(names)
+    if set(map(type, names)) != {str}:
+        return None
+    joined = "\x00".join(names)
+    # ASCII text (flagged by CPython, so the test is free) encodes by a copy.
+    if joined.isascii():
+        codes: np.ndarray = np.frombuffer(joined.encode("ascii"), np.uint8)
+    else:
+        # "surrogatepass": a lone surrogate is one code point, as len() counts it.
+        codes = np.frombuffer(joined.encode("utf-32-le", "surrogatepass"), np.uint32)
+    control = (codes < 0x20) | ((codes >= 0x7F) & (codes <= 0x9F))
+    # NUL is a control character, so no valid name holds the separator: the only
+    # control characters must be the n - 1 separators.
+    separators = np.flatnonzero(codes == 0)
+    if len(separators) != n - 1 or np.count_nonzero(control) != n - 1:
+        return None
+    starts = np.concatenate(([0], separators + 1))
+    ends = np.concatenate((separators, [len(codes)]))
+    lengths = ends - starts
+    if lengths.min() == 0 or lengths.max() > NAME_MAX_LENGTH:
+        return None
+    if np.isin(codes[starts], _BLANKS).any() or np.isin(codes[ends - 1], _BLANKS).any():
+        return None
+    if len(set(names)) != n:
+        return None
+    # A copy of the column's object array: no per-name work, unlike a list → array.
+    return raw.to_numpy(dtype=object, copy=True)
+
+
 def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     """Check a generator table against :data:`COLUMNS` and return a clean copy.
 
@@ -287,7 +330,11 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     """
     if not isinstance(frame, pd.DataFrame):
         raise TableError("a generator table must be a pandas DataFrame", field="generators")
-    frame = frame.reset_index(drop=True) if "name" in frame.columns else frame.reset_index()
+    if "name" in frame.columns:
+        # Positions only: a new axis on the same columns, not a copy of the table.
+        frame = frame.set_axis(pd.RangeIndex(len(frame)), axis=0, copy=False)
+    else:
+        frame = frame.reset_index()
     if len(frame) == 0:
         raise TableError("the generator table has no rows", field="generators")
     missing = [c for c in COLUMN_NAMES if c not in frame.columns]
@@ -308,17 +355,14 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     raw_names = frame["name"]
     names: list[str] = []
     seen: dict[str, int] = {}
-    # Vectorised check of the names (check_name's rule); the row loop below only runs
+    # Fast check of the names (check_name's rule) on names that are already clean
+    # text, then on their text stripped (numbers, padded text: check_name's result
+    # when no name is missing); the row loop below runs only for the others, and
     # to word an error.
-    fast = None if raw_names.isna().any() else raw_names.astype(str).str.strip()
-    if (
-        fast is not None
-        and not (fast == "").any()
-        and not (fast.str.len() > NAME_MAX_LENGTH).any()
-        and not fast.str.contains(_CONTROL).any()
-        and not fast.duplicated().any()
-    ):
-        names = fast.tolist()
+    fast = _clean_names(raw_names)
+    if fast is None and not raw_names.isna().any():
+        fast = _clean_names(raw_names.astype(str).str.strip())
+    if fast is not None:
         raw_names = raw_names.iloc[:0]
     for pos, value in enumerate(raw_names):
         text = check_name(value, row=pos + 1)
@@ -330,7 +374,8 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
             )
         seen[text] = pos
         names.append(text)
-    name_series = pd.Series(names)
+    name_array = fast if fast is not None else np.array(names, dtype=object)
+    name_series = pd.Series(name_array, copy=False)
 
     clean: dict[str, np.ndarray] = {}
     for col in NUMERIC_COLUMNS:
@@ -378,11 +423,11 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
         raise TableError(
             f"p_min = {clean['p_min'][pos]:g} MW exceeds p_max = {clean['p_max'][pos]:g} MW",
             field="p_min",
-            generator=names[pos],
+            generator=str(name_array[pos]),
         )
     result = pd.DataFrame(clean, columns=[c.name for c in NUMERIC_COLUMNS if c.name in clean])
-    result.insert(0, "name", names)
-    result.index = pd.Index(names, name="generator")
+    result.insert(0, "name", name_array)
+    result.index = pd.Index(name_array, name="generator", copy=False)
     return result
 
 
