@@ -435,8 +435,13 @@ def _check_sections(scenario: Scenario) -> None:
     refused here) and gives the order r that a given controller must match. Tables
     beyond ``LOAD_CHECK_MAX_UNITS`` units, which only large studies build, are
     wrapped (and so checked) when simulated, keeping their equilibrium fast.
+    The default graph (no graph section) is valid by construction for any number
+    of players with unique names: a dispatch scenario's table check ensures them,
+    so its default graph is built only when a simulation needs it. A formation's
+    agent names are checked by building it.
     """
-    scenario.digraph()
+    if scenario.graph is not None or scenario.kind != "dispatch":
+        scenario.digraph()
     if scenario.varies:
         if scenario.generators is None:
             raise ScenarioError("a formation scenario has no demand to vary", field="events")

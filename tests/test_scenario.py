@@ -508,6 +508,24 @@ def test_formation_shapes(change: dict, field: str) -> None:
     assert exc.value.field == field
 
 
+@pytest.mark.parametrize(("agent", "field"), [("A1", "graph.nodes"), ("", "graph.nodes[1]")])
+def test_formation_agents_checked_at_load_with_the_default_graph(agent: str, field: str) -> None:
+    # No graph section: the default graph, built at load, still refuses the names.
+    body = load_scenario("formation").to_dict()
+    body.pop("graph", None)
+    body["formation"]["agents"][1] = agent
+    with pytest.raises(GraphError) as exc:
+        load_scenario(body)
+    assert exc.value.field == field
+
+
+def test_bare_table_loads_without_building_its_default_graph(monkeypatch) -> None:
+    # Its names are checked unique by the table: the graph waits for a simulation.
+    table = load_scenario().generators
+    monkeypatch.setattr(Scenario, "digraph", lambda self: pytest.fail("graph built at load"))
+    assert load_scenario(table).graph is None
+
+
 GOOD_CHANGES = [
     {"market": {"a": 0.0}},
     {"controller": {"k": 5}},
