@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -174,6 +175,14 @@ def test_market_from_table_keeps_names_and_coefficients() -> None:
     assert market.n_units == 6
     assert market.price == CournotPrice(70.0, 0.3)
     np.testing.assert_array_equal(market.cost.xi, table["xi"].to_numpy())
+
+
+def test_market_from_table_names_are_text() -> None:
+    table = dispatch.load_scenario().generators
+    for index in (range(6), [1.5, 2, "G3", None, True, "G6"]):
+        market = market_from_table(table.set_axis(pd.Index(index, dtype=object), axis=0))
+        assert market.names == tuple(str(x) for x in index)
+        assert {type(x) for x in market.names} == {str}
 
 
 # --------------------------------------------------------------------------- #

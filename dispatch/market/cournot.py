@@ -490,7 +490,12 @@ def market_from_table(table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DE
     cost = QuadraticCost(
         table["alpha"].to_numpy(float), table["beta"].to_numpy(float), table["xi"].to_numpy(float)
     )
-    return Market(tuple(table.index.astype(str)), cost, CournotPrice(float(p0), float(a)))
+    # A validated table's index already holds str: tolist() then makes no per-name
+    # Python call, where astype(str) makes one (0.1 s for 10^6 units).
+    names = table.index.tolist()
+    if set(map(type, names)) != {str}:
+        names = [str(x) for x in names]
+    return Market(tuple(names), cost, CournotPrice(float(p0), float(a)))
 
 
 def _rank_one_extreme_eigenvalue(diag: np.ndarray, weight: float, largest: bool) -> float:
