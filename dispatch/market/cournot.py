@@ -15,6 +15,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import pandas as pd
+from pandas.api.types import infer_dtype
 from scipy import optimize
 
 from dispatch.errors import DispatchError
@@ -490,12 +491,11 @@ def market_from_table(table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DE
     cost = QuadraticCost(
         table["alpha"].to_numpy(float), table["beta"].to_numpy(float), table["xi"].to_numpy(float)
     )
-    # A validated table's index already holds str: tolist() then makes no per-name
-    # Python call, where astype(str) makes one (0.1 s for 10^6 units).
-    names = table.index.tolist()
-    if set(map(type, names)) != {str}:
-        names = [str(x) for x in names]
-    return Market(tuple(names), cost, CournotPrice(float(p0), float(a)))
+    # A validated table's index already holds str, which astype(str) would keep after
+    # a Python call per name (0.1 s for 10^6 units); infer_dtype checks in C.
+    index = table.index
+    text = index if infer_dtype(index, skipna=False) == "string" else index.astype(str)
+    return Market(tuple(text.tolist()), cost, CournotPrice(float(p0), float(a)))
 
 
 def _rank_one_extreme_eigenvalue(diag: np.ndarray, weight: float, largest: bool) -> float:
