@@ -498,8 +498,13 @@ def _check_sections(scenario: Scenario) -> None:
     refused here) and gives the order r that a given controller must match. Tables
     beyond ``LOAD_CHECK_MAX_UNITS`` units, which only large studies build, are
     wrapped (and so checked) when simulated, keeping their equilibrium fast.
+    The default graph (no graph section) is valid by construction for any number
+    of players with unique names: a dispatch scenario's table check ensures them,
+    so its default graph is built only when a simulation needs it. A formation's
+    agent names are checked by building it.
     """
-    scenario.digraph()
+    if scenario.graph is not None or scenario.kind != "dispatch":
+        scenario.digraph()
     if scenario.kind == "dispatch" and scenario.network_model == "dc" and scenario.grid is None:
         raise ScenarioError(
             "the dc network model needs a grid case (buses and branches); a bare table has "
@@ -558,7 +563,9 @@ def _apply_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenar
     if "events" in overrides:
         varying["events"] = read_events(overrides["events"])
     if "profile" in overrides:
-        varying["profile"] = None if overrides["profile"] is None else read_profile(overrides["profile"])
+        varying["profile"] = (
+            None if overrides["profile"] is None else read_profile(overrides["profile"])
+        )
     for key, value in overrides.items():
         if key in ("events", "profile"):
             continue

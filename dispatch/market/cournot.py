@@ -15,6 +15,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 import pandas as pd
+from pandas.api.types import infer_dtype
 from scipy import optimize
 
 from dispatch.errors import DispatchError
@@ -66,8 +67,10 @@ class CournotPrice:
 
     def __call__(self, sigma_mw: float | np.ndarray) -> float | np.ndarray:
         """Price in $/MWh at aggregate output ``sigma_mw``."""
-        return self.p0 - self.a * np.asarray(sigma_mw) if np.ndim(sigma_mw) else float(
-            self.p0 - self.a * sigma_mw
+        return (
+            self.p0 - self.a * np.asarray(sigma_mw)
+            if np.ndim(sigma_mw)
+            else float(self.p0 - self.a * sigma_mw)
         )
 
     def slope(self) -> float:
@@ -462,9 +465,7 @@ class Market:
         )
 
 
-def market_from_table(
-    table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DEFAULT_A
-) -> Market:
+def market_from_table(table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DEFAULT_A) -> Market:
     """The quadratic-cost Cournot market of a validated generator table.
 
     Parameters
@@ -490,7 +491,11 @@ def market_from_table(
     cost = QuadraticCost(
         table["alpha"].to_numpy(float), table["beta"].to_numpy(float), table["xi"].to_numpy(float)
     )
-    return Market(tuple(table.index.astype(str)), cost, CournotPrice(float(p0), float(a)))
+    # A validated table's index already holds str, which astype(str) would keep after
+    # a Python call per name (0.1 s for 10^6 units); infer_dtype checks in C.
+    index = table.index
+    text = index if infer_dtype(index, skipna=False) == "string" else index.astype(str)
+    return Market(tuple(text.tolist()), cost, CournotPrice(float(p0), float(a)))
 
 
 def _rank_one_extreme_eigenvalue(diag: np.ndarray, weight: float, largest: bool) -> float:
