@@ -5,7 +5,8 @@ CSV and every equation is written out, so that the benchmark compares
 ``dispatch`` with what a user of python-control or SciPy gets without it.
 
 Closed loop (``seed_closed_loop``)
-    The paper's rule (eqs. 8–10 and 17, DESIGN 2.3) on the chain of each
+    The paper's rule (eqs. 8–10 and 17, DESIGN 2.3; by default in its in-box form,
+    see :func:`seed_closed_loop`) on the chain of each
     wrapped unit (DESIGN 2.2, r = 3: ``ξ1' = ξ2``, ``ξ2' = ξ3``, ``ξ3' = ν``,
     ``ξ1 = P``), with the transposed estimator ``ε w' = Lᵀη``, gains
     ``K = [1, 3, 3]``, consensus gain 1, ``ε = 0.1``, the default ring-plus-skip
@@ -91,8 +92,13 @@ def seed_closed_loop(
     k: tuple[float, float] = (3.0, 3.0),
     consensus_gain: float = 1.0,
     epsilon: float = 0.1,
+    output: str = "in-box",
 ) -> LeanLoop:
     """The closed loop of the module docstring, for the seed's table by default.
+
+    ``output="in-box"`` (the shipped scenario's form): ``ν = −K·ξ + clip(ξ1 −
+    (∇J(ξ1, η) + μ), p_min, p_max)`` with ``ξ1`` in the multiplier and estimator
+    updates; ``"paper"``: the printed form above, ``y = clip(ξ1)`` everywhere.
 
     Examples
     --------
@@ -110,11 +116,16 @@ def seed_closed_loop(
     k1, k2 = k
     alpha, inv_eps = consensus_gain, 1.0 / epsilon
 
+    in_box = output == "in-box"
+
     def rhs(t_s: float, x: np.ndarray) -> np.ndarray:
         xi1, xi2, xi3, mu, z, eta, w = x.reshape(7, N)
-        y = np.clip(xi1, p_min, p_max)
+        y = xi1 if in_box else np.clip(xi1, p_min, p_max)
         grad = beta + 2.0 * xi * y - (p0 - a * eta) + a * y  # ∇_{y_i} J_i(y_i, η_i)
-        nu = -(xi1 + k1 * xi2 + k2 * xi3) + y - grad - mu
+        if in_box:
+            nu = -(xi1 + k1 * xi2 + k2 * xi3) + np.clip(xi1 - grad - mu, p_min, p_max)
+        else:
+            nu = -(xi1 + k1 * xi2 + k2 * xi3) + y - grad - mu
         Lmu = L @ mu
         return np.concatenate(
             [

@@ -3,6 +3,11 @@
 Like python-control's ``TimeResponseData``: arrays indexed by time (``.time_s``,
 ``.states``), named views (``.y``, ``.mu``, ``.eta`` …) and ``.to_pandas()``;
 like SciPy's result objects: ``.converged``, the criterion, solver statistics.
+
+Why one module: every view (trajectories, criterion, failure, physics, tracking
+of events, files) is computed from the same stored states and shares their
+cached decompositions; split up, each part would re-derive the layout and the
+boxes, and the result's one JSON form would be assembled in several places.
 """
 
 from __future__ import annotations
@@ -282,7 +287,7 @@ class SimulationResult:
         >>> import dispatch
         >>> dispatch.simulate(horizon_s=60, samples=61).failure_reason is None
         True
-        >>> short = dispatch.simulate(horizon_s=30, samples=301)
+        >>> short = dispatch.simulate(horizon_s=15, samples=151)
         >>> short.failure_reason
         'horizon too short'
         """

@@ -566,10 +566,17 @@ def test_simulation_run_lifecycle(client: TestClient, seed_body: dict[str, Any])
         "consensus_gain": 1.0,
         "epsilon": 0.1,
         "estimator": "transpose",
+        "output": "in-box",
+        "gradient_gain": 1.0,
+        "multiplier_step": 1.0,
+        "normalization": "none",
     }
     assert run["gains_source"] == "scenario"
     assert run["diagnostics"]["horizon_s"] == 20.0 and run["diagnostics"]["samples"] == 201
-    assert run["stability"]["verdict"] == "converges"
+    # The spectrum says converges; 20 s of the seed (within tolerance from ~32 s) do
+    # not show it yet, and the verdict says what it rests on.
+    assert run["stability"]["verdict"] == "unconfirmed"
+    assert "simulation" in run["stability"]["basis"]
     assert run["criterion"]["tolerance"] == 1e-4 and isinstance(run["converged"], bool)
     assert set(run["links"]["plots"]) == {"strategies", "multipliers", "frequency", "price"}
     again = client.get(run["links"]["self"]).json()

@@ -138,7 +138,9 @@ def test_simulate_human_output(capsys):
     status, stdout, stderr = run(capsys, "simulate", "--horizon", "10", "--samples", "11")
     assert status == 0, stderr
     assert "converged: NO" in stdout  # 10 s is too short, and the output says so
-    assert "stability report: converges" in stdout
+    # the spectrum says converges; the run, still approaching, leaves it unconfirmed
+    assert "stability report: unconfirmed (basis: local spectrum" in stdout
+    assert "not converged: horizon too short" in stdout
 
 
 # --------------------------------------------------------------------------- #

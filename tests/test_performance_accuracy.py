@@ -213,9 +213,11 @@ def test_stability_report_is_deferred_and_unchanged():
     assert isinstance(r.stability, StabilityReport)
     assert not r.stability.computed
     eager = stability_report_for_loop(r.loop, r.equilibrium)
-    assert r.stability.verdict == eager.verdict == "converges"
+    # The local verdict, then confirmed by the run: 10 s is too short to show it.
+    assert eager.verdict == "converges"
+    assert r.stability.verdict == "unconfirmed"
     assert r.stability.computed
     assert r.stability.spectral_abscissa == pytest.approx(eager.spectral_abscissa, rel=1e-12)
-    assert r.stability.to_dict() == eager.to_dict()
+    assert r.stability.to_dict() == eager.confirmed_by(r).to_dict()
     again = pickle.loads(pickle.dumps(r.stability))
-    assert type(again) is StabilityReport and again.verdict == "converges"
+    assert type(again) is StabilityReport and again.verdict == "unconfirmed"

@@ -24,6 +24,11 @@ whose exact linearizing feedback (:mod:`dispatch.model.agent`) turns ``ν`` into
 plant input. :class:`ClosedLoop` holds the whole system, vectorised over
 agents, and for affine games assembles it as ``dx/dt = M_S x + b_S`` for each
 pattern ``S`` of active projections, which the simulation core steps exactly.
+
+Why one module: the gains, the state layout, the right-hand side and its affine
+split are one definition of the rule seen four ways; kept together, a change to
+the rule (the in-box form, the normalisation) changes all four at once, and the
+tests that check them against each other read one file.
 """
 
 from __future__ import annotations

@@ -512,7 +512,10 @@ def _rank_one_extreme_eigenvalue(diag: np.ndarray, weight: float, largest: bool)
         return float(c[0] + weight)
 
     def secular(lam: float) -> float:
-        return 1.0 + weight * float(np.sum(1.0 / (c - lam)))
+        # Entries and weights near the smallest subnormals: 1/(c − λ) may overflow to
+        # ±inf, whose sign is still the secular function's.
+        with np.errstate(over="ignore", divide="ignore"):
+            return 1.0 + weight * float(np.sum(1.0 / (c - lam)))
 
     if largest:
         lo, hi = float(c[-1]), float(c[-1] + weight * c.size)
@@ -522,7 +525,9 @@ def _rank_one_extreme_eigenvalue(diag: np.ndarray, weight: float, largest: bool)
             return lo
     # Step off the poles by a few ulps of the bracket so that brentq sees finite values.
     step = 8 * np.finfo(float).eps * max(abs(lo), abs(hi), hi - lo)
-    left, right = lo + step, hi if largest else hi - step
+    # At least one ulp, which a subnormal bracket's relative step underflows below.
+    left = max(lo + step, float(np.nextafter(lo, np.inf)))
+    right = hi if largest else min(hi - step, float(np.nextafter(hi, -np.inf)))
     # The secular function increases on the bracket. When the root lies within a few
     # ulps of an end (a tiny weight, or equal entries whose root is exactly c + N·w),
     # rounding can give both ends one sign: that end is then the root.
