@@ -54,6 +54,8 @@ def test_notebooks_exist():
         "02-market-power.ipynb",
         "03-distributed-rule.ipynb",
         "04-service.ipynb",
+        "05-real-grid.ipynb",
+        "06-frequency.ipynb",
     ):
         assert expected in names
 
