@@ -215,9 +215,14 @@ def test_physics_report_on_the_seed(seed_runs):
     assert "physics" in r.to_dict()
 
 
-@pytest.mark.parametrize("case", ["seed", "case39"])
-def test_run_ends_at_nominal_frequency_inside_every_box(case):
-    r = dispatch.simulate(case)
+@pytest.mark.parametrize(
+    ("case", "model"),
+    [("seed", "single-area"), ("case14", "dc"), ("case39", "dc"),
+     ("case14", "single-area"), ("case39", "single-area")],
+)  # fmt: skip
+def test_run_ends_at_nominal_frequency_inside_every_box(case, model):
+    r = dispatch.simulate(dispatch.load_scenario(case, network=model))
+    assert r.physics["model"] == model
     phys = r.physics
     assert phys["final_abs_deviation_hz"] < 1e-3
     # The seed starts G2 and G3 below p_min (P0 of the table): never further out than
