@@ -29,7 +29,7 @@ def _methods(n: int) -> dict[str, Callable[[], Any]]:
     """What is timed for an ``n``-unit table."""
     import dispatch
     from dispatch.batch import random_table
-    from dispatch.control.graph import from_spec
+    from dispatch.control.builders import from_spec
     from dispatch.model.table import validate_table
     from dispatch.scenario import _apply_overrides
 
