@@ -190,27 +190,22 @@ class ChainSystem:
         xi1 = X[0]
         mu, z, eta, w = X[nx], X[nx + 1], X[nx + 2], X[nx + 3]
         nu = out[r - 1]
+        # In-box: ν = −K·ξ + clip(ξ_1 − Γ(g0 + gy·ξ_1 + ge·η + A_i μ)), ξ_1 drives the
+        # rest; printed: ν = −K·ξ + y − Γ(g0 + gy·y + ge·η + A_i μ), y = clip(ξ_1).
         if self.inbox:
-            # ν = −K·ξ + clip(ξ_1 − Γ(g0 + gy·ξ_1 + ge·η + A_i μ)); ξ_1 drives the rest
             y = xi1
-            np.multiply(self.gy1, xi1, out=nu)
-            nu -= self.g0
-            np.multiply(self.ge, eta, out=tmp)
-            nu -= tmp
-            np.multiply(self.row_nu, mu, out=tmp)
-            nu -= tmp
-            np.maximum(nu, self.lo, out=nu)
-            np.minimum(nu, self.hi, out=nu)
         else:
-            # ν = −K·ξ + y − Γ(g0 + gy·y + ge·η + A_i μ), y = clip(ξ_1)
             y = np.maximum(xi1, self.lo)
             np.minimum(y, self.hi, out=y)
-            np.multiply(self.gy1, y, out=nu)
-            nu -= self.g0
-            np.multiply(self.ge, eta, out=tmp)
-            nu -= tmp
-            np.multiply(self.row_nu, mu, out=tmp)
-            nu -= tmp
+        np.multiply(self.gy1, y, out=nu)
+        nu -= self.g0
+        np.multiply(self.ge, eta, out=tmp)
+        nu -= tmp
+        np.multiply(self.row_nu, mu, out=tmp)
+        nu -= tmp
+        if self.inbox:
+            np.maximum(nu, self.lo, out=nu)
+            np.minimum(nu, self.hi, out=nu)
         for k in range(r):
             np.multiply(X[k], self.K[k], out=tmp)
             nu -= tmp
