@@ -65,6 +65,7 @@ __all__ = [
     "Profile",
     "Segment",
     "check_events",
+    "largest_unit_mw",
     "profile_from_shape",
     "read_events",
     "read_profile",
@@ -888,3 +889,21 @@ def table_with(table: pd.DataFrame, conditions: Conditions) -> pd.DataFrame:
     out["p_min"] = conditions.p_min
     out["p_max"] = conditions.p_max
     return out
+
+
+def largest_unit_mw(segments: Sequence[Segment]) -> float:
+    """The largest bound of any unit over a run's segments (MW): its criterion's power scale.
+
+    An outage sets a unit's ``p_max`` to 0 for a while, so the scale is taken over
+    every segment, not the last one.
+
+    Parameters
+    ----------
+    segments : sequence of Segment
+        The run's segments (at least one).
+
+    Returns
+    -------
+    float
+    """
+    return max(float(np.max(np.abs(np.concatenate([s.p_min, s.p_max])))) for s in segments)

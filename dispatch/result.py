@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from dispatch.control.normalize import criterion_scales
-from dispatch.events import Conditions, Segment
+from dispatch.events import Conditions, Segment, largest_unit_mw
 from dispatch.failure import Failure, diagnose_failure
 
 if TYPE_CHECKING:
@@ -200,10 +200,7 @@ class SimulationResult:
         them are free of units, so a table in kW and cents converges at the same
         time as in MW and $.
         """
-        largest = None
-        if self.segments:  # the largest unit over the run (an outage sets p_max = 0)
-            largest = max(float(np.max(np.abs(np.concatenate([seg.p_min, seg.p_max]))))
-                          for seg in self.segments)  # fmt: skip
+        largest = largest_unit_mw(self.segments) if self.segments else None
         power, multiplier = criterion_scales(self.loop.game, largest)
         return {"power": power, "multiplier": multiplier}
 

@@ -30,7 +30,7 @@ from dispatch.control.stability import (
     transient_estimate,
 )
 from dispatch.errors import DispatchError, ScenarioError
-from dispatch.events import Conditions, Segment, schedule
+from dispatch.events import Conditions, Segment, largest_unit_mw, schedule
 from dispatch.integrate import METHODS, choose_method, integrate, integrate_segments
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
@@ -479,8 +479,8 @@ def _simulate_segments(
     x0 = loops[0].initial_state() if warm is None else warm.state
     chosen = choose_method(loops[0]) if method == "auto" else method
     mu_last = np.atleast_1d(eqs[-1].multiplier)
-    largest = max(float(np.max(np.abs(np.concatenate([seg.p_min, seg.p_max])))) for seg in segments)
-    tracker = _Tracker(loops, eqs, segments, tolerance, criterion_scales(loops[-1].game, largest))
+    scales = criterion_scales(loops[-1].game, largest_unit_mw(segments))
+    tracker = _Tracker(loops, eqs, segments, tolerance, scales)
     started = time.perf_counter()
     run = integrate_segments(
         loops,
