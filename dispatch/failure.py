@@ -89,7 +89,8 @@ def diagnose_failure(
     time_s : numpy.ndarray, shape (T,)
         Sample times (s).
     error : numpy.ndarray, shape (T,)
-        The worst of the output, multiplier and balance errors at each sample.
+        The worst of the output, multiplier and balance errors at each sample, in
+        the units of ``tolerance`` (relative to the criterion's scales for a run).
     y : numpy.ndarray, shape (T, N, n)
         The strategies (MW for dispatch).
     lower, upper : numpy.ndarray, shape (T, N, n)

@@ -259,12 +259,11 @@ class SimulationResult:
         """Why the run did not converge, with its evidence (:mod:`dispatch.failure`); None if it did."""
         if self.converged:
             return None
-        e = self.errors
-        worst = np.maximum(np.maximum(e["output"], e["multiplier"]), e["balance"])
         lower, upper = self._boxes
+        # The relative error, as the tolerance (:attr:`criterion`).
         return diagnose_failure(
             self.time_s,
-            worst,
+            self._relative_worst,
             self.y,
             lower,
             upper,
