@@ -19,9 +19,12 @@ import dispatch
 import dispatch.control.graph
 from dispatch.control.builders import directed_ring
 from dispatch.control.estimator import boundary_layer_spectrum
-from dispatch.control.gains import frozen_limit_abscissa
+from dispatch.control.gains import frozen_limit_abscissa, search_gains
+from dispatch.control.loop import closed_loop
 from dispatch.control.rule import Gains
+from dispatch.market.cournot import ConvexCost, CournotPrice, Market
 from dispatch.market.equilibrium import equilibrium_of_game
+from dispatch.market.game import dispatch_game
 from dispatch.options import TARGET_RATE
 from dispatch.simulate import build_closed_loop, choose_gains
 
@@ -239,3 +242,36 @@ def test_report_with_automatic_gains_is_the_choice(random_table):
     assert rep.gains == choose_gains(scenario).gains
     # The horizon it suggests is long enough for its slowest mode to decay by 1e-8.
     assert rep.suggested_horizon_s() >= 8 * np.log(10) / rep.slowest_decay_rate - 1e-9
+
+
+def test_automatic_gains_for_a_game_that_is_not_affine():
+    # A quadratic cost plus a small quartic term: convex and C², not affine. The
+    # search linearizes it by differences (the report's linearization); its local
+    # rate is the rightmost mode of the Jacobian at the equilibrium.
+    s = dispatch.load_scenario("seed")
+    t = s.generators
+    beta, xi = t["beta"].to_numpy(), t["xi"].to_numpy()
+    cost = ConvexCost(lambda y: beta * y + xi * y**2 + 1e-4 * y**4,
+                      lambda y: beta + 2 * xi * y + 4e-4 * y**3,
+                      lambda y: 2 * xi + 12e-4 * y**2)  # fmt: skip
+    market = Market(tuple(t.index), cost, CournotPrice(80.0, 0.1))
+    game = dispatch_game(market, t["p_min"].to_numpy(), t["p_max"].to_numpy(), t["d"].to_numpy())
+    assert not game.affine
+    laplacian = s.digraph().laplacian
+    choice = search_gains(game, s.channels(3), laplacian)
+    scored = [e for e in choice.tried if e["rate_per_s"] is not None]
+    first = scored[0]
+    loop = closed_loop(game, s.channels(3), laplacian, Gains.from_dict(first["gains"]))
+    ref = equilibrium_of_game(game)
+    x_star = loop.equilibrium_state(ref.y, np.atleast_1d(ref.multiplier))
+    n = x_star.size
+    jac = np.empty((n, n))
+    for j in range(n):
+        h = 1e-5 * max(1.0, abs(x_star[j]))
+        e = np.zeros(n)
+        e[j] = h
+        jac[:, j] = (loop.rhs(0.0, x_star + e) - loop.rhs(0.0, x_star - e)) / (2 * h)
+    ev = scipy.linalg.eigvals(jac)
+    ev = ev[np.argsort(np.abs(ev))][2:]  # the two conserved modes
+    assert first["rate_per_s"] == pytest.approx(-np.max(ev.real), rel=1e-5)
+    assert choice.gains.output == "in-box"

@@ -21,12 +21,14 @@ from dispatch.control.rule import Channels, ClosedLoop, Gains
 from dispatch.control.stability import (
     DeferredStabilityReport,
     StabilityReport,
+    linearization,
     stability_report_for_loop,
 )
 from dispatch.errors import GainError
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.market.game import Game
 from dispatch.options import (
+    ARPACK_SHIFT,
     CANDIDATE_ALPHA,
     CANDIDATE_DENSE_MAX_STATES,
     CANDIDATE_DESIGN,
@@ -169,7 +171,7 @@ def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
     True
     """
     x_star = loop.equilibrium_state(reference.y, np.atleast_1d(reference.multiplier))
-    M = loop.affine_system(loop.active_set(x_star))[0]
+    M = linearization(loop, x_star)  # exact for affine games, differences otherwise
     n = M.shape[0]
     conserved = loop.layout.n_rows + loop.layout.n_aggregate
     if n <= CANDIDATE_DENSE_MAX_STATES:
@@ -178,7 +180,7 @@ def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
         k = min(n - 2, conserved + 12)
         try:
             ev = spla.eigs(
-                sp.csc_array(M), k=k, sigma=1e-3, which="LM", return_eigenvectors=False,
+                sp.csc_array(M), k=k, sigma=ARPACK_SHIFT, which="LM", return_eigenvectors=False,
                 tol=1e-8, maxiter=50 * k,
             )  # fmt: skip
         except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError):

@@ -43,6 +43,7 @@ __all__ = [
     "BASIS_SIMULATION",
     "DeferredStabilityReport",
     "StabilityReport",
+    "linearization",
     "stability_report_for_loop",
     "transient_estimate",
 ]
@@ -362,7 +363,23 @@ def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
     }
 
 
-def _linearization(loop: ClosedLoop, x_star: np.ndarray) -> sp.csr_array:
+def linearization(loop: ClosedLoop, x_star: np.ndarray) -> sp.csr_array:
+    """The closed loop's Jacobian at the rest point ``x_star``, its active set frozen.
+
+    Affine games: the exact ``M_S`` of :meth:`ClosedLoop.affine_system`; others:
+    central differences of the right-hand side.
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        The closed loop.
+    x_star : numpy.ndarray, shape (size,)
+        Its equilibrium state.
+
+    Returns
+    -------
+    scipy.sparse.csr_array, shape (size, size)
+    """
     if loop.game.affine:
         return loop.affine_system(loop.active_set(x_star))[0]
     # Central differences of the right-hand side; the projections stay frozen for
@@ -538,7 +555,7 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
     )
     lambda2 = float(digraph.lambda2) if loop.layout.n_players > 1 else 0.0
     paper = _paper_conditions(loop, lambda2)
-    M = _linearization(loop, x_star)
+    M = linearization(loop, x_star)
     expected = loop.layout.n_rows + loop.layout.n_aggregate
     if loop.layout.n_network:
         M = _without_angle_reference(M, loop.layout.network)
