@@ -10,7 +10,6 @@ carries the trajectory, the reference equilibrium and the stability report.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
@@ -20,7 +19,13 @@ from typing import Any
 import numpy as np
 
 from dispatch.control.gains import GainChoice, search_gains
-from dispatch.control.loop import agent_channels, closed_loop, convergence_check, typical_state
+from dispatch.control.loop import (
+    NetworkLoop,
+    agent_channels,
+    closed_loop,
+    convergence_check,
+    typical_state,
+)
 from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.control.stability import (
@@ -322,7 +327,10 @@ def _run(
     """One run of a scenario without events under given gains."""
     loop = build_closed_loop(scenario, gains_used, plant)
     reference = equilibrium_of_game(loop.game)
-    if choice_report is not None and plant == "physical":
+    # The search's loops hold the paper's swing equations: its report describes this
+    # loop only without a network model (the strategies are the same under every
+    # model, the speeds' modes are not).
+    if choice_report is not None and plant == "physical" and not isinstance(loop, NetworkLoop):
         report: StabilityReport = choice_report
     else:
         report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
@@ -355,6 +363,10 @@ def _run(
         progress=None if progress is None else (lambda t: progress(t, float(horizon))),
     )
     stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loop.layout.size}
+    # The verdict rests on this run too (StabilityReport.confirmed_by), computed on
+    # first read like the report itself: a large loop's spectrum is not paid unasked.
+    made: list[SimulationResult] = []
+    confirmed = DeferredStabilityReport(lambda: report.confirmed_by(made[0]))
     result = SimulationResult(
         scenario=scenario,
         loop=loop,
@@ -363,18 +375,12 @@ def _run(
         equilibrium=reference,
         gains=gains_used,
         gains_source=source,
-        stability=report,
+        stability=confirmed if plant == "physical" else report,
         solver=stats,
         tolerance=tolerance,
     )
-    if plant != "physical":
-        return result
-    # The verdict rests on this run too (StabilityReport.confirmed_by), computed on
-    # first read like the report itself: a large loop's spectrum is not paid unasked.
-    local = report
-    return dataclasses.replace(
-        result, stability=DeferredStabilityReport(lambda: local.confirmed_by(result))
-    )
+    made.append(result)
+    return result
 
 
 def _check_run(horizon: float, n_samples: int) -> None:
@@ -492,7 +498,9 @@ def _simulate_segments(
         atol=atol,
         max_step_s=max_step_s,
         x_ref=typical_state(loops[-1], eqs[-1].y, mu_last) if chosen == "explicit" else None,
-        stop=convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance) if stop_early else None,
+        stop=convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance, scales)
+        if stop_early
+        else None,
         progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))),
         watch=tracker,
     )

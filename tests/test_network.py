@@ -14,6 +14,7 @@ from scipy.integrate import solve_ivp
 import dispatch
 from dispatch.control.loop import NetworkLoop
 from dispatch.control.rule import Gains
+from dispatch.control.stability import stability_report_for_loop
 from dispatch.integrate import integrate
 from dispatch.simulate import build_closed_loop
 
@@ -244,3 +245,13 @@ def test_network_section_round_trips():
     with pytest.raises(dispatch.ScenarioError, match=r"network\.transient_reactance_pu"):
         dispatch.load_scenario("case14", transient_reactance_pu=0.0)
     assert dataclasses.is_dataclass(s) and math.isfinite(s.network.transient_reactance_pu)
+
+
+def test_automatic_gains_report_the_loop_that_ran():
+    # The search scores the strategic loop (the same under every model); the report
+    # that comes with the run describes the loop with its network, swing modes included.
+    r = dispatch.simulate("case14")
+    assert r.gains_source == "automatic" and isinstance(r.loop, NetworkLoop)
+    own = stability_report_for_loop(r.loop, r.equilibrium)
+    assert r.stability.slowest_decay_rate == pytest.approx(own.slowest_decay_rate, rel=1e-9)
+    assert r.stability.eigenvalues.size == own.eigenvalues.size

@@ -430,8 +430,9 @@ def typical_state(loop: ClosedLoop, y_star: np.ndarray, mu_star: np.ndarray) -> 
 
 
 def convergence_check(
-    loop: ClosedLoop, y_star: np.ndarray, mu_star: np.ndarray, tolerance: float
-) -> Callable[[np.ndarray, np.ndarray], int | None]:
+    loop: ClosedLoop, y_star: np.ndarray, mu_star: np.ndarray, tolerance: float,
+    scales: tuple[float, float] | None = None,
+) -> Callable[[np.ndarray, np.ndarray], int | None]:  # fmt: skip
     """A stop test: the first state within ``0.1·tolerance`` of the equilibrium.
 
     Outputs and the coupled-constraint residual relative to the largest unit,
@@ -449,13 +450,16 @@ def convergence_check(
         Equilibrium multiplier.
     tolerance : float
         The run's convergence tolerance (relative).
+    scales : (float, float), optional
+        The criterion's power and multiplier scales (default: the loop's game's;
+        a run with events passes those over all its segments).
 
     Returns
     -------
     callable
         ``check(t, X) -> index or None`` over states ``X`` of shape (k, size).
     """
-    power, price = criterion_scales(loop.game)
+    power, price = criterion_scales(loop.game) if scales is None else scales
     lay, rows = loop.layout, loop.game.rows
     C1 = loop.channels.C
     lo, hi = loop._lo, loop._hi
