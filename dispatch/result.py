@@ -315,15 +315,16 @@ class SimulationResult:
 
     @cached_property
     def rocof_hz_s(self) -> np.ndarray:
-        """d(Δf)/dt (Hz/s) at every sample: from the loop's right-hand side, or (runs with
-        segments, whose earlier loops are not kept) by finite differences of the samples."""
-        if self.segments or self.time_s.size < 2:
-            if self.time_s.size < 2:
-                return np.zeros(self.time_s.size)
+        """d(Δf)/dt (Hz/s) at every sample: from the loop's right-hand side (its affine
+        split, all samples at once), or by finite differences of the samples (runs with
+        segments, whose earlier loops are not kept, and games that are not affine)."""
+        if self.time_s.size < 2:
+            return np.zeros(self.time_s.size)
+        if self.segments or not self.loop.game.affine:
             return np.gradient(self.frequency_hz, self.time_s)
         lay, k = self.loop.layout, self.state_names.index("omega")
-        dw = np.stack([self.loop.rhs(0.0, x)[lay.plant].reshape(lay.n_channels, -1)[:, k]
-                       for x in self.states])  # fmt: skip
+        dx = self.loop.affine_split.rhs(self.states)
+        dw = dx[:, lay.plant].reshape(len(dx), lay.n_channels, -1)[:, :, k]
         return dw @ self._inertia / float(np.sum(self._inertia)) / (2 * math.pi)
 
     @cached_property

@@ -255,3 +255,13 @@ def test_automatic_gains_report_the_loop_that_ran():
     own = stability_report_for_loop(r.loop, r.equilibrium)
     assert r.stability.slowest_decay_rate == pytest.approx(own.slowest_decay_rate, rel=1e-9)
     assert r.stability.eigenvalues.size == own.eigenvalues.size
+
+
+def test_rocof_is_the_loop_right_hand_side_at_every_sample():
+    r = dispatch.simulate("case39", samples=201)
+    lay, k = r.loop.layout, r.state_names.index("omega")
+    dw = np.stack([r.loop.rhs(0.0, x)[lay.plant].reshape(lay.n_channels, -1)[:, k]
+                   for x in r.states])  # fmt: skip
+    h = r.loop.network.h_s
+    want = dw @ h / h.sum() / (2 * math.pi)
+    np.testing.assert_allclose(r.rocof_hz_s, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())

@@ -462,18 +462,26 @@ class AffineSplit:
         return self.C1 @ x + self.c1
 
     def rhs(self, x: np.ndarray) -> np.ndarray:
-        """``dx/dt`` at the state ``x`` (three sparse products).
+        """``dx/dt`` at the state ``x``, or at each of a stack of states (three sparse products).
 
         Parameters
         ----------
-        x : numpy.ndarray, shape (size,)
-            The closed-loop state.
+        x : numpy.ndarray, shape (size,) or (T, size)
+            The closed-loop state, or T of them.
 
         Returns
         -------
-        numpy.ndarray, shape (size,)
+        numpy.ndarray, same shape as ``x``
         """
-        out = self.A0 @ x + self.G @ np.clip(self.C1 @ x + self.c1, self.lo, self.hi) + self.c0
+        if x.ndim == 2:  # states as columns: one product per matrix for all of them
+            return self._columns(x.T).T
+        return self._columns(x)
+
+    def _columns(self, x: np.ndarray) -> np.ndarray:
+        c1, lo, hi, c0 = self.c1, self.lo, self.hi, self.c0
+        if x.ndim == 2:
+            c1, lo, hi, c0 = c1[:, None], lo[:, None], hi[:, None], c0[:, None]
+        out = self.A0 @ x + self.G @ np.clip(self.C1 @ x + c1, lo, hi) + c0
         if self.U is not None and self.V is not None:
             out += self.U @ (self.V @ x)
         return out
