@@ -208,10 +208,9 @@ def plot_line_loading(result: Any, ax: Axes | None = None, max_lines: int = 10) 
     if phys is None or "lines" not in phys:
         raise ValueError("line loading needs a run on the dc network model")
     ax = _axes(ax)
-    net, lay = result.loop.network, result.loop.layout
-    last = result.segment_of_sample == result.segment_of_sample[-1]
-    t = result.time_s[last]
-    flows = np.abs(net.line_flows_mw(result.states[last][:, lay.network]))
+    net = result.loop.network
+    t = result.time_s
+    flows = np.abs(result.line_flows_mw)
     rate = np.where(np.isfinite(net.rate_mva) & (net.rate_mva > 0), net.rate_mva, np.nan)
     loading = 100.0 * flows / rate
     peak = np.nan_to_num(np.nanmax(loading, axis=0, initial=0.0), nan=0.0)

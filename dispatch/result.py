@@ -375,11 +375,30 @@ class SimulationResult:
             out["lines"] = self._line_report(network)
         return out
 
+    @cached_property
+    def line_flows_mw(self) -> np.ndarray | None:
+        """``"dc"``: every branch's flow (MW, from → to) at every sample, shape (T, n_branch).
+
+        Each segment's samples with that segment's loads at the buses; None
+        off the dc model.
+        """
+        network = getattr(self.loop, "network", None)
+        if network is None or network.model != "dc":
+            return None
+        angles = self.states[:, self.loop.layout.network]
+        if not self.segments:
+            return network.line_flows_mw(angles)
+        flows = np.empty((angles.shape[0], len(network.branch_names)))
+        for k, seg in enumerate(self.segments):
+            mask = self.segment_of_sample == k
+            if mask.any():
+                flows[mask] = network.with_demand(seg.demand_mw).line_flows_mw(angles[mask])
+        return flows
+
     def _line_report(self, network: Any) -> dict[str, Any]:
-        """Flows of the dc network over the run (the last segment's loads, where events)."""
-        lay = self.loop.layout
-        last = self.segment_of_sample == self.segment_of_sample[-1]
-        flows = network.line_flows_mw(self.states[last][:, lay.network])
+        """Flows of the dc network over the whole run (:attr:`line_flows_mw`)."""
+        flows = self.line_flows_mw
+        assert flows is not None
         peak = np.max(np.abs(flows), axis=0)
         rate = network.rate_mva
         over = [

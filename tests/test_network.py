@@ -265,3 +265,20 @@ def test_rocof_is_the_loop_right_hand_side_at_every_sample():
     h = r.loop.network.h_s
     want = dw @ h / h.sum() / (2 * math.pi)
     np.testing.assert_allclose(r.rocof_hz_s, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+
+
+def test_dc_line_flows_follow_each_segment_s_loads():
+    # With a demand step at t = 20 s, the samples before it are those of a run without
+    # the step, flows included: each segment's flows use that segment's bus loads.
+    s = dispatch.load_scenario("case14", controller=GAINS)
+    unit = s.names[0]
+    d0 = float(s.generators.loc[unit, "d"])
+    plain = dispatch.simulate(s, horizon_s=20, samples=21)
+    step = dispatch.simulate(s, horizon_s=40, samples=41,
+                             events=[{"time_s": 20, "unit": unit, "demand_mw": d0 + 30.0}])  # fmt: skip
+    before = step.time_s < 20
+    np.testing.assert_allclose(step.states[before], plain.states[:-1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(step.line_flows_mw[before], plain.line_flows_mw[:-1], atol=1e-6)
+    assert step.physics["lines"]["max_abs_flow_mw"] == pytest.approx(
+        np.abs(step.line_flows_mw).max(axis=0).tolist()
+    )
