@@ -205,6 +205,15 @@ class Criterion(BaseModel):
     multiplier_error: float | None = Field(None, description="max|μ_i − μ*|, in $/MWh.")
     balance_error: float | None = Field(None, description="|Σy − Σd|, in MW.")
     estimate_error: float | None = Field(None, description="max|η_i − σ|, in MW.")
+    power_scale: float | None = Field(
+        None, description="The largest unit's p_max, in MW: the tolerance is relative to it."
+    )
+    multiplier_scale: float | None = Field(
+        None, description="c_ref times the power scale, in $/MWh (the multiplier's scale)."
+    )
+    relative_error: float | None = Field(
+        None, description="The largest of the errors over their scales (compare to tolerance)."
+    )
 
 
 class Diagnostics(BaseModel):
@@ -281,6 +290,12 @@ class SimulationPublic(SimulationBase):
     warnings: list[str] = Field(default_factory=list)
     links: Links
     initial_run: str | None = Field(None, description="The run this one continues, if any.")
+    physics: dict[str, Any] | None = Field(
+        None,
+        description="Frequency (nadir, RoCoF, settling, final |Δf|), box excursions of the "
+        "physical outputs, physical beside strategic balance, and on dc the line flows "
+        "(dispatch.SimulationResult.physics).",
+    )
     tracking: list[dict[str, Any]] | None = Field(
         None,
         description="Runs with events or a profile: per segment its start and end (s), cause, "

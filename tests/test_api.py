@@ -577,6 +577,10 @@ def test_simulation_run_lifecycle(client: TestClient, seed_body: dict[str, Any])
     # not show it yet, and the verdict says what it rests on.
     assert run["stability"]["verdict"] == "unconfirmed"
     assert "simulation" in run["stability"]["basis"]
+    # What a power engineer reads first, and the criterion's scales beside its errors.
+    assert run["physics"]["model"] == "single-area"
+    assert run["physics"]["final_abs_deviation_hz"] >= 0.0
+    assert run["criterion"]["power_scale"] == 50.0 and run["criterion"]["relative_error"] > 0
     assert run["criterion"]["tolerance"] == 1e-4 and isinstance(run["converged"], bool)
     assert set(run["links"]["plots"]) == {"strategies", "multipliers", "frequency", "price"}
     again = client.get(run["links"]["self"]).json()

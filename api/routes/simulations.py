@@ -70,7 +70,7 @@ def _public(request: Request, record: RunRecord) -> SimulationPublic:
     keys = (
         "equilibrium", "dispatch", "strategies", "multiplier", "price", "converged",
         "time_to_converge_s", "gains", "gains_source", "criterion", "diagnostics", "stability",
-        "tracking",
+        "tracking", "physics",
     )  # fmt: skip
     fields = {k: result[k] for k in keys if result.get(k) is not None}
     return SimulationPublic(
