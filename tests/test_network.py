@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from pypower.api import case14 as pypower_case14
 from pypower.api import ppoption, rundcpf
 from scipy.integrate import solve_ivp
 
@@ -282,3 +283,11 @@ def test_dc_line_flows_follow_each_segment_s_loads():
     assert step.physics["lines"]["max_abs_flow_mw"] == pytest.approx(
         np.abs(step.line_flows_mw).max(axis=0).tolist()
     )
+
+
+def test_a_line_without_reactance_is_refused_on_dc():
+    ppc = copy.deepcopy(pypower_case14())
+    ppc["branch"][2, 3] = 0.0  # BR_X of the third branch, 2-3
+    with pytest.raises(dispatch.ModelError, match=r"branch 3 \(2-3\).*reactance x = 0") as exc:
+        dispatch.simulate(dispatch.load_scenario(ppc), horizon_s=5, samples=6)
+    assert exc.value.field == "network.model"

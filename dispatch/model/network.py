@@ -62,6 +62,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from pypower import idx_brch
 from scipy.sparse.csgraph import connected_components
 
 from dispatch.errors import ModelError
@@ -449,14 +450,23 @@ def dc_network(
     rows = np.asarray(grid.matpower["branch"], dtype=float)
     live = br["in_service"].to_numpy(bool)
     if rows.shape[0] == len(br):
-        tap = rows[:, 8]
-        shift = np.deg2rad(rows[:, 9])
+        tap = rows[:, idx_brch.TAP]
+        shift = np.deg2rad(rows[:, idx_brch.SHIFT])
     else:  # no parsed rows to align with: nominal taps
         tap, shift = np.ones(len(br)), np.zeros(len(br))
     tap = np.where(tap == 0.0, 1.0, tap)
     f = np.array([pos[int(b)] for b in br["from_bus"]], dtype=int)[live]
     t = np.array([pos[int(b)] for b in br["to_bus"]], dtype=int)[live]
     x_br = br["x_pu"].to_numpy(float)[live] * s_base_mva / float(grid.base_mva)
+    if np.any(x_br == 0.0):
+        # A lossless DC flow needs a reactance on every line (x = 0 gives b = inf).
+        k = int(np.flatnonzero(live)[np.flatnonzero(x_br == 0.0)[0]])
+        raise ModelError(
+            f"branch {br.index[k]} ({int(br['from_bus'].iloc[k])}-{int(br['to_bus'].iloc[k])}) "
+            "is in service with reactance x = 0: the dc model needs x ≠ 0 (merge its buses, "
+            "or take it out of service)",
+            field="network.model",
+        )
     b_br = 1.0 / (x_br * tap[live])
     phi = shift[live]
     nb, n = len(bus_ids), len(names)
