@@ -136,14 +136,12 @@ def build_closed_loop(
     return closed_loop(scenario.game(), channels, scenario.digraph().laplacian, gains, network)
 
 
-def _network(
-    scenario: Scenario, plant: str, demand_mw: np.ndarray | None = None
-) -> NetworkBlock | None:
+def _network(scenario: Scenario, plant: str) -> NetworkBlock | None:
     """The scenario's network model; none for formation games and bare integrator chains
     (which have no speeds: their strategies are the same under every model)."""
     if scenario.kind != "dispatch" or plant != "physical":
         return None
-    return scenario.network_block(demand_mw)
+    return scenario.network_block()
 
 
 def simulate(
@@ -415,12 +413,13 @@ def _segment_loops(
     laplacian = scenario.digraph().laplacian
     made: dict[bytes, tuple[ClosedLoop, EquilibriumResult]] = {}
     loops, eqs = [], []
+    base = _network(scenario, plant)  # built once (a Kron reduction on dc), moved per segment
     for seg in segments:
         key = np.concatenate([seg.demand_mw, seg.p_min, seg.p_max]).tobytes()
         if key not in made:
             game = dispatch_game(market, seg.p_min, seg.p_max, seg.demand_mw)
             channels = agent_channels(agents, seg.demand_mw, plant)
-            network = _network(scenario, plant, seg.demand_mw)
+            network = None if base is None else base.with_demand(seg.demand_mw)
             loop = closed_loop(game, channels, laplacian, gains, network)
             made[key] = (loop, equilibrium_of_game(game))
         loops.append(made[key][0])
