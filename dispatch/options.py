@@ -71,8 +71,9 @@ FAILURE_LIMIT_TOL = 1e-6
 #: "Diverged": a state beyond BLOW_UP, or the error's envelope (maximum per window)
 #: growing by more than this factor from the first window of the tail to the last.
 FAILURE_GROWTH = 2.0
-#: "Horizon too short": the envelope is lowest in the last window and has fallen by more
-#: than this factor over the tail; otherwise, neither growing nor falling, "stalled".
+#: "Horizon too short": the envelope trends down over the windows (least squares on its
+#: log) and has fallen by more than this factor over the tail; otherwise, neither
+#: growing nor falling, "stalled".
 FAILURE_DECAY = 1.5
 #: A mode counts as decaying when its real part is below −MARGIN (1/s).
 MARGIN = 1e-7

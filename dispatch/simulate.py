@@ -11,7 +11,6 @@ carries the trajectory, the reference equilibrium and the stability report.
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -29,8 +28,10 @@ from dispatch.control.loop import (
 from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.control.stability import (
+    BASIS_SIMULATION,
     DeferredStabilityReport,
     StabilityReport,
+    horizon_for,
     stability_report_for_loop,
     transient_estimate,
 )
@@ -40,7 +41,7 @@ from dispatch.integrate import METHODS, choose_method, integrate, integrate_segm
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
 from dispatch.model.network import NetworkBlock
-from dispatch.options import GAIN_RETRIES, MAX_HORIZON_S, TARGET_RATE
+from dispatch.options import GAIN_RETRIES, TARGET_RATE
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
@@ -287,7 +288,7 @@ def simulate(
     started = time.perf_counter()
     choice = choose_gains(scenario)
     choice_s = time.perf_counter() - started
-    candidates = list(choice.candidates or (choice.gains,))
+    candidates = list(choice.candidates)
     if estimator is not None:
         candidates = [g.with_changes(estimator=estimator) for g in candidates]
     rates = {json.dumps(t["gains"], sort_keys=True): t["rate_per_s"] for t in choice.tried}
@@ -307,7 +308,7 @@ def simulate(
     assert result is not None
     confirmed = bool(result.converged)
     result.solver["gain_choice"] = {
-        "basis": "simulation" if confirmed else "local spectrum (not confirmed by the run)",
+        "basis": list(choice.basis + ((BASIS_SIMULATION,) if confirmed else ())),
         "verdict": "converged in this run" if confirmed else "did not converge in this run",
         "search_wall_time_s": choice_s,
         "candidates_scored": sum(t["rate_per_s"] is not None for t in choice.tried),
@@ -337,9 +338,7 @@ def _run(
         if rate is not None and rate > 0:
             # The candidate's local rate is known: no full report for the horizon.
             est = transient_estimate(loop, reference)
-            decades = max(8.0, math.log10(max(est["initial_error"], tolerance) / tolerance) + 2.0)
-            horizon = float(np.clip(est["transient_s"] + decades * math.log(10.0) / rate,
-                                    10.0, MAX_HORIZON_S))  # fmt: skip
+            horizon = horizon_for(rate, est["transient_s"], est["initial_error"], tolerance)
         else:
             horizon = report.suggested_horizon_s(tolerance=tolerance)
     n_samples = samples if samples is not None else scenario.simulation.samples or 1001

@@ -20,6 +20,7 @@ import dispatch.control.gains as gains_module
 from dispatch.control.gains import local_decay_rate
 from dispatch.control.normalize import normalization_gains
 from dispatch.control.rule import Gains
+from dispatch.control.stability import BASIS_LOCAL, BASIS_SIMULATION
 from dispatch.integrate.explicit import ChainSystem, compiled_kernels
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.simulate import build_closed_loop
@@ -207,6 +208,6 @@ def test_shipped_cases_converge_with_automatic_gains(name, graph):
     assert r.tolerance == 1e-4 and r.scales["power"] == float(scenario.generators["p_max"].max())
     assert r.gains_source == "automatic"
     assert r.converged
-    assert r.solver["gain_choice"]["basis"] == "simulation"
+    assert r.solver["gain_choice"]["basis"] == [BASIS_LOCAL, BASIS_SIMULATION]
     ttc = r.time_to_converge_s
     assert ttc is not None and ttc <= 60.0

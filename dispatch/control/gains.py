@@ -16,9 +16,15 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from dispatch.control.loop import closed_loop
-from dispatch.control.normalize import channel_curvatures, criterion_scales, floored_curvatures
+from dispatch.control.normalize import (
+    channel_curvatures,
+    criterion_scales,
+    curvature_reference,
+    floored_curvatures,
+)
 from dispatch.control.rule import Channels, ClosedLoop, Gains
 from dispatch.control.stability import (
+    BASIS_LOCAL,
     DeferredStabilityReport,
     StabilityReport,
     linearization,
@@ -126,16 +132,17 @@ class GainChoice:
     candidates : tuple of Gains
         The converging candidates, best first (``gains`` is the first): a run
         that does not confirm one goes on with the next.
-    basis : str
-        What the choice rests on: ``"local spectrum"`` here; a run that
-        confirms it says ``"simulation"`` (:func:`dispatch.simulate.simulate`).
+    basis : tuple of str
+        What the choice rests on, as a report's basis: :data:`BASIS_LOCAL`
+        here; a run that confirms it adds :data:`BASIS_SIMULATION`
+        (:func:`dispatch.simulate.simulate`, ``result.solver["gain_choice"]``).
     """
 
     gains: Gains
     report: StabilityReport
     tried: list[dict[str, Any]]
     candidates: tuple[Gains, ...] = ()
-    basis: str = "local spectrum"
+    basis: tuple[str, ...] = (BASIS_LOCAL,)
 
 
 def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
@@ -237,8 +244,9 @@ def multiplier_step_for(game: Game, reference: Any, rate: float) -> float:
     interior = ((y > lo + 1e-9 * power) & (y < hi - 1e-9 * power)).ravel()
     if not interior.any():
         return float(rate)
-    c_all = floored_curvatures(channel_curvatures(game))
-    c_ref = c_all.size / float(np.sum(1.0 / c_all))
+    curvature = channel_curvatures(game)
+    c_all = floored_curvatures(curvature)
+    c_ref = float(curvature_reference(curvature))
     eta = np.broadcast_to(game.sigma(y), (game.n_players, 1))
     u = game.grad_eta(y, eta).reshape(-1)[interior]  # ∂∇J_i/∂η
     v = game.phi_y(y).reshape(-1)[interior]  # ∂φ_i/∂y_i
@@ -327,8 +335,8 @@ def search_gains(
     >>> import dispatch
     >>> s = dispatch.load_scenario("seed", controller=None)
     >>> choice = search_gains(s.game(), s.channels(), s.digraph().laplacian)
-    >>> choice.report.converges, choice.basis
-    (True, 'local spectrum')
+    >>> choice.report.converges, choice.basis == (BASIS_LOCAL,)
+    (True, True)
     """
     order = channels.order
     reference = equilibrium_of_game(game)

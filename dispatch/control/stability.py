@@ -43,6 +43,7 @@ __all__ = [
     "BASIS_SIMULATION",
     "DeferredStabilityReport",
     "StabilityReport",
+    "horizon_for",
     "linearization",
     "stability_report_for_loop",
     "transient_estimate",
@@ -253,15 +254,9 @@ class StabilityReport:
         >>> 10.0 <= report.suggested_horizon_s() <= 1e4
         True
         """
-        rate = self.slowest_decay_rate
-        if not rate > 0:
-            return 100.0
-        if decades is None:
-            decades = 8.0
-            if self.initial_error > 0 and tolerance > 0:
-                decades = max(decades, math.log10(self.initial_error / tolerance) + 2.0)
-        horizon = self.transient_s + decades * math.log(10.0) / rate
-        return float(np.clip(horizon, 10.0, MAX_HORIZON_S))
+        return horizon_for(
+            self.slowest_decay_rate, self.transient_s, self.initial_error, tolerance, decades
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able report: verdict, rates, the 12 rightmost eigenvalues, the paper's conditions.
@@ -309,6 +304,46 @@ class StabilityReport:
             f"{self.verdict} (basis: {' + '.join(self.basis)}); "
             f"slowest decay rate {self.slowest_decay_rate:.4f} 1/s"
         )
+
+
+def horizon_for(
+    rate: float, transient_s: float, initial_error: float, tolerance: float = 1e-4,
+    decades: float | None = None,
+) -> float:  # fmt: skip
+    """The horizon of :meth:`StabilityReport.suggested_horizon_s` from its ingredients.
+
+    Parameters
+    ----------
+    rate : float
+        The slowest linearized decay rate (1/s).
+    transient_s : float
+        The multipliers' drift time before the linearized decay applies (s).
+    initial_error : float
+        The initial distance to the reference (relative, as ``tolerance``).
+    tolerance : float, default 1e-4
+        The run's convergence tolerance.
+    decades : float, optional
+        Decades of decay asked of the slowest mode (default: the larger of 8 and
+        ``log10(initial_error / tolerance) + 2``).
+
+    Returns
+    -------
+    float
+        Seconds, clipped to [10, ``MAX_HORIZON_S``]; 100 s when nothing decays.
+
+    Examples
+    --------
+    >>> round(horizon_for(0.2, 5.0, 1.0), 2)
+    97.1
+    """
+    if not rate > 0:
+        return 100.0
+    if decades is None:
+        decades = 8.0
+        if initial_error > 0 and tolerance > 0:
+            decades = max(decades, math.log10(initial_error / tolerance) + 2.0)
+    horizon = transient_s + decades * math.log(10.0) / rate
+    return float(np.clip(horizon, 10.0, MAX_HORIZON_S))
 
 
 def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
