@@ -44,6 +44,16 @@ _STATE_UNITS = {
 }  # fmt: skip
 
 
+def _settled_from(time_s: np.ndarray, ok: np.ndarray) -> float | None:
+    """The first sample time from which ``ok`` holds to the end (None if not at the end)."""
+    outside = np.flatnonzero(~ok)
+    if outside.size == 0:
+        return float(time_s[0])
+    if outside[-1] == ok.size - 1:
+        return None
+    return float(time_s[outside[-1] + 1])
+
+
 @dataclass(frozen=True, eq=False)
 class SimulationResult:
     """Trajectories of a simulated run and whether they reached the equilibrium.
@@ -246,13 +256,7 @@ class SimulationResult:
     @property
     def time_to_converge_s(self) -> float | None:
         """First sample time from which the relative error stays within the tolerance."""
-        worst = self._relative_worst
-        outside = np.flatnonzero(~(worst <= self.tolerance))
-        if outside.size == 0:
-            return float(self.time_s[0])
-        if outside[-1] == worst.size - 1:
-            return None
-        return float(self.time_s[outside[-1] + 1])
+        return _settled_from(self.time_s, self._relative_worst <= self.tolerance)
 
     @cached_property
     def failure(self) -> Failure | None:
@@ -346,9 +350,7 @@ class SimulationResult:
             return None
         t, f = self.time_s, self.frequency_hz
         i = int(np.argmax(np.abs(f)))
-        outside = np.flatnonzero(~(np.abs(f) < SETTLED_HZ))
-        settle = (float(t[0]) if outside.size == 0 else
-                  None if outside[-1] == t.size - 1 else float(t[outside[-1] + 1]))  # fmt: skip
+        settle = _settled_from(t, np.abs(f) < SETTLED_HZ)
         P = self.physical_p_mw
         lower, upper = (b[:, :, 0] for b in self._boxes)
         beyond = np.maximum(np.maximum(P - upper, lower - P), 0.0)
@@ -676,13 +678,8 @@ class SimulationResult:
             }  # fmt: skip
             if idx.size:
                 out = e["output"][idx]
-                outside = np.flatnonzero(~(worst[idx] <= self.tolerance))
-                if outside.size == 0:
-                    reconverge = float(self.time_s[idx[0]]) - start
-                elif outside[-1] == idx.size - 1:
-                    reconverge = np.nan
-                else:
-                    reconverge = float(self.time_s[idx[outside[-1] + 1]]) - start
+                settled = _settled_from(self.time_s[idx], worst[idx] <= self.tolerance)
+                reconverge = np.nan if settled is None else settled - start
                 row.update(max_error_mw=float(out.max()), rms_error_mw=float(np.sqrt(np.mean(out**2))),
                            final_error_mw=float(out[-1]), reconverge_s=reconverge)  # fmt: skip
             else:
