@@ -110,6 +110,19 @@ def make_random_table(n: int, seed: int, spread: float = 1.0) -> pd.DataFrame:
     )
 
 
+def central_difference_jacobian(loop, x: np.ndarray, rel_step: float) -> np.ndarray:
+    """The closed loop's Jacobian at ``x`` by central differences of ``loop.rhs``: a check
+    independent of the affine assembly and of the report's own linearization."""
+    n = x.size
+    jac = np.empty((n, n))
+    for j in range(n):
+        h = rel_step * max(1.0, abs(x[j]))
+        e = np.zeros(n)
+        e[j] = h
+        jac[:, j] = (loop.rhs(0.0, x + e) - loop.rhs(0.0, x - e)) / (2 * h)
+    return jac
+
+
 @pytest.fixture
 def seed_table() -> pd.DataFrame:
     """Table 1 of the paper as printed, a fresh frame for each test."""

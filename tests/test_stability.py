@@ -14,6 +14,7 @@ import json
 import numpy as np
 import pytest
 import scipy.linalg
+from conftest import central_difference_jacobian
 
 import dispatch
 import dispatch.control.graph
@@ -79,13 +80,7 @@ def test_spectrum_matches_a_finite_difference_jacobian(output):
     loop = build_closed_loop(dispatch.load_scenario("seed"), Gains.from_dict(gains))
     ref = equilibrium_of_game(loop.game)
     x_star = loop.equilibrium_state(ref.y, np.atleast_1d(ref.multiplier))
-    n = x_star.size
-    jac = np.empty((n, n))
-    for j in range(n):
-        h = 1e-5 * max(1.0, abs(x_star[j]))
-        e = np.zeros(n)
-        e[j] = h
-        jac[:, j] = (loop.rhs(0.0, x_star + e) - loop.rhs(0.0, x_star - e)) / (2 * h)
+    jac = central_difference_jacobian(loop, x_star, 1e-5)
     # The affine assembly the report linearizes is the Jacobian (the rhs is affine
     # there, so central differences are exact up to rounding).
     M, _ = loop.affine_system(loop.active_set(x_star))
@@ -264,13 +259,7 @@ def test_automatic_gains_for_a_game_that_is_not_affine():
     loop = closed_loop(game, s.channels(3), laplacian, Gains.from_dict(first["gains"]))
     ref = equilibrium_of_game(game)
     x_star = loop.equilibrium_state(ref.y, np.atleast_1d(ref.multiplier))
-    n = x_star.size
-    jac = np.empty((n, n))
-    for j in range(n):
-        h = 1e-5 * max(1.0, abs(x_star[j]))
-        e = np.zeros(n)
-        e[j] = h
-        jac[:, j] = (loop.rhs(0.0, x_star + e) - loop.rhs(0.0, x_star - e)) / (2 * h)
+    jac = central_difference_jacobian(loop, x_star, 1e-5)
     ev = scipy.linalg.eigvals(jac)
     ev = ev[np.argsort(np.abs(ev))][2:]  # the two conserved modes
     assert first["rate_per_s"] == pytest.approx(-np.max(ev.real), rel=1e-5)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
-from conftest import make_random_table
+from conftest import central_difference_jacobian, make_random_table
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
@@ -105,13 +105,7 @@ def test_sparse_linearization_spectrum_against_dense_eigenvalues(output, monkeyp
     loop = build_closed_loop(s, Gains(output=output))
     ref = equilibrium_of_game(loop.game)
     x = loop.equilibrium_state(ref.y, np.atleast_1d(ref.multiplier))
-    n = x.size
-    jac = np.empty((n, n))
-    for j in range(n):
-        h = 1e-6 * max(1.0, abs(x[j]))
-        e = np.zeros(n)
-        e[j] = h
-        jac[:, j] = (loop.rhs(0.0, x + e) - loop.rhs(0.0, x - e)) / (2 * h)
+    jac = central_difference_jacobian(loop, x, 1e-6)
     ev = scipy.linalg.eigvals(jac)
     ev = ev[np.argsort(np.abs(ev))][2:]  # the conserved sums Σz, Σw
     want = -float(np.max(ev.real))
