@@ -351,8 +351,13 @@ def case_batch(repeats: int, dask: bool) -> list[dict[str, Any]]:
     from dispatch.batch import _random_variants
 
     base = dispatch.load_scenario("seed")
+    threads = min(2, os.cpu_count() or 1)
     times = interleaved(
-        {"batch": lambda: dispatch.simulate_batch(base, variants=1000, seed=3)}, repeats
+        {
+            "batch": lambda: dispatch.simulate_batch(base, variants=1000, seed=3),
+            "one": lambda: dispatch.simulate_batch(base, variants=1000, seed=3, workers=1),
+        },
+        repeats,
     )
     df = dispatch.simulate_batch(base, variants=1000, seed=3)
     # baselines on a sample of 10 variants, scaled to 1000
@@ -376,8 +381,11 @@ def case_batch(repeats: int, dask: bool) -> list[dict[str, Any]]:
         row("batch-1000", "1000 x dispatch.simulate (10 timed, scaled)", t_sim,
             vs_python_control=t_pc[0] / statistics.median(t_sim)),
         row("batch-1000", "dispatch.simulate_batch, local", times["batch"], vs_python_control=t_pc[0] / m,
-            notes=f"all converged={bool(df.converged.all())}, max error vs own reference "
-                  f"{df.error_mw.max():.1e} MW"),
+            notes=f"2 chunks of 500 in {threads} threads (the default); all converged="
+                  f"{bool(df.converged.all())}, max error vs own reference {df.error_mw.max():.1e} MW"),
+        row("batch-1000", "dispatch.simulate_batch, local, workers=1", times["one"],
+            vs_python_control=t_pc[0] / statistics.median(times["one"]),
+            notes="the same chunks one after the other"),
     ]  # fmt: skip
     if dask:
         from dask.distributed import Client, LocalCluster
@@ -507,8 +515,9 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     b = _find(rows, "batch-1000", "dispatch.simulate_batch, local")
     add("5. batch: 1,000 seed variants, local", "<= 3 s", None if b is None else b["median_s"],
         None if b is None else b["median_s"] <= 3.0, ".2f")
-    thr = next((r for r in rows if "one BLAS thread" in r["method"]), None)
-    add("6. threads: small kernels with one BLAS thread", "a row", None, None if thr is None else True, "")
+    thr = [r["vs_unlimited"] for r in rows if "one BLAS thread" in r["method"]]
+    add("6. threads: small kernels with one BLAS thread (speed-up over BLAS as found, every core "
+        "loaded; the smallest)", "a row", min(thr) if thr else None, True if thr else None, ".2f")
     svc = next((r for r in rows if r["case"].startswith("service")), None)
     add("7. service: equilibria and runs per second", "rows", None, None if svc is None else True, "")
     return out
@@ -528,11 +537,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--repeats", type=int, default=None, help="repeats per timing (default 7, quick 3)"
     )
-    p.add_argument("--cases", default="seed,scale,equilibrium,batch,load,day,service",
+    p.add_argument("--cases", default="seed,scale,equilibrium,batch,load,day,threads,service",
                    help="comma-separated subset of seed, scale, equilibrium, batch, load "
-                   "(load_scenario at 10^6 units), day (a day of 5-minute events), service "
-                   "(a running server under load); benchmarks/simulation.py has the "
-                   "simulation-core cases")  # fmt: skip
+                   "(load_scenario at 10^6 units), day (a day of 5-minute events), threads "
+                   "(the exact stepper with one BLAS thread and with the default, the other "
+                   "core loaded), service (a running server under load); "
+                   "benchmarks/simulation.py has the simulation-core cases")  # fmt: skip
     p.add_argument("--out", default=str(RESULTS / "latest.csv"), help="CSV file to write")
     p.add_argument("--no-load", action="store_true",
                    help="leave out load_scenario of the 10^6-unit table (slow on this branch)")  # fmt: skip
@@ -571,6 +581,10 @@ def main(argv: list[str] | None = None) -> int:
         from benchmarks.events import bench_day
 
         rows += bench_day(repeats=min(repeats, 2))
+    if "threads" in cases:
+        from benchmarks.simulation import case_threads
+
+        rows += case_threads(repeats)
     if "service" in cases:
         from benchmarks.service import rows as service_rows
 

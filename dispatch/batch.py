@@ -22,7 +22,9 @@ The module also builds the synthetic tables of the scaling studies
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -483,6 +485,7 @@ def simulate_batch(
     tolerance: float = 1e-4,
     rtol: float = BATCH_RTOL,
     chunk_size: int = 500,
+    workers: int | None = None,
     client: Any = None,
     scheduler: str | None = None,
     progress: bool | Callable[[int, int], None] | None = None,
@@ -521,6 +524,10 @@ def simulate_batch(
         its least accurate variant).
     chunk_size : int
         Variants per chunk (one task each).
+    workers : int, optional
+        Without a cluster: chunks run at once in this many threads (default:
+        one per CPU, at most one per chunk). The compiled kernels release the
+        GIL, so threads use the cores; the results do not depend on the count.
     client : dask.distributed.Client, optional
         Run the chunks on this cluster.
     scheduler : str, optional
@@ -555,6 +562,11 @@ def simulate_batch(
         report = progress
     if chunk_size < 1:
         raise DispatchError(f"chunk_size {chunk_size!r} must be at least 1", field="chunk_size")
+    whole = isinstance(workers, (int, np.integer)) and not isinstance(workers, bool)
+    if workers is not None and not (whole and workers >= 1):
+        raise DispatchError(
+            f"workers {workers!r}: give a whole number, at least 1", field="workers"
+        )
     listed = isinstance(scenarios_or_base, (list, tuple))
     if listed:
         if variants is not None:
@@ -565,7 +577,7 @@ def simulate_batch(
         if not scenarios:
             raise DispatchError("no scenarios given", field="scenarios")
         return _simulate_listed(scenarios, horizon_s, samples, gains, tolerance, rtol, chunk_size,
-                                client, scheduler, report, wide)  # fmt: skip
+                                workers, client, scheduler, report, wide)  # fmt: skip
     base = (
         scenarios_or_base
         if isinstance(scenarios_or_base, Scenario)
@@ -584,7 +596,7 @@ def simulate_batch(
     else:
         raise DispatchError("variants must be a count or a list of overrides", field="variants")
     return _simulate_variants(base, var, np.arange(var.size), horizon_s, samples, gains, tolerance,
-                              rtol, chunk_size, client, scheduler, report, wide)  # fmt: skip
+                              rtol, chunk_size, workers, client, scheduler, report, wide)  # fmt: skip
 
 
 def _resolve_run(base: Scenario, horizon_s: float | None, samples: int | None, gains: Any
@@ -593,7 +605,6 @@ def _resolve_run(base: Scenario, horizon_s: float | None, samples: int | None, g
     used, _ = resolve_gains(base, gains)
     horizon = horizon_s if horizon_s is not None else base.simulation.horizon_s
     if horizon is None:
-
         loop = _base_loop(base, used)
         horizon = stability_report_for_loop(
             loop, equilibrium_of_game(loop.game)
@@ -606,8 +617,8 @@ def _resolve_run(base: Scenario, horizon_s: float | None, samples: int | None, g
 
 def _simulate_variants(
     base: Scenario, var: _Variants, ids: np.ndarray, horizon_s: float | None, samples: int | None,
-    gains: Any, tolerance: float, rtol: float, chunk_size: int, client: Any, scheduler: str | None,
-    report: Callable[[int, int], None] | None, wide: bool,
+    gains: Any, tolerance: float, rtol: float, chunk_size: int, workers: int | None, client: Any,
+    scheduler: str | None, report: Callable[[int, int], None] | None, wide: bool,
 ) -> pd.DataFrame:  # fmt: skip
     used, t_eval = _resolve_run(base, horizon_s, samples, gains)
     B = var.size
@@ -621,11 +632,21 @@ def _simulate_variants(
         client = own_client = Client(scheduler)
     try:
         if client is None:
-            for k, (i, j) in enumerate(bounds):
-                parts[k] = _run_chunk(base, used, var.take(slice(i, j)), t_eval, tolerance, rtol)
-                done += j - i
-                if report is not None:
-                    report(done, B)
+            threads = min(len(bounds), workers or os.cpu_count() or 1)
+            _base_loop(base, used)  # built once, before any thread asks for it
+
+            def chunk(k: int) -> dict[str, np.ndarray]:
+                i, j = bounds[k]
+                return _run_chunk(base, used, var.take(slice(i, j)), t_eval, tolerance, rtol)
+
+            with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
+                # collected in order, so that progress counts the same chunks whatever the threads
+                for k, fut in enumerate([pool.submit(chunk, k) for k in range(len(bounds))]):
+                    parts[k] = fut.result()
+                    i, j = bounds[k]
+                    done += j - i
+                    if report is not None:
+                        report(done, B)
         else:
             from dask.distributed import as_completed  # noqa: PLC0415 (optional extra)
 
@@ -689,8 +710,8 @@ def _frame(ids: np.ndarray, r: dict[str, np.ndarray], names: Sequence[str], dema
 
 def _simulate_listed(
     scenarios: list[Scenario], horizon_s: float | None, samples: int | None, gains: Any,
-    tolerance: float, rtol: float, chunk_size: int, client: Any, scheduler: str | None,
-    report: Callable[[int, int], None] | None, wide: bool,
+    tolerance: float, rtol: float, chunk_size: int, workers: int | None, client: Any,
+    scheduler: str | None, report: Callable[[int, int], None] | None, wide: bool,
 ) -> pd.DataFrame:  # fmt: skip
     """Variants given as scenarios: grouped by structure, each group as a batch."""
     groups: dict[Any, list[int]] = {}
@@ -731,6 +752,7 @@ def _simulate_listed(
                 tolerance,
                 rtol,
                 chunk_size,
+                workers,
                 client,
                 scheduler,
                 sub_report,

@@ -229,3 +229,14 @@ def test_compiled_and_numpy_kernels_give_the_same_sweep(seed, monkeypatch):
         compiled[units].to_numpy(), plain[units].to_numpy(), rtol=options.EXPLICIT_RTOL, atol=0
     )
     assert (compiled["converged"] == plain["converged"]).all()
+
+
+def test_threads_do_not_change_the_results(seed):
+    """Chunks in threads give the very numbers of chunks run one after the other."""
+    kw = dict(variants=9, seed=5, horizon_s=30, samples=31, chunk_size=4)
+    one = dispatch.simulate_batch(seed, workers=1, **kw)
+    three = dispatch.simulate_batch(seed, workers=3, **kw)
+    pd.testing.assert_frame_equal(one, three)
+    pd.testing.assert_frame_equal(one.attrs["dispatch"], three.attrs["dispatch"])
+    with pytest.raises(dispatch.DispatchError, match="workers"):
+        dispatch.simulate_batch(seed, variants=2, workers=0)
