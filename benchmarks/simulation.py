@@ -458,10 +458,12 @@ _SPIN = "import time\nt = time.time()\nwhile time.time() - t < {seconds}:\n    s
 
 
 def case_threads(repeats: int = 7) -> list[dict[str, Any]]:
-    """The exact stepper with one BLAS thread and with the default, the other core loaded.
+    """The exact stepper with one BLAS thread and with the default, every core loaded.
 
-    A second process spins for the whole case, as another developer's job
-    would; the runs with and without the limit alternate.
+    One process per core spins for the whole case, as other jobs on a shared
+    machine would; the runs with and without the limit alternate. Two runs of
+    the seed: with its propagators cached (matrix-vector products of 49
+    states) and with a new loop each time (49 × 49 exponentials and products).
     """
     from threadpoolctl import threadpool_info
 
@@ -474,33 +476,45 @@ def case_threads(repeats: int = 7) -> list[dict[str, Any]]:
     loop = build_closed_loop(s)
     x0 = loop.initial_state()
     T = np.linspace(0.0, 100.0, 1001)
+    fresh = iter([s.replace(price=type(s.price)(s.price.p0 + 1e-6 * k, s.price.a))
+                  for k in range(1, 8 * repeats + 8)])  # fmt: skip
     default = max((i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"), default=1)
+    kernels = {
+        "cached": ("exact stepper, propagators cached", lambda: integrate_exact(loop, x0, T)),
+        "new": ("dispatch.simulate, new loop each run", lambda: dispatch.simulate(next(fresh))),
+    }
 
-    def with_limit(limit: int | None) -> Callable[[], Any]:
+    def with_limit(limit: int | None, fn: Callable[[], Any]) -> Callable[[], Any]:
         def run() -> Any:
             options.INTEGRATOR_BLAS_THREADS = limit
             try:
-                return integrate_exact(loop, x0, T)
+                return fn()
             finally:
                 options.INTEGRATOR_BLAS_THREADS = 1
 
         return run
 
-    spinner = subprocess.Popen([sys.executable, "-c", _SPIN.format(seconds=600)])
+    spinners = [subprocess.Popen([sys.executable, "-c", _SPIN.format(seconds=600)])
+                for _ in range(os.cpu_count() or 1)]  # fmt: skip
     try:
         time.sleep(0.5)
-        times = interleaved({"one": with_limit(1), "default": with_limit(None)}, repeats)
+        fns = {f"{k}:{lim}": with_limit(lim, fn) for k, (_, fn) in kernels.items() for lim in (1, None)}
+        times = interleaved(fns, repeats)
     finally:
-        spinner.kill()
-        spinner.wait()
-    one, dflt = statistics.median(times["one"]), statistics.median(times["default"])
-    return [
-        row("threads", f"exact stepper, BLAS threads as found ({default}), other core loaded",
-            times["default"], CPU["default"]),
-        row("threads", "exact stepper, one BLAS thread (threadpoolctl), other core loaded", times["one"],
-            CPU["one"],
-            notes=f"{dflt / one:.2f}x the run without the limit"),
-    ]  # fmt: skip
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
+    out = []
+    for k, (label, _) in kernels.items():
+        one, dflt = statistics.median(times[f"{k}:1"]), statistics.median(times[f"{k}:None"])
+        out += [
+            row("threads", f"{label}, BLAS threads as found ({default}), every core loaded",
+                times[f"{k}:None"], CPU[f"{k}:None"]),
+            row("threads", f"{label}, one BLAS thread (threadpoolctl), every core loaded",
+                times[f"{k}:1"], CPU[f"{k}:1"], vs_unlimited=dflt / one,
+                notes=f"{dflt / one:.2f}x the run without the limit"),
+        ]  # fmt: skip
+    return out
 
 
 CASES: dict[str, Callable[[int], list[dict[str, Any]]]] = {

@@ -15,7 +15,7 @@ import scipy.linalg
 from scipy import optimize
 
 from dispatch.control.rule import ClosedLoop
-from dispatch.integrate.base import Diverged, Integration, Progress, Stop
+from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
 from dispatch.options import BLOW_UP
 
 # Check intervals are at most THETA / ρ long, ρ ≥ the spectral radius of M_S: every
@@ -763,7 +763,8 @@ def integrate_exact(
     """
     stepper = PiecewiseAffineStepper(loop, max_step_s)
     limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
-    n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
+    with blas_threads():
+        n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
     stats: dict[str, Any] = {
         "method": "exact",
         "switches": stepper.n_switches,

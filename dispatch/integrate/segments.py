@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from dispatch.control.rule import ClosedLoop
-from dispatch.integrate.base import Integration, Progress, Stop
+from dispatch.integrate.base import Integration, Progress, Stop, blas_threads
 from dispatch.integrate.exact import PiecewiseAffineStepper
 from dispatch.options import BLOW_UP, EVENT_STEP_S
 
@@ -207,20 +207,21 @@ def integrate_exact_segments(
     """
     stepper = SegmentStepper(loops[0], max_step_s)
     limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
-    n_done, states, diverged = stepper.run_segments(
-        np.asarray(x0, dtype=float), t_eval, loops, np.asarray(starts, dtype=float), limit,
-        stop, progress, watch=watch,
-    )  # fmt: skip
-    stats: dict[str, Any] = {
-        "method": "exact",
-        "segments": len(loops),
-        "switches": stepper.n_switches,
-        "matrix_exponentials": stepper.n_expm + stepper.n_reused,
-        "reused_propagators": stepper.n_reused,
-        "term_stacks": stepper.n_reused_terms,
-        "active_sets": len(stepper._seen),
-        "refined_intervals": stepper.n_refined,
-    }
-    if diverged is not None:
-        stats["diverged"] = diverged
-    return Integration(t_eval[:n_done], states[:n_done], stats)
+    with blas_threads():
+        n_done, states, diverged = stepper.run_segments(
+            np.asarray(x0, dtype=float), t_eval, loops, np.asarray(starts, dtype=float), limit,
+            stop, progress, watch=watch,
+        )  # fmt: skip
+        stats: dict[str, Any] = {
+            "method": "exact",
+            "segments": len(loops),
+            "switches": stepper.n_switches,
+            "matrix_exponentials": stepper.n_expm + stepper.n_reused,
+            "reused_propagators": stepper.n_reused,
+            "term_stacks": stepper.n_reused_terms,
+            "active_sets": len(stepper._seen),
+            "refined_intervals": stepper.n_refined,
+        }
+        if diverged is not None:
+            stats["diverged"] = diverged
+        return Integration(t_eval[:n_done], states[:n_done], stats)
