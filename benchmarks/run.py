@@ -439,7 +439,7 @@ def machine() -> dict[str, str]:
 
 
 COLUMNS = ["case", "method", "median_s", "vs_python_control", "vs_scipy_rk45", "vs_dual_bisection",
-           "peak_mem_mb", "per_unit_ms", "repeats", "notes"]  # fmt: skip
+           "peak_mem_mb", "per_unit_ms", "per_second", "repeats", "notes"]  # fmt: skip
 
 
 def table_text(rows: list[dict[str, Any]]) -> str:
@@ -454,6 +454,8 @@ def table_text(rows: list[dict[str, Any]]) -> str:
             return f"{v:.0f}"
         if col == "per_unit_ms":
             return f"{v:.3f}"
+        if col == "per_second":
+            return f"{v:.1f}"
         return str(v)
 
     head = "| " + " | ".join(COLUMNS) + " |"
@@ -518,8 +520,12 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     thr = [r["vs_unlimited"] for r in rows if "one BLAS thread" in r["method"]]
     add("6. threads: small kernels with one BLAS thread (speed-up over BLAS as found, every core "
         "loaded; the smallest)", "a row", min(thr) if thr else None, True if thr else None, ".2f")
-    svc = next((r for r in rows if r["case"].startswith("service")), None)
-    add("7. service: equilibria and runs per second", "rows", None, None if svc is None else True, "")
+    rates = {r["method"].split()[0]: r["per_second"] for r in rows
+             if r["case"] == "service-throughput" and "max_concurrent_runs" not in r["method"]}  # fmt: skip
+    add("7. service: equilibria per second (alone)", "a row", rates.get("equilibrium"),
+        None if "equilibrium" not in rates else True, ".1f")
+    add("7. service: simulation runs per second (alone)", "a row", rates.get("simulation"),
+        None if "simulation" not in rates else True, ".1f")
     return out
 
 
@@ -589,6 +595,9 @@ def main(argv: list[str] | None = None) -> int:
         from benchmarks.service import rows as service_rows
 
         rows += service_rows()
+        # The default bound (8 runs in flight) makes clients wait out Retry-After; with a
+        # bound above the load, the rate is the server's own.
+        rows += [r for r in service_rows(max_concurrent_runs=64) if r["case"] == "service-throughput"]
     info["load_average_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     text = table_text(rows)
     print()

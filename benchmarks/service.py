@@ -11,7 +11,8 @@ succeeded.
 :func:`rows` starts ``dispatch serve`` on a free port of 127.0.0.1 with its
 defaults (two run workers on this machine, one request worker), runs the load
 (200 equilibria and 50 simulations of the seed case, 20 s simulated each)
-and returns rows for the benchmark table: median and p95 latency per kind.
+and returns rows for the benchmark table: median and p95 latency per kind,
+then each kind alone for its throughput (answers or finished runs per second).
 
 Run alone: ``python -m benchmarks.service [--equilibria N] [--simulations M]``.
 """
@@ -37,7 +38,7 @@ from typing import Any
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
-SERVE = [sys.executable, "-c", "import sys; from dispatch.cli import main; sys.exit(main())",
+SERVE = [sys.executable, "-c", "import sys; from api.cli import main; sys.exit(main())",
          "serve"]  # fmt: skip
 
 __all__ = ["LoadResult", "load_test", "rows", "seed_bodies"]
@@ -227,6 +228,11 @@ def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[
         # One request of each kind first, so that the workers have started.
         load_test(base, equilibria=1, simulations=1)
         result = load_test(base, equilibria=equilibria, simulations=simulations)
+        # Throughput: each kind alone, everything sent at once, until the last answer.
+        alone = {
+            "equilibrium": load_test(base, equilibria=equilibria, simulations=0),
+            "simulation": load_test(base, equilibria=0, simulations=simulations),
+        }
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -236,6 +242,7 @@ def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[
             proc.wait(timeout=10)
         log.close()
         shutil.rmtree(data, ignore_errors=True)
+    label = "".join(f", {k}={v}" for k, v in settings.items())
     out = []
     for kind, n in (("equilibrium", equilibria), ("simulation", simulations)):
         latencies = result.latencies(kind)
@@ -244,7 +251,7 @@ def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[
             {
                 "case": "service-load",
                 "method": f"{n} concurrent POST /v1/{kind}{'s' if kind == 'simulation' else ''}"
-                " (seed), loopback",
+                f" (seed, loopback{label})",
                 "median_s": statistics.median(latencies) if latencies else float("nan"),
                 "p95_s": result.p95(kind),
                 "repeats": len(latencies),
@@ -253,6 +260,25 @@ def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[
                 f"{result.refusals_without_retry_after == 0}); 5xx: {result.server_errors}; "
                 f"runs succeeded: {result.runs.count('succeeded')}/{len(result.runs)}; "
                 f"wall {result.wall_s:.1f} s",
+            }
+        )
+    for kind, r in alone.items():
+        ok = (
+            r.count(lambda e, k=kind: e[0] == k and 200 <= e[1] < 300)
+            if kind == "equilibrium"
+            else r.runs.count("succeeded")
+        )
+        out.append(
+            {
+                "case": "service-throughput",
+                "method": f"{kind} {'runs' if kind == 'simulation' else 'answers'} per second "
+                f"(seed, loopback, that kind alone{label})",
+                "median_s": r.wall_s,
+                "per_second": ok / r.wall_s,
+                "repeats": 1,
+                "notes": f"{ok / r.wall_s:.1f}/s: {ok} answered in {r.wall_s:.1f} s; "
+                f"5xx: {r.server_errors}; 429s retried: "
+                f"{r.count(lambda e, k=kind: e[0] == k and e[1] == 429)}",
             }
         )
     return out
@@ -264,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--simulations", type=int, default=50)
     args = p.parse_args(argv)
     for r in rows(args.equilibria, args.simulations):
-        print(f"{r['method']}: median {r['median_s']:.3f} s, {r['notes']}")
+        print(f"{r['method']}: {r['median_s']:.3f} s, {r['notes']}")
     return 0
 
 
