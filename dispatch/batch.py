@@ -18,6 +18,12 @@ table size, graph or plant) are simulated one by one with
 
 The module also builds the synthetic tables of the scaling studies
 (:func:`random_table`, :func:`random_scenario`).
+
+Why one module: a sweep is one pipeline (draw or read the variants, chunk
+them, run the chunks in threads or on Dask, merge them into one table) whose
+stages pass the same arrays (``_Variants``, the per-chunk outcome arrays); the
+synthetic tables stay beside the random variants, whose draws from the seed's
+ranges they mirror.
 """
 
 from __future__ import annotations

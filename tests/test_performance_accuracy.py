@@ -72,11 +72,74 @@ def assert_agrees(loop, X, X_ref):
 # --------------------------------------------------------------------------- #
 
 
+@pytest.mark.parametrize("compiled", [True, False])
 @pytest.mark.parametrize("name", ["seed", "seed-text-demand"])
-def test_exact_path_matches_tight_reference(name):
+def test_exact_path_matches_tight_reference(name, compiled, monkeypatch):
+    if compiled:
+        pytest.importorskip("numba")
+    monkeypatch.setattr(options, "COMPILED_KERNELS", compiled)
     r = dispatch.simulate(name)  # 100 s, 1001 samples
-    assert r.solver["method"] == "exact"
+    assert r.solver["method"] == "exact" and r.solver["compiled"] is compiled
     assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s))
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs"),
+    [
+        ("seed", {"gains": Gains.paper()}),  # the printed rule: other switches
+        ("case14", {}),
+        ("seed", {"events": [{"time_s": 20.0, "unit": "G3", "demand_mw": 40.0},
+                             {"time_s": 45.0, "unit": "G6", "p_max": 33.0}],
+                  "horizon_s": 120.0, "samples": 241}),
+    ],
+)  # fmt: skip
+def test_compiled_exact_checks_reproduce_numpy(name, kwargs, monkeypatch):
+    """The compiled block and interval tests take the same switches as the numpy path."""
+    pytest.importorskip("numba")
+    runs = {}
+    for compiled in (True, False):
+        monkeypatch.setattr(options, "COMPILED_KERNELS", compiled)
+        runs[compiled] = dispatch.simulate(name, **kwargs)
+        assert runs[compiled].solver["compiled"] is compiled
+    fast, slow = runs[True], runs[False]
+    assert fast.solver["switches"] == slow.solver["switches"] > 0
+    assert fast.time_s.size == slow.time_s.size
+    scale = np.maximum(np.abs(slow.states).max(axis=0), 1.0)
+    assert float(np.max(np.abs(fast.states - slow.states) / scale)) <= 1e-10
+
+
+def test_compiled_interval_flags_match_the_numpy_test():
+    """Node values near the bounds: the kernel flags exactly the intervals numpy flags."""
+    pytest.importorskip("numba")
+    from dispatch.integrate import compiled
+    from dispatch.integrate.exact import FOURTH_SAFETY
+
+    rng = np.random.default_rng(4)
+    loop = build_closed_loop(dispatch.load_scenario())
+    numpy_path = PiecewiseAffineStepper(loop)
+    numpy_path._kernels = None
+    # free, clipped above and clipped below channels: both bounds watched, or one
+    reg = numpy_path._regime(np.array([0, 1, -1, 0, 0, 1], dtype=np.int8))
+    lo, hi = numpy_path._lo, numpy_path._hi
+    width = hi - lo
+    nodes = 60
+    for delta in (1e-3, 0.05, 0.4):
+        # values within a tenth of the box of a bound, and fourth derivatives whose share of
+        # the bound test is of the same size: crossings, suspects and clear intervals
+        V = np.empty((nodes, 3, lo.size))
+        low = rng.random((nodes, lo.size)) < 0.5
+        inward = rng.uniform(-0.01, 0.1, (nodes, lo.size)) * width
+        V[:, 0] = np.where(low, lo + inward, hi - inward)
+        V[:, 1] = rng.normal(0.0, 0.01 * width / delta, (nodes, lo.size))
+        V[:, 2] = rng.uniform(-1.0, 1.0, (nodes, lo.size)) * 3.6 * width / delta**4
+        neg, sus = numpy_path._flags(reg, V, delta)
+        assert neg.any() and sus.any() and not (neg | sus).all()
+        for safety, same in ((FOURTH_SAFETY, True), (0.9 * FOURTH_SAFETY, False)):
+            k_neg, k_sus = np.empty_like(neg), np.empty_like(sus)
+            compiled.interval_flags(V, reg.sign, reg.bound, reg.tol, delta, safety, k_neg, k_sus)
+            np.testing.assert_array_equal(k_neg, neg)
+            # a smaller margin on the fourth derivative passes intervals numpy suspects
+            assert np.array_equal(k_sus, sus) is same
 
 
 def test_exact_path_misses_no_switch_between_coarse_samples():

@@ -21,7 +21,8 @@ from dispatch.control.gains import local_decay_rate
 from dispatch.control.normalize import normalization_gains
 from dispatch.control.rule import Gains
 from dispatch.control.stability import BASIS_LOCAL, BASIS_SIMULATION
-from dispatch.integrate.explicit import ChainSystem, compiled_kernels
+from dispatch.integrate.base import compiled_kernels
+from dispatch.integrate.explicit import ChainSystem
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.simulate import build_closed_loop
 

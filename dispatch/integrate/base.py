@@ -14,7 +14,7 @@ from threadpoolctl import ThreadpoolController
 
 from dispatch import options
 
-__all__ = ["Diverged", "Integration", "Progress", "Stop", "blas_threads"]
+__all__ = ["Diverged", "Integration", "Progress", "Stop", "blas_threads", "compiled_kernels"]
 
 #: ``stop(t, X)``: index of the first row of ``X`` (states at times ``t``) at which
 #: the run may stop (converged), or None.
@@ -86,3 +86,25 @@ def blas_threads(limit: int | None = None) -> Iterator[None]:
             if _BLAS["depth"] == 0 and _BLAS["limiter"] is not None:
                 _BLAS["limiter"].restore_original_limits()
                 _BLAS["limiter"] = None
+
+
+def compiled_kernels() -> Any:
+    """The compiled kernels (:mod:`dispatch.integrate.compiled`), or None.
+
+    None without numba (the ``fast`` extra) or with
+    :data:`~dispatch.options.COMPILED_KERNELS` off; the integrators then
+    evaluate the same equations with numpy.
+
+    Examples
+    --------
+    >>> kernels = compiled_kernels()
+    >>> kernels is None or hasattr(kernels, "exact_block")
+    True
+    """
+    if not options.COMPILED_KERNELS:
+        return None
+    try:
+        from dispatch.integrate import compiled  # noqa: PLC0415 (numba: heavy and optional)
+    except ImportError:
+        return None
+    return compiled

@@ -1,4 +1,4 @@
-"""Compiled kernels of the explicit chain integration (numba).
+"""Compiled kernels of the integrators (numba): the explicit chain integration, the exact checks.
 
 :class:`~dispatch.integrate.explicit.ChainSystem` states its right-hand side
 in numpy; for large systems that costs some thirty passes over the state and
@@ -9,6 +9,13 @@ into three passes. They change how the equations are evaluated, not what they
 are: ``tests/test_performance_accuracy.py`` checks :func:`chain_rhs` against
 ``ChainSystem.rhs`` to rounding, and the benchmark (case ``compiled``) shows
 what each kernel buys.
+
+For the exact stepper, :func:`exact_block` takes the steps of one active set
+and checks their nodes for a switch in one pass, stopping at the first
+flagged step, and :func:`interval_flags` is the per-interval test of a
+careful step; both evaluate the bounds of
+``PiecewiseAffineStepper._flags`` term for term (``tests/test_simulate.py``
+compares the runs with and without them).
 
 Compiled on first use and cached on disk (``cache=True``); single-threaded
 (``nogil``, so that runs in threads do not serialize).
@@ -190,3 +197,92 @@ def chain_evaluator(chain: object) -> object | None:
     if not np.allclose(got, want, rtol=1e-12, atol=1e-12 * float(np.max(np.abs(want)))):
         return None
     return fun
+
+
+@numba.njit(**_JIT)
+def _interval(sg, bd, tl, xa, da, xb, db, d4, delta, safety):
+    """``(crossed, suspect)`` of ``sg·(s − bd)`` between two nodes (see ``_flags``)."""
+    fa = sg * (xa - bd)
+    fb = sg * (xb - bd)
+    ga = sg * da
+    gb = sg * db
+    if fb < -tl:
+        return True, False
+    k = safety * d4
+    c1 = fa + ga * (0.25 * delta)
+    c3 = fb - gb * (0.25 * delta)
+    c2 = 0.5 * (fa + fb) + (ga - gb) * (delta / 6.0) - k * (delta**4 / 144.0)
+    return False, min(min(c1, c3), c2) < -tl
+
+
+@numba.njit(**_JIT)
+def interval_flags(V, sign, bound, tol, delta, safety, neg, sus):
+    """Per interval of the nodes ``V`` (nodes, 3, C): crossed and suspect, into ``neg``, ``sus``.
+
+    ``neg`` and ``sus`` have shape (nodes − 1, 2, C). The watched functions
+    are ``sign·(s − bound)`` (2, C); ``V[:, 0]`` holds ``s``, ``V[:, 1]`` its
+    derivative and ``V[:, 2]`` its fourth derivative at the nodes, bounded
+    between them by ``safety`` times the larger sampled value.
+    """
+    C = V.shape[2]
+    for i in range(V.shape[0] - 1):
+        for c in range(C):
+            d4 = max(abs(V[i, 2, c]), abs(V[i + 1, 2, c]))
+            for f in range(2):
+                crossed, suspect = _interval(sign[f, c], bound[f, c], tol[f, c], V[i, 0, c],
+                                             V[i, 1, c], V[i + 1, 0, c], V[i + 1, 1, c], d4, delta, safety)  # fmt: skip
+                neg[i, f, c] = crossed
+                sus[i, f, c] = suspect
+
+
+@numba.njit(**_JIT)
+def exact_block(PT, xa, steps, n, m, first, sign, bound, tol, delta, safety, limit, Z):
+    """Steps of one active set until a check node is flagged: ``(clean steps, blown?)``.
+
+    ``PT`` is the transposed stack (n+1, rows): one step maps the augmented
+    state ``xa`` to ``Z[j] = PT.T @ xa``, whose first n+1 entries are the state
+    after the step and whose others the check rows at its m nodes (3·C each:
+    ``s``, ``ds/dt``, ``d⁴s/dt⁴``). ``first``: the check rows at the start (3·C).
+    Step j is clean if none of its m intervals is flagged and its state stays
+    below ``limit`` in magnitude; the first unclean step ends the block
+    (``blown`` says whether by the limit).
+    """
+    n1 = n + 1
+    R = PT.shape[1]
+    C = sign.shape[1]
+    px = first[:C].copy()
+    pd = first[C : 2 * C].copy()
+    p4 = np.abs(first[2 * C : 3 * C])
+    prev = xa.copy()
+    for j in range(steps):
+        row = Z[j]
+        for r in range(R):
+            row[r] = 0.0
+        for c in range(n1):  # column by column: contiguous, vectorisable
+            x = prev[c]
+            for r in range(R):
+                row[r] += PT[c, r] * x
+        flagged = False
+        for node in range(m):
+            base = n1 + 3 * C * node
+            for c in range(C):
+                xb = row[base + c]
+                db = row[base + C + c]
+                d4b = abs(row[base + 2 * C + c])
+                d4 = max(p4[c], d4b)
+                for f in range(2):
+                    crossed, suspect = _interval(sign[f, c], bound[f, c], tol[f, c], px[c], pd[c],
+                                                 xb, db, d4, delta, safety)  # fmt: skip
+                    if crossed or suspect:
+                        flagged = True
+                px[c] = xb
+                pd[c] = db
+                p4[c] = d4b
+        if flagged:
+            return j, False
+        for i in range(n):
+            if not abs(row[i]) < limit:
+                return j, True
+        for c in range(n1):
+            prev[c] = row[c]
+    return steps, False

@@ -1,4 +1,12 @@
-"""Exact stepping of piecewise-affine closed loops with located projection switches."""
+"""Exact stepping of piecewise-affine closed loops with located projection switches.
+
+Why one module: the fast path (a step's stacked propagator and node checks)
+and the careful path (the Taylor series of a flagged step, its scan and root)
+test the same bounds on the same watched functions, and the propagator cache
+they share is keyed by what both assume of the loop; apart, each would need
+the other's regime and check arrays. The compiled evaluation of the checks is
+in :mod:`dispatch.integrate.compiled`.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +23,14 @@ import scipy.linalg
 from scipy import optimize
 
 from dispatch.control.rule import ClosedLoop
-from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
+from dispatch.integrate.base import (
+    Diverged,
+    Integration,
+    Progress,
+    Stop,
+    blas_threads,
+    compiled_kernels,
+)
 from dispatch.options import BLOW_UP
 
 # Check intervals are at most THETA / ρ long, ρ ≥ the spectral radius of M_S: every
@@ -184,6 +199,7 @@ class PiecewiseAffineStepper:
         # affine term its propagator was first built for (see _stack).
         self._per_set: dict[Any, Any] = shared[3]
         self._bind_terms(loop)
+        self._kernels = compiled_kernels()
         self._nudge = 1e-12
         self.n_switches = 0
         self.n_expm = 0
@@ -217,7 +233,8 @@ class PiecewiseAffineStepper:
         if edge.size:
             free = (act == 0).astype(float)
             free[edge] = 0.0
-            v = self.loop.affine_split.rhs(x)
+            # dx/dt from the dense blocks already held (the sparse split costs more here)
+            v = self._A0 @ x + self._G @ np.clip(arg, self._lo, self._hi) + self._c0
             derivs = np.empty((edge.size, self.loop.channels.order + 1))
             for k in range(derivs.shape[1]):
                 ds = self._C1 @ v
@@ -319,7 +336,8 @@ class PiecewiseAffineStepper:
             for _ in range(m):
                 rows = rows @ E
                 blocks.append(rows)
-            st = _Stack(length=float(length), m=m, delta=delta, P=np.vstack(blocks), E=E)
+            # column-major: the compiled block steps with contiguous columns (P.T is C-ordered)
+            st = _Stack(length=float(length), m=m, delta=delta, P=np.asfortranarray(np.vstack(blocks)), E=E)
         if cache:
             with _CACHE_LOCK:
                 if key not in self._stacks:
@@ -400,7 +418,7 @@ class PiecewiseAffineStepper:
         E[:n, n] = par.E[:n, n:] @ b
         E[n, n] = 1.0
         self.n_reused_terms += 1
-        return _Stack(length=length, m=m, delta=length / m, P=P, E=E)
+        return _Stack(length=length, m=m, delta=length / m, P=np.asfortranarray(P), E=E)
 
     def _stack_all_terms(self, reg: _Regime, length: float, m: int) -> _Stack:
         """The stacked propagator of ``[x; b]`` (rows: ``n + 3·C·m``, columns ``2n``)."""
@@ -426,17 +444,24 @@ class PiecewiseAffineStepper:
         return _Stack(length=length, m=m, delta=delta, P=np.vstack(blocks), E=E)
 
     # -- checks -----------------------------------------------------------------------
-    @staticmethod
-    def _flags(reg: _Regime, V: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    def _flags(self, reg: _Regime, V: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
         """Per interval between consecutive nodes of ``V`` (nodes, 3, C): sign change, suspect.
 
         Returns two boolean arrays (intervals, 2, C). Channels whose watched
         functions stay clear of zero over all of ``V`` by the same bounds taken
         over the whole block (smallest value, largest slope, largest fourth
-        derivative) are passed without the per-interval test.
+        derivative) are passed without the per-interval test, which those
+        bounds imply; the compiled kernel, where there is one, tests every
+        interval.
         """
-        xi, dxi, d4 = V[:, 0], np.abs(V[:, 1]), np.abs(V[:, 2])
         shape = (V.shape[0] - 1, 2, V.shape[2])
+        if self._kernels is not None:
+            neg_all = np.empty(shape, dtype=bool)
+            sus_all = np.empty(shape, dtype=bool)
+            self._kernels.interval_flags(np.ascontiguousarray(V), reg.sign, reg.bound, reg.tol,
+                                         float(delta), FOURTH_SAFETY, neg_all, sus_all)  # fmt: skip
+            return neg_all, sus_all
+        xi, dxi, d4 = V[:, 0], np.abs(V[:, 1]), np.abs(V[:, 2])
         sign, bound, tol = reg.sign, reg.bound, reg.tol
         margin = np.where(sign > 0, xi.min(axis=0) - bound, bound - xi.max(axis=0))
         margin -= dxi.max(axis=0) * (delta / 3.0) + FOURTH_SAFETY * d4.max(axis=0) * (
@@ -662,18 +687,25 @@ class PiecewiseAffineStepper:
             nsamp = int(np.argmin(same)) if not same.all() else int(same.size)
             nsteps = nsamp * sub
             Z = np.empty((nsteps, st.P.shape[0]))
-            prev = xa
-            for j in range(nsteps):
-                np.dot(st.P, prev, out=Z[j])
-                prev = Z[j, :n1]
-            V = self._node_values(reg, xa, Z[:, n1:], nsteps * st.m)
-            neg, sus = self._flags(reg, V, st.delta)
-            bad = (neg | sus).reshape(nsteps * st.m, -1).any(axis=1)
-            ok_steps = int(np.argmax(bad)) // st.m if bad.any() else nsteps
-            big = ~np.all(np.abs(Z[:ok_steps, :n]) < limit, axis=1)
-            blown = int(np.argmax(big)) if big.any() else None
-            if blown is not None:
-                ok_steps = blown
+            if self._kernels is not None:
+                ok_steps, out = self._kernels.exact_block(
+                    st.P.T, xa, nsteps, n, st.m, reg.rows @ xa, reg.sign, reg.bound, reg.tol,
+                    st.delta, FOURTH_SAFETY, limit, Z,
+                )  # fmt: skip
+                blown = ok_steps if out else None
+            else:
+                prev = xa
+                for j in range(nsteps):
+                    np.dot(st.P, prev, out=Z[j])
+                    prev = Z[j, :n1]
+                V = self._node_values(reg, xa, Z[:, n1:], nsteps * st.m)
+                neg, sus = self._flags(reg, V, st.delta)
+                bad = (neg | sus).reshape(nsteps * st.m, -1).any(axis=1)
+                ok_steps = int(np.argmax(bad)) // st.m if bad.any() else nsteps
+                big = ~np.all(np.abs(Z[:ok_steps, :n]) < limit, axis=1)
+                blown = int(np.argmax(big)) if big.any() else None
+                if blown is not None:
+                    ok_steps = blown
             ok = ok_steps // sub
             if ok:
                 states[k + 1 : k + 1 + ok] = Z[sub - 1 : ok * sub : sub, :n]
@@ -767,6 +799,7 @@ def integrate_exact(
         n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
     stats: dict[str, Any] = {
         "method": "exact",
+        "compiled": stepper._kernels is not None,
         "switches": stepper.n_switches,
         "matrix_exponentials": stepper.n_expm + stepper.n_reused,
         "reused_propagators": stepper.n_reused,

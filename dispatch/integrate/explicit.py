@@ -10,12 +10,18 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-from dispatch import options
 from dispatch.control.loop import NetworkLoop
 from dispatch.control.normalize import normalization_gains
 from dispatch.control.rule import ClosedLoop
 from dispatch.errors import DispatchError
-from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
+from dispatch.integrate.base import (
+    Diverged,
+    Integration,
+    Progress,
+    Stop,
+    blas_threads,
+    compiled_kernels,
+)
 from dispatch.options import BLOW_UP, EXPLICIT_RTOL
 
 
@@ -235,17 +241,6 @@ class ChainSystem:
         deta *= self.inv_eps
         np.multiply(self._lap(self._Lc, eta), self.inv_eps, out=out[nx + 3])
         return flat
-
-
-def compiled_kernels() -> Any:
-    """The compiled kernels (:mod:`dispatch.integrate.compiled`), or None without numba."""
-    if not options.COMPILED_KERNELS:
-        return None
-    try:
-        from dispatch.integrate import compiled  # noqa: PLC0415 (numba: heavy and optional)
-    except ImportError:
-        return None
-    return compiled
 
 
 def chain_function(chain: ChainSystem) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], bool]:

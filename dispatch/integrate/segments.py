@@ -215,7 +215,8 @@ def integrate_exact_segments(
         stats: dict[str, Any] = {
             "method": "exact",
             "segments": len(loops),
-            "switches": stepper.n_switches,
+            "compiled": stepper._kernels is not None,
+        "switches": stepper.n_switches,
             "matrix_exponentials": stepper.n_expm + stepper.n_reused,
             "reused_propagators": stepper.n_reused,
             "term_stacks": stepper.n_reused_terms,
