@@ -23,6 +23,25 @@ import numpy as np
 import pandas as pd
 import pytest
 
+import dispatch
+from dispatch.batch import random_scenario
+from dispatch.integrate.base import compiled_kernels
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Compile the numba kernels (if numba is installed) before any test worker or server starts.
+
+    A first run on a fresh clone compiles them (some seconds) and caches them
+    on disk; done here once, no test's timing (a service's wait, a run's time
+    limit) includes it, and the xdist workers and the servers the tests start
+    load them from the cache.
+    """
+    if hasattr(config, "workerinput") or compiled_kernels() is None:
+        return  # an xdist worker (the controller has compiled them), or no numba
+    dispatch.simulate("seed", horizon_s=20.0, samples=21)  # the exact stepper's kernels
+    dispatch.simulate(random_scenario(40, seed=2), method="explicit", horizon_s=1.0, samples=3)
+
+
 SEED_CSV = """\
 name,T_m,T_e,K_m,K_e,D,H,R,alpha,beta,xi,P0,d,p_min,p_max
 G1,0.35,0.10,1.0,1.0,5.0,4.0,0.05,5,12,1.0,30,30,20,30

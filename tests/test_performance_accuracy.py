@@ -94,7 +94,7 @@ def test_exact_path_matches_tight_reference(name, compiled, monkeypatch):
     ],
 )  # fmt: skip
 def test_compiled_exact_checks_reproduce_numpy(name, kwargs, monkeypatch):
-    """The compiled block and interval tests take the same switches as the numpy path."""
+    """The compiled block, careful step and interval tests take the numpy path's switches."""
     pytest.importorskip("numba")
     runs = {}
     for compiled in (True, False):
@@ -103,6 +103,7 @@ def test_compiled_exact_checks_reproduce_numpy(name, kwargs, monkeypatch):
         assert runs[compiled].solver["compiled"] is compiled
     fast, slow = runs[True], runs[False]
     assert fast.solver["switches"] == slow.solver["switches"] > 0
+    assert fast.solver["refined_intervals"] == slow.solver["refined_intervals"]
     assert fast.time_s.size == slow.time_s.size
     scale = np.maximum(np.abs(slow.states).max(axis=0), 1.0)
     assert float(np.max(np.abs(fast.states - slow.states) / scale)) <= 1e-10

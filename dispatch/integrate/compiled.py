@@ -12,10 +12,12 @@ what each kernel buys.
 
 For the exact stepper, :func:`exact_block` takes the steps of one active set
 and checks their nodes for a switch in one pass, stopping at the first
-flagged step, and :func:`interval_flags` is the per-interval test of a
-careful step; both evaluate the bounds of
-``PiecewiseAffineStepper._flags`` term for term (``tests/test_simulate.py``
-compares the runs with and without them).
+flagged step; :func:`careful_walk` is a careful step (the Taylor series of
+the flow, the scan of the projections' arguments, refined where suspect, and
+Brent's method on the earliest crossing); :func:`interval_flags` is the
+per-interval test of both. They evaluate ``PiecewiseAffineStepper``'s bounds
+and search term for term; ``tests/test_performance_accuracy.py`` checks that
+the runs with and without them take the same switches.
 
 Compiled on first use and cached on disk (``cache=True``); single-threaded
 (``nogil``, so that runs in threads do not serialize).
@@ -286,3 +288,264 @@ def exact_block(PT, xa, steps, n, m, first, sign, bound, tol, delta, safety, lim
         for c in range(n1):
             prev[c] = row[c]
     return steps, False
+
+
+@numba.njit(**_JIT)
+def taylor_terms(BT, x0, z, length):
+    """Taylor coefficients ``Bᵏx₀/k!`` (rows) until two terms fall below 10⁻¹⁸ of ``x₀``.
+
+    ``BT`` is the transposed balanced matrix, ``z`` an upper bound of its
+    spectral radius times ``length`` (``PiecewiseAffineStepper._series``); at
+    most 400 terms.
+    """
+    K = 1
+    term = z
+    while term > 1e-18 or K < 4:
+        K += 1
+        term *= z / K
+    K = min(K, 400)
+    n1 = x0.size
+    top = 1e-300
+    for r in range(n1):
+        top = max(top, abs(x0[r]))
+    terms = np.empty((401, n1))
+    for r in range(n1):
+        terms[0, r] = x0[r]
+    done = 0
+    while True:
+        for k in range(done + 1, K + 1):
+            for r in range(n1):
+                terms[k, r] = 0.0
+            for c in range(n1):  # column by column: contiguous, vectorisable
+                x = terms[k - 1, c]
+                for r in range(n1):
+                    terms[k, r] += BT[c, r] * x
+            inv = 1.0 / k
+            for r in range(n1):
+                terms[k, r] *= inv
+        done = K
+        tail = 0.0
+        for r in range(n1):
+            tail = max(tail, abs(terms[K, r]))
+        tail *= length**K
+        if tail <= 1e-18 * top or K >= 400:
+            return terms[: K + 1]
+        K = min(K + 8, 400)
+
+
+@numba.njit(**_JIT)
+def _horner(p, x):
+    """``Σ_k p[k] x^k``."""
+    acc = 0.0
+    for k in range(p.size - 1, -1, -1):
+        acc = acc * x + p[k]
+    return acc
+
+
+@numba.njit(**_JIT)
+def _brentq(p, xa, xb, xtol, rtol):
+    """A zero of the polynomial ``p`` in [xa, xb]: Brent's method as ``scipy.optimize.brentq``."""
+    xpre, xcur = xa, xb
+    xblk, fblk, spre, scur = 0.0, 0.0, 0.0, 0.0
+    fpre, fcur = _horner(p, xpre), _horner(p, xcur)
+    if fpre == 0.0:
+        return xpre
+    if fcur == 0.0:
+        return xcur
+    for _ in range(100):
+        if fpre != 0.0 and fcur != 0.0 and (fpre < 0.0) != (fcur < 0.0):
+            xblk, fblk = xpre, fpre
+            spre = scur = xcur - xpre
+        if abs(fblk) < abs(fcur):
+            xpre, xcur, xblk = xcur, xblk, xcur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (xtol + rtol * abs(xcur)) / 2.0
+        sbis = (xblk - xcur) / 2.0
+        if fcur == 0.0 or abs(sbis) < delta:
+            return xcur
+        if abs(spre) > delta and abs(fcur) < abs(fpre):
+            if xpre == xblk:
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)
+            else:
+                dpre = (fpre - fcur) / (xpre - xcur)
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2.0 * abs(stry) < min(abs(spre), 3.0 * abs(sbis) - delta):
+                spre, scur = scur, stry
+            else:
+                spre, scur = sbis, sbis
+        else:
+            spre, scur = sbis, sbis
+        xpre, fpre = xcur, fcur
+        if abs(scur) > delta:
+            xcur += scur
+        else:
+            xcur += delta if sbis > 0.0 else -delta
+        fcur = _horner(p, xcur)
+    return xcur
+
+
+@numba.njit(**_JIT)
+def _earliest_root(coef, sign, bound, tol, neg, a, b):
+    """The earliest zero in (a, b] of the flagged watched polynomials, or −1 (``_root``)."""
+    best, found = b, False
+    C, K1 = coef.shape
+    p = np.empty(K1)
+    grid = np.empty(33)
+    vals = np.empty(33)
+    for f in range(2):
+        for c in range(C):
+            if not neg[f, c]:
+                continue
+            sg = sign[f, c]
+            for k in range(K1):
+                p[k] = sg * coef[c, k]
+            p[0] -= sg * bound[f, c]
+            tl = tol[f, c]
+            lo, hi = a, best
+            tau = -1.0
+            for rnd in range(6):
+                for g in range(33):
+                    grid[g] = lo + g * ((hi - lo) / 32.0) if g < 32 else hi  # np.linspace
+                    vals[g] = _horner(p, grid[g])
+                if vals[0] < -tl:
+                    tau = lo  # already beyond the bound: the switch is now
+                    break
+                j = -1
+                for g in range(33):
+                    if vals[g] < -tl:
+                        j = g
+                        break
+                if j < 0:
+                    break  # no crossing before the earliest one found so far
+                if vals[j - 1] > 0.0:
+                    tau = _brentq(p, grid[j - 1], grid[j], 1e-14 * max(b, 1.0), 1e-15)
+                    break
+                lo, hi = grid[j - 1], grid[j]  # starts on the bound and dips at once
+                if rnd == 5:
+                    tau = lo
+            if tau >= 0.0 and (tau < best or not found):
+                best, found = tau, True
+    return best if found else -1.0
+
+
+@numba.njit(**_JIT)
+def _scan_level(coef, d1, d4, sign, bound, tol, safety, a, b, m, S, V, NEG, SUS, level):
+    """Nodes, values and flags of m check intervals on [a, b], into the arrays of ``level``."""
+    C = coef.shape[0]
+    delta = (b - a) / m
+    for i in range(m + 1):
+        t = a + i * delta if i < m else b  # np.linspace
+        S[level, i] = t
+        for c in range(C):
+            V[level, i, 0, c] = _horner(coef[c], t)
+            V[level, i, 1, c] = _horner(d1[c], t)
+            V[level, i, 2, c] = _horner(d4[c], t)
+    for i in range(m):
+        for c in range(C):
+            d4max = max(abs(V[level, i, 2, c]), abs(V[level, i + 1, 2, c]))
+            for f in range(2):
+                crossed, suspect = _interval(
+                    sign[f, c], bound[f, c], tol[f, c], V[level, i, 0, c], V[level, i, 1, c],
+                    V[level, i + 1, 0, c], V[level, i + 1, 1, c], d4max, delta, safety,
+                )  # fmt: skip
+                NEG[level, i, f, c] = crossed
+                SUS[level, i, f, c] = suspect
+
+
+@numba.njit(**_JIT)
+def _scan(coef, d1, d4, sign, bound, tol, safety, length, m, max_depth, refine, counts):
+    """The earliest switch in [0, length] on m check intervals, refined where suspect; −1: none.
+
+    Depth first as ``_walk``'s ``scan``: a suspect interval is looked at more
+    closely (``refine`` intervals, to ``max_depth``) before a crossing in it is
+    rooted. Kept without recursion (numba's cache does not hold recursive
+    functions).
+    """
+    C = coef.shape[0]
+    width = max(m, refine)
+    S = np.empty((max_depth + 1, width + 1))
+    V = np.empty((max_depth + 1, width + 1, 3, C))
+    NEG = np.empty((max_depth + 1, width, 2, C), dtype=np.bool_)
+    SUS = np.empty((max_depth + 1, width, 2, C), dtype=np.bool_)
+    M = np.empty(max_depth + 1, dtype=np.int64)
+    J = np.zeros(max_depth + 1, dtype=np.int64)  # the next interval of each level
+    refined = np.zeros(max_depth + 1, dtype=np.bool_)  # whether J's interval was refined
+    _scan_level(coef, d1, d4, sign, bound, tol, safety, 0.0, length, m, S, V, NEG, SUS, 0)
+    M[0] = m
+    level = 0
+    while level >= 0:
+        j = J[level]
+        if j >= M[level]:
+            level -= 1  # back to the interval this level refined, now to root it
+            continue
+        any_neg = False
+        any_sus = False
+        for f in range(2):
+            for c in range(C):
+                any_neg = any_neg or NEG[level, j, f, c]
+                any_sus = any_sus or SUS[level, j, f, c]
+        if not refined[level]:
+            refined[level] = True
+            if any_sus and level < max_depth:
+                counts[0] += 1
+                _scan_level(coef, d1, d4, sign, bound, tol, safety, S[level, j], S[level, j + 1],
+                            refine, S, V, NEG, SUS, level + 1)  # fmt: skip
+                M[level + 1] = refine
+                J[level + 1] = 0
+                refined[level + 1] = False
+                level += 1
+                continue
+        if any_neg:
+            t = _earliest_root(coef, sign, bound, tol, NEG[level, j], S[level, j], S[level, j + 1])
+            if t >= 0.0:
+                return t
+        J[level] += 1
+        refined[level] = False
+    return -1.0
+
+
+@numba.njit(**_JIT)
+def careful_walk(BT, scale, r0b, xa, z, length, m, sign, bound, tol, safety, max_depth, refine,
+                 nudge, counts):  # fmt: skip
+    """One careful step of ``PiecewiseAffineStepper._walk``: ``(switch time or −1, state)``.
+
+    The flow over the step is one Taylor series in balanced coordinates
+    (``BT`` transposed, ``scale`` the balancing); each channel's argument is
+    a polynomial in time, scanned on m intervals (refined ``refine``-fold
+    where suspect, to ``max_depth``), its earliest crossing found by Brent's
+    method. ``counts[0]`` counts the refined intervals.
+    """
+    n1 = xa.size
+    x0 = np.empty(n1)
+    for i in range(n1):
+        x0[i] = xa[i] / scale[i]
+    W = taylor_terms(BT, x0, z, length)
+    K1 = W.shape[0]
+    C = r0b.shape[0]
+    coef = np.zeros((C, K1))
+    for c in range(C):
+        for k in range(K1):
+            acc = 0.0
+            for i in range(n1):
+                acc += r0b[c, i] * W[k, i]
+            coef[c, k] = acc
+    d1 = np.zeros((C, max(K1 - 1, 1)))
+    d4 = np.zeros((C, max(K1 - 4, 1)))
+    for c in range(C):
+        for k in range(1, K1):
+            d1[c, k - 1] = coef[c, k] * k
+        for k in range(4, K1):
+            d4[c, k - 4] = coef[c, k] * (k * (k - 1) * (k - 2) * (k - 3))
+    tau = _scan(coef, d1, d4, sign, bound, tol, safety, length, m, max_depth, refine, counts)
+    t = length if tau < 0.0 else min(tau + nudge, length)
+    out = np.zeros(n1)
+    power = 1.0
+    for k in range(K1):
+        for i in range(n1):
+            out[i] += power * W[k, i]
+        power *= t
+    for i in range(n1):
+        out[i] *= scale[i]
+    out[n1 - 1] = 1.0
+    return tau, out

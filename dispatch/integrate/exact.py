@@ -117,6 +117,7 @@ class _Regime:
     rows: np.ndarray  # (3C, n+1): s, ds/dt and d⁴s/dt⁴ of the augmented state (s = C1 x + c1)
     r0_balanced: np.ndarray  # s rows acting on balanced coordinates
     balanced: np.ndarray  # D⁻¹·aug·D
+    balanced_t: np.ndarray  # its transpose, C-ordered (the compiled Taylor series reads columns)
     scale: np.ndarray  # D
     rho: float  # an upper bound of the spectral radius of M_S
     sign: np.ndarray  # (2, C): the watched functions are sign·(s − bound) ≥ 0
@@ -286,6 +287,7 @@ class PiecewiseAffineStepper:
             rows=np.ascontiguousarray(np.vstack([r0, r1, r4])),
             r0_balanced=r0 * scale[None, :],
             balanced=balanced,
+            balanced_t=np.ascontiguousarray(balanced.T),
             scale=scale,
             rho=max(rho, 1e-12),
             sign=sign,
@@ -534,6 +536,15 @@ class PiecewiseAffineStepper:
         is a polynomial in time: nodes, refinement and the root of a crossing
         cost no further matrix exponential.
         """
+        if self._kernels is not None:
+            counts = np.zeros(1, dtype=np.int64)
+            tau, end = self._kernels.careful_walk(
+                reg.balanced_t, reg.scale, reg.r0_balanced, np.ascontiguousarray(xa),
+                reg.rho * length, length, self._nodes_for(reg, length), reg.sign, reg.bound,
+                reg.tol, FOURTH_SAFETY, MAX_DEPTH, REFINE, self._nudge, counts,
+            )  # fmt: skip
+            self.n_refined += int(counts[0])
+            return (None if tau < 0.0 else min(tau + self._nudge, length)), end
         W = self._series(reg, xa, length)
         coef = reg.r0_balanced @ W.T  # (C, K+1): ξ_1(s) = Σ_k coef_k s^k
         k = np.arange(coef.shape[1], dtype=float)
