@@ -14,8 +14,9 @@ For the exact stepper, :func:`exact_block` takes the steps of one active set
 and checks their nodes for a switch in one pass, stopping at the first
 flagged step; :func:`careful_walk` is a careful step (the Taylor series of
 the flow, the scan of the projections' arguments, refined where suspect, and
-Brent's method on the earliest crossing); :func:`interval_flags` is the
-per-interval test of both. They evaluate ``PiecewiseAffineStepper``'s bounds
+Brent's method on the earliest crossing); :func:`active_set` is the active
+set entered from a state; :func:`interval_flags` is the per-interval test of
+the checks. They evaluate ``PiecewiseAffineStepper``'s bounds
 and search term for term; ``tests/test_performance_accuracy.py`` checks that
 the runs with and without them take the same switches.
 
@@ -549,3 +550,51 @@ def careful_walk(BT, scale, r0b, xa, z, length, m, sign, bound, tol, safety, max
         out[i] *= scale[i]
     out[n1 - 1] = 1.0
     return tau, out
+
+
+@numba.njit(**_JIT)
+def active_set(x, A0, G, C1, c0, c1, lo, hi, order, act):
+    """The active set the flow enters from ``x``, into ``act`` (``PiecewiseAffineStepper.active``).
+
+    Strictly outside its box a channel is clipped (±1); exactly on a bound (to
+    10⁻¹³) the side is the one its first non-zero derivative points to, the
+    derivatives taken with the edge channels held.
+    """
+    C = G.shape[1]
+    arg = C1 @ x + c1
+    edge = np.zeros(C, dtype=np.bool_)
+    on_lo = np.zeros(C, dtype=np.bool_)
+    on_hi = np.zeros(C, dtype=np.bool_)
+    any_edge = False
+    for c in range(C):
+        act[c] = 1 if arg[c] > hi[c] else (-1 if arg[c] < lo[c] else 0)
+        scale = 1e-13 * max(1.0, abs(arg[c]))
+        on_lo[c] = abs(arg[c] - lo[c]) <= scale
+        on_hi[c] = abs(arg[c] - hi[c]) <= scale
+        edge[c] = on_lo[c] or on_hi[c]
+        any_edge = any_edge or edge[c]
+    if not any_edge:
+        return
+    free = np.empty(C)
+    clipped = np.empty(C)
+    for c in range(C):
+        free[c] = 1.0 if (act[c] == 0 and not edge[c]) else 0.0
+        clipped[c] = min(max(arg[c], lo[c]), hi[c])
+    v = A0 @ x + G @ clipped + c0
+    derivs = np.empty((C, order + 1))
+    for k in range(order + 1):
+        ds = C1 @ v
+        for c in range(C):
+            derivs[c, k] = ds[c]
+        v = A0 @ v + G @ (free * ds)
+    for c in range(C):
+        if not edge[c]:
+            continue
+        first = 0
+        for k in range(order + 1):
+            if abs(derivs[c, k]) > 1e-12 * max(1.0, abs(derivs[c, k])):
+                first = k
+                break
+        d = derivs[c, first]
+        direction = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
+        act[c] = 1 if (on_hi[c] and direction > 0.0) else (-1 if (on_lo[c] and direction < 0.0) else 0)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import math
 import threading
+import weakref
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,6 +48,33 @@ _PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
 _CACHE_LOCK = threading.Lock()  # runs in threads (Dask, the HTTP service) share the cache
 
 
+# The dense blocks and the digest of each affine split, while the split lives: runs of
+# a loop shared by equal scenarios (dispatch.simulate) do not densify and hash it again.
+_DENSE: weakref.WeakKeyDictionary[Any, tuple[np.ndarray, np.ndarray, np.ndarray, bytes]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _dense(split: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, bytes]:
+    """``(A0 + U V, G, C1)`` of ``split`` as dense arrays, and a digest of the three."""
+    with _CACHE_LOCK:
+        hit = _DENSE.get(split)
+    if hit is not None:
+        return hit
+    linear = split.linear
+    h = hashlib.blake2b(digest_size=20)
+    for M in (linear, split.G, split.C1):
+        for part in (M.data, M.indices, M.indptr, np.asarray(M.shape)):
+            h.update(np.ascontiguousarray(part).tobytes())
+    blocks = [linear.toarray(), split.G.toarray(), split.C1.toarray()]
+    for B in blocks:
+        B.flags.writeable = False  # shared by every stepper of the split
+    made = (*blocks, h.digest())
+    with _CACHE_LOCK:
+        _DENSE[split] = made
+    return made
+
+
 def _loop_key(split: Any, max_step_s: float) -> bytes:
     """A digest of the closed loop's linear part (``A0``, ``G``, ``C1``) and check spacing.
 
@@ -54,12 +82,7 @@ def _loop_key(split: Any, max_step_s: float) -> bytes:
     demand and limits, which events change) share it, and with it the cache
     of active sets and propagators; :func:`_terms_key` tells those apart.
     """
-    h = hashlib.blake2b(digest_size=20)
-    for M in (split.linear, split.G, split.C1):
-        for part in (M.data, M.indices, M.indptr, np.asarray(M.shape)):
-            h.update(np.ascontiguousarray(part).tobytes())
-    h.update(np.array([max_step_s], dtype=float).tobytes())
-    return h.digest()
+    return _dense(split)[3] + np.array([max_step_s], dtype=float).tobytes()
 
 
 def _terms_key(split: Any) -> bytes:
@@ -175,9 +198,7 @@ class PiecewiseAffineStepper:
         self.loop = loop
         self.max_step_s = math.inf if not max_step_s else float(max_step_s)
         split = loop.affine_split
-        self._A0 = split.linear.toarray()
-        self._G = split.G.toarray()
-        self._C1 = split.C1.toarray()
+        self._A0, self._G, self._C1, _ = _dense(split)
         self._n = self._A0.shape[0]
         lay = loop.layout
         self._plant = lay.plant
@@ -225,13 +246,18 @@ class PiecewiseAffineStepper:
         the lower derivatives of an edge channel vanish its projection does not
         move, so the derivatives follow from the flow with that channel held.
         """
+        if self._kernels is not None:
+            act = np.empty(self._nch, dtype=np.int8)
+            self._kernels.active_set(np.ascontiguousarray(x), self._A0, self._G, self._C1, self._c0,
+                                     self._c1, self._lo, self._hi, self.loop.channels.order, act)  # fmt: skip
+            return act
         arg = self.argument(x)
-        act = np.where(arg < self._lo, -1, np.where(arg > self._hi, 1, 0)).astype(np.int8)
+        act = (arg > self._hi).view(np.int8) - (arg < self._lo).view(np.int8)
         scale = 1e-13 * np.maximum(1.0, np.abs(arg))
         on_lo = np.abs(arg - self._lo) <= scale
         on_hi = np.abs(arg - self._hi) <= scale
-        edge = np.flatnonzero(on_lo | on_hi)
-        if edge.size:
+        if (on_lo | on_hi).any():
+            edge = np.flatnonzero(on_lo | on_hi)
             free = (act == 0).astype(float)
             free[edge] = 0.0
             # dx/dt from the dense blocks already held (the sparse split costs more here)
