@@ -10,8 +10,11 @@ carries the trajectory, the reference equilibrium and the stability report.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -41,7 +44,7 @@ from dispatch.integrate import METHODS, choose_method, integrate, integrate_segm
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
 from dispatch.model.network import NetworkBlock
-from dispatch.options import GAIN_RETRIES, TARGET_RATE
+from dispatch.options import EXACT_MAX_STATES, GAIN_RETRIES, TARGET_RATE
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
@@ -137,6 +140,81 @@ def build_closed_loop(
     return closed_loop(scenario.game(), channels, scenario.digraph().laplacian, gains, network)
 
 
+#: Scenario fields no closed loop reads (the others are in :func:`_loop_key`). A run takes
+#: its gains (from ``controller`` or given) separately; events and profiles run through
+#: their own segments.
+LOOP_INDEPENDENT = ("name", "description", "controller", "simulation", "events", "profile")
+# Closed loops, reference equilibria and stability reports of small loops by content:
+# repeated runs of one scenario, and the service's requests of equal bodies, assemble
+# them once. Runs in threads share them, hence the lock.
+_BUILT: OrderedDict[bytes, tuple[ClosedLoop, EquilibriumResult, StabilityReport]] = OrderedDict()
+_BUILT_MAX = 8
+_BUILT_LOCK = threading.Lock()
+
+
+def _loop_key(scenario: Scenario, gains: Gains, plant: str) -> bytes:
+    """A digest of everything :func:`build_closed_loop` reads of ``scenario`` (and the gains)."""
+    h = hashlib.blake2b(digest_size=20)
+
+    def frame(t: Any) -> None:
+        h.update(repr((tuple(t.index), tuple(t.columns))).encode())
+        for column in t.columns:
+            values = t[column].to_numpy()
+            h.update(values.tobytes() if values.dtype.kind in "fiub" else repr(values.tolist()).encode())
+
+    def array(v: Any) -> None:
+        a = np.asarray(v)
+        h.update(repr((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes() if a.dtype.kind in "fiub" else repr(a.tolist()).encode())
+
+    h.update(repr((scenario.kind, scenario.price, gains, plant, scenario.network_model)).encode())
+    h.update(scenario.plant.model_dump_json().encode())
+    h.update(scenario.network.model_dump_json().encode())
+    h.update(json.dumps(scenario.graph, sort_keys=True, default=lambda o: np.asarray(o).tolist()).encode())
+    if scenario.generators is not None:
+        frame(scenario.generators)
+    if scenario.grid is not None:
+        g = scenario.grid
+        h.update(repr(float(g.base_mva)).encode())
+        for t in (g.generators, g.buses, g.branches):
+            frame(t)
+        for key in sorted(g.matpower):
+            h.update(key.encode())
+            array(g.matpower[key])
+    if scenario.formation is not None:
+        f = scenario.formation
+        h.update(repr((f.agents, f.beta, f.box)).encode())
+        for v in (f.landmarks, f.offsets, f.y0):
+            array(v)
+    return h.digest()
+
+
+def _built(
+    scenario: Scenario, gains: Gains, plant: str
+) -> tuple[ClosedLoop, EquilibriumResult, StabilityReport]:
+    """The closed loop, its reference equilibrium and its (deferred) stability report.
+
+    Shared by the runs of scenarios of equal content while the loop is small
+    (at most ``EXACT_MAX_STATES`` states): all three are read-only for a run.
+    """
+    key = _loop_key(scenario, gains, plant)
+    with _BUILT_LOCK:
+        hit = _BUILT.get(key)
+        if hit is not None:
+            _BUILT.move_to_end(key)
+            return hit
+    loop = build_closed_loop(scenario, gains, plant)
+    reference = equilibrium_of_game(loop.game)
+    report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
+    built = (loop, reference, report)
+    if loop.layout.size <= EXACT_MAX_STATES:
+        with _BUILT_LOCK:
+            _BUILT[key] = built
+            while len(_BUILT) > _BUILT_MAX:
+                _BUILT.popitem(last=False)
+    return built
+
+
 def _network(scenario: Scenario, plant: str) -> NetworkBlock | None:
     """The scenario's network model; none for formation games and bare integrator chains
     (which have no speeds: their strategies are the same under every model)."""
@@ -228,7 +306,10 @@ def simulate(
     -------
     SimulationResult
         Its stability report is computed on first access (the run does not wait
-        for it), unless the horizon is taken from it. With events, a profile or
+        for it), unless the horizon is taken from it. The closed loop, the
+        reference equilibrium and the report of a small loop are shared with
+        runs of scenarios of equal content (assembled once): read them, do not
+        change them in place. With events, a profile or
         an initial state it carries the segments, their equilibria and the
         tracking (:attr:`~dispatch.result.SimulationResult.tracking`);
         ``.equilibrium`` is the last segment's.
@@ -324,15 +405,12 @@ def _run(
     tolerance: float, plant: str, progress: Callable[[float, float], None] | None,
 ) -> SimulationResult:  # fmt: skip
     """One run of a scenario without events under given gains."""
-    loop = build_closed_loop(scenario, gains_used, plant)
-    reference = equilibrium_of_game(loop.game)
+    loop, reference, report = _built(scenario, gains_used, plant)
     # The search's loops hold the paper's swing equations: its report describes this
     # loop only without a network model (the strategies are the same under every
     # model, the speeds' modes are not).
     if choice_report is not None and plant == "physical" and not isinstance(loop, NetworkLoop):
-        report: StabilityReport = choice_report
-    else:
-        report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
+        report = choice_report
     horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
     if horizon is None:
         if rate is not None and rate > 0:

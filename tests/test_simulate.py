@@ -414,3 +414,63 @@ def test_automatic_horizon_covers_the_multipliers_drift_under_a_steep_price(rand
     assert r.time_s[-1] >= rep.transient_s + eight_decades - 1e-9
     assert r.converged, r.criterion
     assert r.time_to_converge_s <= 0.85 * r.time_s[-1]
+
+
+# --------------------------------------------------------------------------- #
+# Loops shared by runs of equal content
+# --------------------------------------------------------------------------- #
+
+
+def _short(s):
+    return dispatch.simulate(s, horizon_s=1.0, samples=3)
+
+
+def test_runs_of_equal_content_share_the_loop_and_a_changed_field_does_not():
+    """Every scenario field a loop reads is in the cache key; the others are listed as not read."""
+    import dataclasses
+
+    from dispatch.market.cournot import CournotPrice
+    from dispatch.scenario import Scenario
+    from dispatch.simulate import LOOP_INDEPENDENT
+
+    seed = dispatch.load_scenario("seed")
+    base = _short(seed)
+    again = _short(dispatch.load_scenario("seed"))  # another object, equal content
+    assert again.loop is base.loop and again.equilibrium is base.equilibrium
+    renamed = _short(seed.replace(name="other", description="x", simulation=seed.simulation))
+    assert renamed.loop is base.loop
+
+    case = dispatch.load_scenario("case14")
+    grid = case.grid
+    branches = grid.branches.copy()
+    branches.loc[branches.index[0], "x_pu"] *= 1.5
+    table = seed.generators.copy()
+    table.loc["G3", "H"] *= 1.01
+    formation = dispatch.load_scenario("formation")
+    variants = {
+        "generators": (seed, seed.replace(generators=table)),
+        "price": (seed, seed.replace(price=CournotPrice(seed.price.p0 + 1.0, seed.price.a))),
+        "plant": (seed, seed.replace(plant=seed.plant.model_copy(update={"s_base_mva": 50.0}))),
+        "graph": (seed, seed.replace(graph={"builder": "directed-ring"})),
+        "network": (seed, seed.replace(network=seed.network.model_copy(update={"model": "paper"}))),
+        "kind": (seed, formation),
+        "formation": (formation, formation.replace(
+            formation=dataclasses.replace(formation.formation, beta=formation.formation.beta * 2))),
+        "grid": (case, case.replace(grid=dataclasses.replace(grid, branches=branches))),
+    }  # fmt: skip
+    assert {f.name for f in dataclasses.fields(Scenario)} == set(variants) | set(LOOP_INDEPENDENT)
+    for field, (before, after) in variants.items():
+        assert _short(after).loop is not _short(before).loop, field
+    # the changed grid is a changed network, not only a new key
+    changed = _short(variants["grid"][1]).loop.network
+    assert not np.allclose(changed.b_red, _short(case).loop.network.b_red)
+
+
+def test_a_table_changed_in_place_gets_a_new_loop():
+    s = dispatch.load_scenario("seed")
+    s = s.replace(generators=s.generators.copy())
+    first = _short(s)
+    s.generators.loc["G1", "d"] += 1.0  # the frozen scenario's table is still a DataFrame
+    second = _short(s)
+    assert second.loop is not first.loop
+    assert second.equilibrium.dispatch.sum() == pytest.approx(first.equilibrium.dispatch.sum() + 1.0)
