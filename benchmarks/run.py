@@ -182,11 +182,12 @@ def case_seed(repeats: int) -> list[dict[str, Any]]:
             notes=f"48 states, the project's right-hand side; final |y - y_sim| {err_wrapped:.1e} MW"),
         row("seed", "dispatch.simulate(scenario), end to end", times["simulate"], **ratios("simulate"),
             final_vs_equilibrium_mw=sim_err,
-            notes=f"exact; {solver['switches']} switches, {solver['active_sets']} active sets; "
-                  f"propagators reused from the previous run of this loop; final |y - y*| {sim_err:.1e} MW"),
+            notes=f"exact, compiled checks={solver.get('compiled')}; {solver['switches']} switches, "
+                  f"{solver['active_sets']} active sets; the loop, reference and propagators shared "
+                  f"with the previous run of the equal scenario; final |y - y*| {sim_err:.1e} MW"),
         row("seed", "dispatch.simulate(scenario), end to end, new loop each run", times["simulate_cold"],
             **ratios("simulate_cold"),
-            notes=f"{solver['matrix_exponentials']} exponentials computed per run"),
+            notes=f"loop assembled and {solver['matrix_exponentials']} exponentials computed per run"),
         row("seed", "dispatch.simulate() from the shipped files", times["simulate_load"],
             **ratios("simulate_load"), notes="includes load_scenario (CSV and JSON)"),
         row("seed", "integration core alone (integrate_exact)", times["core"], **ratios("core"),
