@@ -830,15 +830,12 @@ def _limits(game: Game, y: np.ndarray, index: pd.Index) -> pd.Series:
 
 def _accounts(market: Market, y: np.ndarray, index: pd.Index) -> pd.DataFrame:
     """:meth:`Market.accounts` on the result's index: output, revenue, cost, profit, marginal cost."""
-    # One (5, N) block that the frame wraps as it is (a dict of columns is copied twice).
-    block = np.empty((5, y.size))
-    block[0] = y
-    block[1] = market.revenue(y)
-    block[2] = market.cost.value(y)
-    np.subtract(block[1], block[2], out=block[3])
-    block[4] = market.cost.marginal(y)
-    columns = ["p_mw", "revenue_per_h", "cost_per_h", "profit_per_h", "marginal_cost_per_mwh"]
-    return pd.DataFrame(block.T, index=index, columns=columns, copy=False)
+    # Columns the frame keeps as they are (copy=False: no consolidation into one block,
+    # whose fresh 5·N doubles cost more in page faults than they save).
+    revenue, cost = market.revenue(y), market.cost.value(y)
+    columns = {"p_mw": y.copy(), "revenue_per_h": revenue, "cost_per_h": cost,
+               "profit_per_h": revenue - cost, "marginal_cost_per_mwh": market.cost.marginal(y)}  # fmt: skip
+    return pd.DataFrame(columns, index=index, copy=False)
 
 
 def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
