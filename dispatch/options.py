@@ -24,11 +24,11 @@ BLOW_UP = 1e8
 #: whole output interval (a day of 5-minute events on case39: see benchmarks/events.py).
 EVENT_STEP_S = 1.0
 #: BLAS threads while an integrator runs (None: leave them as they are). Its kernels are
-#: small (49 × 49 exponentials and products, dot products of one state), where a second
-#: thread can only wait for a core. The OpenBLAS of SciPy's wheels keeps such sizes on one
-#: thread by itself: with every core loaded the limit gained nothing measurable
-#: (benchmarks/simulation.py, case "threads": 0.85-0.99x); it costs 0.02 ms a run and holds
-#: for BLAS builds that do thread such sizes.
+#: small (49 × 49 exponentials and products, products with one state), where a second
+#: thread can only wait for a core: with every core loaded, the seed's exact stepping took
+#: 2.4x as long without the limit (benchmarks/simulation.py, case "threads"; the compiled
+#: checks' products go through SciPy's OpenBLAS); a run with a new loop, dominated by
+#: other work, the same either way. The limit costs 0.02 ms a run.
 INTEGRATOR_BLAS_THREADS: int | None = 1
 #: The explicit chain integration evaluates its right-hand side and the vector arithmetic
 #: of its steps with compiled kernels when numba is installed (the ``fast`` extra):
