@@ -16,7 +16,7 @@ flagged step; :func:`careful_walk` is a careful step (the Taylor series of
 the flow, the scan of the projections' arguments, refined where suspect, and
 Brent's method on the earliest crossing); :func:`active_set` is the active
 set entered from a state; :func:`interval_flags` is the per-interval test of
-the checks. They evaluate ``PiecewiseAffineStepper``'s bounds
+the checks over whole arrays. They evaluate ``PiecewiseAffineStepper``'s bounds
 and search term for term; ``tests/test_performance_accuracy.py`` checks that
 the runs with and without them take the same switches.
 
@@ -221,6 +221,10 @@ def _interval(sg, bd, tl, xa, da, xb, db, d4, delta, safety):
 @numba.njit(**_JIT)
 def interval_flags(V, sign, bound, tol, delta, safety, neg, sus):
     """Per interval of the nodes ``V`` (nodes, 3, C): crossed and suspect, into ``neg``, ``sus``.
+
+    The test :func:`exact_block` and the careful scan apply node by node, over
+    whole arrays (``tests/test_performance_accuracy.py`` holds it against the
+    numpy bounds of ``PiecewiseAffineStepper._flags``).
 
     ``neg`` and ``sus`` have shape (nodes − 1, 2, C). The watched functions
     are ``sign·(s − bound)`` (2, C); ``V[:, 0]`` holds ``s``, ``V[:, 1]`` its

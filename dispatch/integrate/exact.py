@@ -479,16 +479,9 @@ class PiecewiseAffineStepper:
         functions stay clear of zero over all of ``V`` by the same bounds taken
         over the whole block (smallest value, largest slope, largest fourth
         derivative) are passed without the per-interval test, which those
-        bounds imply; the compiled kernel, where there is one, tests every
-        interval.
+        bounds imply (the compiled checks test every interval).
         """
         shape = (V.shape[0] - 1, 2, V.shape[2])
-        if self._kernels is not None:
-            neg_all = np.empty(shape, dtype=bool)
-            sus_all = np.empty(shape, dtype=bool)
-            self._kernels.interval_flags(np.ascontiguousarray(V), reg.sign, reg.bound, reg.tol,
-                                         float(delta), FOURTH_SAFETY, neg_all, sus_all)  # fmt: skip
-            return neg_all, sus_all
         xi, dxi, d4 = V[:, 0], np.abs(V[:, 1]), np.abs(V[:, 2])
         sign, bound, tol = reg.sign, reg.bound, reg.tol
         margin = np.where(sign > 0, xi.min(axis=0) - bound, bound - xi.max(axis=0))
@@ -725,11 +718,11 @@ class PiecewiseAffineStepper:
             nsteps = nsamp * sub
             Z = np.empty((nsteps, st.P.shape[0]))
             if self._kernels is not None:
-                ok_steps, out = self._kernels.exact_block(
+                ok_steps, blew = self._kernels.exact_block(
                     st.P.T, xa, nsteps, n, st.m, reg.rows @ xa, reg.sign, reg.bound, reg.tol,
                     st.delta, FOURTH_SAFETY, limit, Z,
                 )  # fmt: skip
-                blown = ok_steps if out else None
+                blown = ok_steps if blew else None
             else:
                 prev = xa
                 for j in range(nsteps):
