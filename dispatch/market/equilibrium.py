@@ -473,6 +473,12 @@ def _sorted_root_on_piece(
     return np.where(at_point, pos[rows, k], on_piece)
 
 
+def _row_dot(w: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``Σ_n w[b, n]·v[(b,) n]`` per row b of ``w`` (``v`` of shape (N,) or (B, N))."""
+    v = np.broadcast_to(v, w.shape) if v.ndim == 2 else v
+    return w @ v if v.ndim == 1 else np.einsum("bn,bn->b", w, v)
+
+
 def _finish(
     mu: np.ndarray,
     c: np.ndarray,
@@ -508,9 +514,11 @@ def _finish(
     else:
         redo = interior.any(axis=1)
     if redo.any():
-        rest = np.sum(np.where(interior, 0.0, y), axis=1)
-        num = np.sum(np.where(interior, c * inv, 0.0), axis=1) + rest - target
-        den = np.sum(np.where(interior, inv, 0.0), axis=1)
+        # sums over the active set as products with its 0/1 weights: no masked temporaries
+        w = interior.astype(float)
+        rest = y.sum(axis=1) - _row_dot(w, y)
+        num = _row_dot(w, c * inv) + rest - target
+        den = _row_dot(w, inv)
         with np.errstate(divide="ignore", invalid="ignore"):
             mu = np.where(redo, num / den, mu)
         y = outputs(mu)
