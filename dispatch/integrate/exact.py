@@ -680,6 +680,19 @@ class PiecewiseAffineStepper:
             xa = self._finish(xa, h / pieces)
         return xa[:-1]
 
+    def stats(self) -> dict[str, Any]:
+        """The run's counts: ``method``, ``compiled``, ``switches``, exponentials and reuses,
+        ``active_sets`` met and ``refined_intervals``."""
+        return {
+            "method": "exact",
+            "compiled": self._kernels is not None,
+            "switches": self.n_switches,
+            "matrix_exponentials": self.n_expm + self.n_reused,
+            "reused_propagators": self.n_reused,
+            "active_sets": len(self._seen),
+            "refined_intervals": self.n_refined,
+        }
+
     # -- whole runs ---------------------------------------------------------------------
     def run(
         self, x0: np.ndarray, t_eval: np.ndarray, limit: float,
@@ -827,15 +840,7 @@ def integrate_exact(
     limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
     with blas_threads():
         n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
-    stats: dict[str, Any] = {
-        "method": "exact",
-        "compiled": stepper._kernels is not None,
-        "switches": stepper.n_switches,
-        "matrix_exponentials": stepper.n_expm + stepper.n_reused,
-        "reused_propagators": stepper.n_reused,
-        "active_sets": len(stepper._seen),
-        "refined_intervals": stepper.n_refined,
-    }
+    stats = stepper.stats()
     if diverged is not None:
         stats["diverged"] = diverged
     return Integration(t_eval[:n_done], states[:n_done], stats)

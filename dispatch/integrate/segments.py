@@ -212,17 +212,7 @@ def integrate_exact_segments(
             np.asarray(x0, dtype=float), t_eval, loops, np.asarray(starts, dtype=float), limit,
             stop, progress, watch=watch,
         )  # fmt: skip
-        stats: dict[str, Any] = {
-            "method": "exact",
-            "segments": len(loops),
-            "compiled": stepper._kernels is not None,
-        "switches": stepper.n_switches,
-            "matrix_exponentials": stepper.n_expm + stepper.n_reused,
-            "reused_propagators": stepper.n_reused,
-            "term_stacks": stepper.n_reused_terms,
-            "active_sets": len(stepper._seen),
-            "refined_intervals": stepper.n_refined,
-        }
-        if diverged is not None:
-            stats["diverged"] = diverged
-        return Integration(t_eval[:n_done], states[:n_done], stats)
+    stats = {**stepper.stats(), "segments": len(loops), "term_stacks": stepper.n_reused_terms}
+    if diverged is not None:
+        stats["diverged"] = diverged
+    return Integration(t_eval[:n_done], states[:n_done], stats)
