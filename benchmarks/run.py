@@ -549,7 +549,8 @@ def main(argv: list[str] | None = None) -> int:
                    "(load_scenario at 10^6 units), day (a day of 5-minute events), threads "
                    "(the exact stepper with one BLAS thread and with the default, the other "
                    "core loaded), service (a running server under load); "
-                   "benchmarks/simulation.py has the simulation-core cases")  # fmt: skip
+                   "benchmarks/simulation.py has the cases that look inside the core (rk23, "
+                   "compiled)")  # fmt: skip
     p.add_argument("--out", default=str(RESULTS / "latest.csv"), help="CSV file to write")
     p.add_argument("--no-load", action="store_true",
                    help="leave out load_scenario of the 10^6-unit table (slow on this branch)")  # fmt: skip

@@ -1,26 +1,23 @@
-"""Simulation benchmarks: the seed case, scale, batch and BLAS threads, against lean baselines.
+"""Benchmarks of the simulation core's parts: BLAS threads, the step rule, the compiled kernels.
 
-Each ``case_*`` function returns rows (dicts with ``case``, ``method``,
-``median_s``, the ratios and notes) for the benchmark table; run alone::
+The benchmark table and its targets are ``python -m benchmarks``
+(:mod:`benchmarks.run`: the seed against the lean baselines of
+:mod:`benchmarks.baselines`, scale, the equilibrium, batches, the service);
+this module holds the cases that look inside the core, each returning rows
+(dicts with ``case``, ``method``, ``median_s``, ``cpu_s`` and notes); run alone::
 
-    python -m benchmarks.simulation                 # every case
-    python -m benchmarks.simulation --cases seed    # a subset: seed, scale, batch, threads, rk23
+    python -m benchmarks.simulation                    # every case
+    python -m benchmarks.simulation --cases threads    # a subset: threads, rk23, compiled
 
-The baselines are the closed loop as a user of python-control or SciPy would
-write it, not the project's own right-hand side: the seed's six units in chain
-coordinates (paper eqs. 8-10 and 17 with the transposed estimator: r = 3,
-k = [3, 3], consensus gain 1, epsilon = 0.1, the ring-plus-skip digraph, the
-projections by ``np.clip``), one vectorised numpy function of 42 states, from
-the published table alone. It is integrated by ``control.nlsys`` +
-``control.input_output_response`` (rtol 1e-6) and by ``scipy.integrate.solve_ivp``
-(RK45, rtol 1e-6); both must reach the final dispatch of ``dispatch.simulate``
-to 1e-6 MW (the notes say how close they came).
+``threads``: the exact stepper with one BLAS thread and with BLAS as found,
+every core loaded (also a case of ``python -m benchmarks``). ``rk23``: the
+hand-written Bogacki–Shampine step against ``solve_ivp(method="RK23")`` on
+the same chain right-hand side. ``compiled``: the explicit path with and
+without the numba kernels, at 10^3 and 10^4 units and on a batch.
 
-Every timing is the median of several repeats after a warm-up run, the
-baseline and the method compared with it timed alternately in the same
-rounds, so that their ratio sees the same machine load (the load average is
-printed with the table). Scale cases run in a fresh subprocess each, which also
-gives their peak memory.
+Every timing is the median of several repeats after a warm-up run, the runs
+compared timed alternately in the same rounds; scale runs are fresh
+processes (peak memory: ``ru_maxrss``).
 """
 
 from __future__ import annotations
@@ -86,174 +83,11 @@ def load_average() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-# --------------------------------------------------------------------------- #
-# The lean baseline: the seed's closed loop as a user writes it
-# --------------------------------------------------------------------------- #
-
-
-def lean_seed_system(
-    table_csv: Path | None = None, p0: float = 80.0, a: float = 0.1
-) -> tuple[Callable[[float, np.ndarray], np.ndarray], np.ndarray, Callable[[np.ndarray], np.ndarray]]:
-    """The seed's closed loop in chain coordinates: ``(rhs(t, x), x0, dispatch(x))``.
-
-    Written from the published table and the paper's equations only (no
-    ``dispatch`` code): states ``ξ`` (N × 3), ``μ``, ``z``, ``η``, ``w`` (N each).
-    """
-    import pandas as pd
-
-    if table_csv is None:
-        table_csv = HERE.parent / "data" / "seed_table.csv"
-    t = pd.read_csv(table_csv, comment="#")
-    N = len(t)
-    beta, xi_c, d = (t[c].to_numpy(float) for c in ("beta", "xi", "d"))
-    p_min, p_max, P0 = (t[c].to_numpy(float) for c in ("p_min", "p_max", "P0"))
-    # ring plus skip: node i receives from i+1 (weight 1) and i+2 (weight 0.5)
-    W = np.zeros((N, N))
-    for i in range(N):
-        W[i, (i + 1) % N] += 1.0
-        W[i, (i + 2) % N] += 0.5
-    L = np.diag(W.sum(axis=1)) - W
-    LT = L.T.copy()
-    K = np.array([1.0, 3.0, 3.0])
-    alpha_c, eps = 1.0, 0.1
-
-    def rhs(_t: float, x: np.ndarray) -> np.ndarray:
-        xi = x[: 3 * N].reshape(N, 3)
-        mu, z, eta, w = x[3 * N : 4 * N], x[4 * N : 5 * N], x[5 * N : 6 * N], x[6 * N :]
-        y = np.clip(xi[:, 0], p_min, p_max)
-        grad = beta + 2.0 * xi_c * y - (p0 - a * eta) + a * y
-        nu = -(xi @ K) + y - grad - mu
-        Lmu = L @ mu
-        out = np.empty_like(x)
-        dxi = out[: 3 * N].reshape(N, 3)
-        dxi[:, 0] = xi[:, 1]
-        dxi[:, 1] = xi[:, 2]
-        dxi[:, 2] = nu
-        out[3 * N : 4 * N] = -alpha_c * Lmu - z + y - d
-        out[4 * N : 5 * N] = alpha_c * Lmu
-        out[5 * N : 6 * N] = (-eta - L @ eta - L @ w + N * y) / eps
-        out[6 * N :] = (LT @ eta) / eps
-        return out
-
-    x0 = np.zeros(7 * N)
-    x0[: 3 * N : 3] = P0  # units at rest: ξ = (P0, 0, 0)
-
-    def dispatch_mw(x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x)
-        return np.clip(x[..., : 3 * N : 3], p_min, p_max)
-
-    return rhs, x0, dispatch_mw
-
-
-def lean_python_control(T: np.ndarray) -> tuple[Callable[[], Any], Callable[[Any], np.ndarray]]:
-    """``control.nlsys`` + ``input_output_response`` on the lean system (rtol 1e-6)."""
-    import control
-
-    rhs, x0, out = lean_seed_system()
-    sys_ = control.nlsys(lambda t, x, u, params: rhs(t, x), None, states=x0.size, inputs=0,
-                         outputs=x0.size, name="seed_closed_loop")  # fmt: skip
-
-    def run() -> Any:
-        return control.input_output_response(sys_, T, 0, X0=x0, solve_ivp_kwargs={"rtol": 1e-6})
-
-    return run, lambda r: out(r.states[:, -1])
-
-
-def lean_rk45(T: np.ndarray) -> tuple[Callable[[], Any], Callable[[Any], np.ndarray]]:
-    """``solve_ivp(RK45, rtol=1e-6)`` on the lean system."""
-    from scipy.integrate import solve_ivp
-
-    rhs, x0, out = lean_seed_system()
-
-    def run() -> Any:
-        return solve_ivp(rhs, (T[0], T[-1]), x0, method="RK45", t_eval=T, rtol=1e-6)
-
-    return run, lambda r: out(r.y[:, -1])
-
-
-def tight_final_dispatch(loop: Any, T: np.ndarray) -> np.ndarray:
-    """Final dispatch of DOP853 at rtol 1e-10 on the assembled closed loop (the reference)."""
-    from scipy.integrate import solve_ivp
-
-    split = loop.affine_split
-    x0 = loop.initial_state()
-    sol = solve_ivp(lambda t, x: split.rhs(x), (T[0], T[-1]), x0, method="DOP853",
-                    t_eval=T[-1:], rtol=1e-10, atol=1e-10 * np.maximum(np.abs(x0), 1.0))  # fmt: skip
-    return loop.output(sol.y[:, -1]).ravel()
-
-
-# --------------------------------------------------------------------------- #
-# Cases
-# --------------------------------------------------------------------------- #
-
-
-def case_seed(repeats: int = 7) -> list[dict[str, Any]]:
-    """The seed end to end against the lean python-control and SciPy baselines."""
-    import dispatch
-    from dispatch.integrate.exact import integrate_exact
-    from dispatch.simulate import build_closed_loop
-
-    s = dispatch.load_scenario("seed")
-    T = np.linspace(0.0, 100.0, 1001)
-    pc, pc_final = lean_python_control(T)
-    rk, rk_final = lean_rk45(T)
-    loop = build_closed_loop(s)
-    x0 = loop.initial_state()
-    # A new closed loop every call (p0 moves only μ*, the price and b_S): nothing is
-    # reused but the wrapped plants.
-    fresh = iter([s.replace(market=type(s.market)(s.market.p0 + 1e-6 * k, s.market.a))
-                  for k in range(1, 10 * repeats + 10)])  # fmt: skip
-    times = interleaved(
-        {
-            "pc": pc,
-            "rk45": rk,
-            "simulate": lambda: dispatch.simulate(s),
-            "simulate_new_loop": lambda: dispatch.simulate(next(fresh)),
-            "core": lambda: integrate_exact(loop, x0, T),
-        },
-        repeats,
-    )
-    r = dispatch.simulate(s)
-    y = r.y[-1].ravel()
-    ref = tight_final_dispatch(loop, T)
-    d_pc = float(np.max(np.abs(pc_final(pc()) - y)))
-    d_rk = float(np.max(np.abs(rk_final(rk()) - y)))
-    d_ref = float(np.max(np.abs(ref - y)))
-    base_pc, base_rk = statistics.median(times["pc"]), statistics.median(times["rk45"])
-
-    def ratios(name: str) -> dict[str, float]:
-        m = statistics.median(times[name])
-        return {"vs_python_control": base_pc / m, "vs_scipy_rk45": base_rk / m}
-
-    sv = r.solver
-    target = base_pc / statistics.median(times["simulate"])
-    return [
-        row("seed", "lean python-control: nlsys + input_output_response (rtol 1e-6)", times["pc"], CPU["pc"],
-            vs_python_control=1.0, vs_scipy_rk45=base_rk / base_pc,
-            notes=f"42-state numpy rhs from the table; final dispatch {d_pc:.1e} MW from dispatch's"),
-        row("seed", "lean solve_ivp RK45 (rtol 1e-6)", times["rk45"], CPU["rk45"],
-            vs_python_control=base_pc / base_rk, vs_scipy_rk45=1.0,
-            notes=f"same rhs; final dispatch {d_rk:.1e} MW from dispatch's"),
-        row("seed", "dispatch.simulate(scenario), end to end", times["simulate"], CPU["simulate"],
-            **ratios("simulate"),
-            notes=f"exact, {sv['switches']} switches, {sv['active_sets']} active sets; final dispatch "
-                  f"{d_ref:.1e} MW from DOP853 rtol 1e-10; target >= 100x: "
-                  f"{'met' if target >= 100 else 'missed'} ({target:.0f}x)"),
-        row("seed", "dispatch.simulate, a new closed loop each run", times["simulate_new_loop"],
-            CPU["simulate_new_loop"],
-            **ratios("simulate_new_loop"),
-            notes=f"assembly, reference and {sv['matrix_exponentials']} exponentials every run"),
-        row("seed", "integration core alone (integrate_exact)", times["core"], CPU["core"],
-            **ratios("core")),
-    ]  # fmt: skip
-
-
-def _scale_child(units: int, rk45: bool, compiled: bool) -> dict[str, Any]:
-    """In a fresh process: one scale case, its timings and its peak memory."""
+def _scale_child(units: int, compiled: bool) -> dict[str, Any]:
+    """In a fresh process: one synthetic scale run, its timings and its peak memory."""
     import dispatch
     from dispatch import options
     from dispatch.batch import random_scenario
-    from dispatch.simulate import build_closed_loop
 
     options.COMPILED_KERNELS = compiled
     s = random_scenario(units, seed=1)
@@ -267,23 +101,6 @@ def _scale_child(units: int, rk45: bool, compiled: bool) -> dict[str, Any]:
     out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["solver"] = {k: v for k, v in r.solver.items() if isinstance(v, (int, float, str, bool))}
     out["converged"] = bool(r.converged)
-    if rk45:
-        from scipy.integrate import solve_ivp
-
-        from dispatch.integrate.base import blas_threads
-
-        loop = build_closed_loop(s)
-        x0 = loop.initial_state()
-        t, c = time.perf_counter(), time.process_time()
-        with blas_threads(1):  # the same BLAS threads as dispatch's run
-            sol = solve_ivp(loop.rhs, (0.0, float(r.time_s[-1])), x0, method="RK45",
-                            t_eval=r.time_s, rtol=1e-6)  # fmt: skip
-        out["rk45_s"] = time.perf_counter() - t
-        out["rk45_cpu_s"] = time.process_time() - c
-        out["rk45_nfev"] = int(sol.nfev)
-        out["rk45_final_diff_mw"] = float(
-            np.max(np.abs(loop.output(sol.y[:, -1]).ravel() - r.y[-1].ravel()))
-        )
     return out
 
 
@@ -293,47 +110,6 @@ def _child(spec: str) -> dict[str, Any]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def case_scale(repeats: int = 3) -> list[dict[str, Any]]:
-    """10^3 and 10^4 units, 100 s, 201 samples; plain RK45 on the assembled system at 10^3.
-
-    Each run is a fresh process (peak memory: ``ru_maxrss``); at 10^3 the RK45
-    baseline runs in the same process right after, so that both see the same load.
-    """
-    rows: list[dict[str, Any]] = []
-    per_unit: dict[int, float] = {}
-    for units in (1000, 10_000):
-        runs = [_child(f"scale:{units}:{int(units == 1000)}:1") for _ in range(repeats)]
-        sim = [r["simulate_s"] for r in runs]
-        med = statistics.median(sim)
-        per_unit[units] = med / units
-        sv = runs[0]["solver"]
-        extra: dict[str, Any] = {}
-        if units == 1000:
-            rk = [r["rk45_s"] for r in runs]
-            ratio = statistics.median([r["rk45_s"] / r["simulate_s"] for r in runs])
-            rows.append(row("scale-1000", "solve_ivp RK45 (rtol 1e-6) on the assembled system", rk,
-                            [r["rk45_cpu_s"] for r in runs], vs_scipy_rk45=1.0,
-                            notes=f"{runs[0]['rk45_nfev']} evaluations; final dispatch "
-                                  f"{runs[0]['rk45_final_diff_mw']:.1e} MW from dispatch's"))  # fmt: skip
-            extra = {"vs_scipy_rk45": ratio}
-            verdict = f"target >= 5x RK45: {'met' if ratio >= 5 else 'missed'} ({ratio:.1f}x)"
-        else:
-            ratio_unit = per_unit[10_000] / per_unit[1000]
-            peak = max(r["maxrss_mb"] for r in runs)
-            cpu = statistics.median([r["simulate_cpu_s"] for r in runs])
-            verdict = (f"target <= 5 s: {'met' if med <= 5 else 'missed'} (wall; CPU {cpu:.1f} s); cost per unit "
-                       f"{ratio_unit:.2f}x that at 10^3 (target <= 1.5x: "
-                       f"{'met' if ratio_unit <= 1.5 else 'missed'}); peak {peak:.0f} MB "
-                       f"(target <= 1024: {'met' if peak <= 1024 else 'missed'})")  # fmt: skip
-        rows.append(row(f"scale-{units}", "dispatch.simulate(scenario), end to end", sim,
-                        [r["simulate_cpu_s"] for r in runs], **extra,
-                        peak_mem_mb=max(r["maxrss_mb"] for r in runs), per_unit_ms=1e3 * med / units,
-                        notes=f"{sv['method']} ({sv.get('form')}, compiled={sv.get('compiled')}), "
-                              f"{sv.get('nfev')} evaluations, {sv.get('steps')} steps, "
-                              f"converged={runs[0]['converged']}; {verdict}"))  # fmt: skip
-    return rows
-
-
 def case_compiled(repeats: int = 3) -> list[dict[str, Any]]:
     """What the compiled kernels buy: 10^3 and 10^4 units end to end, with and without."""
     rows: list[dict[str, Any]] = []
@@ -341,7 +117,7 @@ def case_compiled(repeats: int = 3) -> list[dict[str, Any]]:
         runs: dict[bool, list[dict[str, Any]]] = {True: [], False: []}
         for _ in range(repeats):
             for c in (True, False):
-                runs[c].append(_child(f"scale:{units}:0:{int(c)}"))
+                runs[c].append(_child(f"scale:{units}:{int(c)}"))
 
         def wall(c: bool) -> list[float]:
             return [r["simulate_s"] for r in runs[c]]  # noqa: B023 (used at once)
@@ -439,21 +215,6 @@ def _rk23_rows(units: int, repeats: int) -> list[dict[str, Any]]:
     return rows
 
 
-def case_batch(repeats: int = 3) -> list[dict[str, Any]]:
-    """1,000 seed variants (demand, β and ξ ±10 %) through ``dispatch.simulate_batch``."""
-    import dispatch
-
-    base = dispatch.load_scenario("seed")
-    times = interleaved({"batch": lambda: dispatch.simulate_batch(base, variants=1000, seed=3)},
-                        repeats)  # fmt: skip
-    df = dispatch.simulate_batch(base, variants=1000, seed=3)
-    med, cpu = statistics.median(times["batch"]), statistics.median(CPU["batch"])
-    return [row("batch-1000", "dispatch.simulate_batch, local", times["batch"], CPU["batch"],
-                notes=f"all converged={bool(df.converged.all())}, largest error against each "
-                      f"variant's reference {df.error_mw.max():.1e} MW; target <= 3 s: "
-                      f"{'met' if med <= 3 else 'missed'} (wall; CPU {cpu:.2f} s)")]  # fmt: skip
-
-
 _SPIN = "import time\nt = time.time()\nwhile time.time() - t < {seconds}:\n    sum(range(1000))\n"
 
 
@@ -518,9 +279,6 @@ def case_threads(repeats: int = 7) -> list[dict[str, Any]]:
 
 
 CASES: dict[str, Callable[[int], list[dict[str, Any]]]] = {
-    "seed": case_seed,
-    "scale": case_scale,
-    "batch": case_batch,
     "threads": case_threads,
     "rk23": case_rk23,
     "compiled": case_compiled,
@@ -558,8 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        _, units, rk45, compiled = args.child.split(":")
-        print(json.dumps(_scale_child(int(units), bool(int(rk45)), bool(int(compiled)))))
+        _, units, compiled = args.child.split(":")
+        print(json.dumps(_scale_child(int(units), bool(int(compiled)))))
         return 0
     print(f"load average at start: {load_average()} ({os.cpu_count()} cores)", flush=True)
     rows: list[dict[str, Any]] = []
