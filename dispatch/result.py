@@ -166,6 +166,9 @@ class SimulationResult:
     def sigma(self) -> np.ndarray:
         """The true aggregate ``σ(y(t))``, shape (T, m)."""
         game = self.loop.game
+        if game.affine:  # σ(y) = Σ_i (∂φ_i/∂y_i) y_i + σ(0): every sample in one product
+            slope = game.phi_y(self.y[0])
+            return np.einsum("imn,tin->tm", slope, self.y) + game.sigma(np.zeros_like(self.y[0]))
         return np.stack([game.sigma(y) for y in self.y])
 
     @cached_property

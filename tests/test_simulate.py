@@ -474,3 +474,11 @@ def test_a_table_changed_in_place_gets_a_new_loop():
     second = _short(s)
     assert second.loop is not first.loop
     assert second.equilibrium.dispatch.sum() == pytest.approx(first.equilibrium.dispatch.sum() + 1.0)
+
+
+@pytest.mark.parametrize("name", ["seed", "formation"])
+def test_aggregate_over_time_is_the_games_aggregate_at_each_sample(name):
+    r = dispatch.simulate(name, horizon_s=10.0, samples=51)
+    game = r.loop.game
+    want = np.stack([game.sigma(y) for y in r.y])
+    np.testing.assert_allclose(r.sigma, want, rtol=1e-14, atol=1e-12 * np.abs(want).max())
