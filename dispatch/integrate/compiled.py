@@ -476,9 +476,9 @@ def _scan(coef, d1, d4, sign, bound, tol, safety, length, m, max_depth, refine, 
     M = np.empty(max_depth + 1, dtype=np.int64)
     J = np.zeros(max_depth + 1, dtype=np.int64)  # the next interval of each level
     refined = np.zeros(max_depth + 1, dtype=np.bool_)  # whether J's interval was refined
-    _scan_level(coef, d1, d4, sign, bound, tol, safety, 0.0, length, m, S, V, NEG, SUS, 0)
+    level = np.int64(0)  # (typed, not the literal 0: one compiled _scan_level for both calls)
+    _scan_level(coef, d1, d4, sign, bound, tol, safety, 0.0, length, m, S, V, NEG, SUS, level)
     M[0] = m
-    level = 0
     while level >= 0:
         j = J[level]
         if j >= M[level]:
