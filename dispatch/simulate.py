@@ -197,17 +197,20 @@ def _built(
     Shared by the runs of scenarios of equal content while the loop is small
     (at most ``EXACT_MAX_STATES`` states): all three are read-only for a run.
     """
-    key = _loop_key(scenario, gains, plant)
-    with _BUILT_LOCK:
-        hit = _BUILT.get(key)
-        if hit is not None:
-            _BUILT.move_to_end(key)
-            return hit
+    # Every player adds at least four states (its chain, μ, z, η, w): a larger table is
+    # never kept, so its digest (a pass over the whole table) is not worth taking.
+    key = _loop_key(scenario, gains, plant) if 4 * scenario.n_players <= EXACT_MAX_STATES else None
+    if key is not None:
+        with _BUILT_LOCK:
+            hit = _BUILT.get(key)
+            if hit is not None:
+                _BUILT.move_to_end(key)
+                return hit
     loop = build_closed_loop(scenario, gains, plant)
     reference = equilibrium_of_game(loop.game)
     report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
     built = (loop, reference, report)
-    if loop.layout.size <= EXACT_MAX_STATES:
+    if key is not None and loop.layout.size <= EXACT_MAX_STATES:
         with _BUILT_LOCK:
             _BUILT[key] = built
             while len(_BUILT) > _BUILT_MAX:

@@ -475,8 +475,7 @@ def _sorted_root_on_piece(
 
 def _row_dot(w: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``Σ_n w[b, n]·v[(b,) n]`` per row b of ``w`` (``v`` of shape (N,) or (B, N))."""
-    v = np.broadcast_to(v, w.shape) if v.ndim == 2 else v
-    return w @ v if v.ndim == 1 else np.einsum("bn,bn->b", w, v)
+    return w @ v if v.ndim == 1 else np.einsum("bn,bn->b", w, np.broadcast_to(v, w.shape))
 
 
 def _finish(
