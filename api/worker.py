@@ -36,7 +36,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from dispatch import DispatchError, equilibrium, load_scenario, simulate
-from dispatch.batch import random_scenario
+from dispatch.batch import load_compiled_kernels
 from dispatch.result import WarmStart
 
 from .problems import dispatch_error_item, is_numerical, item, numerical_item, strict_numerics
@@ -257,12 +257,7 @@ def _warm() -> None:
     _pyplot()
     import matplotlib.pyplot  # noqa: F401, PLC0415
 
-    # Load the integrators' compiled kernels (with numba; on a fresh install, compile them
-    # once, some seconds) before the first job, so that no job's time limit or pace counts
-    # it: a short run of the seed touches the exact stepper's, a small large-system run
-    # the explicit path's.
-    simulate("seed", horizon_s=5.0, samples=6)
-    simulate(random_scenario(40, seed=2), method="explicit", horizon_s=1.0, samples=3)
+    load_compiled_kernels()  # before the first job: no job's time limit counts a compilation
 
 
 def _limit_memory(megabytes: int) -> None:

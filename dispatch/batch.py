@@ -44,7 +44,7 @@ from dispatch.control.normalize import criterion_scales, curvature_reference
 from dispatch.control.rule import Gains
 from dispatch.control.stability import stability_report_for_loop
 from dispatch.errors import DispatchError, ScenarioError
-from dispatch.integrate.base import Diverged, blas_threads
+from dispatch.integrate.base import Diverged, blas_threads, compiled_kernels
 from dispatch.integrate.explicit import ChainSystem, bs3, chain_function
 from dispatch.market.cournot import CournotPrice
 from dispatch.market.equilibrium import equilibrium_of_game, solve_dispatch_batch
@@ -54,7 +54,7 @@ from dispatch.scenario import Scenario, SimulationOptions, load_scenario
 from dispatch.schema import NetworkSection
 from dispatch.simulate import build_closed_loop, resolve_gains, simulate
 
-__all__ = ["random_scenario", "random_table", "simulate_batch"]
+__all__ = ["load_compiled_kernels", "random_scenario", "random_table", "simulate_batch"]
 
 #: Table columns a variant may change without changing the closed loop's structure.
 VARIANT_COLUMNS = ("d", "alpha", "beta", "xi")
@@ -821,3 +821,29 @@ def _single(k: int, s: Scenario, horizon_s: float | None, samples: int | None, g
             [frame, pd.DataFrame([y[:, 0]], columns=[f"p_mw[{n}]" for n in names])], axis=1
         )
     return frame
+
+
+def load_compiled_kernels() -> bool:
+    """Load the integrators' compiled kernels now (on a fresh install: compile them, once).
+
+    A short run of the seed touches every kernel of the exact stepper, a small
+    synthetic system every kernel of the explicit path, each with the types of
+    a real run. Done ahead of time (a test session, a service worker), no run's
+    time limit or pace counts the compilation.
+
+    Returns
+    -------
+    bool
+        False without compiled kernels (no numba, or
+        :data:`~dispatch.options.COMPILED_KERNELS` off): nothing to load.
+
+    Examples
+    --------
+    >>> load_compiled_kernels() in (True, False)
+    True
+    """
+    if compiled_kernels() is None:
+        return False
+    simulate("seed", horizon_s=5.0, samples=6)
+    simulate(random_scenario(40, seed=2), method="explicit", horizon_s=1.0, samples=3)
+    return True

@@ -23,9 +23,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import dispatch
-from dispatch.batch import random_scenario
-from dispatch.integrate.base import compiled_kernels
+from dispatch.batch import load_compiled_kernels
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -36,10 +34,8 @@ def pytest_configure(config: pytest.Config) -> None:
     limit) includes it, and the xdist workers and the servers the tests start
     load them from the cache.
     """
-    if hasattr(config, "workerinput") or compiled_kernels() is None:
-        return  # an xdist worker (the controller has compiled them), or no numba
-    dispatch.simulate("seed", horizon_s=20.0, samples=21)  # the exact stepper's kernels
-    dispatch.simulate(random_scenario(40, seed=2), method="explicit", horizon_s=1.0, samples=3)
+    if not hasattr(config, "workerinput"):  # (an xdist worker: the controller has done it)
+        load_compiled_kernels()
 
 
 SEED_CSV = """\
