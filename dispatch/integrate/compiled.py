@@ -16,7 +16,7 @@ flagged step; :func:`careful_walk` is a careful step (the Taylor series of
 the flow, the scan of the projections' arguments, refined where suspect, and
 Brent's method on the earliest crossing); :func:`active_set` is the active
 set entered from a state; :func:`interval_flags` is the per-interval test of
-the checks over whole arrays. They evaluate ``PiecewiseAffineStepper``'s bounds
+the scan's nodes. They evaluate ``PiecewiseAffineStepper``'s bounds
 and search term for term; ``tests/test_performance_accuracy.py`` checks that
 the runs with and without them take the same switches.
 
@@ -222,9 +222,9 @@ def _interval(sg, bd, tl, xa, da, xb, db, d4, delta, safety):
 def interval_flags(V, sign, bound, tol, delta, safety, neg, sus):
     """Per interval of the nodes ``V`` (nodes, 3, C): crossed and suspect, into ``neg``, ``sus``.
 
-    The test :func:`exact_block` and the careful scan apply node by node, over
-    whole arrays (``tests/test_performance_accuracy.py`` holds it against the
-    numpy bounds of ``PiecewiseAffineStepper._flags``).
+    The careful scan's test (:func:`exact_block` applies the same per interval
+    as it steps); ``tests/test_performance_accuracy.py`` holds it against the
+    numpy bounds of ``PiecewiseAffineStepper._flags``.
 
     ``neg`` and ``sus`` have shape (nodes − 1, 2, C). The watched functions
     are ``sign·(s − bound)`` (2, C); ``V[:, 0]`` holds ``s``, ``V[:, 1]`` its
@@ -446,16 +446,7 @@ def _scan_level(coef, d1, d4, sign, bound, tol, safety, a, b, m, S, V, NEG, SUS,
             V[level, i, 0, c] = _horner(coef[c], t)
             V[level, i, 1, c] = _horner(d1[c], t)
             V[level, i, 2, c] = _horner(d4[c], t)
-    for i in range(m):
-        for c in range(C):
-            d4max = max(abs(V[level, i, 2, c]), abs(V[level, i + 1, 2, c]))
-            for f in range(2):
-                crossed, suspect = _interval(
-                    sign[f, c], bound[f, c], tol[f, c], V[level, i, 0, c], V[level, i, 1, c],
-                    V[level, i + 1, 0, c], V[level, i + 1, 1, c], d4max, delta, safety,
-                )  # fmt: skip
-                NEG[level, i, f, c] = crossed
-                SUS[level, i, f, c] = suspect
+    interval_flags(V[level, : m + 1], sign, bound, tol, delta, safety, NEG[level, :m], SUS[level, :m])
 
 
 @numba.njit(**_JIT)
