@@ -547,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cases", default="seed,scale,equilibrium,batch,load,day,threads,service",
                    help="comma-separated subset of seed, scale, equilibrium, batch, load "
                    "(load_scenario at 10^6 units), day (a day of 5-minute events), threads "
-                   "(the exact stepper with one BLAS thread and with the default, the other "
+                   "(the exact stepper with one BLAS thread and with the default, every "
                    "core loaded), service (a running server under load); "
                    "benchmarks/simulation.py has the cases that look inside the core (rk23, "
                    "compiled)")  # fmt: skip
@@ -599,7 +599,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += service_rows()
         # The default bound (8 runs in flight) makes clients wait out Retry-After; with a
         # bound above the load, the rate is the server's own.
-        rows += [r for r in service_rows(max_concurrent_runs=64) if r["case"] == "service-throughput"]
+        rows += service_rows(mixed=False, max_concurrent_runs=64)
     info["load_average_end"] = " ".join(f"{x:.2f}" for x in os.getloadavg())
     text = table_text(rows)
     print()

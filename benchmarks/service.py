@@ -200,8 +200,14 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[dict[str, Any]]:
-    """Start ``dispatch serve`` (defaults plus ``settings``), load it, stop it: table rows."""
+def rows(
+    equilibria: int = 200, simulations: int = 50, mixed: bool = True, **settings: Any
+) -> list[dict[str, Any]]:
+    """Start ``dispatch serve`` (defaults plus ``settings``), load it, stop it: table rows.
+
+    ``mixed``: the two kinds at once first (latency rows), then each alone
+    (throughput rows); False: the throughput rows only.
+    """
     data = Path(tempfile.mkdtemp(prefix="dispatch-load-"))
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("DISPATCH_")}
@@ -227,7 +233,7 @@ def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[
             time.sleep(0.2)
         # One request of each kind first, so that the workers have started.
         load_test(base, equilibria=1, simulations=1)
-        result = load_test(base, equilibria=equilibria, simulations=simulations)
+        result = load_test(base, equilibria=equilibria, simulations=simulations) if mixed else None
         # Throughput: each kind alone, everything sent at once, until the last answer.
         alone = {
             "equilibrium": load_test(base, equilibria=equilibria, simulations=0),
@@ -244,7 +250,7 @@ def rows(equilibria: int = 200, simulations: int = 50, **settings: Any) -> list[
         shutil.rmtree(data, ignore_errors=True)
     label = "".join(f", {k}={v}" for k, v in settings.items())
     out = []
-    for kind, n in (("equilibrium", equilibria), ("simulation", simulations)):
+    for kind, n in (("equilibrium", equilibria), ("simulation", simulations)) if result else ():
         latencies = result.latencies(kind)
         refused = result.count(lambda e, k=kind: e[0] == k and e[1] == 429)
         out.append(
