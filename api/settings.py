@@ -14,12 +14,12 @@ import json
 import os
 import secrets
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-__all__ = ["ENV_PREFIX", "Settings", "env_name", "key_id"]
+__all__ = ["ENV_PREFIX", "Settings", "env_name", "key_id", "markdown_table"]
 
 ENV_PREFIX = "DISPATCH_"
 
@@ -35,6 +35,7 @@ def key_id(key: str) -> str:
 
 
 def _default_workers() -> int:
+    """CPUs, at most 4."""
     return max(1, min(4, os.cpu_count() or 1))
 
 
@@ -232,3 +233,48 @@ class Settings(BaseSettings):
         matches = [admin for configured, admin in self.keys()
                    if secrets.compare_digest(presented, configured)]  # fmt: skip
         return (key_id(key), any(matches)) if matches else None
+
+
+def _default_markdown(info: Any) -> str:
+    """A field's default as the settings table shows it: the same on every machine."""
+    factory = info.default_factory
+    if factory is not None:
+        # A factory of this module depends on the machine: its docstring says what it computes.
+        if getattr(factory, "__module__", None) == __name__ and factory.__doc__:
+            return factory.__doc__.strip().rstrip(".")
+        return ", ".join(f"`{v}`" for v in factory()) or "–"
+    if info.default is None:
+        return "–"
+    value = info.default
+    return f"`{value:g}`" if isinstance(value, float) else f"`{value}`"
+
+
+def markdown_table() -> str:
+    """Every setting as a row of a Markdown table, as ``docs/service.md`` shows it.
+
+    The rows follow the fields of :class:`Settings`: environment variable, flag
+    of ``dispatch serve``, default ("–": none) and the field's description.
+
+    Returns
+    -------
+    str
+        The Markdown lines, header first, ending with a newline.
+
+    Examples
+    --------
+    >>> lines = markdown_table().splitlines()
+    >>> lines[0]
+    '| variable | flag | default | meaning |'
+    >>> lines[2].split(" | ")[:3]
+    ['| `DISPATCH_DATA_DIR`', '`--data-dir`', '`dispatch-data`']
+    """
+    lines = ["| variable | flag | default | meaning |", "|---|---|---|---|"]
+    for name, info in Settings.model_fields.items():
+        cells = (
+            f"`{env_name(name)}`",
+            f"`--{name.replace('_', '-')}`",
+            _default_markdown(info),
+            " ".join((info.description or "").split()),
+        )
+        lines.append("| " + " | ".join(x.replace("|", "\\|") for x in cells) + " |")
+    return "\n".join(lines) + "\n"

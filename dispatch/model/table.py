@@ -3,7 +3,8 @@
 Every column of the fixed table format is declared once in :data:`COLUMNS`
 with its unit, meaning and valid range, in the manner of PyPSA's component
 attribute tables. :func:`read_table` uses the declaration to parse and to
-validate; :func:`describe_columns` uses it to document.
+validate; :func:`describe_columns` and :func:`markdown_table` use it to document
+(``docs/model.md`` holds the latter's output, checked by ``tests/test_docs.py``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ __all__ = [
     "ExtraColumnsWarning",
     "check_name",
     "describe_columns",
+    "markdown_table",
     "preview",
     "read_table",
     "strip_comment_lines",
@@ -247,6 +249,35 @@ def describe_columns() -> pd.DataFrame:
         },
         index=pd.Index(ALL_COLUMN_NAMES, name="column"),
     )
+
+
+def markdown_table() -> str:
+    """The table format as a Markdown table, as ``docs/model.md`` shows it.
+
+    One row per column of :data:`COLUMNS`, in their order: name, unit ("–" for a
+    dimensionless or text column), meaning and valid range; an optional column
+    says so and what its absence means.
+
+    Returns
+    -------
+    str
+        The Markdown lines, header first, ending with a newline.
+
+    Examples
+    --------
+    >>> lines = markdown_table().splitlines()
+    >>> lines[0]
+    '| column | unit | meaning | valid range |'
+    >>> lines[3]
+    '| `T_m` | s | turbine time constant | (0, inf) |'
+    """
+    lines = ["| column | unit | meaning | valid range |", "|---|---|---|---|"]
+    for c in COLUMNS:
+        name = f"`{c.name}`" + (" (optional)" if c.optional else "")
+        valid = c.valid_range + (f"; absent: {c.default}" if c.optional else "")
+        cells = (name, c.unit if c.unit not in ("", "-") else "–", c.description, valid)
+        lines.append("| " + " | ".join(x.replace("|", "\\|") for x in cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _row_label(names: pd.Series, pos: int) -> str:
