@@ -135,7 +135,9 @@ def layout_table() -> str:
                 continue
             doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
             first = " ".join(doc.split("\n\n")[0].split())
-            first = re.sub(r":\w+:`~?([^`]+)`", r"`\1`", first).replace("``", "`")  # reST to Markdown
+            first = re.sub(r":\w+:`~?([^`]+)`", r"`\1`", first).replace(
+                "``", "`"
+            )  # reST to Markdown
             name = f"{rel.parent.as_posix()}/" if path.name == "__init__.py" else rel.as_posix()
             lines.append(_row(f"`{name}`", first))
     return "\n".join(lines) + "\n"
@@ -443,6 +445,26 @@ def test_relative_links_point_at_files(page: Path) -> None:
         assert file.exists(), f"{page.relative_to(ROOT)}: the link {target!r} points at nothing"
         if anchor and file.suffix == ".md":
             assert anchor in _anchors(file), f"{page.relative_to(ROOT)}: no heading #{anchor}"
+
+
+#: Folders of the checkout whose paths the pages name in backticks.
+_TOP = ("api", "benchmarks", "data", "dispatch", "docs", "notebooks", "tests")
+_PATH = re.compile(rf"^(?:{'|'.join(_TOP)})/[\w./-]*$")
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_paths_in_backticks_exist(page: Path) -> None:
+    # A folder that runs write (benchmarks/results/) is ignored by git, not missing.
+    ignored = [
+        line.strip().lstrip("/")
+        for line in (ROOT / ".gitignore").read_text("utf-8").splitlines()
+        if line.strip().endswith("/")
+    ]
+    for span in _spans(page):
+        if _PATH.match(span) and not any(span.startswith(folder) for folder in ignored):
+            path = ROOT / span
+            found = path.exists() or path.with_name(path.name + ".ipynb").exists()
+            assert found, f"{page.relative_to(ROOT)}: `{span}` is no file or folder of the checkout"
 
 
 def test_every_page_is_listed_in_the_index() -> None:
