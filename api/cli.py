@@ -74,7 +74,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "serve",
         help="start the HTTP service",
         description="Start the HTTP service. Every setting is a flag here and an environment "
-        "variable (the flag wins); see the README's service section.",
+        "variable (the flag wins); see docs/service.md.",
     )
     _serve_args(p)
 

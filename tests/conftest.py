@@ -4,7 +4,7 @@
 d_5 = 33 MW; ``tests/test_table.py`` checks that the shipped
 ``data/seed_table.csv`` says the same. ``REFERENCES`` are the reference
 equilibria tabulated in ``data/README.md`` (p0 = 80 $/MWh, a = 0.1 $/MWh per
-MW, the assumed market of the README), rounded to six decimals;
+MW, the assumed market of docs/model.md), rounded to six decimals;
 ``tests/test_equilibrium.py`` checks them against two solvers that share no
 code with ``dispatch`` (a ``brentq`` root of the dual and SciPy's BVLS on the
 primal QP).

@@ -129,7 +129,7 @@ def test_simulate_overrides_change_the_market(capsys, references):
     )
     assert status == 0, stderr
     body = _json(stdout)
-    # p0 moves the price and the multiplier, not the dispatch (README, "Assumed values").
+    # p0 moves the price and the multiplier, not the dispatch (docs/model.md, "Assumed values").
     np.testing.assert_allclose(list(body["dispatch"].values()), references["seed"].y_mw, atol=TOL_MW)
     assert body["price"] == pytest.approx(90 - 0.1 * 201, abs=TOL_MW)
 

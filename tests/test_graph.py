@@ -593,7 +593,7 @@ def test_conserved_sum_of_w() -> None:
 def test_printed_estimator_is_unstable_on_the_default_graph() -> None:
     g = default_graph(6)
     s = boundary_layer_spectrum(g, "paper")
-    # Growth like e^(0.1·t/ε): the pair 0.0999 ± 1.379i of the README ("The model, and
+    # Growth like e^(0.1·t/ε): the pair 0.0999 ± 1.379i of docs/model.md ("The model, and
     # where it departs from the paper").
     assert s.max_real_part == pytest.approx(0.0998920413, abs=1e-9)
     assert not s.stable

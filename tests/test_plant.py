@@ -356,7 +356,7 @@ def test_machine_base_equal_to_system_base_changes_nothing_bit_for_bit(seed_tabl
 
 
 # --------------------------------------------------------------------------- #
-# Machine bases: H, D, R per unit on S_n (README, "The generator table")
+# Machine bases: H, D, R per unit on S_n (docs/model.md, "The generator table")
 # --------------------------------------------------------------------------- #
 
 

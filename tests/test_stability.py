@@ -100,7 +100,7 @@ def test_spectrum_matches_a_finite_difference_jacobian(output):
 def test_paper_estimator_is_predicted_to_diverge_on_the_default_digraph():
     rep = dispatch.stability_report("seed", gains=PAPER)
     assert rep.verdict == "diverges"
-    # The boundary layer's unstable pair, 0.0999 ± 1.379i in τ = t/ε (README, "The model,
+    # The boundary layer's unstable pair, 0.0999 ± 1.379i in τ = t/ε (docs/model.md, "The model,
     # and where it departs from the paper"): growth like e^(0.1 t/ε).
     assert rep.boundary_layer_abscissa == pytest.approx(0.0999, abs=1e-3)
     assert rep.spectral_abscissa == pytest.approx(rep.boundary_layer_abscissa / 0.1, rel=0.05)

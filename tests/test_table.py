@@ -331,7 +331,7 @@ def test_describe_columns_covers_every_column_with_its_unit() -> None:
     doc = describe_columns()
     assert list(doc.index) == [*COLUMN_NAMES, *OPTIONAL_COLUMN_NAMES]
     assert list(doc.columns) == ["unit", "description", "valid range", "required", "default"]
-    # Units of the README's "The generator table" ("" = dimensionless, "-" = text).
+    # Units of the fixed table format, as published ("" = dimensionless, "-" = text).
     expected = {
         "name": "-",
         "T_m": "s",

@@ -3,7 +3,7 @@
 The estimator as printed in the paper (eq. 10, ``ε·dw/dt = Lη``) is unstable
 on some weight-balanced digraphs; the proportional-integral estimator of
 Freeman et al. (2006, cited by the paper; ``ε·dw/dt = Lᵀη``) is stable on every
-balanced digraph (README, "The model, and where it departs from the paper").
+balanced digraph (docs/model.md, "The model, and where it departs from the paper").
 
 Examples
 --------

@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 # The seed's table gives no p0 and no a. These assumed defaults put the Cournot price
-# near the units' marginal cost at the seed's demand (README, "Assumed values").
+# near the units' marginal cost at the seed's demand (docs/model.md, "Assumed values").
 DEFAULT_P0 = 80.0  # $/MWh
 DEFAULT_A = 0.1  # $/MWh per MW
 

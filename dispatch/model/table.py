@@ -108,7 +108,7 @@ COLUMNS: tuple[Column, ...] = (
         optional=True, default="the system base (the scenario's plant.s_base_mva)",
     ),
 )  # fmt: skip
-#: The required columns, in the order of the published table (README, "The generator table").
+#: The required columns, in the order of the published table (docs/model.md, "The generator table").
 COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS if not c.optional)
 #: The optional columns: a validated table carries those the input had, after the others.
 OPTIONAL_COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS if c.optional)
