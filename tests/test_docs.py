@@ -2,6 +2,8 @@
 
 Each page is read as Markdown:
 
+- every block names its language: ``python``, ``bash``, ``json`` (parsed) or ``text``
+  (printed output);
 - every ``python`` block runs in a fresh namespace in a temporary directory; a block
   fenced ``python no-run`` (it needs a server, or is slow) is compiled, not run;
 - every ``dispatch.…`` or ``api.…`` dotted name, in backticks or in a code block,
@@ -26,6 +28,7 @@ import contextlib
 import importlib
 import importlib.util
 import io
+import json
 import re
 import shlex
 import sys
@@ -410,15 +413,22 @@ def test_routes_named_in_the_prose_exist(page: Path) -> None:
             _check_route(m.group(1), m.group(2))
 
 
+#: Fence languages and what is done with them (``text``: printed output, not code).
+LANGUAGES = ("python", "bash", "json", "text")
+
+
 def test_every_block_has_a_checked_language() -> None:
     for page in PAGES:
         for block in _split(page)[0]:
-            assert block.language in ("python", "bash", ""), (
-                f"{block.where}: a {block.language!r} block is neither run nor checked"
+            assert block.language in LANGUAGES, (
+                f"{block.where}: a block fenced {block.language or 'without a language'!r}; "
+                f"use one of {', '.join(LANGUAGES)}"
             )
-            assert block.language or not block.code.strip().startswith(("$", "dispatch")), (
-                f"{block.where}: commands go in a bash block"
-            )
+
+
+@pytest.mark.parametrize("block", _blocks("json"), ids=_id)
+def test_json_blocks_parse(block: Block) -> None:
+    json.loads(block.code)
 
 
 # -- links and pages --------------------------------------------------------------------
