@@ -55,7 +55,7 @@ README_MAX_LINES = 150
 #: ``dispatch`` commands cheap enough to run here (from the checkout's root).
 CHEAP_COMMANDS = {"equilibrium", "scenarios", "cases"}
 
-_FENCE = re.compile(r"^(`{3,}|~{3,})\s*([\w+-]*)\s*(.*)$")
+_FENCE = re.compile(r"^\s*(`{3,}|~{3,})\s*([\w+-]*)\s*(.*)$")
 _SPAN = re.compile(r"(`+)(.+?)\1", re.DOTALL)
 _DOTTED = re.compile(r"(?<![\w./-])(?:dispatch|api)(?:\.[A-Za-z_]\w*)+")
 _LINK = re.compile(r"\[[^\]\n]*\]\(([^)\s]+)\)")
