@@ -1,15 +1,17 @@
 """The service's cost guard: a request's estimated cost against the settings.
 
-The estimate is :mod:`dispatch.budget` (arithmetic on the loaded scenario,
-nothing computed); this module compares it with the time and memory a worker
-may spend and words the refusal, naming the setting that raises the limit.
+The estimate is the run plan's (:func:`dispatch.plan_run`: arithmetic on the
+loaded scenario, nothing computed; :mod:`dispatch.budget`); this module
+compares it with the time and memory a worker may spend and words the
+refusal, naming the setting that raises the limit.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from dispatch.budget import Cost, equilibrium_cost, simulation_cost
+from dispatch import plan_run
+from dispatch.budget import Cost, equilibrium_cost
 
 from .errors import InputError, item
 from .inputs import ParsedScenario
@@ -62,7 +64,10 @@ def check_simulation(
 ) -> tuple[Cost, Cost]:
     """The estimates of a run's check (its equilibrium) and of the run itself."""
     first = check_equilibrium(parsed, settings, headroom)
-    cost = simulation_cost(parsed.scenario, max_horizon_s=settings.max_horizon_s)
+    plan = plan_run(
+        parsed.scenario, estimator=parsed.estimator, max_horizon_s=settings.max_horizon_s
+    )
+    cost = plan.cost
     _check(cost, settings.run_timeout_s, env_name("run_timeout_s"), headroom)
     return first, cost
 

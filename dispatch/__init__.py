@@ -24,12 +24,15 @@ from dispatch.errors import (
     GraphError,
     InfeasibleError,
     ModelError,
+    OptionError,
+    OptionWarning,
     ScenarioError,
     SolverError,
     TableError,
 )
 from dispatch.market.equilibrium import EquilibriumResult
 from dispatch.model.table import read_table
+from dispatch.plan import RunPlan, plan_run
 from dispatch.scenario import Scenario, load_scenario, shipped_scenarios
 from dispatch.simulate import simulate
 
@@ -42,12 +45,16 @@ __all__ = [
     "GraphError",
     "InfeasibleError",
     "ModelError",
+    "OptionError",
+    "OptionWarning",
+    "RunPlan",
     "Scenario",
     "ScenarioError",
     "SolverError",
     "TableError",
     "equilibrium",
     "load_scenario",
+    "plan_run",
     "read_table",
     "shipped_scenarios",
     "simulate",

@@ -50,9 +50,10 @@ from dispatch.market.cournot import CournotPrice
 from dispatch.market.equilibrium import equilibrium_of_game, solve_dispatch_batch
 from dispatch.model.table import validate_table
 from dispatch.options import BLOW_UP
+from dispatch.plan import RunPlan, plan_run
 from dispatch.scenario import Scenario, SimulationOptions, load_scenario
 from dispatch.schema import NetworkSection
-from dispatch.simulate import build_closed_loop, resolve_gains, simulate
+from dispatch.simulate import build_closed_loop, choose_gains, simulate
 
 __all__ = ["load_compiled_kernels", "random_scenario", "random_table", "simulate_batch"]
 
@@ -605,20 +606,19 @@ def simulate_batch(
                               rtol, chunk_size, workers, client, scheduler, report, wide)  # fmt: skip
 
 
-def _resolve_run(base: Scenario, horizon_s: float | None, samples: int | None, gains: Any
-                 ) -> tuple[Gains, np.ndarray]:  # fmt: skip
-
-    used, _ = resolve_gains(base, gains)
-    horizon = horizon_s if horizon_s is not None else base.simulation.horizon_s
-    if horizon is None:
-        loop = _base_loop(base, used)
-        horizon = stability_report_for_loop(
-            loop, equilibrium_of_game(loop.game)
-        ).suggested_horizon_s()
-    n = samples if samples is not None else base.simulation.samples or 1001
-    if not (np.isfinite(horizon) and horizon > 0) or int(n) < 2:
-        raise DispatchError(f"bad horizon {horizon!r} or samples {n!r}", field="simulation")
-    return used, np.linspace(0.0, float(horizon), int(n))
+def _plan(base: Scenario, horizon_s: float | None, samples: int | None, gains: Any,
+          tolerance: float, rtol: float) -> RunPlan:  # fmt: skip
+    """The batch's run plan (explicit chain integration), its gains and horizon fixed."""
+    plan = plan_run(base, horizon_s=horizon_s, samples=samples, gains=gains, method="explicit",
+                    rtol=rtol, tolerance=tolerance)  # fmt: skip
+    if plan.gains is None:
+        plan = plan.with_gains(choose_gains(base).gains, "automatic")
+    assert plan.gains is not None
+    if plan.horizon_s is None:
+        loop = _base_loop(base, plan.gains)
+        report = stability_report_for_loop(loop, equilibrium_of_game(loop.game))
+        plan = plan.with_horizon(report.suggested_horizon_s())
+    return plan
 
 
 def _simulate_variants(
@@ -626,7 +626,9 @@ def _simulate_variants(
     gains: Any, tolerance: float, rtol: float, chunk_size: int, workers: int | None, client: Any,
     scheduler: str | None, report: Callable[[int, int], None] | None, wide: bool,
 ) -> pd.DataFrame:  # fmt: skip
-    used, t_eval = _resolve_run(base, horizon_s, samples, gains)
+    plan = _plan(base, horizon_s, samples, gains, tolerance, rtol)
+    used, t_eval, rtol = plan.gains, plan.t_eval, plan.options["rtol"]
+    assert used is not None
     B = var.size
     bounds = [(i, min(i + chunk_size, B)) for i in range(0, B, chunk_size)]
     parts: list[dict[str, np.ndarray] | None] = [None] * len(bounds)

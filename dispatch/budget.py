@@ -1,55 +1,11 @@
 """What a computation will cost, estimated before any of it starts.
 
 A service that takes scenarios from strangers must refuse, before it starts,
-what it cannot finish: a formation of dimension 10⁴ (its equilibrium solver
-builds dense matrices of side ``2·N·n``), gains that make the closed loop stiff
-(``k = 10⁶`` asks for millions of integration steps per simulated second), a
-horizon and a sampling whose trajectories do not fit in memory. The functions
-here are plain arithmetic on a loaded :class:`~dispatch.scenario.Scenario`:
-counts (units ``N``, strategy dimension ``n``, coupled rows ``l``, aggregate
-dimension ``m``, closed-loop states, samples), a bound on the fastest rate of
-the closed loop from the gains, the graph's degrees, the costs and the
-plants' zero dynamics, and from these the integration steps, the floating-point
-work and the peak memory. Nothing is assembled or solved.
-
-The model follows the solvers of :mod:`dispatch.market.equilibrium` and
-:mod:`dispatch.simulate`:
-
-* **Equilibrium.** Quadratic dispatch games: a sort and a scalar root,
-  ``O(N log N)``. Other games (the formation): a semismooth Newton method on
-  the KKT system with dense Jacobians of side ``N·n + l``.
-* **Closed loop.** ``N·n`` channels of ``s`` plant states (``s = r`` for bare
-  integrator chains), plus ``μ`` and ``z`` (``N·l`` each) and ``η`` and ``w``
-  (``N·m`` each).
-* **Fastest rate** ``ρ̂`` (1/s), an upper bound of the spectral radius of the
-  closed loop under every active set: the largest of the chain's (Cauchy's
-  bound ``1 + max(k_j, ∂F_i/∂y_i, 1)`` of its characteristic polynomial), the
-  consensus' (``2·α·d_max``, Gershgorin on ``α·L``), the estimator's
-  (``(1 + 4·d_max)/ε``) and the zero dynamics' (``max|λ|``), plus the
-  couplings between them (``√(N·|∂F/∂η|/ε)`` and ``‖A‖``).
-* **Steps.** The exact stepper checks the projections at least every
-  ``1/max(ρ, 20)`` s (``ρ`` its own bound of the spectral radius, estimated
-  at ``2·ρ̂``) and holds the node values of a block of up to 1024 samples at
-  once; the explicit integrator (Bogacki–Shampine 3(2)) is held to
-  ``h ≲ 1.7/ρ`` by stability and by its tolerance, estimated at ``2·ρ̂``
-  steps per simulated second for dispatch games, ``8·ρ̂`` for the others.
-
-Automatic gains are not known before they are chosen: the estimate takes the
-default gains (the gentlest the choice may return) and counts the stability
-reports of the choice; an automatic horizon is estimated at the cap the caller
-gives. Such an estimate is a floor of the run's cost, and a service still
-needs a wall-clock limit on the run itself.
-
-The constants convert work to time on one worker (one core, single-threaded
-BLAS) of the development machine (two cores shared with other work): vector
-and sparse work (the integrators' steps) at :data:`FLOP_RATE`, dense
-factorizations (spectra, least squares, matrix exponentials, counted as
-``25·n³``, ``4·n³`` and ``30·n³``) at :data:`DENSE_FLOP_RATE`, about half what
-a quiet core reaches (measured: ``numpy.linalg.eig`` of 800 × 800 in 0.47 s,
-``lstsq`` in 0.15 s; the explicit integrator at 127 µs per step for 552
-states, under a load of 3 to 6 on the two cores). The time estimate is
-approximate, and meant to be on the safe side of it; steps and memory are
-checked against the solvers by ``tests/test_service_budget.py``.
+what it cannot finish. :func:`simulation_cost` is the cost estimate of a run's
+plan (:func:`dispatch.plan_run`: arithmetic on the loaded scenario, nothing
+assembled, solved or searched); :func:`equilibrium_cost` that of an
+equilibrium. The model of the solvers' work and its constants are in
+:mod:`dispatch.estimate`, and named here too.
 
 Examples
 --------
@@ -68,17 +24,30 @@ True
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from dispatch.control.rule import Gains
-from dispatch.errors import DispatchError
+from dispatch.estimate import (
+    DENSE_FLOP_RATE,
+    DENSE_MAX_STATES,
+    EXACT_CACHE_BYTES,
+    EXACT_NODES_PER_STEP,
+    FLOP_RATE,
+    Cost,
+    equilibrium_cost,
+    fastest_rate,
+    problem_size,
+)
+from dispatch.options import EXACT_MAX_STATES
+from dispatch.plan import DEFAULT_MAX_HORIZON_S, plan_run
 from dispatch.scenario import Scenario
 
 __all__ = [
+    "DENSE_FLOP_RATE",
+    "DENSE_MAX_STATES",
+    "EXACT_CACHE_BYTES",
+    "EXACT_MAX_STATES",
+    "EXACT_NODES_PER_STEP",
     "FLOP_RATE",
     "Cost",
     "equilibrium_cost",
@@ -87,302 +56,6 @@ __all__ = [
     "simulation_cost",
 ]
 
-#: Floating-point operations per second of one worker in vector and sparse code.
-FLOP_RATE = 1.0e9
-#: ... and in dense factorizations (LAPACK, BLAS-3), in the counts used here.
-DENSE_FLOP_RATE = 5.0e9
-#: Python-level overhead of one explicit step (s): its 15 vector passes and three
-#: right-hand sides are numpy calls of a few µs each.
-STEP_OVERHEAD_S = 50e-6
-#: Overhead of one propagator step of the exact stepper (s): one matrix-vector product.
-EXACT_STEP_OVERHEAD_S = 5e-6
-#: Work of one explicit step per closed-loop state (flop).
-EXPLICIT_FLOPS_PER_STATE = 200.0
-#: Time of one located switch of the exact stepper (s): a careful walk of the step and a
-#: root of the flow's Taylor series, in Python.
-EXACT_SWITCH_S = 5e-3
-#: Switches the exact stepper locates, per channel (a unit reaching and leaving a limit).
-EXACT_SWITCHES_PER_CHANNEL = 4
-#: Check nodes of the exact stepper per simulated second per unit of ρ̂: it spaces
-#: them by its own bound of the spectral radius (``dispatch.simulate.THETA`` = 1 rad),
-#: which may exceed the true radius (and so ρ̂) by up to twice for non-normal matrices.
-STEPS_PER_RATE = 2.0
-#: Explicit steps per simulated second per unit of ρ̂: Bogacki–Shampine 3(2) is stable
-#: for ``h·|λ|`` up to 1.7 (imaginary axis) to 2.5 (real axis), and at its tolerance
-#: (1e-5) it resolves a mode it keeps excited with ``h·|λ|`` of about 0.15. Measured:
-#: up to 1.05·ρ̂ for dispatch games (random tables of 33 to 48 units), 6.4·ρ̂ for the
-#: lightly damped formation; the estimate takes twice the first and 8·ρ̂ for the others.
-EXPLICIT_STEPS_PER_RATE = 2.0
-EXPLICIT_STEPS_PER_RATE_OTHER = 8.0
-#: Steps of the explicit integrator's start (its first step is tiny) and first transient.
-EXPLICIT_TRANSIENT_STEPS = 1000
-#: Samples the exact stepper advances as one block (its node values held at once).
-EXACT_BLOCK_SAMPLES = 1024
-#: The exact stepper checks the projections at least this often (1/s): its default
-#: ``max_step_s`` of 0.05 s.
-EXACT_MIN_CHECK_RATE = 20.0
-#: Check nodes per propagator of the exact stepper (``dispatch.simulate.MAX_NODES``).
-EXACT_NODES_PER_STEP = 16
-#: Largest closed loop (states) stepped exactly (``dispatch.simulate.EXACT_MAX_STATES``).
-EXACT_MAX_STATES = 256
-#: Propagators the exact stepper keeps, in bytes (``dispatch.simulate._STACK_BYTES``).
-EXACT_CACHE_BYTES = 256 * 2**20
-#: Largest closed loop whose stability report takes a dense spectrum
-#: (``dispatch.control.stability.DENSE_MAX_STATES``).
-DENSE_MAX_STATES = 2500
-#: Stability reports a gain choice computes, typically (given gains: one).
-AUTOMATIC_GAIN_REPORTS = 3
-#: Newton iterations of the semismooth solver on an affine game (one, plus a margin).
-VI_ITERATIONS = 2
-#: Memory of a run beyond its arrays: result objects, payloads, a plot (bytes).
-RUN_OVERHEAD_BYTES = 48 * 2**20
-#: Memory per unit of an equilibrium of a dispatch game: the table, the result,
-#: its JSON payload (measured: about 3.5 kB for 10⁴ units).
-DISPATCH_BYTES_PER_UNIT = 4096
-#: Columns of the tidy trajectories (time, unit and the per-unit variables).
-TRAJECTORY_COLUMNS = 14
-
-
-@dataclass(frozen=True)
-class Cost:
-    """The estimated cost of one computation.
-
-    Attributes
-    ----------
-    kind : {"equilibrium", "simulation"}
-    units : int
-        Players ``N``.
-    dimension : int
-        Strategy dimension ``n`` of each player.
-    rows : int
-        Coupled rows ``l``.
-    aggregate : int
-        Aggregate dimension ``m``.
-    states : int
-        States of the closed loop (0 for an equilibrium).
-    samples : int
-        Output samples (0 for an equilibrium).
-    horizon_s : float
-        Simulated time the estimate assumes, in s (0 for an equilibrium).
-    rate_per_s : float
-        Bound ``ρ̂`` of the closed loop's fastest rate, in 1/s (0 for an equilibrium).
-    method : str
-        The solver the estimate follows.
-    steps : int
-        Integration steps (the exact stepper: check nodes).
-    flops : float
-        Floating-point operations of vector and sparse code.
-    dense_flops : float
-        Floating-point operations of dense factorizations.
-    overhead_s : float
-        Interpreter time of the steps, in s.
-    bytes : int
-        Peak working memory, in bytes.
-    assumptions : tuple of str
-        What the estimate had to assume (automatic gains, automatic horizon).
-    """
-
-    kind: str
-    units: int
-    dimension: int
-    rows: int
-    aggregate: int
-    states: int = 0
-    samples: int = 0
-    horizon_s: float = 0.0
-    rate_per_s: float = 0.0
-    method: str = ""
-    steps: int = 0
-    flops: float = 0.0
-    dense_flops: float = 0.0
-    overhead_s: float = 0.0
-    bytes: int = 0
-    assumptions: tuple[str, ...] = field(default=())
-
-    @property
-    def seconds(self) -> float:
-        """Estimated wall time on one worker, in s: :attr:`flops` at :data:`FLOP_RATE`,
-        :attr:`dense_flops` at :data:`DENSE_FLOP_RATE`, plus :attr:`overhead_s`."""
-        return self.flops / FLOP_RATE + self.dense_flops / DENSE_FLOP_RATE + self.overhead_s
-
-    @property
-    def megabytes(self) -> float:
-        """:attr:`bytes` in MiB."""
-        return self.bytes / 2**20
-
-    def to_dict(self) -> dict[str, Any]:
-        """The estimate as plain JSON values (with ``seconds``)."""
-        return {
-            "kind": self.kind,
-            "units": self.units,
-            "dimension": self.dimension,
-            "rows": self.rows,
-            "aggregate": self.aggregate,
-            "states": self.states,
-            "samples": self.samples,
-            "horizon_s": self.horizon_s,
-            "rate_per_s": self.rate_per_s,
-            "method": self.method,
-            "steps": self.steps,
-            "flops": self.flops,
-            "dense_flops": self.dense_flops,
-            "overhead_s": self.overhead_s,
-            "bytes": self.bytes,
-            "seconds": self.seconds,
-            "assumptions": list(self.assumptions),
-        }
-
-
-def problem_size(scenario: Scenario) -> tuple[int, int, int, int]:
-    """``(N, n, l, m)``: players, strategy dimension, coupled rows, aggregate dimension.
-
-    Dispatch games have one output per unit, one demand balance and the total
-    output as aggregate; the formation game of ``N`` agents in ``R^n`` has the
-    ``N·n`` rows of ``(L ⊗ I_n)(y − h) = 0`` and an aggregate of ``N·n``.
-
-    Parameters
-    ----------
-    scenario : Scenario
-        A loaded scenario.
-
-    Examples
-    --------
-    >>> import dispatch
-    >>> problem_size(dispatch.load_scenario("seed"))
-    (6, 1, 1, 1)
-    >>> problem_size(dispatch.load_scenario("formation"))
-    (5, 2, 10, 10)
-    """
-    if scenario.kind == "formation":
-        f = scenario.formation
-        assert f is not None
-        N, n = (int(x) for x in f.landmarks.shape)
-        return N, n, N * n, N * n
-    return scenario.n_players, 1, 1, 1
-
-
-def _gains(scenario: Scenario, gains: Gains | dict[str, Any] | None) -> tuple[Gains, bool]:
-    """The gains to estimate with and whether they are the automatic choice's stand-in."""
-    if isinstance(gains, Gains):
-        return gains, False
-    if isinstance(gains, dict):
-        return Gains.from_dict(gains), False
-    if scenario.controller is not None:
-        return Gains.from_dict(scenario.controller), False
-    order = 2 if scenario.kind == "formation" else int(scenario.agents().order)
-    return Gains(order=order, k=(3.0,) * (order - 1)), True
-
-
-def _plant_states(scenario: Scenario, order: int) -> int:
-    if scenario.kind == "formation":
-        return order
-    return int(scenario.agents().A.shape[1])
-
-
-def _max_degree(scenario: Scenario) -> float:
-    """Largest weighted in- or out-degree of the communication digraph."""
-    L = scenario.digraph().laplacian
-    diag = np.abs(L.diagonal()) if L.shape[0] else np.zeros(1)
-    return float(np.max(diag)) if diag.size else 0.0
-
-
-def fastest_rate(scenario: Scenario, gains: Gains | dict[str, Any] | None = None) -> float:
-    """An upper bound ``ρ̂`` (1/s) of the spectral radius of the closed loop.
-
-    The bound holds under every active set of the projections: the chain's
-    rate (Cauchy's bound on the roots of ``s^r + k_(r−1) s^(r−1) + … + k_1 s + c``
-    with ``c`` the larger of 1 and ``∂F_i/∂y_i = 2ξ_i + a``), the consensus'
-    ``2α·d_max``, the estimator's ``(1 + 4 d_max)/ε``, the plants' zero
-    dynamics, and the couplings ``√(N·γ/ε)`` (the aggregate's gain ``γ`` on the
-    pseudo-gradient: ``a`` for dispatch, ``2β·d_max`` for the formation) and
-    ``‖A_i‖`` of the coupled rows.
-
-    Parameters
-    ----------
-    scenario : Scenario
-    gains : Gains or dict, optional
-        Default: the scenario's controller, else the default gains.
-
-    Returns
-    -------
-    float
-
-    Examples
-    --------
-    >>> import dispatch
-    >>> seed = dispatch.load_scenario("seed")
-    >>> round(fastest_rate(seed), 1)  # its true spectral radius: 27.6 1/s
-    74.4
-    >>> fastest_rate(seed, {"order": 3, "k": [1e6, 1e6]}) > 1e6
-    True
-    """
-    g, _ = _gains(scenario, gains)
-    N, n, _, _ = problem_size(scenario)
-    degree = _max_degree(scenario)
-    if scenario.kind == "formation":
-        f = scenario.formation
-        assert f is not None
-        curvature = 2.0
-        coupling = 2.0 * abs(f.beta) * degree
-        row_norm = 2.0 * degree
-        zero_dynamics = 0.0
-    else:
-        table = scenario.generators
-        assert table is not None
-        a = float(scenario.price.a)
-        curvature = float(np.max(2.0 * table["xi"].to_numpy(float))) + a
-        coupling = a
-        row_norm = 1.0
-        zd = scenario.agents().zero_dynamics_eigenvalues
-        zero_dynamics = float(np.max(np.abs(zd))) if zd.size else 0.0
-    chain = 1.0 + max(max(g.k, default=1.0), curvature, 1.0)
-    consensus = 2.0 * g.consensus_gain * degree
-    estimator = (1.0 + 4.0 * degree) / g.epsilon
-    couplings = math.sqrt(N * n * coupling / g.epsilon) + row_norm + 1.0
-    return max(chain, consensus, estimator, zero_dynamics) + couplings
-
-
-def equilibrium_cost(scenario: Scenario) -> Cost:
-    """The estimated cost of :func:`dispatch.equilibrium` on a scenario.
-
-    Parameters
-    ----------
-    scenario : Scenario
-        A loaded scenario.
-
-    Examples
-    --------
-    >>> import dispatch
-    >>> formation = dispatch.load_scenario("formation")
-    >>> cost = equilibrium_cost(formation)
-    >>> cost.method, cost.megabytes < 16
-    ('semismooth-newton', True)
-    """
-    N, n, l, m = problem_size(scenario)
-    if scenario.kind == "dispatch":
-        flops = 60.0 * N * math.log2(N + 1.0)
-        return Cost(
-            "equilibrium", N, n, l, m, method="exact-dispatch", flops=flops,
-            bytes=DISPATCH_BYTES_PER_UNIT * N,
-        )  # fmt: skip
-    side = N * n + l
-    # Dense Jacobian and its least-squares solve (about 4·side³ per iteration), and the
-    # game's tensors of N·n × N·n entries (pseudo-gradient, aggregator, rows).
-    dense = VI_ITERATIONS * 4.0 * side**3
-    flops = 10.0 * (N * n) ** 2 * (n + N)
-    memory = 5 * 8 * side**2 + 3 * 8 * (N * n) ** 2 + RUN_OVERHEAD_BYTES // 4
-    return Cost(
-        "equilibrium", N, n, l, m, method="semismooth-newton", flops=flops, dense_flops=dense,
-        bytes=int(memory),
-    )  # fmt: skip
-
-
-def _dense_report_cost(states: int) -> tuple[float, int]:
-    """Flops and bytes of one stability report (dense spectrum, else a few ARPACK modes)."""
-    if states <= DENSE_MAX_STATES:
-        return 25.0 * states**3, 8 * 8 * states**2
-    return 2000.0 * states * 40, 40 * 8 * states * 20
-
 
 def simulation_cost(
     scenario: Scenario,
@@ -390,9 +63,10 @@ def simulation_cost(
     horizon_s: float | None = None,
     samples: int | None = None,
     gains: Gains | dict[str, Any] | None = None,
-    max_horizon_s: float = 3600.0,
+    max_horizon_s: float = DEFAULT_MAX_HORIZON_S,
+    **options: Any,
 ) -> Cost:
-    """The estimated cost of :func:`dispatch.simulate` on a scenario.
+    """The estimated cost of :func:`dispatch.simulate` on a scenario: its plan's.
 
     Parameters
     ----------
@@ -406,12 +80,14 @@ def simulation_cost(
         chooses them and the estimate takes the default gains.
     max_horizon_s : float
         The horizon assumed when it is automatic.
+    **options
+        The other options of :func:`dispatch.plan_run` (``method=``, ``initial=``, …).
 
     Returns
     -------
     Cost
-        Includes the equilibrium, the gain choice (if automatic) and one
-        stability report.
+        :attr:`dispatch.plan.RunPlan.cost`: includes the equilibrium, the gain
+        choice (if automatic) and one stability report.
 
     Examples
     --------
@@ -426,75 +102,6 @@ def simulation_cost(
     gains: automatic, estimated with the default gains
     horizon: automatic, estimated at 3600 s
     """
-    g, automatic = _gains(scenario, gains)
-    N, n, l, m = problem_size(scenario)
-    channels = N * n
-    states = channels * _plant_states(scenario, g.order) + 2 * N * l + 2 * N * m
-    assumptions = []
-    if automatic:
-        assumptions.append("gains: automatic, estimated with the default gains")
-    horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
-    if horizon is None:
-        horizon = float(max_horizon_s)
-        assumptions.append(f"horizon: automatic, estimated at {horizon:g} s")
-    n_samples = int(samples if samples is not None else scenario.simulation.samples or 1001)
-    if not (math.isfinite(horizon) and horizon > 0):
-        raise DispatchError(f"{horizon!r} is not a valid horizon", field="simulation.horizon_s")
-    rate = fastest_rate(scenario, g)
-    affine = True  # both shipped games; the ODE path of other games is costed like the explicit
-    exact = affine and states <= EXACT_MAX_STATES
-    if exact:
-        check_rate = max(rate, EXACT_MIN_CHECK_RATE)
-        steps = STEPS_PER_RATE * horizon * check_rate + n_samples
-        side = states + 1
-        # A block of samples is stepped at once, holding per check node the state's
-        # share of a propagator row and the 3·C checked values (twice: values, flags).
-        nodes_per_sample = max(1.0, STEPS_PER_RATE * check_rate * horizon / max(n_samples - 1, 1))
-        block_nodes = min(EXACT_BLOCK_SAMPLES, max(n_samples - 1, 1)) * nodes_per_sample
-        block_bytes = 2 * 8 * block_nodes * (side / EXACT_NODES_PER_STEP + 3 * channels)
-        per_node = 2.0 * side * (side / EXACT_NODES_PER_STEP + 3.0 * channels) + 50.0 * channels
-        regimes = min(2 * channels + 1, 64)
-        # One exponential of the augmented matrix (about 30·side³) and its stacked check
-        # rows per active set met.
-        flops = steps * per_node
-        dense = regimes * (30.0 * side**3 + EXACT_NODES_PER_STEP * 6.0 * channels * side**2)
-        work_bytes = (
-            min(regimes * 8 * side * (side + 3 * channels * EXACT_NODES_PER_STEP) * 2,
-                EXACT_CACHE_BYTES)
-            + 8 * 8 * side**2
-            + block_bytes
-        )  # fmt: skip
-        overhead = (
-            steps / EXACT_NODES_PER_STEP * EXACT_STEP_OVERHEAD_S
-            + EXACT_SWITCHES_PER_CHANNEL * channels * EXACT_SWITCH_S
-        )
-        method = "exact"
-    else:
-        per_rate = (
-            EXPLICIT_STEPS_PER_RATE if scenario.kind == "dispatch" else EXPLICIT_STEPS_PER_RATE_OTHER
-        )
-        steps = per_rate * horizon * rate + n_samples + EXPLICIT_TRANSIENT_STEPS
-        flops = steps * EXPLICIT_FLOPS_PER_STATE * states
-        dense = 0.0
-        work_bytes = 40 * 8 * states
-        overhead = steps * STEP_OVERHEAD_S
-        method = "explicit"
-    report_flops, report_bytes = _dense_report_cost(states)
-    reports = AUTOMATIC_GAIN_REPORTS if automatic else 1
-    equilibrium = equilibrium_cost(scenario)
-    trajectories = n_samples * (8 * states + channels * (TRAJECTORY_COLUMNS * 8 + 70) * 3)
-    memory = RUN_OVERHEAD_BYTES + trajectories + max(work_bytes, report_bytes) + equilibrium.bytes
-    return Cost(
-        "simulation", N, n, l, m,
-        states=int(states),
-        samples=n_samples,
-        horizon_s=float(horizon),
-        rate_per_s=float(rate),
-        method=method,
-        steps=int(min(steps, 2**62)),
-        flops=float(flops + equilibrium.flops),
-        dense_flops=float(dense + reports * report_flops + equilibrium.dense_flops),
-        overhead_s=float(overhead),
-        bytes=int(memory),
-        assumptions=tuple(assumptions),
-    )  # fmt: skip
+    plan = plan_run(scenario, horizon_s=horizon_s, samples=samples, gains=gains,
+                    max_horizon_s=max_horizon_s, **options)  # fmt: skip
+    return plan.cost

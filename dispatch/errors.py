@@ -118,6 +118,14 @@ class GainError(DispatchError):
     """Controller gains (k, alpha, epsilon, order) are invalid."""
 
 
+class OptionError(DispatchError):
+    """An option of a run or an integrator that no method knows (the field names it)."""
+
+
+class OptionWarning(UserWarning):
+    """An option that another method reads and the chosen one does not (it has no effect)."""
+
+
 class SolverError(DispatchError):
     """A numerical solver failed to converge; the cause is chained."""
 

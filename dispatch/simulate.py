@@ -1,11 +1,14 @@
 """Simulating the physical plants under the wrapped strategy-updating rule.
 
-The path of a run, each step one call downward: the scenario gives the game,
-the wrapped plants and the graph; :mod:`dispatch.control.gains` chooses gains
-where none are given; :mod:`dispatch.control.loop` assembles the closed loop;
-:mod:`dispatch.integrate` integrates it (exact stepping for small affine loops,
-explicit chain integration for large ones, ``solve_ivp`` otherwise); the result
-carries the trajectory, the reference equilibrium and the stability report.
+The path of a run, each step one call downward: :func:`dispatch.plan.plan_run`
+resolves the run's settings once (horizon, samples, method and its options,
+gains, segments); :mod:`dispatch.control.gains` chooses gains where the plan
+leaves them automatic; :mod:`dispatch.control.loop` assembles the closed loop;
+:mod:`dispatch.integrate` integrates it with the plan's method (exact stepping
+for small affine loops, explicit chain integration for large ones,
+``solve_ivp`` otherwise); the result carries the trajectory, the reference
+equilibrium and the stability report. This module reads the plan; it resolves
+no setting itself.
 """
 
 from __future__ import annotations
@@ -38,17 +41,20 @@ from dispatch.control.stability import (
     stability_report_for_loop,
     transient_estimate,
 )
-from dispatch.errors import DispatchError, ScenarioError
-from dispatch.events import Conditions, Segment, largest_unit_mw, schedule
-from dispatch.integrate import METHODS, choose_method, integrate, integrate_segments
+from dispatch.estimate import given_gains
+from dispatch.events import Segment, largest_unit_mw
+from dispatch.integrate import integrate, integrate_segments
+from dispatch.integrate.base import Integration
+from dispatch.integrate.exact import DEFAULT_MAX_STEP_S
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
 from dispatch.model.network import NetworkBlock
 from dispatch.options import EXACT_MAX_STATES, GAIN_RETRIES, TARGET_RATE
+from dispatch.plan import RunPlan, plan_run
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
-__all__ = ["build_closed_loop", "choose_gains", "resolve_gains", "simulate"]
+__all__ = ["build_closed_loop", "choose_gains", "resolve_gains", "simulate", "simulate_plan"]
 
 
 def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
@@ -98,13 +104,10 @@ def resolve_gains(
     >>> resolve_gains(dispatch.load_scenario())[1]
     'scenario'
     """
-    if isinstance(gains, Gains):
-        return gains, "given"
-    if isinstance(gains, dict):
-        return Gains.from_dict(gains), "given"
-    if scenario.controller is not None:
-        return Gains.from_dict(scenario.controller), "scenario"
-    return choose_gains(scenario).gains, "automatic"
+    chosen = given_gains(scenario, gains)
+    if chosen is None:
+        return choose_gains(scenario).gains, "automatic"
+    return chosen, "scenario" if gains is None else "given"
 
 
 def build_closed_loop(
@@ -160,7 +163,9 @@ def _loop_key(scenario: Scenario, gains: Gains, plant: str) -> bytes:
         h.update(repr((tuple(t.index), tuple(t.columns))).encode())
         for column in t.columns:
             values = t[column].to_numpy()
-            h.update(values.tobytes() if values.dtype.kind in "fiub" else repr(values.tolist()).encode())
+            h.update(
+                values.tobytes() if values.dtype.kind in "fiub" else repr(values.tolist()).encode()
+            )
 
     def array(v: Any) -> None:
         a = np.asarray(v)
@@ -170,7 +175,11 @@ def _loop_key(scenario: Scenario, gains: Gains, plant: str) -> bytes:
     h.update(repr((scenario.kind, scenario.price, gains, plant, scenario.network_model)).encode())
     h.update(scenario.plant.model_dump_json().encode())
     h.update(scenario.network.model_dump_json().encode())
-    h.update(json.dumps(scenario.graph, sort_keys=True, default=lambda o: np.asarray(o).tolist()).encode())
+    h.update(
+        json.dumps(
+            scenario.graph, sort_keys=True, default=lambda o: np.asarray(o).tolist()
+        ).encode()
+    )
     if scenario.generators is not None:
         frame(scenario.generators)
     if scenario.grid is not None:
@@ -239,7 +248,7 @@ def simulate(
     method: str = "auto",
     rtol: float | None = None,
     atol: float | None = None,
-    max_step_s: float | None = 0.05,
+    max_step_s: float | None = DEFAULT_MAX_STEP_S,
     stop_early: bool = False,
     tolerance: float = 1e-4,
     plant: str = "physical",
@@ -338,52 +347,68 @@ def simulate(
     >>> float(later.time_s[0]), float(later.time_s[-1])
     (120.0, 130.0)
     """
-    if method != "auto" and method not in METHODS:
-        raise DispatchError(
-            f"unknown method {method!r}; use auto or one of {', '.join(METHODS)}", field="method"
-        )
-    if events is not None:
-        overrides["events"] = events
-    if profile is not None:
-        overrides["profile"] = profile
-    if not isinstance(scenario, Scenario) or overrides:
-        scenario = load_scenario(scenario, **overrides)
-    warm = _warm_start(initial)
-    if warm is not None and gains is None:
-        gains = warm.gains
-    if scenario.varies or warm is not None:
-        return _simulate_segments(
-            scenario, warm, horizon_s=horizon_s, samples=samples, estimator=estimator,
-            gains=gains, method=method, rtol=rtol, atol=atol, max_step_s=max_step_s,
-            stop_early=stop_early, tolerance=tolerance, plant=plant, progress=progress,
-        )  # fmt: skip
-    run_options = {
-        "horizon_s": horizon_s, "samples": samples, "method": method, "rtol": rtol,
-        "atol": atol, "max_step_s": max_step_s, "stop_early": stop_early,
-        "tolerance": tolerance, "plant": plant, "progress": progress,
-    }  # fmt: skip
-    if not (gains is None and scenario.controller is None):
-        gains_used, source = resolve_gains(scenario, gains)
-        if estimator is not None and estimator != gains_used.estimator:
-            gains_used = gains_used.with_changes(estimator=estimator)
-        return _run(scenario, gains_used, source, None, None, **run_options)
-    # Automatic gains, confirmed by this run: a candidate whose run does not converge
-    # gives way to the next one (at most GAIN_RETRIES times).
+    plan = plan_run(
+        scenario, events=events, profile=profile, initial=initial, horizon_s=horizon_s,
+        samples=samples, estimator=estimator, gains=gains, method=method, rtol=rtol, atol=atol,
+        max_step_s=max_step_s, stop_early=stop_early, tolerance=tolerance, plant=plant,
+        **overrides,
+    )  # fmt: skip
+    return simulate_plan(plan, progress=progress)
+
+
+def simulate_plan(
+    plan: RunPlan, progress: Callable[[float, float], None] | None = None
+) -> SimulationResult:
+    """Run a plan (:func:`dispatch.plan_run`): what :func:`simulate` does with its options.
+
+    Parameters
+    ----------
+    plan : RunPlan
+        The resolved run. Automatic gains are chosen here (and confirmed by the
+        run: a candidate whose run does not converge gives way to the next, at
+        most ``GAIN_RETRIES`` times); an automatic horizon is taken from the
+        stability report of the assembled loop.
+    progress : callable, optional
+        Called as ``progress(t_s, horizon_s)`` after each output sample.
+
+    Returns
+    -------
+    SimulationResult
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> plan = dispatch.plan_run("seed", horizon_s=60, samples=61)
+    >>> r = simulate_plan(plan)
+    >>> r.converged, r.solver["states"] == plan.states
+    (True, True)
+    """
+    if plan.gains is not None:
+        return _run_plan(plan, progress)
+    if plan.varies:
+        # A run that moves takes the first choice, unconfirmed (no run of its own decides).
+        return _run_plan(plan.with_gains(choose_gains(plan.scenario).gains, "automatic"), progress)
+    return _automatic_gains(plan, progress)
+
+
+def _automatic_gains(
+    plan: RunPlan, progress: Callable[[float, float], None] | None
+) -> SimulationResult:
+    """A run without events under automatic gains, confirmed by the run itself."""
     started = time.perf_counter()
-    choice = choose_gains(scenario)
+    choice = choose_gains(plan.scenario)
     choice_s = time.perf_counter() - started
-    candidates = list(choice.candidates)
-    if estimator is not None:
-        candidates = [g.with_changes(estimator=estimator) for g in candidates]
     rates = {json.dumps(t["gains"], sort_keys=True): t["rate_per_s"] for t in choice.tried}
     attempts: list[dict[str, Any]] = []
     result = None
-    for i, cand in enumerate(candidates[: GAIN_RETRIES + 1]):
-        rate = rates.get(json.dumps(cand.to_dict(), sort_keys=True))
-        report = choice.report if (i == 0 and estimator is None) else None
-        result = _run(scenario, cand, "automatic", report, rate, **run_options)
+    for i, cand in enumerate(choice.candidates[: GAIN_RETRIES + 1]):
+        tried = plan.with_gains(cand, "automatic")
+        assert tried.gains is not None
+        rate = rates.get(json.dumps(tried.gains.to_dict(), sort_keys=True))
+        report = choice.report if (i == 0 and plan.estimator is None) else None
+        result = _run_plan(tried, progress, report, rate)
         attempts.append({
-            "gains": cand.to_dict(), "rate_per_s": rate, "converged": result.converged,
+            "gains": tried.gains.to_dict(), "rate_per_s": rate, "converged": result.converged,
             "time_to_converge_s": result.time_to_converge_s,
             "wall_time_s": result.solver["wall_time_s"],
         })  # fmt: skip
@@ -401,204 +426,168 @@ def simulate(
     return result
 
 
+def _run_plan(
+    plan: RunPlan,
+    progress: Callable[[float, float], None] | None,
+    choice_report: StabilityReport | None = None,
+    rate: float | None = None,
+) -> SimulationResult:
+    """One run of a plan whose gains are known."""
+    if not plan.varies:
+        return _run(plan, progress, choice_report, rate)
+    if plan.scenario.kind != "dispatch":
+        return _continue_formation(plan, progress)
+    return _run_segments(plan, progress)
+
+
+def _timed(
+    plan: RunPlan, run: Callable[..., Integration], *args: Any, **options: Any
+) -> tuple[Integration, dict[str, Any]]:
+    """An integration with the plan's method and options, and its solver record."""
+    started = time.perf_counter()
+    out = run(*args, plan.method, **plan.options, **options)
+    stats = {**out.stats, "wall_time_s": time.perf_counter() - started, "states": plan.states}
+    return out, stats
+
+
+def _progress(
+    plan: RunPlan, progress: Callable[[float, float], None] | None
+) -> Callable[[float], None] | None:
+    """``progress(t − t0, horizon)`` as the integrators call it (with the time alone)."""
+    if progress is None:
+        return None
+    t0, horizon = plan.t0_s, float(plan.horizon_s or 0.0)
+    return lambda t: progress(t - t0, horizon)
+
+
+def _watch_options(
+    plan: RunPlan, loop: ClosedLoop, reference: EquilibriumResult,
+    scales: tuple[float, float] | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """The run's own integrator options: typical state (explicit), early stop."""
+    mu_star = np.atleast_1d(reference.multiplier)
+    options: dict[str, Any] = {}
+    if plan.method == "explicit":
+        options["x_ref"] = typical_state(loop, reference.y, mu_star)
+    if plan.stop_early:
+        options["stop"] = convergence_check(loop, reference.y, mu_star, plan.tolerance, scales)
+    return options
+
+
 def _run(
-    scenario: Scenario, gains_used: Gains, source: str, choice_report: StabilityReport | None,
-    rate: float | None, *, horizon_s: float | None, samples: int | None, method: str,
-    rtol: float | None, atol: float | None, max_step_s: float | None, stop_early: bool,
-    tolerance: float, plant: str, progress: Callable[[float, float], None] | None,
-) -> SimulationResult:  # fmt: skip
-    """One run of a scenario without events under given gains."""
-    loop, reference, report = _built(scenario, gains_used, plant)
+    plan: RunPlan,
+    progress: Callable[[float, float], None] | None,
+    choice_report: StabilityReport | None,
+    rate: float | None,
+) -> SimulationResult:
+    """One run of a scenario without events under the plan's gains."""
+    assert plan.gains is not None
+    loop, reference, report = _built(plan.scenario, plan.gains, plan.plant)
     # The search's loops hold the paper's swing equations: its report describes this
     # loop only without a network model (the strategies are the same under every
     # model, the speeds' modes are not).
-    if choice_report is not None and plant == "physical" and not isinstance(loop, NetworkLoop):
+    if choice_report is not None and plan.plant == "physical" and not isinstance(loop, NetworkLoop):
         report = choice_report
-    horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
-    if horizon is None:
+    if plan.horizon_s is None:
         if rate is not None and rate > 0:
             # The candidate's local rate is known: no full report for the horizon.
             est = transient_estimate(loop, reference)
-            horizon = horizon_for(rate, est["transient_s"], est["initial_error"], tolerance)
+            plan = plan.with_horizon(
+                horizon_for(rate, est["transient_s"], est["initial_error"], plan.tolerance)
+            )
         else:
-            horizon = report.suggested_horizon_s(tolerance=tolerance)
-    n_samples = samples if samples is not None else scenario.simulation.samples or 1001
-    _check_run(horizon, n_samples)
-    t_eval = np.linspace(0.0, float(horizon), int(n_samples))
-    mu_star = np.atleast_1d(reference.multiplier)
-    chosen = choose_method(loop) if method == "auto" else method
-    started = time.perf_counter()
-    run = integrate(
-        loop,
-        loop.initial_state(),
-        t_eval,
-        chosen,
-        rtol=rtol,
-        atol=atol,
-        max_step_s=max_step_s,
-        x_ref=typical_state(loop, reference.y, mu_star) if chosen == "explicit" else None,
-        stop=convergence_check(loop, reference.y, mu_star, tolerance) if stop_early else None,
-        progress=None if progress is None else (lambda t: progress(t, float(horizon))),
-    )
-    stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loop.layout.size}
+            plan = plan.with_horizon(report.suggested_horizon_s(tolerance=plan.tolerance))
+    run, stats = _timed(
+        plan, integrate, loop, loop.initial_state(), plan.t_eval,
+        progress=_progress(plan, progress), **_watch_options(plan, loop, reference),
+    )  # fmt: skip
     # The verdict rests on this run too (StabilityReport.confirmed_by), computed on
     # first read like the report itself: a large loop's spectrum is not paid unasked.
     made: list[SimulationResult] = []
     confirmed = DeferredStabilityReport(lambda: report.confirmed_by(made[0]))
     result = SimulationResult(
-        scenario=scenario,
+        scenario=plan.scenario,
         loop=loop,
         time_s=run.time_s,
         states=run.states,
         equilibrium=reference,
-        gains=gains_used,
-        gains_source=source,
-        stability=confirmed if plant == "physical" else report,
+        gains=plan.gains,
+        gains_source=plan.gains_source,
+        stability=confirmed if plan.plant == "physical" else report,
         solver=stats,
-        tolerance=tolerance,
+        tolerance=plan.tolerance,
     )
     made.append(result)
     return result
 
 
-def _check_run(horizon: float, n_samples: int) -> None:
-    for name, value in (("horizon_s", horizon), ("samples", n_samples)):
-        if not np.isfinite(value) or value <= 0 or (name == "samples" and value < 2):
-            raise DispatchError(f"{value!r} is not a valid {name}", field=f"simulation.{name}")
-
-
-def _warm_start(initial: Any) -> WarmStart | None:
-    """The warm start of ``initial``: a result, a warm start or its dict (None: none)."""
-    if initial is None or isinstance(initial, WarmStart):
-        return initial
-    if isinstance(initial, SimulationResult):
-        return initial.final_state
-    if isinstance(initial, dict):
-        try:
-            return WarmStart.from_dict(initial)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ScenarioError(f"not the final state of a run: {exc}", field="initial") from None
-    raise ScenarioError(
-        f"initial must be an earlier result or its final state, not {type(initial).__name__}",
-        field="initial",
-    )
-
-
 def _segment_loops(
-    scenario: Scenario, segments: tuple[Segment, ...], gains: Gains, plant: str
+    plan: RunPlan,
 ) -> tuple[list[ClosedLoop], list[EquilibriumResult]]:
     """Each segment's closed loop and reference equilibrium (equal conditions share both)."""
+    assert plan.gains is not None
+    scenario = plan.scenario
     market = scenario.market_model()
     agents = scenario.agents()
     laplacian = scenario.digraph().laplacian
     made: dict[bytes, tuple[ClosedLoop, EquilibriumResult]] = {}
     loops, eqs = [], []
-    base = _network(scenario, plant)  # built once (a Kron reduction on dc), moved per segment
-    for seg in segments:
+    base = _network(scenario, plan.plant)  # built once (a Kron reduction on dc), moved per segment
+    for seg in plan.segments:
         key = np.concatenate([seg.demand_mw, seg.p_min, seg.p_max]).tobytes()
         if key not in made:
             game = dispatch_game(market, seg.p_min, seg.p_max, seg.demand_mw)
-            channels = agent_channels(agents, seg.demand_mw, plant)
+            channels = agent_channels(agents, seg.demand_mw, plan.plant)
             network = None if base is None else base.with_demand(seg.demand_mw)
-            loop = closed_loop(game, channels, laplacian, gains, network)
+            loop = closed_loop(game, channels, laplacian, plan.gains, network)
             made[key] = (loop, equilibrium_of_game(game))
         loops.append(made[key][0])
         eqs.append(made[key][1])
     return loops, eqs
 
 
-def _simulate_segments(
-    scenario: Scenario, warm: WarmStart | None, *, horizon_s: float | None, samples: int | None,
-    estimator: str | None, gains: Gains | dict[str, Any] | None, method: str,
-    rtol: float | None, atol: float | None, max_step_s: float | None, stop_early: bool,
-    tolerance: float, plant: str, progress: Callable[[float, float], None] | None,
-) -> SimulationResult:  # fmt: skip
+def _with_settling(
+    plan: RunPlan, loops: list[ClosedLoop], eqs: list[EquilibriumResult]
+) -> tuple[RunPlan, list[ClosedLoop], list[EquilibriumResult]]:
+    """Without a horizon the run lasts until the last change plus the time to settle
+    (from the stability report of the last segment's loop); the segments closed there."""
+    if plan.horizon_s is not None:
+        return plan, loops, eqs
+    settle = stability_report_for_loop(loops[-1], eqs[-1]).suggested_horizon_s(
+        tolerance=plan.tolerance
+    )
+    plan = plan.with_horizon(plan.last_change_s + settle)
+    return (plan, *_segment_loops(plan))
+
+
+def _run_segments(
+    plan: RunPlan, progress: Callable[[float, float], None] | None
+) -> SimulationResult:
     """A run whose demand and limits move (events, a profile) or that continues another."""
-    gains_used, source = resolve_gains(scenario, gains)
-    if warm is not None and gains is not None and not isinstance(gains, Gains):
-        source = "initial" if gains == warm.gains else source
-    if estimator is not None and estimator != gains_used.estimator:
-        gains_used = gains_used.with_changes(estimator=estimator)
-    t0 = 0.0 if warm is None else warm.time_s
-    if warm is not None and tuple(warm.names) != tuple(scenario.names):
-        raise ScenarioError(
-            f"the earlier run has units {', '.join(warm.names)}; this scenario "
-            f"{', '.join(scenario.names)}",
-            field="initial",
-        )
-    if scenario.kind != "dispatch":
-        return _continue_formation(scenario, warm, gains_used, source, horizon_s, samples,
-                                   method, rtol, atol, max_step_s, tolerance, progress, plant)  # fmt: skip
-    assert scenario.generators is not None
-    table = Conditions.of_table(scenario.generators)
-    base = warm.conditions if (warm is not None and warm.conditions is not None) else table
-    horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
-    # Without a horizon the run lasts until the last change plus the time to settle.
-    changes = [ev.time_s for ev in scenario.events]
-    if scenario.profile is not None:
-        changes += [float(t) for t in scenario.profile.time_s if t >= t0]
-    first = schedule(scenario.names, base, scenario.events, scenario.profile, t0,
-                     None if horizon is None else t0 + float(horizon), table.demand_mw)  # fmt: skip
-    loops, eqs = _segment_loops(scenario, first, gains_used, plant)
-    last_loop, last_eq = loops[-1], eqs[-1]
-    report: StabilityReport = DeferredStabilityReport(
-        lambda: stability_report_for_loop(last_loop, last_eq)
-    )
-    if horizon is None:
-        settle = report.suggested_horizon_s(tolerance=tolerance)
-        horizon = max([c - t0 for c in changes if c >= t0] + [0.0]) + settle
-        first = schedule(scenario.names, base, scenario.events, scenario.profile, t0,
-                         t0 + float(horizon), table.demand_mw)  # fmt: skip
-        loops, eqs = _segment_loops(scenario, first, gains_used, plant)
-    n_samples = samples if samples is not None else scenario.simulation.samples or 1001
-    _check_run(horizon, n_samples)
-    segments = first
-    if warm is not None and warm.state.size != loops[0].layout.size:
-        raise ScenarioError(
-            f"the earlier run's state has {warm.state.size} entries, this closed loop "
-            f"{loops[0].layout.size} (other plants or gains)",
-            field="initial",
-        )
-    t_end = t0 + float(horizon)
-    t_eval = np.linspace(t0, t_end, int(n_samples))
-    x0 = loops[0].initial_state() if warm is None else warm.state
-    chosen = choose_method(loops[0]) if method == "auto" else method
-    mu_last = np.atleast_1d(eqs[-1].multiplier)
+    plan, loops, eqs = _with_settling(plan, *_segment_loops(plan))
+    segments = plan.segments
+    x0 = loops[0].initial_state() if plan.warm is None else plan.warm.state
     scales = criterion_scales(loops[-1].game, largest_unit_mw(segments))
-    tracker = _Tracker(loops, eqs, segments, tolerance, scales)
-    started = time.perf_counter()
-    run = integrate_segments(
-        loops,
-        np.array([seg.start_s for seg in segments]),
-        x0,
-        t_eval,
-        chosen,
-        rtol=rtol,
-        atol=atol,
-        max_step_s=max_step_s,
-        x_ref=typical_state(loops[-1], eqs[-1].y, mu_last) if chosen == "explicit" else None,
-        stop=convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance, scales)
-        if stop_early
-        else None,
-        progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))),
-        watch=tracker,
-    )
-    stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loops[0].layout.size}
-    reached = run.time_s[-1] if run.time_s.size else t0
+    tracker = _Tracker(loops, eqs, segments, plan.tolerance, scales)
+    run, stats = _timed(
+        plan, integrate_segments, loops, np.array([seg.start_s for seg in segments]), x0,
+        plan.t_eval, progress=_progress(plan, progress), watch=tracker,
+        **_watch_options(plan, loops[-1], eqs[-1], scales),
+    )  # fmt: skip
+    reached = run.time_s[-1] if run.time_s.size else plan.t0_s
     kept = tuple(seg for seg in segments if seg.start_s <= reached)
+    last_loop, last_eq = loops[len(kept) - 1], eqs[len(kept) - 1]
     return SimulationResult(
-        scenario=scenario,
-        loop=loops[len(kept) - 1],
+        scenario=plan.scenario,
+        loop=last_loop,
         time_s=run.time_s,
         states=run.states,
-        equilibrium=eqs[len(kept) - 1],
-        gains=gains_used,
-        gains_source=source,
-        stability=DeferredStabilityReport(
-            lambda: stability_report_for_loop(loops[len(kept) - 1], eqs[len(kept) - 1])
-        ),
+        equilibrium=last_eq,
+        gains=plan.gains,
+        gains_source=plan.gains_source,
+        stability=DeferredStabilityReport(lambda: stability_report_for_loop(last_loop, last_eq)),
         solver=stats,
-        tolerance=tolerance,
+        tolerance=plan.tolerance,
         segments=kept,
         segment_equilibria=tuple(eqs[: len(kept)]),
         tracking_detail=tracker.detail(len(kept)) if tracker.seen else None,
@@ -658,32 +647,16 @@ class _Tracker:
 
 
 def _continue_formation(
-    scenario: Scenario, warm: WarmStart | None, gains: Gains, source: str,
-    horizon_s: float | None, samples: int | None, method: str, rtol: float | None,
-    atol: float | None, max_step_s: float | None, tolerance: float,
-    progress: Callable[[float, float], None] | None, plant: str,
-) -> SimulationResult:  # fmt: skip
+    plan: RunPlan, progress: Callable[[float, float], None] | None
+) -> SimulationResult:
     """A formation run continued from an earlier one (formations have no events)."""
-    assert warm is not None
-    loop = build_closed_loop(scenario, gains, plant)
+    assert plan.warm is not None and plan.gains is not None
+    loop = build_closed_loop(plan.scenario, plan.gains, plan.plant)
     reference = equilibrium_of_game(loop.game)
     report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
-    horizon = horizon_s if horizon_s is not None else scenario.simulation.horizon_s
-    if horizon is None:
-        horizon = report.suggested_horizon_s(tolerance=tolerance)
-    n_samples = samples if samples is not None else scenario.simulation.samples or 1001
-    _check_run(horizon, n_samples)
-    if warm.state.size != loop.layout.size:
-        raise ScenarioError(
-            f"the earlier run's state has {warm.state.size} entries, this closed loop "
-            f"{loop.layout.size}", field="initial",
-        )  # fmt: skip
-    t0 = warm.time_s
-    t_eval = np.linspace(t0, t0 + float(horizon), int(n_samples))
-    chosen = choose_method(loop) if method == "auto" else method
-    started = time.perf_counter()
-    run = integrate(loop, warm.state, t_eval, chosen, rtol=rtol, atol=atol, max_step_s=max_step_s,
-                    progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))))  # fmt: skip
-    stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loop.layout.size}
-    return SimulationResult(scenario, loop, run.time_s, run.states, reference, gains, source,
-                            report, stats, tolerance)  # fmt: skip
+    if plan.horizon_s is None:
+        plan = plan.with_horizon(report.suggested_horizon_s(tolerance=plan.tolerance))
+    run, stats = _timed(plan, integrate, loop, plan.warm.state, plan.t_eval,
+                        progress=_progress(plan, progress))  # fmt: skip
+    return SimulationResult(plan.scenario, loop, run.time_s, run.states, reference, plan.gains,
+                            plan.gains_source, report, stats, plan.tolerance)  # fmt: skip

@@ -1,8 +1,11 @@
 """Integrators of the closed loop, behind one signature.
 
 Every method is called as ``METHODS[name](loop, x0, t_eval, **options)`` and
-returns an :class:`~dispatch.integrate.base.Integration`; options a method does
-not use are ignored. :func:`integrate` picks one and calls it.
+returns an :class:`~dispatch.integrate.base.Integration`. Each method declares
+the options it reads (:data:`OPTIONS`); :func:`method_options` refuses an
+option no method knows and warns of one the chosen method does not read (as
+SciPy's solvers warn of unused options). :func:`integrate` picks a method,
+checks its options and calls it.
 
 For affine games (quadratic costs, affine aggregator: both shipped games) the
 closed loop is piecewise affine, ``dx/dt = M_S x + b_S``, where ``S`` is the
@@ -40,22 +43,32 @@ others        ``scipy.integrate.solve_ivp`` methods (:mod:`~dispatch.integrate.o
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Mapping
 from functools import partial
 from typing import Any
 
 import numpy as np
 
 from dispatch.control.rule import ClosedLoop
-from dispatch.errors import DispatchError
+from dispatch.errors import DispatchError, OptionError, OptionWarning
 from dispatch.integrate.base import Integration
-from dispatch.integrate.exact import integrate_exact
+from dispatch.integrate.exact import DEFAULT_MAX_STEP_S, integrate_exact
 from dispatch.integrate.explicit import integrate_explicit
 from dispatch.integrate.ode import integrate_ode
 from dispatch.integrate.segments import integrate_exact_segments
 from dispatch.options import EXACT_MAX_STATES
 
-__all__ = ["EXACT_MAX_STATES", "METHODS", "choose_method", "integrate", "integrate_segments"]
+__all__ = [
+    "EXACT_MAX_STATES",
+    "METHODS",
+    "OPTIONS",
+    "choose_method",
+    "integrate",
+    "integrate_segments",
+    "method_for",
+    "method_options",
+]
 
 METHODS: dict[str, Callable[..., Integration]] = {
     "exact": integrate_exact,
@@ -64,7 +77,102 @@ METHODS: dict[str, Callable[..., Integration]] = {
 }
 #: Methods that need an affine closed loop.
 AFFINE_ONLY = ("exact", "explicit")
+_ODE_OPTIONS = ("rtol", "atol", "stop", "progress")
+#: The options each method reads, beyond ``(loop, x0, t_eval)``; ``watch`` is read
+#: by the exact stepping of a run with segments (:func:`integrate_segments`).
+OPTIONS: dict[str, tuple[str, ...]] = {
+    "exact": ("max_step_s", "stop", "progress", "watch"),
+    "explicit": ("rtol", "atol", "x_ref", "stop", "progress"),
+    **{m: _ODE_OPTIONS for m in METHODS if m not in AFFINE_ONLY},
+}
+#: Option values that mean "not given", where it is not None (``max_step_s=None``
+#: lifts the exact stepper's limit).
+_UNSET: dict[str, Any] = {"max_step_s": DEFAULT_MAX_STEP_S}
 
+
+def method_options(method: str, options: Mapping[str, Any]) -> dict[str, Any]:
+    """The options ``method`` reads, out of ``options``; the others refused or warned of.
+
+    Parameters
+    ----------
+    method : str
+        A key of :data:`METHODS`.
+    options : mapping
+        Options by name. ``None`` means not given (``max_step_s``: its default does).
+
+    Returns
+    -------
+    dict
+        The given options that ``method`` reads.
+
+    Raises
+    ------
+    OptionError
+        An option no method reads, named with the ones ``method`` reads.
+
+    Warns
+    -----
+    OptionWarning
+        An option given that another method reads and ``method`` does not.
+
+    Examples
+    --------
+    >>> method_options("exact", {"max_step_s": 0.1, "rtol": None})
+    {'max_step_s': 0.1}
+    >>> method_options("exact", {"max_stp_s": 0.1})
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.OptionError: field 'max_stp_s': unknown option 'max_stp_s' of the exact method; it reads max_step_s, stop, progress, watch
+    """
+    reads = OPTIONS[method]
+    known = {name for names in OPTIONS.values() for name in names}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise OptionError(
+            f"unknown option{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
+            f"of the {method} method; it reads {', '.join(reads)}",
+            field=unknown[0],
+        )
+    used = {}
+    for name, value in options.items():
+        if (value == _UNSET[name]) if name in _UNSET else (value is None):
+            continue
+        if name in reads:
+            used[name] = value
+        else:
+            warnings.warn(
+                f"option {name!r} has no effect: the {method} method does not read it "
+                f"(it reads {', '.join(reads)})",
+                OptionWarning,
+                stacklevel=3,
+            )
+    return used
+
+
+def method_for(states: int, affine: bool) -> str:
+    """``"exact"`` for affine loops of up to ``EXACT_MAX_STATES`` states, ``"explicit"`` for
+    larger affine ones, else ``"BDF"``.
+
+    Parameters
+    ----------
+    states : int
+        States of the closed loop.
+    affine : bool
+        Whether its game is affine.
+
+    Returns
+    -------
+    str
+        A key of :data:`METHODS`.
+
+    Examples
+    --------
+    >>> method_for(48, True), method_for(486, True), method_for(48, False)
+    ('exact', 'explicit', 'BDF')
+    """
+    if not affine:
+        return "BDF"
+    return "exact" if states <= EXACT_MAX_STATES else "explicit"
 
 
 def choose_method(loop: ClosedLoop) -> str:
@@ -87,9 +195,7 @@ def choose_method(loop: ClosedLoop) -> str:
     >>> choose_method(build_closed_loop(dispatch.load_scenario()))
     'exact'
     """
-    if not loop.game.affine:
-        return "BDF"
-    return "exact" if loop.layout.size <= EXACT_MAX_STATES else "explicit"
+    return method_for(loop.layout.size, loop.game.affine)
 
 
 def integrate(
@@ -135,7 +241,7 @@ def integrate(
         )
     if chosen in AFFINE_ONLY and not loop.game.affine:
         raise DispatchError(f"the {chosen} method needs an affine game", field="method")
-    return METHODS[chosen](loop, x0, t_eval, **options)
+    return METHODS[chosen](loop, x0, t_eval, **method_options(chosen, options))
 
 
 def integrate_segments(
@@ -193,10 +299,13 @@ def integrate_segments(
         )
     if chosen in AFFINE_ONLY and not loops[0].game.affine:
         raise DispatchError(f"the {chosen} method needs an affine game", field="method")
+    # watch sees the exact stepper's grid; the other methods have none to show
+    options = method_options(
+        chosen, {k: v for k, v in options.items() if k != "watch" or chosen == "exact"}
+    )
     if chosen == "exact":
         return integrate_exact_segments(loops, starts, x0, t_eval, **options)
     stop = options.pop("stop", None)
-    options.pop("watch", None)
     bounds = [*np.asarray(starts, dtype=float)[1:], float(t_eval[-1])]
     times: list[np.ndarray] = [t_eval[:1]]
     states: list[np.ndarray] = [np.asarray(x0, dtype=float)[None, :]]

@@ -42,6 +42,8 @@ REFINE = 4  # a suspect interval is split into this many for a closer look
 MAX_DEPTH = 4  # ... this many times (the error term shrinks by REFINE**4 each time)
 FOURTH_SAFETY = 4.0  # margin on the sampled bound of |d⁴ξ_1/dt⁴| inside an interval
 _STACK_BYTES = 256 * 2**20  # cached propagators kept at most, per closed loop
+#: Default longest interval between two switch checks inside a step (s).
+DEFAULT_MAX_STEP_S = 0.05
 _REGIMES_MAX = 512  # (active set, affine term) pairs kept, per closed loop
 _PROPAGATORS: dict[bytes, tuple[OrderedDict, OrderedDict, list[int], dict]] = {}
 _PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
@@ -194,7 +196,7 @@ class PiecewiseAffineStepper:
         beyond the spectral one.
     """
 
-    def __init__(self, loop: ClosedLoop, max_step_s: float | None = 0.05):
+    def __init__(self, loop: ClosedLoop, max_step_s: float | None = DEFAULT_MAX_STEP_S):
         self.loop = loop
         self.max_step_s = math.inf if not max_step_s else float(max_step_s)
         split = loop.affine_split
@@ -810,7 +812,7 @@ def integrate_exact(
     x0: np.ndarray,
     t_eval: np.ndarray,
     *,
-    max_step_s: float | None = 0.05,
+    max_step_s: float | None = DEFAULT_MAX_STEP_S,
     stop: Stop | None = None,
     progress: Progress | None = None,
     **_: Any,

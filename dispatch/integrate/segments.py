@@ -18,7 +18,7 @@ import numpy as np
 
 from dispatch.control.rule import ClosedLoop
 from dispatch.integrate.base import Integration, Progress, Stop, blas_threads
-from dispatch.integrate.exact import PiecewiseAffineStepper
+from dispatch.integrate.exact import DEFAULT_MAX_STEP_S, PiecewiseAffineStepper
 from dispatch.options import BLOW_UP, EVENT_STEP_S
 
 __all__ = ["SegmentStepper", "integrate_exact_segments"]
@@ -180,7 +180,7 @@ def integrate_exact_segments(
     x0: np.ndarray,
     t_eval: np.ndarray,
     *,
-    max_step_s: float | None = 0.05,
+    max_step_s: float | None = DEFAULT_MAX_STEP_S,
     stop: Stop | None = None,
     progress: Progress | None = None,
     watch: Callable[[int, np.ndarray, np.ndarray], None] | None = None,

@@ -73,6 +73,7 @@ __all__ = [
     "NETWORK_MODELS",
     "NetworkBlock",
     "dc_network",
+    "network_states",
     "single_area",
 ]
 
@@ -81,6 +82,29 @@ NETWORK_MODELS = ("paper", "single-area", "dc")
 
 #: Transient reactance x'_d on the machine base (pu): Kundur (1994), Table 4.2.
 DEFAULT_TRANSIENT_REACTANCE_PU = 0.3
+
+
+def network_states(model: str, n_units: int) -> int:
+    """States a network model adds to the closed loop: one rotor angle per unit on
+    ``"dc"``, none on the others.
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`NETWORK_MODELS`.
+    n_units : int
+        Units of the network.
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
+    >>> network_states("dc", 54), network_states("single-area", 54)
+    (54, 0)
+    """
+    return n_units if model == "dc" else 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,7 +179,7 @@ class NetworkBlock:
     @property
     def n_states(self) -> int:
         """Extra states of the model: the rotor angles on ``"dc"``, else none."""
-        return self.n_units if self.model == "dc" else 0
+        return network_states(self.model, self.n_units)
 
     @property
     def a(self) -> np.ndarray:
