@@ -305,21 +305,7 @@ def plan_run(
     ...
     dispatch.errors.OptionError: field 'max_stp_s': unknown option 'max_stp_s'; a run reads events, profile, initial, horizon_s, samples, estimator, gains, method, rtol, atol, max_step_s, stop_early, tolerance, plant, progress and the scenario overrides a, controller, demand_mw, events, graph, horizon, horizon_s, load_reference_motor, model, name, network, p0, profile, s_base_mva, samples, transient_reactance_pu, w0_rad_s
     """
-    unknown = sorted(set(overrides) - set(OVERRIDES))
-    if unknown:
-        raise OptionError(
-            f"unknown option {unknown[0]!r}; a run reads {', '.join(RUN_OPTIONS)} and the "
-            f"scenario overrides {', '.join(sorted(OVERRIDES))}",
-            field=unknown[0],
-        )
-    if method != "auto" and method not in METHODS:
-        raise DispatchError(
-            f"unknown method {method!r}; use auto or one of {', '.join(METHODS)}", field="method"
-        )
-    if plant not in PLANTS:
-        raise DispatchError(
-            f"unknown plant {plant!r}; use one of {', '.join(PLANTS)}", field="plant"
-        )
+    _check_names(overrides, method, plant)
     if events is not None:
         overrides["events"] = events
     if profile is not None:
@@ -360,6 +346,25 @@ def plan_run(
         plant=plant, cost=_PENDING, max_horizon_s=float(max_horizon_s), method_asked=method,
     )  # fmt: skip
     return _costed(plan)
+
+
+def _check_names(overrides: Mapping[str, Any], method: str, plant: str) -> None:
+    """Options that are neither a run's nor scenario overrides, a method or plant unknown."""
+    unknown = sorted(set(overrides) - set(OVERRIDES))
+    if unknown:
+        raise OptionError(
+            f"unknown option {unknown[0]!r}; a run reads {', '.join(RUN_OPTIONS)} and the "
+            f"scenario overrides {', '.join(sorted(OVERRIDES))}",
+            field=unknown[0],
+        )
+    if method != "auto" and method not in METHODS:
+        raise DispatchError(
+            f"unknown method {method!r}; use auto or one of {', '.join(METHODS)}", field="method"
+        )
+    if plant not in PLANTS:
+        raise DispatchError(
+            f"unknown plant {plant!r}; use one of {', '.join(PLANTS)}", field="plant"
+        )
 
 
 # A placeholder until _costed fills in the estimate (a frozen plan is made whole).
