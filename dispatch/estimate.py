@@ -73,6 +73,7 @@ import numpy as np
 
 from dispatch.control.rule import Gains, StateLayout
 from dispatch.integrate.exact import _STACK_BYTES, DEFAULT_MAX_STEP_S, MAX_NODES
+from dispatch.model.agent import wrapped_states
 from dispatch.model.network import network_states
 from dispatch.options import DENSE_MAX_STATES
 from dispatch.scenario import Scenario
@@ -341,7 +342,8 @@ def loop_states(scenario: Scenario, order: int, plant: str = "physical") -> int:
     """
     N, n, l, m = problem_size(scenario)
     chain = scenario.kind == "formation" or plant != "physical"
-    per_channel = order if chain else int(scenario.agents().A.shape[1])
+    p = scenario.plant
+    per_channel = order if chain else wrapped_states(p.model, int(p.load_reference_motor))
     network = 0 if chain else network_states(scenario.network_model, N)
     return StateLayout(N * n, per_channel, N, l, m, network).size
 

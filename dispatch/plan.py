@@ -29,9 +29,9 @@ Examples
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from types import MappingProxyType
 from typing import Any
 
@@ -111,8 +111,6 @@ class RunPlan:
     tolerance : float
         Convergence criterion (see :func:`dispatch.simulate`).
     plant : {"physical", "chain"}
-    cost : Cost
-        The estimate of the run (:func:`dispatch.estimate.run_cost`).
     max_horizon_s : float
         The horizon ``cost`` assumes while ``horizon_s`` is None (s).
     method_asked : str
@@ -136,9 +134,32 @@ class RunPlan:
     stop_early: bool
     tolerance: float
     plant: str
-    cost: Cost
     max_horizon_s: float = DEFAULT_MAX_HORIZON_S
     method_asked: str = field(default="auto", repr=False)
+
+    @cached_property
+    def cost(self) -> Cost:
+        """The estimate of the run (:func:`dispatch.estimate.run_cost`), computed on first
+        read (a run that does not ask for it does not pay for it): while the gains or the
+        horizon are automatic, at the default gains and ``max_horizon_s``, saying so in
+        :attr:`~dispatch.estimate.Cost.assumptions`."""
+        assumptions = []
+        if self.gains is None:
+            assumptions.append("gains: automatic, estimated with the default gains")
+        horizon = self.horizon_s
+        if horizon is None:
+            horizon = self.max_horizon_s
+            assumptions.append(f"horizon: automatic, estimated at {horizon:g} s")
+        return run_cost(
+            self.scenario,
+            self.gains or stand_in_gains(self.scenario),
+            states=self.states,
+            horizon_s=horizon,
+            samples=self.samples,
+            method=self.method,
+            gain_reports=AUTOMATIC_GAIN_REPORTS if self.gains is None else 1,
+            assumptions=tuple(assumptions),
+        )
 
     @property
     def varies(self) -> bool:
@@ -188,8 +209,8 @@ class RunPlan:
         if self.method_asked == "auto" and method_for(states, self.affine) != method:
             method = method_for(states, self.affine)
             options = MappingProxyType(method_options(method, self.options))
-        return _costed(replace(self, gains=gains, gains_source=source, states=states,
-                               method=method, options=options))  # fmt: skip
+        return replace(self, gains=gains, gains_source=source, states=states, method=method,
+                       options=options)  # fmt: skip
 
     def with_horizon(self, horizon_s: float) -> RunPlan:
         """The plan with the horizon the run chose (its segments closed at its end).
@@ -215,7 +236,7 @@ class RunPlan:
         segments = self.segments
         if self.segments:
             segments = _segments(self.scenario, self.warm, self.t0_s, horizon)
-        return _costed(replace(self, horizon_s=horizon, segments=segments))
+        return replace(self, horizon_s=horizon, segments=segments)
 
     def to_dict(self) -> dict[str, Any]:
         """The plan as plain values (what a service stores with a run).
@@ -343,9 +364,9 @@ def plan_run(
         method=resolved, options=MappingProxyType(options), gains=chosen, gains_source=source,
         estimator=estimator, segments=segments, last_change_s=_last_change(scenario, t0),
         states=states, affine=affine, stop_early=bool(stop_early), tolerance=float(tolerance),
-        plant=plant, cost=_PENDING, max_horizon_s=float(max_horizon_s), method_asked=method,
+        plant=plant, max_horizon_s=_checked_horizon(max_horizon_s), method_asked=method,
     )  # fmt: skip
-    return _costed(plan)
+    return plan
 
 
 def _check_names(overrides: Mapping[str, Any], method: str, plant: str) -> None:
@@ -365,34 +386,6 @@ def _check_names(overrides: Mapping[str, Any], method: str, plant: str) -> None:
         raise DispatchError(
             f"unknown plant {plant!r}; use one of {', '.join(PLANTS)}", field="plant"
         )
-
-
-# A placeholder until _costed fills in the estimate (a frozen plan is made whole).
-_PENDING = Cost("simulation", 0, 0, 0, 0)
-
-
-def _costed(plan: RunPlan) -> RunPlan:
-    """``plan`` with its cost estimate, from its own settings and what they assume."""
-    assumptions = []
-    if plan.gains is None:
-        assumptions.append("gains: automatic, estimated with the default gains")
-    horizon = plan.horizon_s
-    if horizon is None:
-        horizon = plan.max_horizon_s
-        assumptions.append(f"horizon: automatic, estimated at {horizon:g} s")
-    if not (math.isfinite(horizon) and horizon > 0):
-        raise DispatchError(f"{horizon!r} is not a valid horizon", field="simulation.horizon_s")
-    cost = run_cost(
-        plan.scenario,
-        plan.gains or stand_in_gains(plan.scenario),
-        states=plan.states,
-        horizon_s=horizon,
-        samples=plan.samples,
-        method=plan.method,
-        gain_reports=AUTOMATIC_GAIN_REPORTS if plan.gains is None else 1,
-        assumptions=tuple(assumptions),
-    )
-    return replace(plan, cost=cost)
 
 
 def _checked_horizon(horizon: Any) -> float:

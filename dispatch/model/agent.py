@@ -58,9 +58,16 @@ import numpy as np
 import pandas as pd
 
 from dispatch.errors import ModelError
-from dispatch.model.plant import PLANT_PARAMETERS, Plant, PlantBatch, plant_columns, plant_matrices
+from dispatch.model.plant import (
+    FAMILY_SPECS,
+    PLANT_PARAMETERS,
+    Plant,
+    PlantBatch,
+    plant_columns,
+    plant_matrices,
+)
 
-__all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch", "wrap_table"]
+__all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch", "wrap_table", "wrapped_states"]
 
 #: Relative tolerance for a Markov parameter ``C A^(k−1) B`` to count as non-zero.
 MARKOV_RTOL = 1e-12
@@ -697,6 +704,29 @@ def wrap_batch(
         hf_gain=_frozen(np.einsum("ni,ni->n", rows[r - 1], B_e)),
         zero_dynamics_eigenvalues=_frozen(zd, complex),
     )
+
+
+def wrapped_states(family: str, input_integrators: int = 1) -> int:
+    """States of one wrapped unit: its family's plant states and ``q`` input integrators.
+
+    Parameters
+    ----------
+    family : str
+        Plant family (:data:`dispatch.model.plant.FAMILY_SPECS`).
+    input_integrators : int, default 1
+        ``q``: 1 with the load-reference motor.
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> wrapped_states("turbine-governor"), dispatch.load_scenario().agents().A.shape[1]
+    (4, 4)
+    """
+    return len(FAMILY_SPECS[family].states) + int(input_integrators)
 
 
 # Wrapped plants (read-only arrays) by table content and plant options: repeated runs
