@@ -328,6 +328,11 @@ def simulate(
 
     Raises
     ------
+    OptionError
+        An option that is neither a run's nor a scenario override, named with the
+        valid ones (:func:`dispatch.plan_run`, which resolves every option here
+        once; an integrator option the chosen method does not read gives an
+        :class:`~dispatch.errors.OptionWarning`).
     EventError
         An event names an unknown unit, lies outside the run or out of order;
         :class:`~dispatch.errors.InfeasibleEventError` when the demand after an
