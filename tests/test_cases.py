@@ -29,6 +29,8 @@ from dispatch.io.matpower import write_matpower, write_pypower_cases
 from dispatch.model.table import COLUMN_NAMES
 
 SHIPPED = ["case14", "case30", "case39", "case57", "case118", "case300"]
+PGLIB = ["pglib_opf_case5_pjm", "pglib_opf_case30_ieee", "pglib_opf_case39_epri__api",
+         "pglib_opf_case118_ieee", "pglib_opf_case300_ieee"]  # fmt: skip
 MW_TOL = 1e-6  # dispatch against the DC OPF, MW
 COST_RTOL = 1e-6  # total cost where linear costs leave the dispatch non-unique
 OPF_OPTIONS = ppoption(
@@ -93,7 +95,7 @@ def assert_matches_dc_opf(case, ppc: dict) -> float:
 
 
 def test_grid_case_names_lists_the_shipped_files() -> None:
-    assert grid_case_names() == SHIPPED
+    assert sorted(grid_case_names()) == sorted(SHIPPED + PGLIB)
     for name in SHIPPED:
         assert data_path(f"cases/{name}.m").is_file()
     assert (data_path("cases") / "LICENSE").is_file()
