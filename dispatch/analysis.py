@@ -6,11 +6,16 @@ work is done by :mod:`dispatch.market.equilibrium` and :mod:`dispatch.control.st
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
+
+import numpy as np
 
 from dispatch.control.rule import Gains
 from dispatch.control.stability import StabilityReport, stability_report_for_loop
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
+from dispatch.market.lines import Transmission
+from dispatch.market.opf import equilibrium_on_grid
 from dispatch.scenario import Scenario, load_scenario
 from dispatch.simulate import build_closed_loop, resolve_gains
 
@@ -38,9 +43,19 @@ def equilibrium(scenario: Any = None, *, method: str = "auto", **overrides: Any)
     Raises
     ------
     InfeasibleError
-        The demand cannot be met within the limits.
+        The demand cannot be met within the limits (a
+        :class:`~dispatch.market.opf.LineLimitError`, listing the branches, when
+        the line ratings cannot be met).
     SolverError
         The general solver did not converge.
+
+    Notes
+    -----
+    A grid case's result also carries the LMPs, the branch flows and the
+    congestion rent; with its line limits enforced (:attr:`Scenario.enforces_line_limits`)
+    and binding, the dispatch is the QP's of :mod:`dispatch.market.opf`. The bus
+    demands are the case's (``PD + GS``); after a ``demand_mw`` override, each
+    unit's demand ``d`` sits at its own bus instead.
 
     Examples
     --------
@@ -48,11 +63,23 @@ def equilibrium(scenario: Any = None, *, method: str = "auto", **overrides: Any)
     >>> r = dispatch.equilibrium()
     >>> round(float(r.dispatch["G1"]), 6), round(r.multiplier, 6), round(r.price, 6)
     (24.988538, -4.57593, 59.9)
+    >>> r = dispatch.equilibrium("pglib_opf_case39_epri__api")
+    >>> len(r.line_flows), int((r.line_flows["multiplier"] != 0).sum()), round(r.congestion_rent)
+    (46, 5, 36857)
     """
     if not isinstance(scenario, Scenario) or overrides:
         scenario = load_scenario(scenario, **overrides)
     game = scenario.game()
-    return equilibrium_of_game(game, method=method)
+    result = equilibrium_of_game(game, method=method)
+    if scenario.grid is None or scenario.generators is None or scenario.kind != "dispatch":
+        return result
+    net = Transmission.from_case(scenario.grid)
+    d = scenario.generators["d"].to_numpy(float)
+    if not np.array_equal(d, scenario.grid.generators["d"].to_numpy(float)):
+        # Demand overridden per unit: each unit's d at its own bus.
+        demand = np.bincount(net.unit_pos, weights=d, minlength=net.n_buses)
+        net = dataclasses.replace(net, demand_mw=demand)
+    return equilibrium_on_grid(result, game, net, enforce=scenario.enforces_line_limits)
 
 
 

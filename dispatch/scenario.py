@@ -50,6 +50,7 @@ from dispatch.io.cases import GridCase, grid_case_names, read_case
 from dispatch.io.data import data_path, shipped_scenarios
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
 from dispatch.market.game import Game, dispatch_game, formation_game
+from dispatch.market.lines import is_monitored
 from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.network import NetworkBlock, dc_network, single_area
 from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
@@ -187,6 +188,8 @@ class Scenario:
         A demand profile (piecewise-constant local demands over time).
     network : NetworkSection
         The network swing model (``model`` None: :attr:`network_model` decides).
+    line_limits : {"enforce", "ignore"} or None
+        A grid case's ratings in the equilibrium; None: enforced if real (``market.lines``).
     """
 
     name: str = "custom"
@@ -203,6 +206,15 @@ class Scenario:
     events: tuple[Event, ...] = ()
     profile: Profile | None = None
     network: NetworkSection = field(default_factory=NetworkSection)
+    line_limits: str | None = None
+
+    @property
+    def enforces_line_limits(self) -> bool:
+        """Whether the grid's branch ratings constrain the equilibrium (see ``line_limits``)."""
+        if self.grid is None or self.line_limits is not None:
+            return self.line_limits == "enforce"
+        branches = self.grid.branches
+        return bool(is_monitored(branches["rate_a_mva"], branches["in_service"]).any())
 
     @property
     def network_model(self) -> str:
@@ -419,6 +431,8 @@ class Scenario:
             body["profile"] = self.profile.to_dict()
         if self.kind == "dispatch":
             body["network"] = self.network.model_dump(exclude_none=True)
+        if self.line_limits is not None:
+            body["line_limits"] = self.line_limits
         return body
 
     @property
@@ -488,6 +502,7 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         events=read_events(body.events),
         profile=profile,
         network=body.network or NetworkSection(),
+        line_limits=body.line_limits,
     )
 
 
@@ -505,6 +520,9 @@ def _check_sections(scenario: Scenario) -> None:
     """
     if scenario.graph is not None or scenario.kind != "dispatch":
         scenario.digraph()
+    if scenario.line_limits == "enforce" and scenario.grid is None:
+        raise ScenarioError("line limits need a grid case: a bare table has no branches",
+                            field="line_limits")  # fmt: skip
     if scenario.kind == "dispatch" and scenario.network_model == "dc" and scenario.grid is None:
         raise ScenarioError(
             "the dc network model needs a grid case (buses and branches); a bare table has "
@@ -553,6 +571,7 @@ OVERRIDES: dict[str, tuple[str | None, str]] = {
     "profile": (None, "profile"),
     "network": ("network", "model"),
     "transient_reactance_pu": ("network", "transient_reactance_pu"),
+    "line_limits": (None, "line_limits"),
 }
 
 
@@ -625,7 +644,8 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
         ``w0_rad_s``, ``model``, ``load_reference_motor``, ``graph``,
         ``controller``, ``name``, ``demand_mw``, ``events`` (a list of event dicts
         or a JSON file), ``profile`` (a CSV file, a DataFrame or a profile
-        section). None leaves a value as it is (``graph=None``,
+        section), ``line_limits`` (``"enforce"``, ``"ignore"``: a grid case's
+        ratings; default: enforced if real). None leaves a value as it is (``graph=None``,
         ``controller=None`` and ``profile=None`` reset to the defaults).
 
     Returns

@@ -865,6 +865,12 @@ class ScenarioBody(_Section):
     profile: ProfileSection | None = Field(
         None, description="A demand profile: piecewise-constant local demands over time."
     )
+    line_limits: Literal["enforce", "ignore"] | None = Field(
+        None,
+        description="Grid cases: `enforce` the branch ratings as constraints of the "
+        "equilibrium, or `ignore` them; null: enforce when the case has real ratings "
+        "(0 < RATE_A < 9,900 MVA on some branch).",
+    )
 
     @model_validator(mode="after")
     def _complete(self, info: ValidationInfo) -> ScenarioBody:

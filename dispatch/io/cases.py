@@ -10,7 +10,8 @@ Sources
 -------
 - a shipped name, ``"case14"``, ``"case30"``, ``"case39"``, ``"case57"``,
   ``"case118"`` or ``"case300"`` (``data/cases/``: PYPOWER's copies of the
-  MATPOWER cases, see ``data/cases/README.md``);
+  MATPOWER cases), or a PGLib-OPF case by its file stem (``"pglib_opf_case5_pjm"``
+  …: CC BY 4.0); provenance of both in ``data/cases/README.md``;
 - a path to a MATPOWER ``.m`` file (parsed by ``matpowercaseframes``);
 - a PYPOWER case dict (``baseMVA``, ``bus``, ``gen``, ``branch``, ``gencost``);
 - a pandapower network (converted by pandapower's own ``to_mpc``; needs the
@@ -56,7 +57,8 @@ Demand
     in-service generator is a :class:`CaseError`.
 Branches
     From and to bus, reactance ``x`` (pu on ``baseMVA``), ``RATE_A`` as
-    ``rate_a_mva`` (0 in MATPOWER means unlimited: ``inf`` here), status.
+    ``rate_a_mva`` (0 in MATPOWER means unlimited: ``inf`` here), status; the
+    DC grid with its ratings: :meth:`dispatch.market.lines.Transmission.from_case`.
 Dynamics
     Not in MATPOWER: textbook defaults on the machine base ``S_n``, overridden
     by a dynamic-data table (see :mod:`dispatch.io.dynamics`).
@@ -218,8 +220,8 @@ def grid_case_names() -> list[str]:
 
     Examples
     --------
-    >>> grid_case_names()
-    ['case14', 'case30', 'case39', 'case57', 'case118', 'case300']
+    >>> len(grid_case_names()), grid_case_names()[:3]
+    (11, ['pglib_opf_case5_pjm', 'case14', 'case30'])
     """
     names = [p.stem for p in data_path("cases").glob("*.m")]
     return sorted(names, key=lambda n: (int(re.sub(r"\D", "", n) or 0), n))

@@ -97,6 +97,20 @@ class EquilibriumResult:
         ``σ(y*)``.
     y : numpy.ndarray, shape (N, n)
         ``y*`` as an array (the rule's layout), whatever the form of ``dispatch``.
+    lmp : pandas.Series or None
+        Grid cases: the locational marginal price ($/MWh) per bus number, as
+        PYPOWER's ``LAM_P`` (:mod:`dispatch.market.opf`); None without a grid.
+    energy_price : float or None
+        λ ($/MWh): the LMP's energy part (the slack bus's LMP).
+    lmp_congestion : pandas.Series or None
+        The LMP's congestion part ($/MWh): ``lmp = energy_price + lmp_congestion``.
+    line_flows : pandas.DataFrame or None
+        One row per branch in the case's order: ``from_bus``, ``to_bus``,
+        ``flow_mw``, ``rating_mw``, ``loading``, ``monitored``, ``multiplier``.
+    congestion_rent : float or None
+        $/h.
+    line_limits : str or None
+        ``"enforce"`` or ``"ignore"``: whether the ratings were constraints.
 
     Notes
     -----
@@ -116,6 +130,12 @@ class EquilibriumResult:
     at_limit: pd.Series
     aggregate: np.ndarray
     y: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)), repr=False)
+    lmp: pd.Series | None = field(default=None, repr=False)
+    energy_price: float | None = None
+    lmp_congestion: pd.Series | None = field(default=None, repr=False)
+    line_flows: pd.DataFrame | None = field(default=None, repr=False)
+    congestion_rent: float | None = None
+    line_limits: str | None = None
     # Values or _OnFirstUse thunks behind the properties of the same name.
     _profit: Any = field(default=None, repr=False)
     _accounts: Any = field(default=None, repr=False)
@@ -195,6 +215,21 @@ class EquilibriumResult:
         }
         if self.profit is not None:
             out["profit_per_h"] = {k: float(v) for k, v in self.profit.items()}
+        if self.lmp is not None and self.line_flows is not None:
+            flows = self.line_flows
+            binding = flows.index[flows["multiplier"] != 0]
+            out["line_limits"] = self.line_limits
+            out["lmp"] = {str(k): float(v) for k, v in self.lmp.items()}
+            out["energy_price"] = self.energy_price
+            out["congestion_rent_per_h"] = self.congestion_rent
+            out["binding_lines"] = [int(k) for k in binding]
+            out["line_flows"] = [
+                {"branch": int(k), "from_bus": int(r.from_bus), "to_bus": int(r.to_bus),
+                 "flow_mw": float(r.flow_mw),
+                 "rating_mw": float(r.rating_mw) if np.isfinite(r.rating_mw) else None,
+                 "loading": float(r.loading), "multiplier": float(r.multiplier)}
+                for k, r in zip(flows.index, flows.itertuples(), strict=True)
+            ]  # fmt: skip
         if self.least_cost is not None:
             out["least_cost"] = {
                 "dispatch": {k: float(v) for k, v in self.least_cost.dispatch.items()},
