@@ -21,6 +21,8 @@ import pandas as pd
 from dispatch.analysis import equilibrium
 from dispatch.errors import DispatchError
 from dispatch.io.cases import dc_opf_dispatch, grid_case_names, read_case
+from dispatch.io.matpower import rundcopf_with_limits
+from dispatch.market.lines import is_monitored
 from dispatch.result import jsonable
 from dispatch.scenario import load_scenario, shipped_scenarios
 from dispatch.simulate import simulate
@@ -38,6 +40,8 @@ def _scenario_args(p: argparse.ArgumentParser, what: str) -> None:
     )
     p.add_argument("--p0", type=float, help="price intercept p0 in $/MWh (default 80, assumed)")
     p.add_argument("--a", type=float, help="price slope a in $/MWh per MW (default 0.1, assumed)")
+    p.add_argument("--line-limits", choices=["enforce", "ignore"],
+                   help="a grid case's branch ratings (default: enforced when real)")  # fmt: skip
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
@@ -89,7 +93,8 @@ def _parser(
 
 def _load(args: argparse.Namespace) -> Any:
     overrides = {"p0": args.p0, "a": args.a, "events": getattr(args, "events", None),
-                 "profile": getattr(args, "profile", None)}  # fmt: skip
+                 "profile": getattr(args, "profile", None),
+                 "line_limits": getattr(args, "line_limits", None)}  # fmt: skip
     return load_scenario(args.source, **{k: v for k, v in overrides.items() if v is not None})
 
 
@@ -121,6 +126,29 @@ def _cmd_equilibrium(args: argparse.Namespace) -> None:
     else:
         print(result.dispatch.to_string(float_format=lambda v: f"{v:.6f}"))
     print(f"KKT residual = {result.kkt_residual:.3e}")
+    _print_lines(scenario, result)
+
+
+def _print_lines(scenario: Any, eq: Any) -> None:
+    """Binding lines, LMP range and congestion rent; for a = 0 beside PYPOWER's DC OPF."""
+    if eq.lmp is None or eq.line_flows is None:
+        return
+    flows = eq.line_flows
+    over = flows[flows["loading"] > 1 + 1e-9]
+    binding = flows[flows["multiplier"] != 0]
+    print(f"line limits: {eq.line_limits} ({int(flows['monitored'].sum())} of {len(flows)} "
+          f"branches rated); binding: {len(binding)}, over their rating: {len(over)}")  # fmt: skip
+    for k, r in binding.head(10).iterrows():
+        print(f"  branch {k} ({r.from_bus}-{r.to_bus}): {r.flow_mw:.2f} MW of {r.rating_mw:g}, "
+              f"multiplier {r.multiplier:.4f} $/MWh")  # fmt: skip
+    lmp = eq.lmp
+    print(f"LMP {lmp.min():.2f} to {lmp.max():.2f} $/MWh (energy {eq.energy_price:.4f}), "
+          f"congestion rent {eq.congestion_rent:.2f} $/h")  # fmt: skip
+    if scenario.price.a == 0 and eq.line_limits == "enforce":
+        opf = rundcopf_with_limits(scenario.grid.matpower, eq.dispatch.index)
+        print(f"DC OPF with line limits (PYPOWER rundcopf): cost {opf.cost_per_h:.2f} $/h, "
+              f"max |equilibrium - OPF| {(eq.dispatch - opf.dispatch).abs().max():.2e} MW, "
+              f"max |LMP - LAM_P| {np.max(np.abs(lmp.to_numpy() - opf.lmp.to_numpy())):.2e} $/MWh")  # fmt: skip
 
 
 def _progress_printer(quiet: bool) -> Any:
@@ -159,6 +187,11 @@ def _print_comparison(result: Any) -> None:
         gap = float((result.equilibrium.dispatch - opf).abs().max())
         print(f"DC OPF without line limits (PYPOWER rundcopf): total {opf.sum():.6f} MW, "
               f"max |equilibrium - OPF| {gap:.2e} MW")  # fmt: skip
+        limited = equilibrium(scenario)
+        if limited.line_limits == "enforce" and limited.method != result.equilibrium.method:
+            print("the rule does not enforce line limits: the run tracks the equilibrium "
+                  "without them; the equilibrium with them:")  # fmt: skip
+        _print_lines(scenario, limited)
     if result.price is not None:
         print(
             f"price: equilibrium {result.equilibrium.price:.6f} $/MWh, "
@@ -249,11 +282,14 @@ def _cmd_scenarios(args: argparse.Namespace) -> None:
 
 
 def _cmd_cases(args: argparse.Namespace) -> None:
-    print(f"{'case':10s} {'buses':>6s} {'units':>6s} {'demand MW':>11s}")
+    print(f"{'case':28s} {'buses':>6s} {'units':>6s} {'demand MW':>11s} {'rated':>6s}")
     for name in grid_case_names():
         case = read_case(name)
-        print(f"{name:10s} {case.n_buses:6d} {case.n_units:6d} {case.total_demand_mw:11.2f}")
-    print("units: in-service generators; demand: PD + GS of the buses (MW)")
+        rated = int(is_monitored(case.branches["rate_a_mva"], case.branches["in_service"]).sum())
+        print(f"{name:28s} {case.n_buses:6d} {case.n_units:6d} {case.total_demand_mw:11.2f} "
+              f"{rated:6d}")  # fmt: skip
+    print("units: in-service generators; demand: PD + GS of the buses (MW); rated: branches "
+          "with 0 < RATE_A < 9,900 MVA (line limits enforced by default)")  # fmt: skip
 
 
 Command = Callable[[argparse.Namespace], None]

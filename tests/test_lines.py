@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import json
 import re
 
 import cvxpy as cp
@@ -23,6 +24,7 @@ from pypower.makeBdc import makeBdc
 from pypower.makePTDF import makePTDF
 
 import dispatch
+from dispatch.cli import main
 from dispatch.errors import InfeasibleError, ScenarioError
 from dispatch.io.cases import grid_case_names, read_case
 from dispatch.io.data import data_path
@@ -265,3 +267,22 @@ def test_cournot_with_limits_is_an_independent_qp(name: str, a: float) -> None:
     demand = float(scenario.generators["d"].sum())
     assert result.price == pytest.approx(scenario.price.p0 - a * demand)
     assert result.multiplier == pytest.approx(result.price - result.energy_price)
+
+
+# ---------------------------------------------------------------- reports
+
+
+def test_cli_reports_binding_lines_lmps_and_rundcopf(capsys) -> None:
+    assert main(["equilibrium", "pglib_opf_case5_pjm"]) == 0
+    out = capsys.readouterr().out
+    assert "binding: 1, over their rating: 0" in out
+    assert "branch 6 (4-5): -240.00 MW of 240" in out
+    assert "LMP 10.00 to 39.94 $/MWh" in out
+    assert "DC OPF with line limits (PYPOWER rundcopf): cost 17479.90 $/h" in out
+    assert main(["equilibrium", "pglib_opf_case5_pjm", "--json", "--line-limits", "ignore"]) == 0
+    body = json.loads(capsys.readouterr().out)
+    assert body["line_limits"] == "ignore" and body["binding_lines"] == []
+    assert len(body["lmp"]) == 5 and len(body["line_flows"]) == 6
+    assert main(["cases"]) == 0
+    listed = capsys.readouterr().out
+    assert all(name in listed for name in PGLIB)

@@ -1,24 +1,91 @@
-"""Writing MATPOWER ``.m`` case files, exactly, from PYPOWER case dicts.
+"""Writing MATPOWER ``.m`` case files, exactly, from PYPOWER case dicts; PYPOWER's DC OPF.
 
 The shipped cases in ``data/cases`` are written by :func:`write_pypower_cases`
 from the cases of the PYPOWER package (see ``data/cases/README.md``).
+:func:`rundcopf_with_limits` runs PYPOWER's DC OPF of a case with its ratings,
+the outside check of the equilibrium with line limits.
 """
 
 from __future__ import annotations
 
 import math
 import re
+import typing
 from collections.abc import Mapping
 from importlib import import_module, metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
+from pypower import idx_bus, idx_gen
+from pypower.api import ppoption, rundcopf
 
-from dispatch.errors import CaseError
+from dispatch.errors import CaseError, SolverError
 from dispatch.io.data import SHIPPED_CASES
 
-__all__ = ["write_matpower", "write_pypower_cases"]
+__all__ = ["DcOpf", "rundcopf_with_limits", "write_matpower", "write_pypower_cases"]
+
+_OPF_OPTIONS = {"VERBOSE": 0, "OUT_ALL": 0, "OPF_VIOLATION": 1e-10, "PDIPM_GRADTOL": 1e-10,
+                "PDIPM_COMPTOL": 1e-10, "PDIPM_COSTTOL": 1e-10, "PDIPM_FEASTOL": 1e-10}  # fmt: skip
+
+
+class DcOpf(typing.NamedTuple):
+    """PYPOWER's DC OPF of a case.
+
+    Attributes
+    ----------
+    dispatch : pandas.Series
+        ``PG`` (MW) per unit.
+    lmp : pandas.Series
+        ``LAM_P`` ($/MWh) per bus number.
+    cost_per_h : float
+        The objective ``f`` ($/h).
+    """
+
+    dispatch: pd.Series
+    lmp: pd.Series
+    cost_per_h: float
+
+
+def rundcopf_with_limits(ppc: Mapping[str, Any], units: Any) -> DcOpf:
+    """PYPOWER's ``rundcopf`` of a case dict with its branch ratings as given.
+
+    Parameters
+    ----------
+    ppc : dict
+        A PYPOWER case (``GridCase.matpower``).
+    units : pandas.Index
+        The units' names ``G<k>@bus<b>`` (k: the row of the gen matrix, 1-based).
+
+    Returns
+    -------
+    DcOpf
+
+    Raises
+    ------
+    SolverError
+        PYPOWER's solver reports no success.
+
+    Examples
+    --------
+    >>> from dispatch.io.cases import read_case
+    >>> case = read_case("pglib_opf_case5_pjm")
+    >>> round(rundcopf_with_limits(case.matpower, case.generators.index).cost_per_h, 2)
+    17479.9
+    """
+    case = {k: (np.array(v, dtype=float) if isinstance(v, np.ndarray) else v)
+            for k, v in ppc.items()}  # fmt: skip
+    result = rundcopf(case, ppoption(**_OPF_OPTIONS))
+    if not result["success"]:
+        raise SolverError("PYPOWER's DC OPF did not converge", field="case")
+    rows = [int(str(n).split("@")[0][1:]) - 1 for n in units]
+    bus = result["bus"]
+    return DcOpf(
+        dispatch=pd.Series(result["gen"][rows, idx_gen.PG], index=units, name="p_mw"),
+        lmp=pd.Series(bus[:, idx_bus.LAM_P], index=pd.Index(bus[:, idx_bus.BUS_I], name="bus")),
+        cost_per_h=float(result["f"]),
+    )
 
 _HEADERS = {
     "bus": "bus_i type Pd Qd Gs Bs area Vm Va baseKV zone Vmax Vmin lam_P lam_Q mu_Vmax mu_Vmin",
