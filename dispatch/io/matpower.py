@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import re
-import typing
+from dataclasses import dataclass
 from collections.abc import Mapping
 from importlib import import_module, metadata
 from pathlib import Path
@@ -30,7 +30,8 @@ _OPF_OPTIONS = {"VERBOSE": 0, "OUT_ALL": 0, "OPF_VIOLATION": 1e-10, "PDIPM_GRADT
                 "PDIPM_COMPTOL": 1e-10, "PDIPM_COSTTOL": 1e-10, "PDIPM_FEASTOL": 1e-10}  # fmt: skip
 
 
-class DcOpf(typing.NamedTuple):
+@dataclass(frozen=True)
+class DcOpf:
     """PYPOWER's DC OPF of a case.
 
     Attributes
