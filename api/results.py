@@ -69,8 +69,26 @@ def equilibrium_payload(result: Any) -> dict[str, Any]:
                 "system_marginal_price": least["system_marginal_price"],
                 "total_cost_per_h": least["total_cost_per_h"],
             },
+            **_grid(result, d),
         }
     )
+
+
+def _grid(result: Any, d: Mapping[str, Any]) -> dict[str, Any]:
+    """LMPs and line flows of a grid case's equilibrium (nothing for a bare table)."""
+    if d.get("lmp") is None or result.lmp_congestion is None:
+        return {}
+    congestion = result.lmp_congestion
+    return {
+        "line_limits": d["line_limits"],
+        "lmp": [
+            {"bus": int(b), "lmp": float(v), "congestion": float(congestion.loc[b])}
+            for b, v in result.lmp.items()
+        ],
+        "energy_price": d["energy_price"],
+        "congestion_rent_per_h": d["congestion_rent_per_h"],
+        "line_flows": d["line_flows"],
+    }
 
 
 def simulation_payload(result: Any) -> dict[str, Any]:

@@ -163,6 +163,32 @@ class LeastCost(BaseModel):
 Multiplier = float | list[float | None] | None
 
 
+class BusPrice(BaseModel):
+    """The locational marginal price at one bus (PYPOWER's ``LAM_P`` sign)."""
+
+    bus: int
+    lmp: float = Field(..., description="LMP, in $/MWh.", json_schema_extra=_unit("$/MWh"))
+    congestion: float = Field(
+        ..., description="Its congestion part (LMP − energy price), in $/MWh.",
+        json_schema_extra=_unit("$/MWh"),
+    )  # fmt: skip
+
+
+class LineFlow(BaseModel):
+    """One branch's DC flow at the equilibrium."""
+
+    branch: int = Field(..., description="1-based row of the case's branch matrix.")
+    from_bus: int
+    to_bus: int
+    flow_mw: float = Field(..., description="From → to, in MW.", json_schema_extra=_unit("MW"))
+    rating_mw: float | None = Field(None, description="RATE_A in MW; null: unrated.")
+    loading: float = Field(..., description="|flow| / rating (0 when unrated).")
+    multiplier: float = Field(
+        ..., description="μ⁺ − μ⁻ of its limits, in $/MWh (0 unless binding).",
+        json_schema_extra=_unit("$/MWh"),
+    )  # fmt: skip
+
+
 class EquilibriumBase(BaseModel):
     """The reference equilibrium (variational generalized Nash equilibrium)."""
 
@@ -184,6 +210,20 @@ class EquilibriumBase(BaseModel):
     converged: bool = Field(..., description="Whether the solver met its tolerance.")
     method: str = Field(..., description="Solver used.")
     least_cost: LeastCost | None = None
+    line_limits: Literal["enforce", "ignore"] | None = Field(
+        None, description="Grid cases: whether the branch ratings constrained the equilibrium."
+    )
+    lmp: list[BusPrice] | None = Field(None, description="Grid cases: the LMP of every bus.")
+    energy_price: float | None = Field(
+        None, description="Grid cases: the LMP's energy part (the slack bus's LMP), in $/MWh.",
+        json_schema_extra=_unit("$/MWh"),
+    )  # fmt: skip
+    congestion_rent_per_h: float | None = Field(
+        None, description="Grid cases: what loads pay less what units earn at the LMPs, in $/h."
+    )
+    line_flows: list[LineFlow] | None = Field(
+        None, description="Grid cases: every branch's flow and loading, in the case's order."
+    )
 
 
 class EquilibriumPublic(EquilibriumBase):

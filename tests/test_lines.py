@@ -24,6 +24,8 @@ from pypower.makeBdc import makeBdc
 from pypower.makePTDF import makePTDF
 
 import dispatch
+from api.results import equilibrium_payload
+from api.schemas import EquilibriumPublic
 from dispatch.cli import main
 from dispatch.errors import InfeasibleError, ScenarioError
 from dispatch.io.cases import grid_case_names, read_case
@@ -286,3 +288,18 @@ def test_cli_reports_binding_lines_lmps_and_rundcopf(capsys) -> None:
     assert main(["cases"]) == 0
     listed = capsys.readouterr().out
     assert all(name in listed for name in PGLIB)
+
+
+def test_http_payload_carries_lmps_and_line_flows() -> None:
+    payload = equilibrium_payload(dispatch.equilibrium("pglib_opf_case39_epri__api"))
+    body = EquilibriumPublic(**payload, scenario_name="pglib_opf_case39_epri__api", n_units=10)
+    assert body.line_limits == "enforce" and len(body.lmp) == 39 and len(body.line_flows) == 46
+    prices = [p.lmp for p in body.lmp]
+    assert (round(min(prices), 2), round(max(prices), 2)) == (18.16, 38.15)
+    assert sum(f.multiplier != 0 for f in body.line_flows) == 5
+    for p in body.lmp:
+        assert p.lmp == pytest.approx(body.energy_price + p.congestion, abs=1e-9)
+    bare = equilibrium_payload(dispatch.equilibrium())
+    assert (
+        "lmp" not in bare and EquilibriumPublic(**bare, scenario_name="seed", n_units=6).lmp is None
+    )
