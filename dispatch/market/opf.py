@@ -56,6 +56,8 @@ _RATING_TOL_MW = 1e-6
 
 # A unit is at a limit, a branch binding, within this many MW.
 _ACTIVE_MW = 1e-7
+# A KKT residual the polish need not improve on (rounding of a sparse solve in MW, $/MWh).
+_EXACT_KKT = 1e-10
 # Rounds of the active-set polish (each re-reads the active set from the last round).
 _POLISH_ROUNDS = 6
 
@@ -179,13 +181,12 @@ def solve_grid_dispatch(
             field="d",
         )
     lines = np.flatnonzero(net.monitored) if enforce else np.zeros(0, dtype=int)
-    y, theta, highs_lmp, status, used = _highs(net, beta, curvature, lo, hi, lines)
+    y, highs_nu, highs_lmp, status, used = _highs(net, beta, curvature, lo, hi, lines)
     if status == "infeasible":
         raise _infeasible(net, lo, hi, lines)
     if status != "optimal":
         raise SolverError(f"HiGHS did not solve the dispatch: {status}", field="line_limits")
-    del theta
-    lam, nu, y, polished = _polished(net, beta, curvature, lo, hi, lines, y, highs_lmp)
+    lam, nu, y, polished = _polished(net, beta, curvature, lo, hi, lines, y, highs_lmp, highs_nu)
     if polished:
         used += "+polish"
     flows = net.flows_mw(y)
@@ -302,7 +303,10 @@ def _highs(
         return np.zeros(0), np.zeros(0), np.zeros(0), status, used
     lmp = np.zeros(n)
     lmp[live] = row_dual[: live.size]
-    return x[:n_units], x[n_units:], lmp, status, used
+    # A flow row's dual π_l enters θ's stationarity as B_fᵀπ, so LMP = λ + PTDFᵀπ: ν = −π.
+    nu = np.zeros(net.n_branches)
+    nu[lines] = -row_dual[live.size :]
+    return x[:n_units], nu, lmp, status, used
 
 
 def _polished(
@@ -314,33 +318,31 @@ def _polished(
     lines: np.ndarray,
     y: np.ndarray,
     highs_lmp: np.ndarray,
+    highs_nu: np.ndarray,
 ) -> tuple[float, np.ndarray, np.ndarray, bool]:
     """λ, ν and y of the smallest KKT residual: HiGHS' own, or a round of the polish.
 
-    HiGHS' λ is the slack's nodal dual and its ν the least-squares fit of
-    ``LMP_b = λ − Σ_K PTDF_Kb·ν_K`` to its nodal duals on the binding branches.
-    Each polish round solves the KKT system on the active set read from the last
-    round's outputs and flows (:func:`_active_set_solve`).
+    HiGHS' λ is the slack's nodal dual and its ν the flow rows' duals (tiny ones,
+    below 1e-9 $/MWh, are zero). Each polish round solves the KKT system on the
+    active set read from the last round's outputs and flows
+    (:func:`_active_set_solve`); the rounds stop when one does not improve.
     """
-    flows = net.flows_mw(y)
-    binding, _, h = _binding(net, lines, flows)
     lam = float(highs_lmp[net.slack])
-    nu = np.zeros(net.n_branches)
-    if binding.size:
-        nu_k, *_ = np.linalg.lstsq(-h.T, highs_lmp - lam, rcond=None)
-        nu[binding] = nu_k
+    nu = np.where(np.abs(highs_nu) > 1e-9, highs_nu, 0.0)
     best = (lam, nu, y, False)
     best_r = _kkt_of(net, beta, curvature, lo, hi, lines, y, lam, nu)
+    flows = net.flows_mw(y)
     for _ in range(_POLISH_ROUNDS):
-        if best_r == 0.0:
+        if best_r <= _EXACT_KKT:
             break
         candidate = _active_set_solve(net, beta, curvature, lo, hi, lines, y, flows)
         if candidate is None:
             break
         lam_c, nu_c, y = candidate
         r = _kkt_of(net, beta, curvature, lo, hi, lines, y, lam_c, nu_c)
-        if r < best_r:
-            best, best_r = (lam_c, nu_c, y, True), r
+        if r >= best_r:
+            break
+        best, best_r = (lam_c, nu_c, y, True), r
         flows = net.flows_mw(y)
     return best
 
@@ -448,7 +450,8 @@ def _kkt(
     slack = rating - np.abs(flows[lines])
     complementarity = np.abs(nu[lines]) * np.maximum(slack, 0.0)
     wrong_sign = np.maximum(-nu[lines] * np.sign(flows[lines]), 0.0)
-    unmonitored = np.setdiff1d(np.arange(net.n_branches), lines)
+    unmonitored = np.ones(net.n_branches, dtype=bool)
+    unmonitored[lines] = False
     stray = np.abs(nu[unmonitored])
     return float(
         max(

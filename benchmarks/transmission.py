@@ -1,0 +1,113 @@
+"""Benchmark of the equilibrium with line limits against PYPOWER's ``rundcopf``.
+
+Run from the repository root::
+
+    python -m benchmarks.transmission            # 1,354 and 300 buses, 5 repeats
+    python -m benchmarks.transmission --quick    # 2 repeats
+
+The cases are PGLib-OPF's ``pglib_opf_case1354_pegase`` (shipped beside this
+file, ``benchmarks/data``, CC BY 4.0: see ``data/cases/README.md``) and the shipped
+``pglib_opf_case300_ieee``, each loaded once with ``dispatch.load_scenario``
+(price-taking, a = 0: the equilibrium with limits is the DC OPF). Timed in turn
+after a warm-up: ``dispatch.equilibrium(loaded)`` (the exact dispatch without
+limits, the DC grid, HiGHS and the active-set polish, the KKT check) and
+``rundcopf`` of the same case dict with PYPOWER's default options (its own
+B matrices and interior-point QP). Medians are reported with the ratio, and the
+largest differences of dispatch (MW) and LMPs ($/MWh) between the two.
+Targets (issue 22): at most 0.5 s on the 1,354-bus case and at least 5× faster
+than ``rundcopf``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pypower import idx_bus, idx_gen
+from pypower.api import ppoption, rundcopf
+
+import dispatch
+from benchmarks.run import interleaved, row
+
+TARGET_S = 0.5
+TARGET_VS_RUNDCOPF = 5.0
+CASES = {
+    "pglib_opf_case1354_pegase": Path(__file__).parent / "data" / "pglib_opf_case1354_pegase.m",
+    "pglib_opf_case300_ieee": "pglib_opf_case300_ieee",
+}
+
+
+def bench_transmission(repeats: int = 5) -> list[dict[str, Any]]:
+    """Time the equilibrium with limits beside ``rundcopf`` on each case.
+
+    Parameters
+    ----------
+    repeats : int, default 5
+        Timed rounds after the warm-up.
+
+    Returns
+    -------
+    list of dict
+        One row per case and method (:func:`benchmarks.run.row`), with
+        ``vs_rundcopf``, ``dispatch_diff_mw``, ``lmp_diff`` and ``binding``.
+    """
+    rows = []
+    for name, source in CASES.items():
+        scenario = dispatch.load_scenario(source)
+        ppc = {k: (np.array(v, dtype=float) if isinstance(v, np.ndarray) else v)
+               for k, v in scenario.grid.matpower.items()}  # fmt: skip
+        options = ppoption(VERBOSE=0, OUT_ALL=0)
+        methods = {
+            "rundcopf (PYPOWER, default options)": lambda ppc=ppc, o=options: rundcopf(ppc, o),
+            "dispatch.equilibrium(loaded)": lambda s=scenario: dispatch.equilibrium(s),
+        }
+        times = interleaved(methods, repeats)
+        result = dispatch.equilibrium(scenario)
+        opf = rundcopf(ppc, options)
+        assert opf["success"], f"rundcopf failed on {name}"
+        units = [int(str(n).split("@")[0][1:]) - 1 for n in result.dispatch.index]
+        checks = {
+            "dispatch_diff_mw": float(
+                np.max(np.abs(result.dispatch.to_numpy() - opf["gen"][units, idx_gen.PG]))
+            ),
+            "lmp_diff": float(np.max(np.abs(result.lmp.to_numpy() - opf["bus"][:, idx_bus.LAM_P]))),
+            "binding": int((result.line_flows["multiplier"] != 0).sum()),
+            "kkt_residual": result.kkt_residual,
+        }
+        base = statistics.median(times["rundcopf (PYPOWER, default options)"])
+        for method, t in times.items():
+            rows.append(row(name, method, t, vs_rundcopf=statistics.median(t) / base, **checks))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="two repeats")
+    args = parser.parse_args(argv)
+    rows = bench_transmission(repeats=2 if args.quick else 5)
+    print("| case | method | median_s | min_s | × rundcopf | repeats |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['case']} | {r['method']} | {r['median_s']:.3f} | {r['min_s']:.3f} "
+              f"| {r['vs_rundcopf']:.3f} | {r['repeats']} |")  # fmt: skip
+    for r in rows:
+        if r["method"] != "dispatch.equilibrium(loaded)":
+            continue
+        speedup = 1.0 / r["vs_rundcopf"]
+        print(f"{r['case']}: equilibrium {r['median_s']:.3f} s, {speedup:.1f}× faster than "
+              f"rundcopf; {r['binding']} binding lines; same dispatch to "
+              f"{r['dispatch_diff_mw']:.1e} MW, LMPs to {r['lmp_diff']:.1e} $/MWh, KKT residual "
+              f"{r['kkt_residual']:.1e}")  # fmt: skip
+    big = next(r for r in rows if r["case"] == "pglib_opf_case1354_pegase"
+               and r["method"] == "dispatch.equilibrium(loaded)")  # fmt: skip
+    met = big["median_s"] <= TARGET_S and 1.0 / big["vs_rundcopf"] >= TARGET_VS_RUNDCOPF
+    print(f"targets (≤ {TARGET_S:g} s and ≥ {TARGET_VS_RUNDCOPF:g}× on 1,354 buses): "
+          f"{'met' if met else 'missed'}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
