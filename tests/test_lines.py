@@ -303,3 +303,30 @@ def test_http_payload_carries_lmps_and_line_flows() -> None:
     assert (
         "lmp" not in bare and EquilibriumPublic(**bare, scenario_name="seed", n_units=6).lmp is None
     )
+
+
+@pytest.mark.parametrize("name", ["pglib_opf_case5_pjm", "pglib_opf_case39_epri__api"])
+def test_equilibrium_with_limits_is_pandapowers_dc_opf(name: str) -> None:
+    pp = pytest.importorskip("pandapower")
+    from_ppc = pytest.importorskip("pandapower.converter.pypower.from_ppc").from_ppc
+    case = read_case(name)
+    net = from_ppc(case_dict(name), f_hz=60)
+    pp.rundcopp(net, delta=1e-10)
+    assert net.OPF_converged
+    result = dispatch.equilibrium(name)
+    g = case.generators
+    y = result.dispatch.to_numpy()
+    assert float(np.sum(g["alpha"] + g["beta"] * y + g["xi"] * y * y)) == pytest.approx(
+        net.res_cost, rel=1e-8
+    )
+    np.testing.assert_allclose(result.lmp.to_numpy(), net.res_bus["lam_p"], atol=LMP_TOL)
+    # output per bus (pandapower splits the units into ext_grid, gen and sgen tables)
+    theirs = np.zeros(case.n_buses)
+    at = {b: k for k, b in enumerate(net.bus.index)}  # pandapower's buses in the case's order
+    for table in ("ext_grid", "gen", "sgen"):
+        rows = [at[b] for b in net[table]["bus"]]
+        np.add.at(theirs, rows, net[f"res_{table}"]["p_mw"].to_numpy())
+    ours = np.zeros(case.n_buses)
+    pos = {b: k for k, b in enumerate(case.buses.index)}
+    np.add.at(ours, [pos[b] for b in g["bus"]], y)
+    assert np.max(np.abs(ours - theirs)) <= MW_TOL
