@@ -23,6 +23,7 @@ from dispatch.errors import DispatchError
 from dispatch.io.cases import dc_opf_dispatch, grid_case_names, read_case
 from dispatch.io.matpower import rundcopf_with_limits
 from dispatch.market.lines import is_monitored
+from dispatch.market.opf import LineLimitError
 from dispatch.result import jsonable
 from dispatch.scenario import load_scenario, shipped_scenarios
 from dispatch.simulate import simulate
@@ -187,11 +188,15 @@ def _print_comparison(result: Any) -> None:
         gap = float((result.equilibrium.dispatch - opf).abs().max())
         print(f"DC OPF without line limits (PYPOWER rundcopf): total {opf.sum():.6f} MW, "
               f"max |equilibrium - OPF| {gap:.2e} MW")  # fmt: skip
-        limited = equilibrium(scenario)
-        if limited.line_limits == "enforce" and limited.method != result.equilibrium.method:
-            print("the rule does not enforce line limits: the run tracks the equilibrium "
-                  "without them; the equilibrium with them:")  # fmt: skip
-        _print_lines(scenario, limited)
+        try:
+            limited = equilibrium(scenario)
+        except LineLimitError as exc:  # the run stands; the limits cannot be met
+            print(f"line limits: {exc.reason}")
+        else:
+            if limited.line_limits == "enforce" and limited.method != result.equilibrium.method:
+                print("the rule does not enforce line limits: the run tracks the equilibrium "
+                      "without them; the equilibrium with them:")  # fmt: skip
+            _print_lines(scenario, limited)
     if result.price is not None:
         print(
             f"price: equilibrium {result.equilibrium.price:.6f} $/MWh, "
