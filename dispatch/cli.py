@@ -267,7 +267,7 @@ def _print_tracking(result: Any) -> None:
 
 def _cmd_run(args: argparse.Namespace) -> None:
     # matplotlib (about 0.5 s to import) only for the command that draws
-    from dispatch.plots import save_all  # noqa: PLC0415
+    from dispatch.plots import save_all, save_lmp  # noqa: PLC0415
 
     scenario = _load(args)
     result = simulate(scenario, progress=_progress_printer(args.quiet), **_sim_options(args))
@@ -277,6 +277,12 @@ def _cmd_run(args: argparse.Namespace) -> None:
     csv = result.to_csv(out / "trajectories.csv")
     (out / "summary.json").write_text(json.dumps(jsonable(result.to_dict()), indent=2))
     pngs = save_all(result, out)
+    if scenario.grid is not None:  # the equilibrium with its limits if they can be met
+        try:
+            limited = equilibrium(scenario)
+        except LineLimitError:
+            limited = equilibrium(scenario, line_limits="ignore")
+        pngs.append(save_lmp(limited, out / "lmp.png"))
     print(f"wrote {csv}, {out / 'summary.json'} and {len(pngs)} plots to {out}/")
 
 

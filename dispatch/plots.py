@@ -19,10 +19,12 @@ __all__ = [
     "PLOTS",
     "plot_formation",
     "plot_frequency",
+    "plot_lmp",
     "plot_multipliers",
     "plot_price",
     "plot_strategies",
     "save_all",
+    "save_lmp",
 ]
 
 
@@ -225,6 +227,56 @@ def plot_line_loading(result: Any, ax: Axes | None = None, max_lines: int = 10) 
     return ax
 
 
+def plot_lmp(result: Any, ax: Axes | None = None, max_lines: int = 10) -> Axes:
+    """LMP by bus of a grid case's equilibrium, with its energy price and binding branches.
+
+    Parameters
+    ----------
+    result : EquilibriumResult
+        The equilibrium of a grid case (:attr:`~dispatch.market.equilibrium.EquilibriumResult.lmp` set).
+    ax : matplotlib.axes.Axes, optional
+        Where to draw (default: a new figure).
+    max_lines : int, default 10
+        Binding branches named in the title, at most this many.
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+
+    Raises
+    ------
+    ValueError
+        The result has no LMPs (no grid).
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> ax = plot_lmp(dispatch.equilibrium("pglib_opf_case5_pjm"))
+    >>> ax.get_ylabel()
+    'LMP ($/MWh)'
+    >>> plt.close(ax.figure)
+    """
+    if result.lmp is None or result.line_flows is None:
+        raise ValueError("an LMP plot needs the equilibrium of a grid case")
+    ax = _axes(ax, figsize=(8.0, 4.2))
+    lmp = result.lmp
+    x = np.arange(lmp.size)
+    ax.bar(x, lmp.to_numpy(), width=0.9, color="steelblue", label="LMP")
+    ax.axhline(result.energy_price, color="k", ls="--", lw=1.0, label="energy price (slack bus)")
+    if lmp.size <= 40:
+        ax.set_xticks(x, [str(b) for b in lmp.index], rotation=90, fontsize=7)
+    flows = result.line_flows
+    binding = flows.index[flows["multiplier"] != 0]
+    ends = [f"{flows.at[k, 'from_bus']}-{flows.at[k, 'to_bus']}" for k in binding[:max_lines]]
+    named = ", ".join(ends)
+    ax.set_xlabel("bus (case order)")
+    ax.set_ylabel("LMP ($/MWh)")
+    ax.set_title(f"LMP by bus ({result.line_limits}): {len(binding)} binding line(s)"
+                 + (f": {named}" if named else ""), fontsize=9)  # fmt: skip
+    _legend(ax, 2)
+    return ax
+
+
 def plot_price(result: Any, ax: Axes | None = None) -> Axes:
     """System price ``p(σ(t))`` and the demand imbalance ``Σy − Σd`` (twin axes).
 
@@ -362,3 +414,23 @@ def save_all(result: Any, folder: str | Path) -> list[Path]:
         path.write_bytes(render_png(result, kind))
         paths.append(path)
     return paths
+
+
+def save_lmp(result: Any, path: str | Path) -> Path:
+    """Write :func:`plot_lmp` of a grid case's equilibrium as a PNG file.
+
+    Parameters
+    ----------
+    result : EquilibriumResult
+        The equilibrium of a grid case.
+    path : str or pathlib.Path
+        The file to write.
+
+    Returns
+    -------
+    pathlib.Path
+    """
+    ax = plot_lmp(result)
+    ax.figure.savefig(path, dpi=110)
+    plt.close(ax.figure)
+    return Path(path)

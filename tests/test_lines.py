@@ -32,6 +32,7 @@ from dispatch.io.cases import grid_case_names, read_case
 from dispatch.io.data import data_path
 from dispatch.market.lines import Transmission
 from dispatch.market.opf import LineLimitError
+from dispatch.plots import plot_lmp, save_lmp
 
 PGLIB = ["pglib_opf_case5_pjm", "pglib_opf_case30_ieee", "pglib_opf_case39_epri__api",
          "pglib_opf_case118_ieee", "pglib_opf_case300_ieee"]  # fmt: skip
@@ -330,3 +331,13 @@ def test_equilibrium_with_limits_is_pandapowers_dc_opf(name: str) -> None:
     pos = {b: k for k, b in enumerate(case.buses.index)}
     np.add.at(ours, [pos[b] for b in g["bus"]], y)
     assert np.max(np.abs(ours - theirs)) <= MW_TOL
+
+
+def test_lmp_plot_of_a_grid_case(tmp_path) -> None:
+    path = save_lmp(dispatch.equilibrium("pglib_opf_case5_pjm"), tmp_path / "lmp.png")
+    assert path.read_bytes().startswith(b"\x89PNG")
+    ax = plot_lmp(dispatch.equilibrium("pglib_opf_case5_pjm"))
+    assert [round(p.get_height(), 2) for p in ax.patches] == [16.98, 26.38, 30.0, 39.94, 10.0]
+    assert "1 binding line(s): 4-5" in ax.get_title()
+    with pytest.raises(ValueError, match="grid case"):
+        plot_lmp(dispatch.equilibrium())
