@@ -505,5 +505,5 @@ def test_cases_command_lists_the_shipped_cases(capsys) -> None:
     out = capsys.readouterr().out.splitlines()
     rows = {line.split()[0]: line.split()[1:] for line in out[1:] if line.startswith("case")}
     assert list(rows) == SHIPPED
-    assert rows["case118"] == ["118", "54", "4242.00"]
+    assert rows["case118"] == ["118", "54", "4242.00", "0"]  # 9,900 MVA placeholders: unrated
     assert rows["case300"][:2] == ["300", "69"]
