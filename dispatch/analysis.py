@@ -44,7 +44,7 @@ def equilibrium(scenario: Any = None, *, method: str = "auto", **overrides: Any)
     ------
     InfeasibleError
         The demand cannot be met within the limits (a
-        :class:`~dispatch.market.opf.LineLimitError`, listing the branches, when
+        :class:`~dispatch.errors.LineLimitError`, listing the branches, when
         the line ratings cannot be met).
     SolverError
         The general solver did not converge.

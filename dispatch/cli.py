@@ -19,11 +19,10 @@ import numpy as np
 import pandas as pd
 
 from dispatch.analysis import equilibrium
-from dispatch.errors import DispatchError
+from dispatch.errors import DispatchError, LineLimitError
 from dispatch.io.cases import dc_opf_dispatch, grid_case_names, read_case
 from dispatch.io.matpower import rundcopf_with_limits
 from dispatch.market.lines import is_monitored
-from dispatch.market.opf import LineLimitError
 from dispatch.result import jsonable
 from dispatch.scenario import load_scenario, shipped_scenarios
 from dispatch.simulate import simulate

@@ -60,6 +60,18 @@ class InfeasibleError(DispatchError):
     """
 
 
+class LineLimitError(InfeasibleError):
+    """No dispatch inside the units' limits meets the branch ratings.
+
+    ``branches`` lists the 1-based branch numbers that the least-overload dispatch
+    still overloads (the message gives their ends and the overload in MW).
+    """
+
+    def __init__(self, reason: str, *, branches: list[int], field: str | None = "line_limits"):
+        self.branches = branches
+        super().__init__(reason, field=field)
+
+
 class EventError(ScenarioError):
     """An event or a demand profile is malformed: an unknown unit, a time outside the
     run, events out of order, limits that cross.

@@ -27,11 +27,10 @@ import dispatch
 from api.results import equilibrium_payload
 from api.schemas import EquilibriumPublic
 from dispatch.cli import main
-from dispatch.errors import InfeasibleError, ScenarioError
+from dispatch.errors import InfeasibleError, LineLimitError, ScenarioError
 from dispatch.io.cases import grid_case_names, read_case
 from dispatch.io.data import data_path
 from dispatch.market.lines import Transmission
-from dispatch.market.opf import LineLimitError
 from dispatch.plots import plot_lmp, save_lmp
 
 PGLIB = ["pglib_opf_case5_pjm", "pglib_opf_case30_ieee", "pglib_opf_case39_epri__api",

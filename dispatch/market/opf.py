@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 from scipy import sparse
 
-from dispatch.errors import DispatchError, InfeasibleError, SolverError
+from dispatch.errors import DispatchError, InfeasibleError, LineLimitError, SolverError
 from dispatch.market.cournot import QuadraticCost
 from dispatch.market.equilibrium import (
     EquilibriumResult,
@@ -48,7 +48,7 @@ from dispatch.market.equilibrium import (
 from dispatch.market.game import Game
 from dispatch.market.lines import Transmission
 
-__all__ = ["GridDispatch", "LineLimitError", "equilibrium_on_grid", "solve_grid_dispatch"]
+__all__ = ["GridDispatch", "equilibrium_on_grid", "solve_grid_dispatch"]
 
 # A flow within this many MW of its rating counts as meeting it (the exact dispatch's
 # flows carry the rounding of one sparse solve).
@@ -60,18 +60,6 @@ _ACTIVE_MW = 1e-7
 _EXACT_KKT = 1e-10
 # Rounds of the active-set polish (each re-reads the active set from the last round).
 _POLISH_ROUNDS = 6
-
-
-class LineLimitError(InfeasibleError):
-    """No dispatch inside the units' limits meets the branch ratings.
-
-    ``branches`` lists the 1-based branch numbers that the least-overload dispatch
-    still overloads (with their ends and the overload in MW in the message).
-    """
-
-    def __init__(self, reason: str, *, branches: list[int], field: str | None = "line_limits"):
-        self.branches = branches
-        super().__init__(reason, field=field)
 
 
 @dataclass(frozen=True)
