@@ -67,28 +67,35 @@ def _system(case: str, trip: str | None) -> andes.System:
 
 
 def _parameters(ss: andes.System, governor: str) -> list[dict]:
-    """Generator and governor parameters as ANDES used them, one record per generator."""
+    """Generator and governor parameters as ANDES used them, one record per generator.
+
+    ``H_s``, ``D``, ``R``, ``VMAX`` and ``VMIN`` are as the case file gives them, on
+    the machine base ``S_n_mva``; ANDES converts them to the system base internally
+    (``*_sys``, also stored). ``P0_mw`` is the machine's initial mechanical power.
+    """
     gen, gov = ss.GENROU, getattr(ss, governor)
     s_base = float(ss.config.mva)
     rows = []
     for i, idx in enumerate(gen.idx.v):
         j = list(gov.syn.v).index(idx)
-        sn = float(gen.Sn.v[i])
         rows.append(
             {
                 "gen": idx,
                 "bus": int(gen.bus.v[i]),
-                "S_n_mva": sn,
-                "M_s": float(gen.M.v[i]),
-                "H_s": float(gen.M.v[i]) / 2.0,
-                "D": float(gen.D.v[i]),
-                "R": float(gov.R.v[j]),
+                "S_n_mva": float(gen.Sn.v[i]),
+                "H_s": float(gen.M.vin[i]) / 2.0,
+                "D": float(gen.D.vin[i]),
+                "R": float(gov.R.vin[j]),
                 "T1_s": float(gov.T1.v[j]),
                 "T2_s": float(gov.T2.v[j]),
                 "T3_s": float(gov.T3.v[j]),
-                "VMAX": float(gov.VMAX.v[j]),
-                "VMIN": float(gov.VMIN.v[j]),
-                "Dt": float(gov.Dt.v[j]),
+                "VMAX": float(gov.VMAX.vin[j]),
+                "VMIN": float(gov.VMIN.vin[j]),
+                "Dt": float(gov.Dt.vin[j]),
+                "H_sys_s": float(gen.M.v[i]) / 2.0,
+                "R_sys": float(gov.R.v[j]),
+                "VMAX_sys": float(gov.VMAX.v[j]),
+                "VMIN_sys": float(gov.VMIN.v[j]),
                 # tm0 is on the system base in ANDES's internal quantities
                 "P0_mw": float(gen.tm0.v[i]) * s_base,
             }
