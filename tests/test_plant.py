@@ -20,6 +20,7 @@ from dispatch.model.plant import (
     hydro_turbine,
     plant_matrices,
     reheat_turbine,
+    tgov1,
     turbine_governor,
 )
 
@@ -183,7 +184,22 @@ def test_registry():
         "turbine-governor": turbine_governor,
         "reheat": reheat_turbine,
         "hydro": hydro_turbine,
+        "tgov1": tgov1,
     }
+
+
+def test_tgov1_is_a_valve_lag_then_a_turbine_lead_lag():
+    """From u to P (speed held at 0): K_m (1 + s T2) / ((1 + s T_e)(1 + s T_m)), TGOV1's blocks."""
+    row = dict(T_m=2.1, T_e=0.05, K_m=1.0, K_e=1.0, D=0.0, H=4.0, R=0.05, P0=40, d=40)
+    p = tgov1(row, T2=1.0)
+    A, B, C = p.A[:2, :2], p.B[:2], p.C[:2]  # the speed's row and column dropped
+    for w in (0.01, 0.3, 1.0, 7.0, 40.0):
+        s = 1j * w
+        got = C @ np.linalg.solve(s * np.eye(2) - A, B)
+        want = row["K_m"] * (1 + s * 1.0) / ((1 + s * row["T_e"]) * (1 + s * row["T_m"]))
+        assert abs(got - want) < 1e-12 * abs(want)
+    # the droop: a speed deviation moves the valve by −K_e S ω/(R w0) at rest
+    assert p.A[1, 2] * row["T_e"] == pytest.approx(-100.0 / (0.05 * 2 * np.pi * 50))
 
 
 def test_unknown_family_refused(seed_table):

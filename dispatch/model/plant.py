@@ -11,7 +11,7 @@ Each *plant family* turns the rows of the generator table (the columns
 with two inputs, the load reference ``u`` (MW) and the local demand ``d`` (MW, a
 known constant disturbance), and one output, the mechanical power ``P`` (MW).
 
-Three families are provided:
+Four families are provided:
 
 ``"turbine-governor"`` (:func:`turbine_governor`)
     The seed model of the paper's Sec. V.B (after Guo, Hill and Wang 2000 [1]),
@@ -21,6 +21,9 @@ Three families are provided:
 ``"hydro"`` (:func:`hydro_turbine`)
     A hydro unit with the classic non-minimum-phase penstock (Kundur 1994,
     Sec. 9.1); it exists to show that :func:`dispatch.model.agent.wrap` refuses it.
+``"tgov1"`` (:func:`tgov1`)
+    The TGOV1 steam governor of PSS/E and ANDES (valve lag, turbine lead-lag), so
+    that ANDES's governor data can be given as they are.
 
 One place for each family
 -------------------------
@@ -35,7 +38,7 @@ builders (:func:`build_plant` and the functions of :data:`PLANT_FAMILIES`) build
 batch of one and hand its unit out as a :class:`Plant` holding a python-control
 system. python-control is imported only then: the batched path never needs it.
 
-Why one module: the three families share one route from a table or a row to
+Why one module: the families share one route from a table or a row to
 their matrices (:func:`plant_matrices`, :class:`PlantBatch`, :class:`Plant`),
 and each family's per-row builder carries that family's documentation; the
 parameter declarations are in :mod:`dispatch.model.parameters`.
@@ -101,6 +104,7 @@ __all__ = [
     "plant_columns",
     "plant_matrices",
     "reheat_turbine",
+    "tgov1",
     "to_system_base",
     "turbine_governor",
 ]
@@ -255,6 +259,25 @@ def _hydro_equations(p: FamilyInputs) -> Matrices:
     return A, B, E, C, x0
 
 
+def _tgov1_equations(p: FamilyInputs) -> Matrices:
+    """ANDES's and PSS/E's TGOV1, states ``(P_lag, X_e, omega)``; see :func:`tgov1`."""
+    lead = p.options["T2"] / p.T_m  # T2/T3: the share of a valve step that is immediate
+    swing = p.swing
+    A = p.matrix(
+        [
+            [-1.0 / p.T_m, p.K_m / p.T_m, 0.0],
+            [0.0, -1.0 / p.T_e, -p.droop / p.T_e],
+            # P = (1 − T2/T3)·P_lag + (T2/T3)·K_m·X_e
+            [swing * (1.0 - lead), swing * lead * p.K_m, -p.damping],
+        ]
+    )
+    B = p.vector([0.0, 1.0 / p.T_e, 0.0])
+    E = p.vector([0.0, 0.0, -swing])
+    C = p.vector([1.0 - lead, lead * p.K_m, 0.0])
+    x0 = p.vector([p.P0, p.X_e0, 0.0])
+    return A, B, E, C, x0
+
+
 @dataclass(frozen=True)
 class FamilySpec:
     """A plant family: its states, its declared options and its equations.
@@ -381,6 +404,15 @@ FAMILY_SPECS: dict[str, FamilySpec] = {
                       kind="plant option", field="plant.T_w"),
         ),
         _hydro_equations,
+    ),
+    "tgov1": FamilySpec(
+        "tgov1",
+        ("P_lag", "X_e", "omega"),
+        (
+            Parameter("T2", "s", "lead time constant of the turbine (TGOV1's T2)", 1.0, 0.0,
+                      kind="plant option", field="plant.T2"),
+        ),
+        _tgov1_equations,
     ),
 }  # fmt: skip
 
@@ -989,11 +1021,69 @@ def hydro_turbine(
     return _one("hydro", params, s_base_mva, w0_rad_s, {"T_w": T_w})
 
 
+_TGOV1 = FAMILY_SPECS["tgov1"]
+
+
+def tgov1(
+    params: Mapping[str, Any] | pd.Series,
+    s_base_mva: float = _DEFAULT_S_BASE,
+    w0_rad_s: float = _DEFAULT_W0,
+    T2: float = _TGOV1.option("T2").default,  # type: ignore[assignment]
+) -> Plant:
+    """The TGOV1 steam governor of PSS/E and ANDES: valve lag, then a turbine lead-lag.
+
+    In TGOV1's names ``T1 = T_e`` (valve), ``T3 = T_m`` (turbine lag) and ``T2`` (the
+    lead, a family option); the speed acts through the droop of :func:`turbine_governor`,
+    the valve limits and TGOV1's turbine damping ``Dt`` are left out:
+
+    .. math::
+
+        \\dot P_{lag} &= (-P_{lag} + K_m X_e) / T_m \\\\
+        \\dot X_e     &= (-X_e - K_e S_{base}\\,\\omega / (R w_0) + u) / T_e \\\\
+        \\dot\\omega  &= -D/(2H)\\,\\omega + w_0/(2H)\\,(P - d)/S_{base} \\\\
+        P             &= (1 - T_2/T_m) P_{lag} + (T_2/T_m) K_m X_e
+
+    so that ``P = K_m (1 + s T_2)/(1 + s T_m) · X_e``. From ``u`` to ``P`` the relative
+    degree is 1 (``CB = K_m T_2/(T_m T_e)``) when ``T2 > 0``; the transmission zeros
+    are ``−1/T_2`` and ``−D/(2H)``.
+
+    Parameters
+    ----------
+    params : mapping or pandas.Series
+        A table row with ``T_m, T_e, K_m, K_e, D, H, R, P0, d`` (optionally ``S_n``).
+    s_base_mva : float, default 100.0
+        System power base (MVA).
+    w0_rad_s : float, default 2π·50
+        Synchronous speed (rad/s).
+    T2 : float, default 1.0
+        Lead time constant (s), TGOV1's default and the value of ANDES's IEEE 14
+        and 39 cases.
+
+    Returns
+    -------
+    Plant
+        Rest state ``P_lag = P0``, ``X_e = P0/K_m``, ``ω = 0``, ``u(0) = X_e(0)``.
+
+    Raises
+    ------
+    ModelError
+        Bad parameters or ``T2 < 0``.
+
+    Examples
+    --------
+    >>> p = tgov1(dict(T_m=2.1, T_e=0.05, K_m=1, K_e=1, D=0, H=4, R=0.05, P0=30, d=30))
+    >>> [round(c, 6) for c in p.C.tolist()]
+    [0.52381, 0.47619, 0.0]
+    """
+    return _one("tgov1", params, s_base_mva, w0_rad_s, {"T2": T2})
+
+
 #: The per-row builders, by family name (the equations are in :data:`FAMILY_SPECS`).
 PLANT_FAMILIES: dict[str, Callable[..., Plant]] = {
     "turbine-governor": turbine_governor,
     "reheat": reheat_turbine,
     "hydro": hydro_turbine,
+    "tgov1": tgov1,
 }
 
 
@@ -1030,7 +1120,7 @@ def build_plant(family: str, params: Mapping[str, Any] | pd.Series, **options: A
     >>> build_plant("gas", row)
     Traceback (most recent call last):
     ...
-    dispatch.errors.ModelError: field 'plant.model': unknown plant family 'gas'; known families are 'turbine-governor', 'reheat', 'hydro'
+    dispatch.errors.ModelError: field 'plant.model': unknown plant family 'gas'; known families are 'turbine-governor', 'reheat', 'hydro', 'tgov1'
     """
     options = dict(options)
     s_base_mva = options.pop("s_base_mva", _DEFAULT_S_BASE)
