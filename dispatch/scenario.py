@@ -298,8 +298,13 @@ class Scenario:
         """
         return replace(self, **changes)
 
-    def agents(self) -> AgentBatch:
+    def agents(self, wrapping: str = "paper") -> AgentBatch:
         """Every unit's plant, wrapped as a multi-integrator agent (cached by content).
+
+        Parameters
+        ----------
+        wrapping : {"paper", "set-point"}, default "paper"
+            As in :func:`dispatch.model.agent.wrap_batch`.
 
         Raises
         ------
@@ -315,10 +320,17 @@ class Scenario:
             raise ScenarioError("a formation scenario has no plants", field="plant")
         p = self.plant
         return wrap_table(
-            self.generators, p.model, p.s_base_mva, p.w0_rad_s, int(p.load_reference_motor)
+            self.generators,
+            p.model,
+            p.s_base_mva,
+            p.w0_rad_s,
+            int(p.load_reference_motor),
+            wrapping,
         )
 
-    def channels(self, order: int | None = None, plant: str = "physical") -> Channels:
+    def channels(
+        self, order: int | None = None, plant: str = "physical", wrapping: str = "paper"
+    ) -> Channels:
         """The players' channels: wrapped plants, or integrator chains (formation).
 
         Parameters
@@ -330,6 +342,8 @@ class Scenario:
             Dispatch only: ``"chain"`` replaces each unit's model by an
             integrator chain from the same ``ξ`` (see
             :func:`dispatch.control.loop.agent_channels`).
+        wrapping : {"paper", "set-point"}, default "paper"
+            Dispatch only: as in :meth:`agents`.
 
         Returns
         -------
@@ -346,7 +360,7 @@ class Scenario:
             assert self.formation is not None
             return integrator_channels(self.formation.y0, 2 if order is None else order)
         assert self.generators is not None
-        return agent_channels(self.agents(), self.generators["d"].to_numpy(float), plant)
+        return agent_channels(self.agents(wrapping), self.generators["d"].to_numpy(float), plant)
 
     def market_model(self) -> Market:
         """The quadratic-cost Cournot market of the generator table.
@@ -518,12 +532,12 @@ def _check_sections(scenario: Scenario) -> None:
         schedule(scenario.names, Conditions.of_table(scenario.generators), scenario.events,
                  scenario.profile, 0.0, None)  # fmt: skip
     order = None
+    gains = None if scenario.controller is None else Gains.from_dict(scenario.controller)
     if scenario.kind == "dispatch" and (
         scenario.n_players <= LOAD_CHECK_MAX_UNITS or scenario.controller is not None
     ):
-        order = scenario.agents().order
-    if scenario.controller is not None:
-        gains = Gains.from_dict(scenario.controller)
+        order = scenario.agents("paper" if gains is None else gains.wrapping).order
+    if gains is not None:
         if order is not None and gains.order != order:
             motor = "with" if scenario.plant.load_reference_motor else "without"
             raise GainError(

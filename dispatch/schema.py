@@ -159,6 +159,13 @@ NORMALIZATIONS = ("curvature", "none")
 DEFAULT_NORMALIZATION = "curvature"
 DEFAULT_GRADIENT_GAIN = 1.0
 DEFAULT_MULTIPLIER_STEP = 0.3
+#: How the rule reaches a unit (docs/primary-response.md): "paper" cancels the whole plant
+#: by exact linearization; "set-point" steers the load reference and leaves the droop.
+WRAPPINGS = ("paper", "set-point")
+DEFAULT_WRAPPING = "paper"
+#: "off": the load references stay where they start (primary response only).
+RULE_MODES = ("on", "off")
+DEFAULT_RULE = "on"
 # More integrators than any plant family has relative degree plus motor, with room.
 MAX_ORDER = 8
 # A union of this many random Hamiltonian cycles is already an excellent expander.
@@ -662,6 +669,17 @@ class ControllerSection(_Options):
         "with output `paper`, gradient_gain = multiplier_step = 1).",
     )
 
+    wrapping: Literal[WRAPPINGS] | None = Field(  # type: ignore[valid-type]
+        None,
+        description="`paper` (default: exact linearization of the whole unit, droop "
+        "cancelled) or `set-point` (the rule steers the load reference; the governor's droop "
+        "and lags act on the speed as in a real unit).",
+    )
+    rule: Literal[RULE_MODES] | None = Field(  # type: ignore[valid-type]
+        None,
+        description="`on` (default) or `off` (load references held: primary response only).",
+    )
+
     @model_validator(mode="before")
     @classmethod
     def _one_name(cls, data: Any) -> Any:
@@ -707,6 +725,8 @@ class ControllerSection(_Options):
             "normalization": (
                 DEFAULT_NORMALIZATION if self.normalization is None else self.normalization
             ),
+            "wrapping": DEFAULT_WRAPPING if self.wrapping is None else self.wrapping,
+            "rule": DEFAULT_RULE if self.rule is None else self.rule,
         }
 
 

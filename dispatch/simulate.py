@@ -135,7 +135,7 @@ def build_closed_loop(
     scenario = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
     if gains is None:
         gains, _ = resolve_gains(scenario)
-    channels = scenario.channels(gains.order, plant)
+    channels = scenario.channels(gains.order, plant, gains.wrapping)
     network = _network(scenario, plant)
     return closed_loop(scenario.game(), channels, scenario.digraph().laplacian, gains, network)
 
@@ -489,7 +489,7 @@ def _segment_loops(
 ) -> tuple[list[ClosedLoop], list[EquilibriumResult]]:
     """Each segment's closed loop and reference equilibrium (equal conditions share both)."""
     market = scenario.market_model()
-    agents = scenario.agents()
+    agents = scenario.agents(gains.wrapping)
     laplacian = scenario.digraph().laplacian
     made: dict[bytes, tuple[ClosedLoop, EquilibriumResult]] = {}
     loops, eqs = [], []

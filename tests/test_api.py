@@ -570,6 +570,8 @@ def test_simulation_run_lifecycle(client: TestClient, seed_body: dict[str, Any])
         "gradient_gain": 1.0,
         "multiplier_step": 1.0,
         "normalization": "none",
+        "wrapping": "paper",
+        "rule": "on",
     }
     assert run["gains_source"] == "scenario"
     assert run["diagnostics"]["horizon_s"] == 20.0 and run["diagnostics"]["samples"] == 201

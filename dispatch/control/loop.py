@@ -7,6 +7,7 @@ channels and the Laplacian, so none of them needs another.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from functools import cached_property
 
@@ -121,7 +122,9 @@ def closed_loop(
     Returns
     -------
     ClosedLoop
-        A :class:`NetworkLoop` under a ``"single-area"`` or ``"dc"`` network.
+        A :class:`NetworkLoop` under a ``"single-area"`` or ``"dc"`` network. With
+        ``gains.rule == "off"`` the load-reference motors get no command (``B = 0``):
+        the plants' own response, droop included, is all that acts.
 
     Raises
     ------
@@ -142,6 +145,21 @@ def closed_loop(
             f"the units' models have order r = {channels.order} (relative degree plus "
             f"load-reference motor) but the controller asks for order {gains.order}",
             field="controller.order",
+        )
+    if gains.rule == "off":
+        channels = dataclasses.replace(channels, B=np.zeros_like(channels.B))
+    if (
+        gains.wrapping == "set-point"
+        and "omega" in channels.state_names
+        and (network is None or network.model == "paper")
+    ):
+        # each unit's own swing settles at its own imbalance, and its droop would hold
+        # the unit off the equilibrium by that much
+        raise ModelError(
+            "the set-point wrapping needs units that share one frequency (network "
+            "'single-area' or 'dc'); under 'paper' each unit's droop answers its own "
+            "imbalance and keeps it off the equilibrium",
+            field="controller.wrapping",
         )
     if network is None or network.model == "paper":
         return ClosedLoop(game, channels, laplacian, gains)
@@ -213,7 +231,11 @@ class NetworkLoop(ClosedLoop):
             lay.n_channels, lay.n_states, lay.n_players, lay.n_rows, lay.n_aggregate,
             network.n_states,
         )  # fmt: skip
-        if game.affine and self.layout.size <= ZERO_DYNAMICS_MAX_STATES:
+        # Under exact linearization the speeds are zero dynamics and are checked here;
+        # with the droop left to the plant, or no rule, the loop's own eigenvalues
+        # (the stability report) are what decide.
+        exact = gains.wrapping == "paper" and gains.rule == "on"
+        if exact and game.affine and self.layout.size <= ZERO_DYNAMICS_MAX_STATES:
             zeros = self.zero_dynamics()
             zeros = zeros[np.argsort(-zeros.real, kind="stable")]
             # the dc angle reference mode is exactly zero and harmless (no power changes)

@@ -57,6 +57,8 @@ from dispatch.schema import (
     DEFAULT_NORMALIZATION,
     DEFAULT_ORDER,
     DEFAULT_OUTPUT,
+    DEFAULT_RULE,
+    DEFAULT_WRAPPING,
     GAIN_RANGE,
     ControllerSection,
     validated,
@@ -107,6 +109,12 @@ class Gains:
         ρ in the multiplier update's gain ``κ = ρ·c_ref`` (``"curvature"``) or ``κ = ρ``.
     normalization : {"curvature", "none"}
         How Γ and κ follow the agents' cost curvatures (:mod:`dispatch.control.normalize`).
+    wrapping : {"paper", "set-point"}
+        ``"paper"``: the exact linearization cancels the whole unit, droop included;
+        ``"set-point"``: it acts on the load reference only and leaves the governor's
+        droop to the speed (``docs/primary-response.md``).
+    rule : {"on", "off"}
+        ``"off"``: the load references stay where they start (primary response only).
 
     Examples
     --------
@@ -130,6 +138,8 @@ class Gains:
     gradient_gain: float = DEFAULT_GRADIENT_GAIN
     multiplier_step: float = DEFAULT_MULTIPLIER_STEP
     normalization: str = DEFAULT_NORMALIZATION
+    wrapping: str = DEFAULT_WRAPPING
+    rule: str = DEFAULT_RULE
 
     def __post_init__(self) -> None:
         k = self.k
@@ -145,6 +155,8 @@ class Gains:
             "gradient_gain": self.gradient_gain,
             "multiplier_step": self.multiplier_step,
             "normalization": self.normalization,
+            "wrapping": self.wrapping,
+            "rule": self.rule,
         }
         section = validated(ControllerSection, values, at=("controller",))
         for name, value in section.resolved().items():
@@ -192,6 +204,8 @@ class Gains:
             "gradient_gain": self.gradient_gain,
             "multiplier_step": self.multiplier_step,
             "normalization": self.normalization,
+            "wrapping": self.wrapping,
+            "rule": self.rule,
         }
 
     @classmethod
@@ -248,7 +262,8 @@ class Channels:
     Attributes
     ----------
     A, B, E, C : numpy.ndarray
-        The plants, shapes (C, nx, nx) and (C, nx).
+        The plants, shapes (C, nx, nx) and (C, nx); ``C x`` is the physical power
+        (``ξ_1`` itself under the paper's wrapping, which ``T[:, 0]`` always is).
     T, t_d : numpy.ndarray
         ``ξ = T x + t_d·dist``, shapes (C, r, nx) and (C, r).
     f_x, f_d, g : numpy.ndarray
@@ -614,6 +629,7 @@ class ClosedLoop:
             The strategies (MW for dispatch).
         """
         parts = self.split(x)
+        # y = P_Ω(P) of the physical output (the set-point model's P̂ is the rule's own)
         xi1 = np.einsum("ck,...ck->...c", self.channels.C, parts["plant"])
         y = np.clip(xi1, self._lo, self._hi)
         return y.reshape(*x.shape[:-1], self.game.n_players, self.game.n_strategy)
@@ -634,7 +650,7 @@ class ClosedLoop:
         """
         game, lay = self.game, self.layout
         parts = self.split(x)
-        xi1 = np.einsum("ck,ck->c", self.channels.C, parts["plant"])
+        xi1 = np.einsum("ck,ck->c", self.channels.T[:, 0], parts["plant"])
         xi1 = xi1 + self.channels.t_d[:, 0] * self.channels.dist
         if not self.inbox:
             return xi1
@@ -756,7 +772,8 @@ class ClosedLoop:
             return M
 
         # ξ_1 of each channel: Sel x + xi1_const
-        sel = sp.csr_array((ch.C.ravel(), (np.repeat(ci, nx), prow.ravel())), shape=(C, size))
+        # (ξ_1 = C x under the paper's wrapping; the set-point model's output under "set-point")
+        sel = sp.csr_array((ch.T[:, 0].ravel(), (np.repeat(ci, nx), prow.ravel())), shape=(C, size))
         xi1_const = ch.t_d[:, 0] * ch.dist
         # Where the output q (ξ_1 in-box, y printed) enters the multipliers and the estimator.
         put((mu0 + ip[:, None, None] * l + k_l[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),

@@ -43,6 +43,26 @@ with stacked numpy arrays; it is the only place where the wrapping is computed.
 adds the plant's transmission zeros computed by python-control (through the
 plant's own system object), an independent check of the zero dynamics. Nothing
 here imports python-control: the batched path never loads it.
+
+Set-point wrapping
+------------------
+With ``wrapping="set-point"`` the rule no longer cancels the unit: the physical
+plant ``x`` keeps its governor's droop and lags, and the unit's controller carries
+a model ``x̂`` of its own set-point path (:func:`controller_model`: the plant without
+the speed's entries, driven by the same load reference ``u``). The chain
+coordinates and the feedback are those of the paper's wrapping applied to that
+model, ``ξ = T x̂`` with ``ξ_1 = P̂``, so ``ξ^(r) = ν`` holds exactly and the rule
+moves ``P̂`` as it moved ``P`` before. The physical output is ``P = C x`` (the
+``C`` of the batch); ``P − P̂`` is the droop's response to the speed, which decays
+once ``ω`` returns to 0. So the first seconds after a disturbance are set by inertia,
+droop and lags, and every rest point with ``ω = 0`` is one of the paper's loop
+(``docs/primary-response.md``). The speed mode of the model is decoupled from
+``P̂`` (eigenvalue ``−D/(2H)``), so ``D = 0`` is accepted; a zero in the open
+right half plane is still refused.
+
+Why one module: both wrappings share the relative degree, the zero check and the
+chain coordinates, which :func:`wrap_batch` computes once for each; split apart, the
+single-unit :class:`Agent`, the batch and the set-point model could drift apart.
 """
 
 from __future__ import annotations
@@ -60,7 +80,19 @@ import pandas as pd
 from dispatch.errors import ModelError
 from dispatch.model.plant import PLANT_PARAMETERS, Plant, PlantBatch, plant_columns, plant_matrices
 
-__all__ = ["Agent", "AgentBatch", "wrap", "wrap_batch", "wrap_table"]
+__all__ = [
+    "WRAPPINGS",
+    "Agent",
+    "AgentBatch",
+    "controller_model",
+    "wrap",
+    "wrap_batch",
+    "wrap_table",
+]
+
+#: ``"paper"``: exact linearization of the whole unit; ``"set-point"``: of the path
+#: from the load reference, the droop left to the plant (see the module notes).
+WRAPPINGS = ("paper", "set-point")
 
 #: Relative tolerance for a Markov parameter ``C A^(k−1) B`` to count as non-zero.
 MARKOV_RTOL = 1e-12
@@ -478,7 +510,10 @@ class AgentBatch:
     feedback_d, hf_gain : numpy.ndarray
         ``(N,)``.
     zero_dynamics_eigenvalues : numpy.ndarray
-        ``(N, n_x − ρ)`` complex, sorted per unit.
+        ``(N, n_x − ρ)`` complex, sorted per unit (of the controller's model under
+        ``"set-point"``).
+    wrapping : {"paper", "set-point"}
+        How ``T`` and the feedback were computed (see the module notes).
 
     Examples
     --------
@@ -507,6 +542,7 @@ class AgentBatch:
     feedback_d: np.ndarray
     hf_gain: np.ndarray
     zero_dynamics_eigenvalues: np.ndarray
+    wrapping: str = "paper"
 
     def __len__(self) -> int:
         return int(self.A.shape[0])
@@ -576,8 +612,99 @@ def _unit_label(names: Sequence[str] | None, i: int) -> str | None:
     return None if names is None else str(names[i])
 
 
+def controller_model(A: np.ndarray, state_names: Sequence[str]) -> np.ndarray:
+    """The controller's model of a stack of units: the speed's entries removed but its own row.
+
+    The set-point wrapping linearizes this model, so that the governor's droop
+    (the speed entering the valve) is left to act in the physical plant.
+
+    Parameters
+    ----------
+    A : numpy.ndarray, shape (N, n, n)
+        State matrices of the units.
+    state_names : sequence of str
+        Their state names; one must be ``"omega"``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N, n, n)
+        A copy of ``A`` whose ``omega`` column is zero but on the ``omega`` row.
+
+    Raises
+    ------
+    ModelError
+        The units have no speed state.
+
+    Examples
+    --------
+    >>> import pandas as pd
+    >>> from dispatch.model.plant import plant_matrices
+    >>> b = plant_matrices(pd.DataFrame([dict(T_m=0.35, T_e=0.1, K_m=1, K_e=1, D=5, H=4,
+    ...                                       R=0.05, P0=30, d=30)]))
+    >>> round(float(b.A[0, 1, 2]), 4), float(controller_model(b.A, b.state_names)[0, 1, 2])
+    (-63.662, 0.0)
+    """
+    names = tuple(state_names)
+    if "omega" not in names:
+        raise ModelError(
+            f"the set-point wrapping needs a speed state (these units have {', '.join(names)})",
+            field="controller.wrapping",
+        )
+    iw = names.index("omega")
+    out = np.array(A, dtype=float)
+    own = out[..., iw, iw].copy()
+    out[..., :, iw] = 0.0
+    out[..., iw, iw] = own
+    return out
+
+
+def _with_set_point_model(
+    A: np.ndarray,
+    B: np.ndarray,
+    E: np.ndarray,
+    C: np.ndarray,
+    q: int,
+    x0: np.ndarray,
+    plant_names: Sequence[str],
+) -> tuple[np.ndarray, ...]:
+    """The physical unit beside the controller's model of its set-point path.
+
+    State ``(x, u, …, x̂)``: the plant ``x`` with its droop, the input integrators,
+    and ``x̂``, the plant's states but the speed as the controller's model
+    (:func:`controller_model`) has them, driven by the same load reference. The rule
+    reads ``P̂ = C x̂`` (returned as the chain's output row); ``P = C x`` is the
+    physical power (returned as ``power``). Stack-aware.
+    """
+    names = tuple(plant_names)
+    iw = names.index("omega")
+    keep = [k for k in range(len(names)) if k != iw]
+    A_x, B_x, E_x, C_x = _extend(A, B, E, C, q)
+    N, n = A.shape[0], A.shape[-1]
+    ne, m = n + q, n - 1
+    size = ne + m
+    A_f = np.zeros((N, size, size))
+    A_f[:, :ne, :ne] = A_x
+    model = controller_model(A, names)[:, keep][:, :, keep]
+    A_f[:, ne:, ne:] = model
+    B_f = np.zeros((N, size))
+    B_f[:, :ne] = B_x
+    if q:  # the model's input is the load reference, the first integrator's state
+        A_f[:, ne:, n] = B[:, keep]
+    else:
+        B_f[:, ne:] = B[:, keep]
+    E_f = np.concatenate([E_x, E[:, keep]], axis=1)
+    C_model = np.concatenate([np.zeros((N, ne)), C[:, keep]], axis=1)
+    power = np.concatenate([C_x, np.zeros((N, m))], axis=1)
+    x0_f = np.concatenate([x0, x0[:, keep]], axis=1)
+    state_names = names + tuple(_integrator_names(q)) + tuple(f"{names[k]}_set" for k in keep)
+    return A_f, B_f, E_f, C_model, power, x0_f, state_names
+
+
 def wrap_batch(
-    batch: PlantBatch, input_integrators: int = 1, names: Sequence[str] | None = None
+    batch: PlantBatch,
+    input_integrators: int = 1,
+    names: Sequence[str] | None = None,
+    wrapping: str = "paper",
 ) -> AgentBatch:
     """Wrap every unit of a :class:`~dispatch.model.plant.PlantBatch` at once.
 
@@ -595,6 +722,9 @@ def wrap_batch(
         ``q``, as in :func:`wrap`.
     names : sequence of str, optional
         Generator names for errors; defaults to ``batch.names``.
+    wrapping : {"paper", "set-point"}, default "paper"
+        ``"set-point"``: ``T`` and the feedback come from :func:`controller_model`
+        (the droop left to the plant); ``A`` stays the physical plant's.
 
     Returns
     -------
@@ -605,7 +735,9 @@ def wrap_batch(
     ModelError
         ``field="plant.model"``, naming the first offending generator (and how
         many are affected), for a zero high-frequency gain, a relative degree that
-        differs between units, or a transmission zero with real part ``≥ −1e-9``.
+        differs between units, or a transmission zero with real part ``≥ −1e-9``
+        (under ``"set-point"``: ``> 1e-9``, the decoupled speed mode of ``D = 0``
+        being no zero of the path the rule drives).
 
     Examples
     --------
@@ -620,10 +752,21 @@ def wrap_batch(
     Traceback (most recent call last):
     ...
     dispatch.errors.ModelError: generator 'G1', field 'plant.model': non-minimum-phase: transmission zero at +0.5 1/s; the zero dynamics are unstable, so exact linearization would destabilise the unit
+    >>> sp = wrap_batch(plant_matrices(t.assign(D=0.0)), wrapping="set-point")
+    >>> sp.wrapping, float(sp.T[0, 2, 2])   # the speed does not enter ξ: the droop stays
+    ('set-point', 0.0)
     """
     q = _check_integrators(input_integrators)
+    if wrapping not in WRAPPINGS:
+        raise ModelError(
+            f"unknown wrapping {wrapping!r}; use 'paper' or 'set-point'",
+            field="controller.wrapping",
+        )
     names = batch.names if names is None else tuple(str(n) for n in names)
     A, B, E, C = batch.A, batch.B, batch.E, batch.C
+    physical = A
+    if wrapping == "set-point":
+        A = controller_model(A, batch.state_names)
     N, n = A.shape[0], A.shape[-1]
     if names is not None and len(names) != N:
         raise ModelError(
@@ -655,7 +798,8 @@ def wrap_batch(
         )
 
     zd = _zero_dynamics_batch(A, B, C, rho)
-    bad_units = np.flatnonzero((zd.real >= ZERO_REAL_MAX).any(axis=-1))
+    limit = ZERO_REAL_MAX if wrapping == "paper" else -ZERO_REAL_MAX
+    bad_units = np.flatnonzero((zd.real >= limit).any(axis=-1))
     if bad_units.size:
         i = int(bad_units[0])
         err = _unstable_zero_error(zd[i], _unit_label(names, i))
@@ -669,6 +813,15 @@ def wrap_batch(
 
     r = rho + q
     A_e, B_e, E_e, C_e = _extend(A, B, E, C, q)
+    x0 = batch.x0
+    if q:
+        x0 = np.concatenate([x0, batch.u0[:, None], np.zeros((N, q - 1))], axis=1)
+    state_names = tuple(batch.state_names) + tuple(_integrator_names(q))
+    power = C_e
+    if wrapping == "set-point":
+        A_e, B_e, E_e, C_e, power, x0, state_names = _with_set_point_model(
+            physical, B, E, C, q, x0, batch.state_names
+        )
     rows = [C_e]  # C_e A_e^k by repeated stacked products, k = 0..r
     for _ in range(r):
         rows.append(np.einsum("ni,nij->nj", rows[-1], A_e))
@@ -676,9 +829,6 @@ def wrap_batch(
     t_d = np.zeros((N, r))
     for k in range(2, r + 1):  # loop over the chain, not over units
         t_d[:, k - 1] = np.einsum("ni,ni->n", rows[k - 2], E_e)
-    x0 = batch.x0
-    if q:
-        x0 = np.concatenate([x0, batch.u0[:, None], np.zeros((N, q - 1))], axis=1)
     return AgentBatch(
         names=names,
         order=r,
@@ -687,15 +837,16 @@ def wrap_batch(
         A=_frozen(A_e),
         B=_frozen(B_e),
         E=_frozen(E_e),
-        C=_frozen(C_e),
+        C=_frozen(power),
         x0=_frozen(x0),
-        state_names=tuple(batch.state_names) + tuple(_integrator_names(q)),
+        state_names=state_names,
         T=_frozen(T),
         t_d=_frozen(t_d),
         feedback_state=_frozen(rows[r]),
         feedback_d=_frozen(np.einsum("ni,ni->n", rows[r - 1], E_e)),
         hf_gain=_frozen(np.einsum("ni,ni->n", rows[r - 1], B_e)),
         zero_dynamics_eigenvalues=_frozen(zd, complex),
+        wrapping=wrapping,
     )
 
 
@@ -713,6 +864,7 @@ def wrap_table(
     s_base_mva: float = 100.0,
     w0_rad_s: float = 2 * np.pi * 50,
     input_integrators: int = 1,
+    wrapping: str = "paper",
 ) -> AgentBatch:
     """Build and wrap every unit of a generator table, cached by content.
 
@@ -729,6 +881,8 @@ def wrap_table(
         Synchronous speed (rad/s).
     input_integrators : int, default 1
         ``q``: 1 with the load-reference motor.
+    wrapping : {"paper", "set-point"}, default "paper"
+        As in :func:`wrap_batch`.
 
     Returns
     -------
@@ -747,17 +901,18 @@ def wrap_table(
     names = tuple(str(n) for n in table.index)
     if not set(PLANT_PARAMETERS) <= set(table.columns):  # plant_matrices names what is missing
         batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
-        return wrap_batch(batch, input_integrators=input_integrators, names=names)
+        return wrap_batch(batch, input_integrators, names, wrapping)
     columns = plant_columns(table.columns)  # the nine, and the machine base when given
     values = table[list(columns)].to_numpy(dtype=float)
-    key = (family, s_base_mva, w0_rad_s, input_integrators, names, columns, values.tobytes())
+    key = (family, s_base_mva, w0_rad_s, input_integrators, wrapping, names, columns,
+           values.tobytes())  # fmt: skip
     with _WRAPPED_LOCK:
         agents = _WRAPPED.get(key)
         if agents is not None:
             _WRAPPED.move_to_end(key)
             return agents
     batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
-    agents = wrap_batch(batch, input_integrators=input_integrators, names=names)
+    agents = wrap_batch(batch, input_integrators, names, wrapping)
     with _WRAPPED_LOCK:
         _WRAPPED[key] = agents
         while len(_WRAPPED) > _WRAPPED_MAX:
