@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from dispatch.control.loop import under_frequency_threshold_hz
 from dispatch.control.normalize import criterion_scales
 from dispatch.events import Conditions, Segment, largest_unit_mw
 from dispatch.failure import Failure, diagnose_failure
@@ -262,8 +263,47 @@ class SimulationResult:
         return _settled_from(self.time_s, self._relative_worst <= self.tolerance)
 
     @cached_property
+    def under_frequency(self) -> dict[str, Any] | None:
+        """Where the centre-of-inertia frequency first fell below the protection threshold.
+
+        ``{"time_s", "frequency_hz", "threshold_hz", "message"}`` (absolute Hz), or None.
+        The run stops there (load shedding would act; what follows is not modelled).
+        Without a threshold in the scenario only set-point runs are protected
+        (:func:`~dispatch.control.loop.under_frequency_threshold_hz`).
+        """
+        if self.scenario.kind != "dispatch" or "omega" not in self.state_names:
+            return None
+        w0 = self.scenario.plant.w0_rad_s
+        threshold = under_frequency_threshold_hz(
+            w0, self.scenario.simulation.under_frequency_hz, self.gains.wrapping
+        )
+        if threshold is None:
+            return None
+        f_hz = w0 / (2 * math.pi) + self.frequency_hz
+        low = np.flatnonzero(f_hz < threshold)
+        if low.size == 0:
+            return None
+        i = int(low[0])
+        t = float(self.time_s[i])
+        return {
+            "time_s": t,
+            "frequency_hz": float(f_hz[i]),
+            "threshold_hz": threshold,
+            "message": f"under-frequency: load shedding would act at t = {t:.3f} s "
+            f"(frequency {f_hz[i]:.3f} Hz below {threshold:.3f} Hz)",
+        }
+
+    @cached_property
     def failure(self) -> Failure | None:
-        """Why the run did not converge, with its evidence (:mod:`dispatch.failure`); None if it did."""
+        """Why the run did not converge, with its evidence (:mod:`dispatch.failure`); None if it did.
+
+        An under-frequency stop (:attr:`under_frequency`) comes first, as reason
+        ``"under-frequency"``.
+        """
+        low = self.under_frequency
+        if low is not None:
+            details = {k: v for k, v in low.items() if k != "message"}
+            return Failure("under-frequency", low["message"], details)
         if self.converged:
             return None
         lower, upper = self._boxes

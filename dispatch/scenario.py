@@ -555,6 +555,7 @@ OVERRIDES: dict[str, tuple[str | None, str]] = {
     "horizon_s": ("simulation", "horizon_s"),
     "horizon": ("simulation", "horizon_s"),
     "samples": ("simulation", "samples"),
+    "under_frequency_hz": ("simulation", "under_frequency_hz"),
     "s_base_mva": ("plant", "s_base_mva"),
     "w0_rad_s": ("plant", "w0_rad_s"),
     "model": ("plant", "model"),

@@ -473,6 +473,14 @@ class SimulationOptions(_Options):
         description="Output samples from 0 to the horizon (default 1001); the HTTP service "
         "caps it at `max_samples`.",
     )
+    under_frequency_hz: Finite | None = Field(
+        None,
+        gt=0,
+        description="Under-frequency protection: the run stops where the centre-of-inertia "
+        "frequency falls below this, in Hz (default: 1 Hz below nominal, 49.0 on 50 Hz, "
+        "59.0 on 60 Hz).",
+        json_schema_extra=_unit("Hz"),
+    )
 
 
 class FormationSection(_Options):

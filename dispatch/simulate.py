@@ -27,6 +27,8 @@ from dispatch.control.loop import (
     closed_loop,
     convergence_check,
     typical_state,
+    under_frequency_check,
+    under_frequency_threshold_hz,
 )
 from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import ClosedLoop, Gains
@@ -224,6 +226,30 @@ def _network(scenario: Scenario, plant: str) -> NetworkBlock | None:
     if scenario.kind != "dispatch" or plant != "physical":
         return None
     return scenario.network_block()
+
+
+def _with_protection(
+    loop: ClosedLoop, scenario: Scenario, plant: str, stop: Callable[..., int | None] | None
+) -> Callable[..., int | None] | None:
+    """``stop``, or the first sample below the under-frequency threshold if that is earlier."""
+    network = _network(scenario, plant)
+    if network is None:
+        return stop
+    w0 = scenario.plant.w0_rad_s
+    threshold = under_frequency_threshold_hz(
+        w0, scenario.simulation.under_frequency_hz, loop.gains.wrapping
+    )
+    if threshold is None:
+        return stop
+    low = under_frequency_check(loop, network.h_s, w0, threshold)
+    if low is None or stop is None:
+        return stop if low is None else low
+
+    def either(t: np.ndarray, X: np.ndarray) -> int | None:
+        hits = [i for i in (stop(t, X), low(t, X)) if i is not None]
+        return min(hits) if hits else None
+
+    return either
 
 
 def simulate(
@@ -437,7 +463,12 @@ def _run(
         atol=atol,
         max_step_s=max_step_s,
         x_ref=typical_state(loop, reference.y, mu_star) if chosen == "explicit" else None,
-        stop=convergence_check(loop, reference.y, mu_star, tolerance) if stop_early else None,
+        stop=_with_protection(
+            loop,
+            scenario,
+            plant,
+            convergence_check(loop, reference.y, mu_star, tolerance) if stop_early else None,
+        ),
         progress=None if progress is None else (lambda t: progress(t, float(horizon))),
     )
     stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loop.layout.size}
@@ -577,9 +608,14 @@ def _simulate_segments(
         atol=atol,
         max_step_s=max_step_s,
         x_ref=typical_state(loops[-1], eqs[-1].y, mu_last) if chosen == "explicit" else None,
-        stop=convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance, scales)
-        if stop_early
-        else None,
+        stop=_with_protection(
+            loops[-1],
+            scenario,
+            plant,
+            convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance, scales)
+            if stop_early
+            else None,
+        ),
         progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))),
         watch=tracker,
     )

@@ -183,3 +183,48 @@ def test_nadir_moves_with_turbine_lag_and_droop() -> None:
     offsets = [figures(*simulated("ieee14_load", r_scale=k)).settled_offset_hz for k in (1, 2)]
     assert offsets[1] == pytest.approx(2 * offsets[0], rel=1e-3)
     assert math.isfinite(offsets[0])
+
+
+# ------------------------------------------------------------------ protection
+
+
+def test_under_frequency_stops_the_run_with_a_named_outcome() -> None:
+    """A trip on IEEE 14 with a twentyfold weaker droop falls through 59 Hz (60 Hz system)."""
+    from benchmarks.andes_compare import scenario
+
+    _, meta = reference("ieee14_trip")
+    s, events = scenario(meta, r_scale=20.0)
+    r = dispatch.simulate(s, events=events, horizon_s=30, samples=3001)
+    assert r.failure_reason == "under-frequency" and not r.converged
+    assert r.failure.message.startswith("under-frequency: load shedding would act at t = ")
+    f_hz = 60.0 + r.frequency_hz
+    assert r.time_s[-1] < 30.0  # the run stopped there
+    assert f_hz[-1] < 59.0 <= f_hz[-2]
+    assert r.under_frequency["time_s"] == r.time_s[-1]
+    # the same system with the droop of the case rides through: nadir 59.57 Hz
+    s, events = scenario(meta)
+    assert dispatch.simulate(s, events=events, horizon_s=30, samples=3001).under_frequency is None
+
+
+def test_under_frequency_threshold_is_settable_and_defaults_to_one_hertz_below_nominal() -> None:
+    from benchmarks.andes_compare import scenario
+    from dispatch.control.loop import under_frequency_threshold_hz
+
+    assert under_frequency_threshold_hz(2 * math.pi * 50) == 49.0
+    assert under_frequency_threshold_hz(2 * math.pi * 60) == 59.0
+    _, meta = reference("ieee14_trip")
+    s, events = scenario(meta)
+    s = dispatch.load_scenario(s, under_frequency_hz=59.8)
+    r = dispatch.simulate(s, events=events, horizon_s=30, samples=3001)
+    assert r.failure_reason == "under-frequency"
+    assert r.under_frequency["threshold_hz"] == 59.8
+    assert 59.79 < r.under_frequency["frequency_hz"] < 59.8
+
+
+def test_paper_runs_are_protected_only_when_asked() -> None:
+    """The seed under the paper's wrapping dips to 49.65 Hz: no stop by default, one at 49.9."""
+    r = dispatch.simulate(_seed(), horizon_s=30, samples=301)
+    assert r.under_frequency is None and float(np.min(r.frequency_hz)) < -0.3
+    asked = dispatch.load_scenario(_seed(), under_frequency_hz=49.9)
+    r = dispatch.simulate(asked, horizon_s=30, samples=301)
+    assert r.failure_reason == "under-frequency" and r.time_s[-1] < 30.0

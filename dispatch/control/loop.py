@@ -29,7 +29,12 @@ __all__ = [
     "convergence_check",
     "integrator_channels",
     "typical_state",
+    "under_frequency_check",
+    "under_frequency_threshold_hz",
 ]
+
+#: Under-frequency protection acts this far below nominal by default (Hz): 49.0 on 50 Hz.
+UNDER_FREQUENCY_MARGIN_HZ = 1.0
 
 #: Loops up to this size check their zero dynamics with the network when built (dense).
 ZERO_DYNAMICS_MAX_STATES = 2000
@@ -500,5 +505,79 @@ def convergence_check(
             & (np.max(np.abs(balance), axis=1) <= 0.1 * tolerance * power)
         )
         return int(np.argmax(ok)) if ok.any() else None
+
+    return check
+
+
+def under_frequency_threshold_hz(
+    w0_rad_s: float, threshold_hz: float | None = None, wrapping: str = "set-point"
+) -> float | None:
+    """The frequency below which load shedding would act (Hz), or None for no protection.
+
+    Given, it is used as it is; otherwise 1 Hz below nominal under the set-point
+    wrapping, and none under the paper's, whose frequency is a by-product of the rule
+    rather than the plant's (so that its runs stay what they were).
+
+    Parameters
+    ----------
+    w0_rad_s : float
+        Synchronous speed (rad/s).
+    threshold_hz : float, optional
+        The threshold set in the scenario (``simulation.under_frequency_hz``).
+    wrapping : {"set-point", "paper"}, default "set-point"
+        The run's wrapping.
+
+    Returns
+    -------
+    float or None
+
+    Examples
+    --------
+    >>> under_frequency_threshold_hz(2 * np.pi * 60), under_frequency_threshold_hz(2 * np.pi * 50)
+    (59.0, 49.0)
+    >>> under_frequency_threshold_hz(2 * np.pi * 50, wrapping="paper") is None
+    True
+    """
+    if threshold_hz is not None:
+        return float(threshold_hz)
+    if wrapping == "paper":
+        return None
+    return round(w0_rad_s / (2 * np.pi), 9) - UNDER_FREQUENCY_MARGIN_HZ
+
+
+def under_frequency_check(
+    loop: ClosedLoop, inertia_s: np.ndarray, w0_rad_s: float, threshold_hz: float
+) -> Callable[[np.ndarray, np.ndarray], int | None] | None:
+    """A stop test: the first state whose centre-of-inertia frequency is below ``threshold_hz``.
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+        The closed loop (its plants must have a speed state; otherwise None).
+    inertia_s : numpy.ndarray, shape (N,)
+        The weights of the centre of inertia (each unit's H on the system base).
+    w0_rad_s : float
+        Synchronous speed (rad/s).
+    threshold_hz : float
+        The absolute frequency (Hz) at which load shedding would act.
+
+    Returns
+    -------
+    callable or None
+        ``check(t, X) -> index or None`` over states ``X`` of shape (k, size); None
+        when the loop has no speeds (formation games, bare chains).
+    """
+    names = loop.channels.state_names
+    if "omega" not in names or loop.game.n_strategy != 1:
+        return None
+    lay = loop.layout
+    iw = names.index("omega")
+    weights = np.asarray(inertia_s, dtype=float) / float(np.sum(inertia_s))
+    limit = 2 * np.pi * (threshold_hz - w0_rad_s / (2 * np.pi))  # as a speed deviation
+
+    def check(t: np.ndarray, X: np.ndarray) -> int | None:
+        omega = X[:, lay.plant].reshape(X.shape[0], lay.n_channels, lay.n_states)[:, :, iw]
+        low = omega @ weights < limit
+        return int(np.argmax(low)) if low.any() else None
 
     return check
