@@ -3,7 +3,7 @@
 Run from the repository root::
 
     python -m benchmarks.andes_compare            # the four events, rule off
-    python -m benchmarks.andes_compare --rule on  # the rule restoring frequency
+    python -m benchmarks.andes_compare --rule on  # with the rule (made-up costs, untuned)
 
 Each event of ``data/andes/`` (IEEE 14 with TGOV1, IEEE 39 with TGOV1N; a +5 %
 constant-power load step and a generator trip at t = 1 s) is rebuilt as a dispatch

@@ -426,7 +426,9 @@ class Scenario:
             body["formation"] = self.formation.to_dict()
         body["graph"] = self.graph
         body["controller"] = self.controller
-        body["simulation"] = self.simulation.model_dump()
+        # the protection threshold only when set: bodies written before it stay as they were
+        unset = {"under_frequency_hz"} if self.simulation.under_frequency_hz is None else None
+        body["simulation"] = self.simulation.model_dump(exclude=unset)
         if self.events:
             body["events"] = [ev.to_dict() for ev in self.events]
         if self.profile is not None:
