@@ -30,6 +30,8 @@ from dispatch.control.loop import (
     closed_loop,
     convergence_check,
     typical_state,
+    under_frequency_check,
+    under_frequency_threshold_hz,
 )
 from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import ClosedLoop, Gains
@@ -138,7 +140,7 @@ def build_closed_loop(
     scenario = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
     if gains is None:
         gains, _ = resolve_gains(scenario)
-    channels = scenario.channels(gains.order, plant)
+    channels = scenario.channels(gains.order, plant, gains.wrapping)
     network = _network(scenario, plant)
     return closed_loop(scenario.game(), channels, scenario.digraph().laplacian, gains, network)
 
@@ -146,7 +148,11 @@ def build_closed_loop(
 #: Scenario fields no closed loop reads (the others are in :func:`_loop_key`). A run takes
 #: its gains (from ``controller`` or given) separately; events and profiles run through
 #: their own segments.
-LOOP_INDEPENDENT = ("name", "description", "controller", "simulation", "events", "profile")
+# line_limits: the rule and its reference equilibrium do not carry line constraints yet
+# (dispatch.equilibrium does); a run's loop is the same either way.
+LOOP_INDEPENDENT = (
+    "name", "description", "controller", "simulation", "events", "profile", "line_limits",
+)  # fmt: skip
 # Closed loops, reference equilibria and stability reports of small loops by content:
 # repeated runs of one scenario, and the service's requests of equal bodies, assemble
 # them once. Runs in threads share them, hence the lock.
@@ -233,6 +239,30 @@ def _network(scenario: Scenario, plant: str) -> NetworkBlock | None:
     if scenario.kind != "dispatch" or plant != "physical":
         return None
     return scenario.network_block()
+
+
+def _with_protection(
+    loop: ClosedLoop, scenario: Scenario, plant: str, stop: Callable[..., int | None] | None
+) -> Callable[..., int | None] | None:
+    """``stop``, or the first sample below the under-frequency threshold if that is earlier."""
+    network = _network(scenario, plant)
+    if network is None:
+        return stop
+    w0 = scenario.plant.w0_rad_s
+    threshold = under_frequency_threshold_hz(
+        w0, scenario.simulation.under_frequency_hz, loop.gains.wrapping
+    )
+    if threshold is None:
+        return stop
+    low = under_frequency_check(loop, network.h_s, w0, threshold)
+    if low is None or stop is None:
+        return stop if low is None else low
+
+    def either(t: np.ndarray, X: np.ndarray) -> int | None:
+        hits = [i for i in (stop(t, X), low(t, X)) if i is not None]
+        return min(hits) if hits else None
+
+    return either
 
 
 def simulate(
@@ -474,8 +504,14 @@ def _watch_options(
     options: dict[str, Any] = {}
     if plan.method == "explicit":
         options["x_ref"] = typical_state(loop, reference.y, mu_star)
-    if plan.stop_early:
-        options["stop"] = convergence_check(loop, reference.y, mu_star, plan.tolerance, scales)
+    stop = (
+        convergence_check(loop, reference.y, mu_star, plan.tolerance, scales)
+        if plan.stop_early
+        else None
+    )
+    stop = _with_protection(loop, plan.scenario, plan.plant, stop)
+    if stop is not None:
+        options["stop"] = stop
     return options
 
 
@@ -533,7 +569,7 @@ def _segment_loops(
     assert plan.gains is not None
     scenario = plan.scenario
     market = scenario.market_model()
-    agents = scenario.agents()
+    agents = scenario.agents(plan.gains.wrapping)
     laplacian = scenario.digraph().laplacian
     made: dict[bytes, tuple[ClosedLoop, EquilibriumResult]] = {}
     loops, eqs = [], []
