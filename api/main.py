@@ -26,7 +26,7 @@ from .errors import (
     install_handlers,
 )
 from .openapi import install_openapi
-from .routes import equilibrium, health, scenarios, simulations
+from .routes import equilibrium, health, scenarios, simulations, web
 from .runtime import Runtime
 from .settings import Settings
 from .worker import LOG_FORMAT
@@ -103,7 +103,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.runtime = runtime
     app.state.settings = settings
     install_handlers(app)
-    for module in (health, scenarios, equilibrium, simulations):
+    for module in (health, scenarios, equilibrium, simulations, web):
         app.include_router(module.router)
     install_openapi(app)
     # Added innermost first: the body limit sees requests before any parsing, CORS

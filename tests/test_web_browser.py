@@ -1,0 +1,222 @@
+"""The web page at ``/``, driven in a real headless Chromium through Playwright.
+
+The server runs as ``dispatch serve`` in a subprocess (thread executor) with an
+API key set, so the page's key handling is exercised for real. Values shown are
+checked against the market itself (balance, price p0 - a * total output) and the
+downloaded CSV against the API's. Screenshots go to ``docs/img/web-*.png``.
+
+Needs Debian's ``chromium`` (``/usr/bin/chromium``) and the ``playwright`` package;
+the test is skipped, naming what is missing, only when one of them is absent.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pandas as pd
+import pytest
+
+from tests.service_server import serve
+
+playwright_sync = pytest.importorskip(
+    "playwright.sync_api", reason="the playwright package is not installed"
+)
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+if not Path(CHROMIUM).exists():
+    pytest.skip("Debian's chromium is not installed (/usr/bin/chromium)", allow_module_level=True)
+
+ROOT = Path(__file__).resolve().parents[1]
+IMG = ROOT / "docs" / "img"
+KEY = "web-test-key-0123456789"
+RUN_TIMEOUT_MS = 300_000  # a bound on a hung run, not a speed requirement
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    data = tmp_path_factory.mktemp("web")
+    with serve(data, data / "server.log", executor="thread", api_keys=KEY) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    args = ["--no-sandbox"] if os.geteuid() == 0 else []
+    with playwright_sync.sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def page(browser: Any) -> Iterator[Any]:
+    context = browser.new_context(viewport={"width": 1100, "height": 900}, accept_downloads=True)
+    tab = context.new_page()
+    errors: list[str] = []
+    tab.on("pageerror", lambda exc: errors.append(str(exc)))
+    tab.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    yield tab
+    # No script error; the only failed loads are the refusals of calls made without a key.
+    assert all("status of 401" in e for e in errors), errors
+    context.close()
+
+
+def use_key(page: Any) -> None:
+    page.fill("#api-key", KEY)
+    page.click("#key-save")
+    page.wait_for_selector("#key-status:has-text('A key is set')")
+
+
+def dispatch_rows(page: Any) -> list[list[str]]:
+    return page.eval_on_selector_all(
+        "#dispatch-table tbody tr",
+        "rows => rows.map(r => [...r.cells].map(c => c.textContent))",
+    )
+
+
+def summary(page: Any, selector: str) -> dict[str, str]:
+    pairs = page.eval_on_selector_all(
+        f"{selector} dt", "dts => dts.map(d => [d.textContent, d.nextElementSibling.textContent])"
+    )
+    return dict(pairs)
+
+
+def test_the_page_has_a_strict_policy_and_no_inline_script(server: Any) -> None:
+    r = httpx.get(f"{server.base}/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    policy = r.headers["content-security-policy"]
+    directives = dict(d.strip().split(" ", 1) for d in policy.split(";"))
+    assert directives["default-src"] == "'none'"
+    assert directives["script-src"] == "'self'"
+    assert "unsafe" not in policy
+    assert "<script>" not in r.text and 'src="/web/app.js"' in r.text
+    for path, kind in (("/web/app.js", "text/javascript"), ("/web/app.css", "text/css")):
+        asset = httpx.get(f"{server.base}{path}")
+        assert asset.status_code == 200 and asset.headers["content-type"].startswith(kind)
+        assert "http://" not in asset.text and "https://" not in asset.text  # nothing from a CDN
+        assert "innerHTML" not in asset.text and "localStorage" not in asset.text
+
+
+def test_seed_equilibrium_run_plots_and_csv(server: Any, page: Any, tmp_path: Path) -> None:
+    requests: list[Any] = []
+    page.on("request", requests.append)
+    page.goto(server.base)
+    page.wait_for_selector("#scenario-select option[value='seed']", state="attached")
+
+    # Without the key the server refuses, and the page says so.
+    page.select_option("#scenario-select", "seed")
+    page.click("#load-scenario")
+    page.wait_for_selector("#message:has-text('401')")
+
+    use_key(page)
+    since_key = len(requests)
+    assert page.evaluate("sessionStorage.getItem('dispatch.apiKey')") == KEY
+    assert page.evaluate("localStorage.length") == 0
+    assert page.input_value("#api-key") == ""
+
+    page.click("#load-scenario")
+    page.wait_for_selector("#dispatch-table tbody tr:nth-child(6)")
+    rows = dispatch_rows(page)
+    assert [r[0] for r in rows] == ["G1", "G2", "G3", "G4", "G5", "G6"]
+
+    # The shown dispatch against the market: balance with the demand, price p0 - a Σp.
+    seed = httpx.get(f"{server.base}/v1/scenarios/seed").json()
+    total_demand = sum(g["d"] for g in seed["generators"])
+    p_mw = [float(r[1]) for r in rows]
+    assert sum(p_mw) == pytest.approx(total_demand, abs=1e-3 * len(p_mw))
+    shown = summary(page, "#equilibrium-summary")
+    price = seed["market"]["p0"] - seed["market"]["a"] * sum(p_mw)
+    assert float(shown["Price ($/MWh)"]) == pytest.approx(price, abs=1e-3)
+    assert shown["Units"] == "6"
+    IMG.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(IMG / "web-equilibrium.png"))
+
+    page.click("#start-run")
+    page.wait_for_selector("#run-status:has-text('succeeded')", timeout=RUN_TIMEOUT_MS)
+    page.wait_for_selector("#plots figure[data-variable='mu'] canvas")
+    variables = page.eval_on_selector_all("#plots figure", "fs => fs.map(f => f.dataset.variable)")
+    assert variables == ["y_mw", "P_mw", "omega_rad_s", "mu"]
+
+    # Hovering the outputs plot reads out every unit at the sample under the pointer.
+    canvas = page.locator("#plots figure[data-variable='y_mw'] canvas")
+    box = canvas.bounding_box()
+    canvas.hover(position={"x": box["width"] * 0.9, "y": box["height"] / 2})
+    readout = page.locator("#plots figure[data-variable='y_mw'] .readout").text_content()
+    assert readout.startswith("t = ") and all(f"G{k}" in readout for k in range(1, 7))
+    page.locator("#run-section").screenshot(path=str(IMG / "web-run.png"))
+
+    with page.expect_download() as info:
+        page.click("#download-csv")
+    download = info.value
+    saved = tmp_path / download.suggested_filename
+    download.save_as(saved)
+    run_id = page.text_content("#run-status").split()[1]
+    assert download.suggested_filename == f"{run_id}-trajectories.csv"
+    csv = pd.read_csv(saved)
+    api_csv = httpx.get(
+        f"{server.base}/v1/simulations/{run_id}/trajectories",
+        params={"format": "csv"}, headers={"X-API-Key": KEY},
+    )  # fmt: skip
+    pd.testing.assert_frame_equal(csv, pd.read_csv(io.StringIO(api_csv.text)))
+    assert sorted(set(csv["unit"])) == ["G1", "G2", "G3", "G4", "G5", "G6"]
+
+    page.wait_for_selector(f"#runs-table button[aria-label='Open run {run_id}']")
+    runs = page.eval_on_selector_all(
+        "#runs-table tbody tr", "rs => rs.map(r => r.cells[3].textContent)"
+    )
+    assert runs == ["succeeded"]
+
+    # The key went only as a header, never in a URL.
+    assert all(KEY not in r.url for r in requests)
+    keyed = [r for r in requests[since_key:] if "/v1/" in r.url]
+    assert keyed and all(r.headers.get("x-api-key") == KEY for r in keyed)
+
+
+def test_markup_in_a_unit_name_is_shown_as_text(server: Any, page: Any, tmp_path: Path) -> None:
+    table = pd.read_csv(ROOT / "data" / "seed_table.csv", comment="#")
+    table.loc[0, "name"] = "<b>G1</b>"
+    upload = tmp_path / "markup.csv"
+    table.to_csv(upload, index=False)
+    page.goto(server.base)
+    use_key(page)
+    page.set_input_files("#table-file", str(upload))
+    page.click("#load-table")
+    page.wait_for_selector("#dispatch-table tbody tr:nth-child(6)")
+    assert dispatch_rows(page)[0][0] == "<b>G1</b>"
+    assert page.locator("#dispatch-table b").count() == 0
+    assert page.locator("#equilibrium-summary dd").first.text_content() == "markup"
+
+
+def test_keyboard_alone_picks_the_seed_and_starts_a_run(server: Any, page: Any) -> None:
+    page.goto(server.base)
+    page.wait_for_selector("#scenario-select option[value='seed']", state="attached")
+    use_key(page)
+    page.evaluate("document.activeElement.blur()")
+
+    def tab_to(selector: str) -> None:
+        for _ in range(40):
+            page.keyboard.press("Tab")
+            if page.evaluate("s => document.activeElement.matches(s)", selector):
+                outline = page.evaluate("getComputedStyle(document.activeElement).outlineStyle")
+                assert outline != "none", f"no visible focus on {selector}"
+                return
+        raise AssertionError(f"{selector} is not reachable with Tab")
+
+    tab_to("#load-scenario")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#dispatch-table tbody tr:nth-child(6)")
+    tab_to("#start-run")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#run-status:has-text('succeeded')", timeout=RUN_TIMEOUT_MS)
+    page.wait_for_selector("#plots figure canvas")
+    # The plots are reached with Tab too, and their read-out follows the keys.
+    tab_to("#plots figure[data-variable='y_mw'] canvas")
+    page.keyboard.press("End")
+    readout = page.locator("#plots figure[data-variable='y_mw'] .readout").text_content()
+    assert readout.startswith("t = 100.00 s")
