@@ -3,7 +3,9 @@
 The server runs as ``dispatch serve`` in a subprocess (thread executor) with an
 API key set, so the page's key handling is exercised for real. Values shown are
 checked against the market itself (balance, price p0 - a * total output) and the
-downloaded CSV against the API's. Screenshots go to ``docs/img/web-*.png``.
+downloaded CSV against the API's. Screenshots go to the test's temporary folder, or
+to ``$WEB_SCREENSHOT_DIR`` when set (``WEB_SCREENSHOT_DIR=docs/img`` refreshes the
+ones in the docs).
 
 Needs Debian's ``chromium`` (``/usr/bin/chromium``) and the ``playwright`` package;
 the test is skipped, naming what is missing, only when one of them is absent.
@@ -33,7 +35,6 @@ if not Path(CHROMIUM).exists():
     pytest.skip("Debian's chromium is not installed (/usr/bin/chromium)", allow_module_level=True)
 
 ROOT = Path(__file__).resolve().parents[1]
-IMG = ROOT / "docs" / "img"
 KEY = "web-test-key-0123456789"
 RUN_TIMEOUT_MS = 300_000  # a bound on a hung run, not a speed requirement
 
@@ -134,8 +135,9 @@ def test_seed_equilibrium_run_plots_and_csv(server: Any, page: Any, tmp_path: Pa
     price = seed["market"]["p0"] - seed["market"]["a"] * sum(p_mw)
     assert float(shown["Price ($/MWh)"]) == pytest.approx(price, abs=1e-3)
     assert shown["Units"] == "6"
-    IMG.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(IMG / "web-equilibrium.png"))
+    shots = Path(os.environ.get("WEB_SCREENSHOT_DIR") or tmp_path)
+    shots.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(shots / "web-equilibrium.png"))
 
     page.click("#start-run")
     page.wait_for_selector("#run-status:has-text('succeeded')", timeout=RUN_TIMEOUT_MS)
@@ -149,7 +151,7 @@ def test_seed_equilibrium_run_plots_and_csv(server: Any, page: Any, tmp_path: Pa
     canvas.hover(position={"x": box["width"] * 0.9, "y": box["height"] / 2})
     readout = page.locator("#plots figure[data-variable='y_mw'] .readout").text_content()
     assert readout.startswith("t = ") and all(f"G{k}" in readout for k in range(1, 7))
-    page.locator("#run-section").screenshot(path=str(IMG / "web-run.png"))
+    page.locator("#run-section").screenshot(path=str(shots / "web-run.png"))
 
     with page.expect_download() as info:
         page.click("#download-csv")
@@ -166,11 +168,9 @@ def test_seed_equilibrium_run_plots_and_csv(server: Any, page: Any, tmp_path: Pa
     pd.testing.assert_frame_equal(csv, pd.read_csv(io.StringIO(api_csv.text)))
     assert sorted(set(csv["unit"])) == ["G1", "G2", "G3", "G4", "G5", "G6"]
 
-    page.wait_for_selector(f"#runs-table button[aria-label='Open run {run_id}']")
-    runs = page.eval_on_selector_all(
-        "#runs-table tbody tr", "rs => rs.map(r => r.cells[3].textContent)"
-    )
-    assert runs == ["succeeded"]
+    listed = page.locator(f"#runs-table tr:has(button[aria-label='Open run {run_id}'])")
+    listed.wait_for()
+    assert listed.locator("td").nth(3).text_content() == "succeeded"
 
     # The key went only as a header, never in a URL.
     assert all(KEY not in r.url for r in requests)
@@ -220,3 +220,25 @@ def test_keyboard_alone_picks_the_seed_and_starts_a_run(server: Any, page: Any) 
     page.keyboard.press("End")
     readout = page.locator("#plots figure[data-variable='y_mw'] .readout").text_content()
     assert readout.startswith("t = 100.00 s")
+
+
+def test_a_formation_shows_its_strategies_and_coordinates(server: Any, page: Any) -> None:
+    page.goto(server.base)
+    page.wait_for_selector("#scenario-select option[value='formation']", state="attached")
+    use_key(page)
+    page.select_option("#scenario-select", "formation")
+    page.click("#load-scenario")
+    page.wait_for_selector("#network-tables table tbody tr:nth-child(5)")
+    assert page.locator("#dispatch-table").is_hidden()
+    # Sec. V.A: the equilibrium is the pentagon y_i = Q + h_i, radius 5 around Q = (1, 2).
+    cells = page.eval_on_selector_all(
+        "#network-tables tbody tr", "rs => rs.map(r => r.cells[1].textContent)"
+    )
+    for text in cells:
+        x, y = (float(v) for v in text.split(", "))
+        assert (x - 1) ** 2 + (y - 2) ** 2 == pytest.approx(25, abs=1e-3)
+    page.click("#start-run")
+    page.wait_for_selector("#run-status:has-text('succeeded')", timeout=RUN_TIMEOUT_MS)
+    page.wait_for_selector("#plots figure[data-variable='y_2'] canvas")
+    variables = page.eval_on_selector_all("#plots figure", "fs => fs.map(f => f.dataset.variable)")
+    assert variables == ["y_1", "y_2"]

@@ -44,7 +44,9 @@ async function api(path, options = {}) {
   if (!response.ok) {
     let body = null;
     try { body = await response.json(); } catch (_) { body = null; }
-    throw new Error(describeError(response.status, body));
+    const error = new Error(describeError(response.status, body));
+    error.status = response.status;
+    throw error;
   }
   return response;
 }
@@ -78,6 +80,7 @@ function element(tag, text, className) {
 
 function number(value, digits = 4) {
   if (value === null || value === undefined) return "—";
+  if (Array.isArray(value)) return value.map((v) => number(v, digits)).join(", ");
   if (typeof value !== "number") return String(value);
   return Math.abs(value) >= 1e5 || (value !== 0 && Math.abs(value) < 1e-3)
     ? value.toExponential(3) : value.toFixed(digits);
@@ -217,8 +220,13 @@ function showEquilibrium(result) {
     body.append(row([[unit.name], [number(unit.p_mw), true], [unit.at_limit || "—"],
       [number(unit.profit_per_h, 2), true]]));
   }
+  $("dispatch-table").hidden = !(result.dispatch && result.dispatch.length);
   const network = $("network-tables");
   network.replaceChildren();
+  if (result.strategies && result.strategies.length) {
+    network.append(recordTable("Strategies y at the equilibrium",
+      result.strategies.map((s) => ({ name: s.name, y: number(s.y) }))));
+  }
   if (result.lmp) network.append(recordTable("Locational marginal prices ($/MWh)", result.lmp));
   if (result.line_flows) network.append(recordTable("Line loading", result.line_flows));
   section.hidden = false;
@@ -261,6 +269,10 @@ function watchRun(runId, first) {
           step(await apiJson(`/v1/simulations/${encodeURIComponent(runId)}`));
         } catch (error) {
           showMessage(`The run could not be read: ${error.message}`);
+          // A busy server (429, 503) or a lost connection: keep watching, more slowly.
+          if (!error.status || error.status === 429 || error.status >= 500) {
+            state.poll = setTimeout(() => step(run), 5 * POLL_MS);
+          }
         }
       }, POLL_MS);
       return;
@@ -366,8 +378,14 @@ function drawPlots(data) {
   const extra = data.variables.filter((v) => v.includes("loading"))
     .map((v) => [v, `Line loading ${v}`, ""]);
   for (const [column, title, unit] of [...PLOTS, ...extra]) {
-    if (!data.columns[column]) continue;
-    container.append(linePlot(series(data, column), title, unit, column));
+    if (data.columns[column]) {
+      container.append(linePlot(series(data, column), title, unit, column));
+    } else if (column === "y_mw") {
+      // A formation: its outputs are coordinates y_1, y_2, … (no units of power).
+      for (const name of data.variables.filter((v) => /^y_\d+$/.test(v))) {
+        container.append(linePlot(series(data, name), `Outputs, coordinate ${name.slice(2)}`, "", name));
+      }
+    }
   }
 }
 
