@@ -14,7 +14,9 @@ the test is skipped, naming what is missing, only when one of them is absent.
 from __future__ import annotations
 
 import io
+import json
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,6 +26,8 @@ import httpx
 import pandas as pd
 import pytest
 
+from dispatch import load_scenario, simulate
+from dispatch.result import jsonable
 from tests.service_server import serve
 
 playwright_sync = pytest.importorskip(
@@ -171,6 +175,11 @@ def test_seed_equilibrium_run_plots_and_csv(server: Any, page: Any, tmp_path: Pa
     listed = page.locator(f"#runs-table tr:has(button[aria-label='Open run {run_id}'])")
     listed.wait_for()
     assert listed.locator("td").nth(3).text_content() == "succeeded"
+    # Opening it from the list shows it again, plots and all.
+    page.evaluate("document.getElementById('plots').replaceChildren()")
+    listed.locator("button").press("Enter")
+    page.wait_for_selector("#plots figure[data-variable='mu'] canvas")
+    assert page.text_content("#run-status").startswith(f"Run {run_id} (seed): succeeded")
 
     # The key went only as a header, never in a URL.
     assert all(KEY not in r.url for r in requests)
@@ -242,3 +251,45 @@ def test_a_formation_shows_its_strategies_and_coordinates(server: Any, page: Any
     page.wait_for_selector("#plots figure[data-variable='y_2'] canvas")
     variables = page.eval_on_selector_all("#plots figure", "fs => fs.map(f => f.dataset.variable)")
     assert variables == ["y_1", "y_2"]
+
+
+def test_a_scenario_file_and_the_line_report_of_a_dc_run(
+    server: Any, page: Any, tmp_path: Path
+) -> None:
+    seed = httpx.get(f"{server.base}/v1/scenarios/seed").json()
+    seed["name"] = "seed from a file"
+    upload = tmp_path / "scenario.json"
+    upload.write_text(json.dumps(seed))
+    # The service cannot run a dc grid case yet (a JSON body carries no buses or
+    # branches), so the line report of a real case14 dc run, computed here, is put
+    # into the run's answer on its way to the page.
+    lines = jsonable(simulate(load_scenario("case14", network="dc")).physics["lines"])
+
+    def with_lines(route: Any) -> None:
+        response = route.fetch()
+        run = response.json()
+        if response.ok and run.get("status") == "succeeded":
+            run["physics"]["lines"] = lines
+        route.fulfill(response=response, json=run)
+
+    page.route(re.compile(r".*/v1/simulations(/[0-9a-f]+)?$"), with_lines)  # POST and GET
+    page.goto(server.base)
+    use_key(page)
+    page.set_input_files("#table-file", str(upload))
+    page.click("#load-table")
+    page.wait_for_selector("#dispatch-table tbody tr:nth-child(6)")
+    assert page.locator("#equilibrium-summary dd").first.text_content() == "seed from a file"
+    page.click("#start-run")
+    page.wait_for_selector("#run-status:has-text('succeeded')", timeout=RUN_TIMEOUT_MS)
+    rows = page.eval_on_selector_all(
+        "#run-lines tbody tr", "rs => rs.map(r => [...r.cells].map(c => c.textContent))"
+    )
+    assert [r[0] for r in rows] == lines["branch"]
+    for row, flow, peak, rate in zip(
+        rows, lines["final_flow_mw"], lines["max_abs_flow_mw"], lines["rate_mva"], strict=True
+    ):
+        shown = 5e-5  # the page shows four decimals
+        assert float(row[1]) == pytest.approx(flow, abs=shown)
+        assert float(row[2]) == pytest.approx(peak, abs=shown)
+        assert float(row[3]) == rate
+        assert float(row[4]) == pytest.approx(100 * peak / rate, abs=shown)

@@ -196,7 +196,18 @@ async function pickScenario() {
 async function pickTable() {
   const file = $("table-file").files[0];
   if (!file) {
-    showMessage("Choose a CSV generator table first.");
+    showMessage("Choose a CSV generator table or a JSON scenario file first.");
+    return;
+  }
+  if (file.name.toLowerCase().endsWith(".json")) {
+    let body;
+    try {
+      body = JSON.parse(await file.text());
+    } catch (error) {
+      showMessage(`${file.name} is not JSON: ${error.message}`);
+      return;
+    }
+    await equilibriumOf({ kind: "json", body, label: file.name });
     return;
   }
   await equilibriumOf({ kind: "form", file, label: file.name });
@@ -255,6 +266,7 @@ function watchRun(runId, first) {
   $("plots").replaceChildren();
   $("download-csv").disabled = true;
   $("run-summary").replaceChildren();
+  $("run-lines").replaceChildren();
   const started = performance.now();
   const step = async (run) => {
     if (state.runId !== runId) return;
@@ -295,6 +307,10 @@ async function showRun(run) {
     ["Relative error", number(criterion.relative_error)],
     ["Error", run.error ? run.error.message : undefined],
   ]);
+  const lines = $("run-lines");
+  lines.replaceChildren();
+  const report = run.physics && run.physics.lines;
+  if (report && Array.isArray(report.branch)) lines.append(lineTable(report));
   if (run.status !== "succeeded") return;
   try {
     const data = await apiJson(`/v1/simulations/${encodeURIComponent(run.id)}/trajectories` +
@@ -304,6 +320,22 @@ async function showRun(run) {
   } catch (error) {
     showMessage(`The trajectories could not be read: ${error.message}`);
   }
+}
+
+// The dc network's line report of a run: flows and their share of each rating.
+function lineTable(report) {
+  const records = report.branch.map((branch, i) => {
+    const rate = report.rate_mva[i];
+    const peak = report.max_abs_flow_mw[i];
+    return {
+      branch,
+      "final flow (MW)": report.final_flow_mw[i],
+      "largest |flow| (MW)": peak,
+      "rating (MVA)": rate,
+      "loading (% of rating)": rate ? (100 * peak) / rate : null,
+    };
+  });
+  return recordTable("Line loading over the run", records);
 }
 
 async function downloadCsv() {
