@@ -44,17 +44,19 @@ from dispatch.control.builders import from_spec, grid_links
 from dispatch.control.graph import Digraph
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
-from dispatch.errors import GainError, ScenarioError
+from dispatch.errors import CaseError, GainError, ScenarioError
 from dispatch.events import Conditions, Event, Profile, read_events, read_profile, schedule
 from dispatch.io.cases import GridCase, grid_case_names, read_case
 from dispatch.io.data import data_path, shipped_scenarios
+from dispatch.io.dynamics import DYNAMIC_COLUMNS
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
 from dispatch.market.game import Game, dispatch_game, formation_game
 from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.network import NetworkBlock, dc_network, single_area
-from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
+from dispatch.model.table import ALL_COLUMN_NAMES, read_table, validate_table
 from dispatch.schema import (
     FormationSection,
+    GridSection,
     MarketSection,
     NetworkSection,
     PlantOptions,
@@ -71,6 +73,7 @@ __all__ = [
     "SimulationOptions",
     "data_path",
     "grid_graph_spec",
+    "grid_section",
     "load_scenario",
     "shipped_scenarios",
 ]
@@ -401,7 +404,7 @@ class Scenario:
         if self.kind != "dispatch":
             body["kind"] = self.kind
         if self.generators is not None:
-            columns = [c for c in COLUMN_NAMES if c in self.generators.columns]
+            columns = [c for c in ALL_COLUMN_NAMES if c in self.generators.columns]
             body["generators"] = [
                 {k: (v if k == "name" else float(v)) for k, v in row.items()}
                 for row in self.generators[columns].to_dict(orient="records")
@@ -419,6 +422,8 @@ class Scenario:
             body["profile"] = self.profile.to_dict()
         if self.kind == "dispatch":
             body["network"] = self.network.model_dump(exclude_none=True)
+        if self.grid is not None:
+            body["grid"] = grid_section(self.grid)
         return body
 
     @property
@@ -474,11 +479,16 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
                 field="profile",
             )
         profile = read_profile(body.profile, base_dir)
+    grid = None
+    if body.grid is not None:
+        assert generators is not None  # a grid belongs to a dispatch scenario
+        grid = _grid_of_section(body.grid, generators)
     return Scenario(
         name=body.name,
         description=body.description,
         kind=body.kind,
         generators=generators,
+        grid=grid,
         price=CournotPrice(market.p0, market.a),
         plant=body.plant or PlantOptions(),
         graph=_section_dict(body.graph),
@@ -668,13 +678,15 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
 
 def _is_case(source: Any) -> bool:
     """A grid case: a shipped case name, a ``.m`` file, a PYPOWER dict, a pandapower net."""
+    if type(source).__name__ == "pandapowerNet":  # a Mapping too, with other tables
+        return True
     if isinstance(source, str) and source in grid_case_names():
         return True
     if isinstance(source, (str, Path)):
         return Path(source).suffix.lower() == ".m"
     if isinstance(source, Mapping):
         return {"bus", "gen", "branch"} <= set(source)
-    return type(source).__name__ == "pandapowerNet"
+    return False
 
 
 def grid_graph_spec(case: GridCase) -> dict[str, Any]:
@@ -705,6 +717,89 @@ def grid_graph_spec(case: GridCase) -> dict[str, Any]:
         "buses": case.generators["bus"].to_numpy(np.int64).tolist(),
         "branches": pairs.tolist(),
     }
+
+
+def grid_section(case: GridCase) -> dict[str, Any]:
+    """The ``"grid"`` section of a scenario body: the case as parsed and its reading's record.
+
+    Plain JSON (:class:`dispatch.schema.GridSection`): the MATPOWER matrices the
+    case was read from (buses, branches with reactance, rating ``RATE_A`` and
+    taps, the units' buses and costs) and the notes and defaults of that reading.
+    Loading the body reads the matrices again by the same mapping
+    (:func:`dispatch.io.cases.read_case`), which is deterministic, so the grid,
+    each unit's bus and its share of the case's demand come back as they were.
+
+    Parameters
+    ----------
+    case : GridCase
+        The case read by :func:`dispatch.io.cases.read_case`.
+
+    Returns
+    -------
+    dict
+
+    Examples
+    --------
+    >>> section = grid_section(load_scenario("case14").grid)
+    >>> section["name"], len(section["case"]["bus"]), len(section["case"]["branch"])
+    ('case14', 14, 20)
+    """
+    matrices = {
+        key: (np.asarray(value, dtype=float).tolist() if key != "baseMVA" else float(value))
+        for key, value in case.matpower.items()
+    }
+    return {
+        "name": case.name,
+        "source": case.source,
+        "case": matrices,
+        "notes": case.notes.to_dict(orient="records"),
+        "defaults_used": [
+            {k: (v if isinstance(v, str) else float(v)) for k, v in row.items()}
+            for row in case.defaults_used.to_dict(orient="records")
+        ],
+    }
+
+
+def _grid_of_section(section: GridSection, table: pd.DataFrame) -> GridCase:
+    """The grid case of a body's ``"grid"`` section, for the body's generator table.
+
+    The matrices are read again; the table's dynamic columns and machine bases
+    replace the case's defaults (so the case's units agree with the players), and
+    the notes and defaults are those of the first reading, which knew where each
+    came from.
+    """
+    try:
+        case = read_case(section.case.model_dump(), name=section.name)
+    except CaseError as exc:  # located in the body: the matrix is grid.case.<name>
+        raise type(exc)(
+            exc.reason, field=f"grid.case.{exc.field}" if exc.field else "grid.case",
+            generator=exc.generator,
+        ) from exc  # fmt: skip
+    names = list(case.generators.index)
+    if sorted(names) != sorted(table.index):
+        missing = [n for n in names if n not in table.index]
+        extra = [n for n in table.index if n not in names]
+        what = (f"the case's unit {missing[0]!r} is not in the table" if missing
+                else f"{extra[0]!r} is not an in-service unit of the case")  # fmt: skip
+        raise ScenarioError(
+            f"the generator table and the grid disagree: {what}", field="grid",
+            generator=str((missing or extra)[0]),
+        )  # fmt: skip
+    generators = case.generators.copy()
+    settable = [c for c in (*DYNAMIC_COLUMNS, "S_n") if c in table.columns]
+    generators[settable] = table.loc[generators.index, settable].to_numpy(float)
+    return replace(
+        case,
+        generators=generators,
+        source=section.source or case.source,
+        notes=pd.DataFrame(
+            [n.model_dump() for n in section.notes], columns=["unit", "what", "action"]
+        ),
+        defaults_used=pd.DataFrame(
+            [d.model_dump() for d in section.defaults_used],
+            columns=["unit", "column", "value", "source"],
+        ),
+    )
 
 
 def _from_case(case: GridCase) -> Scenario:

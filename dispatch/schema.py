@@ -5,7 +5,9 @@ A scenario body is JSON (or the same structure in Python)::
     {"name": ..., "description": ..., "kind": "dispatch" | "formation",
      "generators": [rows], "market": {"p0", "a"}, "plant": {...},
      "demand_mw": {name: MW}, "formation": {...}, "graph": {...} | null,
-     "controller": {...} | null, "simulation": {"horizon_s", "samples"}}
+     "controller": {...} | null, "simulation": {"horizon_s", "samples"},
+     "network": {...}, "events": [...], "profile": {...},
+     "grid": {"name", "source", "case": {MATPOWER matrices}, "notes", "defaults_used"}}
 
 Each section is one pydantic model here: :class:`ScenarioBody` holds them,
 :class:`ScenarioFile` widens it for files (``"generators"`` may name a CSV table
@@ -94,6 +96,7 @@ from pydantic_core import PydanticCustomError
 from dispatch.control.builders import BUILDERS
 from dispatch.control.graph import ESTIMATORS, Estimator
 from dispatch.errors import (
+    CaseError,
     DispatchError,
     EventError,
     GainError,
@@ -121,11 +124,15 @@ __all__ = [
     "GAIN_RANGE",
     "NORMALIZATIONS",
     "OUTPUTS",
+    "CaseDefault",
+    "CaseMatrices",
+    "CaseNote",
     "ControllerSection",
     "EventSection",
     "FormationSection",
     "GeneratorRow",
     "GraphSection",
+    "GridSection",
     "MarketSection",
     "NetworkSection",
     "PlantOptions",
@@ -821,6 +828,91 @@ class ProfileSection(_Options):
         return self
 
 
+# ------------------------------------------------------------------------------ grid
+Matrix = Annotated[list[Annotated[list[Finite], Field(min_length=1)]], Field(min_length=1)]
+
+
+class CaseMatrices(_Options):
+    """A grid case in MATPOWER's format, as parsed: the source of a scenario's grid.
+
+    The rows are MATPOWER's (``bus``, ``gen``, ``branch``, ``gencost``; a
+    branch row's ``RATE_A`` is its rating, 0 for none); their meaning is read
+    and checked by :func:`dispatch.io.cases.read_case`, which names the matrix
+    and column of a bad value (``bus.BUS_I``, ``branch.BR_X``).
+    """
+
+    _path = ("grid", "case")
+
+    baseMVA: Finite = Field(
+        ..., gt=0, description="System base, in MVA; > 0.", json_schema_extra=_unit("MVA")
+    )
+    bus: Matrix = Field(..., description="MATPOWER bus rows (BUS_I, BUS_TYPE, PD, QD, GS, ...).")
+    gen: Matrix = Field(..., description="MATPOWER gen rows (GEN_BUS, PG, ..., PMAX, PMIN, ...).")
+    branch: Matrix = Field(
+        ..., description="MATPOWER branch rows (F_BUS, T_BUS, BR_R, BR_X, BR_B, RATE_A, ...)."
+    )
+    gencost: Matrix = Field(
+        ..., description="MATPOWER gencost rows (MODEL, ..., N, c_(n-1) .. c0)."
+    )
+
+
+class CaseNote(_Options):
+    """A decision taken on reading a case (:attr:`dispatch.io.cases.GridCase.notes`)."""
+
+    _path = ("grid", "notes")
+
+    unit: Text = Field("", description="A generator name, `bus N`, `branch k`, or empty.")
+    what: Text = Field(..., description="What was found.")
+    action: Text = Field(..., description="What was done about it.")
+
+
+class CaseDefault(_Options):
+    """A value the case did not give (:attr:`dispatch.io.cases.GridCase.defaults_used`)."""
+
+    _path = ("grid", "defaults_used")
+
+    unit: Text = Field(..., description="The generator.")
+    column: Text = Field(..., description="The table column.")
+    value: Finite | Text = Field(..., description="The value used.")
+    source: Text = Field(..., description="Where the value comes from.")
+
+
+class GridSection(_Options):
+    """The grid a scenario was read from: the case itself and the record of its reading.
+
+    :meth:`dispatch.Scenario.to_dict` writes it for a grid case, so that the
+    body, a file or an HTTP request carries the buses, the branches (reactances,
+    ratings, taps), each unit's bus and the case's demand allocation, and the
+    network model ``"dc"`` stays the default when the body is loaded again.
+    The generator table of the body stays the players' table; its units must be
+    the case's in-service units, by name.
+
+    Examples
+    --------
+    >>> g = GridSection(case={"baseMVA": 100, "bus": [[1, 3, 0, 0, 0, 0, 1, 1, 0, 1, 1, 1.1, 0.9]],
+    ...     "gen": [[1, 0, 0, 0, 0, 1, 100, 1, 50, 0]],
+    ...     "branch": [[1, 1, 0, 0.1, 0, 0, 0, 0, 0, 0, 1, -360, 360]],
+    ...     "gencost": [[2, 0, 0, 3, 0.01, 20, 0]]})
+    >>> g.case.baseMVA, len(g.case.bus[0]), g.notes
+    (100.0, 13, ())
+    >>> GridSection(case={"baseMVA": 0, "bus": [[1]], "gen": [[1]], "branch": [[1]],
+    ...     "gencost": [[2]]})
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.CaseError: field 'grid.case.baseMVA': baseMVA = 0 must be > 0
+    """
+
+    _path = ("grid",)
+
+    name: Text = Field("case", description="The case's name.")
+    source: Text = Field("", description="Where the case was read from.")
+    case: CaseMatrices = Field(..., description="The case in MATPOWER's format.")
+    notes: tuple[CaseNote, ...] = Field((), description="Decisions taken on reading the case.")
+    defaults_used: tuple[CaseDefault, ...] = Field(
+        (), description="Every value the case did not give, with its source."
+    )
+
+
 class ScenarioBody(_Section):
     """A scenario: the players, the market, the dynamics and the run settings.
 
@@ -865,6 +957,10 @@ class ScenarioBody(_Section):
     profile: ProfileSection | None = Field(
         None, description="A demand profile: piecewise-constant local demands over time."
     )
+    grid: GridSection | None = Field(
+        None, description="The grid case of the scenario (buses, branches, units' buses); "
+        "null: a bare table.",
+    )  # fmt: skip
 
     @model_validator(mode="after")
     def _complete(self, info: ValidationInfo) -> ScenarioBody:
@@ -937,6 +1033,7 @@ _SECTION_ERRORS: dict[str, type[DispatchError]] = {
     "generators": TableError,
     "events": EventError,
     "profile": EventError,
+    "grid": CaseError,
 }
 _CONTAINERS = {
     "dict_type": "an object",
