@@ -744,10 +744,11 @@ def grid_section(case: GridCase) -> dict[str, Any]:
     >>> section["name"], len(section["case"]["bus"]), len(section["case"]["branch"])
     ('case14', 14, 20)
     """
-    matrices = {
-        key: (np.asarray(value, dtype=float).tolist() if key != "baseMVA" else float(value))
-        for key, value in case.matpower.items()
-    }
+    matrices: dict[str, Any] = {"baseMVA": float(case.matpower["baseMVA"])}
+    for key in ("bus", "gen", "branch", "gencost"):
+        rows = np.asarray(case.matpower[key], dtype=float)
+        # JSON has no NaN: a value the case leaves out is written as null
+        matrices[key] = np.where(np.isfinite(rows), rows, None).tolist()
     return {
         "name": case.name,
         "source": case.source,
@@ -769,7 +770,11 @@ def _grid_of_section(section: GridSection, table: pd.DataFrame) -> GridCase:
     came from.
     """
     try:
-        case = read_case(section.case.model_dump(), name=section.name)
+        matrices = {
+            key: value if key == "baseMVA" else np.array(value, dtype=float)  # None -> NaN
+            for key, value in section.case.model_dump().items()
+        }
+        case = read_case(matrices, name=section.name)
     except CaseError as exc:  # located in the body: the matrix is grid.case.<name>
         raise type(exc)(
             exc.reason, field=f"grid.case.{exc.field}" if exc.field else "grid.case",

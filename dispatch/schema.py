@@ -763,7 +763,9 @@ class EventSection(_Options):
     def _sets_something(self) -> EventSection:
         if all(getattr(self, k) is None for k in EVENT_QUANTITIES):
             raise _error(
-                "event_empty", "an event sets one or more of {keys}", keys=", ".join(EVENT_QUANTITIES)
+                "event_empty",
+                "an event sets one or more of {keys}",
+                keys=", ".join(EVENT_QUANTITIES),
             )
         return self
 
@@ -792,7 +794,9 @@ class ProfileSection(_Options):
         ..., description="Start of each row, in s, increasing.", json_schema_extra=_unit("s")
     )
     demand_mw: dict[str, list[Finite]] | None = Field(
-        None, description="Local demand per unit at each time, in MW.", json_schema_extra=_unit("MW")
+        None,
+        description="Local demand per unit at each time, in MW.",
+        json_schema_extra=_unit("MW"),
     )
     total_mw: list[Finite] | None = Field(
         None, description="System demand at each time, in MW.", json_schema_extra=_unit("MW")
@@ -805,7 +809,9 @@ class ProfileSection(_Options):
     @model_validator(mode="after")
     def _one_form(self) -> ProfileSection:
         if (self.demand_mw is None) == (self.total_mw is None):
-            raise _error("profile_form", "give demand_mw (per unit) or total_mw, not both or neither")
+            raise _error(
+                "profile_form", "give demand_mw (per unit) or total_mw, not both or neither"
+            )
         if self.shares is not None and self.total_mw is None:
             raise _error("profile_form", "shares apply to total_mw", ("shares",))
         n = len(self.time_s)
@@ -829,14 +835,17 @@ class ProfileSection(_Options):
 
 
 # ------------------------------------------------------------------------------ grid
-Matrix = Annotated[list[Annotated[list[Finite], Field(min_length=1)]], Field(min_length=1)]
+#: A MATPOWER matrix: rows of numbers, null for a value the case leaves out (NaN).
+Matrix = Annotated[list[Annotated[list[Finite | None], Field(min_length=1)]], Field(min_length=1)]
 
 
 class CaseMatrices(_Options):
     """A grid case in MATPOWER's format, as parsed: the source of a scenario's grid.
 
     The rows are MATPOWER's (``bus``, ``gen``, ``branch``, ``gencost``; a
-    branch row's ``RATE_A`` is its rating, 0 for none); their meaning is read
+    branch row's ``RATE_A`` is its rating, 0 for none; null stands for a value
+    the case leaves out, such as pandapower's ``MBASE`` of a unit without
+    ``sn_mva``, which JSON cannot write as NaN); their meaning is read
     and checked by :func:`dispatch.io.cases.read_case`, which names the matrix
     and column of a bad value (``bus.BUS_I``, ``branch.BR_X``).
     """
@@ -937,7 +946,7 @@ class ScenarioBody(_Section):
         json_schema_extra=_unit("MW"),
     )
     formation: FormationSection | None = Field(
-        None, description="The formation game of Sec. V.A (kind \"formation\")."
+        None, description='The formation game of Sec. V.A (kind "formation").'
     )
     graph: GraphSection | None = Field(
         None, description="The communication digraph; null: the default graph."
@@ -945,9 +954,7 @@ class ScenarioBody(_Section):
     controller: ControllerSection | None = Field(
         None, description="The rule's gains; null: chosen automatically."
     )
-    simulation: SimulationOptions | None = Field(
-        None, description="Horizon and output sampling."
-    )
+    simulation: SimulationOptions | None = Field(None, description="Horizon and output sampling.")
     network: NetworkSection | None = Field(
         None, description="How the grid couples the units' speeds; null: the default model."
     )

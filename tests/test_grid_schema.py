@@ -185,3 +185,51 @@ def test_http_grid_errors_are_422_naming_the_field(
     response = client.post("/v1/equilibrium", json=body)
     assert response.status_code == 422, response.text
     assert response.json()["detail"][0]["field"] == "grid.case.baseMVA"
+
+
+# -------------------------------------------------------------------- pandapower networks
+@pytest.mark.parametrize("name", ["case14", "case30"])
+def test_load_scenario_of_a_pandapower_network(name: str) -> None:
+    """pandapower's own copy of the case, through its own converter, against MATPOWER's file."""
+    pn = pytest.importorskip("pandapower.networks")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # pandapower's, about its own data
+        s = dispatch.load_scenario(getattr(pn, name)())
+    ref = dispatch.load_scenario(name)
+    assert s.network_model == "dc" and s.grid is not None
+    assert s.grid.source == "pandapower network"
+    got, want = dispatch.equilibrium(s).dispatch, dispatch.equilibrium(ref).dispatch
+    assert list(got.index) == list(want.index)  # same units, same buses
+    assert float((got - want).abs().max()) <= 1e-9
+    assert float(got.sum()) == pytest.approx(float(s.grid.buses["demand_mw"].sum()), abs=1e-9)
+    what = s.grid.notes["what"]
+    assert not what.str.contains("storage").any()  # pandapower's 1e-10 MW widening undone
+    assert what.str.contains("external grid").sum() == 1  # the slack unit says where it is from
+    # and the scenario travels as a body like any other case
+    again = dispatch.load_scenario(_json(s.to_dict()))
+    assert again.network_model == "dc"
+    assert float((dispatch.equilibrium(again).dispatch - got).abs().max()) <= 1e-9
+
+
+def test_pandapower_to_mpc_dict_is_not_read_as_storage() -> None:
+    """GBnetwork through pandapower's to_mpc: its P limits are pandapower's, widened by 1e-10 MW."""
+    pn = pytest.importorskip("pandapower.networks")
+    to_mpc = pytest.importorskip("pandapower.converter.matpower.to_mpc").to_mpc
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        net = pn.GBnetwork()
+        mpc = to_mpc(net, init="flat")["mpc"]
+        direct = dispatch.io.cases.read_case(net)
+    widened = np.asarray(mpc["gen"])[:, 9]
+    zero_min = int((net.gen["min_p_mw"] == 0).sum() + (net.ext_grid["min_p_mw"] == 0).sum())
+    assert (widened == -1e-10).sum() == zero_min  # every lower limit of 0 as pandapower gives it
+    case = dispatch.io.cases.read_case(mpc)
+    what = case.notes["what"]
+    assert not what.str.contains("storage").any()
+    assert what.str.contains("widens P limits by 1e-10 MW").sum() == 1
+    assert (case.generators["p_min"] >= 0).all()
+    pd.testing.assert_frame_equal(case.generators, direct.generators)
+    # units without capacity come back as [0, 0] exactly, not as a 2e-10 MW range
+    no_capacity = net.gen["max_p_mw"].to_numpy() == 0
+    assert no_capacity.sum() > 0
+    assert what.str.contains("no capacity").sum() == int(no_capacity.sum())

@@ -14,7 +14,12 @@ Sources
 - a path to a MATPOWER ``.m`` file (parsed by ``matpowercaseframes``);
 - a PYPOWER case dict (``baseMVA``, ``bus``, ``gen``, ``branch``, ``gencost``);
 - a pandapower network (converted by pandapower's own ``to_mpc``; needs the
-  ``grid`` extra, ``pip install "dispatch[grid]"``).
+  ``grid`` extra, ``pip install "dispatch[grid]"``), or the dict that
+  ``to_mpc(net)["mpc"]`` gives (known by its ``bus_dc`` and ``branch_dc``
+  matrices). pandapower's converter widens every P limit by its OPF tolerance
+  (1e-10 MW), which is undone with a note, so that a lower limit of 0 is not
+  read as storage; its notes also say which unit is the external grid and how
+  much non-controllable static generation it netted off the bus demand.
 
 Mapping
 -------
@@ -112,6 +117,10 @@ __all__ = [
 
 RATED_POWER_FACTOR = 0.9
 _TIE_RTOL = 1e-9
+# Matrices that pandapower's to_ppc/to_mpc add and MATPOWER's and PYPOWER's cases lack; its
+# converter then widened every P limit by its default OPF tolerance (_add_ppc_options' delta).
+_PANDAPOWER_KEYS = frozenset({"bus_dc", "branch_dc"})
+_PANDAPOWER_DELTA = 1e-10
 _DIJKSTRA_BLOCK = 256  # sources per shortest-path block
 _REQUIRED = {"bus": idx_bus.GS + 1, "gen": idx_gen.PMIN + 1, "branch": idx_brch.BR_STATUS + 1,
              "gencost": idx_cost.COST}  # fmt: skip
@@ -282,6 +291,9 @@ def _resolve(source: Any) -> tuple[dict[str, Any], str, str, list[dict[str, str]
     if type(source).__name__ == "pandapowerNet":
         return _from_pandapower(source)
     if isinstance(source, Mapping):
+        if _PANDAPOWER_KEYS <= set(source):  # to_mpc(net)["mpc"] of a pandapower network
+            mpc, said = _undo_pandapower_delta(dict(source), _PANDAPOWER_DELTA)
+            return mpc, str(source.get("name", "case")), "pandapower's to_mpc case dict", said
         return dict(source), str(source.get("name", "case")), "PYPOWER case dict", []
     if isinstance(source, (str, Path)):
         text = str(source)
@@ -329,21 +341,62 @@ def _from_pandapower(net: Any) -> tuple[dict[str, Any], str, str, list[dict[str,
         mpc = to_mpc(net, init="flat")["mpc"]
     except Exception as exc:  # pandapower's converter checks the network itself
         raise CaseError(f"pandapower could not convert the network: {exc}", field="case") from exc
-    mpc = dict(mpc)
-    said = []
-    # For its OPF, pandapower widens every P limit by a tolerance delta (1e-10 MW): undone
-    # here, so that a lower limit of 0 is not read as a negative one.
     delta = float(getattr(net, "_options", {}).get("delta", 0.0) or 0.0)
-    if delta > 0 and "gen" in mpc:
-        gen = np.array(mpc["gen"], dtype=float, ndmin=2)
-        lo, hi = gen[:, idx_gen.PMIN] + delta, gen[:, idx_gen.PMAX] - delta
-        ok = hi >= lo
-        gen[ok, idx_gen.PMIN], gen[ok, idx_gen.PMAX] = lo[ok], hi[ok]
-        mpc["gen"] = gen
-        said.append({"unit": "", "what": f"pandapower's converter widens P limits by {delta:g} MW",
-                     "action": "undone (PMIN + delta, PMAX - delta)"})  # fmt: skip
+    mpc, said = _undo_pandapower_delta(dict(mpc), delta)
+    said.extend(_pandapower_notes(net))
     name = str(getattr(net, "name", "") or "pandapower network")
     return mpc, name, "pandapower network", said
+
+
+def _pandapower_notes(net: Any) -> list[dict[str, str]]:
+    """What pandapower's converter did to the network's elements that a reader should know."""
+    notes = []
+    for element, role in (("ext_grid", "external grid"), ("sgen", "static generator")):
+        table = getattr(net, element, None)
+        if table is None or len(table) == 0:
+            continue
+        live = table["in_service"].to_numpy(bool)
+        if "controllable" in table.columns:
+            fixed = live & ~table["controllable"].fillna(False).to_numpy(bool)
+        else:  # pandapower's default: an ext_grid is a unit, a sgen is not
+            fixed = live & (element == "sgen")
+        if element == "ext_grid" and live.any():
+            buses = ", ".join(str(int(b)) for b in table["bus"][live])
+            notes.append({"unit": "", "what": f"{int(live.sum())} {role}(s) at pandapower "
+                          f"bus index {buses}",
+                          "action": "a unit each (a gen row of the converted case), with the "
+                          "element's max_p_mw/min_p_mw as limits"})  # fmt: skip
+        elif fixed.any():
+            total = float(table["p_mw"].to_numpy(float)[fixed].sum())
+            notes.append({"unit": "", "what": f"{int(fixed.sum())} non-controllable {role}s "
+                          f"({total:.6g} MW in all)", "action": "netted off their buses' "
+                          "demand by pandapower's converter: not players"})  # fmt: skip
+    return notes
+
+
+def _undo_pandapower_delta(
+    mpc: dict[str, Any], delta: float
+) -> tuple[dict[str, Any], list[dict[str, str]]]:
+    """The case with pandapower's OPF tolerance taken off its P limits, and the note saying so.
+
+    pandapower's converter widens every P limit by ``delta`` (1e-10 MW by default), so a
+    lower limit of 0 would read as a negative one (storage) and a fixed output
+    ``[p - delta, p + delta]`` as a range; both are put back: ``PMIN + delta``,
+    ``PMAX - delta``, a range no wider than ``2·delta`` collapsing to its middle.
+    """
+    if not delta > 0 or "gen" not in mpc:
+        return mpc, []
+    gen = np.array(mpc["gen"], dtype=float, ndmin=2)
+    lo, hi = gen[:, idx_gen.PMIN], gen[:, idx_gen.PMAX]
+    wide = hi - lo > 2 * delta * (1 + 1e-6)
+    point = ~wide & (hi >= lo)
+    mid = 0.5 * (lo + hi)
+    gen[:, idx_gen.PMIN] = np.where(wide, lo + delta, np.where(point, mid, lo))
+    gen[:, idx_gen.PMAX] = np.where(wide, hi - delta, np.where(point, mid, hi))
+    mpc["gen"] = gen
+    note = {"unit": "", "what": f"pandapower's converter widens P limits by {delta:g} MW",
+            "action": "undone (PMIN + delta, PMAX - delta; a range of 2 delta: its middle)"}  # fmt: skip
+    return mpc, [note]
 
 
 # ---------------------------------------------------------------- mapping
@@ -754,8 +807,6 @@ def _allocate_demand(
 
 
 # ---------------------------------------------------------------- writing
-
-
 
 
 def dc_opf_dispatch(case: GridCase) -> pd.Series:
