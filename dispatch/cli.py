@@ -23,6 +23,7 @@ from dispatch.errors import DispatchError
 from dispatch.io.cases import dc_opf_dispatch, grid_case_names, read_case
 from dispatch.result import jsonable
 from dispatch.scenario import load_scenario, shipped_scenarios
+from dispatch.schema import ESTIMATORS
 from dispatch.simulate import simulate
 
 __all__ = ["main"]
@@ -55,7 +56,7 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--horizon", type=float, help="simulated time in s")
     p.add_argument("--samples", type=int, help="output samples")
-    p.add_argument("--estimator", choices=["transpose", "paper"], help="aggregate estimator")
+    p.add_argument("--estimator", choices=ESTIMATORS, help="aggregate estimator")
     p.add_argument("--stop-early", action="store_true", help="stop once converged")
 
 

@@ -7,7 +7,8 @@ A scenario file is JSON that maps one-to-one onto the HTTP body of
     {"name": ..., "generators": [rows] | "table.csv", "market": {"p0", "a"},
      "plant": {...}, "graph": {...}, "controller": {...} | null,
      "simulation": {"horizon_s", "samples"}, "demand_mw": {name: MW},
-     "events": [{"time_s", "unit", "demand_mw" | "p_min" | "p_max"}], "profile": {...}}
+     "events": [{"time_s", "unit", "demand_mw" | "p_min" | "p_max"}], "profile": {...},
+     "network": {...}, "grid": {"name", "source", "case": {...}, "notes", "defaults_used"}}
 
 In a file, ``"generators"`` and ``"profile"`` may name CSV tables beside it;
 ``"demand_mw"`` overrides single units' demand; ``"events"`` and ``"profile"``
@@ -27,6 +28,13 @@ fields the JSON keys, so a dataclass beside them would only repeat every
 field); the price and the formation are built from their sections
 (:class:`~dispatch.market.cournot.CournotPrice`, :class:`FormationSpec` with
 numpy arrays), because the computation wants them in another form than JSON.
+A grid case's body carries its ``"grid"`` section (:func:`grid_section`), read
+back by the same mapping as the case itself.
+
+Why one module: :class:`Scenario`, its body (:meth:`Scenario.to_dict`) and
+:func:`load_scenario` of every source are one conversion seen both ways; kept
+together, a new section is written and read in one place and the round trip
+is tested against one file.
 """
 
 from __future__ import annotations

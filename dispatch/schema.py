@@ -15,6 +15,11 @@ beside the file), and the HTTP service extends :class:`ScenarioBody` with its ow
 fields only. :func:`dispatch.load_scenario` validates dicts, files and keyword
 overrides with these models.
 
+Two sections are declared below it and assembled here: the controller's gains
+with the rule (:mod:`dispatch.control.section`), and the base models with the
+wording of every error (:mod:`dispatch.validation`), so that ``control`` never
+imports the schema.
+
 Why one module: the sections refer to each other (the body holds them, files
 widen it, errors are translated for all of them by one function), and the point
 of the module is that a reader finds every field of a scenario in one place.
@@ -73,54 +78,54 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Iterable, Mapping, Sequence
-from contextvars import ContextVar
-from dataclasses import dataclass
-from typing import Annotated, Any, ClassVar, Literal, TypeVar
+from collections.abc import Sequence
+from typing import Annotated, Any, Literal
 
 from pydantic import (
-    AliasChoices,
     BaseModel,
     ConfigDict,
     Discriminator,
     Field,
     Strict,
     Tag,
-    ValidationError,
     ValidationInfo,
     create_model,
     model_validator,
 )
-from pydantic_core import PydanticCustomError
 
 from dispatch.control.builders import BUILDERS
-from dispatch.control.graph import ESTIMATORS, Estimator
-from dispatch.errors import (
-    CaseError,
-    DispatchError,
-    EventError,
-    GainError,
-    GraphError,
-    ScenarioError,
-    TableError,
+from dispatch.control.section import (
+    ESTIMATORS,
+    GAIN_DEFAULTS,
+    GAIN_NAMES,
+    GAIN_RANGE,
+    NORMALIZATIONS,
+    OUTPUTS,
+    ControllerSection,
 )
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
 from dispatch.model.network import DEFAULT_TRANSIENT_REACTANCE_PU, NETWORK_MODELS
 from dispatch.model.plant import PLANT_FAMILIES
 from dispatch.model.table import COLUMNS, Column
+from dispatch.validation import (
+    Finite,
+    Integer,
+    Problem,
+    Text,
+    _error,
+    _Options,
+    _Section,
+    _show,
+    _unit,
+    problems,
+    validated,
+)
 
 __all__ = [
     "BUILDER_OPTIONS",
-    "DEFAULT_CONSENSUS_GAIN",
-    "DEFAULT_EPSILON",
-    "DEFAULT_ESTIMATOR",
-    "DEFAULT_GRADIENT_GAIN",
-    "DEFAULT_K",
-    "DEFAULT_MULTIPLIER_STEP",
-    "DEFAULT_NORMALIZATION",
-    "DEFAULT_ORDER",
-    "DEFAULT_OUTPUT",
     "ESTIMATORS",
+    "GAIN_DEFAULTS",
+    "GAIN_NAMES",
     "GAIN_RANGE",
     "NORMALIZATIONS",
     "OUTPUTS",
@@ -145,29 +150,6 @@ __all__ = [
     "validated",
 ]
 
-# Gains outside this range put the closed loop's time scales more than twelve
-# decades apart, which no double-precision integrator resolves.
-GAIN_RANGE = (1e-6, 1e6)
-# The gains a controller section leaves out (design brief, section 2.3).
-DEFAULT_ORDER = 3
-DEFAULT_K = 3.0
-DEFAULT_CONSENSUS_GAIN = 1.0
-DEFAULT_EPSILON = 0.1
-DEFAULT_ESTIMATOR: Estimator = "transpose"
-#: The rule's output form: ``"in-box"`` (ν = −Kξ + P_Ω(ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)); the
-#: physical output ends inside its box) or ``"paper"`` (ν = −Kξ + P_Ω(ξ_1) − Γ(∇J + Aᵀμ)
-#: as printed, with Γ = 1 under ``normalization="none"``).
-OUTPUTS = ("in-box", "paper")
-DEFAULT_OUTPUT = "in-box"
-#: ``"curvature"``: Γ_i = γ / c_i and κ = ρ·c_ref (c_i the unit's own cost curvature,
-#: c_ref their harmonic mean: the rule's speed does not depend on the units of power
-#: and money); ``"none"``: Γ_i = γ, κ = ρ (the paper's rule for γ = ρ = 1).
-NORMALIZATIONS = ("curvature", "none")
-DEFAULT_NORMALIZATION = "curvature"
-DEFAULT_GRADIENT_GAIN = 1.0
-DEFAULT_MULTIPLIER_STEP = 0.3
-# More integrators than any plant family has relative degree plus motor, with room.
-MAX_ORDER = 8
 # A union of this many random Hamiltonian cycles is already an excellent expander.
 MAX_CYCLES = 64
 
@@ -179,26 +161,10 @@ BUILDER_OPTIONS: dict[str, tuple[str, ...]] = {
 }
 
 # ----------------------------------------------------------------------------- types
-Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
-Integer = Annotated[int, Strict()]
-Text = Annotated[str, Strict()]
-Gain = Annotated[float, Strict(), Field(allow_inf_nan=False, ge=GAIN_RANGE[0], le=GAIN_RANGE[1])]
 PositiveWeight = Annotated[float, Strict(), Field(allow_inf_nan=False, gt=0)]
 PlantFamily = Literal[tuple(PLANT_FAMILIES)]  # type: ignore[valid-type]
 NetworkModel = Literal[NETWORK_MODELS]  # type: ignore[valid-type]
 Builder = Literal[tuple(BUILDERS)]  # type: ignore[valid-type]
-
-# Tags of the unions below; they appear in pydantic's error locations and are left out
-# of every path this module reports.
-_TAGS = frozenset({"<list>", "<number>", "<name>", "<index>", "<records>", "<file>"})
-
-
-def _number_or_list(value: Any) -> str | None:
-    if isinstance(value, (list, tuple)):
-        return "<list>"
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        return "<number>"
-    return None
 
 
 def _name_or_index(value: Any) -> str | None:
@@ -213,14 +179,6 @@ def _records_or_file(value: Any) -> str:
     return "<file>" if isinstance(value, str) else "<records>"
 
 
-ChainGains = Annotated[
-    Annotated[list[Gain], Tag("<list>")] | Annotated[Gain, Tag("<number>")],
-    Discriminator(
-        _number_or_list,
-        custom_error_type="number_or_list",
-        custom_error_message="must be a number or a list of numbers",
-    ),
-]
 Node = Annotated[
     Annotated[Text, Tag("<name>")] | Annotated[Integer, Tag("<index>")],
     Discriminator(
@@ -229,80 +187,6 @@ Node = Annotated[
         custom_error_message="must be a node name or a node index",
     ),
 ]
-
-
-def _unit(unit: str) -> dict[str, Any]:
-    return {"x-unit": unit}
-
-
-def _error(kind: str, message: str, at: Sequence[str | int] = (), **context: Any) -> Exception:
-    """A validation error located at ``at`` below the model that raises it."""
-    return PydanticCustomError(kind, message, {**context, "at": tuple(at)})
-
-
-def _keys(model: type[BaseModel]) -> list[str]:
-    keys = []
-    for name, info in model.model_fields.items():
-        keys.append(name)
-        if isinstance(info.validation_alias, AliasChoices):
-            keys.extend(str(c) for c in info.validation_alias.choices if c != name)
-    return keys
-
-
-M = TypeVar("M", bound=BaseModel)
-
-
-# Set while pydantic validates: a section built inside a validation reports its errors
-# to that validation (with their paths); one built by hand raises a DispatchError.
-_VALIDATING: ContextVar[bool] = ContextVar("dispatch_schema_validating", default=False)
-
-
-class _Section(BaseModel):
-    """A section of the body: unknown keys are refused, naming the known ones."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    #: Where the section sits in a body (the path of errors on direct construction).
-    _path: ClassVar[tuple[str, ...]] = ()
-
-    @classmethod
-    def model_validate(cls, obj: Any, **kwargs: Any) -> Any:  # type: ignore[override]
-        token = _VALIDATING.set(True)
-        try:
-            return super().model_validate(obj, **kwargs)
-        finally:
-            _VALIDATING.reset(token)
-
-    @model_validator(mode="before")
-    @classmethod
-    def _known_keys(cls, data: Any) -> Any:
-        if isinstance(data, Mapping):
-            known = _keys(cls)
-            for key in data:
-                if key not in known:
-                    raise _error(
-                        "extra_forbidden",
-                        "unknown key {key}; known: {known}",
-                        (key,),
-                        key=repr(key),
-                        known=", ".join(sorted(known)),
-                    )
-        return data
-
-
-class _Options(_Section):
-    """A section that is plain data: built by hand, a bad value raises a DispatchError."""
-
-    def __init__(self, /, **data: Any) -> None:
-        if _VALIDATING.get():
-            super().__init__(**data)
-            return
-        token = _VALIDATING.set(True)
-        try:
-            super().__init__(**data)
-        except ValidationError as exc:
-            raise _dispatch_error(exc, self._path, data) from None
-        finally:
-            _VALIDATING.reset(token)
 
 
 # -------------------------------------------------------------------------- sections
@@ -598,125 +482,6 @@ class GraphSection(_Options):
         return self
 
 
-class ControllerSection(_Options):
-    """Gains of the strategy-updating rule; absent keys take their defaults.
-
-    ``alpha`` is accepted as an alias of ``consensus_gain`` (its name in the
-    paper and in older scenario files; in the generator table ``alpha`` is the
-    fixed cost coefficient).
-
-    Examples
-    --------
-    >>> ControllerSection(alpha=2.0, k=5).resolved()["consensus_gain"]
-    2.0
-    >>> ControllerSection(order=4, k=5).resolved()["k"]
-    (5.0, 5.0, 5.0)
-    """
-
-    _path = ("controller",)
-
-    order: Integer | None = Field(
-        None,
-        ge=2,
-        le=MAX_ORDER,
-        description=f"Order r of each agent's integrator chain (default {DEFAULT_ORDER}; it "
-        "must match the units' models: r = 3 with the load-reference motor, 2 without).",
-    )
-    k: ChainGains | None = Field(
-        None,
-        description=f"Feedback gains k_1..k_(r-1), each in [{GAIN_RANGE[0]:g}, "
-        f"{GAIN_RANGE[1]:g}] (one number: the same for all; default {DEFAULT_K:g}).",
-    )
-    consensus_gain: Gain | None = Field(
-        None,
-        validation_alias=AliasChoices("consensus_gain", "alpha"),
-        description="Gain α of the multiplier consensus, in "
-        f"[{GAIN_RANGE[0]:g}, {GAIN_RANGE[1]:g}] (default {DEFAULT_CONSENSUS_GAIN:g}); "
-        "`alpha` is accepted as an alias.",
-    )
-    epsilon: Gain | None = Field(
-        None,
-        description="Time-scale separation ε of the aggregate estimator, in "
-        f"[{GAIN_RANGE[0]:g}, {GAIN_RANGE[1]:g}] (default {DEFAULT_EPSILON:g}).",
-    )
-    estimator: Estimator | None = Field(
-        None,
-        description="Aggregate estimator: `transpose` (stable on every balanced digraph, "
-        "default) or `paper` (as printed).",
-    )
-    output: Literal[OUTPUTS] | None = Field(  # type: ignore[valid-type]
-        None,
-        description="Output form of the rule: `in-box` (default; nu = -K xi + P(xi_1 - "
-        "Gamma (grad J(xi_1) + A^T mu)), the physical output ends inside its box) or `paper` "
-        "(nu = -K xi + P(xi_1) - Gamma (grad J + A^T mu), as printed).",
-    )
-    gradient_gain: Gain | None = Field(
-        None,
-        description="Gradient gain gamma (default 1): Gamma_i = gamma / c_i under "
-        "`curvature` normalization (c_i the unit's own cost curvature), gamma under `none`.",
-    )
-    multiplier_step: Gain | None = Field(
-        None,
-        description="Multiplier step rho (default 0.3): the multiplier update's gain on the "
-        "imbalance is rho * c_ref under `curvature` normalization (c_ref the harmonic mean of "
-        "the curvatures; the mean multiplier mode then decays at about rho per second), rho "
-        "under `none`.",
-    )
-    normalization: Literal[NORMALIZATIONS] | None = Field(  # type: ignore[valid-type]
-        None,
-        description="`curvature` (default: gains in units of each unit's cost curvature, so "
-        "that rescaling MW and $ changes nothing) or `none` (gains as given; the paper's rule "
-        "with output `paper`, gradient_gain = multiplier_step = 1).",
-    )
-
-    @model_validator(mode="before")
-    @classmethod
-    def _one_name(cls, data: Any) -> Any:
-        if isinstance(data, Mapping) and "alpha" in data and "consensus_gain" in data:
-            raise _error(
-                "extra_forbidden", "give consensus_gain or its alias alpha, not both", ("alpha",)
-            )
-        return data
-
-    @model_validator(mode="after")
-    def _k_matches_order(self) -> ControllerSection:
-        order = DEFAULT_ORDER if self.order is None else self.order
-        if isinstance(self.k, list) and len(self.k) != order - 1:
-            raise _error(
-                "k_length",
-                "order {order} needs {n} gains k_1..k_{n}, got {got}",
-                ("k",),
-                order=order,
-                n=order - 1,
-                got=len(self.k),
-            )
-        return self
-
-    def resolved(self) -> dict[str, Any]:
-        """Every gain, with the defaults for what the section leaves out."""
-        order = DEFAULT_ORDER if self.order is None else self.order
-        k = DEFAULT_K if self.k is None else self.k
-        return {
-            "order": order,
-            "k": tuple(k) if isinstance(k, list) else (k,) * (order - 1),
-            "consensus_gain": (
-                DEFAULT_CONSENSUS_GAIN if self.consensus_gain is None else self.consensus_gain
-            ),
-            "epsilon": DEFAULT_EPSILON if self.epsilon is None else self.epsilon,
-            "estimator": DEFAULT_ESTIMATOR if self.estimator is None else self.estimator,
-            "output": DEFAULT_OUTPUT if self.output is None else self.output,
-            "gradient_gain": (
-                DEFAULT_GRADIENT_GAIN if self.gradient_gain is None else self.gradient_gain
-            ),
-            "multiplier_step": (
-                DEFAULT_MULTIPLIER_STEP if self.multiplier_step is None else self.multiplier_step
-            ),
-            "normalization": (
-                DEFAULT_NORMALIZATION if self.normalization is None else self.normalization
-            ),
-        }
-
-
 # ------------------------------------------------------------ events and profiles
 #: The quantities an event may set, each in MW.
 EVENT_QUANTITIES = ("demand_mw", "p_min", "p_max")
@@ -1002,226 +767,3 @@ class ScenarioFile(ScenarioBody):
         ]
         | None
     ) = Field(None, description="A demand profile, or the path of its CSV table.")
-
-
-# ---------------------------------------------------------------------------- errors
-@dataclass(frozen=True)
-class Problem:
-    """One validation error, worded for people.
-
-    Attributes
-    ----------
-    loc : tuple of str and int
-        Path of the offending value (union tags left out).
-    field : str or None
-        The same path dotted (``controller.k[1]``); for a missing key, the object
-        that lacks it; for a demand override, ``demand_mw``.
-    generator : str or None
-        The row's unit name (``generators[i]``) or the demand override's key.
-    reason : str
-        What is wrong, quoting the value.
-    type : str
-        pydantic's error type (or this module's).
-    error : type of DispatchError
-        The class :func:`validated` raises for it.
-    """
-
-    loc: tuple[str | int, ...]
-    field: str | None
-    generator: str | None
-    reason: str
-    type: str
-    error: type[DispatchError]
-
-
-_SECTION_ERRORS: dict[str, type[DispatchError]] = {
-    "controller": GainError,
-    "graph": GraphError,
-    "generators": TableError,
-    "events": EventError,
-    "profile": EventError,
-    "grid": CaseError,
-}
-_CONTAINERS = {
-    "dict_type": "an object",
-    "model_type": "an object",
-    "model_attributes_type": "an object",
-    "list_type": "a list",
-    "tuple_type": "a list",
-}
-_NOT_A = {
-    "float_type": "a number",
-    "float_parsing": "a number",
-    "int_type": "an integer",
-    "int_parsing": "an integer",
-    "int_from_float": "an integer",
-    "bool_type": "true or false",
-    "bool_parsing": "true or false",
-    "string_type": "text",
-}
-_BOUNDS = {
-    "greater_than": ("gt", ">"),
-    "greater_than_equal": ("ge", ">="),
-    "less_than": ("lt", "<"),
-    "less_than_equal": ("le", "<="),
-}
-
-
-def _show(value: Any) -> str:
-    if isinstance(value, float):
-        return (
-            f"{value:g}" if math.isfinite(value) and value == float(f"{value:g}") else repr(value)
-        )
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _dotted(parts: Iterable[str | int]) -> str | None:
-    text = ""
-    for p in parts:
-        text += f"[{p}]" if isinstance(p, int) else (f".{p}" if text else str(p))
-    return text or None
-
-
-def _leaf(loc: Sequence[str | int]) -> str | None:
-    """The last key of a path with the indices after it: ``k[1]``, ``edges[0][2]``."""
-    for i in range(len(loc) - 1, -1, -1):
-        if isinstance(loc[i], str):
-            return _dotted(loc[i:])
-    return None
-
-
-def _row_name(body: Any, index: int) -> str:
-    try:
-        name = body["generators"][index]["name"]
-    except (KeyError, IndexError, TypeError):
-        name = None
-    return name.strip() if isinstance(name, str) and name.strip() else f"row {index + 1}"
-
-
-def _reason(kind: str, loc: Sequence[str | int], value: Any, msg: str, ctx: Mapping) -> str:
-    leaf = None if loc[:1] == ("demand_mw",) else _leaf(loc)
-    subject = f"{leaf} = {_show(value)}" if leaf else _show(value)
-    if kind in ("number_or_list", "node_type"):
-        return f"{subject} {msg}"
-    if "at" in ctx:  # raised here, worded already
-        return msg
-    if kind == "extra_forbidden":
-        return f"unknown key {loc[-1]!r}" if loc else msg
-    if kind == "missing":
-        last = loc[-1] if loc else None
-        return f"item {last} is missing" if isinstance(last, int) else f"missing key {last!r}"
-    if kind in _CONTAINERS:
-        return f"{leaf or 'the value'} must be {_CONTAINERS[kind]}, not {type(value).__name__}"
-    if kind in _NOT_A:
-        if value is None:
-            return f"{leaf or 'the value'} is null; give {_NOT_A[kind]}"
-        return f"{subject} is not {_NOT_A[kind]}"
-    if kind in _BOUNDS:
-        key, relation = _BOUNDS[kind]
-        return f"{subject} must be {relation} {_show(ctx.get(key))}"
-    if kind == "finite_number":
-        return f"{subject} is not finite"
-    if kind == "literal_error":
-        return f"unknown {leaf or 'value'} {_show(value)}; use {ctx.get('expected')}"
-    if kind in ("too_short", "string_too_short") and ctx.get("min_length") == 1:
-        return f"{leaf or 'the value'} must not be empty"
-    if kind.startswith("string_too_long"):
-        return f"{leaf or 'the value'} is longer than {ctx.get('max_length')} characters"
-    return f"{subject}: {msg[0].lower()}{msg[1:]}" if msg else subject
-
-
-def problems(
-    errors: Iterable[Mapping[str, Any]],
-    body: Any = None,
-    at: Sequence[str | int] = (),
-) -> list[Problem]:
-    """Word pydantic's errors: path, field, generator, reason and error class.
-
-    Parameters
-    ----------
-    errors : iterable of dict
-        ``ValidationError.errors()``.
-    body : optional
-        The validated input, to name the unit of a ``generators[i]`` error.
-    at : sequence
-        Where the validated value sits in a scenario body (``("controller",)``
-        when a controller section is validated on its own).
-
-    Examples
-    --------
-    >>> try:
-    ...     ScenarioBody.model_validate({"market": {"a": "steep"}}, context={"partial": True})
-    ... except ValidationError as exc:
-    ...     p = problems(exc.errors())[0]
-    >>> p.field, p.reason, p.error.__name__
-    ('market.a', "a = 'steep' is not a number", 'ScenarioError')
-    """
-    out = []
-    for error in errors:
-        ctx = error.get("ctx") or {}
-        kind = str(error.get("type", "value_error"))
-        loc = tuple(p for p in error.get("loc", ()) if p not in _TAGS)
-        loc = (*at, *loc, *ctx.get("at", ()))
-        msg = str(error.get("msg", ""))
-        if kind == "value_error" and msg.startswith("Value error, "):
-            msg = msg[len("Value error, ") :]
-        reason = _reason(kind, loc, error.get("input"), msg, ctx)
-        generator = None
-        if kind == "missing" and "at" not in ctx and len(loc) > 1:
-            field = _dotted(loc[:-1])
-        else:
-            field = _dotted(loc)
-        if loc[:1] == ("demand_mw",) and len(loc) > 1:
-            field, generator = "demand_mw", str(loc[1])
-        elif loc[:1] == ("generators",) and len(loc) > 1 and isinstance(loc[1], int):
-            generator = _row_name(body, loc[1]) if not at else f"row {loc[1] + 1}"
-        # A section that is not an object is the scenario's concern; what it holds, the
-        # section's (a controller section checked on its own: all of it).
-        whole = len(loc) == 1 and not at and kind in _CONTAINERS
-        cls = ScenarioError if whole or not loc else _SECTION_ERRORS.get(str(loc[0]), ScenarioError)
-        out.append(Problem(loc, field, generator, reason, kind, cls))
-    return out
-
-
-def _dispatch_error(exc: ValidationError, at: Sequence[str | int], body: Any) -> DispatchError:
-    first = problems(exc.errors(), body=body, at=at)[0]
-    return first.error(first.reason, field=first.field, generator=first.generator)
-
-
-def validated(
-    model: type[M], data: Any, *, at: Sequence[str | int] = (), partial: bool = False
-) -> M:
-    """``model.model_validate(data)``, raising a :class:`~dispatch.errors.DispatchError`.
-
-    Parameters
-    ----------
-    model : type
-        A model of this module.
-    data : any
-        The input.
-    at : sequence, optional
-        Where ``data`` sits in a scenario body, for the error's field.
-    partial : bool, default False
-        A :class:`ScenarioBody` that only carries changes: no section is required.
-
-    Raises
-    ------
-    DispatchError
-        The first problem (:func:`problems`), as its class.
-
-    Examples
-    --------
-    >>> validated(MarketSection, {"p0": 90}).p0
-    90.0
-    >>> validated(ControllerSection, {"k": [3, 0]}, at=["controller"])
-    Traceback (most recent call last):
-    ...
-    dispatch.errors.GainError: field 'controller.k[1]': k[1] = 0 must be >= 1e-06
-    """
-    try:
-        return model.model_validate(data, context={"partial": partial})
-    except ValidationError as exc:
-        raise _dispatch_error(exc, at, data) from None
-    except RecursionError:
-        raise ScenarioError("the value is nested too deeply", field=_dotted(at)) from None

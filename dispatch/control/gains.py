@@ -366,8 +366,8 @@ def search_gains(
         for epsilon in CANDIDATE_EPSILON:
             steps, prev = 0, -math.inf
             for alpha in CANDIDATE_ALPHA:
-                gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose",
-                              "in-box", gamma, rho, "curvature")  # fmt: skip
+                gains = Gains(order=order, k=(k,) * (order - 1), consensus_gain=alpha,
+                              epsilon=epsilon, gradient_gain=gamma, multiplier_step=rho)  # fmt: skip
                 frozen = frozen_limit_abscissa(lam, gains)
                 if frozen > -reached:
                     tried.append({"gains": gains.to_dict(), "rate_per_s": None,

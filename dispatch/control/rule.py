@@ -45,22 +45,10 @@ from scipy.sparse.linalg import gmres, splu
 
 from dispatch.control.graph import ESTIMATORS
 from dispatch.control.normalize import channel_curvatures, normalization_gains
+from dispatch.control.section import GAIN_DEFAULTS, GAIN_NAMES, GAIN_RANGE, ControllerSection
 from dispatch.errors import GainError, GraphError
 from dispatch.market.game import Game
-from dispatch.schema import (
-    DEFAULT_CONSENSUS_GAIN,
-    DEFAULT_EPSILON,
-    DEFAULT_ESTIMATOR,
-    DEFAULT_GRADIENT_GAIN,
-    DEFAULT_K,
-    DEFAULT_MULTIPLIER_STEP,
-    DEFAULT_NORMALIZATION,
-    DEFAULT_ORDER,
-    DEFAULT_OUTPUT,
-    GAIN_RANGE,
-    ControllerSection,
-    validated,
-)
+from dispatch.validation import validated
 
 __all__ = [
     "ESTIMATORS",
@@ -78,7 +66,7 @@ class Gains:
     """Controller gains of the rule.
 
     Built from a scenario's controller section (:meth:`from_dict`) or directly;
-    either way the values are checked by :class:`dispatch.schema.ControllerSection`
+    either way the values are checked by :class:`dispatch.control.section.ControllerSection`
     and a bad one raises :class:`~dispatch.errors.GainError` naming it
     (``controller.k[1]``).
 
@@ -121,31 +109,23 @@ class Gains:
     dispatch.errors.GainError: field 'controller.k[1]': k[1] = 0 must be >= 1e-06
     """
 
-    order: int = DEFAULT_ORDER
-    k: tuple[float, ...] = (DEFAULT_K,) * (DEFAULT_ORDER - 1)
-    consensus_gain: float = DEFAULT_CONSENSUS_GAIN
-    epsilon: float = DEFAULT_EPSILON
-    estimator: str = DEFAULT_ESTIMATOR
-    output: str = DEFAULT_OUTPUT
-    gradient_gain: float = DEFAULT_GRADIENT_GAIN
-    multiplier_step: float = DEFAULT_MULTIPLIER_STEP
-    normalization: str = DEFAULT_NORMALIZATION
+    # The fields are the controller section's (dispatch.control.section), in its order and
+    # with its defaults; a test checks that the two lists agree.
+    order: int = GAIN_DEFAULTS["order"]
+    k: tuple[float, ...] = (GAIN_DEFAULTS["k"],) * (GAIN_DEFAULTS["order"] - 1)
+    consensus_gain: float = GAIN_DEFAULTS["consensus_gain"]
+    epsilon: float = GAIN_DEFAULTS["epsilon"]
+    estimator: str = GAIN_DEFAULTS["estimator"]
+    output: str = GAIN_DEFAULTS["output"]
+    gradient_gain: float = GAIN_DEFAULTS["gradient_gain"]
+    multiplier_step: float = GAIN_DEFAULTS["multiplier_step"]
+    normalization: str = GAIN_DEFAULTS["normalization"]
 
     def __post_init__(self) -> None:
-        k = self.k
+        values = {name: getattr(self, name) for name in GAIN_NAMES}
+        k = values["k"]
         if isinstance(k, (Sequence, np.ndarray)) and not isinstance(k, str):
-            k = list(k)
-        values = {
-            "order": self.order,
-            "k": k,
-            "consensus_gain": self.consensus_gain,
-            "epsilon": self.epsilon,
-            "estimator": self.estimator,
-            "output": self.output,
-            "gradient_gain": self.gradient_gain,
-            "multiplier_step": self.multiplier_step,
-            "normalization": self.normalization,
-        }
+            values["k"] = list(k)
         section = validated(ControllerSection, values, at=("controller",))
         for name, value in section.resolved().items():
             object.__setattr__(self, name, value)
@@ -162,7 +142,8 @@ class Gains:
         Parameters
         ----------
         body : mapping
-            The scenario's ``controller`` section (:class:`dispatch.schema.ControllerSection`):
+            The scenario's ``controller`` section
+            (:class:`dispatch.control.section.ControllerSection`):
             ``order`` (default 3), ``k`` (``order − 1`` gains, or one number for
             all; default 3 each), ``consensus_gain`` (alias ``alpha``; default 1),
             ``epsilon`` (s, default 0.1), ``estimator`` (default ``"transpose"``),
@@ -182,17 +163,7 @@ class Gains:
 
     def to_dict(self) -> dict[str, Any]:
         """The controller body of these gains (inverse of :meth:`from_dict`)."""
-        return {
-            "order": self.order,
-            "k": list(self.k),
-            "consensus_gain": self.consensus_gain,
-            "epsilon": self.epsilon,
-            "estimator": self.estimator,
-            "output": self.output,
-            "gradient_gain": self.gradient_gain,
-            "multiplier_step": self.multiplier_step,
-            "normalization": self.normalization,
-        }
+        return {name: list(self.k) if name == "k" else getattr(self, name) for name in GAIN_NAMES}
 
     @classmethod
     def paper(cls, **changes: Any) -> Gains:

@@ -74,6 +74,11 @@ Then the equilibrium is that least-cost dispatch, ``μ* = 0`` and the price
 ``p(σ*) = p0 = λ`` is the marginal cost of every unit not at a limit: never
 negative when the costs are not. :attr:`GridCase.market` is ``{"p0": λ, "a": 0.0}``.
 
+Why one module: the sources, the mapping and the outside check (PYPOWER's DC OPF)
+share the parsed matrices and one log of notes; each step of the mapping reads
+what the one before decided, and a reader follows a unit from its gen row to its
+table row in one file.
+
 Examples
 --------
 >>> case = read_case("case14")
