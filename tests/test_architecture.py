@@ -111,21 +111,83 @@ def test_the_library_never_imports_the_service():
     assert {m: ts for m, ts in bad.items() if ts} == {}
 
 
-def test_lower_layers_do_not_import_upper_ones():
-    """The subpackages sit below the facade modules that assemble them."""
-    lower = ("dispatch.model", "dispatch.market", "dispatch.control", "dispatch.integrate",
-             "dispatch.io", "dispatch.errors", "dispatch.options")  # fmt: skip
-    upper = ("dispatch.simulate", "dispatch.analysis", "dispatch.batch", "dispatch.cli",
-             "dispatch.plots", "dispatch.result")  # fmt: skip
+#: Every module of the package and the service, bottom layer first. A module may import
+#: its own layer and the ones below, never one above; ``"pkg.*"`` is every module under
+#: ``pkg`` (the package's ``__init__`` is named on its own). A new module belongs to no
+#: layer until it is named here, and the test says so.
+LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("foundations", ("dispatch.errors", "dispatch.options", "dispatch.validation")),
+    ("model", ("dispatch.model", "dispatch.model.*")),
+    ("market", ("dispatch.market", "dispatch.market.*")),
+    ("control", ("dispatch.control", "dispatch.control.*")),
+    ("integrate", ("dispatch.integrate", "dispatch.integrate.*")),
+    ("io", ("dispatch.io", "dispatch.io.*")),
+    ("schema", ("dispatch.schema", "dispatch.events")),
+    ("scenario", ("dispatch.scenario",)),
+    ("results", ("dispatch.failure", "dispatch.result", "dispatch.plots")),
+    ("run", ("dispatch.plan", "dispatch.simulate", "dispatch.budget", "dispatch.batch",
+             "dispatch.analysis")),
+    ("facade", ("dispatch", "dispatch.cli")),
+    ("service state", ("api.settings", "api.store", "api.problems", "api.results",
+                       "api.schemas", "api.openapi")),
+    ("service jobs", ("api.worker", "api.workers", "api.runtime")),
+    ("service requests", ("api.errors", "api.deps", "api.inputs", "api.limits")),
+    ("service routes", ("api.routes", "api.routes.*")),
+    ("service app", ("api", "api.main", "api.cli")),
+)  # fmt: skip
+
+
+def _layers_of(module: str, layers=LAYERS) -> list[int]:
+    out = []
+    for k, (_, patterns) in enumerate(layers):
+        for pattern in patterns:
+            if module == pattern or (pattern.endswith(".*") and module.startswith(pattern[:-1])):
+                out.append(k)
+                break
+    return out
+
+
+def _layering_problems(edges: dict[str, set[str]], layers=LAYERS) -> list[str]:
+    """Modules in no layer or in two, and every import of a module in a higher layer."""
+    out = []
+    where = {}
+    for module in sorted(edges):
+        found = _layers_of(module, layers)
+        if len(found) != 1:
+            names = [layers[k][0] for k in found]
+            out.append(f"{module} is in {len(found)} layers {names}: name it in exactly one")
+        else:
+            where[module] = found[0]
+    for module in sorted(edges):
+        for target in sorted(edges[module]):
+            if module in where and target in where and where[target] > where[module]:
+                out.append(
+                    f"{module} ({layers[where[module]][0]}) imports {target} "
+                    f"({layers[where[target]][0]}), a higher layer"
+                )
+    return out
+
+
+def test_every_module_has_one_layer_and_imports_only_downwards():
+    assert _layering_problems(_graph()) == []
+
+
+def test_the_layering_check_itself():
+    """A module without a layer, one in two layers and an upward import are all found."""
+    layers = (("low", ("p.a", "p.b.*")), ("high", ("p.c", "p.b.x")))
+    edges = {"p.a": {"p.c"}, "p.c": {"p.a"}, "p.b.x": set(), "p.new": set()}
+    found = _layering_problems(edges, layers)
+    assert any(f.startswith("p.new is in 0 layers") for f in found)
+    assert any(f.startswith("p.b.x is in 2 layers") for f in found)
+    assert "p.a (low) imports p.c (high), a higher layer" in found
+    assert not any(f.startswith("p.c (high) imports") for f in found)
+
+
+def test_control_does_not_import_the_schema():
+    """The gains are declared in control (dispatch.control.section); the schema assembles them."""
     edges = _graph()
-    bad = [
-        (m, t)
-        for m, ts in edges.items()
-        if m.startswith(lower)
-        for t in ts
-        if t.startswith(upper)
-    ]
-    assert bad == []
+    assert not [(m, t) for m, ts in edges.items() if m.startswith("dispatch.control")
+                for t in ts if t in ("dispatch.schema", "dispatch.scenario")]  # fmt: skip
 
 
 def test_detects_a_cycle():
