@@ -63,6 +63,7 @@ from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.network import NetworkBlock, dc_network, single_area
 from dispatch.model.table import ALL_COLUMN_NAMES, read_table, validate_table
 from dispatch.schema import (
+    PLANT_OPTIONS,
     FormationSection,
     GridSection,
     MarketSection,
@@ -326,8 +327,9 @@ class Scenario:
             raise ScenarioError("a formation scenario has no plants", field="plant")
         p = self.plant
         return wrap_table(
-            self.generators, p.model, p.s_base_mva, p.w0_rad_s, int(p.load_reference_motor)
-        )
+            self.generators, p.model, p.s_base_mva, p.w0_rad_s, int(p.load_reference_motor),
+            p.family_options(),
+        )  # fmt: skip
 
     def channels(self, order: int | None = None, plant: str = "physical") -> Channels:
         """The players' channels: wrapped plants, or integrator chains (formation).
@@ -418,7 +420,7 @@ class Scenario:
                 for row in self.generators[columns].to_dict(orient="records")
             ]
             body["market"] = {"p0": self.price.p0, "a": self.price.a}
-            body["plant"] = self.plant.model_dump()
+            body["plant"] = self.plant.model_dump(exclude_none=True)
         if self.formation is not None:
             body["formation"] = self.formation.to_dict()
         body["graph"] = self.graph
@@ -571,6 +573,8 @@ OVERRIDES: dict[str, tuple[str | None, str]] = {
     "profile": (None, "profile"),
     "network": ("network", "model"),
     "transient_reactance_pu": ("network", "transient_reactance_pu"),
+    # each plant family's own options (F_hp, T_rh, T_w), as they are declared
+    **{name: ("plant", name) for name in PLANT_OPTIONS},
 }
 
 

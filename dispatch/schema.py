@@ -105,7 +105,8 @@ from dispatch.control.section import (
 )
 from dispatch.market.cournot import DEFAULT_A, DEFAULT_P0
 from dispatch.model.network import DEFAULT_TRANSIENT_REACTANCE_PU, NETWORK_MODELS
-from dispatch.model.plant import PLANT_FAMILIES
+from dispatch.model.parameters import Parameter
+from dispatch.model.plant import FAMILY_SPECS, PLANT_FAMILIES
 from dispatch.model.table import COLUMNS, Column
 from dispatch.validation import (
     Finite,
@@ -129,6 +130,7 @@ __all__ = [
     "GAIN_RANGE",
     "NORMALIZATIONS",
     "OUTPUTS",
+    "PLANT_OPTIONS",
     "CaseDefault",
     "CaseMatrices",
     "CaseNote",
@@ -246,32 +248,40 @@ class MarketSection(_Options):
     )
 
 
-class PlantOptions(_Options):
-    """How each unit's turbine-governor-generator model is built.
+def _family_options() -> dict[str, Parameter]:
+    """Every option some plant family declares, by name (one declaration per name)."""
+    out: dict[str, Parameter] = {}
+    for spec in FAMILY_SPECS.values():
+        for opt in spec.options:
+            if out.setdefault(opt.name, opt) != opt:
+                raise RuntimeError(f"plant option {opt.name!r} is declared twice, differently")
+    return out
 
-    Attributes
-    ----------
-    model : str
-        Plant family (``"turbine-governor"``, ``"reheat"``, ``"hydro"``; see
-        :mod:`dispatch.model.plant`).
-    s_base_mva : float
-        Power base converting MW to per unit in the swing equation.
-    w0_rad_s : float
-        Synchronous speed in rad/s (2π·50 by default).
-    load_reference_motor : bool
-        Whether the load reference is driven by an integrating motor
-        (``du/dt = v``), adding one integrator: r = 3 for the seed's units.
 
-    Examples
-    --------
-    >>> PlantOptions(s_base_mva=200.0).w0_rad_s == PlantOptions().w0_rad_s
-    True
-    >>> PlantOptions(s_base_mva=0)
-    Traceback (most recent call last):
-    ...
-    dispatch.errors.ScenarioError: field 'plant.s_base_mva': s_base_mva = 0 must be > 0
-    """
+#: The plant families' own options (``F_hp``, ``T_rh``, ``T_w``), declared with each family
+#: (:data:`dispatch.model.plant.FAMILY_SPECS`), keys of the ``plant`` section.
+PLANT_OPTIONS: dict[str, Parameter] = _family_options()
 
+
+def _option_field(opt: Parameter) -> tuple[Any, Any]:
+    """A plant section key for a family option, documented from its declaration."""
+    families = [n for n, spec in FAMILY_SPECS.items() if opt in spec.options]
+    bound: dict[str, float] = {}
+    if opt.lower > -math.inf:
+        bound["gt" if opt.lower_strict else "ge"] = opt.lower
+    if opt.upper < math.inf:
+        bound["le"] = opt.upper
+    unit = f", in {opt.unit}" if opt.unit else ""
+    text = (
+        f"{opt.description[0].upper()}{opt.description[1:]}{unit}: an option of the "
+        f"{' and '.join(repr(f) for f in families)} family; valid range {opt.valid_range}. "
+        f"Default: {opt.default:g}."
+    )
+    extra = {"x-unit": opt.unit or "1", "x-default": opt.default, "x-families": families}
+    return Finite | None, Field(None, description=text, json_schema_extra=extra, **bound)
+
+
+class _PlantSection(_Options):
     _path = ("plant",)
 
     model: PlantFamily = Field("turbine-governor", description="Plant family.")
@@ -292,6 +302,79 @@ class PlantOptions(_Options):
         description="Whether the load reference is driven by an integrating motor "
         "(adds one integrator: order r = 3 for the turbine-governor family).",
     )
+
+    @model_validator(mode="after")
+    def _options_of_the_family(self) -> _PlantSection:
+        own = [o.name for o in FAMILY_SPECS[self.model].options]
+        for name in PLANT_OPTIONS:
+            if getattr(self, name, None) is not None and name not in own:
+                raise _error(
+                    "family_option",
+                    "{name} is not an option of the {model} family (its options: {own})",
+                    (name,),
+                    name=name,
+                    model=repr(self.model),
+                    own=", ".join(own) or "none",
+                )
+        return self
+
+    def family_options(self) -> dict[str, float]:
+        """The options given for the family (the family fills in the others).
+
+        Returns
+        -------
+        dict of str to float
+        """
+        return {
+            o.name: getattr(self, o.name)
+            for o in FAMILY_SPECS[self.model].options
+            if getattr(self, o.name, None) is not None
+        }
+
+
+PlantOptions = create_model(  # type: ignore[call-overload]
+    "PlantOptions",
+    __base__=_PlantSection,
+    __module__=__name__,
+    __doc__="""How each unit's turbine-governor-generator model is built.
+
+    The family options (``F_hp`` and ``T_rh`` of ``"reheat"``, ``T_w`` of ``"hydro"``)
+    are keys of this section, taken from each family's declaration
+    (:data:`dispatch.model.plant.FAMILY_SPECS`: unit, default, valid range); a key
+    left out takes the family's default, and an option of another family is refused.
+
+    Attributes
+    ----------
+    model : str
+        Plant family (``"turbine-governor"``, ``"reheat"``, ``"hydro"``; see
+        :mod:`dispatch.model.plant`).
+    s_base_mva : float
+        Power base converting MW to per unit in the swing equation.
+    w0_rad_s : float
+        Synchronous speed in rad/s (2π·50 by default).
+    load_reference_motor : bool
+        Whether the load reference is driven by an integrating motor
+        (``du/dt = v``), adding one integrator: r = 3 for the seed's units.
+    F_hp, T_rh, T_w : float or None
+        Family options (None: the family's default).
+
+    Examples
+    --------
+    >>> PlantOptions(s_base_mva=200.0).w0_rad_s == PlantOptions().w0_rad_s
+    True
+    >>> PlantOptions(model="reheat", T_rh=5.0).family_options()
+    {'T_rh': 5.0}
+    >>> PlantOptions(s_base_mva=0)
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.ScenarioError: field 'plant.s_base_mva': s_base_mva = 0 must be > 0
+    >>> PlantOptions(model="reheat", T_w=1.0)
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.ScenarioError: field 'plant.T_w': T_w is not an option of the 'reheat' family (its options: F_hp, T_rh)
+    """,
+    **{name: _option_field(opt) for name, opt in PLANT_OPTIONS.items()},
+)
 
 
 class NetworkSection(_Options):

@@ -50,7 +50,7 @@ from __future__ import annotations
 import operator
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -713,6 +713,7 @@ def wrap_table(
     s_base_mva: float = 100.0,
     w0_rad_s: float = 2 * np.pi * 50,
     input_integrators: int = 1,
+    options: Mapping[str, float] | None = None,
 ) -> AgentBatch:
     """Build and wrap every unit of a generator table, cached by content.
 
@@ -729,6 +730,9 @@ def wrap_table(
         Synchronous speed (rad/s).
     input_integrators : int, default 1
         ``q``: 1 with the load-reference motor.
+    options : mapping of str to float, optional
+        The family's options (``F_hp``, ``T_rh``, ``T_w``); absent ones take the
+        family's defaults.
 
     Returns
     -------
@@ -745,18 +749,22 @@ def wrap_table(
     True
     """
     names = tuple(str(n) for n in table.index)
+    opts = dict(options or {})
     if not set(PLANT_PARAMETERS) <= set(table.columns):  # plant_matrices names what is missing
-        batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
+        batch = plant_matrices(
+            table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s, **opts
+        )
         return wrap_batch(batch, input_integrators=input_integrators, names=names)
     columns = plant_columns(table.columns)  # the nine, and the machine base when given
     values = table[list(columns)].to_numpy(dtype=float)
-    key = (family, s_base_mva, w0_rad_s, input_integrators, names, columns, values.tobytes())
+    key = (family, s_base_mva, w0_rad_s, input_integrators, names, columns, values.tobytes(),
+           tuple(sorted(opts.items())))  # fmt: skip
     with _WRAPPED_LOCK:
         agents = _WRAPPED.get(key)
         if agents is not None:
             _WRAPPED.move_to_end(key)
             return agents
-    batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
+    batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s, **opts)
     agents = wrap_batch(batch, input_integrators=input_integrators, names=names)
     with _WRAPPED_LOCK:
         _WRAPPED[key] = agents
