@@ -16,6 +16,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import chain
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -25,6 +26,8 @@ import pandas as pd
 from dispatch.control.normalize import criterion_scales
 from dispatch.events import Conditions, Segment, largest_unit_mw
 from dispatch.failure import Failure, diagnose_failure
+from dispatch.model.agent import INTEGRATOR_STATE_UNITS
+from dispatch.model.plant import FAMILY_SPECS
 
 if TYPE_CHECKING:
     from dispatch.control.rule import ClosedLoop, Gains
@@ -37,11 +40,12 @@ __all__ = ["SimulationResult", "WarmStart", "jsonable"]
 #: |Δf| (Hz) under which the frequency counts as settled in :attr:`SimulationResult.physics`.
 SETTLED_HZ = 0.01
 
-# Units of the plant states of the shipped families, for column names.
-_STATE_UNITS = {
-    "P": "mw", "X_e": "mw", "omega": "rad_s", "u": "mw", "u_dot": "mw_s",
-    "P_hp": "mw", "P_rh": "mw", "P_lp": "mw", "X_h": "mw",
-}  # fmt: skip
+# Column-name units of the plant states ("rad/s" -> "rad_s"), as the families declare them.
+_DECLARED_UNITS = chain(
+    INTEGRATOR_STATE_UNITS.items(),
+    *(zip(f.states, f.state_units, strict=True) for f in FAMILY_SPECS.values()),
+)
+_STATE_UNITS = {name: unit.lower().replace("/", "_") for name, unit in _DECLARED_UNITS}
 
 
 def _settled_from(time_s: np.ndarray, ok: np.ndarray) -> float | None:

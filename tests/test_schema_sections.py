@@ -78,6 +78,14 @@ def test_a_reheat_scenario_simulates_to_its_equilibrium() -> None:
     assert gap < 1e-6  # MW
     total = r.final_dispatch.sum()
     assert abs(total - s.generators["d"].sum()) < 1e-6  # MW: balance recomputed
+    # each state's column carries the unit the family declares (P_ch had none)
+    assert {"P_ch_mw", "P_rh_mw", "X_e_mw", "omega_rad_s", "u_mw"} <= set(r.trajectories.columns)
+
+
+def test_every_family_declares_a_unit_for_each_state() -> None:
+    for spec in FAMILY_SPECS.values():
+        assert len(spec.state_units) == len(spec.states) > 0
+        assert all(u in ("MW", "rad/s") for u in spec.state_units)
 
 
 def test_hydro_option_is_set_and_the_unit_refused_as_documented() -> None:

@@ -95,6 +95,10 @@ def _check_integrators(input_integrators: int) -> int:
     return q
 
 
+#: Units of the load-reference integrators' states (``u_dot2`` and beyond: MW/s^k).
+INTEGRATOR_STATE_UNITS = {"u": "MW", "u_dot": "MW/s"}
+
+
 def _integrator_names(q: int) -> list[str]:
     """Names of the integrator states: ``u``, ``u_dot``, ``u_dot2``, …"""
     return [("u", "u_dot")[j] if j < 2 else f"u_dot{j}" for j in range(q)]

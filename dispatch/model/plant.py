@@ -269,18 +269,27 @@ class FamilySpec:
         The family's own options, with defaults and valid ranges.
     equations : callable
         ``equations(FamilyInputs) -> (A, B, E, C, x0)`` for a stack of units.
+    state_units : tuple of str
+        The unit of each state (``"MW"``, ``"rad/s"``), in the order of ``states``.
 
     Examples
     --------
     >>> spec = FAMILY_SPECS["hydro"]
     >>> spec.states, [o.name for o in spec.options], spec.option("T_w").default
     (('P', 'X_e', 'omega'), ['T_w'], 2.0)
+    >>> dict(zip(spec.states, spec.state_units))
+    {'P': 'MW', 'X_e': 'MW', 'omega': 'rad/s'}
     """
 
     name: str
     states: tuple[str, ...]
     options: tuple[Parameter, ...]
     equations: Callable[[FamilyInputs], Matrices]
+    state_units: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if len(self.state_units) != len(self.states):
+            raise ValueError(f"family {self.name!r}: one unit per state, in order")
 
     def option(self, name: str) -> Parameter:
         """The declared option ``name`` (:class:`KeyError` if the family has none).
@@ -360,7 +369,8 @@ def _scalar(param: Parameter, raw: Any) -> float:
 #: The plant families, by name.
 FAMILY_SPECS: dict[str, FamilySpec] = {
     "turbine-governor": FamilySpec(
-        "turbine-governor", ("P", "X_e", "omega"), (), _turbine_governor_equations
+        "turbine-governor", ("P", "X_e", "omega"), (), _turbine_governor_equations,
+        state_units=("MW", "MW", "rad/s"),
     ),
     "reheat": FamilySpec(
         "reheat",
@@ -372,6 +382,7 @@ FAMILY_SPECS: dict[str, FamilySpec] = {
                       kind="plant option", field="plant.T_rh"),
         ),
         _reheat_equations,
+        state_units=("MW", "MW", "MW", "rad/s"),
     ),
     "hydro": FamilySpec(
         "hydro",
@@ -381,6 +392,7 @@ FAMILY_SPECS: dict[str, FamilySpec] = {
                       kind="plant option", field="plant.T_w"),
         ),
         _hydro_equations,
+        state_units=("MW", "MW", "rad/s"),
     ),
 }  # fmt: skip
 
