@@ -12,13 +12,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dispatch.result import jsonable
+from dispatch.result import available_plots, jsonable
 
 __all__ = [
     "decode_trajectories",
     "encode_trajectories",
     "equilibrium_payload",
-
     "simulation_payload",
 ]
 
@@ -75,8 +74,6 @@ def equilibrium_payload(result: Any) -> dict[str, Any]:
 
 def simulation_payload(result: Any) -> dict[str, Any]:
     """The outcome of a simulation run (everything but the trajectories)."""
-    from dispatch.plots import available_plots  # noqa: PLC0415 (keeps matplotlib off the server)
-
     d = result.to_dict()
     diagnostics = result.diagnostics()
     vector = isinstance(result.final_dispatch, pd.DataFrame)

@@ -19,10 +19,11 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, create_model
 
 from dispatch.model.table import COLUMN_NAMES
+from dispatch.result import PLOT_KINDS
 from dispatch.schema import ControllerSection, MarketSection, ScenarioBody, SimulationOptions
 
 Status = Literal["queued", "running", "succeeded", "failed"]
-PlotKind = Literal["strategies", "multipliers", "frequency", "price", "formation"]
+PlotKind = Literal[PLOT_KINDS]  # type: ignore[valid-type]
 
 
 def _unit(unit: str) -> dict[str, Any]:

@@ -15,8 +15,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
+from dispatch.result import PLOT_KINDS, available_plots
+
 __all__ = [
     "PLOTS",
+    "available_plots",
     "plot_formation",
     "plot_frequency",
     "plot_multipliers",
@@ -305,28 +308,15 @@ def plot_formation(result: Any, ax: Axes | None = None) -> Axes:
     return ax
 
 
-PLOTS = {
-    "strategies": plot_strategies,
-    "multipliers": plot_multipliers,
-    "frequency": plot_frequency,
-    "price": plot_price,
-    "formation": plot_formation,
-    "lines": plot_line_loading,
-}
-
-
-def available_plots(result: Any) -> list[str]:
-    """The plot kinds that apply to a result."""
-    kinds = ["strategies", "multipliers"]
-    if "omega" in result.state_names and result.physics is not None:
-        kinds.append("frequency")
-        if "lines" in result.physics:
-            kinds.append("lines")
-    if result.price is not None:
-        kinds.append("price")
-    if result.y.shape[2] == 2:
-        kinds.append("formation")
-    return kinds
+#: The plot of each kind (:data:`dispatch.result.PLOT_KINDS`, in its order).
+PLOTS = dict(
+    zip(
+        PLOT_KINDS,
+        (plot_strategies, plot_multipliers, plot_frequency, plot_price, plot_formation,
+         plot_line_loading),
+        strict=True,
+    )
+)  # fmt: skip
 
 
 def render_png(result: Any, kind: str) -> bytes:

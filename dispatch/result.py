@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from dispatch.market.equilibrium import EquilibriumResult
     from dispatch.scenario import Scenario
 
-__all__ = ["SimulationResult", "WarmStart", "jsonable"]
+__all__ = ["PLOT_KINDS", "SimulationResult", "WarmStart", "available_plots", "jsonable"]
 
 #: |Δf| (Hz) under which the frequency counts as settled in :attr:`SimulationResult.physics`.
 SETTLED_HZ = 0.01
@@ -852,3 +852,42 @@ def jsonable(value: Any) -> Any:
     if value is None or isinstance(value, str):
         return None if value is None else str(value)
     return str(value)
+
+
+#: The plots of a run, by kind: :data:`dispatch.plots.PLOTS` draws each, the command line
+#: writes them, the HTTP service serves them. Declared here, where no plotting library
+#: is loaded, so that the service knows them without matplotlib.
+PLOT_KINDS: tuple[str, ...] = (
+    "strategies", "multipliers", "frequency", "price", "formation", "lines",
+)  # fmt: skip
+
+
+def available_plots(result: Any) -> list[str]:
+    """The plot kinds that apply to a result.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+
+    Returns
+    -------
+    list of str
+        Kinds of :data:`PLOT_KINDS`.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> available_plots(dispatch.simulate(horizon_s=5.0, samples=6))
+    ['strategies', 'multipliers', 'frequency', 'price']
+    """
+    kinds = ["strategies", "multipliers"]
+    if "omega" in result.state_names and result.physics is not None:
+        kinds.append("frequency")
+        if "lines" in result.physics:
+            kinds.append("lines")
+    if result.price is not None:
+        kinds.append("price")
+    if result.y.shape[2] == 2:
+        kinds.append("formation")
+    return kinds

@@ -171,6 +171,12 @@ def test_http_simulation_of_a_case_runs_the_dc_model(
     assert run["status"] == "succeeded", run
     assert run["physics"]["model"] == "dc"
     assert len(run["physics"]["lines"]["final_flow_mw"]) == 20  # case14's branches
+    # every plot the run lists is served, the dc model's line loading too (it was a 422)
+    assert "lines" in run["links"]["plots"]
+    for kind, href in run["links"]["plots"].items():
+        png = client.get(href)
+        assert png.status_code == 200, (kind, png.text)
+        assert png.content[:8] == b"\x89PNG\r\n\x1a\n"
     # the stored body carries the grid: posted back, it is the same case
     stored = run["scenario"]
     assert stored["grid"]["case"]["branch"] == body["grid"]["case"]["branch"]
