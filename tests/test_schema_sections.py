@@ -119,3 +119,20 @@ def test_family_options_are_documented_from_their_declaration() -> None:
             assert props[opt.name]["x-default"] == opt.default
             assert props[opt.name]["x-families"] == [family.name]
             assert opt.valid_range in props[opt.name]["description"]
+
+
+# ------------------------------------------------------------------ the stored run record
+def test_the_run_payload_fills_every_result_field_of_the_public_run() -> None:
+    """The service stores simulation_payload and answers SimulationPublic: one set of keys."""
+    from api.results import simulation_payload
+    from api.schemas import SimulationBase, SimulationPublic
+
+    payload = simulation_payload(dispatch.simulate(horizon_s=5.0, samples=6))
+    record_side = set(SimulationBase.model_fields) | {
+        "scenario", "error", "warnings", "links", "initial_run",
+    }  # fmt: skip
+    result_side = set(SimulationPublic.model_fields) - record_side
+    # tracking is added by the worker for runs with events or a profile
+    assert result_side - {"tracking"} <= set(payload)
+    # what the payload has beyond the public run is internal: the plot list and the table's shape
+    assert set(payload) - result_side == {"plots", "units", "variables"}

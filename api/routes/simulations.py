@@ -66,28 +66,26 @@ def _links(request: Request, record: RunRecord) -> dict[str, Any]:
 
 
 def _public(request: Request, record: RunRecord) -> SimulationPublic:
-    result = record.result or {}
-    keys = (
-        "equilibrium", "dispatch", "strategies", "multiplier", "price", "converged",
-        "time_to_converge_s", "gains", "gains_source", "criterion", "diagnostics", "stability",
-        "tracking", "physics",
-    )  # fmt: skip
-    fields = {k: result[k] for k in keys if result.get(k) is not None}
-    return SimulationPublic(
-        id=record.id,
-        status=record.status,  # type: ignore[arg-type]
-        created_at=record.created_at,
-        started_at=record.started_at,
-        finished_at=record.finished_at,
-        scenario_name=record.scenario_name,
-        n_units=record.n_units,
-        scenario=record.scenario,
-        error=record.error,
-        warnings=record.options.get("warnings", []),
-        links=_links(request, record),
-        initial_run=record.options.get("initial_run"),
-        **fields,
-    )
+    own: dict[str, Any] = {
+        "id": record.id,
+        "status": record.status,
+        "created_at": record.created_at,
+        "started_at": record.started_at,
+        "finished_at": record.finished_at,
+        "scenario_name": record.scenario_name,
+        "n_units": record.n_units,
+        "scenario": record.scenario,
+        "error": record.error,
+        "warnings": record.options.get("warnings", []),
+        "links": _links(request, record),
+        "initial_run": record.options.get("initial_run"),
+    }
+    # The rest is the stored result (api.results.simulation_payload): its keys, as far as
+    # the public model declares them, so that neither list is spelled here a second time.
+    fields = SimulationPublic.model_fields
+    result = {k: v for k, v in (record.result or {}).items()
+              if k in fields and k not in own and v is not None}  # fmt: skip
+    return SimulationPublic(**own, **result)
 
 
 def _summary(request: Request, record: RunRecord) -> SimulationSummary:
