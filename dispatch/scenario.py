@@ -463,9 +463,27 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
     """The scenario of a validated body (a file's: ``base_dir`` is its folder)."""
     generators = None
     formation = None
-    if body.kind == "dispatch":
+    grid = None
+    given = body.model_fields_set
+    market = body.market or MarketSection()
+    graph = _section_dict(body.graph)
+    name, description = body.name, body.description
+    if body.kind == "dispatch" and body.generators is None:
+        # a grid case alone: its table, market and graph, as load_scenario(case) gives them
+        assert body.grid is not None  # the schema requires one of the two
+        base = _from_case(_grid_of_section(body.grid, None))
+        grid, generators = base.grid, base.generators
+        assert generators is not None and grid is not None
+        generators = _with_demand(generators, body.demand_mw or {})
+        if body.market is None:
+            market = MarketSection(p0=base.price.p0, a=base.price.a)
+        if body.graph is None:
+            graph = base.graph
+        name = body.name if "name" in given else base.name
+        description = body.description if "description" in given else base.description
+    elif body.kind == "dispatch":
         source = body.generators
-        assert source is not None  # the schema requires it
+        assert source is not None
         if isinstance(source, str):
             if base_dir is None:
                 raise ScenarioError(
@@ -480,7 +498,6 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
     else:
         assert body.formation is not None
         formation = FormationSpec.from_section(body.formation)
-    market = body.market or MarketSection()
     profile = None
     if body.profile is not None:
         if isinstance(body.profile, str) and base_dir is None:
@@ -489,19 +506,18 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
                 field="profile",
             )
         profile = read_profile(body.profile, base_dir)
-    grid = None
-    if body.grid is not None:
+    if body.grid is not None and grid is None:
         assert generators is not None  # a grid belongs to a dispatch scenario
         grid = _grid_of_section(body.grid, generators)
     return Scenario(
-        name=body.name,
-        description=body.description,
+        name=name,
+        description=description,
         kind=body.kind,
         generators=generators,
         grid=grid,
         price=CournotPrice(market.p0, market.a),
         plant=body.plant or PlantOptions(),
-        graph=_section_dict(body.graph),
+        graph=graph,
         controller=_section_dict(body.controller),
         simulation=body.simulation or SimulationOptions(),
         formation=formation,
@@ -773,13 +789,14 @@ def grid_section(case: GridCase) -> dict[str, Any]:
     }
 
 
-def _grid_of_section(section: GridSection, table: pd.DataFrame) -> GridCase:
+def _grid_of_section(section: GridSection, table: pd.DataFrame | None) -> GridCase:
     """The grid case of a body's ``"grid"`` section, for the body's generator table.
 
     The matrices are read again; the table's dynamic columns and machine bases
     replace the case's defaults (so the case's units agree with the players), and
     the notes and defaults are those of the first reading, which knew where each
-    came from.
+    came from (when the section carries them; else this reading's). Without a
+    table (a body that carries only the case), the case's own table is the players'.
     """
     try:
         matrices = {
@@ -792,6 +809,17 @@ def _grid_of_section(section: GridSection, table: pd.DataFrame) -> GridCase:
             exc.reason, field=f"grid.case.{exc.field}" if exc.field else "grid.case",
             generator=exc.generator,
         ) from exc  # fmt: skip
+    notes = case.notes if section.notes is None else pd.DataFrame(
+        [n.model_dump() for n in section.notes], columns=["unit", "what", "action"]
+    )  # fmt: skip
+    defaults = case.defaults_used if section.defaults_used is None else pd.DataFrame(
+        [d.model_dump() for d in section.defaults_used],
+        columns=["unit", "column", "value", "source"],
+    )  # fmt: skip
+    case = replace(case, source=section.source or case.source, notes=notes,
+                   defaults_used=defaults)  # fmt: skip
+    if table is None:
+        return case
     names = list(case.generators.index)
     if sorted(names) != sorted(table.index):
         missing = [n for n in names if n not in table.index]
@@ -805,18 +833,7 @@ def _grid_of_section(section: GridSection, table: pd.DataFrame) -> GridCase:
     generators = case.generators.copy()
     settable = [c for c in (*DYNAMIC_COLUMNS, "S_n") if c in table.columns]
     generators[settable] = table.loc[generators.index, settable].to_numpy(float)
-    return replace(
-        case,
-        generators=generators,
-        source=section.source or case.source,
-        notes=pd.DataFrame(
-            [n.model_dump() for n in section.notes], columns=["unit", "what", "action"]
-        ),
-        defaults_used=pd.DataFrame(
-            [d.model_dump() for d in section.defaults_used],
-            columns=["unit", "column", "value", "source"],
-        ),
-    )
+    return replace(case, generators=generators)
 
 
 def _from_case(case: GridCase) -> Scenario:

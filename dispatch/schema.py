@@ -742,7 +742,8 @@ class GridSection(_Options):
     ratings, taps), each unit's bus and the case's demand allocation, and the
     network model ``"dc"`` stays the default when the body is loaded again.
     The generator table of the body stays the players' table; its units must be
-    the case's in-service units, by name.
+    the case's in-service units, by name. A body with a grid and no table takes
+    the case's table, market and grid graph, as ``load_scenario`` of the case does.
 
     Examples
     --------
@@ -751,7 +752,7 @@ class GridSection(_Options):
     ...     "branch": [[1, 1, 0, 0.1, 0, 0, 0, 0, 0, 0, 1, -360, 360]],
     ...     "gencost": [[2, 0, 0, 3, 0.01, 20, 0]]})
     >>> g.case.baseMVA, len(g.case.bus[0]), g.notes
-    (100.0, 13, ())
+    (100.0, 13, None)
     >>> GridSection(case={"baseMVA": 0, "bus": [[1]], "gen": [[1]], "branch": [[1]],
     ...     "gencost": [[2]]})
     Traceback (most recent call last):
@@ -764,10 +765,13 @@ class GridSection(_Options):
     name: Text = Field("case", description="The case's name.")
     source: Text = Field("", description="Where the case was read from.")
     case: CaseMatrices = Field(..., description="The case in MATPOWER's format.")
-    notes: tuple[CaseNote, ...] = Field((), description="Decisions taken on reading the case.")
-    defaults_used: tuple[CaseDefault, ...] = Field(
-        (), description="Every value the case did not give, with its source."
+    notes: tuple[CaseNote, ...] | None = Field(
+        None, description="Decisions taken on reading the case; null: those of reading it now."
     )
+    defaults_used: tuple[CaseDefault, ...] | None = Field(
+        None, description="Every value the case did not give, with its source; null: those of "
+        "reading it now.",
+    )  # fmt: skip
 
 
 class ScenarioBody(_Section):
@@ -821,9 +825,11 @@ class ScenarioBody(_Section):
     def _complete(self, info: ValidationInfo) -> ScenarioBody:
         if info.context and info.context.get("partial"):
             return self
-        if self.kind == "dispatch" and self.generators is None:
+        if self.kind == "dispatch" and self.generators is None and self.grid is None:
             raise _error(
-                "incomplete", "a dispatch scenario needs a generator table", ("generators",)
+                "incomplete",
+                "a dispatch scenario needs a generator table (or a grid case)",
+                ("generators",),
             )
         if self.kind == "formation" and self.formation is None:
             raise _error(

@@ -239,3 +239,39 @@ def test_pandapower_to_mpc_dict_is_not_read_as_storage() -> None:
     no_capacity = net.gen["max_p_mw"].to_numpy() == 0
     assert no_capacity.sum() > 0
     assert what.str.contains("no capacity").sum() == int(no_capacity.sum())
+
+
+# ------------------------------------------------------------------- a case alone in a body
+def _pypower_case14() -> dict[str, Any]:
+    from pypower.case14 import case14
+
+    ppc = case14()
+    return {k: (np.asarray(v).tolist() if k != "baseMVA" else float(v))
+            for k, v in ppc.items() if k in ("baseMVA", "bus", "gen", "branch", "gencost")}  # fmt: skip
+
+
+def test_a_body_with_only_a_case_is_that_case(cases: dict[str, dispatch.Scenario]) -> None:
+    """PYPOWER's own copy of case14, posted as a grid alone: the table, market and graph
+    are read from it as from MATPOWER's file."""
+    s = dispatch.load_scenario({"grid": {"case": _pypower_case14(), "name": "case14"}})
+    ref = cases["case14"]
+    assert s.network_model == "dc" and s.name == "case14"
+    assert s.price == ref.price and s.graph == ref.graph
+    assert _max_gap_mw(s, ref) <= 1e-9
+    # the reading's own record, as the body gave none: every textbook default used
+    assert len(s.grid.defaults_used) == len(ref.grid.defaults_used) > 0
+    assert s.grid.defaults_used.to_dict("records") == ref.grid.defaults_used.to_dict("records")
+    again = dispatch.load_scenario(_json(s.to_dict()))
+    _same_grid(s, again)
+
+
+def test_http_equilibrium_of_a_case_alone(client: Any, cases: dict[str, dispatch.Scenario]) -> None:
+    response = client.post("/v1/equilibrium", json={"grid": {"case": _pypower_case14()}})
+    assert response.status_code == 200, response.text
+    got = {e["name"]: e["p_mw"] for e in response.json()["dispatch"]}
+    want = dispatch.equilibrium(cases["case14"]).dispatch
+    assert max(abs(got[k] - float(want[k])) for k in want.index) <= 1e-9
+    # neither a table nor a case: the error names what is missing
+    bare = client.post("/v1/equilibrium", json={"market": {"p0": 30.0, "a": 0.0}})
+    assert bare.status_code == 422
+    assert "generator table (or a grid case)" in bare.json()["detail"][0]["msg"]
