@@ -25,6 +25,7 @@ from dispatch.io.matpower import rundcopf_with_limits
 from dispatch.market.lines import is_monitored
 from dispatch.result import jsonable
 from dispatch.scenario import load_scenario, shipped_scenarios
+from dispatch.schema import ESTIMATORS
 from dispatch.simulate import simulate
 
 __all__ = ["main"]
@@ -59,7 +60,7 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--horizon", type=float, help="simulated time in s")
     p.add_argument("--samples", type=int, help="output samples")
-    p.add_argument("--estimator", choices=["transpose", "paper"], help="aggregate estimator")
+    p.add_argument("--estimator", choices=ESTIMATORS, help="aggregate estimator")
     p.add_argument("--stop-early", action="store_true", help="stop once converged")
 
 

@@ -16,6 +16,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import chain
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +27,8 @@ from dispatch.control.loop import under_frequency_threshold_hz
 from dispatch.control.normalize import criterion_scales
 from dispatch.events import Conditions, Segment, largest_unit_mw
 from dispatch.failure import Failure, diagnose_failure
+from dispatch.model.agent import INTEGRATOR_STATE_UNITS
+from dispatch.model.plant import FAMILY_SPECS
 
 if TYPE_CHECKING:
     from dispatch.control.rule import ClosedLoop, Gains
@@ -33,16 +36,17 @@ if TYPE_CHECKING:
     from dispatch.market.equilibrium import EquilibriumResult
     from dispatch.scenario import Scenario
 
-__all__ = ["SimulationResult", "WarmStart", "jsonable"]
+__all__ = ["PLOT_KINDS", "SimulationResult", "WarmStart", "available_plots", "jsonable"]
 
 #: |Δf| (Hz) under which the frequency counts as settled in :attr:`SimulationResult.physics`.
 SETTLED_HZ = 0.01
 
-# Units of the plant states of the shipped families, for column names.
-_STATE_UNITS = {
-    "P": "mw", "X_e": "mw", "omega": "rad_s", "u": "mw", "u_dot": "mw_s",
-    "P_hp": "mw", "P_rh": "mw", "P_lp": "mw", "X_h": "mw",
-}  # fmt: skip
+# Column-name units of the plant states ("rad/s" -> "rad_s"), as the families declare them.
+_DECLARED_UNITS = chain(
+    INTEGRATOR_STATE_UNITS.items(),
+    *(zip(f.states, f.state_units, strict=True) for f in FAMILY_SPECS.values()),
+)
+_STATE_UNITS = {name: unit.lower().replace("/", "_") for name, unit in _DECLARED_UNITS}
 
 
 def _settled_from(time_s: np.ndarray, ok: np.ndarray) -> float | None:
@@ -888,3 +892,42 @@ def jsonable(value: Any) -> Any:
     if value is None or isinstance(value, str):
         return None if value is None else str(value)
     return str(value)
+
+
+#: The plots of a run, by kind: :data:`dispatch.plots.PLOTS` draws each, the command line
+#: writes them, the HTTP service serves them. Declared here, where no plotting library
+#: is loaded, so that the service knows them without matplotlib.
+PLOT_KINDS: tuple[str, ...] = (
+    "strategies", "multipliers", "frequency", "price", "formation", "lines",
+)  # fmt: skip
+
+
+def available_plots(result: Any) -> list[str]:
+    """The plot kinds that apply to a result.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        A simulated run.
+
+    Returns
+    -------
+    list of str
+        Kinds of :data:`PLOT_KINDS`.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> available_plots(dispatch.simulate(horizon_s=5.0, samples=6))
+    ['strategies', 'multipliers', 'frequency', 'price']
+    """
+    kinds = ["strategies", "multipliers"]
+    if "omega" in result.state_names and result.physics is not None:
+        kinds.append("frequency")
+        if "lines" in result.physics:
+            kinds.append("lines")
+    if result.price is not None:
+        kinds.append("price")
+    if result.y.shape[2] == 2:
+        kinds.append("formation")
+    return kinds

@@ -7,7 +7,8 @@ A scenario file is JSON that maps one-to-one onto the HTTP body of
     {"name": ..., "generators": [rows] | "table.csv", "market": {"p0", "a"},
      "plant": {...}, "graph": {...}, "controller": {...} | null,
      "simulation": {"horizon_s", "samples"}, "demand_mw": {name: MW},
-     "events": [{"time_s", "unit", "demand_mw" | "p_min" | "p_max"}], "profile": {...}}
+     "events": [{"time_s", "unit", "demand_mw" | "p_min" | "p_max"}], "profile": {...},
+     "network": {...}, "grid": {"name", "source", "case": {...}, "notes", "defaults_used"}}
 
 In a file, ``"generators"`` and ``"profile"`` may name CSV tables beside it;
 ``"demand_mw"`` overrides single units' demand; ``"events"`` and ``"profile"``
@@ -27,6 +28,13 @@ fields the JSON keys, so a dataclass beside them would only repeat every
 field); the price and the formation are built from their sections
 (:class:`~dispatch.market.cournot.CournotPrice`, :class:`FormationSpec` with
 numpy arrays), because the computation wants them in another form than JSON.
+A grid case's body carries its ``"grid"`` section (:func:`grid_section`), read
+back by the same mapping as the case itself.
+
+Why one module: :class:`Scenario`, its body (:meth:`Scenario.to_dict`) and
+:func:`load_scenario` of every source are one conversion seen both ways; kept
+together, a new section is written and read in one place and the round trip
+is tested against one file.
 """
 
 from __future__ import annotations
@@ -44,18 +52,21 @@ from dispatch.control.builders import from_spec, grid_links
 from dispatch.control.graph import Digraph
 from dispatch.control.loop import agent_channels, integrator_channels
 from dispatch.control.rule import Channels, Gains
-from dispatch.errors import GainError, ScenarioError
+from dispatch.errors import CaseError, GainError, ScenarioError
 from dispatch.events import Conditions, Event, Profile, read_events, read_profile, schedule
 from dispatch.io.cases import GridCase, grid_case_names, read_case
 from dispatch.io.data import data_path, shipped_scenarios
+from dispatch.io.dynamics import DYNAMIC_COLUMNS
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
 from dispatch.market.game import Game, dispatch_game, formation_game
 from dispatch.market.lines import is_monitored
 from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.network import NetworkBlock, dc_network, single_area
-from dispatch.model.table import COLUMN_NAMES, read_table, validate_table
+from dispatch.model.table import ALL_COLUMN_NAMES, read_table, validate_table
 from dispatch.schema import (
+    PLANT_OPTIONS,
     FormationSection,
+    GridSection,
     MarketSection,
     NetworkSection,
     PlantOptions,
@@ -72,6 +83,7 @@ __all__ = [
     "SimulationOptions",
     "data_path",
     "grid_graph_spec",
+    "grid_section",
     "load_scenario",
     "shipped_scenarios",
 ]
@@ -332,13 +344,9 @@ class Scenario:
             raise ScenarioError("a formation scenario has no plants", field="plant")
         p = self.plant
         return wrap_table(
-            self.generators,
-            p.model,
-            p.s_base_mva,
-            p.w0_rad_s,
-            int(p.load_reference_motor),
-            wrapping,
-        )
+            self.generators, p.model, p.s_base_mva, p.w0_rad_s, int(p.load_reference_motor),
+            wrapping, p.family_options(),
+        )  # fmt: skip
 
     def channels(
         self, order: int | None = None, plant: str = "physical", wrapping: str = "paper"
@@ -427,13 +435,13 @@ class Scenario:
         if self.kind != "dispatch":
             body["kind"] = self.kind
         if self.generators is not None:
-            columns = [c for c in COLUMN_NAMES if c in self.generators.columns]
+            columns = [c for c in ALL_COLUMN_NAMES if c in self.generators.columns]
             body["generators"] = [
                 {k: (v if k == "name" else float(v)) for k, v in row.items()}
                 for row in self.generators[columns].to_dict(orient="records")
             ]
             body["market"] = {"p0": self.price.p0, "a": self.price.a}
-            body["plant"] = self.plant.model_dump()
+            body["plant"] = self.plant.model_dump(exclude_none=True)
         if self.formation is not None:
             body["formation"] = self.formation.to_dict()
         body["graph"] = self.graph
@@ -449,6 +457,8 @@ class Scenario:
             body["network"] = self.network.model_dump(exclude_none=True)
         if self.line_limits is not None:
             body["line_limits"] = self.line_limits
+        if self.grid is not None:
+            body["grid"] = grid_section(self.grid)
         return body
 
     @property
@@ -478,9 +488,27 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
     """The scenario of a validated body (a file's: ``base_dir`` is its folder)."""
     generators = None
     formation = None
-    if body.kind == "dispatch":
+    grid = None
+    given = body.model_fields_set
+    market = body.market or MarketSection()
+    graph = _section_dict(body.graph)
+    name, description = body.name, body.description
+    if body.kind == "dispatch" and body.generators is None:
+        # a grid case alone: its table, market and graph, as load_scenario(case) gives them
+        assert body.grid is not None  # the schema requires one of the two
+        base = _from_case(_grid_of_section(body.grid, None))
+        grid, generators = base.grid, base.generators
+        assert generators is not None and grid is not None
+        generators = _with_demand(generators, body.demand_mw or {})
+        if body.market is None:
+            market = MarketSection(p0=base.price.p0, a=base.price.a)
+        if body.graph is None:
+            graph = base.graph
+        name = body.name if "name" in given else base.name
+        description = body.description if "description" in given else base.description
+    elif body.kind == "dispatch":
         source = body.generators
-        assert source is not None  # the schema requires it
+        assert source is not None
         if isinstance(source, str):
             if base_dir is None:
                 raise ScenarioError(
@@ -495,7 +523,6 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
     else:
         assert body.formation is not None
         formation = FormationSpec.from_section(body.formation)
-    market = body.market or MarketSection()
     profile = None
     if body.profile is not None:
         if isinstance(body.profile, str) and base_dir is None:
@@ -504,14 +531,18 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
                 field="profile",
             )
         profile = read_profile(body.profile, base_dir)
+    if body.grid is not None and grid is None:
+        assert generators is not None  # a grid belongs to a dispatch scenario
+        grid = _grid_of_section(body.grid, generators)
     return Scenario(
-        name=body.name,
-        description=body.description,
+        name=name,
+        description=description,
         kind=body.kind,
         generators=generators,
+        grid=grid,
         price=CournotPrice(market.p0, market.a),
         plant=body.plant or PlantOptions(),
-        graph=_section_dict(body.graph),
+        graph=graph,
         controller=_section_dict(body.controller),
         simulation=body.simulation or SimulationOptions(),
         formation=formation,
@@ -589,6 +620,8 @@ OVERRIDES: dict[str, tuple[str | None, str]] = {
     "network": ("network", "model"),
     "transient_reactance_pu": ("network", "transient_reactance_pu"),
     "line_limits": (None, "line_limits"),
+    # each plant family's own options (F_hp, T_rh, T_w), as they are declared
+    **{name: ("plant", name) for name in PLANT_OPTIONS},
 }
 
 
@@ -705,13 +738,15 @@ def load_scenario(source: Any = None, **overrides: Any) -> Scenario:
 
 def _is_case(source: Any) -> bool:
     """A grid case: a shipped case name, a ``.m`` file, a PYPOWER dict, a pandapower net."""
+    if type(source).__name__ == "pandapowerNet":  # a Mapping too, with other tables
+        return True
     if isinstance(source, str) and source in grid_case_names():
         return True
     if isinstance(source, (str, Path)):
         return Path(source).suffix.lower() == ".m"
     if isinstance(source, Mapping):
         return {"bus", "gen", "branch"} <= set(source)
-    return type(source).__name__ == "pandapowerNet"
+    return False
 
 
 def grid_graph_spec(case: GridCase) -> dict[str, Any]:
@@ -742,6 +777,95 @@ def grid_graph_spec(case: GridCase) -> dict[str, Any]:
         "buses": case.generators["bus"].to_numpy(np.int64).tolist(),
         "branches": pairs.tolist(),
     }
+
+
+def grid_section(case: GridCase) -> dict[str, Any]:
+    """The ``"grid"`` section of a scenario body: the case as parsed and its reading's record.
+
+    Plain JSON (:class:`dispatch.schema.GridSection`): the MATPOWER matrices the
+    case was read from (buses, branches with reactance, rating ``RATE_A`` and
+    taps, the units' buses and costs) and the notes and defaults of that reading.
+    Loading the body reads the matrices again by the same mapping
+    (:func:`dispatch.io.cases.read_case`), which is deterministic, so the grid,
+    each unit's bus and its share of the case's demand come back as they were.
+
+    Parameters
+    ----------
+    case : GridCase
+        The case read by :func:`dispatch.io.cases.read_case`.
+
+    Returns
+    -------
+    dict
+
+    Examples
+    --------
+    >>> section = grid_section(load_scenario("case14").grid)
+    >>> section["name"], len(section["case"]["bus"]), len(section["case"]["branch"])
+    ('case14', 14, 20)
+    """
+    matrices: dict[str, Any] = {"baseMVA": float(case.matpower["baseMVA"])}
+    for key in ("bus", "gen", "branch", "gencost"):
+        rows = np.asarray(case.matpower[key], dtype=float)
+        # JSON has no NaN: a value the case leaves out is written as null
+        matrices[key] = np.where(np.isfinite(rows), rows, None).tolist()
+    return {
+        "name": case.name,
+        "source": case.source,
+        "case": matrices,
+        "notes": case.notes.to_dict(orient="records"),
+        "defaults_used": [
+            {k: (v if isinstance(v, str) else float(v)) for k, v in row.items()}
+            for row in case.defaults_used.to_dict(orient="records")
+        ],
+    }
+
+
+def _grid_of_section(section: GridSection, table: pd.DataFrame | None) -> GridCase:
+    """The grid case of a body's ``"grid"`` section, for the body's generator table.
+
+    The matrices are read again; the table's dynamic columns and machine bases
+    replace the case's defaults (so the case's units agree with the players), and
+    the notes and defaults are those of the first reading, which knew where each
+    came from (when the section carries them; else this reading's). Without a
+    table (a body that carries only the case), the case's own table is the players'.
+    """
+    try:
+        matrices = {
+            key: value if key == "baseMVA" else np.array(value, dtype=float)  # None -> NaN
+            for key, value in section.case.model_dump().items()
+        }
+        case = read_case(matrices, name=section.name)
+    except CaseError as exc:  # located in the body: the matrix is grid.case.<name>
+        raise type(exc)(
+            exc.reason, field=f"grid.case.{exc.field}" if exc.field else "grid.case",
+            generator=exc.generator,
+        ) from exc  # fmt: skip
+    notes = case.notes if section.notes is None else pd.DataFrame(
+        [n.model_dump() for n in section.notes], columns=["unit", "what", "action"]
+    )  # fmt: skip
+    defaults = case.defaults_used if section.defaults_used is None else pd.DataFrame(
+        [d.model_dump() for d in section.defaults_used],
+        columns=["unit", "column", "value", "source"],
+    )  # fmt: skip
+    case = replace(case, source=section.source or case.source, notes=notes,
+                   defaults_used=defaults)  # fmt: skip
+    if table is None:
+        return case
+    names = list(case.generators.index)
+    if sorted(names) != sorted(table.index):
+        missing = [n for n in names if n not in table.index]
+        extra = [n for n in table.index if n not in names]
+        what = (f"the case's unit {missing[0]!r} is not in the table" if missing
+                else f"{extra[0]!r} is not an in-service unit of the case")  # fmt: skip
+        raise ScenarioError(
+            f"the generator table and the grid disagree: {what}", field="grid",
+            generator=str((missing or extra)[0]),
+        )  # fmt: skip
+    generators = case.generators.copy()
+    settable = [c for c in (*DYNAMIC_COLUMNS, "S_n") if c in table.columns]
+    generators[settable] = table.loc[generators.index, settable].to_numpy(float)
+    return replace(case, generators=generators)
 
 
 def _from_case(case: GridCase) -> Scenario:

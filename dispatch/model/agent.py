@@ -70,7 +70,7 @@ from __future__ import annotations
 import operator
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -133,6 +133,10 @@ def _check_integrators(input_integrators: int) -> int:
             field="agent.input_integrators",
         )
     return q
+
+
+#: Units of the load-reference integrators' states (``u_dot2`` and beyond: MW/s^k).
+INTEGRATOR_STATE_UNITS = {"u": "MW", "u_dot": "MW/s"}
 
 
 def _integrator_names(q: int) -> list[str]:
@@ -896,6 +900,7 @@ def wrap_table(
     w0_rad_s: float = 2 * np.pi * 50,
     input_integrators: int = 1,
     wrapping: str = "paper",
+    options: Mapping[str, float] | None = None,
 ) -> AgentBatch:
     """Build and wrap every unit of a generator table, cached by content.
 
@@ -914,6 +919,9 @@ def wrap_table(
         ``q``: 1 with the load-reference motor.
     wrapping : {"paper", "set-point"}, default "paper"
         As in :func:`wrap_batch`.
+    options : mapping of str to float, optional
+        The family's options (``F_hp``, ``T_rh``, ``T_w``); absent ones take the
+        family's defaults.
 
     Returns
     -------
@@ -930,19 +938,22 @@ def wrap_table(
     True
     """
     names = tuple(str(n) for n in table.index)
+    opts = dict(options or {})
     if not set(PLANT_PARAMETERS) <= set(table.columns):  # plant_matrices names what is missing
-        batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
+        batch = plant_matrices(
+            table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s, **opts
+        )
         return wrap_batch(batch, input_integrators, names, wrapping)
     columns = plant_columns(table.columns)  # the nine, and the machine base when given
     values = table[list(columns)].to_numpy(dtype=float)
     key = (family, s_base_mva, w0_rad_s, input_integrators, wrapping, names, columns,
-           values.tobytes())  # fmt: skip
+           values.tobytes(), tuple(sorted(opts.items())))  # fmt: skip
     with _WRAPPED_LOCK:
         agents = _WRAPPED.get(key)
         if agents is not None:
             _WRAPPED.move_to_end(key)
             return agents
-    batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
+    batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s, **opts)
     agents = wrap_batch(batch, input_integrators, names, wrapping)
     with _WRAPPED_LOCK:
         _WRAPPED[key] = agents
