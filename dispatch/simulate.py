@@ -20,7 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from dispatch.control.gains import GainChoice, search_gains
+from dispatch.control.gains import (
+    GainChoice,
+    search_gains,
+    search_gains_for_segments,
+    segment_certificate,
+)
 from dispatch.control.loop import (
     NetworkLoop,
     agent_channels,
@@ -38,6 +43,7 @@ from dispatch.control.stability import (
     stability_report_for_loop,
     transient_estimate,
 )
+from dispatch.control.start import default_start, start_state
 from dispatch.errors import DispatchError, ScenarioError
 from dispatch.events import Conditions, Segment, largest_unit_mw, schedule
 from dispatch.integrate import METHODS, choose_method, integrate, integrate_segments
@@ -48,7 +54,13 @@ from dispatch.options import EXACT_MAX_STATES, GAIN_RETRIES, TARGET_RATE
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
-__all__ = ["build_closed_loop", "choose_gains", "resolve_gains", "simulate"]
+__all__ = [
+    "build_closed_loop",
+    "choose_gains",
+    "choose_gains_for_segments",
+    "resolve_gains",
+    "simulate",
+]
 
 
 def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
@@ -74,6 +86,48 @@ def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainCh
     return search_gains(
         scenario.game(), scenario.channels(), scenario.digraph().laplacian, target_rate
     )
+
+
+def choose_gains_for_segments(
+    scenario: Scenario, segments: tuple[Segment, ...], target_rate: float = TARGET_RATE
+) -> GainChoice:
+    """Automatic gains certified at every segment's equilibrium (:func:`search_gains_for_segments`).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A loaded dispatch scenario.
+    segments : tuple of Segment
+        The run's segments (:func:`dispatch.events.schedule`); equal conditions count once.
+    target_rate : float
+        Slowest decay rate asked at every segment's equilibrium (1/s).
+
+    Returns
+    -------
+    GainChoice
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> from dispatch.events import Conditions, schedule
+    >>> s = dispatch.load_scenario("case14", events=[{"time_s": 20, "unit": "G1@bus1",
+    ...                            "p_min": 0, "p_max": 0}])
+    >>> table = Conditions.of_table(s.generators)
+    >>> segs = schedule(s.names, table, s.events, None, 0.0, 100.0, table.demand_mw)
+    >>> choice = choose_gains_for_segments(s, segs)
+    >>> len(choice.tried[-1]["segment_rates_per_s"]), choice.report.converges
+    (2, True)
+    """
+    market, agents = scenario.market_model(), scenario.agents()
+    games, channels, seen = [], [], set()
+    for seg in segments:
+        key = np.concatenate([seg.demand_mw, seg.p_min, seg.p_max]).tobytes()
+        if key in seen:
+            continue
+        seen.add(key)
+        games.append(dispatch_game(market, seg.p_min, seg.p_max, seg.demand_mw))
+        channels.append(agent_channels(agents, seg.demand_mw, "physical"))
+    return search_gains_for_segments(games, channels, scenario.digraph().laplacian, target_rate)
 
 
 def resolve_gains(
@@ -244,6 +298,7 @@ def simulate(
     tolerance: float = 1e-4,
     plant: str = "physical",
     progress: Callable[[float, float], None] | None = None,
+    start: str = "auto",
     **overrides: Any,
 ) -> SimulationResult:
     """Simulate the units under the distributed strategy-updating rule.
@@ -302,6 +357,13 @@ def simulate(
         Simulate the physical plants (default) or bare integrator chains.
     progress : callable, optional
         Called as ``progress(t_s, horizon_s)`` after each output sample.
+    start : {"auto", "steady", "table", "paper"}
+        The initial state when no ``initial`` is given
+        (:mod:`dispatch.control.start`): ``"steady"``, the closed loop at rest at
+        the first segment's equilibrium; ``"table"``, the table's outputs with each
+        multiplier set from its unit's own marginal cost; ``"paper"``, the table's
+        outputs and zero multipliers. ``"auto"``: steady for a grid case, as
+        printed for the paper's cases, ``"table"`` otherwise.
     **overrides
         Scenario overrides (``p0=``, ``a=``, …).
 
@@ -349,6 +411,8 @@ def simulate(
     if not isinstance(scenario, Scenario) or overrides:
         scenario = load_scenario(scenario, **overrides)
     warm = _warm_start(initial)
+    if start == "auto":
+        start = default_start(scenario.kind, scenario.grid is not None, scenario.name)
     if warm is not None and gains is None:
         gains = warm.gains
     if scenario.varies or warm is not None:
@@ -356,11 +420,12 @@ def simulate(
             scenario, warm, horizon_s=horizon_s, samples=samples, estimator=estimator,
             gains=gains, method=method, rtol=rtol, atol=atol, max_step_s=max_step_s,
             stop_early=stop_early, tolerance=tolerance, plant=plant, progress=progress,
+            start=start,
         )  # fmt: skip
     run_options = {
         "horizon_s": horizon_s, "samples": samples, "method": method, "rtol": rtol,
         "atol": atol, "max_step_s": max_step_s, "stop_early": stop_early,
-        "tolerance": tolerance, "plant": plant, "progress": progress,
+        "tolerance": tolerance, "plant": plant, "progress": progress, "start": start,
     }  # fmt: skip
     if not (gains is None and scenario.controller is None):
         gains_used, source = resolve_gains(scenario, gains)
@@ -406,6 +471,7 @@ def _run(
     rate: float | None, *, horizon_s: float | None, samples: int | None, method: str,
     rtol: float | None, atol: float | None, max_step_s: float | None, stop_early: bool,
     tolerance: float, plant: str, progress: Callable[[float, float], None] | None,
+    start: str = "paper",
 ) -> SimulationResult:  # fmt: skip
     """One run of a scenario without events under given gains."""
     loop, reference, report = _built(scenario, gains_used, plant)
@@ -430,7 +496,7 @@ def _run(
     started = time.perf_counter()
     run = integrate(
         loop,
-        loop.initial_state(),
+        start_state(loop, reference, start),
         t_eval,
         chosen,
         rtol=rtol,
@@ -512,9 +578,13 @@ def _simulate_segments(
     estimator: str | None, gains: Gains | dict[str, Any] | None, method: str,
     rtol: float | None, atol: float | None, max_step_s: float | None, stop_early: bool,
     tolerance: float, plant: str, progress: Callable[[float, float], None] | None,
+    start: str = "paper",
 ) -> SimulationResult:  # fmt: skip
     """A run whose demand and limits move (events, a profile) or that continues another."""
-    gains_used, source = resolve_gains(scenario, gains)
+    # Automatic gains of a dispatch run are chosen for every segment's equilibrium,
+    # once the segments are known (choose_gains_for_segments); others resolve here.
+    per_segment = gains is None and scenario.controller is None and scenario.kind == "dispatch"
+    gains_used, source = (Gains(), "automatic") if per_segment else resolve_gains(scenario, gains)
     if warm is not None and gains is not None and not isinstance(gains, Gains):
         source = "initial" if gains == warm.gains else source
     if estimator is not None and estimator != gains_used.estimator:
@@ -539,6 +609,14 @@ def _simulate_segments(
         changes += [float(t) for t in scenario.profile.time_s if t >= t0]
     first = schedule(scenario.names, base, scenario.events, scenario.profile, t0,
                      None if horizon is None else t0 + float(horizon), table.demand_mw)  # fmt: skip
+    certificate = None
+    if per_segment:
+        started = time.perf_counter()
+        choice = choose_gains_for_segments(scenario, first)
+        gains_used = choice.gains
+        if estimator is not None and estimator != gains_used.estimator:
+            gains_used = gains_used.with_changes(estimator=estimator)
+        certificate = segment_certificate(choice, time.perf_counter() - started)
     loops, eqs = _segment_loops(scenario, first, gains_used, plant)
     last_loop, last_eq = loops[-1], eqs[-1]
     report: StabilityReport = DeferredStabilityReport(
@@ -561,7 +639,7 @@ def _simulate_segments(
         )
     t_end = t0 + float(horizon)
     t_eval = np.linspace(t0, t_end, int(n_samples))
-    x0 = loops[0].initial_state() if warm is None else warm.state
+    x0 = start_state(loops[0], eqs[0], start) if warm is None else warm.state
     chosen = choose_method(loops[0]) if method == "auto" else method
     mu_last = np.atleast_1d(eqs[-1].multiplier)
     scales = criterion_scales(loops[-1].game, largest_unit_mw(segments))
@@ -584,6 +662,8 @@ def _simulate_segments(
         watch=tracker,
     )
     stats = {**run.stats, "wall_time_s": time.perf_counter() - started, "states": loops[0].layout.size}
+    if certificate is not None:
+        stats["gain_choice"] = certificate
     reached = run.time_s[-1] if run.time_s.size else t0
     kept = tuple(seg for seg in segments if seg.start_s <= reached)
     return SimulationResult(

@@ -7,6 +7,7 @@ Laplacian; :func:`dispatch.simulate.choose_gains` calls it for a scenario.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,8 +54,9 @@ __all__ = [
     "local_decay_rate",
     "multiplier_step_for",
     "search_gains",
+    "search_gains_for_segments",
+    "segment_certificate",
 ]
-
 
 
 def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> float:
@@ -254,11 +256,15 @@ def multiplier_step_for(game: Game, reference: Any, rate: float) -> float:
     inv_c = 1.0 / c_all[interior]
     # Woodbury on J = diag(c) + u vᵀ over the interior units.
     g = float(np.sum(a_row * inv_c * a_row))
-    g -= float(np.sum(a_row * inv_c * u) * np.sum(v * inv_c * a_row)) / (1.0 + float(np.sum(v * inv_c * u)))
+    g -= float(np.sum(a_row * inv_c * u) * np.sum(v * inv_c * a_row)) / (
+        1.0 + float(np.sum(v * inv_c * u))
+    )
     if not g > 0:
         return float(rate)
     factor = game.n_players / (c_ref * g)
-    return float(rate * min(max(factor, 1.0 / MULTIPLIER_STEP_MAX_FACTOR), MULTIPLIER_STEP_MAX_FACTOR))
+    return float(
+        rate * min(max(factor, 1.0 / MULTIPLIER_STEP_MAX_FACTOR), MULTIPLIER_STEP_MAX_FACTOR)
+    )
 
 
 def _rank(scored: list[tuple[float, int, Gains]], target_rate: float) -> list[Gains]:
@@ -338,8 +344,68 @@ def search_gains(
     >>> choice.report.converges, choice.basis == (BASIS_LOCAL,)
     (True, True)
     """
-    order = channels.order
-    reference = equilibrium_of_game(game)
+    return search_gains_for_segments([game], [channels], laplacian, target_rate)
+
+
+def search_gains_for_segments(
+    games: Sequence[Game], channels: Sequence[Channels], laplacian: sp.csr_array,
+    target_rate: float = TARGET_RATE,
+) -> GainChoice:  # fmt: skip
+    """Gains certified at every equilibrium a run visits: one per segment's game.
+
+    As :func:`search_gains`, with each candidate scored by its slowest local
+    decay rate over the segments' equilibria (each with its own active set), so
+    that the gains taken converge locally at every one of them. The multiplier
+    step ρ of a design is the smallest that :func:`multiplier_step_for` gives
+    over the segments: a step sized for few interior units (most capacity on
+    limits) is too large where more units are interior and makes that segment's
+    loop unstable (case14 with its largest unit tripped: ρ = 3.0 decays at
+    0.25 1/s before the trip and grows at 0.29 1/s after it), while the smaller
+    step is only slower where fewer units answer. Games of equal limits and
+    demand may repeat; each distinct one is scored once.
+
+    Parameters
+    ----------
+    games : sequence of Game
+        Each segment's game (the first is the start's).
+    channels : sequence of Channels
+        Each segment's wrapped plants (same units and order).
+    laplacian : scipy.sparse.csr_array
+        Laplacian of the communication digraph (N × N).
+    target_rate : float, default ``TARGET_RATE``
+        Slowest decay rate asked at every segment's equilibrium, in 1/s.
+
+    Returns
+    -------
+    GainChoice
+        Its ``report`` is the first segment's; each ``tried`` entry adds
+        ``segment_rates_per_s`` (one per distinct segment, in order).
+
+    Raises
+    ------
+    GainError
+        No candidate converges locally at every segment's equilibrium.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> from dispatch.market.game import dispatch_game
+    >>> s = dispatch.load_scenario("case14", controller=None)
+    >>> g = s.generators
+    >>> p_min, p_max = g.p_min.to_numpy().copy(), g.p_max.to_numpy().copy()
+    >>> p_min[0] = p_max[0] = 0.0  # G1, the largest unit, tripped
+    >>> tripped = dispatch_game(s.market_model(), p_min, p_max, g.d.to_numpy())
+    >>> choice = search_gains_for_segments([s.game(), tripped], [s.channels()] * 2,
+    ...                                    s.digraph().laplacian)
+    >>> min(choice.tried[-1]["segment_rates_per_s"]) > 0
+    True
+    """
+    if not games or len(games) != len(channels):
+        raise GainError(
+            f"{len(games)} games for {len(channels)} sets of plants", field="controller"
+        )
+    order = channels[0].order
+    references = [equilibrium_of_game(game) for game in games]
     lam = (
         scipy.linalg.eigvals(laplacian.toarray())
         if laplacian.shape[0] <= DENSE_MAX_STATES
@@ -350,10 +416,14 @@ def search_gains(
     deferred: list[Gains] = []
 
     def score(gains: Gains, frozen: float) -> float | None:
-        loop = closed_loop(game, channels, laplacian, gains)
-        rate = local_decay_rate(loop, reference)
+        rates = []
+        for game, chan, reference in zip(games, channels, references, strict=True):
+            rates.append(local_decay_rate(closed_loop(game, chan, laplacian, gains), reference))
+            if rates[-1] is None or rates[-1] <= MARGIN:
+                break  # this candidate is out: the other segments need not be scored
+        rate = None if any(r is None for r in rates) else min(rates)  # type: ignore[type-var]
         tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
-                      "frozen_limit_abscissa": frozen})  # fmt: skip
+                      "frozen_limit_abscissa": frozen, "segment_rates_per_s": rates})  # fmt: skip
         if rate is not None and rate > MARGIN:
             scored.append((rate, len(scored), gains))
         return rate
@@ -362,7 +432,9 @@ def search_gains(
     reached = target_rate * (1.0 - 1e-9)
     done = False
     for gamma, k, mean_rate in CANDIDATE_DESIGN:
-        rho = multiplier_step_for(game, reference, mean_rate)
+        rho = min(
+            multiplier_step_for(g, ref, mean_rate) for g, ref in zip(games, references, strict=True)
+        )
         for epsilon in CANDIDATE_EPSILON:
             steps, prev = 0, -math.inf
             for alpha in CANDIDATE_ALPHA:
@@ -377,7 +449,10 @@ def search_gains(
                     continue
                 rate = score(gains, frozen)
                 steps += 1
-                if len(scored) >= GAIN_SEARCH_MAX_SCORED or len(tried) >= 4 * GAIN_SEARCH_MAX_SCORED:
+                if (
+                    len(scored) >= GAIN_SEARCH_MAX_SCORED
+                    or len(tried) >= 4 * GAIN_SEARCH_MAX_SCORED
+                ):
                     done = True
                 elif rate is not None and rate >= reached:
                     done = True
@@ -402,6 +477,43 @@ def search_gains(
         )
     candidates = tuple(_rank(scored, target_rate))
     chosen = candidates[0]
-    loop = closed_loop(game, channels, laplacian, chosen)
-    report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
+    loop = closed_loop(games[0], channels[0], laplacian, chosen)
+    report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, references[0]))
     return GainChoice(chosen, report, tried, candidates)
+
+
+def segment_certificate(choice: GainChoice, search_wall_time_s: float) -> dict[str, Any]:
+    """What a run's automatic gains rest on, segment by segment (JSON-able).
+
+    Parameters
+    ----------
+    choice : GainChoice
+        A choice of :func:`search_gains_for_segments`.
+    search_wall_time_s : float
+        The search's wall time (s).
+
+    Returns
+    -------
+    dict
+        ``basis`` (the report's basis), ``segment_rates_per_s`` (the chosen
+        gains' slowest local decay rate at each distinct segment's equilibrium,
+        1/s: positive at every one), ``candidates_scored`` and
+        ``search_wall_time_s``.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> s = dispatch.load_scenario("seed", controller=None)
+    >>> choice = search_gains_for_segments([s.game()], [s.channels()], s.digraph().laplacian)
+    >>> body = segment_certificate(choice, 0.0)
+    >>> body["basis"] == [BASIS_LOCAL], all(r > 0 for r in body["segment_rates_per_s"])
+    (True, True)
+    """
+    chosen = choice.gains.to_dict()
+    rates = next((t.get("segment_rates_per_s") for t in choice.tried if t["gains"] == chosen), None)
+    return {
+        "basis": list(choice.basis),
+        "segment_rates_per_s": [float(r) for r in rates] if rates else [],
+        "candidates_scored": sum(t["rate_per_s"] is not None for t in choice.tried),
+        "search_wall_time_s": float(search_wall_time_s),
+    }
