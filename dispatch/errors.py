@@ -118,6 +118,14 @@ class GainError(DispatchError):
     """Controller gains (k, alpha, epsilon, order) are invalid."""
 
 
+class NotMonotoneError(ScenarioError):
+    """The game is not strictly monotone, so the rule has no unique point to converge to.
+
+    For dispatch: units with linear costs (ξ = 0) in a price-taking market
+    (a = 0); the message names them and what to change.
+    """
+
+
 class SolverError(DispatchError):
     """A numerical solver failed to converge; the cause is chained."""
 

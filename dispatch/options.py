@@ -98,9 +98,10 @@ CANDIDATE_EPSILON = (0.1, 0.03)
 CANDIDATE_ALPHA = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
 #: The multiplier step's correction for units on limits is capped at this factor.
 MULTIPLIER_STEP_MAX_FACTOR = 1000.0
-#: Closed loops up to this many states get a dense spectrum per candidate gain; larger
-#: ones shift-invert ARPACK on the sparse linearization (the slow modes near 0).
-CANDIDATE_DENSE_MAX_STATES = 150
+#: Closed loops up to this many states get a dense spectrum per candidate gain (every
+#: shipped case; 0.2 s at 600 states); larger ones shift-invert ARPACK on the sparse
+#: linearization (the slow modes near 0) and a look at the rightmost ones.
+CANDIDATE_DENSE_MAX_STATES = 600
 #: The search scores at most this many candidates by their local spectrum (a directed
 #: ring needs large α, and every (γ, ρ, k, ε) then costs three spectra).
 GAIN_SEARCH_MAX_SCORED = 12

@@ -31,7 +31,7 @@ from dispatch.control.stability import (
     linearization,
     stability_report_for_loop,
 )
-from dispatch.errors import GainError
+from dispatch.errors import GainError, NotMonotoneError
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.market.game import Game
 from dispatch.options import (
@@ -50,6 +50,7 @@ from dispatch.options import (
 __all__ = [
     "TARGET_RATE",
     "GainChoice",
+    "check_strictly_monotone",
     "frozen_limit_abscissa",
     "local_decay_rate",
     "multiplier_step_for",
@@ -110,6 +111,57 @@ def frozen_limit_abscissa(laplacian_eigenvalues: np.ndarray, gains: Gains) -> fl
     consensus = float(np.max(roots.real)) if roots.size else -math.inf
     chain = float(np.max(np.roots(np.concatenate([[1.0], gains.k[::-1], [1.0]])).real))
     return max(consensus, chain)
+
+
+def check_strictly_monotone(game: Game) -> None:
+    """Refuse a game that is not strictly monotone, naming the players and the cure.
+
+    The rule converges to the variational GNE when the pseudo-gradient is
+    strictly monotone. For dispatch its Jacobian is ``diag(2ξ_i + a) + a·11ᵀ``:
+    positive definite for any costs when ``a > 0``, and for ``a = 0`` only when
+    every ``ξ_i > 0``. A unit with ``2ξ_i + a = 0`` (a linear cost in a
+    price-taking market) has no restoring term: nothing fixes its share of the
+    demand, and no gains help.
+
+    Parameters
+    ----------
+    game : Game
+        The aggregative game.
+
+    Raises
+    ------
+    NotMonotoneError
+        Some player's own curvature ``∂∇J_i/∂y_i`` is not positive.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> check_strictly_monotone(dispatch.load_scenario("case14").game())
+    >>> t = dispatch.load_scenario("case14").generators.assign(xi=0.0)
+    >>> check_strictly_monotone(dispatch.load_scenario(t, a=0.0).game())
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.NotMonotoneError: generator 'G1@bus1', field 'generators.xi': the game is not strictly monotone: 5 unit(s) (G1@bus1, G2@bus2, G3@bus3, G4@bus6, G5@bus8) have linear costs (xi = 0) in a price-taking market (a = 0), so nothing fixes their share of the demand; give them a cost curvature xi > 0 or the market a slope a > 0
+    """
+    curvature = channel_curvatures(game)
+    flat = np.flatnonzero(~(curvature > 0))
+    if not flat.size:
+        return
+    players = sorted({int(c) // game.n_strategy for c in flat})
+    names = [game.names[i] for i in players]
+    shown = ", ".join(names[:8]) + (f", … ({len(names) - 8} more)" if len(names) > 8 else "")
+    if game.market is not None:
+        raise NotMonotoneError(
+            f"the game is not strictly monotone: {len(names)} unit(s) ({shown}) have linear "
+            "costs (xi = 0) in a price-taking market (a = 0), so nothing fixes their share "
+            "of the demand; give them a cost curvature xi > 0 or the market a slope a > 0",
+            field="generators.xi", generator=names[0],
+        )  # fmt: skip
+    raise NotMonotoneError(
+        f"the game is not strictly monotone: the cost of {len(names)} player(s) ({shown}) "
+        "has no curvature in its own strategy; give each player a strictly convex cost",
+        field="formation", generator=names[0],
+    )  # fmt: skip
 
 
 # Local spectra per (k, ε) beyond the gentlest α that passes the frozen-limit test.
@@ -196,7 +248,20 @@ def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
             return None
     order = np.argsort(np.abs(ev))
     ev = ev[order[conserved:]]
-    return -float(np.max(ev.real)) if ev.size else math.inf
+    rate = -float(np.max(ev.real)) if ev.size else math.inf
+    if n > CANDIDATE_DENSE_MAX_STATES:
+        # The modes near 0 miss a fast oscillation that grows (a linear-cost table of
+        # 20 units: 0.34 ± 1.98j beside a slowest decay of 0.24 1/s): the rightmost
+        # ones, where ARPACK finds them, bound the rate too.
+        try:
+            right = spla.eigs(sp.csc_array(M), k=6, which="LR", return_eigenvectors=False,
+                              tol=1e-6, maxiter=20 * n)  # fmt: skip
+            right = right[np.abs(right) > 1e-6 * max(1.0, float(np.max(np.abs(right))))]
+            if right.size:
+                rate = min(rate, -float(np.max(right.real)))
+        except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError):
+            pass  # the near-origin verdict stands; the run checks the rest
+    return rate
 
 
 def multiplier_step_for(game: Game, reference: Any, rate: float) -> float:
@@ -383,6 +448,8 @@ def search_gains_for_segments(
 
     Raises
     ------
+    NotMonotoneError
+        A segment's game is not strictly monotone (:func:`check_strictly_monotone`).
     GainError
         No candidate converges locally at every segment's equilibrium.
 
@@ -404,6 +471,8 @@ def search_gains_for_segments(
         raise GainError(
             f"{len(games)} games for {len(channels)} sets of plants", field="controller"
         )
+    for game in games:
+        check_strictly_monotone(game)
     order = channels[0].order
     references = [equilibrium_of_game(game) for game in games]
     lam = (
