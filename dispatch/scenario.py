@@ -48,6 +48,7 @@ from dispatch.errors import GainError, ScenarioError
 from dispatch.events import Conditions, Event, Profile, read_events, read_profile, schedule
 from dispatch.io.cases import GridCase, grid_case_names, read_case
 from dispatch.io.data import data_path, shipped_scenarios
+from dispatch.market.calibration import default_price
 from dispatch.market.cournot import CournotPrice, Market, market_from_table
 from dispatch.market.game import Game, dispatch_game, formation_game
 from dispatch.model.agent import AgentBatch, wrap_table
@@ -479,7 +480,10 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         description=body.description,
         kind=body.kind,
         generators=generators,
-        price=CournotPrice(market.p0, market.a),
+        # A table without a market gets the calibrated one (dispatch.market.calibration).
+        price=CournotPrice(market.p0, market.a)
+        if body.market is not None or generators is None
+        else default_price(generators),
         plant=body.plant or PlantOptions(),
         graph=_section_dict(body.graph),
         controller=_section_dict(body.controller),
@@ -736,6 +740,11 @@ def _from_case(case: GridCase) -> Scenario:
     )
 
 
+def _table_scenario(name: str, table: pd.DataFrame) -> Scenario:
+    """A bare table's scenario, with the calibrated default market."""
+    return Scenario(name=name, generators=table, price=default_price(table))
+
+
 def _resolve(source: Any) -> Scenario:
     """Turn any accepted source into a scenario (validated, not yet checked as a whole)."""
     if source is None:
@@ -745,7 +754,7 @@ def _resolve(source: Any) -> Scenario:
     if isinstance(source, ScenarioBody):
         return _from_body(source, None)
     if isinstance(source, pd.DataFrame):
-        return Scenario(name="custom", generators=read_table(source))
+        return _table_scenario("custom", read_table(source))
     if _is_case(source):
         return _from_case(read_case(source))
     if isinstance(source, Mapping):
@@ -771,7 +780,7 @@ def _resolve(source: Any) -> Scenario:
                     field=str(path),
                 ) from exc
             if isinstance(body, list):  # a table as JSON records
-                return Scenario(name=path.stem, generators=read_table(body))
+                return _table_scenario(path.stem, read_table(body))
             return _from_body(validated(ScenarioFile, body), path.parent)
-        return Scenario(name=path.stem, generators=read_table(path))
+        return _table_scenario(path.stem, read_table(path))
     raise ScenarioError(f"cannot load a scenario from {type(source).__name__}", field="scenario")
