@@ -907,3 +907,67 @@ def largest_unit_mw(segments: Sequence[Segment]) -> float:
     float
     """
     return max(float(np.max(np.abs(np.concatenate([s.p_min, s.p_max])))) for s in segments)
+
+
+def frequency_by_segment(
+    time_s: np.ndarray, frequency_hz: np.ndarray, rocof_hz_s: np.ndarray,
+    segments: Sequence[Segment], settled_below_hz: float = 0.01,
+) -> pd.DataFrame:  # fmt: skip
+    """Frequency metrics of each segment: what each event did to the frequency.
+
+    A run that starts at a steady state has nothing to report before its first
+    event; every later row belongs to the event that starts its segment.
+
+    Parameters
+    ----------
+    time_s, frequency_hz, rocof_hz_s : numpy.ndarray, shape (T,)
+        The samples' times, the centre-of-inertia frequency deviation (Hz) and its
+        rate of change (Hz/s).
+    segments : sequence of Segment
+        The run's segments.
+    settled_below_hz : float, default 0.01
+        The band |Δf| must stay within to count as settled.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per segment: ``start_s``, ``cause``, ``nadir_hz`` (signed
+        deviation of largest magnitude in the segment), ``nadir_time_s``,
+        ``max_rocof_hz_s`` (largest |d(Δf)/dt|), ``settle_s`` (from the
+        segment's start until |Δf| stays within the band to the segment's end;
+        NaN if it does not).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = np.linspace(0.0, 40.0, 401)
+    >>> f = np.where(t < 20, 0.0, -0.2 * np.exp(-(t - 20)) * (t >= 20))
+    >>> segs = (Segment(0.0, 20.0, np.zeros(1), np.zeros(1), np.ones(1)),
+    ...         Segment(20.0, 40.0, np.zeros(1), np.zeros(1), np.ones(1), ("events[0]",)))
+    >>> table = frequency_by_segment(t, f, np.gradient(f, t), segs)
+    >>> table[["cause", "nadir_hz", "settle_s"]].round(2).to_dict("records")
+    [{'cause': '', 'nadir_hz': 0.0, 'settle_s': 0.0}, {'cause': 'events[0]', 'nadir_hz': -0.2, 'settle_s': 3.0}]
+    """
+    rows = []
+    for k, seg in enumerate(segments):
+        last = k == len(segments) - 1
+        inside = (time_s >= seg.start_s) & ((time_s <= seg.end_s) if last else (time_s < seg.end_s))
+        idx = np.flatnonzero(inside)
+        row: dict[str, Any] = {"start_s": seg.start_s, "cause": ", ".join(seg.causes)}
+        if idx.size == 0:
+            rows.append({**row, "nadir_hz": np.nan, "nadir_time_s": np.nan,
+                         "max_rocof_hz_s": np.nan, "settle_s": np.nan})  # fmt: skip
+            continue
+        f = frequency_hz[idx]
+        i = int(np.argmax(np.abs(f)))
+        out = np.flatnonzero(~(np.abs(f) < settled_below_hz))
+        if out.size == 0:
+            settle = 0.0
+        elif out[-1] == idx.size - 1:
+            settle = np.nan
+        else:
+            settle = float(time_s[idx[out[-1] + 1]] - seg.start_s)
+        rows.append({**row, "nadir_hz": float(f[i]), "nadir_time_s": float(time_s[idx[i]]),
+                     "max_rocof_hz_s": float(np.max(np.abs(rocof_hz_s[idx]))),
+                     "settle_s": settle})  # fmt: skip
+    return pd.DataFrame(rows)

@@ -89,8 +89,9 @@ def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainCh
 
 
 def choose_gains_for_segments(
-    scenario: Scenario, segments: tuple[Segment, ...], target_rate: float = TARGET_RATE
-) -> GainChoice:
+    scenario: Scenario, segments: tuple[Segment, ...], target_rate: float = TARGET_RATE,
+    steady_start: bool = False,
+) -> GainChoice:  # fmt: skip
     """Automatic gains certified at every segment's equilibrium (:func:`search_gains_for_segments`).
 
     Parameters
@@ -101,6 +102,9 @@ def choose_gains_for_segments(
         The run's segments (:func:`dispatch.events.schedule`); equal conditions count once.
     target_rate : float
         Slowest decay rate asked at every segment's equilibrium (1/s).
+    steady_start : bool
+        The run starts at rest at the first segment's equilibrium: its rate need
+        only be positive, unless its conditions recur later.
 
     Returns
     -------
@@ -120,14 +124,18 @@ def choose_gains_for_segments(
     """
     market, agents = scenario.market_model(), scenario.agents()
     games, channels, seen = [], [], set()
+    recurs, first_key = False, None
     for seg in segments:
         key = np.concatenate([seg.demand_mw, seg.p_min, seg.p_max]).tobytes()
         if key in seen:
+            recurs = recurs or key == first_key
             continue
         seen.add(key)
+        first_key = key if first_key is None else first_key
         games.append(dispatch_game(market, seg.p_min, seg.p_max, seg.demand_mw))
         channels.append(agent_channels(agents, seg.demand_mw, "physical"))
-    return search_gains_for_segments(games, channels, scenario.digraph().laplacian, target_rate)
+    return search_gains_for_segments(games, channels, scenario.digraph().laplacian, target_rate,
+                                     first_at_rest=steady_start and not recurs)  # fmt: skip
 
 
 def resolve_gains(
@@ -612,7 +620,7 @@ def _simulate_segments(
     certificate = None
     if per_segment:
         started = time.perf_counter()
-        choice = choose_gains_for_segments(scenario, first)
+        choice = choose_gains_for_segments(scenario, first, steady_start=start == "steady")
         gains_used = choice.gains
         if estimator is not None and estimator != gains_used.estimator:
             gains_used = gains_used.with_changes(estimator=estimator)

@@ -332,6 +332,24 @@ def multiplier_step_for(game: Game, reference: Any, rate: float) -> float:
     )
 
 
+def _segment_steps(games: Sequence[Game], references: Sequence[Any], rate: float) -> list[float]:
+    """The multiplier steps to try for a designed mean rate over several segments.
+
+    Each segment's own step (:func:`multiplier_step_for`) sizes the mean mode for
+    its interior units. Smallest first (a step above a segment's own can make that
+    segment's loop unstable; below it only slows it), then the geometric mean of
+    the extremes and the largest (faster where few units answer, when the others
+    stay stable): the spectra decide.
+    """
+    steps = sorted(
+        {multiplier_step_for(g, ref, rate) for g, ref in zip(games, references, strict=True)}
+    )
+    lo, hi = steps[0], steps[-1]
+    if hi <= 1.05 * lo:
+        return [lo]
+    return [lo, math.sqrt(lo * hi), hi]
+
+
 def _rank(scored: list[tuple[float, int, Gains]], target_rate: float) -> list[Gains]:
     """Best first: the earliest candidate within 5 % of the fastest (rates capped at the target).
 
@@ -414,7 +432,7 @@ def search_gains(
 
 def search_gains_for_segments(
     games: Sequence[Game], channels: Sequence[Channels], laplacian: sp.csr_array,
-    target_rate: float = TARGET_RATE,
+    target_rate: float = TARGET_RATE, first_at_rest: bool = False,
 ) -> GainChoice:  # fmt: skip
     """Gains certified at every equilibrium a run visits: one per segment's game.
 
@@ -439,6 +457,10 @@ def search_gains_for_segments(
         Laplacian of the communication digraph (N × N).
     target_rate : float, default ``TARGET_RATE``
         Slowest decay rate asked at every segment's equilibrium, in 1/s.
+    first_at_rest : bool, default False
+        The run starts at rest at the first game's equilibrium (a steady start):
+        there its loop must be stable, but its rate does not rank the candidates
+        (nothing has to decay there).
 
     Returns
     -------
@@ -490,7 +512,10 @@ def search_gains_for_segments(
             rates.append(local_decay_rate(closed_loop(game, chan, laplacian, gains), reference))
             if rates[-1] is None or rates[-1] <= MARGIN:
                 break  # this candidate is out: the other segments need not be scored
-        rate = None if any(r is None for r in rates) else min(rates)  # type: ignore[type-var]
+        ranked = rates[1:] if (first_at_rest and len(rates) == len(games) > 1) else rates
+        rate = None if any(r is None for r in rates) else min(ranked)  # type: ignore[type-var]
+        if rate is not None and min(rates) <= MARGIN:  # type: ignore[type-var]
+            rate = min(rates)  # type: ignore[type-var]
         tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
                       "frozen_limit_abscissa": frozen, "segment_rates_per_s": rates})  # fmt: skip
         if rate is not None and rate > MARGIN:
@@ -500,10 +525,9 @@ def search_gains_for_segments(
     # Rates within this relative margin of the target count as reaching it (rounding).
     reached = target_rate * (1.0 - 1e-9)
     done = False
-    for gamma, k, mean_rate in CANDIDATE_DESIGN:
-        rho = min(
-            multiplier_step_for(g, ref, mean_rate) for g, ref in zip(games, references, strict=True)
-        )
+    designs = [(gamma, k, rho) for gamma, k, mean_rate in CANDIDATE_DESIGN
+               for rho in _segment_steps(games, references, mean_rate)]  # fmt: skip
+    for gamma, k, rho in designs:
         for epsilon in CANDIDATE_EPSILON:
             steps, prev = 0, -math.inf
             for alpha in CANDIDATE_ALPHA:

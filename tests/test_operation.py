@@ -1,0 +1,180 @@
+"""Operation: a start at rest, no windup, any cost data, gains that hold through events.
+
+Outside checks: the least-cost price of the calibrated market against PYPOWER's
+DC OPF (no line limits) and the balance recomputed from the trajectories; the
+windup figures are the simulated times, compared across p0 only with each other.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import dispatch
+from dispatch.batch import random_table
+from dispatch.errors import NotMonotoneError
+from dispatch.events import frequency_by_segment
+from dispatch.io.cases import dc_opf_dispatch, read_case
+from dispatch.io.data import data_path
+from dispatch.market.calibration import SEED_DEPTH, default_price, least_cost_price
+from dispatch.result import SimulationResult
+from dispatch.scenario import Scenario
+
+TOL = 1e-4
+
+
+def _windup_table() -> pd.DataFrame:
+    """38 units with a marginal cost near 19 $/MWh (the seed's ranges, ξ a tenth)."""
+    t = random_table(38, seed=0)
+    t["xi"] *= 0.1
+    return t
+
+
+def _marginal_price(table: pd.DataFrame) -> float:
+    eq = dispatch.equilibrium(dispatch.load_scenario(table, p0=100.0, a=0.0))
+    return 100.0 - float(eq.multiplier)
+
+
+def _ttc(table: pd.DataFrame, p0: float, start: str) -> SimulationResult:
+    s = dispatch.load_scenario(table, p0=p0, a=0.0)
+    return dispatch.simulate(s, horizon_s=600, samples=601, stop_early=True, start=start)
+
+
+def test_time_to_converge_is_flat_in_p0_with_local_multipliers():
+    table = _windup_table()
+    mc = _marginal_price(table)
+    assert 15.0 < mc < 25.0
+    times = []
+    for factor in (0.0, 1.0, 3.0, 10.0):
+        r = _ttc(table, factor * mc, "table")
+        assert r.converged, factor
+        # the same equilibrium as from any other start: the final dispatch is the reference
+        assert float(np.max(np.abs(r.final_dispatch - r.equilibrium.dispatch))) < 1e-3 * 50
+        times.append(r.time_to_converge_s)
+    assert max(times) <= 1.25 * min(times), times
+
+
+def test_zero_multipliers_wind_up_far_from_the_marginal_cost():
+    """The failure the local start removes: from μ(0) = 0 the time grows with p0."""
+    table = _windup_table()
+    mc = _marginal_price(table)
+    near = _ttc(table, mc, "paper")
+    far = _ttc(table, 10.0 * mc, "paper")
+    assert near.converged and far.converged
+    assert far.time_to_converge_s > 3.0 * near.time_to_converge_s
+    assert far.time_to_converge_s > 2.0 * _ttc(table, 10.0 * mc, "table").time_to_converge_s
+
+
+def test_linear_costs_in_a_price_taking_market_are_refused_by_name():
+    table = random_table(12, seed=4)
+    table.loc[[2, 5], "xi"] = 0.0
+    s = dispatch.load_scenario(table, a=0.0, p0=60.0)
+    with pytest.raises(NotMonotoneError) as err:
+        dispatch.simulate(s, horizon_s=50, samples=51)
+    text = str(err.value)
+    assert err.value.field == "generators.xi" and err.value.generator == "G03"
+    assert "not strictly monotone" in text and "G03, G06" in text
+    assert "xi > 0" in text and "a > 0" in text and "gains" not in text
+
+
+def test_linear_costs_converge_through_the_market():
+    table = random_table(20, seed=1).assign(xi=0.0)
+    for a in (0.01, 0.1):
+        r = dispatch.simulate(dispatch.load_scenario(table, a=a, p0=80.0), horizon_s=300,
+                              samples=301, stop_early=True)  # fmt: skip
+        assert r.converged, a
+        y = r.final_dispatch.to_numpy()
+        assert abs(y.sum() - table["d"].sum()) < TOL * table["p_max"].max()
+
+
+@pytest.mark.parametrize("n", [7, 38, 260])
+def test_default_market_of_a_bare_table(n):
+    table = random_table(n, seed=n)
+    s = dispatch.load_scenario(table)
+    assert s.price.a == pytest.approx(SEED_DEPTH / n) and s.price.a > 0
+    eq = dispatch.equilibrium(s)
+    # the Cournot price is the least-cost marginal price (the exact solver's, p0 = a = 0)
+    assert eq.price == pytest.approx(eq.least_cost.system_marginal_price, rel=1e-9)
+    assert eq.price > 0
+
+
+def test_default_market_of_linear_costs_is_positive_at_any_size():
+    table = random_table(260, seed=2).assign(xi=0.0, beta=1.0)
+    s = dispatch.load_scenario(table)
+    assert s.price.a > 0
+    assert dispatch.equilibrium(s).price == pytest.approx(1.0)
+
+
+def test_the_seed_table_keeps_its_assumed_market():
+    bare = dispatch.load_scenario(data_path("seed_table.csv"))
+    assert bare.price == default_price(bare.generators) == dispatch.load_scenario("seed").price
+
+
+def test_least_cost_price_matches_pypower_dc_opf():
+    """λ of the merit order against PYPOWER's DC OPF without line limits (case30)."""
+    s = dispatch.load_scenario("case30")
+    lam = least_cost_price(s.generators)
+    opf = dc_opf_dispatch(read_case("case30"))
+    g = s.generators
+    interior = (opf > g.p_min.to_numpy() + 1e-3) & (opf < g.p_max.to_numpy() - 1e-3)
+    marginal = (g.beta + 2 * g.xi * opf.to_numpy())[interior.to_numpy()]
+    assert marginal.size and np.allclose(marginal, lam, atol=1e-4)
+
+
+def test_a_case_starts_at_rest():
+    r = dispatch.simulate("case14", horizon_s=20, samples=201)
+    assert r.converged and r.time_to_converge_s == 0.0
+    assert abs(r.physics["nadir_hz"]) < 1e-6
+    table_start = dispatch.simulate("case14", horizon_s=20, samples=201, start="table")
+    assert abs(table_start.physics["nadir_hz"]) > 0.05  # the PG start's transient
+
+
+def _events(s: Scenario, kind: str, t_s: float = 20.0) -> list[dict]:
+    g = s.generators
+    if kind == "trip":
+        unit = g.index[int(np.argmax(g.p_max.to_numpy()))]
+        return [{"time_s": t_s, "unit": str(unit), "p_min": 0.0, "p_max": 0.0}]
+    return [{"time_s": t_s, "unit": str(n), "demand_mw": 1.05 * float(d)}
+            for n, d in g.d.items() if d > 0]  # fmt: skip
+
+
+def _check_reconverges(case: str, kind: str) -> None:
+    s = dispatch.load_scenario(case)
+    r = dispatch.simulate(s, events=_events(s, kind), horizon_s=85.0, samples=171)
+    tr = r.tracking
+    assert tr["reconverge_s"].iloc[0] == 0.0  # at rest before the event
+    assert tr["reconverge_s"].iloc[-1] <= 60.0, tr
+    assert r.converged
+    # balance and limits recomputed from the final outputs
+    last = r.segments[-1]
+    y = r.final_dispatch.to_numpy()
+    scale = float(np.max(s.generators.p_max))
+    assert abs(y.sum() - last.demand_mw.sum()) < TOL * scale
+    assert np.all(y >= last.p_min - TOL * scale) and np.all(y <= last.p_max + TOL * scale)
+    rates = r.solver["gain_choice"]["segment_rates_per_s"]
+    assert len(rates) == 2 and min(rates) > 0
+
+
+@pytest.mark.parametrize("kind", ["trip", "step"])
+@pytest.mark.parametrize("case", ["case14", "case30", "case39", "case57"])
+def test_small_cases_reconverge_after_events(case, kind):
+    _check_reconverges(case, kind)
+
+
+@pytest.mark.cases
+@pytest.mark.parametrize("kind", ["trip", "step"])
+@pytest.mark.parametrize("case", ["case118", "case300"])
+def test_large_cases_reconverge_after_events(case, kind):
+    _check_reconverges(case, kind)
+
+
+def test_frequency_metrics_belong_to_the_event():
+    s = dispatch.load_scenario("case14")
+    r = dispatch.simulate(s, events=_events(s, "trip"), horizon_s=60.0, samples=601)
+    table = frequency_by_segment(
+        r.time_s, r.frequency_hz, np.gradient(r.frequency_hz, r.time_s), r.segments
+    )
+    assert abs(table["nadir_hz"].iloc[0]) < 1e-6 and table["settle_s"].iloc[0] == 0.0
+    assert table["nadir_hz"].iloc[1] < -0.01  # a loss of generation lowers the frequency
+    assert table["nadir_time_s"].iloc[1] > 20.0
