@@ -20,6 +20,7 @@ import pandas as pd
 
 from dispatch.analysis import equilibrium
 from dispatch.errors import DispatchError
+from dispatch.events import frequency_by_segment
 from dispatch.io.cases import dc_opf_dispatch, grid_case_names, read_case
 from dispatch.result import jsonable
 from dispatch.scenario import load_scenario, shipped_scenarios
@@ -28,7 +29,7 @@ from dispatch.simulate import simulate
 __all__ = ["main"]
 
 
-def _scenario_args(p: argparse.ArgumentParser, what: str) -> None:
+def _scenario_args(p: argparse.ArgumentParser, what: str, market: str | None = None) -> None:
     p.add_argument(
         "source",
         nargs="?",
@@ -36,8 +37,23 @@ def _scenario_args(p: argparse.ArgumentParser, what: str) -> None:
         metavar=what,
         help="generator table (.csv/.json), scenario file or shipped name (default: seed)",
     )
-    p.add_argument("--p0", type=float, help="price intercept p0 in $/MWh (default 80, assumed)")
-    p.add_argument("--a", type=float, help="price slope a in $/MWh per MW (default 0.1, assumed)")
+    p0, a = ("80, assumed", "0.1, assumed") if market is None else (market, market)
+    p.add_argument("--p0", type=float, help=f"price intercept p0 in $/MWh (default {p0})")
+    p.add_argument("--a", type=float, help=f"price slope a in $/MWh per MW (default {a})")
+
+
+def _market_of_source(argv: Sequence[str] | None) -> str | None:
+    """For ``--help`` after a source: the defaults of that source's market, in words."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not ({"-h", "--help"} & set(argv)) or len(argv) < 2:
+        return None
+    source = next((x for x in argv[1:] if not x.startswith("-")), None)
+    try:
+        price = load_scenario(source).price
+    except (DispatchError, OSError):
+        return None
+    kind = "price-taking" if price.a == 0 else "Cournot"
+    return f"for {source or 'seed'}: p0 = {price.p0:.6g}, a = {price.a:.6g}, {kind}"
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
@@ -60,7 +76,7 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
 
 
 def _parser(
-    *extensions: Callable[[argparse._SubParsersAction], None],
+    *extensions: Callable[[argparse._SubParsersAction], None], market: str | None = None
 ) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dispatch",
@@ -69,14 +85,14 @@ def _parser(
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("equilibrium", help="the reference equilibrium of a table")
-    _scenario_args(p, "TABLE")
+    _scenario_args(p, "TABLE", market)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p = sub.add_parser("simulate", help="simulate the distributed rule")
-    _scenario_args(p, "TABLE")
+    _scenario_args(p, "TABLE", market)
     _sim_args(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p = sub.add_parser("run", help="simulate, compare with the equilibrium, write CSV and plots")
-    _scenario_args(p, "SCENARIO")
+    _scenario_args(p, "SCENARIO", market)
     _sim_args(p)
     p.add_argument("--out", type=Path, help="output folder (default: ./dispatch-output/NAME)")
     p.add_argument("--quiet", action="store_true", help="no progress")
@@ -148,21 +164,26 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
 def _print_comparison(result: Any) -> None:
     scenario = result.scenario
-    print(f"Scenario {scenario.name}: {scenario.n_players} units, gains {result.gains.to_dict()}"
-          f" ({result.gains_source})")  # fmt: skip
+    _print_headline(result)
     table = result.comparison()
     formats = {c: (lambda v: f"{v:.2e}") for c in table.columns if c.startswith("error")}
     with pd.option_context("display.width", 120):
         print(table.to_string(formatters=formats, float_format=lambda v: f"{v:.6f}"))
     if scenario.grid is not None:
+        # The case's own conditions: the start's segment (after events they differ).
+        base = result.segment_equilibria[0] if result.segments else result.equilibrium
         opf = dc_opf_dispatch(scenario.grid)
-        gap = float((result.equilibrium.dispatch - opf).abs().max())
-        print(f"DC OPF without line limits (PYPOWER rundcopf): total {opf.sum():.6f} MW, "
-              f"max |equilibrium - OPF| {gap:.2e} MW")  # fmt: skip
+        gap = float((base.dispatch - opf).abs().max())
+        print(f"DC OPF without line limits (PYPOWER rundcopf) at the case's own demand and limits: "
+              f"total {opf.sum():.6f} MW, max |equilibrium - OPF| {gap:.2e} MW")  # fmt: skip
     if result.price is not None:
+        eq = result.equilibrium
+        mu_end = float(np.mean(result.mu[-1]))
         print(
-            f"price: equilibrium {result.equilibrium.price:.6f} $/MWh, "
-            f"simulated {result.price[-1]:.6f} $/MWh"
+            f"price p(sigma): equilibrium {eq.price:.6f} $/MWh, simulated {result.price[-1]:.6f}"
+            f" $/MWh; marginal price p - mu: equilibrium {eq.price - eq.multiplier:.6f} $/MWh,"
+            f" simulated {result.price[-1] - mu_end:.6f} $/MWh"
+            + (" (at the last segment's conditions)" if result.segments else "")
         )
     crit = result.criterion
     ttc = result.time_to_converge_s
@@ -179,6 +200,28 @@ def _print_comparison(result: Any) -> None:
     _print_physics(result)
     if result.segments:
         _print_tracking(result)
+
+
+def _print_headline(result: Any) -> None:
+    scenario = result.scenario
+    if scenario.kind != "dispatch":
+        print(f"Scenario {scenario.name}: {scenario.n_players} agents ({scenario.kind})")
+    else:
+        g, price = scenario.generators, scenario.price
+        market = "price-taking" if price.a == 0 else "Cournot"
+        print(f"Scenario {scenario.name}: {scenario.n_players} units, demand {g['d'].sum():.1f} MW, "
+              f"capacity {g['p_max'].sum():.1f} MW; {market} market p(sigma) = {price.p0:.6g} - "
+              f"{price.a:.6g}*sigma $/MWh")  # fmt: skip
+    gains = result.gains
+    line = (f"controller: {result.gains_source} gains, chain order {gains.order}, "
+            f"k = {', '.join(f'{k:g}' for k in gains.k)}, consensus gain {gains.consensus_gain:g}, "
+            f"estimator time scale {gains.epsilon:g} s, multiplier step {gains.multiplier_step:.4g}")  # fmt: skip
+    cert = result.solver.get("gain_choice", {})
+    rates = cert.get("segment_rates_per_s")
+    if rates:
+        line += (f"; certified at {len(rates)} equilibria of the run (slowest local decay "
+                 f"{min(rates):.4g} 1/s)")  # fmt: skip
+    print(line)
 
 
 def _print_physics(result: Any) -> None:
@@ -225,6 +268,18 @@ def _print_tracking(result: Any) -> None:
     ]
     with pd.option_context("display.width", 140, "display.max_colwidth", 30):
         print(shown[cols].to_string(index=False, float_format=lambda v: f"{v:.6g}"))
+    if result.physics is not None:
+        freq = frequency_by_segment(result.time_s, result.frequency_hz, result.rocof_hz_s,
+                                    result.segments)  # fmt: skip
+        freq = freq if len(freq) <= 12 else freq.iloc[np.r_[0:5, -5:0]]
+        print("frequency per segment (nadir and largest RoCoF within it; settled: |df| < 10 mHz):")
+        shown = pd.DataFrame({
+            "start_s": freq["start_s"], "cause": freq["cause"],
+            "nadir_mhz": freq["nadir_hz"] * 1e3, "at_s": freq["nadir_time_s"],
+            "max_rocof_mhz_s": freq["max_rocof_hz_s"] * 1e3, "settled_after_s": freq["settle_s"],
+        })  # fmt: skip
+        with pd.option_context("display.width", 140):
+            print(shown.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
 
 
 def _cmd_run(args: argparse.Namespace) -> None:
@@ -300,7 +355,8 @@ def main(
     2
     """
     extra = dict(commands or {})
-    args = _parser(*(add for add, _ in extra.values())).parse_args(argv)
+    parser = _parser(*(add for add, _ in extra.values()), market=_market_of_source(argv))
+    args = parser.parse_args(argv)
     run = extra[args.command][1] if args.command in extra else COMMANDS[args.command]
     try:
         with warnings.catch_warnings():

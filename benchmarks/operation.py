@@ -1,0 +1,211 @@
+"""Operation targets: no windup, events on every shipped case, a random family.
+
+Run from the repository root::
+
+    python -m benchmarks.operation            # every shipped case, the family up to 400 units
+    python -m benchmarks.operation --quick    # case14..case57, the family up to 50 units
+
+Three parts, each printed as a table and closed by its targets, met or missed:
+
+windup
+    A 38-unit table (the seed's ranges, ξ a tenth: marginal price near 19
+    $/MWh), price-taking (a = 0), p0 from 0 to 10× the marginal price: the
+    simulated time to converge from the table's outputs with zero multipliers
+    (``start="paper"``) and with each multiplier set from its unit's own
+    marginal cost (``start="table"``). Target: the latter flat in p0 (largest
+    over smallest at most 1.25).
+events
+    Every shipped case from its steady state, the largest unit tripped at 20 s
+    (``p_min = p_max = 0``), and separately every unit's demand +5 % at 20 s;
+    automatic gains certified at both segments' equilibria. ``reconverge_s``
+    is the simulated time from the event until output, multiplier and
+    balance stay within 1e-4 of the largest unit; ``predicted_s`` is the
+    local figure ``ln(max_error / tolerance) / rate`` from the segment's
+    certified rate. Targets: re-converged within 60 s, at rest before the event,
+    predicted within a factor 2.
+family
+    Random tables (:func:`dispatch.batch.random_table`) of N units, a share of
+    them with linear costs (ξ = 0), p0 a multiple (0, 1, 10) of the least-cost
+    marginal price λ and a from 0 to the slope at which the Cournot mark-up
+    ``a·ȳ`` equals the spread of the units' linear cost terms β. Target: each
+    converged within 60 s of simulated time, or refused by
+    ``NotMonotoneError`` where the game is not strictly monotone (a = 0 and a
+    linear cost); no run oscillating between active sets.
+
+Wall times are printed for information only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+import dispatch
+from dispatch.batch import random_table
+from dispatch.errors import NotMonotoneError
+from dispatch.market.calibration import least_cost_price
+
+CASES = ("case14", "case30", "case39", "case57", "case118", "case300")
+QUICK_CASES = CASES[:4]
+EVENT_S = 20.0
+HORIZON_S = 85.0
+TOLERANCE = 1e-4
+
+
+def windup_table() -> pd.DataFrame:
+    """The 38-unit table of the windup part."""
+    t = random_table(38, seed=0)
+    t["xi"] *= 0.1
+    return t
+
+
+def event_list(scenario: Any, kind: str, time_s: float = EVENT_S) -> list[dict[str, Any]]:
+    """The largest unit's trip, or every unit's demand +5 %, at ``time_s``."""
+    g = scenario.generators
+    if kind == "trip":
+        unit = g.index[int(np.argmax(g.p_max.to_numpy()))]
+        return [{"time_s": time_s, "unit": str(unit), "p_min": 0.0, "p_max": 0.0}]
+    return [{"time_s": time_s, "unit": str(n), "demand_mw": 1.05 * float(d)}
+            for n, d in g.d.items() if d > 0]  # fmt: skip
+
+
+def windup(quick: bool) -> tuple[pd.DataFrame, list[tuple[str, bool, str]]]:
+    table = windup_table()
+    eq = dispatch.equilibrium(dispatch.load_scenario(table, p0=100.0, a=0.0))
+    mc = 100.0 - float(eq.multiplier)
+    rows = []
+    for factor in (0.0, 0.5, 1.0, 2.0, 5.0, 10.0):
+        s = dispatch.load_scenario(table, p0=factor * mc, a=0.0)
+        row: dict[str, Any] = {"p0": factor * mc, "p0_over_mc": factor}
+        for start in ("paper", "table"):
+            started = time.perf_counter()
+            r = dispatch.simulate(s, horizon_s=900, samples=901, stop_early=True, start=start)
+            row[f"{start}_s"] = r.time_to_converge_s if r.converged else math.nan
+            row[f"{start}_wall_s"] = time.perf_counter() - started
+        rows.append(row)
+    frame = pd.DataFrame(rows)
+    local = frame["table_s"]
+    ratio = float(local.max() / local.min())
+    targets = [
+        (f"windup: time to converge flat in p0 (largest/smallest {ratio:.3f}, at most 1.25)",
+         bool(local.notna().all() and ratio <= 1.25), ""),
+    ]  # fmt: skip
+    return frame, targets
+
+
+def events(cases: tuple[str, ...]) -> tuple[pd.DataFrame, list[tuple[str, bool, str]]]:
+    rows = []
+    for case in cases:
+        s = dispatch.load_scenario(case)
+        scale = float(s.generators.p_max.max())
+        for kind in ("trip", "step"):
+            started = time.perf_counter()
+            r = dispatch.simulate(s, events=event_list(s, kind), horizon_s=HORIZON_S, samples=171,
+                                  tolerance=TOLERANCE)  # fmt: skip
+            wall = time.perf_counter() - started
+            tr = r.tracking
+            rates = r.solver.get("gain_choice", {}).get("segment_rates_per_s", [math.nan] * 2)
+            err = float(tr["max_error_mw"].iloc[-1])
+            predicted = math.log(max(err / (TOLERANCE * scale), 1.0)) / rates[-1]
+            rows.append({
+                "case": case, "event": kind, "at_rest_before": float(tr["reconverge_s"].iloc[0]),
+                "reconverge_s": float(tr["reconverge_s"].iloc[-1]), "predicted_s": predicted,
+                "rate_per_s": rates[-1], "max_error_mw": err, "wall_s": wall,
+            })  # fmt: skip
+    frame = pd.DataFrame(rows)
+    ok = frame["reconverge_s"] <= 60.0
+    ratio = frame["predicted_s"] / frame["reconverge_s"]
+    within = (ratio >= 0.5) & (ratio <= 2.0)
+    targets = [
+        (f"events: re-converged within 60 s ({int(ok.sum())} of {len(frame)})", bool(ok.all()),
+         ", ".join(f"{c} {e}" for c, e in frame.loc[~ok, ["case", "event"]].itertuples(index=False))),
+        ("events: at rest before the event (no start-up transient)",
+         bool((frame["at_rest_before"] == 0.0).all()), ""),
+        (f"events: predicted within a factor 2 of simulated ({int(within.sum())} of {len(frame)})",
+         bool(within.all()), "the prediction is the local rate's, from the largest error"),
+    ]  # fmt: skip
+    return frame, targets
+
+
+def family(sizes: tuple[int, ...]) -> tuple[pd.DataFrame, list[tuple[str, bool, str]]]:
+    rows = []
+    rng = np.random.default_rng(20)
+    for n in sizes:
+        for share in (0.0, 0.5, 1.0):
+            for p0_factor in (0.0, 1.0, 10.0):
+                for a_share in (0.0, 1.0):
+                    t = random_table(n, seed=int(rng.integers(1 << 30)))
+                    linear = rng.permutation(n)[: round(share * n)]
+                    t.loc[linear, "xi"] = 0.0
+                    base = dispatch.load_scenario(t)
+                    lam = least_cost_price(base.generators)
+                    spread = float(t["beta"].max() - t["beta"].min())
+                    a = a_share * spread / float(t["d"].mean())
+                    row: dict[str, Any] = {"n": n, "linear_share": share, "p0": p0_factor * lam,
+                                           "a": a}  # fmt: skip
+                    started = time.perf_counter()
+                    try:
+                        s = dispatch.load_scenario(t, p0=p0_factor * lam, a=a)
+                        r = dispatch.simulate(s, horizon_s=200.0, samples=201, stop_early=True)
+                        row["outcome"] = "converged" if r.converged else r.failure.reason
+                        row["time_to_converge_s"] = r.time_to_converge_s
+                    except NotMonotoneError:
+                        row["outcome"] = "refused: not strictly monotone"
+                    row["wall_s"] = time.perf_counter() - started
+                    rows.append(row)
+    frame = pd.DataFrame(rows)
+    refused = frame["outcome"].str.startswith("refused")
+    should_refuse = (frame["a"] == 0) & (frame["linear_share"] > 0)
+    fast = (frame["outcome"] == "converged") & (frame["time_to_converge_s"] <= 60.0)
+    cycles = frame["outcome"] == "oscillating between active sets"
+    targets = [
+        (f"family: converged within 60 s or refused as not monotone ({int((fast | refused).sum())}"
+         f" of {len(frame)})", bool((fast | refused).all()),
+         "; ".join(f"N={r.n} linear={r.linear_share} p0={r.p0:.3g} a={r.a:.3g}: {r.outcome}"
+                   for r in frame[~(fast | refused)].itertuples())),
+        ("family: refused exactly where a = 0 and some cost is linear",
+         bool((refused == should_refuse).all()), ""),
+        (f"family: no limit cycle ({int(cycles.sum())})", bool(not cycles.any()), ""),
+    ]  # fmt: skip
+    return frame, targets
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.operation", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="case14..case57, the family up to 50 units"
+    )
+    parser.add_argument("--part", choices=["windup", "events", "family"], action="append",
+                        help="run only these parts (default: all)")  # fmt: skip
+    args = parser.parse_args(argv)
+    parts = args.part or ["windup", "events", "family"]
+    targets: list[tuple[str, bool, str]] = []
+    with pd.option_context("display.width", 160, "display.max_rows", 500):
+        if "windup" in parts:
+            frame, t = windup(args.quick)
+            print(frame.to_string(index=False, float_format=lambda v: f"{v:.4g}"), "\n")
+            targets += t
+        if "events" in parts:
+            frame, t = events(QUICK_CASES if args.quick else CASES)
+            print(frame.to_string(index=False, float_format=lambda v: f"{v:.4g}"), "\n")
+            targets += t
+        if "family" in parts:
+            frame, t = family((5, 20, 50) if args.quick else (5, 20, 50, 100, 400))
+            print(frame.to_string(index=False, float_format=lambda v: f"{v:.4g}"), "\n")
+            targets += t
+    for text, met, note in targets:
+        print(
+            f"{'MET   ' if met else 'MISSED'} {text}" + (f" [{note}]" if note and not met else "")
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
