@@ -44,6 +44,7 @@ from dispatch.control.stability import (
     transient_estimate,
 )
 from dispatch.control.start import default_start, start_state
+from dispatch.control.watch import either, oscillation_stop
 from dispatch.errors import DispatchError, ScenarioError
 from dispatch.events import Conditions, Segment, largest_unit_mw, schedule
 from dispatch.integrate import METHODS, choose_method, integrate, integrate_segments
@@ -652,6 +653,13 @@ def _simulate_segments(
     mu_last = np.atleast_1d(eqs[-1].multiplier)
     scales = criterion_scales(loops[-1].game, largest_unit_mw(segments))
     tracker = _Tracker(loops, eqs, segments, tolerance, scales)
+    # A run that stops converging after its last change is cut short (dispatch.control.watch).
+    last_rate = (certificate or {}).get("segment_rates_per_s", [None])[-1]
+    stop = either(
+        convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance, scales) if stop_early else None,
+        oscillation_stop(loops[-1], eqs[-1].y, mu_last, tolerance, scales, segments[-1].start_s,
+                         last_rate),
+    )  # fmt: skip
     started = time.perf_counter()
     run = integrate_segments(
         loops,
@@ -663,9 +671,7 @@ def _simulate_segments(
         atol=atol,
         max_step_s=max_step_s,
         x_ref=typical_state(loops[-1], eqs[-1].y, mu_last) if chosen == "explicit" else None,
-        stop=convergence_check(loops[-1], eqs[-1].y, mu_last, tolerance, scales)
-        if stop_early
-        else None,
+        stop=stop,
         progress=None if progress is None else (lambda t: progress(t - t0, float(horizon))),
         watch=tracker,
     )

@@ -178,3 +178,19 @@ def test_frequency_metrics_belong_to_the_event():
     assert abs(table["nadir_hz"].iloc[0]) < 1e-6 and table["settle_s"].iloc[0] == 0.0
     assert table["nadir_hz"].iloc[1] < -0.01  # a loss of generation lowers the frequency
     assert table["nadir_time_s"].iloc[1] > 20.0
+
+
+def test_a_built_limit_cycle_is_stopped_and_classified_early():
+    """case14's start-only gains (ρ = 3.0) after G1's trip: a sustained cycle, cut short."""
+    gains = {"order": 3, "k": [3.0, 3.0], "consensus_gain": 1.0, "epsilon": 0.1,
+             "gradient_gain": 2.0, "multiplier_step": 3.0033, "normalization": "curvature"}  # fmt: skip
+    s = dispatch.load_scenario("case14")
+    r = dispatch.simulate(s, events=_events(s, "trip"), horizon_s=3000.0, samples=3001, gains=gains)
+    assert not r.converged
+    assert r.time_s[-1] <= 20.0 + 4 * 100.0  # four windows of the watch at most, not 3000 s
+    assert r.failure is not None and r.failure.reason in (
+        "oscillating between active sets",
+        "stalled",
+    )
+    # the same gains do converge before the trip: it is the tripped segment that cycles
+    assert r.tracking["reconverge_s"].iloc[0] == 0.0
