@@ -47,7 +47,7 @@ import pandas as pd
 
 import dispatch
 from dispatch.batch import random_table
-from dispatch.errors import NotMonotoneError
+from dispatch.errors import GainError, NotMonotoneError
 from dispatch.market.calibration import least_cost_price
 
 CASES = ("case14", "case30", "case39", "case57", "case118", "case300")
@@ -132,7 +132,9 @@ def events(cases: tuple[str, ...]) -> tuple[pd.DataFrame, list[tuple[str, bool, 
     return frame, targets
 
 
-def family(sizes: tuple[int, ...]) -> tuple[pd.DataFrame, list[tuple[str, bool, str]]]:
+def family(
+    sizes: tuple[int, ...], verbose: bool = False
+) -> tuple[pd.DataFrame, list[tuple[str, bool, str]]]:
     rows = []
     rng = np.random.default_rng(20)
     for n in sizes:
@@ -156,8 +158,12 @@ def family(sizes: tuple[int, ...]) -> tuple[pd.DataFrame, list[tuple[str, bool, 
                         row["time_to_converge_s"] = r.time_to_converge_s
                     except NotMonotoneError:
                         row["outcome"] = "refused: not strictly monotone"
+                    except GainError:
+                        row["outcome"] = "no automatic gains"
                     row["wall_s"] = time.perf_counter() - started
                     rows.append(row)
+                    if verbose:
+                        print(row, flush=True)
     frame = pd.DataFrame(rows)
     refused = frame["outcome"].str.startswith("refused")
     should_refuse = (frame["a"] == 0) & (frame["linear_share"] > 0)
@@ -184,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--part", choices=["windup", "events", "family"], action="append",
                         help="run only these parts (default: all)")  # fmt: skip
+    parser.add_argument("--verbose", action="store_true", help="print each family run as it ends")
     args = parser.parse_args(argv)
     parts = args.part or ["windup", "events", "family"]
     targets: list[tuple[str, bool, str]] = []
@@ -197,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
             print(frame.to_string(index=False, float_format=lambda v: f"{v:.4g}"), "\n")
             targets += t
         if "family" in parts:
-            frame, t = family((5, 20, 50) if args.quick else (5, 20, 50, 100, 400))
+            frame, t = family((5, 20, 50) if args.quick else (5, 20, 50, 100, 400), args.verbose)
             print(frame.to_string(index=False, float_format=lambda v: f"{v:.4g}"), "\n")
             targets += t
     for text, met, note in targets:

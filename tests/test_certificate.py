@@ -206,7 +206,8 @@ def test_the_cli_says_why_a_run_did_not_converge(capsys):
 
 @pytest.fixture(scope="module")
 def mid_loop(random_table):
-    scenario = dispatch.load_scenario(random_table(16, 3), graph={"builder": "ring-plus-skip"})
+    scenario = dispatch.load_scenario(random_table(16, 3), graph={"builder": "ring-plus-skip"},
+                                      p0=80.0, a=0.1)  # fmt: skip
     # The printed rule: its spectrum has no N-fold eigenvalues (the in-box form's
     # normalised interior chains are identical, which ARPACK may count short).
     loop = build_closed_loop(scenario, Gains.paper(k=(3.0, 3.0), consensus_gain=10.0), "physical")
