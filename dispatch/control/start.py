@@ -9,14 +9,15 @@ Three starts, each a full closed-loop state:
   dispatch interval has settled; a run without events stays there, so its
   frequency metrics belong to the events alone.
 - ``"table"``: the table's outputs ``P0`` with the plants at rest, and each
-  agent's multiplier and aggregate estimate set from what it knows itself:
-  ``η_i(0) = N·φ_i(y_i(0))`` (its own term of the estimator's input) and
-  ``μ_i(0)`` the multiplier at which its own output is already at rest,
-  ``A_iᵀμ_i = −∇_{y_i}J_i(y_i(0), η_i(0))`` (for dispatch: the price it is
-  offered less its own marginal cost at ``P0``). ``p0`` enters ``μ_i(0)`` and
-  ``μ*`` alike, so the multipliers' travel, and the time to converge, do not
-  depend on where the price starts; ``z(0) = w(0) = 0`` keep the conserved sums
-  at zero, so the equilibrium is the same.
+  agent's multiplier set from what it knows itself: ``μ_i(0)`` the multiplier
+  at which its own output is already at rest, ``A_iᵀμ_i = −∇_{y_i}J_i(y_i(0), 0)``
+  (for dispatch: ``p0`` less its own marginal cost at ``P0`` and its own
+  mark-up ``a·y_i``). ``p0`` enters ``μ_i(0)`` and ``μ*`` alike, so the
+  multipliers' travel, and the time to converge, do not depend on where the
+  price starts; ``z(0) = η(0) = w(0) = 0`` as printed (``Σz`` and ``Σw`` stay
+  zero), so the equilibrium is the same. (Setting ``η_i(0) = N·y_i(0)`` too
+  spreads the multipliers by ``a·N·Δy``: 20 units, half of them with linear
+  costs, took 259 s instead of 40 s.)
 - ``"paper"``: the table's outputs and ``μ(0) = z(0) = η(0) = w(0) = 0``, as
   printed. Far from the marginal cost every unit saturates and ``mean μ`` ramps
   at the constant imbalance (windup).
@@ -71,7 +72,7 @@ def steady_start(loop: ClosedLoop, reference: Any) -> np.ndarray:
 
 
 def local_start(loop: ClosedLoop) -> np.ndarray:
-    """The table's outputs, each agent's multiplier and estimate from its own data.
+    """The table's outputs, each agent's multiplier from its own data.
 
     Parameters
     ----------
@@ -81,9 +82,9 @@ def local_start(loop: ClosedLoop) -> np.ndarray:
     Returns
     -------
     numpy.ndarray, shape (size,)
-        :meth:`~dispatch.control.rule.ClosedLoop.initial_state` with
-        ``η_i = N·φ_i(y_i)`` and ``μ_i`` the least-squares solution of
-        ``A_iᵀμ_i = −∇_{y_i}J_i(y_i, η_i)`` at the start's outputs.
+        :meth:`~dispatch.control.rule.ClosedLoop.initial_state` with ``μ_i``
+        the least-squares solution of ``A_iᵀμ_i = −∇_{y_i}J_i(y_i, 0)`` at the
+        start's outputs (the estimate ``η_i(0) = 0``, as in the state).
 
     Examples
     --------
@@ -94,22 +95,20 @@ def local_start(loop: ClosedLoop) -> np.ndarray:
     >>> x = local_start(loop)
     >>> y = loop.output(x)
     >>> mu = x[loop.layout.mu]
-    >>> # G1: the price it is offered less its own marginal cost at P0
+    >>> # G1: p0 less its own marginal cost at P0 and its own mark-up
     >>> g = s.generators.iloc[0]
-    >>> eta = 6 * y[0, 0]
-    >>> bool(abs(mu[0] - (500.0 - 0.1 * eta - 0.1 * y[0, 0] - g.beta - 2 * g.xi * y[0, 0])) < 1e-9)
+    >>> bool(abs(mu[0] - (500.0 - 0.1 * y[0, 0] - g.beta - 2 * g.xi * y[0, 0])) < 1e-9)
     True
     """
     game, lay = loop.game, loop.layout
     x = loop.initial_state()
     y = loop.output(x)  # (N, n)
-    eta = lay.n_players * game.phi(y)  # (N, m): each agent's own term of σ
+    eta = x[lay.eta].reshape(lay.n_players, lay.n_aggregate)  # 0, as printed
     grad = game.grad(y, eta)  # (N, n)
     # A_iᵀ μ_i = −grad_i in the least-squares sense, per agent: (N, l, n) blocks.
     pinv = np.linalg.pinv(np.transpose(game.rows.A, (0, 2, 1)))  # (N, l, n)
     mu = -np.einsum("iln,in->il", pinv, grad)
     x[lay.mu] = mu.ravel()
-    x[lay.eta] = eta.ravel()
     return x
 
 
