@@ -259,7 +259,7 @@ def test_automatic_gains_report_the_loop_that_ran():
 
 
 def test_rocof_is_the_loop_right_hand_side_at_every_sample():
-    r = dispatch.simulate("case39", samples=201)
+    r = dispatch.simulate("case39", samples=201, start="table")  # from PG: a transient to compare
     lay, k = r.loop.layout, r.state_names.index("omega")
     dw = np.stack([r.loop.rhs(0.0, x)[lay.plant].reshape(lay.n_channels, -1)[:, k]
                    for x in r.states])  # fmt: skip
