@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from dispatch.control.rule import Gains
+from dispatch.control.start import START_MODES, default_start
 from dispatch.errors import DispatchError, OptionError, ScenarioError
 from dispatch.estimate import (
     AUTOMATIC_GAIN_REPORTS,
@@ -65,7 +66,7 @@ PLANTS = ("physical", "chain")
 #: The keyword options of a run (:func:`plan_run`, :func:`dispatch.simulate`).
 RUN_OPTIONS = (
     "events", "profile", "initial", "horizon_s", "samples", "estimator", "gains", "method",
-    "rtol", "atol", "max_step_s", "stop_early", "tolerance", "plant", "progress",
+    "rtol", "atol", "max_step_s", "stop_early", "tolerance", "plant", "progress", "start",
 )  # fmt: skip
 #: The integrator options a caller may give (the others are the run's own).
 _INTEGRATOR_OPTIONS = ("rtol", "atol", "max_step_s")
@@ -111,6 +112,9 @@ class RunPlan:
     tolerance : float
         Convergence criterion (see :func:`dispatch.simulate`).
     plant : {"physical", "chain"}
+    start : {"steady", "table", "paper"}
+        The initial state without a warm start (:mod:`dispatch.control.start`;
+        ``"auto"`` resolved by :func:`dispatch.control.start.default_start`).
     max_horizon_s : float
         The horizon ``cost`` assumes while ``horizon_s`` is None (s).
     method_asked : str
@@ -134,6 +138,7 @@ class RunPlan:
     stop_early: bool
     tolerance: float
     plant: str
+    start: str = "paper"
     max_horizon_s: float = DEFAULT_MAX_HORIZON_S
     method_asked: str = field(default="auto", repr=False)
 
@@ -262,6 +267,7 @@ class RunPlan:
             "stop_early": self.stop_early,
             "tolerance": self.tolerance,
             "plant": self.plant,
+            "start": self.start,
             "cost": self.cost.to_dict(),
         }
 
@@ -283,6 +289,7 @@ def plan_run(
     stop_early: bool = False,
     tolerance: float = 1e-4,
     plant: str = "physical",
+    start: str = "auto",
     max_horizon_s: float = DEFAULT_MAX_HORIZON_S,
     **overrides: Any,
 ) -> RunPlan:
@@ -290,7 +297,7 @@ def plan_run(
 
     Parameters
     ----------
-    scenario, events, profile, initial, horizon_s, samples, estimator, gains, method, rtol, atol, max_step_s, stop_early, tolerance, plant
+    scenario, events, profile, initial, horizon_s, samples, estimator, gains, method, rtol, atol, max_step_s, stop_early, tolerance, plant, start
         As for :func:`dispatch.simulate`.
     max_horizon_s : float
         The horizon the cost estimate assumes when the run chooses it (s).
@@ -321,12 +328,12 @@ def plan_run(
     >>> plan = plan_run("seed", horizon_s=30, samples=31, method="RK45", rtol=1e-6)
     >>> plan.method, dict(plan.options), plan.cost.method
     ('RK45', {'rtol': 1e-06}, 'RK45')
-    >>> plan_run("seed", max_stp_s=0.1)
+    >>> plan_run("seed", max_stp_s=0.1)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    dispatch.errors.OptionError: field 'max_stp_s': unknown option 'max_stp_s'; a run reads events, profile, initial, horizon_s, samples, estimator, gains, method, rtol, atol, max_step_s, stop_early, tolerance, plant, progress and the scenario overrides a, controller, demand_mw, events, graph, horizon, horizon_s, load_reference_motor, model, name, network, p0, profile, s_base_mva, samples, transient_reactance_pu, w0_rad_s
+    dispatch.errors.OptionError: field 'max_stp_s': unknown option 'max_stp_s'; a run reads events, ...
     """
-    _check_names(overrides, method, plant)
+    _check_names(overrides, method, plant, start)
     if events is not None:
         overrides["events"] = events
     if profile is not None:
@@ -365,12 +372,17 @@ def plan_run(
         estimator=estimator, segments=segments, last_change_s=_last_change(scenario, t0),
         states=states, affine=affine, stop_early=bool(stop_early), tolerance=float(tolerance),
         plant=plant, max_horizon_s=_checked_horizon(max_horizon_s), method_asked=method,
+        start=(
+            default_start(scenario.kind, scenario.grid is not None, scenario.name)
+            if start == "auto" else start
+        ),
     )  # fmt: skip
     return plan
 
 
-def _check_names(overrides: Mapping[str, Any], method: str, plant: str) -> None:
-    """Options that are neither a run's nor scenario overrides, a method or plant unknown."""
+def _check_names(overrides: Mapping[str, Any], method: str, plant: str, start: str) -> None:
+    """Options that are neither a run's nor scenario overrides; a method, plant or start
+    unknown."""
     unknown = sorted(set(overrides) - set(OVERRIDES))
     if unknown:
         raise OptionError(
@@ -385,6 +397,10 @@ def _check_names(overrides: Mapping[str, Any], method: str, plant: str) -> None:
     if plant not in PLANTS:
         raise DispatchError(
             f"unknown plant {plant!r}; use one of {', '.join(PLANTS)}", field="plant"
+        )
+    if start != "auto" and start not in START_MODES:
+        raise DispatchError(
+            f"unknown start {start!r}; use auto or one of {', '.join(START_MODES)}", field="start"
         )
 
 

@@ -23,7 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from dispatch.control.gains import GainChoice, search_gains
+from dispatch.control.gains import (
+    GainChoice,
+    search_gains,
+    search_gains_for_segments,
+    segment_certificate,
+)
 from dispatch.control.loop import (
     NetworkLoop,
     agent_channels,
@@ -43,6 +48,8 @@ from dispatch.control.stability import (
     stability_report_for_loop,
     transient_estimate,
 )
+from dispatch.control.start import start_state
+from dispatch.control.watch import either, oscillation_stop
 from dispatch.estimate import given_gains
 from dispatch.events import Segment, largest_unit_mw
 from dispatch.integrate import integrate, integrate_segments
@@ -56,7 +63,14 @@ from dispatch.plan import RunPlan, plan_run
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
-__all__ = ["build_closed_loop", "choose_gains", "resolve_gains", "simulate", "simulate_plan"]
+__all__ = [
+    "build_closed_loop",
+    "choose_gains",
+    "choose_gains_for_segments",
+    "resolve_gains",
+    "simulate",
+    "simulate_plan",
+]
 
 
 def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
@@ -82,6 +96,56 @@ def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainCh
     return search_gains(
         scenario.game(), scenario.channels(), scenario.digraph().laplacian, target_rate
     )
+
+
+def choose_gains_for_segments(
+    scenario: Scenario, segments: tuple[Segment, ...], target_rate: float = TARGET_RATE,
+    steady_start: bool = False,
+) -> GainChoice:  # fmt: skip
+    """Automatic gains certified at every segment's equilibrium (:func:`search_gains_for_segments`).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A loaded dispatch scenario.
+    segments : tuple of Segment
+        The run's segments (:func:`dispatch.events.schedule`); equal conditions count once.
+    target_rate : float
+        Slowest decay rate asked at every segment's equilibrium (1/s).
+    steady_start : bool
+        The run starts at rest at the first segment's equilibrium: its rate need
+        only be positive, unless its conditions recur later.
+
+    Returns
+    -------
+    GainChoice
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> from dispatch.events import Conditions, schedule
+    >>> s = dispatch.load_scenario("case14", events=[{"time_s": 20, "unit": "G1@bus1",
+    ...                            "p_min": 0, "p_max": 0}])
+    >>> table = Conditions.of_table(s.generators)
+    >>> segs = schedule(s.names, table, s.events, None, 0.0, 100.0, table.demand_mw)
+    >>> choice = choose_gains_for_segments(s, segs)
+    >>> len(choice.tried[-1]["segment_rates_per_s"]), choice.report.converges
+    (2, True)
+    """
+    market, agents = scenario.market_model(), scenario.agents()
+    games, channels, seen = [], [], set()
+    recurs, first_key = False, None
+    for seg in segments:
+        key = np.concatenate([seg.demand_mw, seg.p_min, seg.p_max]).tobytes()
+        if key in seen:
+            recurs = recurs or key == first_key
+            continue
+        seen.add(key)
+        first_key = key if first_key is None else first_key
+        games.append(dispatch_game(market, seg.p_min, seg.p_max, seg.demand_mw))
+        channels.append(agent_channels(agents, seg.demand_mw, "physical"))
+    return search_gains_for_segments(games, channels, scenario.digraph().laplacian, target_rate,
+                                     first_at_rest=steady_start and not recurs)  # fmt: skip
 
 
 def resolve_gains(
@@ -283,6 +347,7 @@ def simulate(
     tolerance: float = 1e-4,
     plant: str = "physical",
     progress: Callable[[float, float], None] | None = None,
+    start: str = "auto",
     **overrides: Any,
 ) -> SimulationResult:
     """Simulate the units under the distributed strategy-updating rule.
@@ -341,6 +406,13 @@ def simulate(
         Simulate the physical plants (default) or bare integrator chains.
     progress : callable, optional
         Called as ``progress(t_s, horizon_s)`` after each output sample.
+    start : {"auto", "steady", "table", "paper"}
+        The initial state when no ``initial`` is given
+        (:mod:`dispatch.control.start`): ``"steady"``, the closed loop at rest at
+        the first segment's equilibrium; ``"table"``, the table's outputs with each
+        multiplier set from its unit's own marginal cost; ``"paper"``, the table's
+        outputs and zero multipliers. ``"auto"``: steady for a grid case, as
+        printed for the paper's cases, ``"table"`` otherwise.
     **overrides
         Scenario overrides (``p0=``, ``a=``, …).
 
@@ -386,7 +458,7 @@ def simulate(
         scenario, events=events, profile=profile, initial=initial, horizon_s=horizon_s,
         samples=samples, estimator=estimator, gains=gains, method=method, rtol=rtol, atol=atol,
         max_step_s=max_step_s, stop_early=stop_early, tolerance=tolerance, plant=plant,
-        **overrides,
+        start=start, **overrides,
     )  # fmt: skip
     return simulate_plan(plan, progress=progress)
 
@@ -420,6 +492,20 @@ def simulate_plan(
     """
     if plan.gains is not None:
         return _run_plan(plan, progress)
+    if plan.varies and plan.scenario.kind == "dispatch":
+        # Gains certified at every segment's equilibrium (a trip or a step changes the
+        # active set); the run itself is watched for an oscillation after the last change.
+        started = time.perf_counter()
+        choice = choose_gains_for_segments(
+            plan.scenario, plan.segments, steady_start=plan.start == "steady"
+        )
+        gains = choice.gains
+        if plan.estimator is not None and plan.estimator != gains.estimator:
+            gains = gains.with_changes(estimator=plan.estimator)
+        certificate = segment_certificate(choice, time.perf_counter() - started)
+        result = _run_plan(plan.with_gains(gains, "automatic"), progress, certificate=certificate)
+        result.solver["gain_choice"] = certificate
+        return result
     if plan.varies:
         # A run that moves takes the first choice, unconfirmed (no run of its own decides).
         return _run_plan(plan.with_gains(choose_gains(plan.scenario).gains, "automatic"), progress)
@@ -466,13 +552,14 @@ def _run_plan(
     progress: Callable[[float, float], None] | None,
     choice_report: StabilityReport | None = None,
     rate: float | None = None,
+    certificate: dict[str, Any] | None = None,
 ) -> SimulationResult:
     """One run of a plan whose gains are known."""
     if not plan.varies:
         return _run(plan, progress, choice_report, rate)
     if plan.scenario.kind != "dispatch":
         return _continue_formation(plan, progress)
-    return _run_segments(plan, progress)
+    return _run_segments(plan, progress, certificate)
 
 
 def _timed(
@@ -497,9 +584,12 @@ def _progress(
 
 def _watch_options(
     plan: RunPlan, loop: ClosedLoop, reference: EquilibriumResult,
-    scales: tuple[float, float] | None = None,
+    scales: tuple[float, float] | None = None, watch_from_s: float | None = None,
+    rate: float | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """The run's own integrator options: typical state (explicit), early stop."""
+    """The run's own integrator options: typical state (explicit), early stop, and (a run
+    with events, from its last change ``watch_from_s``) a stop for an oscillation
+    (:func:`dispatch.control.watch.oscillation_stop`)."""
     mu_star = np.atleast_1d(reference.multiplier)
     options: dict[str, Any] = {}
     if plan.method == "explicit":
@@ -509,6 +599,12 @@ def _watch_options(
         if plan.stop_early
         else None
     )
+    if watch_from_s is not None:
+        stop = either(
+            stop,
+            oscillation_stop(loop, reference.y, mu_star, plan.tolerance, scales, watch_from_s,
+                             rate),
+        )  # fmt: skip
     stop = _with_protection(loop, plan.scenario, plan.plant, stop)
     if stop is not None:
         options["stop"] = stop
@@ -539,7 +635,7 @@ def _run(
         else:
             plan = plan.with_horizon(report.suggested_horizon_s(tolerance=plan.tolerance))
     run, stats = _timed(
-        plan, integrate, loop, loop.initial_state(), plan.t_eval,
+        plan, integrate, loop, start_state(loop, reference, plan.start), plan.t_eval,
         progress=_progress(plan, progress), **_watch_options(plan, loop, reference),
     )  # fmt: skip
     # The verdict rests on this run too (StabilityReport.confirmed_by), computed on
@@ -602,18 +698,24 @@ def _with_settling(
 
 
 def _run_segments(
-    plan: RunPlan, progress: Callable[[float, float], None] | None
+    plan: RunPlan,
+    progress: Callable[[float, float], None] | None,
+    certificate: dict[str, Any] | None = None,
 ) -> SimulationResult:
-    """A run whose demand and limits move (events, a profile) or that continues another."""
+    """A run whose demand and limits move (events, a profile) or that continues another.
+
+    ``certificate``: the per-segment gain choice (its last segment's rate sets how long
+    the watch for an oscillation after the last change waits)."""
     plan, loops, eqs = _with_settling(plan, *_segment_loops(plan))
     segments = plan.segments
-    x0 = loops[0].initial_state() if plan.warm is None else plan.warm.state
+    x0 = start_state(loops[0], eqs[0], plan.start) if plan.warm is None else plan.warm.state
     scales = criterion_scales(loops[-1].game, largest_unit_mw(segments))
     tracker = _Tracker(loops, eqs, segments, plan.tolerance, scales)
+    last_rate = (certificate or {}).get("segment_rates_per_s", [None])[-1]
     run, stats = _timed(
         plan, integrate_segments, loops, np.array([seg.start_s for seg in segments]), x0,
         plan.t_eval, progress=_progress(plan, progress), watch=tracker,
-        **_watch_options(plan, loops[-1], eqs[-1], scales),
+        **_watch_options(plan, loops[-1], eqs[-1], scales, segments[-1].start_s, last_rate),
     )  # fmt: skip
     reached = run.time_s[-1] if run.time_s.size else plan.t0_s
     kept = tuple(seg for seg in segments if seg.start_s <= reached)
