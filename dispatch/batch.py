@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from dispatch.cache import BoundedCache
 from dispatch.control.normalize import criterion_scales, curvature_reference
 from dispatch.control.rule import Gains
 from dispatch.control.stability import stability_report_for_loop
@@ -354,7 +355,8 @@ def _references(var: _Variants, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndar
     return solve_dispatch_batch(var.beta, var.xi, lo, hi, var.d, var.p0, var.a)
 
 
-_LOOPS: dict[Any, Any] = {}
+# One base per process at a time is the use case; threads of a sweep share it.
+_LOOPS: BoundedCache[Any] = BoundedCache(1, name="sweep base loops")
 
 
 def _base_loop(base: Scenario, gains: Gains) -> Any:
@@ -365,9 +367,7 @@ def _base_loop(base: Scenario, gains: Gains) -> Any:
         # A sweep reports strategies and convergence only, which no network model
         # changes; ChainSystem holds the paper's swing equations, so build that loop.
         paper = base.replace(network=base.network.model_copy(update={"model": "paper"}))
-        loop = build_closed_loop(paper, gains)
-        _LOOPS.clear()  # one base per process at a time is the use case
-        _LOOPS[key] = loop
+        loop = _LOOPS.setdefault(key, build_closed_loop(paper, gains))
     return loop
 
 

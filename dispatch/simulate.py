@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from dispatch.cache import BoundedCache
 from dispatch.control.gains import GainChoice, search_gains
 from dispatch.control.loop import (
     NetworkLoop,
@@ -147,9 +146,9 @@ LOOP_INDEPENDENT = ("name", "description", "controller", "simulation", "events",
 # Closed loops, reference equilibria and stability reports of small loops by content:
 # repeated runs of one scenario, and the service's requests of equal bodies, assemble
 # them once. Runs in threads share them, hence the lock.
-_BUILT: OrderedDict[bytes, tuple[ClosedLoop, EquilibriumResult, StabilityReport]] = OrderedDict()
-_BUILT_MAX = 8
-_BUILT_LOCK = threading.Lock()
+_BUILT: BoundedCache[tuple[ClosedLoop, EquilibriumResult, StabilityReport]] = BoundedCache(
+    8, name="closed loops"
+)
 
 
 def _loop_key(scenario: Scenario, gains: Gains, plant: str) -> bytes:
@@ -201,20 +200,15 @@ def _built(
     # never kept, so its digest (a pass over the whole table) is not worth taking.
     key = _loop_key(scenario, gains, plant) if 4 * scenario.n_players <= EXACT_MAX_STATES else None
     if key is not None:
-        with _BUILT_LOCK:
-            hit = _BUILT.get(key)
-            if hit is not None:
-                _BUILT.move_to_end(key)
-                return hit
+        hit = _BUILT.get(key)
+        if hit is not None:
+            return hit
     loop = build_closed_loop(scenario, gains, plant)
     reference = equilibrium_of_game(loop.game)
     report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
     built = (loop, reference, report)
     if key is not None and loop.layout.size <= EXACT_MAX_STATES:
-        with _BUILT_LOCK:
-            _BUILT[key] = built
-            while len(_BUILT) > _BUILT_MAX:
-                _BUILT.popitem(last=False)
+        return _BUILT.setdefault(key, built)  # a thread that built it first wins
     return built
 
 

@@ -114,7 +114,7 @@ def test_the_library_never_imports_the_service():
 def test_lower_layers_do_not_import_upper_ones():
     """The subpackages sit below the facade modules that assemble them."""
     lower = ("dispatch.model", "dispatch.market", "dispatch.control", "dispatch.integrate",
-             "dispatch.io", "dispatch.errors", "dispatch.options")  # fmt: skip
+             "dispatch.io", "dispatch.errors", "dispatch.options", "dispatch.cache")  # fmt: skip
     upper = ("dispatch.simulate", "dispatch.analysis", "dispatch.batch", "dispatch.cli",
              "dispatch.plots", "dispatch.result")  # fmt: skip
     edges = _graph()

@@ -13,6 +13,7 @@ the left null space of the system matrix) set aside.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
@@ -691,22 +692,37 @@ class DeferredStabilityReport(StabilityReport):
 
     def __init__(self, compute: Callable[[], StabilityReport]):  # not the dataclass __init__
         object.__setattr__(self, "_compute", compute)
+        object.__setattr__(self, "_lock", threading.Lock())
 
     def __getattribute__(self, name: str) -> Any:
         if name in _DEFAULTED and "_compute" in object.__getattribute__(self, "__dict__"):
-            return self.__getattr__(name)
+            object.__getattribute__(self, "_fill")()
         return object.__getattribute__(self, name)
 
     def __getattr__(self, name: str) -> Any:
-        if name.startswith("__") or name == "_compute":
+        if name.startswith("__") or name in ("_compute", "_lock", "_fill"):
             raise AttributeError(name)
-        compute = self.__dict__.pop("_compute", None)
-        if compute is None:
+        if "_compute" not in self.__dict__:
             raise AttributeError(name)
-        report = compute()
-        for key in _REPORT_FIELDS:
-            object.__setattr__(self, key, getattr(report, key))
-        return getattr(self, name)
+        self._fill()
+        return object.__getattribute__(self, name)
+
+    def _fill(self) -> None:
+        """Compute the report once; threads that read it meanwhile wait for it.
+
+        ``_compute`` goes only after every field is set, so that a reader who no
+        longer finds it reads the computed fields, never a class default; a
+        computation that raises leaves it for the next read to try again.
+        """
+        d = object.__getattribute__(self, "__dict__")
+        with d["_lock"]:
+            compute = d.get("_compute")
+            if compute is None:  # another thread computed it while this one waited
+                return
+            report = compute()
+            for key in _REPORT_FIELDS:
+                object.__setattr__(self, key, getattr(report, key))
+            del d["_compute"]
 
     @property
     def computed(self) -> bool:

@@ -23,6 +23,7 @@ import numpy as np
 import scipy.linalg
 from scipy import optimize
 
+from dispatch.cache import BoundedCache
 from dispatch.control.rule import ClosedLoop
 from dispatch.integrate.base import (
     Diverged,
@@ -43,9 +44,13 @@ MAX_DEPTH = 4  # ... this many times (the error term shrinks by REFINE**4 each t
 FOURTH_SAFETY = 4.0  # margin on the sampled bound of |d⁴ξ_1/dt⁴| inside an interval
 _STACK_BYTES = 256 * 2**20  # cached propagators kept at most, per closed loop
 _REGIMES_MAX = 512  # (active set, affine term) pairs kept, per closed loop
-_PROPAGATORS: dict[bytes, tuple[OrderedDict, OrderedDict, list[int], dict]] = {}
-_PROPAGATORS_MAX = 8  # closed loops whose propagators are kept
-_CACHE_LOCK = threading.Lock()  # runs in threads (Dask, the HTTP service) share the cache
+# Per closed loop (its digest): regimes, stacks, bytes held, first affine term per set;
+# kept for the 8 loops used last.
+_PROPAGATORS: BoundedCache[tuple[OrderedDict, OrderedDict, list[int], dict]] = BoundedCache(
+    8, name="propagators"
+)
+# Runs in threads (Dask, the HTTP service) share one loop's entry: its inner tables too.
+_CACHE_LOCK = threading.Lock()
 
 
 # The dense blocks and the digest of each affine split, while the split lives: runs of
@@ -207,13 +212,7 @@ class PiecewiseAffineStepper:
         # loop (same assembled system and check spacing), within and across runs.
         key = _loop_key(split, self.max_step_s)
         self._structure = key
-        with _CACHE_LOCK:
-            shared = _PROPAGATORS.pop(key, None)
-            if shared is None:
-                shared = (OrderedDict(), OrderedDict(), [0], {})
-            _PROPAGATORS[key] = shared
-            while len(_PROPAGATORS) > _PROPAGATORS_MAX:
-                _PROPAGATORS.pop(next(iter(_PROPAGATORS)))
+        shared = _PROPAGATORS.get_or_create(key, lambda: (OrderedDict(), OrderedDict(), [0], {}))
         self._systems: OrderedDict[bytes, _Regime] = shared[0]
         self._stacks: OrderedDict[tuple[bytes, float, int], Any] = shared[1]
         self._stack_size = shared[2]  # bytes held, in a list shared with the cache

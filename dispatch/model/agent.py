@@ -48,15 +48,13 @@ here imports python-control: the batched path never loads it.
 from __future__ import annotations
 
 import operator
-import threading
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from dispatch.cache import BoundedCache
 from dispatch.errors import ModelError
 from dispatch.model.plant import PLANT_PARAMETERS, Plant, PlantBatch, plant_columns, plant_matrices
 
@@ -702,9 +700,7 @@ def wrap_batch(
 # Wrapped plants (read-only arrays) by table content and plant options: repeated runs
 # of one table (sweeps over demand, costs or gains) wrap the units once. Runs in
 # threads (Dask, the HTTP service) share it, hence the lock.
-_WRAPPED: OrderedDict[Any, AgentBatch] = OrderedDict()
-_WRAPPED_MAX = 8
-_WRAPPED_LOCK = threading.Lock()
+_WRAPPED: BoundedCache[AgentBatch] = BoundedCache(8, name="wrapped plants")
 
 
 def wrap_table(
@@ -751,15 +747,9 @@ def wrap_table(
     columns = plant_columns(table.columns)  # the nine, and the machine base when given
     values = table[list(columns)].to_numpy(dtype=float)
     key = (family, s_base_mva, w0_rad_s, input_integrators, names, columns, values.tobytes())
-    with _WRAPPED_LOCK:
-        agents = _WRAPPED.get(key)
-        if agents is not None:
-            _WRAPPED.move_to_end(key)
-            return agents
+    agents = _WRAPPED.get(key)
+    if agents is not None:
+        return agents
     batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s)
     agents = wrap_batch(batch, input_integrators=input_integrators, names=names)
-    with _WRAPPED_LOCK:
-        _WRAPPED[key] = agents
-        while len(_WRAPPED) > _WRAPPED_MAX:
-            _WRAPPED.popitem(last=False)
-    return agents
+    return _WRAPPED.setdefault(key, agents)
