@@ -331,8 +331,10 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
     if not isinstance(frame, pd.DataFrame):
         raise TableError("a generator table must be a pandas DataFrame", field="generators")
     if "name" in frame.columns:
-        # Positions only: a new axis on the same columns, not a copy of the table.
-        frame = frame.set_axis(pd.RangeIndex(len(frame)), axis=0, copy=False)
+        # Positions only: a new axis on the same columns, not a copy of the table (a
+        # shallow copy shares the data; set_axis(copy=False) is deprecated in pandas 3).
+        frame = frame.copy(deep=False)
+        frame.index = pd.RangeIndex(len(frame))
     else:
         frame = frame.reset_index()
     if len(frame) == 0:
