@@ -29,6 +29,7 @@ ranges they mirror.
 from __future__ import annotations
 
 import concurrent.futures
+import contextvars
 import math
 import os
 import sys
@@ -50,7 +51,7 @@ from dispatch.integrate.explicit import ChainSystem, bs3, chain_function
 from dispatch.market.cournot import CournotPrice
 from dispatch.market.equilibrium import equilibrium_of_game, solve_dispatch_batch
 from dispatch.model.table import validate_table
-from dispatch.options import BLOW_UP
+from dispatch.options import get as option
 from dispatch.scenario import Scenario, SimulationOptions, load_scenario
 from dispatch.schema import NetworkSection
 from dispatch.simulate import build_closed_loop, resolve_gains, simulate
@@ -401,7 +402,7 @@ def _run_chunk(
     final = np.full((B, N), np.nan)
     final_mu = np.full((B, N), np.nan)
     demand_total = var.d.sum(axis=1)
-    limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
+    limit = option("blow_up") * (1.0 + float(np.max(np.abs(x0))))
     status = {"done": 0, "diverged": ""}
 
     ones = np.ones(N)
@@ -647,7 +648,10 @@ def _simulate_variants(
 
             with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
                 # collected in order, so that progress counts the same chunks whatever the threads
-                for k, fut in enumerate([pool.submit(chunk, k) for k in range(len(bounds))]):
+                # each chunk in a copy of the caller's context: its dispatch.options.set()
+                runs = [contextvars.copy_context().run for _ in bounds]
+                futs = [pool.submit(run, chunk, k) for k, run in enumerate(runs)]
+                for k, fut in enumerate(futs):
                     parts[k] = fut.result()
                     i, j = bounds[k]
                     done += j - i

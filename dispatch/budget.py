@@ -76,6 +76,7 @@ import numpy as np
 
 from dispatch.control.rule import Gains
 from dispatch.errors import DispatchError
+from dispatch.options import get as option
 from dispatch.scenario import Scenario
 
 __all__ = [
@@ -123,13 +124,8 @@ EXACT_BLOCK_SAMPLES = 1024
 EXACT_MIN_CHECK_RATE = 20.0
 #: Check nodes per propagator of the exact stepper (``dispatch.simulate.MAX_NODES``).
 EXACT_NODES_PER_STEP = 16
-#: Largest closed loop (states) stepped exactly (``dispatch.simulate.EXACT_MAX_STATES``).
-EXACT_MAX_STATES = 256
 #: Propagators the exact stepper keeps, in bytes (``dispatch.simulate._STACK_BYTES``).
 EXACT_CACHE_BYTES = 256 * 2**20
-#: Largest closed loop whose stability report takes a dense spectrum
-#: (``dispatch.control.stability.DENSE_MAX_STATES``).
-DENSE_MAX_STATES = 2500
 #: Stability reports a gain choice computes, typically (given gains: one).
 AUTOMATIC_GAIN_REPORTS = 3
 #: Newton iterations of the semismooth solver on an affine game (one, plus a margin).
@@ -379,7 +375,7 @@ def equilibrium_cost(scenario: Scenario) -> Cost:
 
 def _dense_report_cost(states: int) -> tuple[float, int]:
     """Flops and bytes of one stability report (dense spectrum, else a few ARPACK modes)."""
-    if states <= DENSE_MAX_STATES:
+    if states <= option("dense_max_states"):  # the report's own threshold, read now
         return 25.0 * states**3, 8 * 8 * states**2
     return 2000.0 * states * 40, 40 * 8 * states * 20
 
@@ -442,7 +438,7 @@ def simulation_cost(
         raise DispatchError(f"{horizon!r} is not a valid horizon", field="simulation.horizon_s")
     rate = fastest_rate(scenario, g)
     affine = True  # both shipped games; the ODE path of other games is costed like the explicit
-    exact = affine and states <= EXACT_MAX_STATES
+    exact = affine and states <= option("exact_max_states")
     if exact:
         check_rate = max(rate, EXACT_MIN_CHECK_RATE)
         steps = STEPS_PER_RATE * horizon * check_rate + n_samples

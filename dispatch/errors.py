@@ -118,6 +118,10 @@ class GainError(DispatchError):
     """Controller gains (k, alpha, epsilon, order) are invalid."""
 
 
+class OptionError(DispatchError):
+    """A library option (:mod:`dispatch.options`) is unknown by that name, or of the wrong kind."""
+
+
 class SolverError(DispatchError):
     """A numerical solver failed to converge; the cause is chained."""
 

@@ -30,15 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from dispatch.options import (
-    BLOW_UP,
-    FAILURE_DECAY,
-    FAILURE_GROWTH,
-    FAILURE_LIMIT_TOL,
-    FAILURE_MIN_SWITCHES,
-    FAILURE_TAIL_FRACTION,
-    FAILURE_WINDOWS,
-)
+from dispatch.options import get as option
 
 __all__ = ["FAILURE_REASONS", "Failure", "diagnose_failure"]
 
@@ -138,17 +130,17 @@ def diagnose_failure(
         )
     scale = 1.0 + float(np.max(np.abs(states[0]))) if T else 1.0
     size = np.max(np.abs(states), axis=1)
-    big = np.flatnonzero(size > BLOW_UP * scale)
+    big = np.flatnonzero(size > option("blow_up") * scale)
     if big.size:
         first = int(big[0])
         return Failure(
             "diverged",
             f"the states blew up: max|x| = {size[first]:.3g} at t = {time_s[first]:g} s, beyond "
-            f"{BLOW_UP:g} x (1 + max|x(0)|)",
+            f"{option('blow_up'):g} x (1 + max|x(0)|)",
             {"at_s": float(time_s[first]), "max_state": float(size[first])},
         )
-    n_windows = max(1, min(FAILURE_WINDOWS, T // 2))
-    start = max(0, min(T - 2 * n_windows, math.floor(T * (1.0 - FAILURE_TAIL_FRACTION))))
+    n_windows = max(1, min(option("failure_windows"), T // 2))
+    start = max(0, min(T - 2 * n_windows, math.floor(T * (1.0 - option("failure_tail_fraction")))))
     windows = np.array_split(np.arange(start, T), n_windows)
     span = float(time_s[-1] - time_s[start])
     envelope = np.array([float(np.max(error[w])) for w in windows])
@@ -160,16 +152,16 @@ def diagnose_failure(
         if n_windows > 1
         else 0.0
     )
-    falling = bool(envelope[0] > FAILURE_DECAY * envelope[-1] and trend < 0)
+    falling = bool(envelope[0] > option("failure_decay") * envelope[-1] and trend < 0)
     base = {"tail_s": span, "envelope": envelope.tolist(), "final_error": float(error[-1])}
 
     oscillation = _active_set_switches(y, lower, upper, names, windows, start)
     if oscillation is not None and not falling:
         message, details = oscillation
-        if growth > FAILURE_GROWTH:
+        if growth > option("failure_growth"):
             message += f"; the error's envelope grew x{growth:.3g}"
         return Failure("oscillating between active sets", message, {**base, **details})
-    if growth > FAILURE_GROWTH:
+    if growth > option("failure_growth"):
         return Failure(
             "diverged",
             f"the error's envelope grew x{growth:.3g} over the last {span:g} s "
@@ -217,13 +209,13 @@ def _active_set_switches(
     if T < 2:
         return None
     width = np.maximum(upper - lower, 0.0)
-    tol = FAILURE_LIMIT_TOL * np.maximum(width, 1.0)
+    tol = option("failure_limit_tol") * np.maximum(width, 1.0)
     code = np.where(y <= lower + tol, -1, np.where(y >= upper - tol, 1, 0)).reshape(T, -1)
     lo = max(start, 1)
     changed = np.any(code[lo:] != code[lo - 1 : -1], axis=1)
     switch_at = np.flatnonzero(changed) + lo
     per_window = [int(np.sum((switch_at >= w[0]) & (switch_at <= w[-1]))) for w in windows]
-    if min(per_window) < 1 or sum(per_window) < FAILURE_MIN_SWITCHES:
+    if min(per_window) < 1 or sum(per_window) < option("failure_min_switches"):
         return None
     tail = code[start:]
     moving = np.flatnonzero(np.any(tail != tail[:1], axis=0))

@@ -1,10 +1,32 @@
 """Thresholds and defaults that decide how the library behaves, in one place.
 
-Each is a plain module constant with its unit and the reason for its value;
-modules import them from here rather than declaring their own.
+Each is a module constant with its unit and the reason for its value: the
+process-wide default. The library reads them when it uses them, through
+:func:`get`, never as a copy taken at import; so a change takes effect on the
+next call, either for a block of code (and only in the thread or task that runs
+it) with :func:`set`, or for the whole process with :func:`set_default`.
+
+>>> import dispatch
+>>> from dispatch import options
+>>> options.get("exact_max_states")
+256
+>>> with options.set(exact_max_states=0):  # every loop is now "large"
+...     dispatch.simulate().solver["method"]
+'explicit'
+>>> options.get("exact_max_states")
+256
 """
 
 from __future__ import annotations
+
+import contextvars
+import difflib
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from types import MappingProxyType
+from typing import Any
+
+from dispatch.errors import OptionError
 
 # -- integration ------------------------------------------------------------------------
 #: Dense exact stepping costs O(n³) per distinct active set, and larger systems meet
@@ -107,3 +129,162 @@ GAIN_SEARCH_MAX_SCORED = 12
 #: Automatic gains are confirmed by the run itself: a run that does not converge is
 #: repeated with the next candidate, at most this many times.
 GAIN_RETRIES = 3
+
+
+# -- reading and changing them ----------------------------------------------------------
+#: Every option, by its lower-case name (as :func:`get` and :func:`set` take it).
+NAMES: tuple[str, ...] = tuple(
+    sorted(n.lower() for n, v in dict(globals()).items() if n.isupper() and not callable(v))
+)
+# Options that may also be None (the annotation says so above).
+_NONE_ALLOWED = frozenset({"integrator_blas_threads"})
+# The changes of the current thread or task (a context variable: a thread started
+# later sees none of them, a task copies its parent's).
+_CHANGED: contextvars.ContextVar[Mapping[str, Any]] = contextvars.ContextVar(
+    "dispatch_options", default=MappingProxyType({})
+)
+
+
+def _name(name: str) -> str:
+    key = str(name).lower()
+    if key not in NAMES:
+        near = difflib.get_close_matches(key, NAMES, n=1)
+        hint = f"; did you mean {near[0]!r}?" if near else f"; known: {', '.join(NAMES)}"
+        raise OptionError(f"unknown option {name!r}{hint}", field=str(name))
+    return key
+
+
+def _checked(key: str, value: Any) -> Any:
+    """``value`` if it is of the kind of the option's default, else an OptionError."""
+    default = globals()[key.upper()]
+    if key in _NONE_ALLOWED:
+        integer = isinstance(value, int) and not isinstance(value, bool)
+        ok, kind = value is None or integer, "None or an integer"
+    elif isinstance(default, bool):
+        ok, kind = isinstance(value, bool), "True or False"
+    elif isinstance(default, (int, float)):
+        ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    else:
+        ok, kind = isinstance(value, tuple), "a tuple"
+    if not ok:
+        raise OptionError(f"must be {kind}, not {value!r}", field=key)
+    return value
+
+
+def get(name: str) -> Any:
+    """The value of option ``name`` now: the current :func:`set` block's, else the default.
+
+    Parameters
+    ----------
+    name : str
+        The option's name, any case (``"exact_max_states"``); :data:`NAMES` lists them.
+
+    Returns
+    -------
+    object
+        Its value.
+
+    Raises
+    ------
+    OptionError
+        ``name`` is no option (the message suggests the nearest).
+
+    Examples
+    --------
+    >>> get("event_step_s")
+    1.0
+    >>> get("exact_max_state")
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.OptionError: field 'exact_max_state': ... did you mean 'exact_max_states'?
+    """
+    key = _name(name)
+    changed = _CHANGED.get()
+    return changed[key] if key in changed else globals()[key.upper()]
+
+
+@contextmanager
+def set(**values: Any) -> Iterator[None]:  # the builtin set() is not used in this module
+    """Change options for the code inside a ``with`` block; the old values come back after.
+
+    The change holds for the thread (or asyncio task) that enters the block and
+    for the threads the library starts for it (a local sweep's chunks); other
+    threads keep their values, so that two runs in parallel can differ.
+
+    Parameters
+    ----------
+    **values
+        Option names (:data:`NAMES`, any case) and their values.
+
+    Yields
+    ------
+    None
+
+    Raises
+    ------
+    OptionError
+        A name is no option, or a value is of the wrong kind; nothing changes.
+
+    Examples
+    --------
+    >>> with set(event_step_s=0.5):
+    ...     get("event_step_s")
+    0.5
+    >>> get("event_step_s")
+    1.0
+    >>> with set(event_step_s="fast"):
+    ...     pass
+    Traceback (most recent call last):
+    ...
+    dispatch.errors.OptionError: field 'event_step_s': must be a number, not 'fast'
+    """
+    changes = {key: _checked(key, v) for key, v in ((_name(k), v) for k, v in values.items())}
+    token = _CHANGED.set(MappingProxyType({**_CHANGED.get(), **changes}))
+    try:
+        yield
+    finally:
+        _CHANGED.reset(token)
+
+
+def set_default(name: str, value: Any) -> None:
+    """Change option ``name`` for the whole process (every thread; :func:`set` blocks still win).
+
+    Parameters
+    ----------
+    name : str
+        The option's name, any case.
+    value : object
+        Its new default.
+
+    Raises
+    ------
+    OptionError
+        ``name`` is no option, or ``value`` of the wrong kind.
+
+    Examples
+    --------
+    >>> set_default("failure_windows", 8)
+    >>> get("failure_windows")
+    8
+    >>> set_default("failure_windows", 4)
+    """
+    key = _name(name)
+    globals()[key.upper()] = _checked(key, value)
+
+
+def changed() -> dict[str, Any]:
+    """The options a :func:`set` block changes here, and their values.
+
+    Returns
+    -------
+    dict
+        ``{name: value}``; empty outside every block.
+
+    Examples
+    --------
+    >>> with set(margin=1e-6):
+    ...     changed()
+    {'margin': 1e-06}
+    """
+    return dict(_CHANGED.get())
+

@@ -43,22 +43,23 @@ from dispatch.integrate import METHODS, choose_method, integrate, integrate_segm
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
 from dispatch.model.network import NetworkBlock
-from dispatch.options import EXACT_MAX_STATES, GAIN_RETRIES, TARGET_RATE
+from dispatch.options import get as option
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
 __all__ = ["build_closed_loop", "choose_gains", "resolve_gains", "simulate"]
 
 
-def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
+def choose_gains(scenario: Scenario, target_rate: float | None = None) -> GainChoice:
     """Automatic gains for a scenario (:func:`dispatch.control.gains.search_gains`).
 
     Parameters
     ----------
     scenario : Scenario
         A loaded scenario.
-    target_rate : float
-        Slowest decay rate asked of the linearized closed loop (1/s).
+    target_rate : float, optional
+        Slowest decay rate asked of the linearized closed loop (1/s); default
+        :data:`~dispatch.options.TARGET_RATE`, read when called.
 
     Returns
     -------
@@ -198,7 +199,8 @@ def _built(
     """
     # Every player adds at least four states (its chain, μ, z, η, w): a larger table is
     # never kept, so its digest (a pass over the whole table) is not worth taking.
-    key = _loop_key(scenario, gains, plant) if 4 * scenario.n_players <= EXACT_MAX_STATES else None
+    small = option("exact_max_states")
+    key = _loop_key(scenario, gains, plant) if 4 * scenario.n_players <= small else None
     if key is not None:
         hit = _BUILT.get(key)
         if hit is not None:
@@ -207,7 +209,7 @@ def _built(
     reference = equilibrium_of_game(loop.game)
     report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
     built = (loop, reference, report)
-    if key is not None and loop.layout.size <= EXACT_MAX_STATES:
+    if key is not None and loop.layout.size <= small:
         return _BUILT.setdefault(key, built)  # a thread that built it first wins
     return built
 
@@ -372,7 +374,7 @@ def simulate(
     rates = {json.dumps(t["gains"], sort_keys=True): t["rate_per_s"] for t in choice.tried}
     attempts: list[dict[str, Any]] = []
     result = None
-    for i, cand in enumerate(candidates[: GAIN_RETRIES + 1]):
+    for i, cand in enumerate(candidates[: option("gain_retries") + 1]):
         rate = rates.get(json.dumps(cand.to_dict(), sort_keys=True))
         report = choice.report if (i == 0 and estimator is None) else None
         result = _run(scenario, cand, "automatic", report, rate, **run_options)

@@ -19,6 +19,7 @@ import scipy.sparse.linalg as spla
 
 import dispatch
 import dispatch.control.stability as stability
+from dispatch import options
 from dispatch.cli import main as cli_main
 from dispatch.control.rule import Gains
 from dispatch.control.stability import BASIS_LOCAL, BASIS_SIMULATION, stability_report_for_loop
@@ -226,7 +227,7 @@ def _rightmost(ev, k):
 def test_arpack_rightmost_eigenvalues_match_the_dense_spectrum(mid_loop, monkeypatch):
     loop, reference, dense = mid_loop
     assert loop.layout.size > 100
-    monkeypatch.setattr(stability, "DENSE_MAX_STATES", 50)
+    monkeypatch.setattr(options, "DENSE_MAX_STATES", 50)
     report = stability_report_for_loop(loop, reference)
     assert any("ARPACK, rightmost" in note for note in report.notes)
     ev = report.eigenvalues
@@ -246,7 +247,7 @@ def test_shift_invert_when_the_rightmost_search_fails(mid_loop, monkeypatch):
             raise spla.ArpackNoConvergence("forced", np.zeros(0), np.zeros((A.shape[0], 0)))
         return real_eigs(A, **kw)
 
-    monkeypatch.setattr(stability, "DENSE_MAX_STATES", 50)
+    monkeypatch.setattr(options, "DENSE_MAX_STATES", 50)
     monkeypatch.setattr(stability.spla, "eigs", no_lr)
     report = stability_report_for_loop(loop, reference)
     assert any(n.startswith("failed: ARPACK, rightmost") for n in report.notes)
@@ -254,16 +255,16 @@ def test_shift_invert_when_the_rightmost_search_fails(mid_loop, monkeypatch):
     # The eigenvalues nearest σ, each an eigenvalue of the dense matrix.
     for z in report.eigenvalues:
         assert np.min(np.abs(dense - z)) < 1e-7
-    nearest = dense[np.argsort(np.abs(dense - stability.ARPACK_SHIFT))][: report.eigenvalues.size]
+    nearest = dense[np.argsort(np.abs(dense - options.ARPACK_SHIFT))][: report.eigenvalues.size]
     assert np.sort(np.abs(report.eigenvalues)) == pytest.approx(np.sort(np.abs(nearest)), rel=1e-7)
-    assert report.verdict == ("converges" if np.max(dense.real) < -stability.MARGIN else "diverges")
+    assert report.verdict == ("converges" if np.max(dense.real) < -options.MARGIN else "diverges")
 
 
 def test_arpack_with_too_few_iterations_falls_back_to_a_dense_solve(mid_loop, monkeypatch):
     loop, reference, dense = mid_loop
-    monkeypatch.setattr(stability, "DENSE_MAX_STATES", 50)
-    monkeypatch.setattr(stability, "ARPACK_MAXITER_PER_STATE", 0)  # maxiter = 1
-    monkeypatch.setattr(stability, "ARPACK_SHIFT", 1e3)  # far from every mode: slow too
+    monkeypatch.setattr(options, "DENSE_MAX_STATES", 50)
+    monkeypatch.setattr(options, "ARPACK_MAXITER_PER_STATE", 0)  # maxiter = 1
+    monkeypatch.setattr(options, "ARPACK_SHIFT", 1e3)  # far from every mode: slow too
     report = stability_report_for_loop(loop, reference)
     assert any("after ARPACK failed" in n for n in report.notes), report.notes
     assert any(n.startswith("failed:") for n in report.notes)
@@ -277,8 +278,8 @@ def test_arpack_failure_beyond_the_dense_limit_is_a_named_error(mid_loop, monkey
     def never(A, **kw):
         raise spla.ArpackNoConvergence("forced", np.zeros(0), np.zeros((A.shape[0], 0)))
 
-    monkeypatch.setattr(stability, "DENSE_MAX_STATES", 50)
-    monkeypatch.setattr(stability, "DENSE_FALLBACK_MAX_STATES", 60)
+    monkeypatch.setattr(options, "DENSE_MAX_STATES", 50)
+    monkeypatch.setattr(options, "DENSE_FALLBACK_MAX_STATES", 60)
     monkeypatch.setattr(stability.spla, "eigs", never)
     with pytest.raises(StabilityError) as info:
         stability_report_for_loop(loop, reference)
@@ -296,7 +297,7 @@ def test_an_inaccurate_arpack_answer_is_not_used(mid_loop, monkeypatch):
         ev, vecs = real_eigs(A, **kw)
         return ev + 0.5, vecs  # claims modes that are not there
 
-    monkeypatch.setattr(stability, "DENSE_MAX_STATES", 50)
+    monkeypatch.setattr(options, "DENSE_MAX_STATES", 50)
     monkeypatch.setattr(stability.spla, "eigs", sloppy)
     report = stability_report_for_loop(loop, reference)
     assert any("relative residual" in n and n.startswith("failed:") for n in report.notes)

@@ -30,7 +30,6 @@ from hypothesis import strategies as st
 
 import dispatch
 from dispatch import budget, options
-from dispatch.control import stability
 from dispatch.simulate import build_closed_loop
 
 SEARCH = settings(
@@ -156,11 +155,16 @@ def test_the_estimate_of_a_huge_request_costs_nothing() -> None:
 
 def test_the_estimate_mirrors_the_solvers_thresholds() -> None:
     module = importlib.import_module("dispatch.integrate.exact")
-    assert budget.EXACT_MAX_STATES == options.EXACT_MAX_STATES
     assert budget.EXACT_NODES_PER_STEP == module.MAX_NODES
     assert budget.EXACT_CACHE_BYTES == module._STACK_BYTES
     assert module.THETA == 1.0  # ρ/THETA check nodes per second: the estimate's count
-    assert budget.DENSE_MAX_STATES == stability.DENSE_MAX_STATES
+    seed = dispatch.load_scenario("seed")
+    # the estimate reads the method's threshold where the run does: changed, both follow
+    for limit in (options.get("exact_max_states"), 0):
+        with options.set(exact_max_states=limit):
+            method = dispatch.simulate(seed).solver["method"]
+            assert budget.simulation_cost(seed).method == method
+    assert method == "explicit"
 
 
 @pytest.mark.parametrize("name", ["seed", "formation"])

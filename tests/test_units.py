@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 import dispatch
-import dispatch.control.gains as gains_module
+from dispatch import options
 from dispatch.control.gains import local_decay_rate
 from dispatch.control.normalize import normalization_gains
 from dispatch.control.rule import Gains
@@ -98,7 +98,7 @@ def test_curvature_normalisation_gains():
 
 
 @pytest.mark.parametrize("output", ["in-box", "paper"])
-def test_sparse_linearization_spectrum_against_dense_eigenvalues(output, monkeypatch):
+def test_sparse_linearization_spectrum_against_dense_eigenvalues(output):
     # The linearized report of either form: the local rate from the sparse
     # linearization (dense and ARPACK paths) against scipy.linalg.eigvals of the dense
     # finite-difference Jacobian of rhs at the equilibrium.
@@ -111,8 +111,8 @@ def test_sparse_linearization_spectrum_against_dense_eigenvalues(output, monkeyp
     ev = ev[np.argsort(np.abs(ev))][2:]  # the conserved sums Σz, Σw
     want = -float(np.max(ev.real))
     assert local_decay_rate(loop, ref) == pytest.approx(want, abs=1e-6)
-    monkeypatch.setattr(gains_module, "CANDIDATE_DENSE_MAX_STATES", 10)  # shift-invert ARPACK
-    assert local_decay_rate(loop, ref) == pytest.approx(want, abs=1e-6)
+    with options.set(candidate_dense_max_states=10):  # shift-invert ARPACK
+        assert local_decay_rate(loop, ref) == pytest.approx(want, abs=1e-6)
 
 
 def test_exact_stepper_against_solve_ivp_on_the_in_box_form_with_crossings():

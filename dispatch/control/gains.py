@@ -33,21 +33,9 @@ from dispatch.control.stability import (
 from dispatch.errors import GainError
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.market.game import Game
-from dispatch.options import (
-    ARPACK_SHIFT,
-    CANDIDATE_ALPHA,
-    CANDIDATE_DENSE_MAX_STATES,
-    CANDIDATE_DESIGN,
-    CANDIDATE_EPSILON,
-    DENSE_MAX_STATES,
-    GAIN_SEARCH_MAX_SCORED,
-    MARGIN,
-    MULTIPLIER_STEP_MAX_FACTOR,
-    TARGET_RATE,
-)
+from dispatch.options import get as option
 
 __all__ = [
-    "TARGET_RATE",
     "GainChoice",
     "frozen_limit_abscissa",
     "local_decay_rate",
@@ -181,14 +169,14 @@ def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
     M = linearization(loop, x_star)  # exact for affine games, differences otherwise
     n = M.shape[0]
     conserved = loop.layout.n_rows + loop.layout.n_aggregate
-    if n <= CANDIDATE_DENSE_MAX_STATES:
+    if n <= option("candidate_dense_max_states"):
         ev = scipy.linalg.eigvals(M.toarray())
     else:
         k = min(n - 2, conserved + 12)
         try:
             ev = spla.eigs(
-                sp.csc_array(M), k=k, sigma=ARPACK_SHIFT, which="LM", return_eigenvectors=False,
-                tol=1e-8, maxiter=50 * k,
+                sp.csc_array(M), k=k, sigma=option("arpack_shift"), which="LM",
+                return_eigenvectors=False, tol=1e-8, maxiter=50 * k,
             )  # fmt: skip
         except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError):
             return None
@@ -258,7 +246,8 @@ def multiplier_step_for(game: Game, reference: Any, rate: float) -> float:
     if not g > 0:
         return float(rate)
     factor = game.n_players / (c_ref * g)
-    return float(rate * min(max(factor, 1.0 / MULTIPLIER_STEP_MAX_FACTOR), MULTIPLIER_STEP_MAX_FACTOR))
+    cap = option("multiplier_step_max_factor")
+    return float(rate * min(max(factor, 1.0 / cap), cap))
 
 
 def _rank(scored: list[tuple[float, int, Gains]], target_rate: float) -> list[Gains]:
@@ -278,7 +267,7 @@ def _rank(scored: list[tuple[float, int, Gains]], target_rate: float) -> list[Ga
 
 
 def search_gains(
-    game: Game, channels: Channels, laplacian: sp.csr_array, target_rate: float = TARGET_RATE
+    game: Game, channels: Channels, laplacian: sp.csr_array, target_rate: float | None = None
 ) -> GainChoice:
     """Gains whose linearized closed loop decays at ``target_rate`` (1/s) or faster.
 
@@ -317,8 +306,9 @@ def search_gains(
         The wrapped plants; their order fixes the gains' order.
     laplacian : scipy.sparse.csr_array
         Laplacian of the communication digraph (N × N).
-    target_rate : float, default ``TARGET_RATE``
-        Slowest decay rate asked of the linearized closed loop, in 1/s.
+    target_rate : float, optional
+        Slowest decay rate asked of the linearized closed loop, in 1/s; default
+        :data:`~dispatch.options.TARGET_RATE`, read when called.
 
     Returns
     -------
@@ -342,7 +332,7 @@ def search_gains(
     reference = equilibrium_of_game(game)
     lam = (
         scipy.linalg.eigvals(laplacian.toarray())
-        if laplacian.shape[0] <= DENSE_MAX_STATES
+        if laplacian.shape[0] <= option("dense_max_states")
         else np.zeros(0, dtype=complex)  # too large for a dense spectrum: the test is skipped
     )
     tried: list[dict[str, Any]] = []
@@ -354,18 +344,22 @@ def search_gains(
         rate = local_decay_rate(loop, reference)
         tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
                       "frozen_limit_abscissa": frozen})  # fmt: skip
-        if rate is not None and rate > MARGIN:
+        if rate is not None and rate > option("margin"):
             scored.append((rate, len(scored), gains))
         return rate
 
     # Rates within this relative margin of the target count as reaching it (rounding).
+    if target_rate is None:
+        target_rate = option("target_rate")
+    max_scored = option("gain_search_max_scored")
+    margin = option("margin")
     reached = target_rate * (1.0 - 1e-9)
     done = False
-    for gamma, k, mean_rate in CANDIDATE_DESIGN:
+    for gamma, k, mean_rate in option("candidate_design"):
         rho = multiplier_step_for(game, reference, mean_rate)
-        for epsilon in CANDIDATE_EPSILON:
+        for epsilon in option("candidate_epsilon"):
             steps, prev = 0, -math.inf
-            for alpha in CANDIDATE_ALPHA:
+            for alpha in option("candidate_alpha"):
                 gains = Gains(order, (k,) * (order - 1), alpha, epsilon, "transpose",
                               "in-box", gamma, rho, "curvature")  # fmt: skip
                 frozen = frozen_limit_abscissa(lam, gains)
@@ -377,11 +371,11 @@ def search_gains(
                     continue
                 rate = score(gains, frozen)
                 steps += 1
-                if len(scored) >= GAIN_SEARCH_MAX_SCORED or len(tried) >= 4 * GAIN_SEARCH_MAX_SCORED:
+                if len(scored) >= max_scored or len(tried) >= 4 * max_scored:
                     done = True
                 elif rate is not None and rate >= reached:
                     done = True
-                elif rate is not None and rate > MARGIN and steps >= 2 and rate <= 1.05 * prev:
+                elif rate is not None and rate > margin and steps >= 2 and rate <= 1.05 * prev:
                     steps = _ALPHA_STEPS  # a stiffer consensus gains nothing here
                 if done or steps >= _ALPHA_STEPS:
                     break

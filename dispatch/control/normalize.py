@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from dispatch.market.game import Game
-from dispatch.options import CURVATURE_FLOOR_SHARE
+from dispatch.options import get as option
 
 __all__ = [
     "channel_curvatures",
@@ -87,7 +87,7 @@ def floored_curvatures(curvature: np.ndarray) -> np.ndarray:
     with np.errstate(all="ignore"):
         median = np.nanmedian(positive, axis=-1, keepdims=True) if c.size else np.ones(c.shape)
     median = np.where(np.isfinite(median), median, 1.0)
-    return np.maximum(c, CURVATURE_FLOOR_SHARE * median)
+    return np.maximum(c, option("curvature_floor_share") * median)
 
 
 def normalization_gains(

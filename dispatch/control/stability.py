@@ -28,16 +28,7 @@ from dispatch.control.graph import Digraph
 from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.errors import StabilityError
-from dispatch.options import (
-    ARPACK_EXTRA_VECTORS,
-    ARPACK_MAXITER_PER_STATE,
-    ARPACK_RESIDUAL_TOL,
-    ARPACK_SHIFT,
-    DENSE_FALLBACK_MAX_STATES,
-    DENSE_MAX_STATES,
-    MARGIN,
-    MAX_HORIZON_S,
-)
+from dispatch.options import get as option
 
 __all__ = [
     "BASIS_LOCAL",
@@ -344,7 +335,7 @@ def horizon_for(
         if initial_error > 0 and tolerance > 0:
             decades = max(decades, math.log10(initial_error / tolerance) + 2.0)
     horizon = transient_s + decades * math.log(10.0) / rate
-    return float(np.clip(horizon, 10.0, MAX_HORIZON_S))
+    return float(np.clip(horizon, 10.0, option("max_horizon_s")))
 
 
 def _paper_conditions(loop: ClosedLoop, lambda2: float) -> dict[str, Any]:
@@ -462,7 +453,7 @@ def _spectrum(M: sp.csr_array, expected_conserved: int) -> tuple[np.ndarray, int
     """
     n = M.shape[0]
     notes = [f"eigenvalues by a dense solve ({n} states)"]
-    if n > DENSE_MAX_STATES:
+    if n > option("dense_max_states"):
         sparse = _sparse_spectrum(M, expected_conserved)
         if not isinstance(sparse, list):
             return sparse
@@ -486,14 +477,14 @@ def _arpack_attempts(n: int, k: int) -> list[tuple[str, dict[str, Any]]]:
     1/ε. Shift-invert around a small positive ``σ`` makes exactly those dominant
     (the eigenvalues nearest σ, the conserved zeros among them).
     """
-    base = {"k": k, "tol": 1e-10, "maxiter": max(1, n * ARPACK_MAXITER_PER_STATE)}
-    ncv_more = min(n - 1, max(2 * k + 1, 4 * k + ARPACK_EXTRA_VECTORS))
-    shift = f"ARPACK shift-invert around sigma = {ARPACK_SHIFT:g} 1/s"
+    base = {"k": k, "tol": 1e-10, "maxiter": max(1, n * option("arpack_maxiter_per_state"))}
+    ncv_more = min(n - 1, max(2 * k + 1, 4 * k + option("arpack_extra_vectors")))
+    shift = f"ARPACK shift-invert around sigma = {option('arpack_shift'):g} 1/s"
     return [
         ("ARPACK, rightmost (which='LR')", {**base, "which": "LR"}),
-        (shift, {**base, "sigma": ARPACK_SHIFT, "which": "LM"}),
+        (shift, {**base, "sigma": option("arpack_shift"), "which": "LM"}),
         (f"{shift}, {ncv_more} Lanczos vectors",
-         {**base, "sigma": ARPACK_SHIFT, "which": "LM", "ncv": ncv_more}),
+         {**base, "sigma": option("arpack_shift"), "which": "LM", "ncv": ncv_more}),
     ]  # fmt: skip
 
 
@@ -521,7 +512,7 @@ def _sparse_spectrum(
             continue
         residual = np.linalg.norm(A @ vecs - vecs * ev, axis=0)
         worst = float(np.max(residual / (scale + np.abs(ev)))) if ev.size else math.inf
-        if not (np.all(np.isfinite(ev)) and worst <= ARPACK_RESIDUAL_TOL):
+        if not (np.all(np.isfinite(ev)) and worst <= option("arpack_residual_tol")):
             failures.append(f"{method}: relative residual {worst:.1e}")
             continue
         order = np.argsort(np.abs(ev))
@@ -534,11 +525,12 @@ def _sparse_spectrum(
             notes.append("shift-invert gives the eigenvalues nearest sigma: the slow modes, "
                          "not a proof that no fast mode grows")  # fmt: skip
         return ev[keep], expected_conserved, 0, notes
-    if n > DENSE_FALLBACK_MAX_STATES:
+    limit = option("dense_fallback_max_states")
+    if n > limit:
         raise StabilityError(
             f"the spectrum of the linearized loop ({n} states) could not be computed: "
             + "; ".join(failures)
-            + f"; a dense solve is limited to DENSE_FALLBACK_MAX_STATES = {DENSE_FALLBACK_MAX_STATES}",
+            + f"; a dense solve is limited to DENSE_FALLBACK_MAX_STATES = {limit}",
             field="stability",
         )
     return failures
@@ -599,7 +591,7 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
     if loop.layout.n_network:
         notes.append("the rotor angles' reference mode (all shifted together) set aside")
     abscissa = float(np.max(ev.real)) if ev.size else -math.inf
-    if loop.layout.n_players <= DENSE_MAX_STATES // 2:
+    if loop.layout.n_players <= option("dense_max_states") // 2:
         bl = boundary_layer_spectrum(digraph, loop.gains.estimator)
         bl_abscissa = float(bl.max_real_part)
     else:
@@ -609,8 +601,9 @@ def stability_report_for_loop(loop: ClosedLoop, reference: Any) -> StabilityRepo
     for c in np.flatnonzero(act):
         unit = loop.game.names[c // loop.game.n_strategy]
         frozen[unit] = "upper" if act[c] > 0 else "lower"
+    margin = option("margin")
     verdict = (
-        "converges" if abscissa < -MARGIN else ("diverges" if abscissa > MARGIN else "marginal")
+        "converges" if abscissa < -margin else ("diverges" if abscissa > margin else "marginal")
     )
     return StabilityReport(
         gains=loop.gains,
@@ -667,7 +660,7 @@ def transient_estimate(loop: ClosedLoop, reference: Any) -> dict[str, float]:
         gap = float(abs(np.sum(side) - np.sum(game.rows.rhs)))
         if gap > 0:
             drift = loop.layout.n_players * abs(float(mu_star[0])) / (gap * loop.multiplier_gain)
-    return {"initial_error": initial, "transient_s": min(drift, MAX_HORIZON_S)}
+    return {"initial_error": initial, "transient_s": min(drift, option("max_horizon_s"))}
 
 
 _REPORT_FIELDS = tuple(f.name for f in fields(StabilityReport))

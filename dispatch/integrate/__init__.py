@@ -53,9 +53,9 @@ from dispatch.integrate.exact import integrate_exact
 from dispatch.integrate.explicit import integrate_explicit
 from dispatch.integrate.ode import integrate_ode
 from dispatch.integrate.segments import integrate_exact_segments
-from dispatch.options import EXACT_MAX_STATES
+from dispatch.options import get as option
 
-__all__ = ["EXACT_MAX_STATES", "METHODS", "choose_method", "integrate", "integrate_segments"]
+__all__ = ["METHODS", "choose_method", "integrate", "integrate_segments"]
 
 METHODS: dict[str, Callable[..., Integration]] = {
     "exact": integrate_exact,
@@ -89,7 +89,7 @@ def choose_method(loop: ClosedLoop) -> str:
     """
     if not loop.game.affine:
         return "BDF"
-    return "exact" if loop.layout.size <= EXACT_MAX_STATES else "explicit"
+    return "exact" if loop.layout.size <= option("exact_max_states") else "explicit"
 
 
 def integrate(

@@ -12,7 +12,7 @@ import numpy as np
 import scipy.linalg  # noqa: F401  (loads SciPy's BLAS before the thread controller looks)
 from threadpoolctl import ThreadpoolController
 
-from dispatch import options
+from dispatch.options import get as option
 
 __all__ = ["Diverged", "Integration", "Progress", "Stop", "blas_threads", "compiled_kernels"]
 
@@ -68,7 +68,7 @@ def blas_threads(limit: int | None = None) -> Iterator[None]:
     >>> with blas_threads(1):
     ...     pass
     """
-    limit = options.INTEGRATOR_BLAS_THREADS if limit is None else limit
+    limit = option("integrator_blas_threads") if limit is None else limit
     if limit is None:
         yield
         return
@@ -101,7 +101,7 @@ def compiled_kernels() -> Any:
     >>> kernels is None or hasattr(kernels, "exact_block")
     True
     """
-    if not options.COMPILED_KERNELS:
+    if not option("compiled_kernels"):
         return None
     try:
         from dispatch.integrate import compiled  # noqa: PLC0415 (numba: heavy and optional)

@@ -33,7 +33,7 @@ from dispatch.integrate.base import (
     blas_threads,
     compiled_kernels,
 )
-from dispatch.options import BLOW_UP
+from dispatch.options import get as option
 
 # Check intervals are at most THETA / ρ long, ρ ≥ the spectral radius of M_S: every
 # mode of the flow turns by at most THETA radians between two nodes.
@@ -836,7 +836,7 @@ def integrate_exact(
     Integration
     """
     stepper = PiecewiseAffineStepper(loop, max_step_s)
-    limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
+    limit = option("blow_up") * (1.0 + float(np.max(np.abs(x0))))
     with blas_threads():
         n_done, states, diverged = stepper.run(x0, t_eval, limit, stop, progress)
     stats = stepper.stats()

@@ -22,7 +22,7 @@ from dispatch.integrate.base import (
     blas_threads,
     compiled_kernels,
 )
-from dispatch.options import BLOW_UP, EXPLICIT_RTOL
+from dispatch.options import get as option
 
 
 class ChainSystem:
@@ -442,7 +442,7 @@ def integrate_explicit(
     -------
     Integration
     """
-    rtol = EXPLICIT_RTOL if rtol is None else rtol
+    rtol = option("explicit_rtol") if rtol is None else rtol
     game = loop.game
     chain = None
     fallback = None
@@ -495,7 +495,7 @@ def integrate_explicit(
         )
     atol_v = _block_atol(y0, yref, rtol, blocks) if atol is None else np.full(y0.size, float(atol))
     states = np.empty((t_eval.size, x0.size))
-    limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
+    limit = option("blow_up") * (1.0 + float(np.max(np.abs(x0))))
     info: dict[str, Any] = {"done": 0}
 
     def observe(i: int, y: np.ndarray) -> bool:

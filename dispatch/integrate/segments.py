@@ -19,7 +19,7 @@ import numpy as np
 from dispatch.control.rule import ClosedLoop
 from dispatch.integrate.base import Integration, Progress, Stop, blas_threads
 from dispatch.integrate.exact import PiecewiseAffineStepper
-from dispatch.options import BLOW_UP, EVENT_STEP_S
+from dispatch.options import get as option
 
 __all__ = ["SegmentStepper", "integrate_exact_segments"]
 
@@ -44,7 +44,7 @@ class SegmentStepper(PiecewiseAffineStepper):
     def run_segments(
         self, x0: np.ndarray, t_eval: np.ndarray, loops: list[ClosedLoop], starts: np.ndarray,
         limit: float, stop: Callable[[np.ndarray, np.ndarray], int | None] | None = None,
-        progress: Callable[[float], None] | None = None, step_s: float = EVENT_STEP_S,
+        progress: Callable[[float], None] | None = None, step_s: float | None = None,
         watch: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
     ) -> tuple[int, np.ndarray, str | None]:  # fmt: skip
         """States at ``t_eval`` from ``x0``, the loop switching to ``loops[k]`` at ``starts[k]``.
@@ -73,8 +73,9 @@ class SegmentStepper(PiecewiseAffineStepper):
             The convergence test, applied in the last segment only.
         progress : callable, optional
             Called with each output time reached.
-        step_s : float
-            Longest step between two switch checks of the stepping grid.
+        step_s : float, optional
+            Longest step between two switch checks of the stepping grid; default
+            :data:`~dispatch.options.EVENT_STEP_S`, read when called.
         watch : callable, optional
             Called as ``watch(k, times, states)`` with the states on the stepping
             grid of segment ``k`` as they are reached (finer than the output).
@@ -84,7 +85,7 @@ class SegmentStepper(PiecewiseAffineStepper):
         (samples done, states, divergence message or None)
         """
         n, T = self._n, t_eval.size
-        self._step_s = float(step_s)
+        self._step_s = float(option("event_step_s") if step_s is None else step_s)
         self._watch = watch
         states = np.empty((T, n))
         states[0] = x0
@@ -206,7 +207,7 @@ def integrate_exact_segments(
         new affine term without a matrix exponential).
     """
     stepper = SegmentStepper(loops[0], max_step_s)
-    limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
+    limit = option("blow_up") * (1.0 + float(np.max(np.abs(x0))))
     with blas_threads():
         n_done, states, diverged = stepper.run_segments(
             np.asarray(x0, dtype=float), t_eval, loops, np.asarray(starts, dtype=float), limit,
