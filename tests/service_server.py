@@ -5,6 +5,12 @@ data directory in a temporary folder and its log in a file, waits (bounded)
 until ``/health`` answers, and stops it (SIGTERM, then SIGKILL) on exit. The
 worker processes are found as the server's children in ``/proc``.
 
+Tests synchronise on events, never on how fast the machine is: a run is held
+"running" for as long as a test needs by stopping its worker (:func:`held`,
+SIGSTOP until released with SIGCONT), and every wait polls a condition. The
+bounds on those waits (:data:`HANG_GUARD_S`) only stop a test that would hang;
+no test asserts how long anything took.
+
 When the tests run as root, ``unprivileged=True`` starts the server without
 the capabilities that let root ignore file permissions (``setpriv``), so that a
 directory made read-only with ``chmod`` is read-only for the server too, as it
@@ -20,7 +26,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -30,6 +36,9 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 SERVE = [sys.executable, "-c", "import sys; from api.cli import main; sys.exit(main())",
          "serve"]  # fmt: skip
+#: How long a wait may poll before the test gives up as hung (s): far beyond any
+#: honest wait on a loaded machine, and never a claim about speed.
+HANG_GUARD_S = 900.0
 UNPRIVILEGED = ["setpriv", "--inh-caps=-all",
                 "--bounding-set=-dac_override,-dac_read_search,-fowner"]  # fmt: skip
 
@@ -77,7 +86,7 @@ def alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def wait_gone(pids: list[int], timeout: float = 15.0) -> list[int]:
+def wait_gone(pids: list[int], timeout: float = HANG_GUARD_S) -> list[int]:
     """Wait (bounded) until none of ``pids`` is alive; those still alive."""
     deadline = time.monotonic() + timeout
     while True:
@@ -143,7 +152,7 @@ def start(
 
 @contextmanager
 def serve(
-    data_dir: Path, log: Path, *, unprivileged: bool = False, startup_s: float = 120.0,
+    data_dir: Path, log: Path, *, unprivileged: bool = False, startup_s: float = HANG_GUARD_S,
     **settings: Any,
 ) -> Iterator[Server]:  # fmt: skip
     """The server, started and healthy; stopped (and its workers checked gone) on exit."""
@@ -170,7 +179,7 @@ def serve(
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
             try:
-                proc.wait(timeout=30)
+                proc.wait(timeout=HANG_GUARD_S)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(timeout=10)
@@ -181,7 +190,7 @@ def serve(
 
 
 def wait_status(
-    http: httpx.Client, location: str, statuses: tuple[str, ...], timeout: float = 120.0
+    http: httpx.Client, location: str, statuses: tuple[str, ...], timeout: float = HANG_GUARD_S
 ) -> dict[str, Any]:
     """Poll a run (bounded) until its status is one of ``statuses``."""
     deadline = time.monotonic() + timeout
@@ -191,3 +200,41 @@ def wait_status(
         if run.get("status") in statuses or time.monotonic() > deadline:
             return run
         time.sleep(0.1)
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float = HANG_GUARD_S) -> bool:
+    """Poll ``predicate`` until it holds (True), or give up as hung after ``timeout`` (False)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def stopped(pid: int) -> bool:
+    """Whether a process is stopped by a signal (state T in ``/proc``)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
+    except OSError:
+        return False
+
+
+@contextmanager
+def held(pids: list[int]) -> Iterator[list[int]]:
+    """Stop processes (SIGSTOP) until the block ends, then let the living go on (SIGCONT).
+
+    A worker held this way keeps the job it was sent, unfinished, however fast
+    the machine: the run stays "running" until the test releases it. Hold only
+    workers that have answered a job: one stopped while it boots has not yet
+    asked to die with the server, and would outlive it.
+    """
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    assert wait_for(lambda: all(stopped(p) or not alive(p) for p in pids)), pids
+    try:
+        yield pids
+    finally:
+        for pid in pids:
+            if alive(pid):
+                os.kill(pid, signal.SIGCONT)

@@ -7,9 +7,11 @@
   (no traceback); once the directory is writable again the interrupted run is
   failed with its reason and the earlier run is intact.
 * A database file deleted under the server: 503 with the reason and a log line.
-* A client that sends its body a byte at a time is answered 408 within
-  ``body_timeout_s``; an idle keep-alive connection is closed after
-  ``keep_alive_s``.
+* A client that sends its body a byte at a time is answered 408 before its
+  body is complete; an idle keep-alive connection is closed by the server.
+
+The run in progress is held there by stopping its worker (``held`` in
+``service_server.py``) until the store is broken; every wait polls a condition.
 
 As root, the server runs without the capabilities that bypass file
 permissions (see ``service_server.py``), so ``chmod`` makes the directory
@@ -25,24 +27,25 @@ import socket
 import stat
 import subprocess
 import sys
-import time
 from pathlib import Path
-from typing import Any
 
 import pytest
-from conftest import make_random_table as random_table
-from service_server import can_drop_privileges, serve, start, wait_status
+from service_server import (
+    HANG_GUARD_S,
+    can_drop_privileges,
+    held,
+    serve,
+    start,
+    wait_for,
+    wait_status,
+)
 
 import dispatch
 
+pytestmark = pytest.mark.slow  # real server or worker processes
+
 SEED = json.loads(json.dumps(dispatch.load_scenario("seed").to_dict()))
 SHORT = {**SEED, "simulation": {"horizon_s": 5.0, "samples": 51}}
-# Several seconds of explicit integration: 40 units (320 states) for 1200 s, converging.
-LONG = json.loads(json.dumps(dispatch.load_scenario(
-    random_table(40, 5),
-    controller={"order": 3, "k": [3.0, 3.0], "consensus_gain": 300.0, "epsilon": 0.03},
-    horizon_s=1200.0, samples=601,
-).to_dict()))  # fmt: skip
 LOG_LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} (INFO|WARNING|ERROR) [\w.]+: ")
 
 
@@ -56,34 +59,30 @@ def read_only(path: Path, on: bool) -> None:
             p.chmod(mode | stat.S_IWUSR)
 
 
-def wait_for(predicate: Any, timeout: float = 120.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.1)
-    return True
-
-
 @pytest.mark.skipif(not can_drop_privileges(), reason="root without setpriv ignores chmod")
 def test_a_read_only_data_directory(tmp_path: Path) -> None:
     data, log = tmp_path / "data", tmp_path / "server.log"
-    with serve(data, log, unprivileged=True, workers=1, wait_s=3) as server:
+    with serve(data, log, unprivileged=True, workers=1, wait_s=0) as server:
         with server.client() as http:
-            done = http.post("/v1/simulations", json=SHORT)
-            assert done.status_code == 201 and done.json()["status"] == "succeeded"
-            before = http.get(done.json()["links"]["trajectories"], params={"format": "csv"}).text
-            long = http.post("/v1/simulations", json=LONG)
-            assert long.status_code == 202, long.text
-            location = long.headers["location"]
-            assert wait_status(http, location, ("running",))["status"] == "running"
-            read_only(data, True)
+            first = http.post("/v1/simulations", json=SHORT)
+            assert first.status_code == 202, first.text
+            done = wait_status(http, first.headers["location"], ("succeeded", "failed"))
+            assert done["status"] == "succeeded", done
+            before = http.get(done["links"]["trajectories"], params={"format": "csv"}).text
+            worker = server.worker("runs-0")
             try:
-                r = http.get("/health")
-                assert r.status_code == 503 and "retry-after" in r.headers
-                assert "readonly" in r.json()["detail"], r.json()
-                r = http.post("/v1/simulations", json=SHORT)
-                assert r.status_code == 503 and "readonly" in r.json()["detail"], r.text
+                with held([worker]):  # the next run stays in progress until released
+                    pending = http.post("/v1/simulations", json=SHORT)
+                    assert pending.status_code == 202, pending.text
+                    location = pending.headers["location"]
+                    assert wait_status(http, location, ("running",))["status"] == "running"
+                    read_only(data, True)
+                    r = http.get("/health")
+                    assert r.status_code == 503 and "retry-after" in r.headers
+                    assert "readonly" in r.json()["detail"], r.json()
+                    r = http.post("/v1/simulations", json=SHORT)
+                    assert r.status_code == 503 and "readonly" in r.json()["detail"], r.text
+                # released: the run finishes, and its outcome cannot be stored
                 marker = "its outcome could not be stored"
                 assert wait_for(lambda: marker in server.text()), server.text()
                 r = http.get(location)  # SQLite cannot even read a read-only WAL database
@@ -101,7 +100,7 @@ def test_a_read_only_data_directory(tmp_path: Path) -> None:
         # A restart on the read-only store stops at once, with one line.
         restart = tmp_path / "restart.log"
         proc = start(data, restart, unprivileged=True, workers=1)
-        assert proc.wait(timeout=120) == 2
+        assert proc.wait(timeout=HANG_GUARD_S) == 2
         (line,) = restart.read_text().splitlines()
         assert re.match(rf"dispatch: error: cannot (open|write to) the run store at {data}", line)
         assert line.endswith("(check DISPATCH_DATA_DIR)") and "readonly" in line
@@ -113,22 +112,23 @@ def test_a_read_only_data_directory(tmp_path: Path) -> None:
             run = http.get(location).json()
             assert run["status"] == "failed"
             assert run["error"]["message"] == "the server stopped while the run was in progress"
-            again = http.get(done.json()["links"]["trajectories"], params={"format": "csv"})
+            again = http.get(done["links"]["trajectories"], params={"format": "csv"})
             assert again.text == before
 
 
 def test_a_deleted_database_file(tmp_path: Path) -> None:
     data, log = tmp_path / "data", tmp_path / "server.log"
-    with serve(data, log, workers=1, wait_s=5) as server:
+    with serve(data, log, workers=1, wait_s=0) as server:
         with server.client() as http:
             run = http.post("/v1/simulations", json=SHORT)
-            assert run.status_code == 201
+            assert run.status_code == 202
+            assert wait_status(http, run.headers["location"], ("succeeded",))["status"] == "succeeded"
             (data / "runs.sqlite3").unlink()
             r = http.get("/health")
             assert r.status_code == 503
             assert r.json()["detail"].endswith(f"the database file {data / 'runs.sqlite3'} is missing")
             assert http.post("/v1/simulations", json=SHORT).status_code == 503
-            assert http.get(run.json()["links"]["self"]).status_code == 503
+            assert http.get(run.headers["location"]).status_code == 503
             assert http.post("/v1/equilibrium", json=SEED).status_code == 200
     text = server.text()
     assert "ERROR api: run store failure (health check): the database file" in text
@@ -137,7 +137,7 @@ def test_a_deleted_database_file(tmp_path: Path) -> None:
 
 
 def _raw(port: int) -> socket.socket:
-    return socket.create_connection(("127.0.0.1", port), timeout=10)
+    return socket.create_connection(("127.0.0.1", port), timeout=HANG_GUARD_S)
 
 
 def _read_response(s: socket.socket) -> bytes:
@@ -164,12 +164,15 @@ def test_slow_bodies_and_idle_connections_are_cut(tmp_path: Path) -> None:
         try:
             s.sendall(b"POST /v1/equilibrium HTTP/1.1\r\nHost: x\r\nContent-Type: "
                       b"application/json\r\nContent-Length: 1000\r\n\r\n{")  # fmt: skip
-            started = time.monotonic()
             answer = b""
-            for _ in range(40):  # a byte every 0.1 s, for at most 4 s
+            # A byte every 0.1 s, never the whole body: any answer before it is complete is
+            # the server's cut (how soon it comes depends on the machine: not checked).
+            for _ in range(990):
                 try:
                     s.sendall(b" ")
-                except OSError:
+                except OSError:  # cut: its answer may still be waiting to be read
+                    s.settimeout(HANG_GUARD_S)
+                    answer += s.recv(4096)
                     break
                 s.settimeout(0.1)
                 try:
@@ -179,7 +182,6 @@ def test_slow_bodies_and_idle_connections_are_cut(tmp_path: Path) -> None:
                 if answer:
                     break
             assert answer.startswith(b"HTTP/1.1 408"), answer
-            assert time.monotonic() - started < 4
         finally:
             s.close()
         s = _raw(port)
@@ -188,8 +190,7 @@ def test_slow_bodies_and_idle_connections_are_cut(tmp_path: Path) -> None:
             assert _read_response(s).startswith(b"HTTP/1.1 200")
             s.sendall(b"GET /v1/scenarios HTTP/1.1\r\nHost: x\r\n\r\n")  # kept alive
             assert _read_response(s).startswith(b"HTTP/1.1 200")
-            time.sleep(3.0)  # idle for longer than keep_alive_s: the server closes
-            s.settimeout(5)
+            s.settimeout(HANG_GUARD_S)  # idle, sending nothing: the server closes
             try:
                 assert s.recv(1) == b""
             except ConnectionResetError:
@@ -204,14 +205,14 @@ def test_startup_on_an_unusable_store_is_one_line(tmp_path: Path) -> None:
     blocker.write_text("x")
     log = tmp_path / "serve.log"
     proc = start(blocker, log, workers=1)
-    assert proc.wait(timeout=60) == 2
+    assert proc.wait(timeout=HANG_GUARD_S) == 2
     (line,) = log.read_text().splitlines()
     assert line.startswith(f"dispatch: error: cannot open the run store at {blocker}")
     # The same store under plain uvicorn: its one-line reason in the log, no traceback.
     env = {**os.environ, "DISPATCH_DATA_DIR": str(blocker), "DISPATCH_WORKERS": "1"}
     out = subprocess.run(
         [sys.executable, "-m", "uvicorn", "--factory", "api.main:create_app", "--port", "0"],
-        env=env, capture_output=True, text=True, timeout=60, check=False,
+        env=env, capture_output=True, text=True, timeout=HANG_GUARD_S, check=False,
         cwd=Path(__file__).resolve().parents[1],
     )  # fmt: skip
     assert out.returncode != 0

@@ -12,12 +12,15 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import pytest
 from service_server import ROOT, serve
 
 if str(ROOT) not in sys.path:  # benchmarks/ is not installed with the package
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.service import load_test
+
+pytestmark = pytest.mark.slow  # real server or worker processes
 
 
 def test_concurrent_equilibria_and_simulations(tmp_path: Path) -> None:

@@ -21,6 +21,8 @@ import dispatch
 from api.worker import run_simulation
 from api.workers import ProcessPool
 
+pytestmark = pytest.mark.slow  # real server or worker processes
+
 # About ten seconds of explicit integration (40 units, 1200 s).
 LONG = dispatch.load_scenario(
     random_table(40, 5),
