@@ -29,6 +29,7 @@ ranges they mirror.
 from __future__ import annotations
 
 import concurrent.futures
+import contextvars
 import math
 import os
 import sys
@@ -40,6 +41,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from dispatch.cache import BoundedCache
 from dispatch.control.normalize import criterion_scales, curvature_reference
 from dispatch.control.rule import Gains
 from dispatch.control.stability import stability_report_for_loop
@@ -49,7 +51,7 @@ from dispatch.integrate.explicit import ChainSystem, bs3, chain_function
 from dispatch.market.cournot import CournotPrice
 from dispatch.market.equilibrium import equilibrium_of_game, solve_dispatch_batch
 from dispatch.model.table import validate_table
-from dispatch.options import BLOW_UP
+from dispatch.options import get as option
 from dispatch.plan import RunPlan, plan_run
 from dispatch.scenario import Scenario, SimulationOptions, load_scenario
 from dispatch.schema import NetworkSection
@@ -355,7 +357,8 @@ def _references(var: _Variants, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndar
     return solve_dispatch_batch(var.beta, var.xi, lo, hi, var.d, var.p0, var.a)
 
 
-_LOOPS: dict[Any, Any] = {}
+# One base per process at a time is the use case; threads of a sweep share it.
+_LOOPS: BoundedCache[Any] = BoundedCache(1, name="sweep base loops")
 
 
 def _base_loop(base: Scenario, gains: Gains) -> Any:
@@ -366,9 +369,7 @@ def _base_loop(base: Scenario, gains: Gains) -> Any:
         # A sweep reports strategies and convergence only, which no network model
         # changes; ChainSystem holds the paper's swing equations, so build that loop.
         paper = base.replace(network=base.network.model_copy(update={"model": "paper"}))
-        loop = build_closed_loop(paper, gains)
-        _LOOPS.clear()  # one base per process at a time is the use case
-        _LOOPS[key] = loop
+        loop = _LOOPS.setdefault(key, build_closed_loop(paper, gains))
     return loop
 
 
@@ -402,7 +403,7 @@ def _run_chunk(
     final = np.full((B, N), np.nan)
     final_mu = np.full((B, N), np.nan)
     demand_total = var.d.sum(axis=1)
-    limit = BLOW_UP * (1.0 + float(np.max(np.abs(x0))))
+    limit = option("blow_up") * (1.0 + float(np.max(np.abs(x0))))
     status = {"done": 0, "diverged": ""}
 
     ones = np.ones(N)
@@ -649,7 +650,10 @@ def _simulate_variants(
 
             with concurrent.futures.ThreadPoolExecutor(max_workers=threads) as pool:
                 # collected in order, so that progress counts the same chunks whatever the threads
-                for k, fut in enumerate([pool.submit(chunk, k) for k in range(len(bounds))]):
+                # each chunk in a copy of the caller's context: its dispatch.options.set()
+                runs = [contextvars.copy_context().run for _ in bounds]
+                futs = [pool.submit(run, chunk, k) for k, run in enumerate(runs)]
+                for k, fut in enumerate(futs):
                     parts[k] = fut.result()
                     i, j = bounds[k]
                     done += j - i

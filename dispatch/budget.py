@@ -29,7 +29,6 @@ from typing import Any
 from dispatch.control.rule import Gains
 from dispatch.estimate import (
     DENSE_FLOP_RATE,
-    DENSE_MAX_STATES,
     EXACT_CACHE_BYTES,
     EXACT_NODES_PER_STEP,
     FLOP_RATE,
@@ -38,15 +37,12 @@ from dispatch.estimate import (
     fastest_rate,
     problem_size,
 )
-from dispatch.options import EXACT_MAX_STATES
 from dispatch.plan import DEFAULT_MAX_HORIZON_S, plan_run
 from dispatch.scenario import Scenario
 
 __all__ = [
     "DENSE_FLOP_RATE",
-    "DENSE_MAX_STATES",
     "EXACT_CACHE_BYTES",
-    "EXACT_MAX_STATES",
     "EXACT_NODES_PER_STEP",
     "FLOP_RATE",
     "Cost",

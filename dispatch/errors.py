@@ -131,7 +131,8 @@ class GainError(DispatchError):
 
 
 class OptionError(DispatchError):
-    """An option of a run or an integrator that no method knows (the field names it)."""
+    """An option unknown by that name or of the wrong kind (the field names it): of a run or an
+    integrator (no method reads it), or of the library (:mod:`dispatch.options`)."""
 
 
 class OptionWarning(UserWarning):

@@ -75,7 +75,7 @@ from dispatch.control.rule import Gains, StateLayout
 from dispatch.integrate.exact import _STACK_BYTES, DEFAULT_MAX_STEP_S, MAX_NODES
 from dispatch.model.agent import wrapped_states
 from dispatch.model.network import network_states
-from dispatch.options import DENSE_MAX_STATES
+from dispatch.options import get as option
 from dispatch.scenario import Scenario
 
 __all__ = [
@@ -448,7 +448,7 @@ def equilibrium_cost(scenario: Scenario) -> Cost:
 
 def _dense_report_cost(states: int) -> tuple[float, int]:
     """Flops and bytes of one stability report (dense spectrum, else a few ARPACK modes)."""
-    if states <= DENSE_MAX_STATES:
+    if states <= option("dense_max_states"):  # the report's own threshold, read now
         return 25.0 * states**3, 8 * 8 * states**2
     return 2000.0 * states * 40, 40 * 8 * states * 20
 

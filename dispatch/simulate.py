@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from dispatch.cache import BoundedCache
 from dispatch.control.gains import (
     GainChoice,
     search_gains,
@@ -58,30 +57,25 @@ from dispatch.integrate.exact import DEFAULT_MAX_STEP_S
 from dispatch.market.equilibrium import EquilibriumResult, equilibrium_of_game
 from dispatch.market.game import dispatch_game
 from dispatch.model.network import NetworkBlock
-from dispatch.options import EXACT_MAX_STATES, GAIN_RETRIES, TARGET_RATE
+from dispatch.options import get as option
 from dispatch.plan import RunPlan, plan_run
 from dispatch.result import SimulationResult, WarmStart
 from dispatch.scenario import Scenario, load_scenario
 
-__all__ = [
-    "build_closed_loop",
-    "choose_gains",
-    "choose_gains_for_segments",
-    "resolve_gains",
-    "simulate",
-    "simulate_plan",
-]
+__all__ = ["build_closed_loop", "choose_gains", "choose_gains_for_segments", "resolve_gains",
+           "simulate", "simulate_plan"]  # fmt: skip
 
 
-def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainChoice:
+def choose_gains(scenario: Scenario, target_rate: float | None = None) -> GainChoice:
     """Automatic gains for a scenario (:func:`dispatch.control.gains.search_gains`).
 
     Parameters
     ----------
     scenario : Scenario
         A loaded scenario.
-    target_rate : float
-        Slowest decay rate asked of the linearized closed loop (1/s).
+    target_rate : float, optional
+        Slowest decay rate asked of the linearized closed loop (1/s); default
+        :data:`~dispatch.options.TARGET_RATE`, read when called.
 
     Returns
     -------
@@ -99,7 +93,7 @@ def choose_gains(scenario: Scenario, target_rate: float = TARGET_RATE) -> GainCh
 
 
 def choose_gains_for_segments(
-    scenario: Scenario, segments: tuple[Segment, ...], target_rate: float = TARGET_RATE,
+    scenario: Scenario, segments: tuple[Segment, ...], target_rate: float | None = None,
     steady_start: bool = False,
 ) -> GainChoice:  # fmt: skip
     """Automatic gains certified at every segment's equilibrium (:func:`search_gains_for_segments`).
@@ -220,9 +214,9 @@ LOOP_INDEPENDENT = (
 # Closed loops, reference equilibria and stability reports of small loops by content:
 # repeated runs of one scenario, and the service's requests of equal bodies, assemble
 # them once. Runs in threads share them, hence the lock.
-_BUILT: OrderedDict[bytes, tuple[ClosedLoop, EquilibriumResult, StabilityReport]] = OrderedDict()
-_BUILT_MAX = 8
-_BUILT_LOCK = threading.Lock()
+_BUILT: BoundedCache[tuple[ClosedLoop, EquilibriumResult, StabilityReport]] = BoundedCache(
+    8, name="closed loops"
+)
 
 
 def _loop_key(scenario: Scenario, gains: Gains, plant: str) -> bytes:
@@ -278,22 +272,18 @@ def _built(
     """
     # Every player adds at least four states (its chain, μ, z, η, w): a larger table is
     # never kept, so its digest (a pass over the whole table) is not worth taking.
-    key = _loop_key(scenario, gains, plant) if 4 * scenario.n_players <= EXACT_MAX_STATES else None
+    small = option("exact_max_states")
+    key = _loop_key(scenario, gains, plant) if 4 * scenario.n_players <= small else None
     if key is not None:
-        with _BUILT_LOCK:
-            hit = _BUILT.get(key)
-            if hit is not None:
-                _BUILT.move_to_end(key)
-                return hit
+        hit = _BUILT.get(key)
+        if hit is not None:
+            return hit
     loop = build_closed_loop(scenario, gains, plant)
     reference = equilibrium_of_game(loop.game)
     report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
     built = (loop, reference, report)
-    if key is not None and loop.layout.size <= EXACT_MAX_STATES:
-        with _BUILT_LOCK:
-            _BUILT[key] = built
-            while len(_BUILT) > _BUILT_MAX:
-                _BUILT.popitem(last=False)
+    if key is not None and loop.layout.size <= small:
+        return _BUILT.setdefault(key, built)  # a thread that built it first wins
     return built
 
 
@@ -522,7 +512,7 @@ def _automatic_gains(
     rates = {json.dumps(t["gains"], sort_keys=True): t["rate_per_s"] for t in choice.tried}
     attempts: list[dict[str, Any]] = []
     result = None
-    for i, cand in enumerate(choice.candidates[: GAIN_RETRIES + 1]):
+    for i, cand in enumerate(choice.candidates[: option("gain_retries") + 1]):
         tried = plan.with_gains(cand, "automatic")
         assert tried.gains is not None
         rate = rates.get(json.dumps(tried.gains.to_dict(), sort_keys=True))

@@ -116,7 +116,8 @@ def test_the_library_never_imports_the_service():
 #: ``pkg`` (the package's ``__init__`` is named on its own). A new module belongs to no
 #: layer until it is named here, and the test says so.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("foundations", ("dispatch.errors", "dispatch.options", "dispatch.validation")),
+    ("foundations", ("dispatch.errors", "dispatch.options", "dispatch.cache",
+                     "dispatch.validation")),
     ("model", ("dispatch.model", "dispatch.model.*")),
     ("market", ("dispatch.market", "dispatch.market.*")),
     ("control", ("dispatch.control", "dispatch.control.*")),

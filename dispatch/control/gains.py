@@ -34,21 +34,9 @@ from dispatch.control.stability import (
 from dispatch.errors import GainError, NotMonotoneError
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.market.game import Game
-from dispatch.options import (
-    ARPACK_SHIFT,
-    CANDIDATE_ALPHA,
-    CANDIDATE_DENSE_MAX_STATES,
-    CANDIDATE_DESIGN,
-    CANDIDATE_EPSILON,
-    DENSE_MAX_STATES,
-    GAIN_SEARCH_MAX_SCORED,
-    MARGIN,
-    MULTIPLIER_STEP_MAX_FACTOR,
-    TARGET_RATE,
-)
+from dispatch.options import get as option
 
 __all__ = [
-    "TARGET_RATE",
     "GainChoice",
     "check_strictly_monotone",
     "frozen_limit_abscissa",
@@ -235,21 +223,21 @@ def local_decay_rate(loop: ClosedLoop, reference: Any) -> float | None:
     M = linearization(loop, x_star)  # exact for affine games, differences otherwise
     n = M.shape[0]
     conserved = loop.layout.n_rows + loop.layout.n_aggregate
-    if n <= CANDIDATE_DENSE_MAX_STATES:
+    if n <= option("candidate_dense_max_states"):
         ev = scipy.linalg.eigvals(M.toarray())
     else:
         k = min(n - 2, conserved + 12)
         try:
             ev = spla.eigs(
-                sp.csc_array(M), k=k, sigma=ARPACK_SHIFT, which="LM", return_eigenvectors=False,
-                tol=1e-8, maxiter=50 * k,
+                sp.csc_array(M), k=k, sigma=option("arpack_shift"), which="LM",
+                return_eigenvectors=False, tol=1e-8, maxiter=50 * k,
             )  # fmt: skip
         except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError):
             return None
     order = np.argsort(np.abs(ev))
     ev = ev[order[conserved:]]
     rate = -float(np.max(ev.real)) if ev.size else math.inf
-    if n > CANDIDATE_DENSE_MAX_STATES:
+    if n > option("candidate_dense_max_states"):
         # The modes near 0 miss a fast oscillation that grows (a linear-cost table of
         # 20 units: 0.34 ± 1.98j beside a slowest decay of 0.24 1/s): the rightmost
         # ones, where ARPACK finds them, bound the rate too.
@@ -327,9 +315,9 @@ def multiplier_step_for(game: Game, reference: Any, rate: float) -> float:
     if not g > 0:
         return float(rate)
     factor = game.n_players / (c_ref * g)
-    return float(
-        rate * min(max(factor, 1.0 / MULTIPLIER_STEP_MAX_FACTOR), MULTIPLIER_STEP_MAX_FACTOR)
-    )
+    cap = option("multiplier_step_max_factor")
+    return float(rate * min(max(factor, 1.0 / cap), cap))
+
 
 
 def _segment_steps(games: Sequence[Game], references: Sequence[Any], rate: float) -> list[float]:
@@ -367,7 +355,7 @@ def _rank(scored: list[tuple[float, int, Gains]], target_rate: float) -> list[Ga
 
 
 def search_gains(
-    game: Game, channels: Channels, laplacian: sp.csr_array, target_rate: float = TARGET_RATE
+    game: Game, channels: Channels, laplacian: sp.csr_array, target_rate: float | None = None
 ) -> GainChoice:
     """Gains whose linearized closed loop decays at ``target_rate`` (1/s) or faster.
 
@@ -406,8 +394,9 @@ def search_gains(
         The wrapped plants; their order fixes the gains' order.
     laplacian : scipy.sparse.csr_array
         Laplacian of the communication digraph (N × N).
-    target_rate : float, default ``TARGET_RATE``
-        Slowest decay rate asked of the linearized closed loop, in 1/s.
+    target_rate : float, optional
+        Slowest decay rate asked of the linearized closed loop, in 1/s; default
+        :data:`~dispatch.options.TARGET_RATE`, read when called.
 
     Returns
     -------
@@ -432,7 +421,7 @@ def search_gains(
 
 def search_gains_for_segments(
     games: Sequence[Game], channels: Sequence[Channels], laplacian: sp.csr_array,
-    target_rate: float = TARGET_RATE, first_at_rest: bool = False,
+    target_rate: float | None = None, first_at_rest: bool = False,
 ) -> GainChoice:  # fmt: skip
     """Gains certified at every equilibrium a run visits: one per segment's game.
 
@@ -455,7 +444,7 @@ def search_gains_for_segments(
         Each segment's wrapped plants (same units and order).
     laplacian : scipy.sparse.csr_array
         Laplacian of the communication digraph (N × N).
-    target_rate : float, default ``TARGET_RATE``
+    target_rate : float, optional
         Slowest decay rate asked at every segment's equilibrium, in 1/s.
     first_at_rest : bool, default False
         The run starts at rest at the first game's equilibrium (a steady start):
@@ -499,7 +488,7 @@ def search_gains_for_segments(
     references = [equilibrium_of_game(game) for game in games]
     lam = (
         scipy.linalg.eigvals(laplacian.toarray())
-        if laplacian.shape[0] <= DENSE_MAX_STATES
+        if laplacian.shape[0] <= option("dense_max_states")
         else np.zeros(0, dtype=complex)  # too large for a dense spectrum: the test is skipped
     )
     tried: list[dict[str, Any]] = []
@@ -510,27 +499,31 @@ def search_gains_for_segments(
         rates = []
         for game, chan, reference in zip(games, channels, references, strict=True):
             rates.append(local_decay_rate(closed_loop(game, chan, laplacian, gains), reference))
-            if rates[-1] is None or rates[-1] <= MARGIN:
+            if rates[-1] is None or rates[-1] <= option("margin"):
                 break  # this candidate is out: the other segments need not be scored
         ranked = rates[1:] if (first_at_rest and len(rates) == len(games) > 1) else rates
         rate = None if any(r is None for r in rates) else min(ranked)  # type: ignore[type-var]
-        if rate is not None and min(rates) <= MARGIN:  # type: ignore[type-var]
+        if rate is not None and min(rates) <= option("margin"):  # type: ignore[type-var]
             rate = min(rates)  # type: ignore[type-var]
         tried.append({"gains": gains.to_dict(), "rate_per_s": rate,
                       "frozen_limit_abscissa": frozen, "segment_rates_per_s": rates})  # fmt: skip
-        if rate is not None and rate > MARGIN:
+        if rate is not None and rate > option("margin"):
             scored.append((rate, len(scored), gains))
         return rate
 
     # Rates within this relative margin of the target count as reaching it (rounding).
+    if target_rate is None:
+        target_rate = option("target_rate")
+    max_scored = option("gain_search_max_scored")
+    margin = option("margin")
     reached = target_rate * (1.0 - 1e-9)
     done = False
-    designs = [(gamma, k, rho) for gamma, k, mean_rate in CANDIDATE_DESIGN
+    designs = [(gamma, k, rho) for gamma, k, mean_rate in option("candidate_design")
                for rho in _segment_steps(games, references, mean_rate)]  # fmt: skip
     for gamma, k, rho in designs:
-        for epsilon in CANDIDATE_EPSILON:
+        for epsilon in option("candidate_epsilon"):
             steps, prev = 0, -math.inf
-            for alpha in CANDIDATE_ALPHA:
+            for alpha in option("candidate_alpha"):
                 gains = Gains(order=order, k=(k,) * (order - 1), consensus_gain=alpha,
                               epsilon=epsilon, gradient_gain=gamma, multiplier_step=rho)  # fmt: skip
                 frozen = frozen_limit_abscissa(lam, gains)
@@ -542,14 +535,11 @@ def search_gains_for_segments(
                     continue
                 rate = score(gains, frozen)
                 steps += 1
-                if (
-                    len(scored) >= GAIN_SEARCH_MAX_SCORED
-                    or len(tried) >= 4 * GAIN_SEARCH_MAX_SCORED
-                ):
+                if len(scored) >= max_scored or len(tried) >= 4 * max_scored:
                     done = True
                 elif rate is not None and rate >= reached:
                     done = True
-                elif rate is not None and rate > MARGIN and steps >= 2 and rate <= 1.05 * prev:
+                elif rate is not None and rate > margin and steps >= 2 and rate <= 1.05 * prev:
                     steps = _ALPHA_STEPS  # a stiffer consensus gains nothing here
                 if done or steps >= _ALPHA_STEPS:
                     break

@@ -57,10 +57,9 @@ from dispatch.integrate.exact import DEFAULT_MAX_STEP_S, integrate_exact
 from dispatch.integrate.explicit import integrate_explicit
 from dispatch.integrate.ode import integrate_ode
 from dispatch.integrate.segments import integrate_exact_segments
-from dispatch.options import EXACT_MAX_STATES
+from dispatch.options import get as option
 
 __all__ = [
-    "EXACT_MAX_STATES",
     "METHODS",
     "OPTIONS",
     "choose_method",
@@ -172,7 +171,7 @@ def method_for(states: int, affine: bool) -> str:
     """
     if not affine:
         return "BDF"
-    return "exact" if states <= EXACT_MAX_STATES else "explicit"
+    return "exact" if states <= option("exact_max_states") else "explicit"
 
 
 def choose_method(loop: ClosedLoop) -> str:

@@ -68,15 +68,13 @@ single-unit :class:`Agent`, the batch and the set-point model could drift apart.
 from __future__ import annotations
 
 import operator
-import threading
-from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from dispatch.cache import BoundedCache
 from dispatch.errors import ModelError
 from dispatch.model.plant import (
     FAMILY_SPECS,
@@ -888,9 +886,7 @@ def wrapped_states(family: str, input_integrators: int = 1) -> int:
 # Wrapped plants (read-only arrays) by table content and plant options: repeated runs
 # of one table (sweeps over demand, costs or gains) wrap the units once. Runs in
 # threads (Dask, the HTTP service) share it, hence the lock.
-_WRAPPED: OrderedDict[Any, AgentBatch] = OrderedDict()
-_WRAPPED_MAX = 8
-_WRAPPED_LOCK = threading.Lock()
+_WRAPPED: BoundedCache[AgentBatch] = BoundedCache(8, name="wrapped plants")
 
 
 def wrap_table(
@@ -948,15 +944,9 @@ def wrap_table(
     values = table[list(columns)].to_numpy(dtype=float)
     key = (family, s_base_mva, w0_rad_s, input_integrators, wrapping, names, columns,
            values.tobytes(), tuple(sorted(opts.items())))  # fmt: skip
-    with _WRAPPED_LOCK:
-        agents = _WRAPPED.get(key)
-        if agents is not None:
-            _WRAPPED.move_to_end(key)
-            return agents
+    agents = _WRAPPED.get(key)
+    if agents is not None:
+        return agents
     batch = plant_matrices(table, family=family, s_base_mva=s_base_mva, w0_rad_s=w0_rad_s, **opts)
     agents = wrap_batch(batch, input_integrators, names, wrapping)
-    with _WRAPPED_LOCK:
-        _WRAPPED[key] = agents
-        while len(_WRAPPED) > _WRAPPED_MAX:
-            _WRAPPED.popitem(last=False)
-    return agents
+    return _WRAPPED.setdefault(key, agents)
