@@ -6,7 +6,9 @@ Only reshaping happens here: every number is computed by ``dispatch``.
 from __future__ import annotations
 
 import io
+import zlib
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -15,10 +17,15 @@ import pandas as pd
 from dispatch.result import jsonable
 
 __all__ = [
+    "BLOCK_ROWS",
+    "EncodedTrajectories",
+    "TrajectoryLayout",
+    "decode_block",
+    "decode_npz",
     "decode_trajectories",
+    "encode_block",
     "encode_trajectories",
     "equilibrium_payload",
-
     "simulation_payload",
 ]
 
@@ -109,19 +116,143 @@ def simulation_payload(result: Any) -> dict[str, Any]:
     )
 
 
-def encode_trajectories(frame: pd.DataFrame) -> bytes:
-    """The tidy trajectories as a compressed ``.npz`` blob (exact floats, no pickle)."""
-    arrays: dict[str, np.ndarray] = {"__columns__": np.asarray(list(frame.columns), dtype=str)}
+#: Rows per stored block of one trajectory column: a read touches whole blocks only.
+BLOCK_ROWS = 32_768
+
+
+@dataclass(frozen=True)
+class TrajectoryLayout:
+    """What a trajectory table holds, without its values (a few hundred kB at most).
+
+    The rows are sorted by time sample (stably, so that each sample keeps its unit
+    order); sample ``s`` is rows ``starts[s]:starts[s + 1]``. Every column is stored
+    in blocks of ``block_rows`` rows; text columns as codes into ``vocab``.
+    """
+
+    columns: list[str]
+    kinds: list[str]
+    vocab: dict[int, list[str]]
+    times: np.ndarray
+    starts: np.ndarray
+    rows: int
+    block_rows: int = BLOCK_ROWS
+
+    @property
+    def blocks(self) -> int:
+        return -(-self.rows // self.block_rows)
+
+    @property
+    def units(self) -> list[str]:
+        """Unit names in the table's order."""
+        return self.vocab.get(self.columns.index("unit"), []) if "unit" in self.columns else []
+
+    def to_bytes(self) -> bytes:
+        arrays: dict[str, np.ndarray] = {
+            "columns": np.asarray(self.columns, dtype=str),
+            "kinds": np.asarray(self.kinds, dtype=str),
+            "times": self.times,
+            "starts": self.starts,
+            "shape": np.asarray([self.rows, self.block_rows], dtype=np.int64),
+        }
+        for k, words in self.vocab.items():
+            arrays[f"vocab{k}"] = np.asarray(words, dtype=str)
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> TrajectoryLayout:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as data:
+            columns = [str(c) for c in data["columns"]]
+            kinds = [str(k) for k in data["kinds"]]
+            vocab = {k: [str(w) for w in data[f"vocab{k}"]]
+                     for k, kind in enumerate(kinds) if kind == "text"}  # fmt: skip
+            rows, block_rows = (int(v) for v in data["shape"])
+            return cls(columns, kinds, vocab, data["times"], data["starts"], rows, block_rows)
+
+
+@dataclass(frozen=True)
+class EncodedTrajectories:
+    """A trajectory table as stored: its layout and its blocks ``(column, block) -> bytes``."""
+
+    layout: bytes
+    blocks: dict[tuple[int, int], bytes]
+
+
+def encode_block(values: np.ndarray) -> bytes:
+    """One block of one column: ``.npy`` bytes, deflated (fast level: floats barely shrink)."""
+    buffer = io.BytesIO()
+    np.save(buffer, np.ascontiguousarray(values), allow_pickle=False)
+    return zlib.compress(buffer.getvalue(), 1)
+
+
+def decode_block(blob: bytes) -> np.ndarray:
+    """Inverse of :func:`encode_block`."""
+    return np.load(io.BytesIO(zlib.decompress(blob)), allow_pickle=False)
+
+
+def encode_trajectories(frame: pd.DataFrame, block_rows: int = BLOCK_ROWS) -> EncodedTrajectories:
+    """The tidy trajectories as a layout and column blocks (exact floats, no pickle).
+
+    Examples
+    --------
+    >>> frame = pd.DataFrame({"time_s": [0.0, 0.0, 1.0, 1.0], "unit": ["G1", "G2"] * 2,
+    ...                       "P_mw": [1.0, 2.0, 3.0, 4.0]})
+    >>> stored = encode_trajectories(frame, block_rows=3)
+    >>> sorted(stored.blocks)
+    [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    >>> layout = TrajectoryLayout.from_bytes(stored.layout)
+    >>> layout.units, layout.times.tolist(), layout.starts.tolist()
+    (['G1', 'G2'], [0.0, 1.0], [0, 2, 4])
+    >>> decode_trajectories(stored).equals(frame)
+    True
+    """
+    codes, times = pd.factorize(frame["time_s"]) if "time_s" in frame else (None, None)
+    if codes is not None and not bool(np.all(np.diff(codes) >= 0)):
+        order = np.argsort(codes, kind="stable")
+        frame = frame.iloc[order].reset_index(drop=True)
+        codes = codes[order]
+    rows = len(frame)
+    if codes is None:
+        times_ = np.zeros(0)
+        starts = np.asarray([0, rows], dtype=np.int64)
+    else:
+        times_ = np.asarray(times, dtype=float)
+        starts = np.searchsorted(codes, np.arange(len(times_) + 1)).astype(np.int64)
+    columns = [str(c) for c in frame.columns]
+    kinds: list[str] = []
+    vocab: dict[int, list[str]] = {}
+    blocks: dict[tuple[int, int], bytes] = {}
     for k, column in enumerate(frame.columns):
         values = frame[column].to_numpy()
-        arrays[f"c{k}"] = values.astype(str) if values.dtype == object else values
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    return buffer.getvalue()
+        if values.dtype == object:
+            codes_k, words = pd.factorize(frame[column].astype(str))
+            vocab[k] = [str(w) for w in words]
+            values = codes_k.astype(np.int32)
+            kinds.append("text")
+        else:
+            kinds.append("number")
+        for b, start in enumerate(range(0, rows, block_rows)):
+            blocks[(k, b)] = encode_block(values[start : start + block_rows])
+    layout = TrajectoryLayout(columns, kinds, vocab, times_, starts, rows, block_rows)
+    return EncodedTrajectories(layout.to_bytes(), blocks)
 
 
-def decode_trajectories(blob: bytes) -> pd.DataFrame:
-    """Inverse of :func:`encode_trajectories`."""
+def decode_trajectories(stored: EncodedTrajectories) -> pd.DataFrame:
+    """The whole table back (for tests and small tables: reads use :func:`read_rows`)."""
+    layout = TrajectoryLayout.from_bytes(stored.layout)
+    data: dict[str, Any] = {}
+    for k, column in enumerate(layout.columns):
+        parts = [decode_block(stored.blocks[(k, b)]) for b in range(layout.blocks)]
+        values = np.concatenate(parts) if parts else np.zeros(0)
+        if layout.kinds[k] == "text":
+            values = np.asarray(layout.vocab[k], dtype=object)[values.astype(np.intp)]
+        data[column] = values
+    return pd.DataFrame(data)
+
+
+def decode_npz(blob: bytes) -> pd.DataFrame:
+    """A table stored by the earlier single-blob encoding (``"npz"``), for its migration."""
     with np.load(io.BytesIO(blob), allow_pickle=False) as data:
         columns = [str(c) for c in data["__columns__"]]
         return pd.DataFrame({c: data[f"c{k}"] for k, c in enumerate(columns)})

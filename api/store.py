@@ -9,8 +9,14 @@ mode by default):
     diagnostics, stability report) or of the error. ``seq`` orders the runs
     (newest first) and is the key of the listing cursor.
 ``trajectories``
-    The tidy trajectories of a succeeded run as one compressed blob, kept out
-    of the run row so that listings and status polls stay light.
+    The layout of a succeeded run's tidy trajectories (columns, units, sample
+    times and the first row of each sample), kept out of the run row so that
+    listings and status polls stay light.
+``trajectory_blocks``
+    The values: each column in blocks of rows (:mod:`api.results`), so that a
+    page or a stream reads the blocks it needs, one at a time, never the whole
+    table. Stores written before this layout (one blob per run) are converted
+    when the store opens.
 ``plots``
     PNG renderings, cached on first request.
 ``store_checks``
@@ -64,11 +70,15 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 from sqlalchemy.pool import NullPool, StaticPool
 
+from .results import EncodedTrajectories, decode_npz, encode_trajectories
+
 __all__ = ["ACTIVE", "STATUSES", "RunRecord", "RunStore", "StoreError"]
 
 STATUSES = ("queued", "running", "succeeded", "failed")
 ACTIVE = ("queued", "running")
 INTERRUPTED = "the server stopped while the run was in progress"
+#: The encoding of trajectories stored as a layout and column blocks.
+BLOCKED = "blocks-v1"
 
 
 class StoreError(Exception):
@@ -116,6 +126,17 @@ class Trajectory(Base):
         ForeignKey("runs.seq", ondelete="CASCADE"), primary_key=True
     )
     encoding: Mapped[str] = mapped_column(String(16))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class TrajectoryBlock(Base):
+    __tablename__ = "trajectory_blocks"
+
+    run_seq: Mapped[int] = mapped_column(
+        ForeignKey("runs.seq", ondelete="CASCADE"), primary_key=True
+    )
+    column: Mapped[int] = mapped_column(Integer, primary_key=True)
+    block: Mapped[int] = mapped_column(Integer, primary_key=True)
     data: Mapped[bytes] = mapped_column(LargeBinary)
 
 
@@ -254,11 +275,24 @@ class RunStore:
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     def _migrate(self) -> None:
-        """Add what older stores lack (the ``owner`` column)."""
+        """Add what older stores lack (the ``owner`` column; trajectories in blocks)."""
         columns = {c["name"] for c in inspect(self.engine).get_columns("runs")}
         if "owner" not in columns:
             with self.engine.begin() as conn:
                 conn.execute(text("ALTER TABLE runs ADD COLUMN owner VARCHAR(64)"))
+        with Session(self.engine) as s:
+            old = list(s.scalars(select(Trajectory.run_seq).where(Trajectory.encoding == "npz")))
+        for seq in old:  # one run per transaction: a run's table in memory at a time
+            with Session(self.engine) as s, s.begin():
+                row = s.get(Trajectory, seq)
+                if row is None or row.encoding != "npz":
+                    continue
+                stored = encode_trajectories(decode_npz(row.data))
+                row.encoding, row.data = BLOCKED, stored.layout
+                s.add_all(
+                    TrajectoryBlock(run_seq=seq, column=k, block=b, data=blob)
+                    for (k, b), blob in stored.blocks.items()
+                )
 
     @property
     def where(self) -> str:
@@ -367,8 +401,7 @@ class RunStore:
         *,
         result: dict[str, Any] | None = None,
         error: dict[str, Any] | None = None,
-        trajectories: bytes | None = None,
-        encoding: str = "npz",
+        trajectories: EncodedTrajectories | None = None,
     ) -> bool:
         """Store the outcome of a run; False if the run was deleted meanwhile."""
         with self._session() as s:
@@ -380,7 +413,12 @@ class RunStore:
             run.result = result
             run.error = error
             if trajectories is not None:
-                s.merge(Trajectory(run_seq=run.seq, encoding=encoding, data=trajectories))
+                s.execute(delete(TrajectoryBlock).where(TrajectoryBlock.run_seq == run.seq))
+                s.merge(Trajectory(run_seq=run.seq, encoding=BLOCKED, data=trajectories.layout))
+                s.add_all(
+                    TrajectoryBlock(run_seq=run.seq, column=k, block=b, data=blob)
+                    for (k, b), blob in trajectories.blocks.items()
+                )
             return True
 
     # -- reading ----------------------------------------------------------------------
@@ -420,14 +458,30 @@ class RunStore:
         more = len(rows) > limit
         return [RunRecord.of(r) for r in rows[:limit]], total, more
 
-    def trajectories(self, run_id: str) -> tuple[str, bytes] | None:
+    def trajectory_layout(self, run_id: str) -> tuple[int, bytes] | None:
+        """The run's ``seq`` and its trajectories' layout (None if it has none)."""
         with self._session() as s:
             row = s.execute(
-                select(Trajectory.encoding, Trajectory.data)
+                select(Trajectory.run_seq, Trajectory.data)
                 .join(Run, Run.seq == Trajectory.run_seq)
-                .where(Run.id == run_id)
+                .where(Run.id == run_id, Trajectory.encoding == BLOCKED)
             ).first()
-            return None if row is None else (row[0], row[1])
+            return None if row is None else (int(row[0]), row[1])
+
+    def trajectory_block(self, seq: int, block: int, columns: list[int]) -> dict[int, bytes]:
+        """One block of rows of these columns; :class:`StoreError` if the run was deleted."""
+        with self._session() as s:
+            rows = s.execute(
+                select(TrajectoryBlock.column, TrajectoryBlock.data).where(
+                    TrajectoryBlock.run_seq == seq,
+                    TrajectoryBlock.block == block,
+                    TrajectoryBlock.column.in_(columns),
+                )
+            ).all()
+        found = {int(k): data for k, data in rows}
+        if len(found) != len(set(columns)):
+            raise StoreError("the run's trajectories were deleted while they were read")
+        return found
 
     def plot(self, run_id: str, kind: str) -> bytes | None:
         with self._session() as s:
@@ -452,6 +506,7 @@ class RunStore:
             if seq is None:
                 return False
             s.execute(delete(Plot).where(Plot.run_seq == seq))
+            s.execute(delete(TrajectoryBlock).where(TrajectoryBlock.run_seq == seq))
             s.execute(delete(Trajectory).where(Trajectory.run_seq == seq))
             s.execute(delete(Run).where(Run.seq == seq))
             return True

@@ -160,7 +160,7 @@ def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
     ``source`` and ``names`` (for error locations), ``max_horizon_s``,
     ``timeout_s``, the settings that raise them (for messages), and
     ``initial`` (the final state of the run to continue, or None).
-    Returns ``{"result": {...}, "trajectories": bytes}`` or ``{"error": {...}}``.
+    Returns ``{"result": {...}, "trajectories": EncodedTrajectories}`` or ``{"error": {...}}``.
     """
     try:
         with strict_numerics():
@@ -170,8 +170,8 @@ def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
             payload = simulation_payload(result)
             payload["final_state"] = result.final_state.to_dict()
             payload["tracking"] = result.tracking_records() or None
-            blob = encode_trajectories(result.trajectories)
-        return {"result": payload, "trajectories": blob}
+            stored = encode_trajectories(result.trajectories)
+        return {"result": payload, "trajectories": stored}
     except _Stop as stop:
         return {"error": stop.error}
     except DispatchError as exc:

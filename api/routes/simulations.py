@@ -13,7 +13,6 @@ import binascii
 from typing import Annotated, Any, Literal
 
 import numpy as np
-import pandas as pd
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
@@ -28,7 +27,7 @@ from ..errors import InputError, dispatch_error_item, item
 from ..inputs import RawInput, read_request
 from ..limits import check_simulation, describe
 from ..openapi import request_body
-from ..results import decode_trajectories
+from ..results import TrajectoryLayout
 from ..runtime import Runtime, wait_future
 from ..schemas import (
     Message,
@@ -43,6 +42,7 @@ from ..schemas import (
 )
 from ..settings import env_name
 from ..store import RunRecord
+from ..trajectories import Selection, count_rows, csv_pieces, json_pieces
 from .equilibrium import ERRORS, parse, solve
 
 router = APIRouter(prefix="/v1/simulations", tags=["simulations"])
@@ -381,16 +381,6 @@ def _variables(requested: list[str], available: list[str]) -> list[str]:
     return chosen
 
 
-_CSV_ROWS = 20_000  # rows per streamed piece
-
-
-def _csv_pieces(frame: pd.DataFrame) -> Any:
-    """The CSV of ``frame`` in pieces: header first, then blocks of rows."""
-    yield frame.iloc[:0].to_csv(index=False)
-    for start in range(0, len(frame), _CSV_ROWS):
-        yield frame.iloc[start : start + _CSV_ROWS].to_csv(index=False, header=False, float_format="%.12g")
-
-
 def _wants_csv(request: Request, fmt: str | None) -> bool:
     if fmt is not None:
         return fmt == "csv"
@@ -435,12 +425,14 @@ def get_trajectories(
 ) -> Any:  # fmt: skip
     record = _get(runtime, run_id, caller)
     _succeeded(record)
-    stored = runtime.require_store().trajectories(run_id)
+    store = runtime.require_store()
+    stored = store.trajectory_layout(run_id)
     if stored is None:
         raise HTTPException(409, f"run {run_id} has no stored trajectories")
-    frame = decode_trajectories(stored[1])
-    units = list(dict.fromkeys(frame["unit"]))
-    available = [c for c in frame.columns if c not in ("time_s", "unit")]
+    seq, blob = stored
+    layout = TrajectoryLayout.from_bytes(blob)
+    units = layout.units
+    available = [c for c in layout.columns if c not in ("time_s", "unit")]
     if unit:
         unknown = [u for u in unit if u not in units]
         if unknown:
@@ -451,33 +443,35 @@ def get_trajectories(
                       generator=unknown[0] if len(unknown[0]) <= NAME_MAX_LENGTH else None)]
             )  # fmt: skip
     columns = _variables(variable, available) if variable else available
-    codes, times = pd.factorize(frame["time_s"])
-    selected = _select_samples(len(times), every, max_samples)
+    selected = _select_samples(len(layout.times), every, max_samples)
     keep = selected[offset : None if limit is None else offset + limit]
     following = offset + keep.size
     next_offset = following if following < selected.size else None
-    mask = np.isin(codes, keep)
-    if unit:
-        mask &= frame["unit"].isin(unit).to_numpy()
-    out = frame.loc[mask, ["time_s", "unit", *columns]].reset_index(drop=True)
+    codes = None if not unit else np.flatnonzero(np.isin(units, unit)).astype(np.int32)
+    chosen = [layout.columns.index(c) for c in ("time_s", "unit", *columns)]
+    selection = Selection(layout, keep, chosen, codes)
+
+    def fetch(block: int, wanted: list[int]) -> dict[int, bytes]:
+        return store.trajectory_block(seq, block, wanted)
+
     if _wants_csv(request, format):
         headers = {"Content-Disposition": f'attachment; filename="{run_id}-trajectories.csv"'}
         if next_offset is not None:
             headers["X-Next-Offset"] = str(next_offset)
         return StreamingResponse(
-            _csv_pieces(out), media_type="text/csv; charset=utf-8", headers=headers
+            csv_pieces(selection, fetch), media_type="text/csv; charset=utf-8", headers=headers
         )
-    return TrajectoriesPublic(
-        run_id=run_id,
-        rows=len(out),
-        samples=int(keep.size),
-        offset=offset,
-        next_offset=next_offset,
-        total_samples=int(selected.size),
-        units=[u for u in units if not unit or u in unit],
-        variables=columns,
-        columns={c: jsonable(out[c].tolist()) for c in out.columns},
-    )
+    head = {
+        "run_id": run_id,
+        "rows": count_rows(selection, fetch),
+        "samples": int(keep.size),
+        "offset": offset,
+        "next_offset": next_offset,
+        "total_samples": int(selected.size),
+        "units": [u for u in units if not unit or u in unit],
+        "variables": columns,
+    }
+    return StreamingResponse(json_pieces(selection, fetch, head), media_type="application/json")
 
 
 @router.get(
