@@ -12,6 +12,7 @@ failed startup into one line, and turn a genuine bug into one log line and a 500
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import time
 from typing import Any
@@ -55,19 +56,55 @@ __all__ = [
 log = logging.getLogger("api")
 
 
+#: A 422 answer lists at most this many items, each message at most this long.
+MAX_ITEMS = 20
+MAX_MESSAGE = 400
+
+
+class AsciiJSONResponse(JSONResponse):
+    """JSON with every non-ASCII character escaped: text that UTF-8 cannot carry (a lone
+    surrogate quoted from the request) still makes a valid answer, not a 500."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, ensure_ascii=True, allow_nan=False,
+                          separators=(",", ":")).encode("ascii")  # fmt: skip
+
+
+def _cut(text: Any, limit: int) -> Any:
+    if isinstance(text, str) and len(text) > limit:
+        return f"{text[: limit - 1]}…"
+    return text
+
+
+def bounded(items: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """At most :data:`MAX_ITEMS` items, messages and names cut to :data:`MAX_MESSAGE` and 40
+    characters: an answer's size does not grow with the values it quotes."""
+    out = [{**i, "msg": _cut(i.get("msg"), MAX_MESSAGE), "generator": _cut(i.get("generator"), 40),
+            "field": _cut(i.get("field"), 80),
+            "loc": [_cut(p, 40) for p in i.get("loc", [])]} for i in items[:MAX_ITEMS]]  # fmt: skip
+    if len(items) > MAX_ITEMS:
+        out.append(item(["body"], f"… and {len(items) - MAX_ITEMS} more problems", "value_error"))
+    return out
+
+
+def unprocessable(items: list[dict[str, Any]]) -> JSONResponse:
+    """The 422 answer of these items (bounded, always encodable)."""
+    return AsciiJSONResponse({"detail": bounded(items)}, status_code=422)
+
+
 async def _input_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, InputError)
-    return JSONResponse({"detail": exc.items}, status_code=422)
+    return unprocessable(exc.items)
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
-    return JSONResponse({"detail": pydantic_items(exc.errors(), exc.body)}, status_code=422)
+    return unprocessable(pydantic_items(exc.errors(), exc.body))
 
 
 async def _dispatch_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, DispatchError)
-    return JSONResponse({"detail": [dispatch_error_item(exc)]}, status_code=422)
+    return unprocessable([dispatch_error_item(exc)])
 
 
 def _retry_after(request: Request) -> dict[str, str]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import threading
 import warnings
 from dataclasses import dataclass, field
@@ -26,17 +27,88 @@ from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
 from dispatch import DispatchError, Scenario, load_scenario, read_table
-from dispatch.model.table import ExtraColumnsWarning, check_name, strip_comment_lines
+from dispatch.model.table import ExtraColumnsWarning, check_name, preview, strip_comment_lines
 from dispatch.schema import ControllerSection, validated
 
 from .errors import InputError, Source, dispatch_error_item, item, pydantic_items
 from .schemas import ScenarioCreate, SimulationTableUpload, TableUpload
 from .settings import Settings, env_name
 
-__all__ = ["ParsedScenario", "RawInput", "parse_scenario", "read_request"]
+__all__ = ["ParsedScenario", "RawInput", "loads", "parse_scenario", "read_request"]
 
 # warnings.catch_warnings swaps process-wide state: one table parse at a time.
 _WARNINGS_LOCK = threading.Lock()
+# A lone surrogate (JSON's "\ud800" without its pair) is no character: no answer could
+# quote it as UTF-8, and no name or key may hold one.
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
+def _refuse_text(text: str, key: str | None, what: str, nul: bool = False) -> None:
+    """422 for text no name or key may hold (a lone surrogate) and, with ``nul``, for a
+    NUL (in a form field, where numbers are text; the table's check words its own)."""
+    found = _SURROGATE.search(text)
+    if found is None and not (nul and "\x00" in text):
+        return
+    char = f"the lone surrogate U+{ord(found.group()):04X}" if found else "a NUL character"
+    where = "a JSON key" if what == "key" else f"the value of {preview(key)}" if key else "a value"
+    loc: list[str | int] = ["body"] if key is None else ["body", key]
+    raise InputError(
+        [item(loc, f"{where} ({preview(text)}) contains {char}, which text may not hold",
+              "string_unicode", field=key)]
+    )  # fmt: skip
+
+
+def _refuse_values(value: Any, key: str | None) -> None:
+    if isinstance(value, str):
+        _refuse_text(value, key, "value")
+    elif isinstance(value, list):  # objects inside were checked as they were built
+        for entry in value:
+            _refuse_values(entry, key)
+
+
+def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object whose keys are unique and whose text is text (json's pairs hook)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        _refuse_text(key, key, "key")
+        if key in out:
+            raise InputError(
+                [item(["body", key], f"duplicate key {preview(key)} in a JSON object: give "
+                      "each key once", "json_invalid", field=key)]
+            )  # fmt: skip
+        _refuse_values(value, key)
+        out[key] = value
+    return out
+
+
+def loads(text: str | bytes) -> Any:
+    """JSON as the service reads it: duplicate keys, lone surrogates and NULs in text
+    refused (:class:`api.errors.InputError`), not silently kept or taken last.
+
+    Examples
+    --------
+    >>> loads('{"p0": 80, "name": "G1"}')
+    {'p0': 80, 'name': 'G1'}
+    >>> loads('{"p0": 80, "p0": 90}')
+    Traceback (most recent call last):
+    ...
+    api.problems.InputError: duplicate key 'p0' in a JSON object: give each key once
+    """
+    value = json.loads(text, object_pairs_hook=_object)
+    if not isinstance(value, dict):
+        _refuse_values(value, None)
+    return value
+
+
+def _refuse_nul(data: bytes, field: str) -> None:
+    """A NUL byte in an uploaded CSV ends its cell for the parser: refused, not truncated."""
+    at = data.find(b"\x00")
+    if at >= 0:
+        line = data.count(b"\n", 0, at) + 1
+        raise InputError(
+            [item(["body", field], f"the uploaded {field} has a NUL byte on line {line}; "
+                  "a CSV table holds text only", "value_error", field=field)]
+        )  # fmt: skip
 
 
 @dataclass
@@ -92,6 +164,11 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
             elif value != "":
                 fields[key] = value
         await form.close()
+        for key, text in fields.items():
+            _refuse_text(text, key, "value", nul=True)
+        for key, data in (("table", table), ("profile", profile)):
+            if data is not None:
+                _refuse_nul(data, key)
         if table is None:
             raise InputError(
                 [item(["body", "table"], "Field required: upload the CSV table as `table`",
@@ -105,7 +182,7 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
         if not raw.strip():
             raise InputError([item(["body"], "Field required: a JSON scenario body", "missing")])
         try:
-            data = json.loads(raw)
+            data = loads(raw)
         except (ValueError, RecursionError) as exc:
             pos = getattr(exc, "pos", 0)
             if isinstance(exc, json.JSONDecodeError):
@@ -281,7 +358,7 @@ def _form_value(key: str, text: str) -> Any:
     if key in _TEXT_FIELDS:
         return text
     try:
-        value = json.loads(text)
+        value = loads(text)
     except (ValueError, RecursionError) as exc:
         if key in _JSON_FIELDS:
             reason = exc.msg if isinstance(exc, json.JSONDecodeError) else str(exc)

@@ -122,13 +122,16 @@ def csv_pieces(selection: Selection, fetch: Fetch) -> Iterator[str]:
     names = [layout.columns[k] for k in selection.columns]
     safe = {k: [csv_safe(w) for w in layout.vocab[k]] for k in selection.columns
             if layout.kinds[k] == "text"}  # fmt: skip
-    yield pd.DataFrame(columns=[csv_safe(n) for n in names]).to_csv(index=False)
+    # RFC 4180's CRLF line ends: the writer then quotes a cell holding a lone CR too.
+    yield pd.DataFrame(columns=[csv_safe(n) for n in names]).to_csv(
+        index=False, lineterminator="\r\n"
+    )
     for piece in pieces(selection, fetch, selection.columns):
         frame = pd.DataFrame(
             {n: _cells(layout, k, piece[k], safe.get(k)) for n, k in zip(names, selection.columns,
                                                                          strict=True)}
         )  # fmt: skip
-        yield frame.to_csv(index=False, header=False, float_format="%.12g")
+        yield frame.to_csv(index=False, header=False, float_format="%.12g", lineterminator="\r\n")
 
 
 def _json_values(values: np.ndarray) -> str:

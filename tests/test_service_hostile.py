@@ -8,7 +8,9 @@ about reading them, so that no test waits for a long simulation.
 from __future__ import annotations
 
 import asyncio
+import csv
 import io
+import json
 import logging
 import sqlite3
 import threading
@@ -21,7 +23,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+import dispatch
 from api.main import create_app
 from api.results import encode_trajectories
 from api.settings import Settings
@@ -211,3 +216,121 @@ def test_stores_of_the_single_blob_layout_are_converted(tmp_path: Path) -> None:
     pd.testing.assert_frame_equal(pd.DataFrame(answer["columns"]), frame, check_dtype=False)
     with sqlite3.connect(tmp_path / "runs.sqlite3") as conn:
         assert conn.execute("SELECT encoding FROM trajectories").fetchall() == [("blocks-v1",)]
+
+
+# -- 4 and 9. text that is no text, duplicate keys, NUL bytes: 422, never 500 --------------
+@pytest.fixture(scope="module")
+def seed_body() -> dict[str, Any]:
+    return json.loads(json.dumps(dispatch.load_scenario("seed").to_dict()))
+
+
+def _places(seed: dict[str, Any], text: str) -> dict[str, dict[str, Any]]:
+    """A body for each place a name or a key can hold ``text``."""
+    named = json.loads(json.dumps(seed))
+    named["generators"][2]["name"] = text
+    demand = {**seed, "demand_mw": {text: 20.0}}
+    profile = {**seed, "profile": {"time_s": [0.0, 5.0], "demand_mw": {text: [20.0, 21.0]}}}
+    return {
+        "name": named,
+        "demand": demand,
+        "profile": profile,
+        "initial_run": {**seed, "initial_run": text},
+    }
+
+
+@settings(
+    max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    surrogate=st.characters(min_codepoint=0xD800, max_codepoint=0xDFFF),
+    around=st.text(alphabet=st.characters(codec="utf-8"), max_size=5),
+    place=st.sampled_from(["name", "demand", "profile", "initial_run"]),
+)
+def test_lone_surrogates_are_422_with_an_encodable_message(
+    client_once: TestClient, seed_body: dict[str, Any], surrogate: str, around: str, place: str
+) -> None:
+    body = _places(seed_body, f"{around}{surrogate}{around}")[place]
+    raw = json.dumps(body, ensure_ascii=True).encode("ascii")  # "\udxxx" as JSON escapes
+    for path in ("/v1/simulations", "/v1/equilibrium"):
+        r = client_once.post(path, content=raw, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422, r.text  # before: 500 (the answer could not be encoded)
+        (error,) = r.json()["detail"]
+        assert f"U+{ord(surrogate):04X}" in error["msg"]
+        r.content.decode("utf-8")
+    assert client_once.app.state.runtime.internal_errors == 0
+
+
+@pytest.fixture(scope="module")
+def client_once(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    settings_ = Settings(data_dir=tmp_path_factory.mktemp("once"), executor="thread", workers=1)
+    with TestClient(create_app(settings_)) as client:
+        yield client
+        assert client.app.state.runtime.internal_errors == 0
+
+
+def test_duplicate_keys_are_refused_naming_the_key(
+    client_once: TestClient, seed_body: dict[str, Any]
+) -> None:
+    text = json.dumps(seed_body)
+    twice = text[:-1] + ', "market": {"p0": 1, "a": 2}}'
+    r = client_once.post(
+        "/v1/equilibrium", content=twice, headers={"Content-Type": "application/json"}
+    )
+    assert r.status_code == 422  # before: 200 with the last "market"
+    (error,) = r.json()["detail"]
+    assert error["field"] == "market" and "duplicate key 'market'" in error["msg"]
+    row = json.dumps(seed_body["generators"][0])
+    inner = text.replace(row, row[:-1] + ', "p_max": 1.0}', 1)
+    r = client_once.post(
+        "/v1/equilibrium", content=inner, headers={"Content-Type": "application/json"}
+    )
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "p_max"
+
+
+SEED_CSV = (Path(__file__).resolve().parents[1] / "data" / "seed_table.csv").read_bytes()
+
+
+def test_a_nul_inside_an_uploaded_number_is_refused(client_once: TestClient) -> None:
+    profile = b"time_s,G1\n0,30\n5,2\x008\n"
+    r = client_once.post(
+        "/v1/simulations",
+        files={"table": ("seed.csv", SEED_CSV), "profile": ("p.csv", profile)},
+        data={"horizon_s": "10", "samples": "101"},
+    )
+    assert r.status_code == 422  # before: the profile read 2 MW (the cell cut at the NUL)
+    (error,) = r.json()["detail"]
+    assert error["loc"] == ["body", "profile"] and "NUL byte on line 3" in error["msg"]
+    r = client_once.post(
+        "/v1/equilibrium", files={"table": ("t.csv", SEED_CSV.replace(b"30", b"3\x000", 1))}
+    )
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "table"]
+    r = client_once.post(
+        "/v1/equilibrium", files={"table": ("t.csv", SEED_CSV)}, data={"p0": "8\x000"}
+    )
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "p0"
+
+
+# -- 8. CSV formula injection ----------------------------------------------------------
+def test_csv_cells_that_start_a_formula_are_escaped(make_client: Callable[..., TestClient]) -> None:
+    client = make_client()
+    names = ["=HYPERLINK(1)", "+1", "-2", "@SUM(A1)", "\tTAB", "\rCR", "G7"]
+    frame = table(len(names), 3)
+    frame["unit"] = np.tile(np.array(names, dtype=object), 3)
+    frame.loc[0, "P_mw"] = -1.5  # numbers stay numbers, negative ones too
+    run_id = stored_run(client, frame)
+    text = client.get(f"/v1/simulations/{run_id}/trajectories", params={"format": "csv"}).text
+    rows = list(csv.reader(io.StringIO(text, newline="")))
+    assert rows[0] == ["time_s", "unit", "P_mw", "y_mw", "mu"]
+    assert [r[1] for r in rows[1:8]] == [
+        "'=HYPERLINK(1)",
+        "'+1",
+        "'-2",
+        "'@SUM(A1)",
+        "'\tTAB",
+        "'\rCR",
+        "G7",
+    ]
+    assert rows[1][2] == "-1.5"
+    # The JSON keeps the names as they are.
+    page = client.get(f"/v1/simulations/{run_id}/trajectories").json()
+    assert page["units"] == names
