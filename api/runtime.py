@@ -262,6 +262,16 @@ class Runtime:
 
     def _lost(self, run_id: str, exc: StoreError) -> None:
         self.storage_failure(f"run {run_id}: its outcome could not be stored", exc)
+        # The outcome (its trajectories above all) did not fit; a failure of the right cause
+        # is a small write that may still succeed, so that the run is not left "running".
+        error = {"kind": "storage", "message": f"the run finished but its outcome could not "
+                 f"be stored: {exc.reason}", "detail": []}  # fmt: skip
+        store = self.store
+        try:
+            if store is not None and store.finish(run_id, error=error):
+                return
+        except StoreError:
+            pass
         with self._lock:
             self._unstored[run_id] = exc.reason
             while len(self._unstored) > _UNSTORED_MAX:

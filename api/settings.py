@@ -62,6 +62,12 @@ class Settings(BaseSettings):
         description="SQLAlchemy URL of the run store; default: SQLite file "
         "`<data_dir>/runs.sqlite3` in WAL mode.",
     )
+    min_free_mb: int = Field(
+        64,
+        ge=0,
+        description="Free space the SQLite store's disk must keep, in MiB: below it `/health` "
+        "answers 503 (a run's trajectories need up to about 250 MiB).",
+    )
     # -- workers ----------------------------------------------------------------------
     executor: Literal["process", "thread"] = Field(
         "process",

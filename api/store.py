@@ -330,6 +330,16 @@ class RunStore:
         with self._session() as s:
             s.execute(select(1))
 
+    def free_bytes(self) -> int | None:
+        """Space left for the database file (None for a server database)."""
+        if self.path is None:
+            return None
+        try:
+            st = os.statvfs(os.path.dirname(self.path) or ".")
+        except OSError as exc:
+            raise StoreError(f"the database's folder cannot be examined: {exc}") from None
+        return int(st.f_bavail) * int(st.f_frsize)
+
     def check(self) -> None:
         """Write a value, read it back in a new transaction and delete it.
 

@@ -818,8 +818,8 @@ def test_a_deleted_database_gives_503_with_the_reason_and_a_log_line(
     database.unlink()
     r = c.get("/health")
     assert r.status_code == 503 and r.headers["retry-after"] == "5"
-    assert r.json()["detail"] == (
-        f"the run store cannot be written and read back: the database file {database} is missing"
+    assert r.json()["detail"] == (  # the path only for a caller with a key
+        "the run store cannot be written and read back: the database file runs.sqlite3 is missing"
     )
     r = c.post("/v1/simulations", json=short(seed_body))
     assert r.status_code == 503 and "is missing" in r.json()["detail"]

@@ -12,6 +12,7 @@ import csv
 import io
 import json
 import logging
+import os
 import sqlite3
 import threading
 import tracemalloc
@@ -30,7 +31,7 @@ import dispatch
 from api.main import create_app
 from api.results import encode_trajectories
 from api.settings import Settings
-from api.store import RunStore
+from api.store import RunStore, StoreError
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette's notice that it prefers httpx2 over httpx
@@ -334,3 +335,60 @@ def test_csv_cells_that_start_a_formula_are_escaped(make_client: Callable[..., T
     # The JSON keeps the names as they are.
     page = client.get(f"/v1/simulations/{run_id}/trajectories").json()
     assert page["units"] == names
+
+
+# -- 5 and 6. outcomes that cannot be stored, full disks, and what /health tells -------
+def test_a_run_whose_outcome_cannot_be_stored_is_failed_with_that_cause(
+    make_client: Callable[..., TestClient], seed_body: dict[str, Any]
+) -> None:
+    client = make_client()
+    store = client.app.state.runtime.store
+    finish = store.finish
+
+    def full(run_id: str, **outcome: Any) -> bool:
+        if outcome.get("trajectories") is not None:  # the large write: the disk is full
+            raise StoreError("database or disk is full")
+        return finish(run_id, **outcome)
+
+    store.finish = full  # type: ignore[method-assign]
+    body = {**seed_body, "simulation": {"horizon_s": 2.0, "samples": 21}}
+    run = client.post("/v1/simulations", json=body).json()
+    assert run["status"] == "failed"  # before: "running" until a restart, then "interrupted"
+    assert run["error"]["kind"] == "storage" and "disk is full" in run["error"]["message"]
+    listed = client.get("/v1/simulations").json()["data"]
+    assert [(r["id"], r["status"]) for r in listed] == [(run["id"], "failed")]
+    store.finish = finish  # type: ignore[method-assign]
+
+
+def test_health_fails_on_a_full_disk(
+    make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    client = make_client(min_free_mb=100)
+    assert client.get("/health").status_code == 200
+    real = os.statvfs
+
+    def nearly_full(path: Any) -> Any:
+        st = real(path)
+        return os.statvfs_result((st.f_bsize, 4096, st.f_blocks, 10, 10, *tuple(st)[5:]))
+
+    monkeypatch.setattr(os, "statvfs", nearly_full)
+    r = client.get("/health")
+    assert r.status_code == 503  # before: ok
+    assert "0 MiB free" in r.json()["detail"] and "DISPATCH_MIN_FREE_MB" in r.json()["detail"]
+
+
+def test_health_shows_the_store_path_only_to_a_caller_with_a_key(
+    make_client: Callable[..., TestClient], tmp_path: Path
+) -> None:
+    for keys in ([], ["user-key"]):
+        client = make_client(
+            data_dir=tmp_path / f"data{len(keys)}", api_keys=keys, admin_keys=["admin-key"]
+        )
+        path = client.app.state.runtime.store.path
+        os.unlink(path)
+        hidden = client.get("/health")
+        assert hidden.status_code == 503 and "is missing" in hidden.json()["detail"]
+        assert str(tmp_path) not in hidden.text  # before: the absolute path
+        for key in [*keys, "admin-key"]:
+            shown = client.get("/health", headers={"X-API-Key": key})
+            assert shown.status_code == 503 and path in shown.json()["detail"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+from dataclasses import replace
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -103,6 +104,17 @@ def _summary(request: Request, record: RunRecord) -> SimulationSummary:
         error=(record.error or {}).get("message"),
         links=_links(request, record),
     )
+
+
+def _known(runtime: Runtime, record: RunRecord) -> RunRecord:
+    """A listed run as it stands: failed if its outcome could not be stored (the store,
+    which could not be written, still says running)."""
+    lost = runtime.unstored(record.id)
+    if lost is None or record.status not in ("queued", "running"):
+        return record
+    message = f"the run finished but its outcome could not be stored: {lost}"
+    return replace(record, status="failed", error={"kind": "storage", "message": message,
+                                                   "detail": []})  # fmt: skip
 
 
 def _get(runtime: Runtime, run_id: str, caller: Caller) -> RunRecord:
@@ -318,7 +330,7 @@ def list_simulations(
         limit=size, offset=offset, before_seq=before, status=status, owner=caller.sees
     )
     return SimulationsPublic(
-        data=[_summary(request, r) for r in rows],
+        data=[_summary(request, _known(runtime, r)) for r in rows],
         count=total,
         limit=size,
         offset=offset,
