@@ -23,6 +23,7 @@ from dispatch.errors import DispatchError
 
 from .main import create_app, log_config
 from .runtime import Runtime, StartupError
+from .server import protocol
 from .settings import Settings, env_name
 
 __all__ = ["main"]
@@ -101,6 +102,7 @@ def _cmd_serve(args: argparse.Namespace) -> None:
         port=settings.port,
         timeout_keep_alive=int(max(1, round(settings.keep_alive_s))),
         limit_concurrency=settings.max_connections,
+        http=protocol(settings.header_timeout_s),
         log_config=log_config(settings.log_level),
         log_level=settings.log_level,
     )

@@ -189,6 +189,13 @@ class Settings(BaseSettings):
         description="How long an idle keep-alive connection stays open, in s (uvicorn's "
         "`timeout_keep_alive`).",
     )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0.0,
+        description="Longest time a client may take to send a request's line and headers, "
+        "in s, from the connection's opening (or the next request's first byte); slower "
+        "connections are closed.",
+    )
     max_connections: int = Field(
         512,
         ge=1,

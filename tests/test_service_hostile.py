@@ -13,6 +13,7 @@ import io
 import json
 import logging
 import os
+import socket
 import sqlite3
 import threading
 import tracemalloc
@@ -26,6 +27,7 @@ import pandas as pd
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from service_server import serve
 
 import dispatch
 from api.main import create_app
@@ -392,3 +394,58 @@ def test_health_shows_the_store_path_only_to_a_caller_with_a_key(
         for key in [*keys, "admin-key"]:
             shown = client.get("/health", headers={"X-API-Key": key})
             assert shown.status_code == 503 and path in shown.json()["detail"]
+
+
+# -- 2. slow request heads -------------------------------------------------------------
+def _closed_by_server(sock: socket.socket, limit_s: float) -> bool:
+    """Whether the server closes ``sock`` (reads until EOF) within ``limit_s``."""
+    sock.settimeout(limit_s)
+    try:
+        while sock.recv(4096):
+            pass
+    except TimeoutError:
+        return False
+    except OSError:  # reset: closed as well
+        return True
+    return True
+
+
+def test_connections_whose_headers_are_too_slow_are_closed(tmp_path: Path) -> None:
+    limit = 8
+    with serve(tmp_path / "data", tmp_path / "log.txt", executor="thread", workers=1,
+               header_timeout_s=1.0, max_connections=limit) as server:  # fmt: skip
+        host, port = server.base.removeprefix("http://").split(":")
+        silent = [socket.create_connection((host, int(port))) for _ in range(limit // 2)]
+        partial = [socket.create_connection((host, int(port))) for _ in range(limit // 2)]
+        for sock in partial:
+            sock.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+        dribbler = socket.create_connection((host, int(port)))
+        dribbler.sendall(b"GET /health HTTP/1.1\r\n")
+        stop = threading.Event()
+
+        def dribble() -> None:  # one header byte at a time: each arrives long before 1 s
+            while not stop.wait(0.2):
+                try:
+                    dribbler.sendall(b"X")
+                except OSError:
+                    return
+
+        thread = threading.Thread(target=dribble)
+        thread.start()
+        try:
+            # Before: none of them was ever closed, and the limit of connections was full.
+            assert all(_closed_by_server(s, 60.0) for s in silent + partial)
+            assert _closed_by_server(dribbler, 60.0)
+        finally:
+            stop.set()
+            thread.join()
+            for sock in [*silent, *partial, dribbler]:
+                sock.close()
+        with server.client() as http:
+            assert http.get("/health").status_code == 200
+        # A kept-alive connection: the second request's head has the same deadline.
+        with socket.create_connection((host, int(port))) as sock:
+            sock.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\n\r\n")
+            assert sock.recv(4096).startswith(b"HTTP/1.1 200")
+            sock.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\n")
+            assert _closed_by_server(sock, 60.0)

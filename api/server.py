@@ -1,0 +1,82 @@
+"""The HTTP server's connection protocol: uvicorn's h11 protocol with a header deadline.
+
+uvicorn times out idle keep-alive connections only: a client that opens a
+connection and sends its request head a byte at a time (or nothing at all)
+holds one of ``max_connections`` for as long as it likes, and a few hundred
+such clients lock every other one out (503). :func:`protocol` gives a protocol
+class that closes a connection whose request head (request line and headers)
+is not complete ``header_timeout_s`` after its first byte, or after the
+connection opened. The body has its own deadline
+(:class:`api.errors.BodyLimitMiddleware`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import h11
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+__all__ = ["protocol"]
+
+log = logging.getLogger("api")
+
+
+class _HeaderDeadline(H11Protocol):
+    header_timeout_s: float = 10.0
+    _header_timer: asyncio.TimerHandle | None = None
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._arm()
+
+    def _arm(self) -> None:
+        if self._header_timer is None:
+            self._header_timer = self.loop.call_later(self.header_timeout_s, self._too_slow)
+
+    def _disarm(self) -> None:
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+
+    def data_received(self, data: bytes) -> None:
+        if self.conn.their_state is h11.IDLE:  # a new request head begins (keep-alive)
+            self._arm()
+        super().data_received(data)
+        if self.conn.their_state is not h11.IDLE:  # its head is complete
+            self._disarm()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._disarm()
+        super().connection_lost(exc)
+
+    def _too_slow(self) -> None:
+        self._header_timer = None
+        if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
+            log.info("closed a connection whose request head took over %g s", self.header_timeout_s)
+            self.transport.close()
+
+
+def protocol(header_timeout_s: float) -> type[H11Protocol]:
+    """uvicorn's h11 protocol closing connections whose request head is too slow.
+
+    Parameters
+    ----------
+    header_timeout_s : float
+        Longest time from a connection's opening (or, on a kept-alive connection, from
+        the first byte of the next request) to the end of the request's headers, in s.
+
+    Returns
+    -------
+    type
+        A protocol class for ``uvicorn.run(..., http=...)``.
+
+    Examples
+    --------
+    >>> protocol(2.5).header_timeout_s
+    2.5
+    """
+    return type(
+        "HeaderDeadlineProtocol", (_HeaderDeadline,), {"header_timeout_s": header_timeout_s}
+    )
