@@ -30,13 +30,14 @@ from collections import OrderedDict
 from collections.abc import AsyncIterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
 from typing import Any
 
 from .settings import Settings, env_name
 from .store import INTERRUPTED, RunRecord, RunStore, StoreError
 from .workers import InlinePool, PoolBusy, ProcessPool
 
-__all__ = ["Busy", "PoolBusy", "Runtime", "StartupError", "hard_deadline", "wait_future"]
+__all__ = ["Busy", "PoolBusy", "Render", "Runtime", "StartupError", "hard_deadline", "wait_future"]
 
 log = logging.getLogger("api")
 
@@ -46,6 +47,20 @@ _UNSTORED_MAX = 10_000
 
 class StartupError(Exception):
     """The service cannot start (its store cannot be opened, read and written)."""
+
+
+@dataclass(eq=False)
+class Render:
+    """A plot being rendered: its future, its cancel event and how many callers wait."""
+
+    key: tuple[str, str]
+    cancel: threading.Event
+    future: Future[Any] = field(default_factory=Future)
+    waiters: int = 0
+
+
+def _internal_error(message: str) -> dict[str, Any]:
+    return {"error": {"kind": "internal", "message": message, "detail": []}}
 
 
 class Busy(Exception):
@@ -94,6 +109,7 @@ class Runtime:
         self.runs: ProcessPool | InlinePool | None = None
         self.requests: ProcessPool | InlinePool | None = None
         self._active: dict[str, Future[Any]] = {}
+        self._renders: dict[tuple[str, str], Render] = {}
         self._unstored: OrderedDict[str, str] = OrderedDict()
         self._reserved = 0
         self._stopping = False
@@ -233,10 +249,14 @@ class Runtime:
         with self._lock:
             return len(self._active)
 
+    def _taken(self) -> int:
+        """Run slots in use: runs queued or running, slots reserved, plots rendering."""
+        return len(self._active) + self._reserved + len(self._renders)
+
     def reserve(self) -> bool:
         """Take a run slot (False when ``max_concurrent_runs`` are queued or running)."""
         with self._lock:
-            if len(self._active) + self._reserved >= self.settings.max_concurrent_runs:
+            if self._taken() >= self.settings.max_concurrent_runs:
                 return False
             self._reserved += 1
             return True
@@ -350,14 +370,56 @@ class Runtime:
         except StoreError as exc:
             self._lost(run_id, exc)
 
-    def render(self, job: dict[str, Any], label: str) -> Future[Any]:
-        """Render a plot on the ``runs`` pool; the future gives ``{"png"}`` or ``{"error"}``."""
+    def render(self, run_id: str, kind: str, job: dict[str, Any]) -> Render | None:
+        """The rendering of plot ``kind`` of a run, joined by this caller (call :meth:`leave`).
+
+        One rendering per run and kind is in progress at a time: a second caller joins the
+        first's. A new one takes a run slot (None when ``max_concurrent_runs`` are queued or
+        running); it runs on the ``runs`` pool, stores its PNG when done, and is cancelled
+        once every caller has left.
+        """
         self.require_store()
-        assert self._runner is not None and self.runs is not None
-        pool = self.runs
-        deadline = hard_deadline(self.settings.run_timeout_s)
-        return self._runner.submit(
-            lambda: pool.call("plot", job, timeout_s=deadline, label=label,
-                              setting=env_name("run_timeout_s"))
-        )
+        key = (run_id, kind)
+        with self._lock:
+            render = self._renders.get(key)
+            if render is None:
+                if self._taken() >= self.settings.max_concurrent_runs:
+                    return None
+                assert self._runner is not None
+                render = Render(key, threading.Event())
+                self._renders[key] = render
+                render.future = self._runner.submit(self._render, render, job)
+            render.waiters += 1
+            return render
+
+    def leave(self, render: Render) -> None:
+        """A caller of :meth:`render` no longer waits; the last one cancels the rendering."""
+        with self._lock:
+            render.waiters -= 1
+            if render.waiters > 0 or render.future.done():
+                return
+            render.cancel.set()
+            if render.future.cancel():  # had not started: it gives its slot back now
+                self._renders.pop(render.key, None)
+
+    def _render(self, render: Render, job: dict[str, Any]) -> dict[str, Any]:
+        run_id, kind = render.key
+        try:
+            pool, store = self.runs, self.store
+            if pool is None or store is None:
+                return _internal_error("the server stopped before the plot was rendered")
+            outcome = pool.call(
+                "plot", job, timeout_s=hard_deadline(self.settings.run_timeout_s),
+                label=f"plot {kind} of run {run_id}", setting=env_name("run_timeout_s"),
+                cancel=render.cancel,
+            )  # fmt: skip
+            if "png" in outcome:
+                try:
+                    store.save_plot(run_id, kind, outcome["png"])
+                except StoreError as exc:
+                    self.storage_failure(f"plot {kind} of run {run_id}", exc)
+            return outcome
+        finally:
+            with self._lock:
+                self._renders.pop(render.key, None)
 

@@ -236,11 +236,13 @@ class ProcessPool:
         label: str,
         wait_s: float | None = None,
         setting: str | None = None,
+        cancel: threading.Event | None = None,
     ) -> dict[str, Any]:
         """Run one job on a free worker; its answer, or ``{"error"}`` for a timeout or a death.
 
-        ``setting`` names what raises ``timeout_s``, for the message. Raises
-        :class:`PoolBusy` when no worker is free within ``wait_s``.
+        ``setting`` names what raises ``timeout_s``, for the message. Setting ``cancel``
+        stops the job (its worker is replaced). Raises :class:`PoolBusy` when no worker
+        is free within ``wait_s``.
         """
         w = self._acquire(wait_s)
         if w is None or self._stopping:
@@ -251,9 +253,12 @@ class ProcessPool:
                 if not w.ready:
                     self._await_ready(w)
                 w.conn.send((kind, job))
-                finished = w.conn.poll(timeout_s)
+                finished = _answer(w.conn, timeout_s, cancel)
                 if finished:
                     return dict(w.conn.recv())
+                if cancel is not None and cancel.is_set() and not self._stopping:
+                    back = self._replace(w, "was stopped: nobody waits for its job", label)
+                    return _internal("the job was cancelled: nobody waits for it", "cancelled")
             except (EOFError, OSError, TimeoutError, RuntimeError) as exc:
                 if self._stopping:
                     back = None
@@ -280,6 +285,24 @@ class ProcessPool:
         finally:
             if back is not None and not self._stopping:
                 self._idle.put(back)
+
+
+#: How often a job's wait looks at its cancel event, in s.
+_CANCEL_POLL_S = 0.25
+
+
+def _answer(conn: Connection, timeout_s: float, cancel: threading.Event | None) -> bool:
+    """Whether the worker answered within ``timeout_s`` (False early once ``cancel`` is set)."""
+    if cancel is None:
+        return bool(conn.poll(timeout_s))
+    deadline = time.monotonic() + timeout_s
+    while not cancel.is_set():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return bool(conn.poll(0))
+        if conn.poll(min(left, _CANCEL_POLL_S)):
+            return True
+    return False
 
 
 def _wait(w: _Worker) -> int | None:
@@ -318,10 +341,13 @@ class InlinePool:
         label: str,
         wait_s: float | None = None,
         setting: str | None = None,
+        cancel: threading.Event | None = None,
     ) -> dict[str, Any]:
         if not self._slots.acquire(timeout=wait_s):
             raise PoolBusy(_busy(self.name, wait_s))
         try:
+            if cancel is not None and cancel.is_set():  # a job in progress runs to its end
+                return _internal("the job was cancelled: nobody waits for it", "cancelled")
             fn: Callable[[dict[str, Any]], dict[str, Any]] = worker.JOBS[kind]
             return fn(job)
         finally:

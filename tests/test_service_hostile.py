@@ -30,6 +30,7 @@ from hypothesis import strategies as st
 from service_server import serve
 
 import dispatch
+from api import worker
 from api.main import create_app
 from api.results import encode_trajectories
 from api.settings import Settings
@@ -449,3 +450,106 @@ def test_connections_whose_headers_are_too_slow_are_closed(tmp_path: Path) -> No
             assert sock.recv(4096).startswith(b"HTTP/1.1 200")
             sock.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\n")
             assert _closed_by_server(sock, 60.0)
+
+
+# -- 3. plots: one rendering per run and kind, counted, cancelled, cached ----------------
+def _until(condition: Callable[[], bool]) -> None:
+    """Wait (bounded: 60 s) for a condition the server reaches on its own."""
+    done = threading.Event()
+    for _ in range(600):
+        if condition():
+            return
+        done.wait(0.1)
+    raise AssertionError("the condition was not reached in 60 s")
+
+
+def test_plot_requests_share_one_rendering_counted_as_a_run(
+    make_client: Callable[..., TestClient],
+    seed_body: dict[str, Any],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    client = make_client(max_concurrent_runs=1)
+    run = client.post(
+        "/v1/simulations", json={**seed_body, "simulation": {"horizon_s": 2.0, "samples": 21}}
+    ).json()
+    runtime = client.app.state.runtime
+    release = threading.Event()
+    calls: list[str] = []
+
+    def slow_plot(job: dict[str, Any]) -> dict[str, Any]:
+        calls.append(job["kind"])
+        release.wait(60)
+        return {"png": b"\x89PNG-" + job["kind"].encode()}
+
+    monkeypatch.setitem(worker.JOBS, "plot", slow_plot)
+    url = run["links"]["plots"]["price"]
+    answers: list[Any] = []
+    readers = [threading.Thread(target=lambda: answers.append(client.get(url))) for _ in range(4)]
+    other = next(k for k in run["links"]["plots"] if k != "price")
+    for t in readers:
+        t.start()
+    try:
+        _until(lambda: sum(r.waiters for r in runtime._renders.values()) == 4)
+        # While it renders, it holds the one run slot: no new run, no second plot.
+        assert client.post("/v1/simulations", json=seed_body).status_code == 429
+        assert client.get(run["links"]["plots"][other]).status_code == 429
+    finally:
+        release.set()
+        for t in readers:
+            t.join()
+    assert calls == ["price"]  # before: one re-simulation per request
+    assert [a.status_code for a in answers] == [200] * 4
+    assert {a.content for a in answers} == {b"\x89PNG-price"}
+    assert client.get(url).content == b"\x89PNG-price" and calls == ["price"]  # cached
+    assert runtime._taken() == 0
+
+
+def test_a_plot_nobody_waits_for_is_cancelled(
+    make_client: Callable[..., TestClient],
+    seed_body: dict[str, Any],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    client = make_client(workers=1)
+    run = client.post(
+        "/v1/simulations", json={**seed_body, "simulation": {"horizon_s": 2.0, "samples": 21}}
+    ).json()
+    runtime = client.app.state.runtime
+    started, release = threading.Event(), threading.Event()
+
+    def slow_plot(job: dict[str, Any]) -> dict[str, Any]:
+        started.set()
+        release.wait(60)
+        return {"png": b"\x89PNG"}
+
+    monkeypatch.setitem(worker.JOBS, "plot", slow_plot)
+    path = run["links"]["plots"]["price"]
+    gone = asyncio.Event()
+
+    async def receive() -> dict[str, Any]:
+        if not gone.is_set():
+            gone.set()
+            return {"type": "http.request", "body": b"", "more_body": False}
+        await asyncio.to_thread(started.wait, 60)  # the client leaves once rendering began
+        return {"type": "http.disconnect"}
+
+    sent: list[dict[str, Any]] = []
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    scope = {
+        "type": "http", "asgi": {"version": "3.0", "spec_version": "2.3"}, "http_version": "1.1",
+        "method": "GET", "scheme": "http", "path": path, "raw_path": path.encode(),
+        "query_string": b"", "root_path": "", "headers": [(b"host", b"test")],
+        "client": ("127.0.0.1", 1), "server": ("test", 80),
+    }  # fmt: skip
+
+    async def call() -> None:
+        await client.app(scope, receive, send)
+
+    client.portal.call(call)
+    (render,) = runtime._renders.values()
+    assert render.cancel.is_set() and render.waiters == 0  # before: rendered on regardless
+    release.set()
+    render.future.result(timeout=60)
+    assert runtime._taken() == 0

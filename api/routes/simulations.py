@@ -8,10 +8,12 @@ could not be stored is answered 503, never as finished.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
+from collections.abc import Awaitable
 from dataclasses import replace
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, Response
@@ -47,6 +49,7 @@ from ..trajectories import Selection, count_rows, csv_pieces, json_pieces
 from .equilibrium import ERRORS, parse, solve
 
 router = APIRouter(prefix="/v1/simulations", tags=["simulations"])
+T = TypeVar("T")
 
 NOT_FOUND = {404: {"model": Message, "description": "No run with this id (for this key)."}}
 UNAVAILABLE = {503: ERRORS[503]}
@@ -283,6 +286,25 @@ async def create_simulation(
     return _public(request, current)
 
 
+async def _unless_gone(request: Request, work: Awaitable[T]) -> T | None:
+    """``work``'s value, or None as soon as the client disconnects."""
+
+    async def gone() -> None:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+
+    task = asyncio.ensure_future(work)
+    watch = asyncio.ensure_future(gone())
+    try:
+        await asyncio.wait({task, watch}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        watch.cancel()
+    if task.done():
+        return task.result()
+    task.cancel()
+    return None
+
+
 def _cursor(value: str | None) -> int | None:
     """The ``seq`` of a listing cursor; 422 for anything this listing did not give."""
     if value is None:
@@ -496,10 +518,13 @@ def get_trajectories(
         404: {"model": Message, "description": "No such run, or the plot does not apply."},
         **NOT_READY,
         401: ERRORS[401],
+        429: {"model": Message, "description": "Too many runs and plots in progress; see Retry-After."},
         503: {"model": Message, "description": "The workers are busy or the store is unavailable; see Retry-After."},
     },
 )  # fmt: skip
-async def get_plot(runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: PlotKind) -> Response:
+async def get_plot(
+    request: Request, runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: PlotKind
+) -> Response:
     record = await run_in_threadpool(_get, runtime, run_id, caller)
     _succeeded(record)
     result = record.result or {}
@@ -521,8 +546,22 @@ async def get_plot(runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: Pl
             "source": record.options.get("source", "json"),
             "initial": record.options.get("initial"),
         }
-        future = runtime.render(job, label=f"plot {kind} of run {run_id}")
-        if not await wait_future(future, runtime.settings.run_timeout_s):
+        render = runtime.render(run_id, kind, job)
+        if render is None:
+            settings = runtime.settings
+            raise HTTPException(
+                429, f"{settings.max_concurrent_runs} runs and plots are in progress; retry "
+                f"later (raise {env_name('max_concurrent_runs')})",
+                headers={"Retry-After": str(settings.retry_after_s)},
+            )  # fmt: skip
+        try:
+            done = await _unless_gone(request, wait_future(render.future, runtime.settings.run_timeout_s))
+        finally:
+            runtime.leave(render)
+        if done is None:  # the client left: nobody reads the answer
+            return Response(status_code=499)
+        future = render.future
+        if not done or future.cancelled():
             raise HTTPException(
                 503, "the plot is not ready; retry later",
                 headers={"Retry-After": str(runtime.settings.retry_after_s)},
@@ -530,12 +569,11 @@ async def get_plot(runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: Pl
         outcome = future.result()
         if "png" not in outcome:
             error = outcome["error"]
-            if error.get("kind") == "worker":
+            if error.get("kind") in ("worker", "cancelled", "internal"):
                 raise HTTPException(
                     503, f"the plot could not be rendered: {error['message']}; retry later",
                     headers={"Retry-After": str(runtime.settings.retry_after_s)},
                 )  # fmt: skip
             raise HTTPException(409, f"the plot cannot be rendered: {error['message']}")
         png = outcome["png"]
-        await run_in_threadpool(store.save_plot, run_id, kind, png)
     return Response(png, media_type="image/png")
