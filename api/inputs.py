@@ -24,6 +24,7 @@ from typing import Any
 import pandas as pd
 from fastapi import HTTPException, Request
 from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from dispatch import DispatchError, Scenario, load_scenario, read_table
@@ -98,6 +99,47 @@ def loads(text: str | bytes) -> Any:
     if not isinstance(value, dict):
         _refuse_values(value, None)
     return value
+
+
+#: Notes (warnings) a response carries at most, each at most this long.
+MAX_NOTES = 20
+MAX_NOTE = 400
+
+
+def _too_many(loc: list[str | int], what: str, n: int, limit: int, setting: str) -> InputError:
+    return InputError(
+        [item(loc, f"{n} {what} are more than the limit of {limit} (raise {env_name(setting)})",
+              "too_long", field=str(loc[-1]))]
+    )  # fmt: skip
+
+
+def count_json(data: Any, settings: Settings) -> None:
+    """The counts that make validation expensive, checked on the raw body first: events,
+    and keys of each generator row (extra columns are ignored, but each costs work)."""
+    if not isinstance(data, dict):
+        return
+    events = data.get("events")
+    if isinstance(events, list) and len(events) > settings.max_events:
+        raise _too_many(["body", "events"], "events", len(events), settings.max_events,
+                        "max_events")  # fmt: skip
+    rows = data.get("generators")
+    if isinstance(rows, list):
+        for k, row in enumerate(rows):
+            if isinstance(row, dict) and len(row) > settings.max_columns:
+                raise _too_many(["body", "generators", k], "keys of a generator row", len(row),
+                                settings.max_columns, "max_columns")  # fmt: skip
+
+
+def count_csv(data: bytes, settings: Settings) -> None:
+    """The columns of an uploaded table, counted on its header line before it is parsed."""
+    for line in data.split(b"\n", 4096):
+        stripped = line.strip()
+        if stripped and not stripped.startswith(b"#"):
+            n = stripped.count(b",") + 1
+            if n > settings.max_columns:
+                raise _too_many(["body", "table"], "columns", n, settings.max_columns,
+                                "max_columns")  # fmt: skip
+            return
 
 
 def _refuse_nul(data: bytes, field: str) -> None:
@@ -182,7 +224,7 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
         if not raw.strip():
             raise InputError([item(["body"], "Field required: a JSON scenario body", "missing")])
         try:
-            data = loads(raw)
+            data = await run_in_threadpool(loads, raw)  # a 4 MB body: not on the event loop
         except (ValueError, RecursionError) as exc:
             pos = getattr(exc, "pos", 0)
             if isinstance(exc, json.JSONDecodeError):
@@ -311,6 +353,7 @@ def _too_many_units(
 
 def _from_json(raw: RawInput, settings: Settings, simulation: bool = False) -> ParsedScenario:
     data = raw.json_body
+    count_json(data, settings)
     limit, _ = _unit_limit(settings, simulation)
     if isinstance(data, dict) and isinstance(data.get("generators"), list):
         if len(data["generators"]) > limit:
@@ -344,7 +387,15 @@ def _notes(caught: list[warnings.WarningMessage]) -> list[str]:
             notes.append(str(w.message))
         else:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    return notes
+    return _bounded_notes(notes)
+
+
+def _bounded_notes(notes: list[str]) -> list[str]:
+    """At most :data:`MAX_NOTES` notes of at most :data:`MAX_NOTE` characters each."""
+    out = [n if len(n) <= MAX_NOTE else f"{n[: MAX_NOTE - 1]}…" for n in notes[:MAX_NOTES]]
+    if len(notes) > MAX_NOTES:
+        out.append(f"… and {len(notes) - MAX_NOTES} more notes")
+    return out
 
 
 # Form fields given as text: the others are numbers or JSON objects in their text.
@@ -385,13 +436,15 @@ def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedSce
         )  # fmt: skip
     values = {k: _form_value(k, v) for k, v in raw.fields.items()}
     assert raw.table is not None
+    count_csv(raw.table, settings)
+    count_json({"events": values.get("events")}, settings)
     with _WARNINGS_LOCK, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             table = read_table(raw.table)
         except DispatchError as exc:
             raise _dispatch_failure(exc, "form", _csv_names(raw.table)) from None
-    notes = [str(w.message) for w in caught]
+    notes = _bounded_notes([str(w.message) for w in caught])
     names = [str(n) for n in table.index]
     if len(table) > _unit_limit(settings, simulation)[0]:
         raise _too_many_units(len(table), ["body", "table"], settings, simulation)

@@ -8,10 +8,14 @@ Run it with ``dispatch serve [--host H] [--port P] [--<setting> …]`` or
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import signal
 import sys
-from collections.abc import AsyncIterator
+import threading
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from types import FrameType
 from typing import Any
 
 from fastapi import FastAPI
@@ -63,6 +67,28 @@ def _configure_logging() -> None:
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
 
+def _on_terminate(runtime: Runtime) -> Callable[[], None]:
+    """Tell the runtime at SIGTERM (before the server's own handler, which it then calls),
+    so that requests waiting for runs answer 503 instead of 202 for runs about to fail."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    loop = asyncio.get_running_loop()
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def terminate(signum: int, frame: FrameType | None) -> None:
+        loop.call_soon_threadsafe(runtime.begin_stop)
+        if callable(previous):
+            previous(signum, frame)
+
+    signal.signal(signal.SIGTERM, terminate)
+
+    def restore() -> None:
+        if signal.getsignal(signal.SIGTERM) is terminate:
+            signal.signal(signal.SIGTERM, previous)
+
+    return restore
+
+
 DESCRIPTION = """\
 Economic dispatch as an aggregative game, over HTTP.
 
@@ -83,9 +109,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         runtime.start()
+        restore = _on_terminate(runtime)
         try:
             yield
         finally:
+            restore()
             runtime.stop()
 
     app = FastAPI(

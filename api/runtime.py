@@ -115,6 +115,7 @@ class Runtime:
         self._stopping = False
         self._admission: asyncio.Semaphore | None = None
         self._waiting = 0
+        self.closing = asyncio.Event()  # set on SIGTERM: waiting requests answer 503
 
     # -- life cycle -------------------------------------------------------------------
     def open_store(self) -> RunStore:
@@ -158,20 +159,41 @@ class Runtime:
                 raise
             if self.recovered:
                 log.warning("marked %d interrupted run(s) as failed", self.recovered)
-            self._runner = ThreadPoolExecutor(s.workers, thread_name_prefix="dispatch-run")
             if s.executor == "process":
-                self.runs = ProcessPool("runs", s.workers, s.worker_memory_mb).start()
-                self.requests = ProcessPool(
-                    "requests", s.request_workers, s.worker_memory_mb
-                ).start()
+                # The server serves once every worker is warm (the numerical stack imported,
+                # the kernels compiled): no first request waits for that, and workers that
+                # cannot start stop the server with one line.
+                try:
+                    self.runs = ProcessPool("runs", s.workers, s.worker_memory_mb).start(True)
+                    self.requests = ProcessPool(
+                        "requests", s.request_workers, s.worker_memory_mb
+                    ).start(True)
+                except (RuntimeError, OSError) as exc:
+                    if self.runs is not None:
+                        self.runs.stop()
+                    self.runs = None
+                    store.close()
+                    self.startup_error = f"cannot start the worker processes: {exc}"
+                    raise StartupError(self.startup_error) from None
             else:
                 self.runs = InlinePool("runs", s.workers)
                 self.requests = InlinePool("requests", s.request_workers)
+            self._runner = ThreadPoolExecutor(s.workers, thread_name_prefix="dispatch-run")
             self._admission = asyncio.Semaphore(s.max_concurrent_requests)
             self._waiting = 0
             self._stopping = False
+            self.closing = asyncio.Event()
             self.store = store
             return self
+
+    def begin_stop(self) -> None:
+        """The server was told to stop: requests waiting for a run answer 503 now (their
+        runs will be marked interrupted), new ones too. Call on the event loop."""
+        self.closing.set()
+
+    def stopping_message(self, run_id: str | None = None) -> str:
+        what = f"; run {run_id} will be marked failed (interrupted)" if run_id else ""
+        return f"the server is stopping{what}; retry later"
 
     def stop(self) -> None:
         """Stop the pools; runs still in progress are marked failed."""

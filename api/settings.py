@@ -140,6 +140,17 @@ class Settings(BaseSettings):
     max_samples: int = Field(
         20_001, ge=2, description="Most output samples per simulation (else 422)."
     )
+    max_events: int = Field(
+        10_000,
+        ge=0,
+        description="Most events per scenario (else 422, counted before anything is parsed).",
+    )
+    max_columns: int = Field(
+        100,
+        ge=15,
+        description="Most columns of a generator table or keys of a generator row, the 15 of "
+        "the format included (else 422, counted before anything is parsed).",
+    )
     max_concurrent_runs: int = Field(
         8,
         ge=1,

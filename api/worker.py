@@ -281,10 +281,15 @@ def serve(argv: list[str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=logging.WARNING, format=LOG_FORMAT, stream=sys.stderr)
     conn = Connection(fd)
-    _warm()
-    baseline = _address_space()
-    _limit_memory(memory_mb)
-    conn.send(("ready", os.getpid(), baseline))
+    try:
+        _warm()
+        baseline = _address_space()
+        _limit_memory(memory_mb)
+        conn.send(("ready", os.getpid(), baseline))
+    except BaseException as exc:  # one line for the server's log, which stops the server
+        reason = str(exc).splitlines()[0] if str(exc) else ""
+        sys.stderr.write(f"worker {name} could not start: {type(exc).__name__}: {reason}\n")
+        os._exit(1)
     while True:
         try:
             kind, job = conn.recv()

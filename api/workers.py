@@ -113,9 +113,27 @@ class ProcessPool:
         self.restarts = 0
 
     # -- life cycle -------------------------------------------------------------------
-    def start(self) -> ProcessPool:
-        for slot in range(self.size):
-            self._idle.put(self._spawn(slot))
+    def start(self, wait: bool = False) -> ProcessPool:
+        """Start the workers; with ``wait``, return once each has said it is ready.
+
+        Raises ``RuntimeError`` with one line when a worker cannot start (it exited, or
+        did not answer within :data:`STARTUP_TIMEOUT_S`); the pool is stopped then.
+        """
+        workers = [self._spawn(slot) for slot in range(self.size)]
+        if wait:
+            for w in workers:
+                try:
+                    self._await_ready(w)
+                except (EOFError, OSError, TimeoutError, RuntimeError) as exc:
+                    code = w.proc.poll()
+                    why = _died(code if code is not None else _wait(w)) if isinstance(
+                        exc, (EOFError, OSError)) else str(exc)  # fmt: skip
+                    self.stop()
+                    raise RuntimeError(
+                        f"worker {self.name}-{w.slot} (pid {w.pid}) {why} before it was ready"
+                    ) from None
+        for w in workers:
+            self._idle.put(w)
         return self
 
     def _spawn(self, slot: int) -> _Worker:

@@ -13,8 +13,11 @@ import io
 import json
 import logging
 import os
+import signal
 import socket
 import sqlite3
+import subprocess
+import sys
 import threading
 import tracemalloc
 import warnings
@@ -22,19 +25,22 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pandas as pd
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from service_server import serve
+from service_server import ROOT, serve, settings_env
 
 import dispatch
-from api import worker
+from api import inputs, worker
 from api.main import create_app
 from api.results import encode_trajectories
+from api.runtime import Runtime
 from api.settings import Settings
 from api.store import RunStore, StoreError
+from api.workers import ProcessPool
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette's notice that it prefers httpx2 over httpx
@@ -553,3 +559,103 @@ def test_a_plot_nobody_waits_for_is_cancelled(
     release.set()
     render.future.result(timeout=60)
     assert runtime._taken() == 0
+
+
+# -- 7. validation cost bounded before parsing ------------------------------------------
+def test_counts_are_checked_before_the_body_is_validated(
+    client_once: TestClient, seed_body: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def never(*args: Any) -> None:
+        raise AssertionError("the body was validated")
+
+    monkeypatch.setattr(inputs, "_validate", never)
+    monkeypatch.setattr(inputs, "read_table", never)
+    events = [{"time_s": 1.0 + k * 1e-3, "unit": "G1", "demand_mw": 20.0} for k in range(60_000)]
+    r = client_once.post("/v1/simulations", json={**seed_body, "events": events})
+    assert r.status_code == 422  # before: validated, 15 s of the server's CPU
+    (error,) = r.json()["detail"]
+    assert error["loc"] == ["body", "events"] and "DISPATCH_MAX_EVENTS" in error["msg"]
+    wide = json.loads(json.dumps(seed_body))
+    wide["generators"][1].update({f"extra{k}": 1.0 for k in range(100_000)})
+    r = client_once.post("/v1/equilibrium", json=wide)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "generators", 1]
+    assert "DISPATCH_MAX_COLUMNS" in r.json()["detail"][0]["msg"] and len(r.content) < 2_000
+    lines = SEED_CSV.decode().splitlines()
+    header = next(k for k, line in enumerate(lines) if line and not line.startswith("#"))
+    lines[header] += "".join(f",x{k}" for k in range(100_000))
+    r = client_once.post("/v1/equilibrium", files={"table": ("t.csv", "\n".join(lines).encode())})
+    assert r.status_code == 422 and "DISPATCH_MAX_COLUMNS" in r.json()["detail"][0]["msg"]
+
+
+def test_warnings_and_messages_quote_bounded_values(
+    client_once: TestClient, seed_body: dict[str, Any]
+) -> None:
+    wide = json.loads(json.dumps(seed_body))
+    wide["generators"][0].update({f"{k}{'x' * 10_000}": 1.0 for k in range(80)})
+    r = client_once.post("/v1/equilibrium", json=wide)
+    assert r.status_code == 200
+    (note,) = r.json()["warnings"]
+    assert note.startswith("ignoring column(s)") and len(note) <= 400  # before: 800 kB
+    long = json.loads(json.dumps(seed_body))
+    long["market"]["p0"] = "9" * 100_000
+    r = client_once.post("/v1/equilibrium", json=long)
+    assert r.status_code == 422 and len(r.content) < 2_000
+
+
+# -- 9. start and stop: warm workers first, one line if they cannot start, 503 at SIGTERM -
+def test_the_service_starts_once_its_workers_are_warm(tmp_path: Path) -> None:
+    runtime = Runtime(Settings(data_dir=tmp_path, workers=1, request_workers=1))
+    try:
+        runtime.start()
+        pools = [runtime.runs, runtime.requests]
+        # Before: workers said ready only when their first job came (15-80 s later).
+        assert all(isinstance(p, ProcessPool) for p in pools)
+        assert all(w.ready for p in pools for w in p._workers.values())  # type: ignore[union-attr]
+    finally:
+        runtime.stop()
+
+
+def test_workers_that_cannot_start_stop_the_server_with_one_line(tmp_path: Path) -> None:
+    script = (
+        "import sys, api.workers as w; w._BOOT = 'import sys; sys.exit(3)'; "
+        "from api.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    args = ["serve", "--data-dir", str(tmp_path), "--port", "0", "--workers", "1"]
+    done = subprocess.run(
+        [sys.executable, "-c", script, *args], cwd=ROOT, env=settings_env(tmp_path),
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode != 0
+    assert "Traceback" not in done.stderr, done.stderr
+    assert "cannot start the worker processes: worker runs-0" in done.stderr
+    assert "exited with status 3 before it was ready" in done.stderr
+
+
+def test_at_sigterm_a_waiting_post_gets_503_not_202(
+    tmp_path: Path, seed_body: dict[str, Any]
+) -> None:
+    long = {**seed_body, "simulation": {"horizon_s": 1000.0, "samples": 1001}}
+    with serve(tmp_path / "data", tmp_path / "log.txt", workers=1, request_workers=1,
+               wait_s=120) as server, server.client() as http:  # fmt: skip
+        answers: list[httpx.Response] = []
+        poster = threading.Thread(
+            target=lambda: answers.append(http.post("/v1/simulations", json=long))
+        )
+        poster.start()
+        _until(
+            lambda: any(
+                r["status"] == "running" for r in http.get("/v1/simulations").json()["data"]
+            )
+        )
+        server.proc.send_signal(signal.SIGTERM)
+        poster.join(120)
+        (answer,) = answers
+        # Before: 202 "running" for a run then failed as interrupted.
+        assert answer.status_code == 503, answer.text
+        assert (
+            "the server is stopping" in answer.json()["detail"]
+            and "interrupted" in answer.json()["detail"]
+        )
+        assert answer.headers["retry-after"] == "5"
+        server.proc.wait(60)  # uvicorn re-raises the SIGTERM it handled: status -15
+        assert "Application shutdown complete" in server.text()

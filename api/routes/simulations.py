@@ -250,6 +250,9 @@ async def create_simulation(
     request: Request, response: Response, runtime: RuntimeDep, caller: CallerDep
 ) -> SimulationPublic:
     settings = runtime.settings
+    retry = {"Retry-After": str(settings.retry_after_s)}
+    if runtime.closing.is_set():
+        raise HTTPException(503, runtime.stopping_message(), headers=retry)
     if not runtime.reserve():
         raise HTTPException(
             429,
@@ -264,7 +267,15 @@ async def create_simulation(
     except BaseException:
         runtime.release()
         raise
-    await wait_future(future, settings.wait_s)
+    waits = {asyncio.ensure_future(wait_future(future, settings.wait_s)),
+             asyncio.ensure_future(runtime.closing.wait())}  # fmt: skip
+    try:
+        await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for wait in waits:
+            wait.cancel()
+    if runtime.closing.is_set() and not future.done():
+        raise HTTPException(503, runtime.stopping_message(record.id), headers=retry)
     lost = runtime.unstored(record.id)
     if lost is not None:
         raise HTTPException(
