@@ -611,6 +611,11 @@ def test_the_service_starts_once_its_workers_are_warm(tmp_path: Path) -> None:
         # Before: workers said ready only when their first job came (15-80 s later).
         assert all(isinstance(p, ProcessPool) for p in pools)
         assert all(w.ready for p in pools for w in p._workers.values())  # type: ignore[union-attr]
+        # A job nobody waits for any more stops, and its worker is replaced.
+        cancel = threading.Event()
+        cancel.set()
+        outcome = runtime.runs.call("plot", {}, timeout_s=60.0, label="a plot", cancel=cancel)  # type: ignore[union-attr]
+        assert outcome["error"]["kind"] == "cancelled" and runtime.runs.restarts == 1  # type: ignore[union-attr]
     finally:
         runtime.stop()
 

@@ -566,7 +566,9 @@ async def get_plot(
                 headers={"Retry-After": str(settings.retry_after_s)},
             )  # fmt: skip
         try:
-            done = await _unless_gone(request, wait_future(render.future, runtime.settings.run_timeout_s))
+            done = await _unless_gone(
+                request, wait_future(render.future, runtime.settings.run_timeout_s)
+            )
         finally:
             runtime.leave(render)
         if done is None:  # the client left: nobody reads the answer
