@@ -33,6 +33,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+from .cluster import DaskPool
 from .settings import Settings, env_name
 from .store import INTERRUPTED, RunRecord, RunStore, StoreError
 from .workers import InlinePool, PoolBusy, ProcessPool
@@ -106,7 +107,7 @@ class Runtime:
         self.startup_error: str | None = None
         self._lock = threading.Lock()
         self._runner: ThreadPoolExecutor | None = None
-        self.runs: ProcessPool | InlinePool | None = None
+        self.runs: ProcessPool | DaskPool | InlinePool | None = None
         self.requests: ProcessPool | InlinePool | None = None
         self._active: dict[str, Future[Any]] = {}
         self._renders: dict[tuple[str, str], Render] = {}
@@ -159,12 +160,16 @@ class Runtime:
                 raise
             if self.recovered:
                 log.warning("marked %d interrupted run(s) as failed", self.recovered)
-            if s.executor == "process":
+            if s.executor in ("process", "dask"):
                 # The server serves once every worker is warm (the numerical stack imported,
                 # the kernels compiled): no first request waits for that, and workers that
                 # cannot start stop the server with one line.
                 try:
-                    self.runs = ProcessPool("runs", s.workers, s.worker_memory_mb).start(True)
+                    self.runs = (
+                        DaskPool("runs", s.workers, s.worker_memory_mb, s.dask_scheduler)
+                        if s.executor == "dask"
+                        else ProcessPool("runs", s.workers, s.worker_memory_mb)
+                    ).start(True)
                     self.requests = ProcessPool(
                         "requests", s.request_workers, s.worker_memory_mb
                     ).start(True)
@@ -234,7 +239,7 @@ class Runtime:
     def memory_headroom_bytes(self) -> int | None:
         """What a job may allocate in a worker (None: no limit)."""
         limit = self.settings.worker_memory_mb
-        if self.settings.executor != "process" or limit <= 0:
+        if self.settings.executor == "thread" or limit <= 0:
             return None
         baseline = max(
             [p.baseline_bytes for p in (self.runs, self.requests) if p is not None] + [0]

@@ -69,11 +69,18 @@ class Settings(BaseSettings):
         "answers 503 (a run's trajectories need up to about 250 MiB).",
     )
     # -- workers ----------------------------------------------------------------------
-    executor: Literal["process", "thread"] = Field(
+    executor: Literal["process", "thread", "dask"] = Field(
         "process",
         description="Where computations run: `process` (worker processes with a memory and "
-        "a time limit; the server computes nothing itself) or `thread` (threads of the "
-        "server process, without those limits: for tests and single-user use).",
+        "a time limit; the server computes nothing itself), `dask` (runs and plots on a "
+        "Dask cluster, see `dask_scheduler`; equilibria in local worker processes) or "
+        "`thread` (threads of the server process, without those limits: for tests and "
+        "single-user use).",
+    )
+    dask_scheduler: str | None = Field(
+        None,
+        description="Address of the Dask scheduler for `executor=dask` (`tcp://host:8786`); "
+        "unset: a local cluster of `workers` processes with `worker_memory_mb` each.",
     )
     workers: int = Field(
         default_factory=_default_workers,

@@ -27,7 +27,7 @@ def test_every_setting_is_a_flag_with_its_variable() -> None:
         assert action.option_strings == [f"--{name.replace('_', '-')}"]
         assert action.help.endswith(f"[env {env_name(name)}]")
         assert (info.description or "").replace("%", "%%") in action.help
-    assert flags["executor"].choices == ["process", "thread"]
+    assert flags["executor"].choices == ["process", "thread", "dask"]
     assert "--max-simulation-units" in parser.format_help()
 
 
