@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import threading
 import warnings
 from dataclasses import dataclass, field
@@ -23,20 +24,133 @@ from typing import Any
 import pandas as pd
 from fastapi import HTTPException, Request
 from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from dispatch import DispatchError, Scenario, load_scenario, read_table
-from dispatch.model.table import ExtraColumnsWarning, check_name, strip_comment_lines
+from dispatch.model.table import ExtraColumnsWarning, check_name, preview, strip_comment_lines
 from dispatch.schema import ControllerSection, validated
 
 from .errors import InputError, Source, dispatch_error_item, item, pydantic_items
 from .schemas import ScenarioCreate, SimulationTableUpload, TableUpload
 from .settings import Settings, env_name
 
-__all__ = ["ParsedScenario", "RawInput", "parse_scenario", "read_request"]
+__all__ = ["ParsedScenario", "RawInput", "loads", "parse_scenario", "read_request"]
 
 # warnings.catch_warnings swaps process-wide state: one table parse at a time.
 _WARNINGS_LOCK = threading.Lock()
+# A lone surrogate (JSON's "\ud800" without its pair) is no character: no answer could
+# quote it as UTF-8, and no name or key may hold one.
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
+def _refuse_text(text: str, key: str | None, what: str, nul: bool = False) -> None:
+    """422 for text no name or key may hold (a lone surrogate) and, with ``nul``, for a
+    NUL (in a form field, where numbers are text; the table's check words its own)."""
+    found = _SURROGATE.search(text)
+    if found is None and not (nul and "\x00" in text):
+        return
+    char = f"the lone surrogate U+{ord(found.group()):04X}" if found else "a NUL character"
+    where = "a JSON key" if what == "key" else f"the value of {preview(key)}" if key else "a value"
+    loc: list[str | int] = ["body"] if key is None else ["body", key]
+    raise InputError(
+        [item(loc, f"{where} ({preview(text)}) contains {char}, which text may not hold",
+              "string_unicode", field=key)]
+    )  # fmt: skip
+
+
+def _refuse_values(value: Any, key: str | None) -> None:
+    if isinstance(value, str):
+        _refuse_text(value, key, "value")
+    elif isinstance(value, list):  # objects inside were checked as they were built
+        for entry in value:
+            _refuse_values(entry, key)
+
+
+def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object whose keys are unique and whose text is text (json's pairs hook)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        _refuse_text(key, key, "key")
+        if key in out:
+            raise InputError(
+                [item(["body", key], f"duplicate key {preview(key)} in a JSON object: give "
+                      "each key once", "json_invalid", field=key)]
+            )  # fmt: skip
+        _refuse_values(value, key)
+        out[key] = value
+    return out
+
+
+def loads(text: str | bytes) -> Any:
+    """JSON as the service reads it: duplicate keys, lone surrogates and NULs in text
+    refused (:class:`api.errors.InputError`), not silently kept or taken last.
+
+    Examples
+    --------
+    >>> loads('{"p0": 80, "name": "G1"}')
+    {'p0': 80, 'name': 'G1'}
+    >>> loads('{"p0": 80, "p0": 90}')
+    Traceback (most recent call last):
+    ...
+    api.problems.InputError: duplicate key 'p0' in a JSON object: give each key once
+    """
+    value = json.loads(text, object_pairs_hook=_object)
+    if not isinstance(value, dict):
+        _refuse_values(value, None)
+    return value
+
+
+#: Notes (warnings) a response carries at most, each at most this long.
+MAX_NOTES = 20
+MAX_NOTE = 400
+
+
+def _too_many(loc: list[str | int], what: str, n: int, limit: int, setting: str) -> InputError:
+    return InputError(
+        [item(loc, f"{n} {what} are more than the limit of {limit} (raise {env_name(setting)})",
+              "too_long", field=str(loc[-1]))]
+    )  # fmt: skip
+
+
+def count_json(data: Any, settings: Settings) -> None:
+    """The counts that make validation expensive, checked on the raw body first: events,
+    and keys of each generator row (extra columns are ignored, but each costs work)."""
+    if not isinstance(data, dict):
+        return
+    events = data.get("events")
+    if isinstance(events, list) and len(events) > settings.max_events:
+        raise _too_many(["body", "events"], "events", len(events), settings.max_events,
+                        "max_events")  # fmt: skip
+    rows = data.get("generators")
+    if isinstance(rows, list):
+        for k, row in enumerate(rows):
+            if isinstance(row, dict) and len(row) > settings.max_columns:
+                raise _too_many(["body", "generators", k], "keys of a generator row", len(row),
+                                settings.max_columns, "max_columns")  # fmt: skip
+
+
+def count_csv(data: bytes, settings: Settings) -> None:
+    """The columns of an uploaded table, counted on its header line before it is parsed."""
+    for line in data.split(b"\n", 4096):
+        stripped = line.strip()
+        if stripped and not stripped.startswith(b"#"):
+            n = stripped.count(b",") + 1
+            if n > settings.max_columns:
+                raise _too_many(["body", "table"], "columns", n, settings.max_columns,
+                                "max_columns")  # fmt: skip
+            return
+
+
+def _refuse_nul(data: bytes, field: str) -> None:
+    """A NUL byte in an uploaded CSV ends its cell for the parser: refused, not truncated."""
+    at = data.find(b"\x00")
+    if at >= 0:
+        line = data.count(b"\n", 0, at) + 1
+        raise InputError(
+            [item(["body", field], f"the uploaded {field} has a NUL byte on line {line}; "
+                  "a CSV table holds text only", "value_error", field=field)]
+        )  # fmt: skip
 
 
 @dataclass
@@ -92,6 +206,11 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
             elif value != "":
                 fields[key] = value
         await form.close()
+        for key, text in fields.items():
+            _refuse_text(text, key, "value", nul=True)
+        for key, data in (("table", table), ("profile", profile)):
+            if data is not None:
+                _refuse_nul(data, key)
         if table is None:
             raise InputError(
                 [item(["body", "table"], "Field required: upload the CSV table as `table`",
@@ -105,7 +224,7 @@ async def read_request(request: Request, *, simulation: bool) -> RawInput:
         if not raw.strip():
             raise InputError([item(["body"], "Field required: a JSON scenario body", "missing")])
         try:
-            data = json.loads(raw)
+            data = await run_in_threadpool(loads, raw)  # a 4 MB body: not on the event loop
         except (ValueError, RecursionError) as exc:
             pos = getattr(exc, "pos", 0)
             if isinstance(exc, json.JSONDecodeError):
@@ -234,6 +353,7 @@ def _too_many_units(
 
 def _from_json(raw: RawInput, settings: Settings, simulation: bool = False) -> ParsedScenario:
     data = raw.json_body
+    count_json(data, settings)
     limit, _ = _unit_limit(settings, simulation)
     if isinstance(data, dict) and isinstance(data.get("generators"), list):
         if len(data["generators"]) > limit:
@@ -267,7 +387,15 @@ def _notes(caught: list[warnings.WarningMessage]) -> list[str]:
             notes.append(str(w.message))
         else:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    return notes
+    return _bounded_notes(notes)
+
+
+def _bounded_notes(notes: list[str]) -> list[str]:
+    """At most :data:`MAX_NOTES` notes of at most :data:`MAX_NOTE` characters each."""
+    out = [n if len(n) <= MAX_NOTE else f"{n[: MAX_NOTE - 1]}…" for n in notes[:MAX_NOTES]]
+    if len(notes) > MAX_NOTES:
+        out.append(f"… and {len(notes) - MAX_NOTES} more notes")
+    return out
 
 
 # Form fields given as text: the others are numbers or JSON objects in their text.
@@ -281,7 +409,7 @@ def _form_value(key: str, text: str) -> Any:
     if key in _TEXT_FIELDS:
         return text
     try:
-        value = json.loads(text)
+        value = loads(text)
     except (ValueError, RecursionError) as exc:
         if key in _JSON_FIELDS:
             reason = exc.msg if isinstance(exc, json.JSONDecodeError) else str(exc)
@@ -308,13 +436,15 @@ def _from_form(raw: RawInput, settings: Settings, simulation: bool) -> ParsedSce
         )  # fmt: skip
     values = {k: _form_value(k, v) for k, v in raw.fields.items()}
     assert raw.table is not None
+    count_csv(raw.table, settings)
+    count_json({"events": values.get("events")}, settings)
     with _WARNINGS_LOCK, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             table = read_table(raw.table)
         except DispatchError as exc:
             raise _dispatch_failure(exc, "form", _csv_names(raw.table)) from None
-    notes = [str(w.message) for w in caught]
+    notes = _bounded_notes([str(w.message) for w in caught])
     names = [str(n) for n in table.index]
     if len(table) > _unit_limit(settings, simulation)[0]:
         raise _too_many_units(len(table), ["body", "table"], settings, simulation)

@@ -63,12 +63,25 @@ class Settings(BaseSettings):
         description="SQLAlchemy URL of the run store; default: SQLite file "
         "`<data_dir>/runs.sqlite3` in WAL mode.",
     )
+    min_free_mb: int = Field(
+        64,
+        ge=0,
+        description="Free space the SQLite store's disk must keep, in MiB: below it `/health` "
+        "answers 503 (a run's trajectories need up to about 250 MiB).",
+    )
     # -- workers ----------------------------------------------------------------------
-    executor: Literal["process", "thread"] = Field(
+    executor: Literal["process", "thread", "dask"] = Field(
         "process",
         description="Where computations run: `process` (worker processes with a memory and "
-        "a time limit; the server computes nothing itself) or `thread` (threads of the "
-        "server process, without those limits: for tests and single-user use).",
+        "a time limit; the server computes nothing itself), `dask` (runs and plots on a "
+        "Dask cluster, see `dask_scheduler`; equilibria in local worker processes) or "
+        "`thread` (threads of the server process, without those limits: for tests and "
+        "single-user use).",
+    )
+    dask_scheduler: str | None = Field(
+        None,
+        description="Address of the Dask scheduler for `executor=dask` (`tcp://host:8786`); "
+        "unset: a local cluster of `workers` processes with `worker_memory_mb` each.",
     )
     workers: int = Field(
         default_factory=_default_workers,
@@ -135,6 +148,17 @@ class Settings(BaseSettings):
     max_samples: int = Field(
         20_001, ge=2, description="Most output samples per simulation (else 422)."
     )
+    max_events: int = Field(
+        10_000,
+        ge=0,
+        description="Most events per scenario (else 422, counted before anything is parsed).",
+    )
+    max_columns: int = Field(
+        100,
+        ge=15,
+        description="Most columns of a generator table or keys of a generator row, the 15 of "
+        "the format included (else 422, counted before anything is parsed).",
+    )
     max_concurrent_runs: int = Field(
         8,
         ge=1,
@@ -183,6 +207,13 @@ class Settings(BaseSettings):
         gt=0.0,
         description="How long an idle keep-alive connection stays open, in s (uvicorn's "
         "`timeout_keep_alive`).",
+    )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0.0,
+        description="Longest time a client may take to send a request's line and headers, "
+        "in s, from the connection's opening (or the next request's first byte); slower "
+        "connections are closed.",
     )
     max_connections: int = Field(
         512,

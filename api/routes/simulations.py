@@ -8,12 +8,14 @@ could not be stored is answered 503, never as finished.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
-from typing import Annotated, Any, Literal
+from collections.abc import Awaitable
+from dataclasses import replace
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
-import pandas as pd
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
@@ -28,7 +30,7 @@ from ..errors import InputError, dispatch_error_item, item
 from ..inputs import RawInput, read_request
 from ..limits import check_simulation, describe
 from ..openapi import request_body
-from ..results import decode_trajectories
+from ..results import TrajectoryLayout
 from ..runtime import Runtime, wait_future
 from ..schemas import (
     Message,
@@ -43,9 +45,11 @@ from ..schemas import (
 )
 from ..settings import env_name
 from ..store import RunRecord
+from ..trajectories import Selection, count_rows, csv_pieces, json_pieces
 from .equilibrium import ERRORS, parse, solve
 
 router = APIRouter(prefix="/v1/simulations", tags=["simulations"])
+T = TypeVar("T")
 
 NOT_FOUND = {404: {"model": Message, "description": "No run with this id (for this key)."}}
 UNAVAILABLE = {503: ERRORS[503]}
@@ -101,6 +105,17 @@ def _summary(request: Request, record: RunRecord) -> SimulationSummary:
         error=(record.error or {}).get("message"),
         links=_links(request, record),
     )
+
+
+def _known(runtime: Runtime, record: RunRecord) -> RunRecord:
+    """A listed run as it stands: failed if its outcome could not be stored (the store,
+    which could not be written, still says running)."""
+    lost = runtime.unstored(record.id)
+    if lost is None or record.status not in ("queued", "running"):
+        return record
+    message = f"the run finished but its outcome could not be stored: {lost}"
+    return replace(record, status="failed", error={"kind": "storage", "message": message,
+                                                   "detail": []})  # fmt: skip
 
 
 def _get(runtime: Runtime, run_id: str, caller: Caller) -> RunRecord:
@@ -233,6 +248,9 @@ async def create_simulation(
     request: Request, response: Response, runtime: RuntimeDep, caller: CallerDep
 ) -> SimulationPublic:
     settings = runtime.settings
+    retry = {"Retry-After": str(settings.retry_after_s)}
+    if runtime.closing.is_set():
+        raise HTTPException(503, runtime.stopping_message(), headers=retry)
     if not runtime.reserve():
         raise HTTPException(
             429,
@@ -247,7 +265,15 @@ async def create_simulation(
     except BaseException:
         runtime.release()
         raise
-    await wait_future(future, settings.wait_s)
+    waits = {asyncio.ensure_future(wait_future(future, settings.wait_s)),
+             asyncio.ensure_future(runtime.closing.wait())}  # fmt: skip
+    try:
+        await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for wait in waits:
+            wait.cancel()
+    if runtime.closing.is_set() and not future.done():
+        raise HTTPException(503, runtime.stopping_message(record.id), headers=retry)
     lost = runtime.unstored(record.id)
     if lost is not None:
         raise HTTPException(
@@ -267,6 +293,25 @@ async def create_simulation(
     response.status_code = 201 if current.status in ("succeeded", "failed") else 202
     response.headers["Location"] = _links(request, current)["self"]
     return _public(request, current)
+
+
+async def _unless_gone(request: Request, work: Awaitable[T]) -> T | None:
+    """``work``'s value, or None as soon as the client disconnects."""
+
+    async def gone() -> None:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+
+    task = asyncio.ensure_future(work)
+    watch = asyncio.ensure_future(gone())
+    try:
+        await asyncio.wait({task, watch}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        watch.cancel()
+    if task.done():
+        return task.result()
+    task.cancel()
+    return None
 
 
 def _cursor(value: str | None) -> int | None:
@@ -316,7 +361,7 @@ def list_simulations(
         limit=size, offset=offset, before_seq=before, status=status, owner=caller.sees
     )
     return SimulationsPublic(
-        data=[_summary(request, r) for r in rows],
+        data=[_summary(request, _known(runtime, r)) for r in rows],
         count=total,
         limit=size,
         offset=offset,
@@ -379,16 +424,6 @@ def _variables(requested: list[str], available: list[str]) -> list[str]:
     return chosen
 
 
-_CSV_ROWS = 20_000  # rows per streamed piece
-
-
-def _csv_pieces(frame: pd.DataFrame) -> Any:
-    """The CSV of ``frame`` in pieces: header first, then blocks of rows."""
-    yield frame.iloc[:0].to_csv(index=False)
-    for start in range(0, len(frame), _CSV_ROWS):
-        yield frame.iloc[start : start + _CSV_ROWS].to_csv(index=False, header=False, float_format="%.12g")
-
-
 def _wants_csv(request: Request, fmt: str | None) -> bool:
     if fmt is not None:
         return fmt == "csv"
@@ -433,12 +468,14 @@ def get_trajectories(
 ) -> Any:  # fmt: skip
     record = _get(runtime, run_id, caller)
     _succeeded(record)
-    stored = runtime.require_store().trajectories(run_id)
+    store = runtime.require_store()
+    stored = store.trajectory_layout(run_id)
     if stored is None:
         raise HTTPException(409, f"run {run_id} has no stored trajectories")
-    frame = decode_trajectories(stored[1])
-    units = list(dict.fromkeys(frame["unit"]))
-    available = [c for c in frame.columns if c not in ("time_s", "unit")]
+    seq, blob = stored
+    layout = TrajectoryLayout.from_bytes(blob)
+    units = layout.units
+    available = [c for c in layout.columns if c not in ("time_s", "unit")]
     if unit:
         unknown = [u for u in unit if u not in units]
         if unknown:
@@ -449,33 +486,35 @@ def get_trajectories(
                       generator=unknown[0] if len(unknown[0]) <= NAME_MAX_LENGTH else None)]
             )  # fmt: skip
     columns = _variables(variable, available) if variable else available
-    codes, times = pd.factorize(frame["time_s"])
-    selected = _select_samples(len(times), every, max_samples)
+    selected = _select_samples(len(layout.times), every, max_samples)
     keep = selected[offset : None if limit is None else offset + limit]
     following = offset + keep.size
     next_offset = following if following < selected.size else None
-    mask = np.isin(codes, keep)
-    if unit:
-        mask &= frame["unit"].isin(unit).to_numpy()
-    out = frame.loc[mask, ["time_s", "unit", *columns]].reset_index(drop=True)
+    codes = None if not unit else np.flatnonzero(np.isin(units, unit)).astype(np.int32)
+    chosen = [layout.columns.index(c) for c in ("time_s", "unit", *columns)]
+    selection = Selection(layout, keep, chosen, codes)
+
+    def fetch(block: int, wanted: list[int]) -> dict[int, bytes]:
+        return store.trajectory_block(seq, block, wanted)
+
     if _wants_csv(request, format):
         headers = {"Content-Disposition": f'attachment; filename="{run_id}-trajectories.csv"'}
         if next_offset is not None:
             headers["X-Next-Offset"] = str(next_offset)
         return StreamingResponse(
-            _csv_pieces(out), media_type="text/csv; charset=utf-8", headers=headers
+            csv_pieces(selection, fetch), media_type="text/csv; charset=utf-8", headers=headers
         )
-    return TrajectoriesPublic(
-        run_id=run_id,
-        rows=len(out),
-        samples=int(keep.size),
-        offset=offset,
-        next_offset=next_offset,
-        total_samples=int(selected.size),
-        units=[u for u in units if not unit or u in unit],
-        variables=columns,
-        columns={c: jsonable(out[c].tolist()) for c in out.columns},
-    )
+    head = {
+        "run_id": run_id,
+        "rows": count_rows(selection, fetch),
+        "samples": int(keep.size),
+        "offset": offset,
+        "next_offset": next_offset,
+        "total_samples": int(selected.size),
+        "units": [u for u in units if not unit or u in unit],
+        "variables": columns,
+    }
+    return StreamingResponse(json_pieces(selection, fetch, head), media_type="application/json")
 
 
 @router.get(
@@ -488,10 +527,13 @@ def get_trajectories(
         404: {"model": Message, "description": "No such run, or the plot does not apply."},
         **NOT_READY,
         401: ERRORS[401],
+        429: {"model": Message, "description": "Too many runs and plots in progress; see Retry-After."},
         503: {"model": Message, "description": "The workers are busy or the store is unavailable; see Retry-After."},
     },
 )  # fmt: skip
-async def get_plot(runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: PlotKind) -> Response:
+async def get_plot(
+    request: Request, runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: PlotKind
+) -> Response:
     record = await run_in_threadpool(_get, runtime, run_id, caller)
     _succeeded(record)
     result = record.result or {}
@@ -513,8 +555,24 @@ async def get_plot(runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: Pl
             "source": record.options.get("source", "json"),
             "initial": record.options.get("initial"),
         }
-        future = runtime.render(job, label=f"plot {kind} of run {run_id}")
-        if not await wait_future(future, runtime.settings.run_timeout_s):
+        render = runtime.render(run_id, kind, job)
+        if render is None:
+            settings = runtime.settings
+            raise HTTPException(
+                429, f"{settings.max_concurrent_runs} runs and plots are in progress; retry "
+                f"later (raise {env_name('max_concurrent_runs')})",
+                headers={"Retry-After": str(settings.retry_after_s)},
+            )  # fmt: skip
+        try:
+            done = await _unless_gone(
+                request, wait_future(render.future, runtime.settings.run_timeout_s)
+            )
+        finally:
+            runtime.leave(render)
+        if done is None:  # the client left: nobody reads the answer
+            return Response(status_code=499)
+        future = render.future
+        if not done or future.cancelled():
             raise HTTPException(
                 503, "the plot is not ready; retry later",
                 headers={"Retry-After": str(runtime.settings.retry_after_s)},
@@ -522,12 +580,11 @@ async def get_plot(runtime: RuntimeDep, caller: CallerDep, run_id: str, kind: Pl
         outcome = future.result()
         if "png" not in outcome:
             error = outcome["error"]
-            if error.get("kind") == "worker":
+            if error.get("kind") in ("worker", "cancelled", "internal"):
                 raise HTTPException(
                     503, f"the plot could not be rendered: {error['message']}; retry later",
                     headers={"Retry-After": str(runtime.settings.retry_after_s)},
                 )  # fmt: skip
             raise HTTPException(409, f"the plot cannot be rendered: {error['message']}")
         png = outcome["png"]
-        await run_in_threadpool(store.save_plot, run_id, kind, png)
     return Response(png, media_type="image/png")
