@@ -332,6 +332,13 @@ def _extras() -> frozenset[str]:
 
 
 def _check_command(argv: list[str], run: bool) -> None:
+    # Environment assignments before a command (DISPATCH_X=... dispatch serve) and a
+    # trailing & (run in the background) say nothing of the command itself.
+    while argv and re.fullmatch(r"[A-Z_][A-Z0-9_]*=.*", argv[0]):
+        argv = argv[1:]
+    argv = [a for a in argv if a != "&"]
+    if not argv:
+        return
     program, args = argv[0], argv[1:]
     if program == "dispatch":
         _check_dispatch(args, run)
@@ -363,6 +370,10 @@ def _check_command(argv: list[str], run: bool) -> None:
         for target in (a for a in args if ":" in a and not a.startswith("-")):
             module, attr = target.split(":")
             assert callable(getattr(importlib.import_module(module), attr))
+    elif program == "dask":
+        # The cluster's own command line (dask.distributed): its two subcommands.
+        assert args[:1] in (["scheduler"], ["worker"]), f"`dask {shlex.join(args)}`: not checked"
+        assert _module_exists("distributed"), "`dask`: the dask extra is not installed"
     elif program == "jupyter":
         for path in (a for a in args[1:] if not a.startswith("-")):
             assert (ROOT / path).exists(), f"`jupyter {shlex.join(args)}`: no {path}"

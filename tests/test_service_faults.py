@@ -126,7 +126,9 @@ def test_a_deleted_database_file(tmp_path: Path) -> None:
             (data / "runs.sqlite3").unlink()
             r = http.get("/health")
             assert r.status_code == 503
-            assert r.json()["detail"].endswith(f"the database file {data / 'runs.sqlite3'} is missing")
+            # Without keys the caller is told the file's name, never where the store lives.
+            assert r.json()["detail"].endswith("the database file runs.sqlite3 is missing")
+            assert str(data) not in r.text
             assert http.post("/v1/simulations", json=SHORT).status_code == 503
             assert http.get(run.headers["location"]).status_code == 503
             assert http.post("/v1/equilibrium", json=SEED).status_code == 200

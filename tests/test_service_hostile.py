@@ -31,7 +31,7 @@ import pandas as pd
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from service_server import ROOT, serve, settings_env
+from service_server import ROOT, held, serve, settings_env, wait_status
 
 import dispatch
 from api import inputs, worker
@@ -642,18 +642,24 @@ def test_at_sigterm_a_waiting_post_gets_503_not_202(
     long = {**seed_body, "simulation": {"horizon_s": 1000.0, "samples": 1001}}
     with serve(tmp_path / "data", tmp_path / "log.txt", workers=1, request_workers=1,
                wait_s=120) as server, server.client() as http:  # fmt: skip
+        # A run that has answered one job first, then held: the next run stays in
+        # progress however fast the machine (service_server.held).
+        first = http.post("/v1/simulations", json=seed_body)
+        assert first.status_code in (201, 202), first.text
+        assert wait_status(http, first.headers["location"], ("succeeded",))["status"] == "succeeded"
         answers: list[httpx.Response] = []
         poster = threading.Thread(
             target=lambda: answers.append(http.post("/v1/simulations", json=long))
         )
-        poster.start()
-        _until(
-            lambda: any(
-                r["status"] == "running" for r in http.get("/v1/simulations").json()["data"]
+        with held([server.worker("runs-0")]):
+            poster.start()
+            _until(
+                lambda: any(
+                    r["status"] == "running" for r in http.get("/v1/simulations").json()["data"]
+                )
             )
-        )
-        server.proc.send_signal(signal.SIGTERM)
-        poster.join(120)
+            server.proc.send_signal(signal.SIGTERM)
+            poster.join(120)
         (answer,) = answers
         # Before: 202 "running" for a run then failed as interrupted.
         assert answer.status_code == 503, answer.text
