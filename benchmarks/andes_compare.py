@@ -21,53 +21,16 @@ event, RoCoF over the first 0.5 s and the offset at the end.
 from __future__ import annotations
 
 import argparse
-import json
-import math
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 import dispatch
+from dispatch.io.andes import EVENTS, T_EVENT_S, Figures, figures, reference, units
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "andes"
-EVENTS = ("ieee14_load", "ieee14_trip", "ieee39_load", "ieee39_trip")
-T_EVENT_S = 1.0
+__all__ = ["EVENTS", "T_EVENT_S", "Figures", "compare", "figures", "reference", "scenario"]
+
 HORIZON_S = 30.0
-
-
-@dataclass(frozen=True)
-class Figures:
-    """What a frequency trajectory shows after an event (Hz, s, Hz/s)."""
-
-    nadir_hz: float
-    nadir_time_s: float
-    rocof_hz_per_s: float
-    settled_offset_hz: float
-
-
-def figures(time_s: np.ndarray, df_hz: np.ndarray, t_event_s: float = T_EVENT_S) -> Figures:
-    """Nadir, its time after the event, RoCoF over the first 0.5 s, mean of the last 2 s."""
-    after = time_s >= t_event_s - 1e-9
-    i = int(np.argmin(np.where(after, df_hz, np.inf)))
-    f0 = float(np.interp(t_event_s, time_s, df_hz))
-    f_half = float(np.interp(t_event_s + 0.5, time_s, df_hz))
-    last = time_s >= time_s[-1] - 2.0
-    return Figures(
-        float(df_hz[i]),
-        float(time_s[i] - t_event_s),
-        (f_half - f0) / 0.5,
-        float(np.mean(df_hz[last])),
-    )
-
-
-def reference(event: str) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """ANDES's trajectory and metadata of one stored event."""
-    frame = pd.read_csv(DATA / f"{event}.csv")
-    meta = json.loads((DATA / f"{event}.json").read_text())
-    return frame, meta
 
 
 def scenario(
@@ -79,31 +42,10 @@ def scenario(
     ``t_m_scale`` and ``r_scale`` multiply every unit's turbine lag and droop (for the
     sensitivity checks).
     """
-    ev = meta["event"]
-    gens = [g for g in meta["generators"] if g["gen"] != ev.get("tripped")]
-    rows = []
-    for g in gens:
-        sn = g["S_n_mva"]
-        rows.append({
-            "name": g["gen"], "T_m": g["T3_s"] * t_m_scale, "T_e": g["T1_s"], "K_m": 1.0,
-            "K_e": 1.0, "D": g["D"], "H": g["H_s"], "R": g["R"] * r_scale, "S_n": sn,
-            # costs only matter to the rule; equal units share a change alike
-            "alpha": 0.0, "beta": 20.0, "xi": 0.01 * 100.0 / sn,
-            "P0": g["P0_mw"], "d": g["P0_mw"],
-            "p_min": g["VMIN"] * sn, "p_max": g["VMAX"] * sn,
-        })  # fmt: skip
-    table = pd.DataFrame(rows)
-    step_mw = ev["load_step_mw"] if ev["kind"] == "load" else ev["tripped_mw"]
-    total = float(table["P0"].sum())
-    events = [
-        {"time_s": T_EVENT_S, "unit": r["name"], "demand_mw": r["d"] + step_mw * r["P0"] / total}
-        for r in rows
-    ]
+    table, events, plant = units(meta, t_m_scale=t_m_scale, r_scale=r_scale)
     controller = {"order": 2, "k": [2.0], "wrapping": wrapping, "rule": rule}
     s = dispatch.load_scenario(
-        table, model="tgov1", s_base_mva=meta["system_base_mva"],
-        w0_rad_s=2 * math.pi * meta["frequency_hz"], network="single-area",
-        controller=controller, p0=80.0, a=0.01,
+        table, **plant, controller=controller, p0=80.0, a=0.01,
     )  # fmt: skip
     return s, events
 
