@@ -56,6 +56,7 @@ def test_notebooks_exist():
         "04-service.ipynb",
         "05-real-grid.ipynb",
         "06-frequency.ipynb",
+        "09-primary-response.ipynb",
     ):
         assert expected in names
 
