@@ -57,6 +57,7 @@ def test_notebooks_exist():
         "05-real-grid.ipynb",
         "06-frequency.ipynb",
         "09-primary-response.ipynb",
+        "10-congestion.ipynb",
     ):
         assert expected in names
 
