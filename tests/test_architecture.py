@@ -129,12 +129,12 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("run", ("dispatch.estimate", "dispatch.plan", "dispatch.simulate", "dispatch.budget", "dispatch.batch",
              "dispatch.analysis")),
     ("facade", ("dispatch", "dispatch.cli")),
-    ("service state", ("api.settings", "api.store", "api.problems", "api.results",
+    ("service state", ("api.settings", "api.store", "api.problems", "api.results", "api.trajectories",
                        "api.schemas", "api.openapi")),
-    ("service jobs", ("api.worker", "api.workers", "api.runtime")),
+    ("service jobs", ("api.worker", "api.workers", "api.cluster", "api.runtime")),
     ("service requests", ("api.errors", "api.deps", "api.inputs", "api.limits")),
     ("service routes", ("api.routes", "api.routes.*")),
-    ("service app", ("api", "api.main", "api.cli")),
+    ("service app", ("api", "api.main", "api.server", "api.cli")),
 )  # fmt: skip
 
 
