@@ -492,6 +492,9 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
     grid = None
     given = body.model_fields_set
     market = body.market or MarketSection()
+    # A table without a market gets the calibrated one (dispatch.market.calibration); a
+    # case its own (price-taking at the least-cost marginal price).
+    calibrated = body.market is None
     graph = _section_dict(body.graph)
     name, description = body.name, body.description
     if body.kind == "dispatch" and body.generators is None:
@@ -502,7 +505,7 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         assert generators is not None and grid is not None
         generators = _with_demand(generators, body.demand_mw or {})
         if body.market is None:
-            market = MarketSection(p0=base.price.p0, a=base.price.a)
+            market, calibrated = MarketSection(p0=base.price.p0, a=base.price.a), False
         if body.graph is None:
             graph = base.graph
         name = body.name if "name" in given else base.name
@@ -541,10 +544,11 @@ def _from_body(body: ScenarioBody, base_dir: Path | None) -> Scenario:
         kind=body.kind,
         generators=generators,
         grid=grid,
-        # A table without a market gets the calibrated one (dispatch.market.calibration).
-        price=CournotPrice(market.p0, market.a)
-        if body.market is not None or generators is None
-        else default_price(generators),
+        price=(
+            default_price(generators)
+            if calibrated and generators is not None
+            else CournotPrice(market.p0, market.a)
+        ),
         plant=body.plant or PlantOptions(),
         graph=graph,
         controller=_section_dict(body.controller),

@@ -720,6 +720,24 @@ class CaseMatrices(_Options):
         ..., description="MATPOWER gencost rows (MODEL, ..., N, c_(n-1) .. c0)."
     )
 
+    @model_validator(mode="after")
+    def _rectangular(self) -> CaseMatrices:
+        # A matrix's rows are of one length; a ragged one would be read as no matrix.
+        for name in ("bus", "gen", "branch", "gencost"):
+            rows = getattr(self, name)
+            for k, row in enumerate(rows):
+                if len(row) != len(rows[0]):
+                    raise _error(
+                        "matrix_shape",
+                        "row {k} has {got} values, row 0 has {want}: the rows of a matrix "
+                        "are of one length",
+                        (name, k),
+                        k=k,
+                        got=len(row),
+                        want=len(rows[0]),
+                    )
+        return self
+
 
 class CaseNote(_Options):
     """A decision taken on reading a case (:attr:`dispatch.io.cases.GridCase.notes`)."""

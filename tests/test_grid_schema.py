@@ -193,6 +193,18 @@ def test_http_grid_errors_are_422_naming_the_field(
     assert response.json()["detail"][0]["field"] == "grid.case.baseMVA"
 
 
+def test_a_ragged_case_matrix_is_422_naming_its_row(
+    client: Any, cases: dict[str, dispatch.Scenario]
+) -> None:
+    """A body whose bus rows differ in length (found by schema fuzzing: it was a 500)."""
+    body = _json(cases["case14"].to_dict())
+    body["grid"]["case"]["bus"][3] = body["grid"]["case"]["bus"][3][:4]
+    response = client.post("/v1/simulations", json=body)
+    assert response.status_code == 422, response.text
+    problem = response.json()["detail"][0]
+    assert problem["field"] == "grid.case.bus[3]" and "one length" in problem["msg"]
+
+
 # -------------------------------------------------------------------- pandapower networks
 @pytest.mark.parametrize("name", ["case14", "case30"])
 def test_load_scenario_of_a_pandapower_network(name: str) -> None:

@@ -31,9 +31,10 @@ FINAL_RTOL = 1e-6
 TRAJECTORY_RTOL = 1e-4
 
 
-def tight_reference(loop, t_eval):
-    """DOP853 at rtol 1e-10 on the assembled right-hand side, sampled at ``t_eval``."""
-    x0 = loop.initial_state()
+def tight_reference(loop, t_eval, x0=None):
+    """DOP853 at rtol 1e-10 on the assembled right-hand side, sampled at ``t_eval``, from
+    ``x0`` (default: the loop's initial state; a run's own start is its first sample)."""
+    x0 = loop.initial_state() if x0 is None else x0
     split = loop.affine_split
     ref = equilibrium_of_game(loop.game)
     scale = np.maximum(
@@ -80,14 +81,14 @@ def test_exact_path_matches_tight_reference(name, compiled, monkeypatch):
     monkeypatch.setattr(options, "COMPILED_KERNELS", compiled)
     r = dispatch.simulate(name)  # 100 s, 1001 samples
     assert r.solver["method"] == "exact" and r.solver["compiled"] is compiled
-    assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s))
+    assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s, r.states[0]))
 
 
 @pytest.mark.parametrize(
     ("name", "kwargs"),
     [
         ("seed", {"gains": Gains.paper()}),  # the printed rule: other switches
-        ("case14", {}),
+        ("case14", {"start": "table"}),  # from its PG: a transient with switches
         ("seed", {"events": [{"time_s": 20.0, "unit": "G3", "demand_mw": 40.0},
                              {"time_s": 45.0, "unit": "G6", "p_max": 33.0}],
                   "horizon_s": 120.0, "samples": 241}),
@@ -183,7 +184,7 @@ def test_explicit_path_matches_tight_reference(units, method, compiled, monkeypa
     assert r.solver["method"] == "explicit" and r.solver["form"] == "chain"
     assert r.solver["compiled"] is compiled
     assert r.converged
-    assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s))
+    assert_agrees(r.loop, r.states, tight_reference(r.loop, r.time_s, r.states[0]))
 
 
 @pytest.mark.parametrize("variants", [1, 7])
