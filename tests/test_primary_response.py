@@ -228,3 +228,30 @@ def test_paper_runs_are_protected_only_when_asked() -> None:
     asked = dispatch.load_scenario(_seed(), under_frequency_hz=49.9)
     r = dispatch.simulate(asked, horizon_s=30, samples=301)
     assert r.failure_reason == "under-frequency" and r.time_s[-1] < 30.0
+
+
+def test_without_damping_only_a_balanced_output_rests() -> None:
+    """Σ D = 0: a balanced output rests at nominal speed; any other has no steady state."""
+    from dispatch.model.network import single_area
+
+    table = dispatch.load_scenario("seed").generators.copy()
+    table["D"] = 0.0
+    block = single_area(table, 100.0, 2 * math.pi * 50, "single-area")
+    omega, _ = block.rest(table["d"].to_numpy())
+    assert np.all(omega == 0.0)
+    with pytest.raises(ModelError, match="D = 0 and the outputs miss the demand by 6 MW"):
+        block.rest(table["d"].to_numpy() + 1.0)
+
+
+def test_the_report_of_undamped_andes_units_is_a_verdict() -> None:
+    """IEEE 39's ANDES units have D = 0: the report linearizes at the balanced rest point
+    (it divided by Σ D before) and says what the set-point loop's spectrum says."""
+    from dispatch.io import andes
+
+    table, _, plant = andes.units(andes.reference("ieee39_trip")[1])
+    assert float(table["D"].sum()) == 0.0
+    s = dispatch.load_scenario(
+        table, **plant, controller={"order": 2, "k": [2.0], "wrapping": "set-point"},
+        p0=80.0, a=0.01,
+    )  # fmt: skip
+    assert dispatch.stability_report(s).verdict in ("converges", "diverges", "marginal")

@@ -322,9 +322,19 @@ class NetworkBlock:
         if self.model == "paper":
             return (p - self.demand_mw) * self.w0_rad_s / (self.d_pu * self.s_base_mva), np.zeros(0)
         imbalance = float(np.sum(p)) - float(np.sum(self.demand_mw))
-        omega = np.full(
-            self.n_units, self.w0_rad_s * imbalance / (self.s_base_mva * float(np.sum(self.d_pu)))
-        )
+        damping = float(np.sum(self.d_pu))
+        if damping == 0.0:
+            # Without damping only a balanced output rests (at nominal speed); any other
+            # keeps every speed ramping, so there is no rest point to linearize at.
+            scale = max(1.0, float(np.sum(np.abs(self.demand_mw))))
+            if abs(imbalance) > 1e-9 * scale:
+                raise ModelError(
+                    f"no steady state: every unit has D = 0 and the outputs miss the demand "
+                    f"by {imbalance:.6g} MW, so the speeds never settle",
+                    field="D",
+                )
+            imbalance, damping = 0.0, 1.0
+        omega = np.full(self.n_units, self.w0_rad_s * imbalance / (self.s_base_mva * damping))
         if self.model == "single-area":
             return omega, np.zeros(0)
         p_e = p - self.d_pu * self.s_base_mva * omega / self.w0_rad_s
