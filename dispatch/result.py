@@ -697,8 +697,8 @@ class SimulationResult:
         """The tracking error per segment and the time to re-converge after its start.
 
         One row per segment: ``start_s``, ``end_s``, ``cause`` (what started it),
-        ``demand_mw`` (Σd), the segment's reference ``price`` and ``multiplier``,
-        ``max_error_mw`` and ``rms_error_mw`` (of ``max_i |y_i − y_i*|`` over the
+        ``demand_mw`` (Σd), the segment's reference ``price`` (p(σ*), $/MWh),
+        ``multiplier`` (μ*) and ``marginal_price`` (p − μ*, $/MWh), ``max_error_mw`` and ``rms_error_mw`` (of ``max_i |y_i − y_i*|`` over the
         segment's samples), ``final_error_mw`` (at its last sample) and
         ``reconverge_s``: time from the segment's start to the first sample from
         which output, multiplier and balance errors stay within the tolerance
@@ -722,6 +722,11 @@ class SimulationResult:
                 "demand_mw": demand,
                 "price": np.nan if eq.price is None else float(eq.price),
                 "multiplier": float(np.mean(eq.multiplier)),
+                # p − μ*: the system marginal price, which follows the segment even in a
+                # price-taking market (a = 0), where p(σ) stays at p0.
+                "marginal_price": (
+                    np.nan if eq.price is None else float(eq.price - np.mean(eq.multiplier))
+                ),
             }  # fmt: skip
             if idx.size:
                 out = e["output"][idx]

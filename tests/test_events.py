@@ -354,3 +354,18 @@ def test_a_posted_table_with_a_profile_and_an_outage_tracks_the_moving_equilibri
     assert first["columns"]["time_s"][0] == 240.0
     bad = client.post("/v1/simulations", json={**_body(), "initial_run": "nope"})
     assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "initial_run"]
+
+
+def test_the_marginal_price_follows_the_segment_in_a_price_taking_market():
+    """case14 (a = 0): p(σ) stays at p0 after a demand step, the marginal price p − μ moves
+    to that of the scenario with the new demand, solved on its own."""
+    s = dispatch.load_scenario("case14")
+    unit = s.names[0]
+    demand = float(s.generators.loc[unit, "d"]) + 10.0
+    run = dispatch.simulate(s, events=[{"time_s": 5.0, "unit": unit, "demand_mw": demand}],
+                            horizon_s=10.0, samples=101)  # fmt: skip
+    after = dispatch.equilibrium(dispatch.load_scenario("case14", demand_mw={unit: demand}))
+    first, second = run.tracking.iloc[0], run.tracking.iloc[1]
+    assert second["price"] == pytest.approx(first["price"], rel=1e-12)  # p0: a = 0
+    assert second["marginal_price"] == pytest.approx(after.price - after.multiplier, rel=1e-9)
+    assert second["marginal_price"] > first["marginal_price"] + 0.5  # dearer units now set it
