@@ -56,6 +56,8 @@ def test_notebooks_exist():
         "04-service.ipynb",
         "05-real-grid.ipynb",
         "06-frequency.ipynb",
+        "07-day.ipynb",
+        "08-operation.ipynb",
         "09-primary-response.ipynb",
         "10-congestion.ipynb",
     ):
