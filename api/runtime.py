@@ -117,6 +117,8 @@ class Runtime:
         self._admission: asyncio.Semaphore | None = None
         self._waiting = 0
         self.closing = asyncio.Event()  # set on SIGTERM: waiting requests answer 503
+        self._beating = threading.Event()
+        self._heartbeat: threading.Thread | None = None
 
     # -- life cycle -------------------------------------------------------------------
     def open_store(self) -> RunStore:
@@ -151,7 +153,8 @@ class Runtime:
             s = self.settings
             try:
                 store = self.open_store()
-                self.recovered = store.recover_interrupted()
+                store.register(str(s.data_dir.resolve()), s.lease_s)
+                self.recovered = store.recover_orphans()
             except StoreError as exc:
                 self.startup_error = f"cannot use the run store: {exc.reason}"
                 raise StartupError(self.startup_error) from None
@@ -189,7 +192,26 @@ class Runtime:
             self._stopping = False
             self.closing = asyncio.Event()
             self.store = store
+            self._beating = threading.Event()
+            self._heartbeat = threading.Thread(
+                target=self._beat, args=(store, self._beating), name="dispatch-lease", daemon=True
+            )
+            self._heartbeat.start()
             return self
+
+    def _beat(self, store: RunStore, stop: threading.Event) -> None:
+        """Renew this server's lease and fail the runs of servers whose lease expired."""
+        while not stop.wait(self.settings.heartbeat_s):
+            try:
+                if not store.renew():
+                    log.warning("this server's lease had expired (it was taken for stopped); "
+                                "renewed")  # fmt: skip
+                recovered = store.recover_orphans()
+            except StoreError as exc:
+                self.storage_failure("lease renewal", exc)
+                continue
+            if recovered:
+                log.warning("marked %d run(s) of stopped servers as failed", recovered)
 
     def begin_stop(self) -> None:
         """The server was told to stop: requests waiting for a run answer 503 now (their
@@ -211,6 +233,10 @@ class Runtime:
             runner, self._runner = self._runner, None
             pools = [p for p in (self.runs, self.requests) if p is not None]
             self.runs = self.requests = None
+            heartbeat, self._heartbeat = self._heartbeat, None
+        self._beating.set()
+        if heartbeat is not None:
+            heartbeat.join()
         for run_id in active:
             try:
                 store.finish(
@@ -222,6 +248,10 @@ class Runtime:
             pool.stop()
         if runner is not None:
             runner.shutdown(wait=False, cancel_futures=True)
+        try:
+            store.retire()
+        except StoreError as exc:
+            log.error("could not leave the store's servers: %s", exc.reason)
         store.close()
 
     def require_store(self) -> RunStore:

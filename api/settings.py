@@ -16,7 +16,7 @@ import secrets
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 __all__ = ["ENV_PREFIX", "Settings", "env_name", "key_id", "markdown_table"]
@@ -68,6 +68,20 @@ class Settings(BaseSettings):
         ge=0,
         description="Free space the SQLite store's disk must keep, in MiB: below it `/health` "
         "answers 503 (a run's trajectories need up to about 250 MiB).",
+    )
+    lease_s: float = Field(
+        30.0,
+        gt=0.0,
+        description="Lease of a server process on the store, in s: servers sharing one store "
+        "fail the queued and running runs of a server that has not renewed its lease for "
+        "this long (it was killed or lost the store). The servers' clocks must agree to "
+        "well within it.",
+    )
+    heartbeat_s: float = Field(
+        5.0,
+        gt=0.0,
+        description="How often a server renews its lease and looks for runs of servers whose "
+        "lease expired, in s; less than `lease_s`.",
     )
     # -- workers ----------------------------------------------------------------------
     executor: Literal["process", "thread", "dask"] = Field(
@@ -224,6 +238,15 @@ class Settings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = Field(
         "info", description="Level of the server's log lines."
     )
+
+    @model_validator(mode="after")
+    def _heartbeat_within_lease(self) -> Settings:
+        if self.heartbeat_s >= self.lease_s:
+            raise ValueError(
+                f"{env_name('heartbeat_s')} ({self.heartbeat_s:g} s) must be less than "
+                f"{env_name('lease_s')} ({self.lease_s:g} s), or a live server's lease expires"
+            )
+        return self
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -21,6 +21,17 @@ mode by default):
     PNG renderings, cached on first request.
 ``store_checks``
     Rows written, read back and deleted by :meth:`RunStore.check` (the health check).
+``servers``
+    One row per live server process sharing the store: its id, its home (host
+    and data directory), its pid and its lease (renewed every few seconds by
+    :meth:`RunStore.renew`). Each run records the server that runs it.
+
+Several servers may share one store. A run left queued or running is failed as
+orphaned (:meth:`RunStore.recover_orphans`) only when its server is gone: its
+lease has expired, its row is missing, or it is a previous process of the same
+home whose pid no longer exists; never while its server renews its lease.
+Leases are compared with the clock of the server that checks them, so the
+servers' clocks must agree to well within a lease (NTP).
 
 Every run has an ``owner``: the digest of the API key that created it (None on
 a server without keys). Reads and deletes may be restricted to one owner.
@@ -42,6 +53,7 @@ from __future__ import annotations
 
 import datetime as dt
 import os
+import socket
 import sqlite3
 import uuid
 from collections.abc import Iterator
@@ -52,6 +64,7 @@ from typing import Any, ClassVar
 from sqlalchemy import (
     JSON,
     DateTime,
+    Float,
     ForeignKey,
     Integer,
     LargeBinary,
@@ -77,6 +90,8 @@ __all__ = ["ACTIVE", "STATUSES", "RunRecord", "RunStore", "StoreError"]
 STATUSES = ("queued", "running", "succeeded", "failed")
 ACTIVE = ("queued", "running")
 INTERRUPTED = "the server stopped while the run was in progress"
+#: Why a run is failed when its server's lease expired (the server may be dead or cut off).
+LAPSED = "the server running it stopped renewing its lease while the run was in progress"
 #: The encoding of trajectories stored as a layout and column blocks.
 BLOCKED = "blocks-v1"
 
@@ -112,6 +127,7 @@ class Run(Base):
     finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
     scenario_name: Mapped[str] = mapped_column(String(200))
     owner: Mapped[str | None] = mapped_column(String(64), index=True, nullable=True)
+    server: Mapped[str | None] = mapped_column(String(32), nullable=True)
     n_units: Mapped[int] = mapped_column(Integer)
     scenario: Mapped[dict[str, Any]] = mapped_column(JSON)
     options: Mapped[dict[str, Any]] = mapped_column(JSON)
@@ -156,6 +172,31 @@ class StoreCheck(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     token: Mapped[str] = mapped_column(String(32), index=True)
     checked_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+
+
+class ServerLease(Base):
+    __tablename__ = "servers"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    home: Mapped[str] = mapped_column(String(1000))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+    renewed_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
+    lease_s: Mapped[float] = mapped_column(Float)
+    #: Incremented by every renewal, so that a lease found expired is removed only if it
+    #: was not renewed meanwhile.
+    beats: Mapped[int] = mapped_column(Integer)
+
+
+def _pid_gone(pid: int) -> bool:
+    """Whether no process ``pid`` exists on this machine."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # it exists, owned by someone else
+        return False
+    return False
 
 
 @dataclass(frozen=True)
@@ -263,6 +304,10 @@ class RunStore:
         self.url = url
         self.path = sqlite_file(url)
         self._identity: tuple[int, int] | None = None
+        #: This process's id in ``servers`` once :meth:`register` ran (stamped on new runs).
+        self.server_id: str | None = None
+        self._home = ""
+        self._lease_s = 0.0
         try:
             self.engine = _engine(url)
             Base.metadata.create_all(self.engine)
@@ -275,11 +320,13 @@ class RunStore:
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     def _migrate(self) -> None:
-        """Add what older stores lack (the ``owner`` column; trajectories in blocks)."""
+        """Add what older stores lack (the ``owner`` and ``server`` columns; trajectories
+        in blocks; the ``servers`` table is made by ``create_all``)."""
         columns = {c["name"] for c in inspect(self.engine).get_columns("runs")}
-        if "owner" not in columns:
-            with self.engine.begin() as conn:
-                conn.execute(text("ALTER TABLE runs ADD COLUMN owner VARCHAR(64)"))
+        for name, kind in (("owner", "VARCHAR(64)"), ("server", "VARCHAR(32)")):
+            if name not in columns:
+                with self.engine.begin() as conn:
+                    conn.execute(text(f"ALTER TABLE runs ADD COLUMN {name} {kind}"))
         with Session(self.engine) as s:
             old = list(s.scalars(select(Trajectory.run_seq).where(Trajectory.encoding == "npz")))
         for seq in old:  # one run per transaction: a run's table in memory at a time
@@ -356,8 +403,100 @@ class RunStore:
             raise StoreError("a value written to the store did not read back")
 
     # -- life cycle -------------------------------------------------------------------
+    def register(self, data_dir: str, lease_s: float) -> str:
+        """Enter this process in ``servers`` with a lease of ``lease_s``; its id.
+
+        ``data_dir`` (with the host name) is the process's home: a later process of
+        the same home fails the runs of an earlier one whose pid is gone at once,
+        without waiting for its lease to expire.
+        """
+        self.server_id = uuid.uuid4().hex
+        self._home = f"{socket.gethostname()}:{data_dir}"
+        self._lease_s = float(lease_s)
+        self._enter()
+        return self.server_id
+
+    def _enter(self) -> None:
+        now = _now()
+        with self._session() as s:
+            s.add(ServerLease(id=self.server_id, home=self._home, pid=os.getpid(),
+                              started_at=now, renewed_at=now, lease_s=self._lease_s,
+                              beats=0))  # fmt: skip
+
+    def renew(self) -> bool:
+        """Renew this process's lease; False if its row was gone (taken for dead by
+        another server, which failed its runs) and had to be entered again."""
+        if self.server_id is None:
+            return True
+        with self._session() as s:
+            renewed = s.execute(
+                update(ServerLease)
+                .where(ServerLease.id == self.server_id)
+                .values(renewed_at=_now(), beats=ServerLease.beats + 1)
+            ).rowcount
+        if not renewed:
+            self._enter()
+        return bool(renewed)
+
+    def retire(self) -> None:
+        """Leave ``servers`` (a clean stop, after this process's runs were finished)."""
+        if self.server_id is None:
+            return
+        with self._session() as s:
+            s.execute(delete(ServerLease).where(ServerLease.id == self.server_id))
+        self.server_id = None
+
+    def recover_orphans(self) -> int:
+        """Fail the runs left queued or running by servers that are gone; how many.
+
+        A server is gone when its lease expired (failed with :data:`LAPSED`), or when
+        it is an earlier process of this home whose pid no longer exists, or it has
+        no row (a server that stopped, or a store without leases; both failed with
+        :data:`INTERRUPTED`). The gone servers' rows are removed.
+        """
+        now = _now()
+        lapsed: list[str] = []
+        stopped: list[str] = []
+        with self._session() as s:
+            for row in s.scalars(select(ServerLease)):
+                if row.id == self.server_id:
+                    continue
+                previous = row.home == self._home and row.pid != os.getpid() and _pid_gone(row.pid)
+                expired = _aware(row.renewed_at) + dt.timedelta(seconds=row.lease_s) < now
+                if not (previous or expired):
+                    continue
+                # Removed only if not renewed since it was read: a slow server keeps its runs.
+                gone = s.execute(
+                    delete(ServerLease).where(
+                        ServerLease.id == row.id, ServerLease.beats == row.beats
+                    )
+                ).rowcount
+                if gone:
+                    (stopped if previous else lapsed).append(row.id)
+            known = select(ServerLease.id)
+            count = 0
+            for reason, where in (
+                (LAPSED, Run.server.in_(lapsed)),
+                (INTERRUPTED, Run.server.is_(None) | Run.server.in_(stopped)
+                 | Run.server.not_in(known)),
+            ):  # fmt: skip
+                count += int(
+                    s.execute(
+                        update(Run)
+                        .where(Run.status.in_(ACTIVE), where)
+                        .values(
+                            status="failed",
+                            finished_at=now,
+                            error={"kind": "interrupted", "message": reason, "detail": []},
+                        )
+                    ).rowcount
+                    or 0
+                )
+            return count
+
     def recover_interrupted(self, reason: str = INTERRUPTED) -> int:
-        """Mark runs left queued or running (by a server that stopped) as failed."""
+        """Mark every run left queued or running as failed, whichever server runs it
+        (for a store that no server uses; servers call :meth:`recover_orphans`)."""
         with self._session() as s:
             result = s.execute(
                 update(Run)
@@ -385,6 +524,7 @@ class RunStore:
             status="queued",
             created_at=_now(),
             owner=owner,
+            server=self.server_id,
             scenario_name=name[:200],
             n_units=n_units,
             scenario=scenario,
@@ -413,10 +553,11 @@ class RunStore:
         error: dict[str, Any] | None = None,
         trajectories: EncodedTrajectories | None = None,
     ) -> bool:
-        """Store the outcome of a run; False if the run was deleted meanwhile."""
+        """Store the outcome of a run; False if the run was deleted meanwhile, or is no
+        longer in progress (another server failed it as orphaned)."""
         with self._session() as s:
             run = s.scalar(select(Run).where(Run.id == run_id))
-            if run is None:
+            if run is None or run.status not in ACTIVE:
                 return False
             run.status = "failed" if error is not None else "succeeded"
             run.finished_at = _now()
