@@ -216,6 +216,7 @@ class RunRecord:
     result: dict[str, Any] | None
     error: dict[str, Any] | None
     owner: str | None = None
+    server: str | None = None
 
     @classmethod
     def of(cls, run: Run) -> RunRecord:
@@ -233,6 +234,7 @@ class RunRecord:
             result=run.result,
             error=run.error,
             owner=run.owner,
+            server=run.server,
         )
 
 

@@ -14,16 +14,17 @@ from __future__ import annotations
 
 import datetime as dt
 import signal
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import httpx
+import psycopg
 import pytest
 from service_server import held, serve, wait_for, wait_gone, wait_status
-from sqlalchemy import select, update
+from sqlalchemy import create_engine, inspect, select, text, update
+from sqlalchemy.engine import make_url
 from test_service_chaos import DONE, SHORT, checksum
 from test_store_pg import pg_url  # noqa: F401 (the PostgreSQL server, a fixture)
 
@@ -103,25 +104,41 @@ def test_a_previous_process_of_the_same_home_is_gone_at_once(tmp_path: Path) -> 
             store.close()
 
 
-def test_runs_of_a_store_without_leases_are_failed_once_migrated(tmp_path: Path) -> None:
-    path = tmp_path / "runs.sqlite3"
-    RunStore(_store(tmp_path)).close()
-    with sqlite3.connect(path) as db:  # the layout before leases
-        db.execute("DROP TABLE servers")
-        db.execute("ALTER TABLE runs DROP COLUMN server")
-        db.execute(
+@pytest.fixture(params=["sqlite", "postgresql"])
+def legacy_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """An empty store of each kind (PostgreSQL: a database of its own on the test server)."""
+    if request.param == "sqlite":
+        return _store(tmp_path)
+    url = make_url(request.getfixturevalue("pg_url"))
+    name = f"legacy_{tmp_path.name.lower().replace('-', '_')}"[:60]
+    with psycopg.connect(host=url.query["host"], user=url.username, dbname="postgres",
+                         autocommit=True) as conn:  # fmt: skip
+        conn.execute(f'CREATE DATABASE "{name}"')
+    return url.set(database=name).render_as_string(hide_password=False)
+
+
+def test_runs_of_a_store_without_leases_are_failed_once_migrated(legacy_url: str) -> None:
+    RunStore(legacy_url).close()
+    engine = create_engine(legacy_url)
+    with engine.begin() as conn:  # the layout before leases, with a run left running
+        conn.execute(text("DROP TABLE servers"))
+        conn.execute(text("ALTER TABLE runs DROP COLUMN server"))
+        conn.execute(text(
             "INSERT INTO runs (id, status, created_at, scenario_name, n_units, scenario, "
-            "options) VALUES ('a' , 'running', '2026-01-01 00:00:00', 'old', 1, '{}', '{}')"
-        )
-    store = RunStore(_store(tmp_path))
+            "options) VALUES ('a', 'running', '2026-01-01 00:00:00', 'old', 1, '{}', '{}')"
+        ))  # fmt: skip
+    assert "server" not in {c["name"] for c in inspect(engine).get_columns("runs")}
+    store = RunStore(legacy_url)
     try:
-        with sqlite3.connect(path) as db:
-            assert "server" in {row[1] for row in db.execute("PRAGMA table_info(runs)")}
+        assert "server" in {c["name"] for c in inspect(engine).get_columns("runs")}
+        assert inspect(engine).has_table("servers")
         store.register("/srv/a", lease_s=30)
         assert store.recover_orphans() == 1
         assert store.get("a").error["message"] == INTERRUPTED  # type: ignore[index,union-attr]
+        assert store.create({}, {}, "new", 1).server == store.server_id
     finally:
         store.close()
+        engine.dispose()
 
 
 def test_the_heartbeat_must_be_shorter_than_the_lease() -> None:
