@@ -201,6 +201,7 @@ class Runtime:
 
     def _beat(self, store: RunStore, stop: threading.Event) -> None:
         """Renew this server's lease and fail the runs of servers whose lease expired."""
+        failing = False
         while not stop.wait(self.settings.heartbeat_s):
             try:
                 if not store.renew():
@@ -208,8 +209,14 @@ class Runtime:
                                 "renewed")  # fmt: skip
                 recovered = store.recover_orphans()
             except StoreError as exc:
-                self.storage_failure("lease renewal", exc)
+                # A warning once per outage: requests and /health report the fault itself.
+                if not failing:
+                    log.warning("the lease on the run store cannot be renewed: %s", exc.reason)
+                failing = True
                 continue
+            if failing:
+                log.warning("the lease on the run store is renewed again")
+            failing = False
             if recovered:
                 log.warning("marked %d run(s) of stopped servers as failed", recovered)
 
@@ -251,7 +258,8 @@ class Runtime:
         try:
             store.retire()
         except StoreError as exc:
-            log.error("could not leave the store's servers: %s", exc.reason)
+            # Nothing is lost: its lease expires, and its runs were finished above.
+            log.warning("could not leave the store's servers: %s", exc.reason)
         store.close()
 
     def require_store(self) -> RunStore:
