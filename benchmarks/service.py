@@ -235,10 +235,14 @@ def rows(
         load_test(base, equilibria=1, simulations=1)
         result = load_test(base, equilibria=equilibria, simulations=simulations) if mixed else None
         # Throughput: each kind alone, everything sent at once, until the last answer.
-        alone = {
-            "equilibrium": load_test(base, equilibria=equilibria, simulations=0),
-            "simulation": load_test(base, equilibria=0, simulations=simulations),
-        }
+        # The server process's own CPU (parse, store, encode; its workers are children
+        # it has not waited for, so they are not counted) over each kind alone.
+        alone, server_cpu_s = {}, {}
+        for kind, (n_eq, n_sim) in (("equilibrium", (equilibria, 0)),
+                                    ("simulation", (0, simulations))):  # fmt: skip
+            before = _cpu_s(proc.pid)
+            alone[kind] = load_test(base, equilibria=n_eq, simulations=n_sim)
+            server_cpu_s[kind] = _cpu_s(proc.pid) - before
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -282,12 +286,21 @@ def rows(
                 "median_s": r.wall_s,
                 "per_second": ok / r.wall_s,
                 "repeats": 1,
+                "p95_s": r.p95(kind),
+                "server_cpu_ms_each": 1e3 * server_cpu_s[kind] / max(ok, 1),
                 "notes": f"{ok / r.wall_s:.1f}/s: {ok} answered in {r.wall_s:.1f} s; "
-                f"5xx: {r.server_errors}; 429s retried: "
+                f"p95 {r.p95(kind):.2f} s; server CPU {1e3 * server_cpu_s[kind] / max(ok, 1):.1f} "
+                f"ms each; 5xx: {r.server_errors}; 429s retried: "
                 f"{r.count(lambda e, k=kind: e[0] == k and e[1] == 429)}",
             }
         )
     return out
+
+
+def _cpu_s(pid: int) -> float:
+    """User plus system CPU time of one process so far (s), from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main(argv: list[str] | None = None) -> int:
