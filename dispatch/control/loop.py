@@ -15,7 +15,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from dispatch.control.normalize import criterion_scales
-from dispatch.control.rule import AffineSplit, Channels, ClosedLoop, Gains, StateLayout
+from dispatch.control.rule import (
+    DENSE_SPLIT_MAX_STATES,
+    AffineSplit,
+    Channels,
+    ClosedLoop,
+    Gains,
+    StateLayout,
+)
 from dispatch.errors import DispatchError, GainError, ModelError
 from dispatch.market.game import Game
 from dispatch.model.agent import ZERO_REAL_MAX, AgentBatch
@@ -353,10 +360,15 @@ class NetworkLoop(ClosedLoop):
             parts.append((rr[keep], cc[keep], vv[keep]))
             parts.append((n0 + ci, prow[:, iw], np.ones(C)))
         r_, c_, v_ = (np.concatenate(p) for p in zip(*parts, strict=True))
-        correction = sp.csr_array(sp.coo_array((v_, (r_, c_)), shape=(size, size)))
         c0 = base.c0.copy()
         c0[lay.plant] += (self._k * const[:, None]).ravel()
-        A0 = sp.csr_array(base.A0 + correction)
+        if size <= DENSE_SPLIT_MAX_STATES:  # as the base split: dense, one conversion
+            flat = r_.astype(np.intp) * size + c_
+            correction = np.bincount(flat, v_, size * size).reshape(size, size)
+            A0 = sp.csr_array(base.A0.toarray() + correction)
+        else:
+            correction = sp.csr_array(sp.coo_array((v_, (r_, c_)), shape=(size, size)))
+            A0 = sp.csr_array(base.A0 + correction)
         A0.sum_duplicates()
         return AffineSplit(A0, base.G, base.C1, c0, base.lo, base.hi, base.c1, U, V)
 
@@ -422,7 +434,12 @@ class NetworkLoop(ClosedLoop):
             W[c * nx : (c + 1) * nx, c * nz : (c + 1) * nz] = bases[c]
         W[C * nx :, C * nz :] = np.eye(n_net)
         idx = np.concatenate([np.arange(C * nx), np.arange(lay.network.start, lay.network.stop)])
-        M = self.affine_split.linear.tocsr()[idx][:, idx].toarray()
+        split = self.affine_split
+        if split.U is not None and split.V is not None:  # the rank-one ΣP term, dense here
+            M = split.A0.toarray()[np.ix_(idx, idx)]
+            M += split.U.toarray()[idx] @ split.V.toarray()[:, idx]
+        else:
+            M = split.A0.toarray()[np.ix_(idx, idx)]
         # ν = 0 there: undo −(B/g)·(K·T) of the rule (zero on ker T anyway)
         Z = np.linalg.pinv(W) @ M @ W
         return np.linalg.eigvals(Z)

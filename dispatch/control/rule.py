@@ -60,6 +60,10 @@ __all__ = [
     "StateLayout",
 ]
 
+#: Affine splits of loops up to this many states are assembled as dense arrays
+#: (converted to sparse once); larger ones entry lists in scipy.sparse.
+DENSE_SPLIT_MAX_STATES = 400
+
 
 @dataclass(frozen=True)
 class Gains:
@@ -729,16 +733,24 @@ class ClosedLoop:
             r, c, v = np.broadcast_arrays(r, c, v)
             parts.append((r.ravel(), c.ravel(), v.ravel()))
 
-        def assemble(shape: tuple[int, int]) -> sp.csr_array:
+        # A small loop is assembled dense and converted once at the end: scipy.sparse's
+        # per-call overhead (index checks, format changes) is most of its cost there.
+        dense = size <= DENSE_SPLIT_MAX_STATES
+
+        def assemble(shape: tuple[int, int]) -> Any:
             rows, cols, vals = (np.concatenate(a) for a in zip(*parts, strict=True))
             parts.clear()
+            if dense:  # duplicates add up, in order, as sum_duplicates does
+                flat = rows.astype(np.intp) * shape[1] + cols
+                return np.bincount(flat, vals, shape[0] * shape[1]).reshape(shape)
             M = sp.csr_array(sp.coo_array((vals, (rows, cols)), shape=shape))
             M.sum_duplicates()
             return M
 
         # ξ_1 of each channel: Sel x + xi1_const
         # (ξ_1 = C x under the paper's wrapping; the set-point model's output under "set-point")
-        sel = sp.csr_array((ch.T[:, 0].ravel(), (np.repeat(ci, nx), prow.ravel())), shape=(C, size))
+        put(ci[:, None], prow, ch.T[:, 0])
+        sel = assemble((C, size))
         xi1_const = ch.t_d[:, 0] * ch.dist
         # Where the output q (ξ_1 in-box, y printed) enters the multipliers and the estimator.
         put((mu0 + ip[:, None, None] * l + k_l[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
@@ -783,6 +795,7 @@ class ClosedLoop:
         ).ravel()
         c0[lay.mu] = -kappa * game.rows.d.ravel()
         c0[lay.eta] = (N / eps) * phi0
+        eye = np.eye(C) if dense else sp.eye_array(C)
         if self.inbox:
             # ν = −Kξ + clip(ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)); ξ_1 enters μ and η linearly.
             A0 = sp.csr_array(A0 + rule_q @ sel)
@@ -790,12 +803,12 @@ class ClosedLoop:
             C1 = sp.csr_array(sel - grad_q @ sel - grad_x)
             c1 = xi1_const - grad_q @ xi1_const - gamma * g0
             c0 += rule_q @ xi1_const
-            G = to_plant
+            G = sp.csr_array(to_plant)
         else:
             # ν = −Kξ + y − Γ(∇J(y, η) + Aᵀμ), y = clip(ξ_1): y enters the plants, μ and η.
             A0 = sp.csr_array(A0 - to_plant @ grad_x)
-            G = sp.csr_array(to_plant @ (sp.eye_array(C) - grad_q) + rule_q)
-            C1 = sel
+            G = sp.csr_array(to_plant @ (eye - grad_q) + rule_q)
+            C1 = sp.csr_array(sel)
             c1 = xi1_const
             c0 -= to_plant @ (gamma * g0)
         G.sum_duplicates()
