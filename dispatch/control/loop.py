@@ -8,12 +8,14 @@ channels and the Laplacian, so none of them needs another.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 
+from dispatch.cache import BoundedCache
 from dispatch.control.normalize import criterion_scales
 from dispatch.control.rule import (
     DENSE_SPLIT_MAX_STATES,
@@ -48,6 +50,21 @@ ZERO_DYNAMICS_MAX_STATES = 2000
 
 #: ``"physical"``: the wrapped plant models; ``"chain"``: bare integrator chains.
 PLANTS = ("physical", "chain")
+
+# By content, for loops that differ only in their affine terms (a new price intercept):
+# the network's A0 on a shared base A0, and the zero dynamics' eigenvalues.
+_NETWORK_A0: BoundedCache[tuple[sp.csr_array, sp.csr_array]] = BoundedCache(8, name="network A0")
+_ZERO_DYNAMICS: BoundedCache[np.ndarray] = BoundedCache(8, name="zero dynamics")
+
+
+def _digest(*arrays: np.ndarray) -> bytes:
+    """A digest of the arrays' dtypes, shapes and bytes."""
+    h = hashlib.blake2b(digest_size=20)
+    for v in arrays:
+        a = np.ascontiguousarray(v)
+        h.update(repr((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    return h.digest()
 
 
 def agent_channels(agents: AgentBatch, demand_mw: np.ndarray, plant: str = "physical") -> Channels:
@@ -363,9 +380,19 @@ class NetworkLoop(ClosedLoop):
         c0 = base.c0.copy()
         c0[lay.plant] += (self._k * const[:, None]).ravel()
         if size <= DENSE_SPLIT_MAX_STATES:  # as the base split: dense, one conversion
-            flat = r_.astype(np.intp) * size + c_
-            correction = np.bincount(flat, v_, size * size).reshape(size, size)
-            A0 = sp.csr_array(base.A0.toarray() + correction)
+            # base.A0 is shared by splits of equal content (kept alive by the entry, so
+            # its identity cannot be reused): equal corrections on it give the same A0.
+            key = _digest(np.array([size]), r_, c_, v_) + repr(id(base.A0)).encode()
+            hit = _NETWORK_A0.get(key)
+            if hit is not None and hit[0] is base.A0:
+                A0 = hit[1]
+            else:
+                flat = r_.astype(np.intp) * size + c_
+                correction = np.bincount(flat, v_, size * size).reshape(size, size)
+                A0 = sp.csr_array(base.A0.toarray() + correction)
+                A0.sum_duplicates()
+                A0.data.flags.writeable = False
+                _NETWORK_A0.setdefault(key, (base.A0, A0))
         else:
             correction = sp.csr_array(sp.coo_array((v_, (r_, c_)), shape=(size, size)))
             A0 = sp.csr_array(base.A0 + correction)
@@ -425,6 +452,18 @@ class NetworkLoop(ClosedLoop):
         """
         ch, lay = self.channels, self.layout
         nx, r, C = lay.n_states, ch.order, lay.n_channels
+        idx = np.concatenate([np.arange(C * nx), np.arange(lay.network.start, lay.network.stop)])
+        split = self.affine_split
+        if split.U is not None and split.V is not None:  # the rank-one ΣP term, dense here
+            M = split.A0.toarray()[np.ix_(idx, idx)]
+            M += split.U.toarray()[idx] @ split.V.toarray()[:, idx]
+        else:
+            M = split.A0.toarray()[np.ix_(idx, idx)]
+        # they read nothing but T and M: loops that differ in their affine terms share them
+        key = _digest(np.array([nx, r, C]), ch.T, M)
+        hit = _ZERO_DYNAMICS.get(key)
+        if hit is not None:
+            return hit.copy()
         # a basis of ker T_c per channel, then the angles
         bases = [np.linalg.svd(ch.T[c])[2][r:].T for c in range(C)]  # (nx, nx − r) each
         nz = nx - r
@@ -433,16 +472,11 @@ class NetworkLoop(ClosedLoop):
         for c in range(C):
             W[c * nx : (c + 1) * nx, c * nz : (c + 1) * nz] = bases[c]
         W[C * nx :, C * nz :] = np.eye(n_net)
-        idx = np.concatenate([np.arange(C * nx), np.arange(lay.network.start, lay.network.stop)])
-        split = self.affine_split
-        if split.U is not None and split.V is not None:  # the rank-one ΣP term, dense here
-            M = split.A0.toarray()[np.ix_(idx, idx)]
-            M += split.U.toarray()[idx] @ split.V.toarray()[:, idx]
-        else:
-            M = split.A0.toarray()[np.ix_(idx, idx)]
         # ν = 0 there: undo −(B/g)·(K·T) of the rule (zero on ker T anyway)
         Z = np.linalg.pinv(W) @ M @ W
-        return np.linalg.eigvals(Z)
+        zeros = np.linalg.eigvals(Z)
+        _ZERO_DYNAMICS.setdefault(key, zeros.copy())
+        return zeros
 
 
 def typical_state(loop: ClosedLoop, y_star: np.ndarray, mu_star: np.ndarray) -> np.ndarray:

@@ -34,6 +34,7 @@ tests that check them against each other read one file.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -43,6 +44,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import gmres, splu
 
+from dispatch.cache import BoundedCache
 from dispatch.control.graph import ESTIMATORS
 from dispatch.control.normalize import channel_curvatures, normalization_gains
 from dispatch.control.section import GAIN_DEFAULTS, GAIN_NAMES, GAIN_RANGE, ControllerSection
@@ -63,6 +65,9 @@ __all__ = [
 #: Affine splits of loops up to this many states are assembled as dense arrays
 #: (converted to sparse once); larger ones entry lists in scipy.sparse.
 DENSE_SPLIT_MAX_STATES = 400
+# The constant matrices of small affine splits by content: loops that differ only in their
+# affine terms (a price intercept, demand) assemble them once. Read-only once made.
+_SPLIT_MATRICES: BoundedCache[tuple[Any, ...]] = BoundedCache(8, name="affine split matrices")
 
 
 @dataclass(frozen=True)
@@ -747,47 +752,84 @@ class ClosedLoop:
             M.sum_duplicates()
             return M
 
-        # ξ_1 of each channel: Sel x + xi1_const
-        # (ξ_1 = C x under the paper's wrapping; the set-point model's output under "set-point")
-        put(ci[:, None], prow, ch.T[:, 0])
-        sel = assemble((C, size))
         xi1_const = ch.t_d[:, 0] * ch.dist
-        # Where the output q (ξ_1 in-box, y printed) enters the multipliers and the estimator.
-        put((mu0 + ip[:, None, None] * l + k_l[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
-            kappa * Arow)
-        put((eta0 + ip[:, None, None] * m + q_m[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
-            (N / eps) * Phi)
-        rule_q = assemble((size, C))
-        # Γ(∇J + Aᵀμ) per channel: its ξ_1/y part (C × C) and its μ, η part (C × size)
-        put(ci[:, None], cols_i, gamma[:, None] * Gy[player, coord, :])
-        grad_q = assemble((C, C))
-        put(ci[:, None], mu_cols, gamma[:, None] * Arow[player, :, coord])
-        put(ci[:, None], eta_cols, gamma[:, None] * Ge[player, coord, :])
-        grad_x = assemble((C, size))
-        # plants under the feedback: A_c − (B_c/g_c)(K·T_c + f_x,c), block diagonal
-        KT = np.einsum("r,crk->ck", self._K, ch.T)
-        blocks = ch.A - np.einsum("cp,ck->cpk", bg, KT + ch.f_x)
-        put(prow[:, :, None], prow[:, None, :], blocks)
-        # the rule: Laplacian blocks (L ⊗ I)
-        Lc = self.L.tocoo()
-        coupling = (self.LT if g.estimator == "transpose" else self.L).tocoo()
 
-        def kron(base: int, col_base: int, A: Any, width: int, scale: float) -> None:
-            k = np.arange(width)
-            put(base + A.row[:, None] * width + k[None, :], col_base + A.col[:, None] * width + k[None, :],
-                scale * A.data[:, None])
+        def matrices() -> tuple[Any, ...]:
+            """``A0``, ``G``, ``C1`` and the blocks the affine terms are made of."""
+            # ξ_1 of each channel: Sel x + xi1_const
+            # (ξ_1 = C x under the paper's wrapping; the set-point model's output under "set-point")
+            put(ci[:, None], prow, ch.T[:, 0])
+            sel = assemble((C, size))
+            # Where the output q (ξ_1 in-box, y printed) enters the multipliers and the estimator.
+            put((mu0 + ip[:, None, None] * l + k_l[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
+                kappa * Arow)  # fmt: skip
+            put((eta0 + ip[:, None, None] * m + q_m[None, :, None]), (ip[:, None, None] * n + jn[None, None, :]),
+                (N / eps) * Phi)  # fmt: skip
+            rule_q = assemble((size, C))
+            # Γ(∇J + Aᵀμ) per channel: its ξ_1/y part (C × C) and its μ, η part (C × size)
+            put(ci[:, None], cols_i, gamma[:, None] * Gy[player, coord, :])
+            grad_q = assemble((C, C))
+            put(ci[:, None], mu_cols, gamma[:, None] * Arow[player, :, coord])
+            put(ci[:, None], eta_cols, gamma[:, None] * Ge[player, coord, :])
+            grad_x = assemble((C, size))
+            # plants under the feedback: A_c − (B_c/g_c)(K·T_c + f_x,c), block diagonal
+            KT = np.einsum("r,crk->ck", self._K, ch.T)
+            blocks = ch.A - np.einsum("cp,ck->cpk", bg, KT + ch.f_x)
+            put(prow[:, :, None], prow[:, None, :], blocks)
+            # the rule: Laplacian blocks (L ⊗ I)
+            Lc = self.L.tocoo()
+            coupling = (self.LT if g.estimator == "transpose" else self.L).tocoo()
 
-        kron(mu0, mu0, Lc, l, -g.consensus_gain)
-        put(mu0 + np.arange(N * l), z0 + np.arange(N * l), -1.0)
-        kron(z0, mu0, Lc, l, g.consensus_gain)
-        put(eta0 + np.arange(N * m), eta0 + np.arange(N * m), -1.0 / eps)
-        kron(eta0, eta0, Lc, m, -1.0 / eps)
-        kron(eta0, w0, Lc, m, -1.0 / eps)
-        kron(w0, eta0, coupling, m, 1.0 / eps)
-        A0 = assemble((size, size))
-        # the plant input per unit of ν: column c of B_S (C columns)
-        put(prow, ci[:, None], bg)
-        to_plant = assemble((size, C))
+            def kron(base: int, col_base: int, A: Any, width: int, scale: float) -> None:
+                k = np.arange(width)
+                put(base + A.row[:, None] * width + k[None, :], col_base + A.col[:, None] * width + k[None, :],
+                    scale * A.data[:, None])  # fmt: skip
+
+            kron(mu0, mu0, Lc, l, -g.consensus_gain)
+            put(mu0 + np.arange(N * l), z0 + np.arange(N * l), -1.0)
+            kron(z0, mu0, Lc, l, g.consensus_gain)
+            put(eta0 + np.arange(N * m), eta0 + np.arange(N * m), -1.0 / eps)
+            kron(eta0, eta0, Lc, m, -1.0 / eps)
+            kron(eta0, w0, Lc, m, -1.0 / eps)
+            kron(w0, eta0, coupling, m, 1.0 / eps)
+            A0 = assemble((size, size))
+            # the plant input per unit of ν: column c of B_S (C columns)
+            put(prow, ci[:, None], bg)
+            to_plant = assemble((size, C))
+            if self.inbox:
+                # ν = −Kξ + clip(ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)); ξ_1 enters μ and η linearly.
+                A0 = sp.csr_array(A0 + rule_q @ sel)
+                C1 = sp.csr_array(sel - grad_q @ sel - grad_x)
+                G = sp.csr_array(to_plant)
+            else:
+                # ν = −Kξ + y − Γ(∇J(y, η) + Aᵀμ), y = clip(ξ_1): y enters the plants, μ and η.
+                eye = np.eye(C) if dense else sp.eye_array(C)
+                A0 = sp.csr_array(A0 - to_plant @ grad_x)
+                G = sp.csr_array(to_plant @ (eye - grad_q) + rule_q)
+                C1 = sp.csr_array(sel)
+            for M in (A0, G, C1):
+                M.sum_duplicates()
+            made = (A0, G, C1, rule_q, grad_q, to_plant)
+            for M in made:  # shared by every split of equal content
+                (M if isinstance(M, np.ndarray) else M.data).flags.writeable = False
+            return made
+
+        if dense:
+            # Shared by loops that differ only in their affine terms (a new price intercept,
+            # demand): keyed by every array and number ``matrices`` reads.
+            h = hashlib.blake2b(digest_size=20)
+            h.update(repr((N, n, l, m, C, nx, size, eps, kappa, g.consensus_gain, g.estimator,
+                           self.inbox)).encode())  # fmt: skip
+            for v in (Gy, Ge, Phi, Arow, gamma, bg, self._K, ch.T, ch.A, ch.f_x,
+                      self.L.data, self.L.indices, self.L.indptr):  # fmt: skip
+                a = np.ascontiguousarray(v)
+                h.update(repr((a.dtype.str, a.shape)).encode())
+                h.update(a.tobytes())
+            A0, G, C1, rule_q, grad_q, to_plant = _SPLIT_MATRICES.get_or_create(
+                h.digest(), matrices
+            )
+        else:
+            A0, G, C1, rule_q, grad_q, to_plant = matrices()
         const_nu = -np.einsum("r,cr->c", self._K, ch.t_d) * ch.dist
         c0 = np.zeros(size)
         c0[lay.plant] = (
@@ -795,24 +837,12 @@ class ClosedLoop:
         ).ravel()
         c0[lay.mu] = -kappa * game.rows.d.ravel()
         c0[lay.eta] = (N / eps) * phi0
-        eye = np.eye(C) if dense else sp.eye_array(C)
         if self.inbox:
-            # ν = −Kξ + clip(ξ_1 − Γ(∇J(ξ_1, η) + Aᵀμ)); ξ_1 enters μ and η linearly.
-            A0 = sp.csr_array(A0 + rule_q @ sel)
-            A0.sum_duplicates()
-            C1 = sp.csr_array(sel - grad_q @ sel - grad_x)
             c1 = xi1_const - grad_q @ xi1_const - gamma * g0
             c0 += rule_q @ xi1_const
-            G = sp.csr_array(to_plant)
         else:
-            # ν = −Kξ + y − Γ(∇J(y, η) + Aᵀμ), y = clip(ξ_1): y enters the plants, μ and η.
-            A0 = sp.csr_array(A0 - to_plant @ grad_x)
-            G = sp.csr_array(to_plant @ (eye - grad_q) + rule_q)
-            C1 = sp.csr_array(sel)
             c1 = xi1_const
             c0 -= to_plant @ (gamma * g0)
-        G.sum_duplicates()
-        C1.sum_duplicates()
         return AffineSplit(A0, G, C1, c0, self._lo, self._hi, np.asarray(c1, dtype=float))
 
     def affine_system(self, active: np.ndarray) -> tuple[sp.csr_array, np.ndarray]:
