@@ -68,12 +68,16 @@ def _dense(split: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, bytes]:
         hit = _DENSE.get(split)
     if hit is not None:
         return hit
-    linear = split.linear
+    # A0 + U V summed dense: the sparse sum of the rank-one term costs more than the loop
+    # is large here (the same entries, each one addition)
+    linear = split.A0.toarray()
+    if split.U is not None and split.V is not None:
+        linear += split.U.toarray() @ split.V.toarray()
+    blocks = [linear, split.G.toarray(), split.C1.toarray()]
     h = hashlib.blake2b(digest_size=20)
-    for M in (linear, split.G, split.C1):
-        for part in (M.data, M.indices, M.indptr, np.asarray(M.shape)):
-            h.update(np.ascontiguousarray(part).tobytes())
-    blocks = [linear.toarray(), split.G.toarray(), split.C1.toarray()]
+    for B in blocks:
+        h.update(np.asarray(B.shape).tobytes())
+        h.update(B.tobytes())
     for B in blocks:
         B.flags.writeable = False  # shared by every stepper of the split
     made = (*blocks, h.digest())
