@@ -101,13 +101,13 @@ import numpy as np
 import pandas as pd
 from matpowercaseframes import CaseFrames
 from pypower import idx_brch, idx_bus, idx_cost, idx_gen
-from pypower.api import ppoption, rundcopf
 from scipy import optimize, sparse
 from scipy.sparse.csgraph import dijkstra
 
-from dispatch.errors import CaseError, SolverError
+from dispatch.errors import CaseError
 from dispatch.io.data import data_path
 from dispatch.io.dynamics import apply_dynamics
+from dispatch.io.matpower import rundcopf_with_limits
 from dispatch.market.cournot import market_from_table
 from dispatch.market.equilibrium import solve_dispatch
 from dispatch.model.table import COLUMN_NAMES, validate_table
@@ -843,14 +843,7 @@ def dc_opf_dispatch(case: GridCase) -> pd.Series:
     >>> round(float(dc_opf_dispatch(case).sum()), 6) == round(case.total_demand_mw, 6)
     True
     """
-    ppc = {k: (np.array(v, dtype=float) if isinstance(v, np.ndarray) else v)
-           for k, v in case.matpower.items()}  # fmt: skip
-    ppc["branch"] = ppc["branch"].copy()
-    ppc["branch"][:, idx_brch.RATE_A] = 0.0  # 0: unlimited
-    options = ppoption(VERBOSE=0, OUT_ALL=0, OPF_VIOLATION=1e-10, PDIPM_GRADTOL=1e-12,
-                       PDIPM_COMPTOL=1e-12, PDIPM_COSTTOL=1e-12, PDIPM_FEASTOL=1e-12)  # fmt: skip
-    result = rundcopf(ppc, options)
-    if not result["success"]:
-        raise SolverError("PYPOWER's DC OPF did not converge", field="case")
-    rows = [int(str(n).split("@")[0][1:]) - 1 for n in case.generators.index]
-    return pd.Series(result["gen"][rows, idx_gen.PG], index=case.generators.index, name="p_mw")
+    branch = np.array(case.matpower["branch"], dtype=float)
+    branch[:, idx_brch.RATE_A] = 0.0  # 0: unlimited
+    unlimited = {**case.matpower, "branch": branch}
+    return rundcopf_with_limits(unlimited, case.generators.index, tolerance=1e-12).dispatch

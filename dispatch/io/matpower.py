@@ -26,8 +26,6 @@ from dispatch.io.data import SHIPPED_CASES
 
 __all__ = ["DcOpf", "rundcopf_with_limits", "write_matpower", "write_pypower_cases"]
 
-_OPF_OPTIONS = {"VERBOSE": 0, "OUT_ALL": 0, "OPF_VIOLATION": 1e-10, "PDIPM_GRADTOL": 1e-10,
-                "PDIPM_COMPTOL": 1e-10, "PDIPM_COSTTOL": 1e-10, "PDIPM_FEASTOL": 1e-10}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -49,7 +47,7 @@ class DcOpf:
     cost_per_h: float
 
 
-def rundcopf_with_limits(ppc: Mapping[str, Any], units: Any) -> DcOpf:
+def rundcopf_with_limits(ppc: Mapping[str, Any], units: Any, tolerance: float = 1e-10) -> DcOpf:
     """PYPOWER's ``rundcopf`` of a case dict with its branch ratings as given.
 
     Parameters
@@ -58,6 +56,9 @@ def rundcopf_with_limits(ppc: Mapping[str, Any], units: Any) -> DcOpf:
         A PYPOWER case (``GridCase.matpower``).
     units : pandas.Index
         The units' names ``G<k>@bus<b>`` (k: the row of the gen matrix, 1-based).
+    tolerance : float, default 1e-10
+        PYPOWER's interior-point tolerances (gradient, complementarity, cost,
+        feasibility) and its allowed violation.
 
     Returns
     -------
@@ -77,7 +78,10 @@ def rundcopf_with_limits(ppc: Mapping[str, Any], units: Any) -> DcOpf:
     """
     case = {k: (np.array(v, dtype=float) if isinstance(v, np.ndarray) else v)
             for k, v in ppc.items()}  # fmt: skip
-    result = rundcopf(case, ppoption(**_OPF_OPTIONS))
+    options = ppoption(VERBOSE=0, OUT_ALL=0, OPF_VIOLATION=tolerance, PDIPM_GRADTOL=tolerance,
+                       PDIPM_COMPTOL=tolerance, PDIPM_COSTTOL=tolerance,
+                       PDIPM_FEASTOL=tolerance)  # fmt: skip
+    result = rundcopf(case, options)
     if not result["success"]:
         raise SolverError("PYPOWER's DC OPF did not converge", field="case")
     rows = [int(str(n).split("@")[0][1:]) - 1 for n in units]
