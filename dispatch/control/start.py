@@ -151,7 +151,10 @@ def start_state(loop: ClosedLoop, reference: Any, start: str) -> np.ndarray:
         return local_start(loop)
     if start == "paper":
         return loop.initial_state()
-    raise ScenarioError(f"unknown start {start!r}; use steady, table or paper", field="start")
+    raise ScenarioError(
+        f"unknown start {start!r}; use {', '.join(START_MODES[:-1])} or {START_MODES[-1]}",
+        field="start",
+    )
 
 
 def default_start(kind: str, has_grid: bool, name: str) -> str:
