@@ -17,13 +17,24 @@ CSV, not validated), ``references`` (by scenario name) and ``random_table``
 from __future__ import annotations
 
 import io
+import logging
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from api.main import create_app
+from api.settings import Settings
 from dispatch.batch import load_compiled_kernels
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")  # starlette's notice that it prefers httpx2 over httpx
+    from fastapi.testclient import TestClient
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -152,3 +163,35 @@ def references() -> dict[str, Reference]:
 @pytest.fixture(scope="session")
 def random_table():
     return make_random_table
+
+
+@pytest.fixture
+def make_client(
+    request: pytest.FixtureRequest, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> Iterator[Callable[..., TestClient]]:
+    """TestClients on fresh apps (thread pool, tmp data dir); afterwards no 500 and no
+    traceback, and no ERROR line where the test module sets ``FORBID_ERROR_LOGS``."""
+    clients: list[TestClient] = []
+    caplog.set_level(logging.WARNING)
+
+    def make(**overrides: Any) -> TestClient:
+        options: dict[str, Any] = {
+            "data_dir": tmp_path / "data",
+            "executor": "thread",
+            "workers": 2,
+            "wait_s": 30.0,
+        }
+        options.update(overrides)
+        client = TestClient(create_app(Settings(**options)))
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield make
+    for client in clients:
+        client.__exit__(None, None, None)
+    assert all(c.app.state.runtime.internal_errors == 0 for c in clients)
+    if getattr(request.module, "FORBID_ERROR_LOGS", False):
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert not errors, [r.getMessage() for r in errors]
+    assert not any(r.exc_info for r in caplog.records), "a traceback reached the log"

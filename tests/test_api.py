@@ -21,7 +21,6 @@ import pandas as pd
 import pytest
 
 import dispatch
-from api.main import create_app
 from api.settings import Settings, key_id
 from api.store import RunStore
 
@@ -34,34 +33,8 @@ SEED_CSV = (ROOT / "data" / "seed_table.csv").read_bytes()
 SHORT = {"horizon_s": 20.0, "samples": 201}
 
 
-@pytest.fixture
-def make_client(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> Iterator[Callable[..., TestClient]]:
-    """TestClients on fresh apps (thread pool, tmp data dir); checks the log afterwards."""
-    clients: list[TestClient] = []
-    caplog.set_level(logging.WARNING)
-
-    def make(**overrides: Any) -> TestClient:
-        options: dict[str, Any] = {
-            "data_dir": tmp_path / "data",
-            "executor": "thread",
-            "workers": 2,
-            "wait_s": 30.0,
-        }
-        options.update(overrides)
-        client = TestClient(create_app(Settings(**options)))
-        client.__enter__()
-        clients.append(client)
-        return client
-
-    yield make
-    for client in clients:
-        client.__exit__(None, None, None)
-    assert all(c.app.state.runtime.internal_errors == 0 for c in clients)
-    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
-    assert not errors, [r.getMessage() for r in errors]
-    assert not any(r.exc_info for r in caplog.records), "a traceback reached the log"
+# Every ERROR line fails a test here (tests/conftest.py's make_client).
+FORBID_ERROR_LOGS = True
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import asyncio
 import csv
 import io
 import json
-import logging
 import os
 import signal
 import socket
@@ -47,32 +46,6 @@ with warnings.catch_warnings():
     from fastapi.testclient import TestClient
 
 
-@pytest.fixture
-def make_client(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> Iterator[Callable[..., TestClient]]:
-    """TestClients on fresh apps (thread pool, tmp data dir); no 500 and no traceback."""
-    clients: list[TestClient] = []
-    caplog.set_level(logging.WARNING)
-
-    def make(**overrides: Any) -> TestClient:
-        options: dict[str, Any] = {
-            "data_dir": tmp_path / "data",
-            "executor": "thread",
-            "workers": 2,
-            "wait_s": 30.0,
-        }
-        options.update(overrides)
-        client = TestClient(create_app(Settings(**options)))
-        client.__enter__()
-        clients.append(client)
-        return client
-
-    yield make
-    for client in clients:
-        client.__exit__(None, None, None)
-    assert all(c.app.state.runtime.internal_errors == 0 for c in clients)
-    assert not any(r.exc_info for r in caplog.records), "a traceback reached the log"
 
 
 def table(
