@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from pypower import idx_brch, idx_bus
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
@@ -74,10 +75,6 @@ def is_monitored(rate_a_mva: Any, in_service: Any) -> np.ndarray:
     return (np.asarray(in_service) > 0) & (rate > 0) & (rate < PLACEHOLDER_RATING_MVA)
 
 
-# MATPOWER's column positions (bus, branch), 0-based.
-_BUS_I, _BUS_TYPE, _PD, _GS = 0, 1, 2, 4
-_F_BUS, _T_BUS, _BR_X, _RATE_A, _TAP, _SHIFT, _BR_STATUS = 0, 1, 3, 5, 8, 9, 10
-_REF, _ISOLATED = 3, 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,33 +146,33 @@ class Transmission:
         base = float(ppc["baseMVA"])
         bus = np.array(ppc["bus"], dtype=float, ndmin=2)
         branch = np.array(ppc["branch"], dtype=float, ndmin=2)
-        ids = bus[:, _BUS_I]
+        ids = bus[:, idx_bus.BUS_I]
         position = {float(b): k for k, b in enumerate(ids)}
-        live_bus = bus[:, _BUS_TYPE] != _ISOLATED
-        refs = np.flatnonzero(bus[:, _BUS_TYPE] == _REF)
+        live_bus = bus[:, idx_bus.BUS_TYPE] != idx_bus.NONE
+        refs = np.flatnonzero(bus[:, idx_bus.BUS_TYPE] == idx_bus.REF)
         if refs.size == 0:
             raise CaseError("the case has no slack bus (BUS_TYPE = 3)", field="bus.BUS_TYPE")
         try:
-            f = np.array([position[float(b)] for b in branch[:, _F_BUS]], dtype=int)
-            t = np.array([position[float(b)] for b in branch[:, _T_BUS]], dtype=int)
+            f = np.array([position[float(b)] for b in branch[:, idx_brch.F_BUS]], dtype=int)
+            t = np.array([position[float(b)] for b in branch[:, idx_brch.T_BUS]], dtype=int)
             units = np.array([position[float(b)] for b in np.atleast_1d(unit_bus)], dtype=int)
         except KeyError as exc:
             raise CaseError(f"bus {exc.args[0]:g} is not in the bus matrix", field="bus") from None
-        on = (branch[:, _BR_STATUS] > 0) & live_bus[f] & live_bus[t]
-        x = branch[:, _BR_X]
+        on = (branch[:, idx_brch.BR_STATUS] > 0) & live_bus[f] & live_bus[t]
+        x = branch[:, idx_brch.BR_X]
         if np.any(on & (x == 0)):
             k = int(np.flatnonzero(on & (x == 0))[0])
             raise CaseError(f"branch {k + 1} has zero reactance: no DC flow model",
                             field="branch.BR_X")  # fmt: skip
         tap = (
-            np.where(branch[:, _TAP] == 0, 1.0, branch[:, _TAP]) if branch.shape[1] > _TAP else 1.0
+            np.where(branch[:, idx_brch.TAP] == 0, 1.0, branch[:, idx_brch.TAP]) if branch.shape[1] > idx_brch.TAP else 1.0
         )
         b = np.where(on, 1.0 / np.where(on, x * tap, 1.0), 0.0)
-        shift = np.deg2rad(branch[:, _SHIFT]) if branch.shape[1] > _SHIFT else np.zeros(len(b))
-        rate = np.nan_to_num(branch[:, _RATE_A], nan=0.0)
+        shift = np.deg2rad(branch[:, idx_brch.SHIFT]) if branch.shape[1] > idx_brch.SHIFT else np.zeros(len(b))
+        rate = np.nan_to_num(branch[:, idx_brch.RATE_A], nan=0.0)
         rating = np.where(rate > 0, rate, np.inf)
         monitored = is_monitored(rate, on)
-        demand = np.where(live_bus, bus[:, _PD] + bus[:, _GS], 0.0)
+        demand = np.where(live_bus, bus[:, idx_bus.PD] + bus[:, idx_bus.GS], 0.0)
         net = cls(
             bus_ids=ids.astype(np.int64) if np.all(ids == np.round(ids)) else ids,
             slack=int(refs[0]),
