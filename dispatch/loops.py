@@ -50,6 +50,9 @@ _BUILT: BoundedCache[tuple[ClosedLoop, EquilibriumResult, StabilityReport]] = Bo
 _PARTS: BoundedCache[tuple[Channels, sp.csr_array, NetworkBlock | None]] = BoundedCache(
     8, name="loop parts"
 )
+# The loop built last on those parts under given gains: a loop for a new price intercept
+# is made from it by ClosedLoop.with_game (its affine terms alone are new).
+_FAMILIES: BoundedCache[ClosedLoop] = BoundedCache(8, name="loops by their parts and gains")
 
 
 def network_of(scenario: Scenario, plant: str = "physical") -> NetworkBlock | None:
@@ -169,6 +172,11 @@ def _loop_key(parts_key: bytes, scenario: Scenario, gains: Gains) -> bytes:
     return h.digest()
 
 
+def _family_key(parts_key: bytes, gains: Gains) -> bytes:
+    """A digest of the parts (``parts_key``) and the gains: loops on them differ in their game."""
+    return hashlib.blake2b(parts_key + repr(gains).encode(), digest_size=20).digest()
+
+
 def shared_loop(
     scenario: Scenario, gains: Gains, plant: str = "physical"
 ) -> tuple[ClosedLoop, EquilibriumResult, StabilityReport]:
@@ -221,16 +229,25 @@ def shared_loop(
     hit = _BUILT.get(key)
     if hit is not None:
         return hit
-    # A new price intercept (or gains) on known units, graph and network: their parts
-    # are shared, only the game, the rule and the reference are new.
-    parts = _PARTS.get(parts_key)
-    if parts is None:
-        parts = loop_parts(scenario, gains, plant)
-    loop = closed_loop(scenario.rule_game(), parts[0], parts[1], gains, parts[2])
+    # A new price intercept on known units, graph, network and gains: the loop of the
+    # same parts and gains with the new game's affine terms (None: it differs in more).
+    family = _family_key(parts_key, gains)
+    game = scenario.rule_game()
+    sibling = _FAMILIES.get(family)
+    loop = None if sibling is None else sibling.with_game(game)
+    if loop is None:
+        # new gains (or slope, limits, demand) on known parts: only the game, the rule
+        # and the reference are new
+        parts = _PARTS.get(parts_key)
+        if parts is None:
+            parts = loop_parts(scenario, gains, plant)
+        loop = closed_loop(game, parts[0], parts[1], gains, parts[2])
+        if loop.layout.size <= small:
+            _PARTS.setdefault(parts_key, parts)
+            _FAMILIES.setdefault(family, loop)
     reference = equilibrium_of_game(loop.game)
     report = DeferredStabilityReport(lambda: stability_report_for_loop(loop, reference))
     built = (loop, reference, report)
     if loop.layout.size <= small:
-        _PARTS.setdefault(parts_key, parts)
         return _BUILT.setdefault(key, built)  # a thread that built it first wins
     return built

@@ -508,11 +508,15 @@ class NetworkLoop(ClosedLoop):
             if not live.all():  # a tripped machine's angle: decoupled, decaying
                 gone = ci[~live]
                 parts.append((n0 + gone, n0 + gone, np.full(gone.size, -OUT_OF_SERVICE_RATE_PER_S)))
-        c0 = base.c0.copy()
+        # the network's additions to c0, none of which reads the price: kept, so that a
+        # loop for a new price (with_game) adds them to its own c0 in the same order
+        steps: list[tuple[slice | np.ndarray, np.ndarray]] = []
         if not self.announced:
-            U = self._terminal_rows(parts, c0, U)
+            U = self._terminal_rows(parts, steps, U)
         r_, c_, v_ = (np.concatenate(p) for p in zip(*parts, strict=True))
-        c0[lay.plant] += (self._k * const[:, None]).ravel()
+        steps.append((lay.plant, (self._k * const[:, None]).ravel()))
+        self._c0_steps = steps
+        c0 = self._network_c0(base.c0)
         if size <= DENSE_SPLIT_MAX_STATES:  # as the base split: dense, one conversion
             # base.A0 is shared by splits of equal content (kept alive by the entry, so
             # its identity cannot be reused): equal corrections on it give the same A0.
@@ -533,11 +537,23 @@ class NetworkLoop(ClosedLoop):
         A0.sum_duplicates()
         return AffineSplit(A0, base.G, base.C1, c0, base.lo, base.hi, base.c1, U, V, base.H)
 
+    def _network_c0(self, c0: np.ndarray) -> np.ndarray:
+        """The paper's constant term ``c0`` with the network's additions (``_c0_steps``)."""
+        c0 = c0.copy()
+        for where, added in self._c0_steps:
+            c0[where] += added
+        return c0
+
+    def _with_terms(self, split: AffineSplit) -> AffineSplit:
+        c0, c1 = self._affine_terms()
+        return dataclasses.replace(split, c0=self._network_c0(c0), c1=c1)
+
     def _terminal_rows(
-        self, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], c0: np.ndarray,
-        U: sp.csr_array | None,
+        self, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+        steps: list[tuple[slice | np.ndarray, np.ndarray]], U: sp.csr_array | None,
     ) -> sp.csr_array | None:  # fmt: skip
-        """The balance rows' ``κ(d_i − P_e,i(x))`` added to the split's parts, ``c0`` and ``U``.
+        """The balance rows' ``κ(d_i − P_e,i(x))`` added to the split's parts, ``c0``
+        (as ``steps``: where, what) and ``U``.
 
         ``P_e,i = P_i + q_i ω_i + r_i·(imbalance seen by ω_i')`` with ``q_i = −(S/w0)(2H_i a_i
         + D_i)`` and ``r_i = −(S/w0)·2H_i b_i``: on one area the imbalance is the rank-one
@@ -553,17 +569,17 @@ class NetworkLoop(ClosedLoop):
         q = -scale * (2.0 * net.h_s * net.a + net.d_pu)
         r = -scale * 2.0 * net.h_s * net.b
         live = net.live
-        c0[rows] += kappa * self.game.rows.d[:, 0]
+        steps.append((rows, kappa * self.game.rows.d[:, 0]))
         own = ch.C * live[:, None]
         own[:, self._iw] += q
         if net.model == "single-area":
-            c0[rows] += kappa * r * float(np.sum(net.demand_mw))
+            steps.append((rows, kappa * r * float(np.sum(net.demand_mw))))
             extra = sp.csr_array((-kappa * r, (rows, np.zeros(C, dtype=int))), shape=(lay.size, 1))
             U = extra if U is None else sp.csr_array(U + extra)
         else:
             assert net.b_red is not None and net.p_e0_mw is not None
             own = own + r[:, None] * ch.C
-            c0[rows] += kappa * r * net.p_e0_mw
+            steps.append((rows, kappa * r * net.p_e0_mw))
             n0 = lay.network.start
             coupling = kappa * r[:, None] * net.s_base_mva * net.b_red
             rr, cc = np.nonzero(coupling)

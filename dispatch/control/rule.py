@@ -34,6 +34,7 @@ tests that check them against each other read one file.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 from collections.abc import Mapping, Sequence
@@ -891,9 +892,7 @@ class ClosedLoop:
         y0, e0 = np.zeros((N, n)), np.zeros((N, m))
         Gy = game.grad_y(y0, e0)  # (N, n, n)
         Ge = game.grad_eta(y0, e0)  # (N, n, m)
-        g0 = game.grad(y0, e0).ravel()  # (N·n)
         Phi = game.phi_y(y0)  # (N, m, n)
-        phi0 = game.phi(y0).ravel()  # (N·m)
         Arow = game.rows.A  # (N, l, n)
         ineq = np.asarray(game.rows.inequality, dtype=bool)
         # equality rows' multipliers enter the arguments linearly, inequality rows' clipped
@@ -906,7 +905,7 @@ class ClosedLoop:
         player, coord = ci // n, ci % n
         px = np.arange(nx)
         # plant row (c, p) of channel c; player i = c // n, coordinate j = c % n
-        prow = (ci[:, None] * nx + px[None, :])  # (C, nx)
+        prow = ci[:, None] * nx + px[None, :]  # (C, nx)
         k_l, q_m, jn, ip = np.arange(l), np.arange(m), np.arange(n), np.arange(N)
         cols_i = player[:, None] * n + jn[None, :]  # channels of the same player
         mu_cols = mu0 + player[:, None] * l + k_l[None, :]  # (C, l): the player's μ
@@ -931,7 +930,6 @@ class ClosedLoop:
             M.sum_duplicates()
             return M
 
-        xi1_const = ch.t_d[:, 0] * ch.dist
         # proximal anchors ŷ' = β(q − ŷ) and the term ε(q − ŷ) in their channels' gradients
         ac, eps_a, beta = self.anchor_channels, self.proximal_weight, self.anchor_rate
         na = ac.size
@@ -1046,8 +1044,25 @@ class ClosedLoop:
             )
         else:
             A0, G, C1, rule_q, grad_q, to_plant, H = matrices()
+        # what the affine terms are made of, for a loop of a new price (with_game)
+        self._term_blocks = (rule_q, grad_q, to_plant)
+        c0, c1 = self._affine_terms()
+        return AffineSplit(A0, G, C1, c0, self._proj_lo, self._proj_hi, c1, H=H)
+
+    def _affine_terms(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(c0, c1)`` of :attr:`affine_split` from the game's constants and the blocks
+        of the split's assembly (``_term_blocks``): all that a new price intercept moves."""
+        game, ch, lay, g = self.game, self.channels, self.layout, self.gains
+        rule_q, grad_q, to_plant = self._term_blocks
+        N, n, m = lay.n_players, game.n_strategy, lay.n_aggregate
+        eps, kappa, gamma = g.epsilon, self.multiplier_gain, self.gradient_gains
+        y0, e0 = np.zeros((N, n)), np.zeros((N, m))
+        g0 = game.grad(y0, e0).ravel()  # (N·n)
+        phi0 = game.phi(y0).ravel()  # (N·m)
+        bg = ch.B / ch.g[:, None]
+        xi1_const = ch.t_d[:, 0] * ch.dist
         const_nu = -np.einsum("r,cr->c", self._K, ch.t_d) * ch.dist
-        c0 = np.zeros(size)
+        c0 = np.zeros(lay.size)
         c0[lay.plant] = (
             bg * const_nu[:, None] + ch.E * ch.dist[:, None] - bg * (ch.f_d * ch.dist)[:, None]
         ).ravel()
@@ -1059,8 +1074,81 @@ class ClosedLoop:
         else:
             c1 = xi1_const
             c0 -= to_plant @ (gamma * g0)
-        c1 = np.concatenate([np.asarray(c1, dtype=float), np.zeros(nd)])
-        return AffineSplit(A0, G, C1, c0, self._proj_lo, self._proj_hi, c1, H=H)
+        c1 = np.concatenate([np.asarray(c1, dtype=float), np.zeros(self.dual_index.size)])
+        return c0, c1
+
+    def _with_terms(self, split: AffineSplit) -> AffineSplit:
+        """``split`` (of a loop with this one's linear part) with this loop's affine terms."""
+        c0, c1 = self._affine_terms()
+        return dataclasses.replace(split, c0=c0, c1=c1)
+
+    def with_game(self, game: Game) -> ClosedLoop | None:
+        """This loop for ``game`` when the two games differ in their gradients' constant alone.
+
+        A new price intercept ``p0`` moves ``∇J(0)`` and nothing else of an affine
+        dispatch game: the loop for it has this loop's channels, graph, gains and
+        linear part (``A0``, ``G``, ``C1``, shared), only its affine terms ``c0``,
+        ``c1`` are computed again, so nothing that reads no price is assembled,
+        keyed or checked again (the zero dynamics of a network loop, whose linear
+        part is this one's, included). Whether the games differ only there is
+        checked on what the loop reads of them: their Jacobians, the aggregator at
+        zero, the coupled rows and the boxes.
+
+        Parameters
+        ----------
+        game : Game
+            The new game.
+
+        Returns
+        -------
+        ClosedLoop or None
+            None when the games differ in more, or the loop has proximal anchors
+            (whose rate reads the game's equilibrium): build the loop anew then.
+
+        Examples
+        --------
+        >>> import dispatch
+        >>> from dispatch.simulate import build_closed_loop
+        >>> s = dispatch.load_scenario()
+        >>> loop = build_closed_loop(s)
+        >>> other = loop.with_game(s.replace(price=type(s.price)(81.0, s.price.a)).game())
+        >>> other.affine_split.A0 is loop.affine_split.A0, other.game is not loop.game
+        (True, True)
+        >>> loop.with_game(s.replace(price=type(s.price)(81.0, 0.02)).game()) is None
+        True
+        """
+        mine = self.game
+        if (
+            self.layout.n_anchor
+            or not (mine.affine and game.affine)
+            or mine.names != game.names
+            or mine.n_aggregate != game.n_aggregate
+            or game.n_strategy != mine.n_strategy
+            or game.n_rows != mine.n_rows
+        ):
+            return None
+        N, n, m = self.layout.n_players, mine.n_strategy, mine.n_aggregate
+        y0, e0 = np.zeros((N, n)), np.zeros((N, m))
+        # an affine game is its Jacobians and its constants: all of them but ∇J(0) equal
+        pairs = (
+            (mine.grad_y(y0, e0), game.grad_y(y0, e0)),
+            (mine.grad_eta(y0, e0), game.grad_eta(y0, e0)),
+            (mine.phi_y(y0), game.phi_y(y0)),
+            (mine.phi(y0), game.phi(y0)),
+            (mine.rows.A, game.rows.A),
+            (mine.rows.d, game.rows.d),
+            (mine.rows.inequality, game.rows.inequality),
+            (mine.box.lower, game.box.lower),
+            (mine.box.upper, game.box.upper),
+        )
+        if not all(np.array_equal(a, b) for a, b in pairs):
+            return None
+        split = self.affine_split
+        new = copy.copy(self)
+        new.game = game
+        # the affine split is the one property read from the game: the new game's terms
+        new.__dict__["affine_split"] = new._with_terms(split)
+        return new
 
     def affine_system(self, active: np.ndarray) -> tuple[sp.csr_array, np.ndarray]:
         """``(M_S, b_S)`` with ``dx/dt = M_S x + b_S`` while the active set is ``S``.
@@ -1151,9 +1239,7 @@ class ClosedLoop:
         target = np.zeros((lay.n_channels, ch.order))
         target[:, 0] = xi1
         stacked = np.concatenate([ch.T, ch.A], axis=1)
-        rhs = np.concatenate(
-            [target - ch.t_d * ch.dist[:, None], -ch.E * ch.dist[:, None]], axis=1
-        )
+        rhs = np.concatenate([target - ch.t_d * ch.dist[:, None], -ch.E * ch.dist[:, None]], axis=1)
         plant = np.einsum("ckj,cj->ck", np.linalg.pinv(stacked), rhs)
         x = np.empty(lay.size)
         x[lay.plant] = plant.ravel()

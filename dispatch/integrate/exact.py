@@ -55,19 +55,31 @@ _PROPAGATORS: BoundedCache[tuple[OrderedDict, OrderedDict, list[int], dict]] = B
 _CACHE_LOCK = threading.Lock()
 
 
-# The dense blocks and the digest of each affine split, while the split lives: runs of
-# a loop shared by equal scenarios (dispatch.simulate) do not densify and hash it again.
-_DENSE: weakref.WeakKeyDictionary[Any, tuple[np.ndarray, np.ndarray, np.ndarray, bytes]] = (
-    weakref.WeakKeyDictionary()
-)
+# The dense blocks and the digest of each affine split's linear part, while its A0 lives:
+# runs of a loop shared by equal scenarios (dispatch.simulate), and of loops for a new
+# price on the same linear part, do not densify and hash it again.
+# Keyed by id(A0) (sparse arrays are not hashable), each entry dropped when its A0 goes.
+_DENSE: dict[
+    int, tuple[Any, tuple[Any, ...], tuple[np.ndarray, np.ndarray, np.ndarray, bytes]]
+] = {}
 
 
 def _dense(split: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, bytes]:
-    """``(A0 + U V, G, C1)`` of ``split`` as dense arrays, and a digest of the three."""
+    """``(A0 + U V, G, C1)`` of ``split`` as dense arrays, and a digest of the three.
+
+    Kept by the split's ``A0`` (with the other matrices it was made from, which must
+    be the split's own): splits of a new price on one linear part
+    (:meth:`ClosedLoop.with_game`) hold the same matrices, and share their blocks.
+    """
+    linear_part = (split.G, split.C1, split.U, split.V, split.H)
     with _CACHE_LOCK:
-        hit = _DENSE.get(split)
-    if hit is not None:
-        return hit
+        hit = _DENSE.get(id(split.A0))
+    if (
+        hit is not None
+        and hit[0]() is split.A0
+        and all(a is b for a, b in zip(hit[1], linear_part, strict=True))
+    ):
+        return hit[2]
     # A0 + U V summed dense: the sparse sum of the rank-one term costs more than the loop
     # is large here (the same entries, each one addition)
     linear = split.A0.toarray()
@@ -83,8 +95,13 @@ def _dense(split: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, bytes]:
     for B in blocks:
         B.flags.writeable = False  # shared by every stepper of the split
     made = (*blocks, h.digest())
+    key = id(split.A0)
     with _CACHE_LOCK:
-        _DENSE[split] = made
+        known = _DENSE.get(key)
+        _DENSE[key] = (weakref.ref(split.A0), linear_part, made)
+    if known is None or known[0]() is not split.A0:
+        # a plain dict.pop: the collector may run it in a thread that holds the lock
+        weakref.finalize(split.A0, _DENSE.pop, key, None)
     return made
 
 
