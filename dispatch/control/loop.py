@@ -16,7 +16,7 @@ import dataclasses
 import hashlib
 from collections.abc import Callable
 from functools import cached_property
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -544,9 +544,11 @@ class NetworkLoop(ClosedLoop):
             c0[where] += added
         return c0
 
-    def _with_terms(self, split: AffineSplit) -> AffineSplit:
-        c0, c1 = self._affine_terms()
-        return dataclasses.replace(split, c0=self._network_c0(c0), c1=c1)
+    def _with_terms(self, split: AffineSplit, to_plant: Any) -> AffineSplit:
+        c0, c1 = self._affine_terms(to_plant)
+        # the in-box form's c0 reads no price: the earlier loop's, network terms and all
+        same = c0 is self._price_free[0]
+        return dataclasses.replace(split, c0=split.c0 if same else self._network_c0(c0), c1=c1)
 
     def _terminal_rows(
         self, parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]],

@@ -1044,21 +1044,19 @@ class ClosedLoop:
             )
         else:
             A0, G, C1, rule_q, grad_q, to_plant, H = matrices()
-        # what the affine terms are made of, for a loop of a new price (with_game)
-        self._term_blocks = (rule_q, grad_q, to_plant)
-        c0, c1 = self._affine_terms()
+        # the terms' price-free part, for loops of a new price (with_game)
+        self._price_free = self._price_free_terms(rule_q, grad_q)
+        self._to_plant = to_plant
+        c0, c1 = self._affine_terms(to_plant)
         return AffineSplit(A0, G, C1, c0, self._proj_lo, self._proj_hi, c1, H=H)
 
-    def _affine_terms(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(c0, c1)`` of :attr:`affine_split` from the game's constants and the blocks
-        of the split's assembly (``_term_blocks``): all that a new price intercept moves."""
+    def _price_free_terms(self, rule_q: Any, grad_q: Any) -> tuple[np.ndarray, np.ndarray, Any]:
+        """What of ``c0`` and ``c1`` no gradient's constant (no price intercept) enters:
+        ``(c0, c1)`` before it is added, and the block it enters ``c0`` through."""
         game, ch, lay, g = self.game, self.channels, self.layout, self.gains
-        rule_q, grad_q, to_plant = self._term_blocks
-        N, n, m = lay.n_players, game.n_strategy, lay.n_aggregate
-        eps, kappa, gamma = g.epsilon, self.multiplier_gain, self.gradient_gains
-        y0, e0 = np.zeros((N, n)), np.zeros((N, m))
-        g0 = game.grad(y0, e0).ravel()  # (N·n)
-        phi0 = game.phi(y0).ravel()  # (N·m)
+        N, n = lay.n_players, game.n_strategy
+        eps, kappa = g.epsilon, self.multiplier_gain
+        phi0 = game.phi(np.zeros((N, n))).ravel()  # (N·m)
         bg = ch.B / ch.g[:, None]
         xi1_const = ch.t_d[:, 0] * ch.dist
         const_nu = -np.einsum("r,cr->c", self._K, ch.t_d) * ch.dist
@@ -1069,17 +1067,31 @@ class ClosedLoop:
         c0[lay.mu] = -kappa * game.rows.d.ravel()
         c0[lay.eta] = (N / eps) * phi0
         if self.inbox:
-            c1 = xi1_const - grad_q @ xi1_const - gamma * g0
+            c1 = xi1_const - grad_q @ xi1_const
             c0 += rule_q @ xi1_const
         else:
             c1 = xi1_const
-            c0 -= to_plant @ (gamma * g0)
+        c0.flags.writeable = False  # the in-box form's c0 itself, shared with its new-price loops
+        return c0, c1
+
+    def _affine_terms(self, to_plant: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(c0, c1)`` of :attr:`affine_split`: the price-free part with ``−Γ·∇J(0)``
+        added (to the in-box form's arguments, to the printed form's ``c0``). In the in-box
+        form ``c0`` is the price-free part itself (the same array)."""
+        lay, gamma = self.layout, self.gradient_gains
+        c0, c1 = self._price_free
+        N, n, m = lay.n_players, self.game.n_strategy, lay.n_aggregate
+        g0 = self.game.grad(np.zeros((N, n)), np.zeros((N, m))).ravel()  # (N·n)
+        if self.inbox:
+            c1 = c1 - gamma * g0
+        else:
+            c0 = c0 - to_plant @ (gamma * g0)
         c1 = np.concatenate([np.asarray(c1, dtype=float), np.zeros(self.dual_index.size)])
         return c0, c1
 
-    def _with_terms(self, split: AffineSplit) -> AffineSplit:
+    def _with_terms(self, split: AffineSplit, to_plant: Any) -> AffineSplit:
         """``split`` (of a loop with this one's linear part) with this loop's affine terms."""
-        c0, c1 = self._affine_terms()
+        c0, c1 = self._affine_terms(to_plant)
         return dataclasses.replace(split, c0=c0, c1=c1)
 
     def with_game(self, game: Game) -> ClosedLoop | None:
@@ -1147,7 +1159,7 @@ class ClosedLoop:
         new = copy.copy(self)
         new.game = game
         # the affine split is the one property read from the game: the new game's terms
-        new.__dict__["affine_split"] = new._with_terms(split)
+        new.__dict__["affine_split"] = new._with_terms(split, self._to_plant)
         return new
 
     def affine_system(self, active: np.ndarray) -> tuple[sp.csr_array, np.ndarray]:

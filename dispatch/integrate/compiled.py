@@ -243,13 +243,16 @@ def interval_flags(V, sign, bound, tol, delta, safety, neg, sus):
 
 
 @numba.njit(**_JIT)
-def exact_block(PT, xa, steps, n, m, first, sign, bound, tol, delta, safety, limit, Z):
+def exact_block(PT, last, xa, steps, n, m, first, sign, bound, tol, delta, safety, limit, Z):
     """Steps of one active set until a check node is flagged: ``(clean steps, blown?)``.
 
-    ``PT`` is the transposed stack (n+1, rows): one step maps the augmented
-    state ``xa`` to ``Z[j] = PT.T @ xa``, whose first n+1 entries are the state
-    after the step and whose others the check rows at its m nodes (3·C each:
-    ``s``, ``ds/dt``, ``d⁴s/dt⁴``). ``first``: the check rows at the start (3·C).
+    ``PT`` is the transposed stack (n+1, rows), of which the first n rows are read,
+    and ``last`` (rows,) its last row, the affine term's column (``PT[n]`` itself, or
+    a term's own column on a stack shared by every term): one step maps the
+    augmented state ``xa`` to ``Z[j] = PT[:n].T @ xa[:n] + last·xa[n]``, whose first
+    n+1 entries are the state after the step and whose others the check rows at
+    its m nodes (3·C each: ``s``, ``ds/dt``, ``d⁴s/dt⁴``). ``first``: the check rows
+    at the start (3·C).
     Step j is clean if none of its m intervals is flagged and its state stays
     below ``limit`` in magnitude; the first unclean step ends the block
     (``blown`` says whether by the limit).
@@ -265,10 +268,13 @@ def exact_block(PT, xa, steps, n, m, first, sign, bound, tol, delta, safety, lim
         row = Z[j]
         for r in range(R):
             row[r] = 0.0
-        for c in range(n1):  # column by column: contiguous, vectorisable
+        for c in range(n):  # column by column: contiguous, vectorisable
             x = prev[c]
             for r in range(R):
                 row[r] += PT[c, r] * x
+        x = prev[n]
+        for r in range(R):
+            row[r] += last[r] * x
         flagged = False
         for node in range(m):
             base = n1 + 3 * C * node

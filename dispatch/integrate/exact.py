@@ -207,11 +207,20 @@ class _Stack:
     # columns, (n + 3·C·m, n) and (n, n), that a term's last column is read from.
     Pb: np.ndarray | None = None
     Eb: np.ndarray | None = None
+    # A term's stack derived from [x; b]'s (_stack_for_terms): P is that stack's own
+    # (shared, not copied) and ``last`` this term's last column of it (n+1 + 3·C·m,).
+    last: np.ndarray | None = None
+
+    @property
+    def column(self) -> np.ndarray:
+        """The last column of the stack: the affine term's (contiguous)."""
+        return self.P[:, -1] if self.last is None else self.last
 
     @property
     def nbytes(self) -> int:
-        """Bytes held."""
-        return sum(a.nbytes for a in (self.P, self.E, self.Pb, self.Eb) if a is not None)
+        """Bytes held (a derived stack's P is the shared one's, counted there)."""
+        own = (self.E, self.Pb, self.Eb, self.last) + ((self.P,) if self.last is None else ())
+        return sum(a.nbytes for a in own if a is not None)
 
 
 class PiecewiseAffineStepper:
@@ -555,17 +564,18 @@ class PiecewiseAffineStepper:
         assert par.Pb is not None and par.Eb is not None
         n, C = self._n, self._nch
         b = reg.aug[:n, n]
-        P = par.P.copy(order="F")  # column-major as every stack (see _stack)
-        col = P[:, n]
+        # The x columns are [x; b]'s own, shared: only the last column is this term's.
+        col = np.empty(par.P.shape[0])
         v = par.Pb @ b
         col[:n] = v[:n]
+        col[n] = 1.0
         col[n + 1 :] = v[n:]
         # the check rows of [x; b] leave out the arguments' constant c1: add it at every node
         col[n + 1 :].reshape(m, 3, C)[:, 0, :] += self._c1 if reg.c1 is None else reg.c1
         E = par.E.copy()
         E[:n, n] = par.Eb @ b
         self.n_reused_terms += 1
-        return _Stack(length=length, m=m, delta=length / m, P=P, E=E)
+        return _Stack(length=length, m=m, delta=length / m, P=par.P, E=E, last=col)
 
     def _stack_all_terms(self, reg: _Regime, length: float, m: int) -> _Stack:
         """The stacked propagator of ``[x; b]``: its ``x`` columns and its ``b`` columns."""
@@ -861,14 +871,16 @@ class PiecewiseAffineStepper:
             Z = np.empty((nsteps, st.P.shape[0]))
             if self._kernels is not None:
                 ok_steps, blew = self._kernels.exact_block(
-                    st.P.T, xa, nsteps, n, st.m, reg.rows @ xa, reg.sign, reg.bound, reg.tol,
-                    st.delta, FOURTH_SAFETY, limit, Z,
+                    st.P.T, st.column, xa, nsteps, n, st.m, reg.rows @ xa, reg.sign, reg.bound,
+                    reg.tol, st.delta, FOURTH_SAFETY, limit, Z,
                 )  # fmt: skip
                 blown = ok_steps if blew else None
             else:
                 prev = xa
+                Px, column = st.P[:, :n], st.column
                 for j in range(nsteps):
-                    np.dot(st.P, prev, out=Z[j])
+                    np.dot(Px, prev[:n], out=Z[j])
+                    Z[j] += column * prev[n]
                     prev = Z[j, :n1]
                 V = self._node_values(reg, xa, Z[:, n1:], nsteps * st.m)
                 neg, sus = self._flags(reg, V, st.delta)
