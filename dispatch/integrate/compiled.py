@@ -302,11 +302,12 @@ def exact_block(PT, last, xa, steps, n, m, first, sign, bound, tol, delta, safet
 
 
 @numba.njit(**_JIT)
-def taylor_terms(BT, x0, z, length):
+def taylor_terms(BT, last, x0, z, length):
     """Taylor coefficients ``Bᵏx₀/k!`` (rows) until two terms fall below 10⁻¹⁸ of ``x₀``.
 
-    ``BT`` is the transposed balanced matrix, ``z`` an upper bound of its
-    spectral radius times ``length`` (``PiecewiseAffineStepper._series``); at
+    ``B`` is the balanced augmented matrix ``[[M, b], [0, 0]]`` (n+1 square), given by
+    ``BT`` = ``Mᵀ`` (n square, C-ordered) and ``last`` = ``b``; ``z`` an upper bound
+    of its spectral radius times ``length`` (``PiecewiseAffineStepper._series``); at
     most 400 terms.
     """
     K = 1
@@ -323,14 +324,18 @@ def taylor_terms(BT, x0, z, length):
     for r in range(n1):
         terms[0, r] = x0[r]
     done = 0
+    n = n1 - 1
     while True:
         for k in range(done + 1, K + 1):
             for r in range(n1):
                 terms[k, r] = 0.0
-            for c in range(n1):  # column by column: contiguous, vectorisable
+            for c in range(n):  # column by column: contiguous, vectorisable
                 x = terms[k - 1, c]
-                for r in range(n1):
+                for r in range(n):
                     terms[k, r] += BT[c, r] * x
+            x = terms[k - 1, n]  # the last column, b (the last row of B is zero)
+            for r in range(n):
+                terms[k, r] += last[r] * x
             inv = 1.0 / k
             for r in range(n1):
                 terms[k, r] *= inv
@@ -508,12 +513,13 @@ def _scan(coef, d1, d4, sign, bound, tol, safety, length, m, max_depth, refine, 
 
 
 @numba.njit(**_JIT)
-def careful_walk(BT, scale, r0b, xa, z, length, m, sign, bound, tol, safety, max_depth, refine,
-                 nudge, counts):  # fmt: skip
+def careful_walk(BT, last, scale, r0b, xa, z, length, m, sign, bound, tol, safety, max_depth,
+                 refine, nudge, counts):  # fmt: skip
     """One careful step of ``PiecewiseAffineStepper._walk``: ``(switch time or −1, state)``.
 
     The flow over the step is one Taylor series in balanced coordinates
-    (``BT`` transposed, ``scale`` the balancing); each channel's argument is
+    (``BT`` and ``last`` as :func:`taylor_terms` reads them, ``scale`` the balancing);
+    each channel's argument is
     a polynomial in time, scanned on m intervals (refined ``refine``-fold
     where suspect, to ``max_depth``), its earliest crossing found by Brent's
     method. ``counts[0]`` counts the refined intervals.
@@ -522,7 +528,7 @@ def careful_walk(BT, scale, r0b, xa, z, length, m, sign, bound, tol, safety, max
     x0 = np.empty(n1)
     for i in range(n1):
         x0[i] = xa[i] / scale[i]
-    W = taylor_terms(BT, x0, z, length)
+    W = taylor_terms(BT, last, x0, z, length)
     K1 = W.shape[0]
     C = r0b.shape[0]
     coef = np.zeros((C, K1))

@@ -162,22 +162,44 @@ def _spectral_bound(B: np.ndarray) -> float:
 
 @dataclass(eq=False)
 class _Regime:
-    """One active set: its augmented matrix, check rows and watched bounds."""
+    """One active set under one affine term: its check rows and watched bounds.
+
+    What no affine term enters (``M_S``, its balancing) is the set's :class:`_SetPart`,
+    shared by every term's regime; a regime holds ``b_S`` and what it enters.
+    """
 
     key: bytes  # active set and affine term
     act: np.ndarray
-    aug: np.ndarray  # [[M_S, b_S], [0, 0]]
+    part: _SetPart  # the set's linear part
+    b: np.ndarray  # (n,) b_S
     rows: np.ndarray  # (3C, n+1): s, ds/dt and d⁴s/dt⁴ of the augmented state (s = C1 x + c1)
     r0_balanced: np.ndarray  # s rows acting on balanced coordinates
-    balanced: np.ndarray  # D⁻¹·aug·D
-    balanced_t: np.ndarray  # its transpose, C-ordered (the compiled Taylor series reads columns)
-    scale: np.ndarray  # D
+    b_balanced: np.ndarray  # (n,) the last column of D⁻¹·aug·D: b_S balanced
+    scale: np.ndarray  # D (n+1,): the set's balancing, then the augmented coordinate's
     rho: float  # an upper bound of the spectral radius of M_S
     sign: np.ndarray  # (2, C): the watched functions are sign·(s − bound) ≥ 0
     bound: np.ndarray  # (2, C)
     tol: np.ndarray  # (2, C)
     act_key: bytes = b""  # the active set alone
     c1: np.ndarray | None = None  # the arguments' constant on this set (with H, it depends on it)
+
+    @property
+    def aug(self) -> np.ndarray:
+        """``[[M_S, b_S], [0, 0]]``, assembled (the stepper reads its parts)."""
+        n = self.b.size
+        aug = np.zeros((n + 1, n + 1))
+        aug[:n, :n] = self.part.M
+        aug[:n, n] = self.b
+        return aug
+
+    @property
+    def balanced(self) -> np.ndarray:
+        """``D⁻¹·aug·D``, assembled (for an exponential and the numpy Taylor series)."""
+        n = self.b.size
+        out = np.zeros((n + 1, n + 1))
+        out[:n, :n] = self.part.balanced_t.T
+        out[:n, n] = self.b_balanced
+        return out
 
 
 @dataclass(eq=False)
@@ -411,9 +433,6 @@ class PiecewiseAffineStepper:
             c1 = c1 + (self._H * free) @ c1 + self._H @ bound
         b = self._G @ (bound + free * c1)
         b += self._c0
-        aug = np.zeros((n + 1, n + 1))
-        aug[:n, :n] = part.M
-        aug[:n, n] = b
         # Rows of s = C1 x + c1 and of its first and fourth derivatives: aug^k has the
         # columns [M^k, M^(k-1) b], so only the last column depends on the affine term.
         rows = np.empty((3 * C, n + 1))
@@ -430,18 +449,15 @@ class PiecewiseAffineStepper:
         scale = np.empty(n + 1)
         scale[:n] = part.scale
         scale[n] = s_b
-        balanced_t = np.zeros((n + 1, n + 1))
-        balanced_t[:n, :n] = part.balanced_t
-        balanced_t[n, :n] = b_scaled
-        balanced_t[n, :n] *= s_b
+        b_scaled *= s_b
         reg = _Regime(
             key=key,
             act=act.copy(),
-            aug=aug,
+            part=part,
+            b=b,
             rows=rows,
             r0_balanced=rows[:C] * scale,
-            balanced=balanced_t.T,
-            balanced_t=balanced_t,
+            b_balanced=b_scaled,
             scale=scale,
             rho=part.rho,
             sign=sign,
@@ -563,7 +579,7 @@ class PiecewiseAffineStepper:
                 self._stacks[pkey] = par
         assert par.Pb is not None and par.Eb is not None
         n, C = self._n, self._nch
-        b = reg.aug[:n, n]
+        b = reg.b
         # The x columns are [x; b]'s own, shared: only the last column is this term's.
         col = np.empty(par.P.shape[0])
         v = par.Pb @ b
@@ -581,7 +597,7 @@ class PiecewiseAffineStepper:
         """The stacked propagator of ``[x; b]``: its ``x`` columns and its ``b`` columns."""
         n, C = self._n, self._nch
         aug = np.zeros((2 * n, 2 * n))
-        aug[:n, :n] = reg.aug[:n, :n]
+        aug[:n, :n] = reg.part.M
         aug[:n, n:] = np.eye(n)
         balanced, (scale, _) = scipy.linalg.matrix_balance(aug, permute=False, separate=True)
         delta = length / m
@@ -697,7 +713,8 @@ class PiecewiseAffineStepper:
         if self._kernels is not None:
             counts = np.zeros(1, dtype=np.int64)
             tau, end = self._kernels.careful_walk(
-                reg.balanced_t, reg.scale, reg.r0_balanced, np.ascontiguousarray(xa),
+                reg.part.balanced_t, reg.b_balanced, reg.scale, reg.r0_balanced,
+                np.ascontiguousarray(xa),
                 reg.rho * length, length, self._nodes_for(reg, length), reg.sign, reg.bound,
                 reg.tol, FOURTH_SAFETY, MAX_DEPTH, REFINE, self._nudge, counts,
             )  # fmt: skip
