@@ -229,8 +229,9 @@ class _Stack:
     # columns, (n + 3·C·m, n) and (n, n), that a term's last column is read from.
     Pb: np.ndarray | None = None
     Eb: np.ndarray | None = None
-    # A term's stack derived from [x; b]'s (_stack_for_terms): P is that stack's own
-    # (shared, not copied) and ``last`` this term's last column of it (n+1 + 3·C·m,).
+    # A term's stack derived from [x; b]'s (_stack_for_terms): P and E are that stack's
+    # own (shared, not copied; E unused) and ``last`` this term's last column of P
+    # (n+1 + 3·C·m,).
     last: np.ndarray | None = None
 
     @property
@@ -241,7 +242,7 @@ class _Stack:
     @property
     def nbytes(self) -> int:
         """Bytes held (a derived stack's P is the shared one's, counted there)."""
-        own = (self.E, self.Pb, self.Eb, self.last) + ((self.P,) if self.last is None else ())
+        own = (self.Pb, self.Eb) + ((self.P, self.E) if self.last is None else (self.last,))
         return sum(a.nbytes for a in own if a is not None)
 
 
@@ -588,10 +589,9 @@ class PiecewiseAffineStepper:
         col[n + 1 :] = v[n:]
         # the check rows of [x; b] leave out the arguments' constant c1: add it at every node
         col[n + 1 :].reshape(m, 3, C)[:, 0, :] += self._c1 if reg.c1 is None else reg.c1
-        E = par.E.copy()
-        E[:n, n] = par.Eb @ b
         self.n_reused_terms += 1
-        return _Stack(length=length, m=m, delta=length / m, P=par.P, E=E, last=col)
+        # E: the x columns' (shared); a derived stack is stepped, never exponentiated again
+        return _Stack(length=length, m=m, delta=length / m, P=par.P, E=par.E, last=col)
 
     def _stack_all_terms(self, reg: _Regime, length: float, m: int) -> _Stack:
         """The stacked propagator of ``[x; b]``: its ``x`` columns and its ``b`` columns."""
