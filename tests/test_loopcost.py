@@ -10,9 +10,13 @@ process that never saw the earlier scenario, and both must match scipy's DOP853.
 
 from __future__ import annotations
 
+import dataclasses
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.sparse as sp
 from scipy import integrate
 
 import dispatch
@@ -152,3 +156,140 @@ def test_equal_controller_sections_share_their_gains_and_bad_ones_still_fail():
     for _ in range(2):
         with pytest.raises(GainError, match="k"):
             given_gains(s, {**body, "k": [3, 0]})
+
+
+def _built_anew(s: dispatch.Scenario, gains: Gains):
+    """The scenario's loop assembled from nothing but the shared parts (no earlier loop)."""
+    channels, laplacian, network = loops.loop_parts(s, gains)
+    return network_loop.closed_loop(s.rule_game(), channels, laplacian, gains, network)
+
+
+@pytest.mark.parametrize(
+    ("name", "output"), [("seed", "in-box"), ("case14", "in-box"), ("seed", "paper")]
+)
+def test_a_loop_for_a_new_price_is_the_loop_built_anew(name, output):
+    s = dispatch.load_scenario(name)
+    gains = _gains(s).with_changes(output=output)
+    loop = _built_anew(s, gains)
+    other_s = _with_p0(s, 4.0)
+    other = loop.with_game(other_s.rule_game())
+    assert other is not None and type(other) is type(loop)
+    anew = _built_anew(other_s, gains)
+    a, b = other.affine_split, anew.affine_split
+    # the linear part is the earlier loop's own, not a copy
+    for f in ("A0", "G", "C1", "U", "V", "H"):
+        assert getattr(a, f) is getattr(loop.affine_split, f)
+        if getattr(a, f) is not None:
+            assert (getattr(a, f) != getattr(b, f)).nnz == 0
+    # the affine terms are the new price's, to the last bit, and they moved
+    for f in ("c0", "c1", "lo", "hi"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    moved = "c1" if output == "in-box" else "c0"
+    assert not np.array_equal(getattr(a, moved), getattr(loop.affine_split, moved))
+    # the right-hand side (which reads the game, not the split) agrees with the split
+    x = anew.equilibrium_state(equilibrium_of_game(anew.game).y, [0.0]) + 0.3
+    np.testing.assert_array_equal(other.rhs(0.0, x), anew.rhs(0.0, x))
+    np.testing.assert_allclose(a.rhs(x), other.rhs(0.0, x), rtol=1e-12, atol=1e-9)
+    exact._PROPAGATORS.clear()
+    ours = exact.integrate_exact(other, other.initial_state(), T).states
+    np.testing.assert_array_equal(ours, _fresh_run(anew))
+
+
+def test_a_loop_is_not_made_for_a_game_that_differs_in_more_than_its_price():
+    s = dispatch.load_scenario("seed")
+    gains = _gains(s)
+    loop = _built_anew(s, gains)
+    table = s.generators.copy()
+    table.loc[table.index[0], "p_max"] *= 0.9
+    demand = s.generators.copy()
+    demand.loc[demand.index[1], "d"] += 5.0
+    for other in (
+        s.replace(price=CournotPrice(s.price.p0, 1.5 * s.price.a)),  # the slope: curvatures
+        s.replace(generators=table),  # a limit: the boxes
+        s.replace(generators=demand),  # a demand: the coupled row
+    ):
+        assert loop.with_game(other.rule_game()) is None
+    # units without curvature have proximal anchors, whose rate reads the equilibrium
+    flat = dispatch.load_scenario(s.generators.assign(xi=0.0), a=0.0)
+    anchored = _built_anew(flat, _gains(flat))
+    assert anchored.layout.n_anchor
+    assert anchored.with_game(_with_p0(flat, 1.0).rule_game()) is None
+
+
+def test_shared_loop_makes_new_price_loops_from_the_earlier_one_and_runs_them_as_from_nothing():
+    s = dispatch.load_scenario("seed")
+    gains = _gains(s)
+    first, _, _ = loops.shared_loop(_with_p0(s, 0.125), gains)
+    others = [_with_p0(s, 0.125 + 0.5 * k) for k in range(1, 4)]
+    runs = {}
+    for sc in others:
+        loop, reference, _ = loops.shared_loop(sc, gains)
+        assert loop.affine_split.A0 is first.affine_split.A0  # made from the family's loop
+        # its reference is its own game's equilibrium, computed for it
+        assert reference.multiplier == equilibrium_of_game(sc.rule_game()).multiplier
+        runs[sc.price.p0] = dispatch.simulate(sc, horizon_s=40.0).states
+    # a process that saw none of them: every cache empty
+    for cache in (loops._BUILT, loops._PARTS, loops._FAMILIES, rule._SPLIT_MATRICES,
+                  network_loop._NETWORK_A0, network_loop._ZERO_DYNAMICS, exact._PROPAGATORS):  # fmt: skip
+        cache.clear()
+    for sc in others[::-1]:
+        alone = dispatch.simulate(sc, horizon_s=40.0).states
+        ours = runs[sc.price.p0]
+        assert alone.shape == ours.shape
+        # the earlier runs' stacks came from the [x; b] propagators (rounding apart, as in
+        # test_a_run_on_shared_regimes_is_the_run_from_nothing)
+        scale = np.maximum(1.0, np.abs(alone).max(axis=0))
+        assert np.max(np.abs(ours - alone) / scale) < 1e-10
+        for cache in (loops._BUILT, loops._FAMILIES, exact._PROPAGATORS):
+            cache.clear()
+
+
+def test_new_price_loops_built_in_threads_at_once_run_as_alone():
+    s = dispatch.load_scenario("seed")
+    scenarios = [_with_p0(s, 0.03 * k) for k in range(1, 9)]
+    alone = [dispatch.simulate(sc, horizon_s=30.0).states for sc in scenarios]
+    for cache in (loops._BUILT, exact._PROPAGATORS):
+        cache.clear()  # the family's loop stays: every thread derives from it
+    with ThreadPoolExecutor(4) as pool:
+        together = list(
+            pool.map(lambda sc: dispatch.simulate(sc, horizon_s=30.0).states, scenarios)
+        )
+    for a, b in zip(alone, together, strict=True):
+        # which term's stacks are exponentiated and which derived from [x; b] depends on
+        # which thread comes first: the same flows, to rounding
+        assert a.shape == b.shape
+        assert np.max(np.abs(a - b) / np.maximum(1.0, np.abs(a).max(axis=0))) < 1e-10
+
+
+def test_the_dense_blocks_are_shared_by_the_splits_of_one_linear_part_only():
+    s = dispatch.load_scenario("seed")
+    gains = _gains(s)
+    loop = _built_anew(s, gains)
+    other = loop.with_game(_with_p0(s, 2.0).rule_game())
+    assert exact._dense(other.affine_split) is exact._dense(loop.affine_split)
+    split = loop.affine_split
+    changed = dataclasses.replace(split, G=sp.csr_array(split.G * 2.0))
+    blocks = exact._dense(changed)
+    assert blocks is not exact._dense(split)
+    np.testing.assert_array_equal(blocks[1], 2.0 * exact._dense(split)[1])
+    assert blocks[3] != exact._dense(split)[3]  # another digest: other propagators
+
+
+def test_derived_stacks_step_the_same_without_the_compiled_kernels():
+    """A stack derived for a new term keeps its own last column (the x columns shared):
+    the numpy steps read it as the compiled block does."""
+    s = dispatch.load_scenario("seed")
+    gains = _gains(s)
+    first, _, _ = loops.shared_loop(_with_p0(s, 0.75), gains)
+    exact._PROPAGATORS.clear()
+    exact.integrate_exact(first, first.initial_state(), T)  # the exponentiated stacks
+    loop, _, _ = loops.shared_loop(_with_p0(s, 1.75), gains)
+    compiled = exact.PiecewiseAffineStepper(loop)
+    states = compiled.run(loop.initial_state(), T, 1e12)[1]
+    assert compiled.n_reused_terms > 0
+    with dispatch.options.set(compiled_kernels=False):
+        stepper = exact.PiecewiseAffineStepper(loop)
+        assert stepper._kernels is None
+        plain = stepper.run(loop.initial_state(), T, 1e12)[1]
+    scale = np.maximum(1.0, np.abs(states).max(axis=0))
+    assert np.max(np.abs(plain - states) / scale) < 1e-10
