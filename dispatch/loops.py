@@ -2,11 +2,14 @@
 
 Runs of scenarios of equal content (a scenario run again, the service's requests of
 equal bodies) share one closed loop, its reference equilibrium and its stability
-report; a scenario that differs from an earlier one only in its price or gains (a
-new intercept ``p0``) shares the loop's channels, Laplacian and network, and builds
-only the game, the rule and the reference. Each is keyed by the content of what it
-reads (:data:`LOOP_INDEPENDENT` lists the scenario fields no loop reads), and kept
-for the eight scenarios used last.
+report; a scenario that differs from an earlier one only in its price or gains shares
+the loop's channels, Laplacian and network, and builds only the game, the rule and the
+reference; one that differs in its price intercept ``p0`` alone gets the earlier loop
+of the same parts and gains with its affine terms replaced
+(:meth:`~dispatch.control.rule.ClosedLoop.with_game`), and builds only the game, those
+terms and the reference. Each is keyed by the content of what it reads
+(:data:`LOOP_INDEPENDENT` lists the scenario fields no loop reads), and kept for the
+eight scenarios used last.
 """
 
 from __future__ import annotations
