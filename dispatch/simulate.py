@@ -241,16 +241,17 @@ def _with_protection(
     loop: ClosedLoop, scenario: Scenario, plant: str, stop: Callable[..., int | None] | None
 ) -> Callable[..., int | None] | None:
     """``stop``, or the first sample below the under-frequency threshold if that is earlier."""
-    network = network_of(scenario, plant)
-    if network is None:
-        return stop
     w0 = scenario.plant.w0_rad_s
     threshold = under_frequency_threshold_hz(
         w0, scenario.simulation.under_frequency_hz, loop.gains.wrapping
     )
-    if threshold is None:
+    if threshold is None:  # (no network block built for nothing: the paper's wrapping)
         return stop
-    low = under_frequency_check(loop, getattr(loop, "network", network).h_s, w0, threshold)
+    network = getattr(loop, "network", None)
+    network = network_of(scenario, plant) if network is None else network
+    if network is None:
+        return stop
+    low = under_frequency_check(loop, network.h_s, w0, threshold)
     if low is None or stop is None:
         return stop if low is None else low
 
