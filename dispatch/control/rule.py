@@ -1130,8 +1130,14 @@ class ClosedLoop:
         True
         """
         mine = self.game
+        kind = type(self)
         if (
-            self.layout.n_anchor
+            # a loop whose split adds terms of its own must say how a new game's are added
+            (
+                kind.affine_split is not ClosedLoop.affine_split
+                and kind._with_terms is ClosedLoop._with_terms
+            )
+            or self.layout.n_anchor
             or not (mine.affine and game.affine)
             or mine.names != game.names
             or mine.n_aggregate != game.n_aggregate
