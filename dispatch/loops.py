@@ -175,9 +175,12 @@ def _loop_key(parts_key: bytes, scenario: Scenario, gains: Gains) -> bytes:
     return h.digest()
 
 
-def _family_key(parts_key: bytes, gains: Gains) -> bytes:
-    """A digest of the parts (``parts_key``) and the gains: loops on them differ in their game."""
-    return hashlib.blake2b(parts_key + repr(gains).encode(), digest_size=20).digest()
+def _family_key(parts_key: bytes, scenario: Scenario, gains: Gains) -> bytes:
+    """A digest of all :func:`_loop_key` reads but the price intercept: loops of one family
+    differ in their games' ``p0`` alone (:meth:`ClosedLoop.with_game` checks it)."""
+    h = hashlib.blake2b(parts_key, digest_size=20)
+    h.update(repr((scenario.price.a, gains, scenario.enforces_line_limits)).encode())
+    return h.digest()
 
 
 def shared_loop(
@@ -234,7 +237,7 @@ def shared_loop(
         return hit
     # A new price intercept on known units, graph, network and gains: the loop of the
     # same parts and gains with the new game's affine terms (None: it differs in more).
-    family = _family_key(parts_key, gains)
+    family = _family_key(parts_key, scenario, gains)
     game = scenario.rule_game()
     sibling = _FAMILIES.get(family)
     loop = None if sibling is None else sibling.with_game(game)

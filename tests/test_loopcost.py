@@ -293,3 +293,20 @@ def test_derived_stacks_step_the_same_without_the_compiled_kernels():
         plain = stepper.run(loop.initial_state(), T, 1e12)[1]
     scale = np.maximum(1.0, np.abs(states).max(axis=0))
     assert np.max(np.abs(plain - states) / scale) < 1e-10
+
+
+def test_a_new_intercept_builds_no_loop_whatever_the_slope(monkeypatch):
+    s = dispatch.load_scenario("seed")
+    gains = _gains(s)
+    built = []
+    assemble = loops.closed_loop
+    monkeypatch.setattr(loops, "closed_loop", lambda *a, **k: built.append(1) or assemble(*a, **k))
+    for a in (s.price.a, 1.5 * s.price.a):  # each slope is a family of its own
+        steep = s.replace(price=CournotPrice(s.price.p0 + 0.01, a))
+        loops.shared_loop(steep, gains)
+        built.clear()
+        for dp0 in (0.5, 1.0):
+            loop, reference, _ = loops.shared_loop(_with_p0(steep, dp0), gains)
+            assert loop.game.market.price.a == a
+            assert reference.multiplier == equilibrium_of_game(loop.game).multiplier
+        assert not built  # both made from the family's loop by with_game
