@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .cluster import DaskPool
+from .schemas import FinishedRun
 from .settings import Settings, env_name
 from .store import INTERRUPTED, RunRecord, RunStore, StoreError
 from .workers import InlinePool, PoolBusy, ProcessPool
@@ -329,8 +330,9 @@ class Runtime:
         for run_id in active:
             try:
                 store.finish(
-                    run_id, error={"kind": "interrupted", "message": INTERRUPTED, "detail": []}
-                )
+                    run_id, error={"kind": "interrupted", "message": INTERRUPTED, "detail": []},
+                    public=FinishedRun(),
+                )  # fmt: skip
             except StoreError as exc:
                 log.error("run %s: could not be marked interrupted: %s", run_id, exc.reason)
         for pool in pools:
@@ -435,7 +437,7 @@ class Runtime:
                  f"be stored: {exc.reason}", "detail": []}  # fmt: skip
         store = self.store
         try:
-            if store is not None and store.finish(run_id, error=error):
+            if store is not None and store.finish(run_id, error=error, public=FinishedRun()):
                 return
         except StoreError:
             pass
@@ -499,17 +501,21 @@ class Runtime:
         with self._lock:
             self._active.pop(run_id, None)
 
-    def _execute(self, run_id: str, job: dict[str, Any], running: bool = False) -> None:
+    def _execute(
+        self, run_id: str, job: dict[str, Any], running: bool = False
+    ) -> FinishedRun | None:
+        """Run a stored run to its end; the outcome as stored (None when it was not: the
+        run was deleted, the server stops, or the store failed)."""
         store = self.store
         pool = self.runs
         if store is None or pool is None:
-            return
+            return None
         try:
             if not running and not store.mark_running(run_id):
-                return  # deleted before it started
+                return None  # deleted before it started
         except StoreError as exc:
             self._lost(run_id, exc)
-            return
+            return None
         # A local worker stores the outcome itself (the server would otherwise receive,
         # decode and encode it again: most of its own time per run); a Dask worker may be
         # on another machine, without the SQLite file, and hands it back.
@@ -524,18 +530,24 @@ class Runtime:
         except Exception as exc:  # the pool itself failed
             log.error("run %s: %s: %s", run_id, type(exc).__name__, exc)
             outcome = {"error": {"kind": "internal", "message": "internal error", "detail": []}}
-        if self._stopping or "stored" in outcome:
-            return
+        if self._stopping:
+            return None
+        if "stored" in outcome:
+            return outcome.get("finished")
         if "unstored" in outcome:
             self._lost(run_id, StoreError(outcome["unstored"]))
-            return
+            return None
+        finished = FinishedRun()
         try:
             if "error" in outcome:
-                store.finish(run_id, error=outcome["error"])
+                stored = store.finish(run_id, error=outcome["error"], public=finished)
             else:
-                store.finish(run_id, result=outcome["result"], trajectories=outcome["trajectories"])
+                stored = store.finish(run_id, result=outcome["result"],
+                                      trajectories=outcome["trajectories"], public=finished)  # fmt: skip
         except StoreError as exc:
             self._lost(run_id, exc)
+            return None
+        return finished if stored else None
 
     def render(self, run_id: str, kind: str, job: dict[str, Any]) -> Render | None:
         """The rendering of plot ``kind`` of a run, joined by this caller (call :meth:`leave`).

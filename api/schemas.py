@@ -14,13 +14,17 @@ fields shared by input and output, ``*Create`` is what a client sends,
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Any, Literal
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, create_model
 
 from dispatch.model.table import COLUMN_NAMES
 from dispatch.result import PLOT_KINDS
 from dispatch.schema import ControllerSection, MarketSection, ScenarioBody, SimulationOptions
+
+if TYPE_CHECKING:
+    from .store import RunRecord
 
 Status = Literal["queued", "running", "succeeded", "failed"]
 PlotKind = Literal[PLOT_KINDS]  # type: ignore[valid-type]
@@ -364,6 +368,92 @@ class SimulationPublic(SimulationBase):
         "demand (MW), reference price ($/MWh) and multiplier, the tracking error (MW: max, rms, "
         "final) and the time to re-converge after its start (s; null if it did not).",
     )
+
+
+def run_links(record: RunRecord, root_path: str = "") -> dict[str, Any]:
+    """A run's links under the app's ``root_path``: itself, its trajectories and plots
+    (the last two once it has succeeded)."""
+    base = f"{root_path}/v1/simulations/{record.id}"
+    plots = (record.result or {}).get("plots", []) if record.status == "succeeded" else []
+    return {
+        "self": base,
+        "trajectories": f"{base}/trajectories" if record.status == "succeeded" else None,
+        "plots": {kind: f"{base}/plots/{kind}.png" for kind in plots},
+    }
+
+
+def run_public(record: RunRecord, root_path: str = "") -> SimulationPublic:
+    """A stored run as the service answers it.
+
+    The record's own columns, then the stored result (:func:`api.results.simulation_payload`)
+    as far as :class:`SimulationPublic` declares its keys, so that neither list is
+    spelled a second time.
+    """
+    own: dict[str, Any] = {
+        "id": record.id,
+        "status": record.status,
+        "created_at": record.created_at,
+        "started_at": record.started_at,
+        "finished_at": record.finished_at,
+        "scenario_name": record.scenario_name,
+        "n_units": record.n_units,
+        "scenario": record.scenario,
+        "error": record.error,
+        "warnings": record.options.get("warnings", []),
+        "links": run_links(record, root_path),
+        "initial_run": record.options.get("initial_run"),
+    }
+    fields = SimulationPublic.model_fields
+    result = {k: v for k, v in (record.result or {}).items()
+              if k in fields and k not in own and v is not None}  # fmt: skip
+    return SimulationPublic(**own, **result)
+
+
+def run_json(record: RunRecord, root_path: str = "") -> bytes:
+    """:func:`run_public` as JSON, as FastAPI writes the declared model (by alias,
+    nothing left out): what ``GET /v1/simulations/{id}`` answers.
+
+    Examples
+    --------
+    >>> import datetime as dt
+    >>> from api.store import RunRecord
+    >>> now = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
+    >>> record = RunRecord(1, "abc", "failed", now, now, now, "seed", 6, {}, {}, None,
+    ...                    {"kind": "timeout", "message": "too slow", "detail": []})
+    >>> import json
+    >>> json.loads(run_json(record))["links"]["self"]
+    '/v1/simulations/abc'
+    """
+    return run_public(record, root_path).model_dump_json(by_alias=True).encode()
+
+
+@dataclass
+class FinishedRun:
+    """A run's outcome as it was stored: an encoder for :meth:`api.store.RunStore.finish`
+    that keeps what it encoded (:func:`run_json`, under the root path ``""``), so that
+    the request that waited for the run answers it without reading it back.
+
+    Examples
+    --------
+    >>> import datetime as dt
+    >>> from api.store import RunRecord
+    >>> now = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
+    >>> finished = FinishedRun()
+    >>> body = finished(RunRecord(1, "abc", "succeeded", now, now, now, "seed", 6, {}, {},
+    ...                           {"plots": []}, None))
+    >>> finished.status, finished.error_kind, body == finished.public
+    ('succeeded', None, True)
+    """
+
+    status: str = ""
+    error_kind: str | None = None
+    public: bytes = b""
+
+    def __call__(self, record: RunRecord) -> bytes:
+        self.status = record.status
+        self.error_kind = (record.error or {}).get("kind")
+        self.public = run_json(record)
+        return self.public
 
 
 class SimulationsPublic(BaseModel):

@@ -57,7 +57,7 @@ import os
 import socket
 import sqlite3
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -136,6 +136,9 @@ class Run(Base):
     options: Mapped[dict[str, Any]] = mapped_column(JSON)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    #: The run's public JSON, encoded once by whoever stored its outcome (None until it
+    #: finished, and for runs failed in bulk as orphaned): answered as it is.
+    public: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
 
 
 class Trajectory(Base):
@@ -192,6 +195,8 @@ class ServerLease(Base):
 
 
 _RUNS = Run.__table__
+#: The columns of a :class:`RunRecord` (all but the encoded public JSON).
+_RECORD = [c for c in _RUNS.c if c.name != "public"]
 
 
 def _pid_gone(pid: int) -> bool:
@@ -397,10 +402,12 @@ class RunStore:
         return cls(address.url, attach=address)
 
     def _migrate(self) -> None:
-        """Add what older stores lack (the ``owner`` and ``server`` columns; trajectories
+        """Add what older stores lack (the ``owner``, ``server`` and ``public`` columns; trajectories
         in blocks; the ``servers`` table is made by ``create_all``)."""
         columns = {c["name"] for c in inspect(self.engine).get_columns("runs")}
-        for name, kind in (("owner", "VARCHAR(64)"), ("server", "VARCHAR(32)")):
+        binary = LargeBinary().compile(dialect=self.engine.dialect)
+        for name, kind in (("owner", "VARCHAR(64)"), ("server", "VARCHAR(32)"),
+                           ("public", binary)):  # fmt: skip
             if name not in columns:
                 with self.engine.begin() as conn:
                     conn.execute(text(f"ALTER TABLE runs ADD COLUMN {name} {kind}"))
@@ -639,9 +646,15 @@ class RunStore:
         result: dict[str, Any] | None = None,
         error: dict[str, Any] | None = None,
         trajectories: EncodedTrajectories | None = None,
+        public: Callable[[RunRecord], bytes] | None = None,
     ) -> bool:
         """Store the outcome of a run; False if the run was deleted meanwhile, or is no
-        longer in progress (another server failed it as orphaned)."""
+        longer in progress (another server failed it as orphaned).
+
+        ``public`` encodes the finished run as the service answers it
+        (:func:`api.schemas.run_json`): it is called with the run as stored, in the same
+        transaction, and its bytes are kept beside it (:meth:`public`).
+        """
         with self._session() as s:
             conn = s.connection()
             seq = conn.execute(
@@ -667,16 +680,47 @@ class RunStore:
                     [{"run_seq": seq, "column": k, "block": b, "data": blob}
                      for (k, b), blob in trajectories.blocks.items()],
                 )  # fmt: skip
+            if public is not None:
+                row = conn.execute(select(*_RECORD).where(_RUNS.c.seq == seq)).first()
+                assert row is not None  # updated above, in this transaction
+                encoded = public(RunRecord.of(row))
+                conn.execute(update(_RUNS).where(_RUNS.c.seq == seq).values(public=encoded))
             return True
 
     # -- reading ----------------------------------------------------------------------
     def get(self, run_id: str, owner: str | None = None) -> RunRecord | None:
         """The run ``run_id`` (only if ``owner`` owns it, when ``owner`` is given)."""
-        query = select(_RUNS).where(_RUNS.c.id == run_id)
+        query = select(*_RECORD).where(_RUNS.c.id == run_id)
         if owner is not None:
             query = query.where(_RUNS.c.owner == owner)
         with self._session() as s:
             row = s.connection().execute(query).first()
+            return None if row is None else RunRecord.of(row)
+
+    def get_public(self, run_id: str, owner: str | None = None) -> bytes | RunRecord | None:
+        """Run ``run_id``'s public JSON as stored when it finished, nothing decoded; else
+        (before it finished, or failed without it) its record; None if there is no such
+        run (of ``owner``, when given). One transaction.
+
+        Examples
+        --------
+        >>> import tempfile, pathlib
+        >>> store = RunStore(f"sqlite:///{pathlib.Path(tempfile.mkdtemp()) / 'runs.sqlite3'}")
+        >>> record = store.create({}, {}, "seed", 6, running=True)
+        >>> store.get_public(record.id).status
+        'running'
+        >>> store.finish(record.id, result={}, public=lambda run: run.status.encode())
+        True
+        >>> store.get_public(record.id), store.get_public("nothing")
+        (b'succeeded', None)
+        """
+        where = [_RUNS.c.id == run_id] + ([] if owner is None else [_RUNS.c.owner == owner])
+        with self._session() as s:
+            conn = s.connection()
+            public = conn.execute(select(_RUNS.c.public).where(*where)).first()
+            if public is None or public[0] is not None:
+                return None if public is None else bytes(public[0])
+            row = conn.execute(select(*_RECORD).where(*where)).first()
             return None if row is None else RunRecord.of(row)
 
     def page(

@@ -41,6 +41,7 @@ from dispatch.result import WarmStart
 
 from .problems import dispatch_error_item, is_numerical, item, numerical_item, strict_numerics
 from .results import encode_trajectories, equilibrium_payload, simulation_payload
+from .schemas import FinishedRun
 from .store import RunStore, StoreAddress, StoreError
 
 __all__ = ["JOBS", "equilibrium_job", "render_plot", "run_simulation", "serve"]
@@ -184,23 +185,25 @@ def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
     With ``store`` (a :class:`api.store.StoreAddress`) and ``run_id``, the outcome
     (result and trajectories, or the error) is written to the run's row here, so that
     the server neither receives nor encodes it; the answer is then ``{"stored": bool}``
-    (False: the run was deleted, or failed by another server, meanwhile) or
-    ``{"unstored": reason}`` when the store could not be written.
+    (False: the run was deleted, or failed by another server, meanwhile) with, when
+    stored, ``"finished"``: the run's public JSON as stored (:class:`api.schemas.FinishedRun`),
+    or ``{"unstored": reason}`` when the store could not be written.
     """
     address = job.get("store")
     outcome = _simulate(job)
     if address is None:
         return outcome
+    finished = FinishedRun()
     try:
         store = _attached(address)
         if "error" in outcome:
-            stored = store.finish(job["run_id"], error=outcome["error"])
+            stored = store.finish(job["run_id"], error=outcome["error"], public=finished)
         else:
             stored = store.finish(job["run_id"], result=outcome["result"],
-                                  trajectories=outcome["trajectories"])  # fmt: skip
+                                  trajectories=outcome["trajectories"], public=finished)  # fmt: skip
     except StoreError as exc:
         return {"unstored": exc.reason}
-    return {"stored": stored}
+    return {"stored": stored, "finished": finished} if stored else {"stored": False}
 
 
 def _simulate(job: dict[str, Any]) -> dict[str, Any]:

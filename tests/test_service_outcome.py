@@ -25,6 +25,7 @@ from service_server import alive, held, serve, wait_for, wait_status
 
 import dispatch
 from api.results import TrajectoryLayout, decode_block
+from api.schemas import run_json
 from api.store import RunStore, StoreError
 from api.worker import run_simulation
 
@@ -47,9 +48,13 @@ def test_the_worker_writes_the_outcome_the_library_computes(tmp_path: Path) -> N
     record = store.create(SHORT, {}, scenario.name, scenario.n_players)
     assert store.mark_running(record.id)
     answer = run_simulation({**_job(scenario), "store": store.address(), "run_id": record.id})
-    assert answer == {"stored": True}  # nothing of the outcome goes back to the server
+    # Of the outcome only the run's public JSON goes back (for the POST that waits), as
+    # stored beside the run and as encoded from the stored run; never the trajectories.
+    assert set(answer) == {"stored", "finished"} and answer["stored"] is True
     stored = store.get(record.id)
     assert stored is not None and stored.status == "succeeded" and stored.error is None
+    assert answer["finished"].public == store.get_public(record.id) == run_json(stored)
+    assert answer["finished"].status == "succeeded" and answer["finished"].error_kind is None
     # The stored final dispatch and trajectories are the library's, unchanged.
     expected = dispatch.simulate(scenario)
     result = stored.result or {}

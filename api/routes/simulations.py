@@ -42,6 +42,8 @@ from ..schemas import (
     SimulationTableUpload,
     Status,
     TrajectoriesPublic,
+    run_json,
+    run_links,
 )
 from ..settings import env_name
 from ..store import RunRecord
@@ -59,44 +61,19 @@ NOT_READY = {409: {"model": Message, "description": "The run has not succeeded (
 
 
 # ------------------------------------------------------------------------- helpers
+def _root(request: Request) -> str:
+    return str(request.scope.get("root_path", ""))
+
+
 def _links(request: Request, record: RunRecord) -> dict[str, Any]:
-    base = f"{request.scope.get('root_path', '')}/v1/simulations/{record.id}"
-    plots = (record.result or {}).get("plots", []) if record.status == "succeeded" else []
-    return {
-        "self": base,
-        "trajectories": f"{base}/trajectories" if record.status == "succeeded" else None,
-        "plots": {kind: f"{base}/plots/{kind}.png" for kind in plots},
-    }
+    return run_links(record, _root(request))
 
 
-def _public(request: Request, record: RunRecord) -> SimulationPublic:
-    own: dict[str, Any] = {
-        "id": record.id,
-        "status": record.status,
-        "created_at": record.created_at,
-        "started_at": record.started_at,
-        "finished_at": record.finished_at,
-        "scenario_name": record.scenario_name,
-        "n_units": record.n_units,
-        "scenario": record.scenario,
-        "error": record.error,
-        "warnings": record.options.get("warnings", []),
-        "links": _links(request, record),
-        "initial_run": record.options.get("initial_run"),
-    }
-    # The rest is the stored result (api.results.simulation_payload): its keys, as far as
-    # the public model declares them, so that neither list is spelled here a second time.
-    fields = SimulationPublic.model_fields
-    result = {k: v for k, v in (record.result or {}).items()
-              if k in fields and k not in own and v is not None}  # fmt: skip
-    return SimulationPublic(**own, **result)
-
-
-def _answer(run: SimulationPublic, status_code: int = 200, **headers: str) -> Response:
-    """The run's JSON as FastAPI would write it for the declared model (by alias, nothing
-    left out), written once: a returned model would be validated and encoded again."""
-    return Response(run.model_dump_json(by_alias=True), status_code=status_code,
-                    headers=headers, media_type="application/json")  # fmt: skip
+def _answer(body: bytes, status_code: int = 200, **headers: str) -> Response:
+    """A run's JSON (:func:`api.schemas.run_json`), written once: a returned model would be
+    validated and encoded again."""
+    return Response(body, status_code=status_code, headers=headers,
+                    media_type="application/json")  # fmt: skip
 
 
 def _summary(request: Request, record: RunRecord) -> SimulationSummary:
@@ -129,13 +106,18 @@ def _get(runtime: Runtime, run_id: str, caller: Caller) -> RunRecord:
     record = runtime.require_store().get(run_id, caller.sees) if len(run_id) <= 64 else None
     if record is None:
         raise HTTPException(404, f"no simulation run {preview(run_id)}")
-    lost = runtime.unstored(record.id)
+    _stored(runtime, record.id)
+    return record
+
+
+def _stored(runtime: Runtime, run_id: str) -> None:
+    """503 for a run whose outcome could not be stored (the store still says running)."""
+    lost = runtime.unstored(run_id)
     if lost is not None:
         raise HTTPException(
-            503, f"run {record.id} finished but its outcome could not be stored: {lost}",
+            503, f"run {run_id} finished but its outcome could not be stored: {lost}",
             headers={"Retry-After": str(runtime.settings.retry_after_s)},
         )  # fmt: skip
-    return record
 
 
 def _succeeded(record: RunRecord) -> None:
@@ -298,6 +280,11 @@ async def create_simulation(request: Request, runtime: RuntimeDep, caller: Calle
             503, f"run {record.id} finished but its outcome could not be stored: {lost}",
             headers={"Retry-After": str(settings.retry_after_s)},
         )  # fmt: skip
+    # A run that finished is answered with what was stored, as encoded then: not read back.
+    done = future.done() and not future.cancelled() and future.exception() is None
+    finished = future.result() if done else None
+    if finished is not None and finished.error_kind != "input" and not _root(request):
+        return _answer(finished.public, 201, Location=f"/v1/simulations/{record.id}")
     store = runtime.require_store()
     current = await run_in_threadpool(store.get, record.id)
     if current is None:
@@ -308,7 +295,7 @@ async def create_simulation(request: Request, runtime: RuntimeDep, caller: Calle
         raise InputError(
             error.get("detail") or [item(["body"], error.get("message", ""), "value_error")]
         )
-    return _answer(_public(request, current),
+    return _answer(run_json(current, _root(request)),
                    201 if current.status in ("succeeded", "failed") else 202,
                    Location=_links(request, current)["self"])  # fmt: skip
 
@@ -396,7 +383,17 @@ def list_simulations(
 def get_simulation(
     request: Request, runtime: RuntimeDep, caller: CallerDep, run_id: str
 ) -> Response:
-    return _answer(_public(request, _get(runtime, run_id, caller)))
+    root = _root(request)
+    # A finished run is answered with the JSON stored when it finished (under the root
+    # path "": another root path encodes it anew).
+    found = runtime.require_store().get_public(run_id, caller.sees) if len(run_id) <= 64 else None
+    if found is None:
+        raise HTTPException(404, f"no simulation run {preview(run_id)}")
+    _stored(runtime, run_id)
+    if isinstance(found, bytes) and not root:
+        return _answer(found)
+    record = found if isinstance(found, RunRecord) else _get(runtime, run_id, caller)
+    return _answer(run_json(record, root))
 
 
 @router.delete(
