@@ -71,6 +71,7 @@ from sqlalchemy import (
     Integer,
     LargeBinary,
     String,
+    bindparam,
     create_engine,
     delete,
     event,
@@ -81,10 +82,10 @@ from sqlalchemy import (
     text,
     update,
 )
-from sqlalchemy.engine import URL, Engine, make_url
+from sqlalchemy.engine import URL, Connection, Engine, make_url
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
-from sqlalchemy.pool import NullPool, StaticPool
+from sqlalchemy.pool import NullPool, QueuePool, StaticPool
 
 from .results import EncodedTrajectories, decode_npz, encode_trajectories
 
@@ -197,6 +198,13 @@ class ServerLease(Base):
 _RUNS = Run.__table__
 #: The columns of a :class:`RunRecord` (all but the encoded public JSON).
 _RECORD = [c for c in _RUNS.c if c.name != "public"]
+# The statements of every request, built once: building a select took longer than
+# running it on SQLite.
+_INSERT_RUN = insert(_RUNS)
+_RUN = select(*_RECORD).where(_RUNS.c.id == bindparam("run_id"))
+_OWN_RUN = _RUN.where(_RUNS.c.owner == bindparam("owner"))
+_PUBLIC = select(_RUNS.c.public).where(_RUNS.c.id == bindparam("run_id"))
+_OWN_PUBLIC = _PUBLIC.where(_RUNS.c.owner == bindparam("owner"))
 
 
 def _pid_gone(pid: int) -> bool:
@@ -248,6 +256,13 @@ class RunRecord:
             owner=run.owner,
             server=run.server,
         )
+
+
+def _by_id(anyone: Any, owned: Any, run_id: str, owner: str | None) -> tuple[Any, dict[str, Any]]:
+    """A statement by run id (of ``owner`` only, when given) with its parameters."""
+    if owner is None:
+        return anyone, {"run_id": run_id}
+    return owned, {"run_id": run_id, "owner": owner}
 
 
 def _now() -> dt.datetime:
@@ -327,6 +342,16 @@ def _engine(url: str, create: bool = True) -> Engine:
     return engine
 
 
+def _reader(path: str, url: str) -> Engine:
+    """Pooled read-only connections to a SQLite file: reads need no connection of their
+    own (writes keep one per transaction), and every read first checks that the path
+    still names the file opened (:meth:`RunStore._check_file`)."""
+    parsed = make_url(url).set(database=f"file:{path}", query={"mode": "ro", "uri": "true"})
+    return create_engine(parsed, poolclass=QueuePool, pool_size=4, max_overflow=-1,
+                         connect_args={"check_same_thread": False, "timeout": 30},
+                         json_serializer=_json_text, json_deserializer=orjson.loads)  # fmt: skip
+
+
 class RunStore:
     """Persistent runs behind a SQLAlchemy engine.
 
@@ -373,6 +398,7 @@ class RunStore:
             except sqlite3.Error as exc:
                 raise StoreError(_reason(exc)) from None
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._reads = self.engine if self.path is None else _reader(self.path, url)
 
     def address(self) -> StoreAddress | None:
         """How a worker process of this machine opens this store (None for an in-memory
@@ -453,10 +479,31 @@ class RunStore:
         except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
             raise StoreError(_reason(exc)) from None
 
+    @contextmanager
+    def _read(self) -> Iterator[Connection]:
+        """A connection for reading (pooled for a SQLite file), its file checked first."""
+        self._check_file()
+        try:
+            with self._reads.connect() as conn:
+                yield conn
+        except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
+            raise StoreError(_reason(exc)) from None
+
+    @contextmanager
+    def _write(self) -> Iterator[Connection]:
+        """One transaction on a connection of its own, without the ORM's session."""
+        self._check_file()
+        try:
+            with self.engine.begin() as conn:
+                yield conn
+        except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
+            raise StoreError(_reason(exc)) from None
+
     def close(self) -> None:
         if self._keeper is not None:
             self._keeper.close()
             self._keeper = None
+        self._reads.dispose()
         self.engine.dispose()
 
     def ping(self) -> None:
@@ -626,8 +673,8 @@ class RunStore:
         }
         # Core statements on the runs table: the ORM's unit of work was most of the
         # server's time per run for these one-row writes.
-        with self._session() as s:
-            seq = s.connection().execute(insert(_RUNS).values(values)).inserted_primary_key[0]
+        with self._write() as conn:
+            seq = conn.execute(_INSERT_RUN, values).inserted_primary_key[0]
         return RunRecord(seq=int(seq), **values)  # its datetimes are already aware (UTC)
 
     def mark_running(self, run_id: str) -> bool:
@@ -690,11 +737,8 @@ class RunStore:
     # -- reading ----------------------------------------------------------------------
     def get(self, run_id: str, owner: str | None = None) -> RunRecord | None:
         """The run ``run_id`` (only if ``owner`` owns it, when ``owner`` is given)."""
-        query = select(*_RECORD).where(_RUNS.c.id == run_id)
-        if owner is not None:
-            query = query.where(_RUNS.c.owner == owner)
-        with self._session() as s:
-            row = s.connection().execute(query).first()
+        with self._read() as conn:
+            row = conn.execute(*_by_id(_RUN, _OWN_RUN, run_id, owner)).first()
             return None if row is None else RunRecord.of(row)
 
     def get_public(self, run_id: str, owner: str | None = None) -> bytes | RunRecord | None:
@@ -714,13 +758,11 @@ class RunStore:
         >>> store.get_public(record.id), store.get_public("nothing")
         (b'succeeded', None)
         """
-        where = [_RUNS.c.id == run_id] + ([] if owner is None else [_RUNS.c.owner == owner])
-        with self._session() as s:
-            conn = s.connection()
-            public = conn.execute(select(_RUNS.c.public).where(*where)).first()
+        with self._read() as conn:
+            public = conn.execute(*_by_id(_PUBLIC, _OWN_PUBLIC, run_id, owner)).first()
             if public is None or public[0] is not None:
                 return None if public is None else bytes(public[0])
-            row = conn.execute(select(*_RECORD).where(*where)).first()
+            row = conn.execute(*_by_id(_RUN, _OWN_RUN, run_id, owner)).first()
             return None if row is None else RunRecord.of(row)
 
     def page(
@@ -752,7 +794,7 @@ class RunStore:
 
     def trajectory_layout(self, run_id: str) -> tuple[int, bytes] | None:
         """The run's ``seq`` and its trajectories' layout (None if it has none)."""
-        with self._session() as s:
+        with self._read() as s:
             row = s.execute(
                 select(Trajectory.run_seq, Trajectory.data)
                 .join(Run, Run.seq == Trajectory.run_seq)
@@ -762,7 +804,7 @@ class RunStore:
 
     def trajectory_block(self, seq: int, block: int, columns: list[int]) -> dict[int, bytes]:
         """One block of rows of these columns; :class:`StoreError` if the run was deleted."""
-        with self._session() as s:
+        with self._read() as s:
             rows = s.execute(
                 select(TrajectoryBlock.column, TrajectoryBlock.data).where(
                     TrajectoryBlock.run_seq == seq,
@@ -776,7 +818,7 @@ class RunStore:
         return found
 
     def plot(self, run_id: str, kind: str) -> bytes | None:
-        with self._session() as s:
+        with self._read() as s:
             return s.scalar(
                 select(Plot.png)
                 .join(Run, Run.seq == Plot.run_seq)
