@@ -21,7 +21,7 @@ import threading
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 from fastapi import HTTPException, Request
@@ -33,12 +33,14 @@ from dispatch import DispatchError, Scenario, load_scenario, read_table
 from dispatch.model.table import ExtraColumnsWarning, check_name, preview, strip_comment_lines
 from dispatch.schema import ControllerSection, validated
 
-from .errors import InputError, Source, dispatch_error_item, item, pydantic_items
-from .runtime import ContentCache
+from .problems import InputError, Source, dispatch_error_item, item, pydantic_items
 from .schemas import ScenarioCreate, SimulationTableUpload, TableUpload
 from .settings import Settings, env_name
 
-__all__ = ["ParsedScenario", "RawInput", "loads", "parse_scenario", "read_request"]
+if TYPE_CHECKING:
+    from .runtime import ContentCache
+
+__all__ = ["ParsedScenario", "RawInput", "decode_json", "loads", "parse_scenario", "read_request"]
 
 # warnings.catch_warnings swaps process-wide state: one table parse at a time.
 _WARNINGS_LOCK = threading.Lock()
@@ -186,15 +188,19 @@ class RawInput:
     key: bytes | None = None
     #: The parse of identical bytes, found in that cache (then nothing is parsed again).
     parsed: ParsedScenario | None = None
+    #: A JSON body read but not decoded (:func:`decode_json` runs where it is answered).
+    body: bytes | None = None
 
 
 async def read_request(
-    request: Request, *, simulation: bool, cache: ContentCache | None = None
-) -> RawInput:
+    request: Request, *, simulation: bool, cache: ContentCache | None = None,
+    decode: bool = True,
+) -> RawInput:  # fmt: skip
     """Read a JSON body or a multipart upload (no validation yet).
 
     With ``cache``, a body whose bytes were parsed before comes back with that parse
     (``parsed``) and is not decoded again; otherwise its ``key`` is where its parse goes.
+    Without ``decode``, a JSON body comes back as its bytes (``body``) with its key.
     """
     kind = b"simulation" if simulation else b"equilibrium"
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -260,33 +266,52 @@ async def read_request(
         if not raw.strip():
             raise InputError([item(["body"], "Field required: a JSON scenario body", "missing")])
         key = None if cache is None else cache.key(b"json", kind, raw)
+        if not decode:
+            return RawInput("json", key=key, body=raw)
         hit = None if cache is None else cache.get(key, "parsed")
         if hit is not None:
             return RawInput("json", key=key, parsed=hit)
-        try:
-            data = await run_in_threadpool(loads, raw)  # a 4 MB body: not on the event loop
-        except (ValueError, RecursionError) as exc:
-            pos = getattr(exc, "pos", 0)
-            if isinstance(exc, json.JSONDecodeError):
-                reason = exc.msg
-            elif isinstance(exc, RecursionError):
-                reason = "the value is nested too deeply"
-            elif isinstance(exc, UnicodeError):
-                reason = "the body is not UTF-8 text"
-            else:
-                reason = str(exc)
-            raise InputError(
-                [item(["body", pos], f"JSON decode error: {reason}", "json_invalid")]
-            ) from None
-        initial_run = None
-        if simulation and isinstance(data, dict) and "initial_run" in data:
-            data = dict(data)
-            initial_run = _run_id(data.pop("initial_run"), ["body", "initial_run"])
-        return RawInput("json", json_body=data, initial_run=initial_run, key=key)
+        # A 4 MB body: not on the event loop.
+        return await run_in_threadpool(decode_json, raw, simulation, key)
     raise HTTPException(
         415,
         "send a JSON scenario (application/json) or a CSV table upload (multipart/form-data)",
     )
+
+
+def decode_json(raw: bytes, simulation: bool, key: bytes | None = None) -> RawInput:
+    """A JSON body decoded (:func:`loads`), ``initial_run`` taken out of a run's body;
+    :class:`api.errors.InputError` for text that is no JSON object of the service.
+
+    Examples
+    --------
+    >>> decode_json(b'{"p0": 80}', simulation=False).json_body
+    {'p0': 80}
+    >>> decode_json(b'{"p0": 80', simulation=False)
+    Traceback (most recent call last):
+    ...
+    api.problems.InputError: JSON decode error: Expecting ',' delimiter
+    """
+    try:
+        data = loads(raw)
+    except (ValueError, RecursionError) as exc:
+        pos = getattr(exc, "pos", 0)
+        if isinstance(exc, json.JSONDecodeError):
+            reason = exc.msg
+        elif isinstance(exc, RecursionError):
+            reason = "the value is nested too deeply"
+        elif isinstance(exc, UnicodeError):
+            reason = "the body is not UTF-8 text"
+        else:
+            reason = str(exc)
+        raise InputError(
+            [item(["body", pos], f"JSON decode error: {reason}", "json_invalid")]
+        ) from None
+    initial_run = None
+    if simulation and isinstance(data, dict) and "initial_run" in data:
+        data = dict(data)
+        initial_run = _run_id(data.pop("initial_run"), ["body", "initial_run"])
+    return RawInput("json", json_body=data, initial_run=initial_run, key=key)
 
 
 def _run_id(value: Any, loc: list[str | int]) -> str | None:

@@ -13,11 +13,11 @@ from typing import Any
 from dispatch import plan_run
 from dispatch.budget import Cost, equilibrium_cost
 
-from .errors import InputError, item
 from .inputs import ParsedScenario
+from .problems import InputError, item
 from .settings import Settings, env_name
 
-__all__ = ["check_equilibrium", "check_simulation", "describe"]
+__all__ = ["check_equilibrium", "check_equilibrium_cost", "check_simulation", "describe"]
 
 
 def _what(cost: Cost) -> str:
@@ -55,8 +55,14 @@ def _check(cost: Cost, seconds: float, setting: str, headroom: int | None) -> No
 def check_equilibrium(parsed: ParsedScenario, settings: Settings, headroom: int | None) -> Cost:
     """The estimate of an equilibrium; :class:`InputError` (422) if it cannot finish."""
     cost = equilibrium_cost(parsed.scenario)
-    _check(cost, settings.equilibrium_timeout_s, env_name("equilibrium_timeout_s"), headroom)
+    check_equilibrium_cost(cost, settings, headroom)
     return cost
+
+
+def check_equilibrium_cost(cost: Cost, settings: Settings, headroom: int | None) -> None:
+    """:class:`InputError` (422) if an equilibrium of this estimate cannot finish (made
+    again for an answer kept: a worker's headroom can change)."""
+    _check(cost, settings.equilibrium_timeout_s, env_name("equilibrium_timeout_s"), headroom)
 
 
 def check_simulation(

@@ -456,6 +456,17 @@ class FinishedRun:
         return self.public
 
 
+def equilibrium_json(
+    payload: dict[str, Any], scenario_name: str, n_units: int, warnings: list[str]
+) -> bytes:
+    """``POST /v1/equilibrium``'s answer: an equilibrium payload
+    (:func:`api.results.equilibrium_payload`) as JSON, as FastAPI writes the declared
+    model (by alias, nothing left out)."""
+    model = EquilibriumPublic(**payload, scenario_name=scenario_name, n_units=n_units,
+                              warnings=warnings)  # fmt: skip
+    return model.model_dump_json(by_alias=True).encode()
+
+
 class SimulationsPublic(BaseModel):
     data: list[SimulationSummary]
     count: int = Field(..., description="Number of runs matching the filter.")

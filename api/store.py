@@ -47,6 +47,11 @@ opened at start.
 
 Deleting a run deletes its trajectories and plots in the same transaction
 (and by ``ON DELETE CASCADE`` where the database enforces foreign keys).
+
+Why one module: every statement on these tables goes through the same file check,
+connections and error mapping (:meth:`RunStore._read`, :meth:`RunStore._write`,
+:meth:`RunStore._session`), and the lease rules decide which runs a write may touch;
+split apart, a statement could bypass the check that the file is still the one opened.
 """
 
 from __future__ import annotations

@@ -39,12 +39,28 @@ from dispatch import DispatchError, equilibrium, load_scenario, simulate
 from dispatch.batch import load_compiled_kernels
 from dispatch.result import WarmStart
 
-from .problems import dispatch_error_item, is_numerical, item, numerical_item, strict_numerics
+from .inputs import decode_json, parse_scenario
+from .limits import check_equilibrium
+from .problems import (
+    InputError,
+    dispatch_error_item,
+    is_numerical,
+    item,
+    numerical_item,
+    strict_numerics,
+)
 from .results import encode_trajectories, equilibrium_payload, simulation_payload
-from .schemas import FinishedRun
+from .schemas import FinishedRun, equilibrium_json
 from .store import RunStore, StoreAddress, StoreError
 
-__all__ = ["JOBS", "equilibrium_job", "render_plot", "run_simulation", "serve"]
+__all__ = [
+    "JOBS",
+    "answer_equilibrium",
+    "equilibrium_job",
+    "render_plot",
+    "run_simulation",
+    "serve",
+]
 
 log = logging.getLogger("api.worker")
 
@@ -155,6 +171,36 @@ def equilibrium_job(job: dict[str, Any]) -> dict[str, Any]:
         return {"error": _internal_error(exc, "equilibrium")}
 
 
+def answer_equilibrium(job: dict[str, Any]) -> dict[str, Any]:
+    """``POST /v1/equilibrium`` of a JSON body, from its bytes to its answer: decoded,
+    validated, checked against the cost limits and solved here, so that the server
+    only reads the body and writes the answer.
+
+    ``job``: ``body`` (the bytes), ``settings`` (the server's) and ``headroom`` (what a
+    job may allocate, or None). Returns ``{"answer": JSON bytes, "cost": Cost}`` or
+    ``{"error": {...}}`` (kind ``input`` with the 422 items for bad input).
+    """
+    settings = job["settings"]
+    try:
+        with strict_numerics():
+            parsed = parse_scenario(decode_json(job["body"], simulation=False), settings,
+                                    simulation=False)  # fmt: skip
+            cost = check_equilibrium(parsed, settings, job["headroom"])
+    except InputError as exc:
+        return {"error": {"kind": "input", "message": str(exc), "detail": exc.items}}
+    except Exception as exc:
+        if is_numerical(exc):
+            return {"error": _numerical_error(exc)}
+        return {"error": _internal_error(exc, "equilibrium")}
+    scenario = parsed.scenario
+    outcome = equilibrium_job({"scenario": scenario, "source": "json", "names": parsed.names})
+    if "error" in outcome:
+        return outcome
+    answer = equilibrium_json(outcome["result"], scenario.name, scenario.n_players,
+                              parsed.warnings)  # fmt: skip
+    return {"answer": answer, "cost": cost}
+
+
 #: Stores this process opened for the runs it stored, by address (few: one per server).
 _STORES: dict[StoreAddress, RunStore] = {}
 _STORES_MAX = 8
@@ -256,7 +302,8 @@ def render_plot(job: dict[str, Any]) -> dict[str, Any]:
         return {"error": _internal_error(exc, "plot")}
 
 
-JOBS = {"equilibrium": equilibrium_job, "simulation": run_simulation, "plot": render_plot}
+JOBS = {"equilibrium": equilibrium_job, "answer_equilibrium": answer_equilibrium,
+        "simulation": run_simulation, "plot": render_plot}  # fmt: skip
 
 
 # ------------------------------------------------------------------ worker process

@@ -480,11 +480,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-distinct", action="store_true", help="skip the rows with new bodies")
     p.add_argument("--heavy-posts", type=int, default=8,
                    help="10,000-unit equilibria at once for the /health row (0: none)")  # fmt: skip
+    p.add_argument("--request-workers", type=int, default=None,
+                   help="the server's request workers (default: its own default)")  # fmt: skip
     args = p.parse_args(argv)
-    for r in rows(args.equilibria, args.simulations, mixed=not args.no_mixed,
-                  distinct_bodies=not args.no_distinct, sequential=args.sequential,
-                  heavy_posts=args.heavy_posts):  # fmt: skip
+    settings = {} if args.request_workers is None else {"request_workers": args.request_workers}
+    load = os.getloadavg()
+    out = rows(args.equilibria, args.simulations, mixed=not args.no_mixed,
+               distinct_bodies=not args.no_distinct, sequential=args.sequential,
+               heavy_posts=args.heavy_posts, **settings)  # fmt: skip
+    for r in out:
         print(f"{r['method']}: {r['median_s']:.3f} s, {r['notes']}")
+    # The two targets, as the rows above give them (the machine's load beside them: other
+    # processes take the same cores and inflate every figure).
+    print(f"load average (1 min) at the start {load[0]:.1f}, at the end {os.getloadavg()[0]:.1f}")
+    for r in out:
+        if r["case"].startswith("service-throughput") and "equilibrium" in r["method"]:
+            bodies = "a new body each" if r["case"].endswith("distinct") else "seed bytes"
+            print(f"target p95 <= 1 s, {args.equilibria} concurrent equilibria ({bodies}): "
+                  f"p95 {r['p95_s']:.2f} s, server CPU {r['server_cpu_ms_each']:.1f} ms each")  # fmt: skip
+        if r["case"] == "service-cpu-per-run":
+            bodies = "a new body each" if "new body" in r["method"] else "seed bytes"
+            print(f"target <= 5 ms, server CPU per seed run ({bodies}): "
+                  f"{r['server_cpu_ms_run_ms']:.1f} ms (POST {r['server_cpu_ms_post_ms']:.1f}, "
+                  f"result {r['server_cpu_ms_result_ms']:.1f})")  # fmt: skip
     return 0
 
 

@@ -130,9 +130,9 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
              "dispatch.analysis")),
     ("facade", ("dispatch", "dispatch.cli")),
     ("service state", ("api.settings", "api.store", "api.problems", "api.results", "api.trajectories",
-                       "api.schemas", "api.openapi")),
+                       "api.schemas", "api.openapi", "api.inputs", "api.limits")),
     ("service jobs", ("api.worker", "api.workers", "api.cluster", "api.runtime")),
-    ("service requests", ("api.errors", "api.deps", "api.inputs", "api.limits")),
+    ("service requests", ("api.errors", "api.deps")),
     ("service routes", ("api.routes", "api.routes.*")),
     ("service app", ("api", "api.main", "api.server", "api.cli")),
 )  # fmt: skip

@@ -56,7 +56,10 @@ def test_identical_bytes_are_parsed_once_and_answered_alike(client: TestClient) 
     hits = cache.hits
     second = _post(client, "/v1/equilibrium", seed)
     assert second.status_code == 200, second.text
-    assert cache.hits >= hits + 2  # the parse and the equilibrium
+    # The answer: a JSON body is decoded, parsed and solved by a request worker, once.
+    assert cache.hits >= hits + 1 and cache.get(
+        cache.key(b"json", b"equilibrium", json.dumps(seed).encode()), "answer"
+    )
     assert second.json() == first.json()
     _market_holds(second.json(), seed)
 

@@ -1,7 +1,9 @@
 """``/health`` answers while heavy bodies are being decoded and parsed.
 
-Decoding a JSON body and parsing a scenario run off the event loop, so that a server
-busy with expensive input still answers ``/health`` (and every other light request).
+Decoding a JSON body and parsing a scenario run off the event loop (an equilibrium's in
+a request worker, :func:`api.worker.answer_equilibrium`; here, with the thread
+executor, in the request's thread), so that a server busy with expensive input still
+answers ``/health`` (and every other light request).
 The tests hold the decoding or the parse of POSTs still on an event and ask for
 ``/health`` meanwhile: nothing here depends on how fast anything runs. How long
 ``/health`` takes under real heavy parsing is measured by ``python -m
@@ -19,7 +21,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 import api.inputs
-import api.routes.equilibrium
+import api.worker
 
 FORBID_ERROR_LOGS = True
 #: A bound on a hung test, not a speed requirement.
@@ -47,7 +49,7 @@ class Gate:
 
 @pytest.fixture
 def client(make_client: Callable[..., TestClient]) -> Iterator[TestClient]:
-    yield make_client(max_concurrent_requests=4)
+    yield make_client(max_concurrent_requests=4, request_workers=4)
 
 
 def _health_while_held(client: TestClient, gate: Gate, posts: int) -> None:
@@ -78,15 +80,15 @@ def test_health_answers_while_bodies_are_parsed(
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # At most max_concurrent_requests parse at once: four are held in the parse itself.
-    gate = Gate(api.routes.equilibrium.parse_scenario, expected=4)
-    monkeypatch.setattr(api.routes.equilibrium, "parse_scenario", gate)
+    gate = Gate(api.worker.parse_scenario, expected=4)
+    monkeypatch.setattr(api.worker, "parse_scenario", gate)
     _health_while_held(client, gate, posts=4)
 
 
 def test_health_answers_while_bodies_are_decoded(
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # The JSON decoding of more bodies than may be parsed at once, all held.
-    gate = Gate(api.inputs.loads, expected=8)
+    # The JSON decoding of as many bodies as may be answered at once, all held.
+    gate = Gate(api.inputs.loads, expected=4)
     monkeypatch.setattr(api.inputs, "loads", gate)
-    _health_while_held(client, gate, posts=8)
+    _health_while_held(client, gate, posts=4)

@@ -14,7 +14,7 @@ from starlette.concurrency import run_in_threadpool
 from ..deps import CallerDep, RuntimeDep
 from ..errors import InputError, is_numerical, item, numerical_item, strict_numerics
 from ..inputs import ParsedScenario, RawInput, parse_scenario, read_request
-from ..limits import check_equilibrium
+from ..limits import check_equilibrium, check_equilibrium_cost
 from ..openapi import request_body
 from ..runtime import Runtime
 from ..schemas import (
@@ -23,6 +23,7 @@ from ..schemas import (
     ScenarioCreate,
     TableUpload,
     ValidationErrorResponse,
+    equilibrium_json,
 )
 from ..settings import env_name
 
@@ -100,20 +101,33 @@ def solve_once(
 
 
 def _solve(runtime: Runtime, raw: RawInput) -> bytes:
+    if raw.body is not None:
+        return _answer_json(runtime, raw)
     parsed = parse(raw, runtime, simulation=False)
     payload = solve_once(runtime, raw, parsed, "equilibrium")
-    # Encoded here, in the thread, as FastAPI would encode the declared model (by alias,
-    # nothing left out): a returned model would be validated and encoded again on the loop.
-    return (
-        EquilibriumPublic(
-            **payload,
-            scenario_name=parsed.scenario.name,
-            n_units=parsed.scenario.n_players,
-            warnings=parsed.warnings,
-        )
-        .model_dump_json(by_alias=True)
-        .encode()
-    )
+    # Encoded here, in the thread: a returned model would be validated and encoded again
+    # on the loop.
+    return equilibrium_json(payload, parsed.scenario.name, parsed.scenario.n_players,
+                            parsed.warnings)  # fmt: skip
+
+
+def _answer_json(runtime: Runtime, raw: RawInput) -> bytes:
+    """A JSON body's answer, from a request worker (:func:`api.worker.answer_equilibrium`
+    decodes, validates and solves it), once for identical bytes; its cost is checked
+    every time."""
+    settings = runtime.settings
+    headroom = runtime.memory_headroom_bytes()
+    kept = runtime.cache.get(raw.key, "answer")
+    if kept is not None:
+        cost, answer = kept
+        check_equilibrium_cost(cost, settings, headroom)
+        return bytes(answer)
+    job = {"body": raw.body, "settings": settings, "headroom": headroom}
+    outcome = runtime.compute("answer_equilibrium", job, label="equilibrium of a JSON body")
+    if "error" in outcome:
+        raise job_error(outcome["error"], runtime, "equilibrium")
+    runtime.cache.put(raw.key, "answer", (outcome["cost"], outcome["answer"]))
+    return bytes(outcome["answer"])
 
 
 @router.post(
@@ -129,7 +143,8 @@ def _solve(runtime: Runtime, raw: RawInput) -> bytes:
     openapi_extra=request_body(ScenarioCreate, TableUpload),
 )
 async def post_equilibrium(request: Request, runtime: RuntimeDep, caller: CallerDep) -> Response:
-    raw = await read_request(request, simulation=False, cache=runtime.cache)
+    # A JSON body is decoded, parsed and solved by a request worker: the server reads it.
+    raw = await read_request(request, simulation=False, cache=runtime.cache, decode=False)
     async with runtime.admit():
         body = await run_in_threadpool(_solve, runtime, raw)
     return Response(body, media_type="application/json")
