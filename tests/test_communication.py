@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from scipy.integrate import solve_ivp
 
 import dispatch
 from dispatch.control.normalize import criterion_scales
@@ -108,6 +109,67 @@ def test_held_loop_is_the_loop_when_every_copy_is_current() -> None:
     heard = np.zeros(lay.size, dtype=bool)
     heard[held.column] = True
     assert not heard[lay.plant].any() and not heard[lay.z].any()
+
+
+def _line_case() -> tuple[Any, np.ndarray, np.ndarray]:
+    """PJM's five-bus case with a binding line: its loop, rest state, and a push off rest
+    (multipliers and estimates) after which the line's duals stay positive (binding)."""
+    loop = build_closed_loop(dispatch.load_scenario("pglib_opf_case5_pjm", a=0.01))
+    ref = loop.game.lines.reference
+    x_star = loop.equilibrium_state(ref.y, ref.rule_multipliers)
+    lay, rng = loop.layout, np.random.default_rng(3)
+    x0 = x_star.copy()
+    x0[lay.mu] += rng.standard_normal(lay.mu.stop - lay.mu.start)
+    x0[lay.eta] += 20.0 * rng.standard_normal(lay.eta.stop - lay.eta.start)
+    return loop, x_star, x0
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_held_loop_with_line_rows_is_the_loop_when_every_copy_is_current(shared: bool) -> None:
+    loop, x_star, x0 = _line_case()
+    split = loop.affine_split
+    assert split.H is not None  # the in-box channels read the line multipliers
+    assert np.all(x_star[loop.dual_index] > 0.0)  # the line binds at rest
+    held = HeldLoop(loop, shared=shared)
+    n = loop.layout.size
+    for x in (x_star, x0):
+        rhs = held.affine_split.rhs(held.augment(x))
+        np.testing.assert_allclose(rhs[:n], loop.rhs(0.0, x), rtol=1e-12, atol=1e-8)
+    # a sampled run from rest stays there (held copies equal to their states)
+    t = np.linspace(0.0, 2.0, 5)
+    run = integrate_sampled(loop, x_star, t, scheme={"mode": "periodic", "period_s": 0.01})
+    assert np.max(np.abs(run.states - x_star)) < 1e-8 * np.max(np.abs(x_star))
+
+
+def test_period_to_zero_approaches_the_continuous_run_with_binding_lines() -> None:
+    loop, _, x0 = _line_case()
+    t = np.linspace(0.0, 2.0, 21)
+    reference = integrate(loop, x0, t, "exact").states
+    assert np.min(reference[:, loop.dual_index]) > 0.0  # the line binds all along
+    errors = []
+    for period in (0.002, 0.001, 0.0005):
+        run = integrate_sampled(loop, x0, t, scheme={"mode": "periodic", "period_s": period})
+        errors.append(float(np.max(np.abs(run.states - reference))))
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert np.all(np.abs(orders - 1.0) < 0.15), (errors, orders)
+
+
+def test_a_held_run_with_line_rows_agrees_with_an_explicit_runge_kutta() -> None:
+    # scipy's DOP853 on the held loop between instants, every copy refreshed at each one
+    loop, _, x0 = _line_case()
+    period, n = 0.02, loop.layout.size
+    held = HeldLoop(loop, shared=True)
+    x, reference = x0.copy(), [x0]
+    for k in range(100):
+        sol = solve_ivp(lambda _t, y: held.affine_split.rhs(y), (0.0, period),
+                        held.augment(x), method="DOP853", rtol=1e-11, atol=1e-10)  # fmt: skip
+        x = sol.y[:n, -1]
+        if (k + 1) % 10 == 0:
+            reference.append(x)
+    t = np.linspace(0.0, 2.0, 11)
+    run = integrate_sampled(loop, x0, t, scheme={"mode": "periodic", "period_s": period})
+    scale = float(np.max(np.abs(run.states)))
+    np.testing.assert_allclose(run.states, np.array(reference), rtol=0, atol=1e-8 * scale)
 
 
 def test_period_to_zero_approaches_the_continuous_run_at_first_order() -> None:

@@ -151,8 +151,13 @@ class HeldLoop:
         bare.L, bare.LT = empty, empty
         bare.__dict__.pop("affine_split", None)
         none = bare.affine_split
-        for name in ("G", "C1"):
+        for name in ("G", "C1", "H"):
             a, b = getattr(full, name), getattr(none, name)
+            if (a is None) != (b is None):
+                raise GainError(f"the graph enters the split's {name}: cannot hold it",
+                                field="communication")  # fmt: skip
+            if a is None:
+                continue
             if (a != b).nnz if sp.issparse(a) else not np.array_equal(a, b):
                 raise GainError(f"the graph enters the split's {name}: cannot hold it",
                                 field="communication")  # fmt: skip
@@ -267,7 +272,9 @@ class HeldLoop:
         G = sp.csr_array(sp.vstack([base.G, sp.csr_array((size - n, C))]))
         C1 = sp.csr_array(sp.hstack([base.C1, sp.csr_array((C, size - n))]))
         c0 = np.concatenate([base.c0, np.zeros(size - n)])
-        return AffineSplit(sp.csr_array(A), G, C1, c0, base.lo, base.hi, base.c1)
+        # H maps projections to projections (the in-box channels read the line
+        # multipliers): no state enters it, so it carries over unchanged
+        return AffineSplit(sp.csr_array(A), G, C1, c0, base.lo, base.hi, base.c1, H=base.H)
 
     def augment(self, x: np.ndarray, held: np.ndarray | None = None) -> np.ndarray:
         """``[x, h]``: ``h`` given, or every copy equal to its state now (a message at start).
