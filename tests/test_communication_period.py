@@ -187,3 +187,37 @@ def test_shared_copies_give_the_per_receiver_run() -> None:
     assert np.max(np.abs(runs[0].states - runs[1].states)) < 1e-10 * scale
     a, b = (r.stats["communication"] for r in runs)
     assert (a["messages"], a["broadcasts"]) == (b["messages"], b["broadcasts"])
+
+
+def test_a_case_with_line_rows_is_certified_at_its_rest_state() -> None:
+    # At a short period the sampled rate is the continuous loop's decay rate (the report's
+    # spectrum of the unsampled loop); linearized at the balance multiplier given to every
+    # row, where every channel clips, the rate was 0 at every period.
+    s = dispatch.load_scenario("pglib_opf_case5_pjm")
+    report = dispatch.stability_report(s, communication={"mode": "periodic", "period_s": 1e-3})
+    cert = report.communication
+    assert cert["stable"] and cert["largest_stable_period_s"] > 1e-3
+    assert cert["rate_per_s"] == pytest.approx(-report.spectral_abscissa, rel=1e-2)
+
+
+def test_gains_for_a_period_with_line_rows_decay_at_their_predicted_rate() -> None:
+    s = dispatch.load_scenario("pglib_opf_case5_pjm")
+    period = 4.0
+    gains, record = gains_for_period(lambda g: build_closed_loop(s, g), resolve_gains(s)[0],
+                                     _Periodic(period))  # fmt: skip
+    assert gains is not None and record["rate_per_s"] > 0.0
+    loop = build_closed_loop(s, gains)
+    eq = equilibrium_of_game(loop.game)
+    x_star = loop.equilibrium_state(eq.y, eq.rule_multipliers)
+    assert np.max(np.abs(loop.rhs(0.0, x_star))) < 1e-8  # a rest state
+    x0 = x_star.copy()
+    rng = np.random.default_rng(0)
+    x0[loop.layout.plant] += (
+        1e-3 * criterion_scales(loop.game)[0] * rng.standard_normal(loop.layout.plant.stop)
+    )
+    t = np.linspace(0.0, 800.0, 201)  # every 4 s: at each instant
+    run = integrate_sampled(loop, x0, t, scheme={"mode": "periodic", "period_s": period})
+    d = distance_to_rest(loop, run.states, x_star)
+    # the peak of the last six instants before 400 s and before 800 s
+    rate = -np.log(d[195:201].max() / d[95:101].max()) / 400.0
+    assert rate == pytest.approx(record["rate_per_s"], rel=0.1), (rate, record["rate_per_s"])

@@ -47,6 +47,7 @@ from dispatch.control.sampled import (
     sampled_spectral_radius,
 )
 from dispatch.control.stability import StabilityReport
+from dispatch.control.start import steady_start
 from dispatch.errors import DispatchError, GainError
 from dispatch.integrate.base import Diverged, Integration, Progress, Stop, blas_threads
 from dispatch.integrate.exact import DEFAULT_MAX_STEP_S, PiecewiseAffineStepper
@@ -581,7 +582,7 @@ def certified(
     """
     if not scheme.sampled:
         return report
-    x_star = loop.equilibrium_state(reference.y, np.atleast_1d(reference.multiplier))
+    x_star = steady_start(loop, reference)  # every row's multiplier, line rows' too
     cert = communication_certificate(loop, x_star, scheme.model_dump())
     return dataclasses.replace(report, communication=cert)
 
@@ -633,8 +634,10 @@ def gains_for_period(
                 return scores[key]
             loop = build(cand)
             reference = reference or equilibrium_of_game(loop.game)
-            mu = np.atleast_1d(reference.multiplier)
-            rate = sampled_rate(loop, loop.equilibrium_state(reference.y, mu), period)
+            # at rest with every row's multiplier: the balance multiplier alone, given to
+            # the line rows as well, is no rest point, and there the clipped channels
+            # leave the multipliers' common mode undamped (a rate of 0 at every period)
+            rate = sampled_rate(loop, steady_start(loop, reference), period)
             scores[key] = (rate if not math.isnan(rate) else -math.inf, cand)
         return scores[key]
 
