@@ -4,6 +4,7 @@ Run from the repository root::
 
     python -m benchmarks.communication            # every shipped case in the certificate table
     python -m benchmarks.communication --quick    # the cases up to 10 units
+    python -m benchmarks.communication --certificates-only --cases seed case39
 
 Four parts, each printed as a table and closed by its targets, met or missed:
 
@@ -61,9 +62,9 @@ def _x_star(loop: Any) -> np.ndarray:
     return loop.equilibrium_state(eq.y, eq.rule_multipliers)
 
 
-def certificate_table(quick: bool) -> list[dict[str, Any]]:
+def certificate_table(quick: bool, cases: list[str] | None = None) -> list[dict[str, Any]]:
     rows = []
-    names = ["seed", *grid_case_names()]
+    names = cases or ["seed", *grid_case_names()]
     for name in names:
         s = dispatch.load_scenario(name)
         if quick and s.n_players > 10:
@@ -128,6 +129,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="the cases up to 10 units")
     parser.add_argument("--skip-certificates", action="store_true")
     parser.add_argument("--certificates-only", action="store_true")
+    parser.add_argument("--cases", nargs="+", metavar="CASE",
+                        help="the certificate table's cases (default: every shipped one)")  # fmt: skip
     parser.add_argument("--watched", action="store_true",
                         help="also the event trigger watched between instants (slow)")  # fmt: skip
     args = parser.parse_args()
@@ -136,7 +139,7 @@ def main() -> None:
         print("certificate: largest stable period and delay margin under the run's own gains")
         print(f"{'case':28s} {'units':>5s} {'T_max s':>10s} {'delay s':>10s} {'at T s':>8s} "
               f"{'4s rate 1/s':>12s} {'T_max 4s':>10s} {'delay 4s':>10s} {'wall s':>7s}")  # fmt: skip
-        certificate_table(args.quick)
+        certificate_table(args.quick, args.cases)
     if args.certificates_only:
         return
     s = dispatch.load_scenario(CASE)
