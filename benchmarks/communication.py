@@ -23,8 +23,9 @@ event
     case39 from the table's outputs (``start="table"``) under the gains chosen for
     0.3-s messages: continuous, 0.1-s periodic and event-triggered communication (each
     unit tests its trigger every 0.3 s: :data:`EVENT`); beside them the continuous run
-    under the gains chosen for 0.1-s messages (the faster reference) and, with
-    ``--watched``, the trigger watched between instants under those gains. Target: the
+    under the gains chosen for 0.1-s messages (the faster reference), the three runs
+    again under :data:`FAST_GAINS` (event: :data:`FAST_EVENT`) and, with ``--watched``,
+    the trigger watched between instants under the 0.1-s gains. Target: the
     event-triggered run converges within 20 % of the continuous time to converge, with
     at most a third of the 0.1-s periodic run's messages.
 cost
@@ -54,7 +55,12 @@ CASE = "case39"
 TOLERANCE = 1e-4
 #: The event-triggered scheme of the targets: triggers tested every CHECK_S (s).
 CHECK_S = 0.3
-EVENT = {"mode": "event", "check_s": CHECK_S, "threshold": 1e-2, "decay_per_s": 0.1}
+EVENT = {"mode": "event", "check_s": CHECK_S, "threshold": 1.0, "decay_per_s": 0.1, "sigma": 0.05}
+#: Gains and a trigger for converging about as fast as the continuous run under the gains
+#: chosen for 0.1 s (found by a search over these gains, check_s and the trigger's
+#: constants, each candidate scored by its run: the fewest messages within 20 % of it).
+FAST_GAINS = {"consensus_gain": 1.5, "epsilon": 2.0, "multiplier_step": 0.3, "integral_gain": 1.0}
+FAST_EVENT = {"mode": "event", "check_s": 0.15, "threshold": 0.1, "decay_per_s": 0.3, "sigma": 0.1}
 
 
 def _x_star(loop: Any) -> np.ndarray:
@@ -171,9 +177,14 @@ def main() -> None:
     gains, choice = gains_for_period(lambda g: build_closed_loop(s, g), base, _Periodic(CHECK_S))
     print(f"  gains: {gains}, sampled rate at {CHECK_S:g} s {choice['rate_per_s']:.4g} 1/s")
     fast, _ = gains_for_period(lambda g: build_closed_loop(s, g), base, _Periodic(0.1))
-    schemes = [("continuous", None, gains), ("periodic 0.1 s", {"mode": "periodic", "period_s": 0.1}, gains),
+    quick = base.with_changes(**FAST_GAINS)
+    print(f"  fast event gains: {quick}, trigger {FAST_EVENT}")
+    per01 = {"mode": "periodic", "period_s": 0.1}
+    schemes = [("continuous", None, gains), ("periodic 0.1 s", per01, gains),
                ("event", EVENT, gains),
-               ("continuous, 0.1-s gains", None, fast)]  # fmt: skip
+               ("continuous, 0.1-s gains", None, fast),
+               ("continuous, fast gains", None, quick), ("periodic 0.1 s, fast gains", per01, quick),
+               ("event, fast gains", FAST_EVENT, quick)]  # fmt: skip
     if args.watched:  # the trigger watched between instants (a root search per event)
         schemes.append(("event watched, 0.1-s gains", {"mode": "event"}, fast))
     runs = {}
@@ -201,9 +212,19 @@ def main() -> None:
                     f"{ev.time_to_converge_s} vs {fastest.time_to_converge_s} s"))  # fmt: skip
     targets.append(("event-triggered at most a third of 0.1-s periodic's messages", ok_msgs,
                     f"{ev.communication['messages']} vs {per.communication['messages']}"))  # fmt: skip
+    evq, perq = runs["event, fast gains"][0], runs["periodic 0.1 s, fast gains"][0]
+    targets.append(("event-triggered (fast gains) within 20 % of the continuous time under the "
+                    "0.1-s gains", bool(evq.converged and evq.time_to_converge_s
+                                        <= 1.2 * fastest.time_to_converge_s),
+                    f"{evq.time_to_converge_s} vs {fastest.time_to_converge_s} s"))  # fmt: skip
+    targets.append(("event-triggered (fast gains) at most a third of 0.1-s periodic's messages "
+                    "(same gains)", bool(evq.communication["messages"]
+                                         <= perq.communication["messages"] / 3),
+                    f"{evq.communication['messages']} vs {perq.communication['messages']}"))  # fmt: skip
     print("\ncost: sampled solver wall time over the continuous run's (same gains and samples)")
     for label in [k for k in runs if k.startswith(("periodic", "event"))]:
-        base_run = fastest if "0.1-s gains" in label else cont
+        base_run = (runs["continuous, fast gains"][0] if "fast gains" in label
+                    else fastest if "0.1-s gains" in label else cont)  # fmt: skip
         ratio = runs[label][0].solver["wall_time_s"] / base_run.solver["wall_time_s"]
         print(f"  {label:26s} {ratio:.2f}x")
         targets.append(
