@@ -87,6 +87,9 @@ def certificate_table(quick: bool, cases: list[str] | None = None) -> list[dict[
             longest = largest_stable_period(loop, x)
             at = min(0.1, 0.5 * longest)
             margin = delay_margin(loop, x, at)
+        # the own gains' columns as soon as they are known (a slow gain choice may be cut short)
+        print(f"{name:28s} {s.n_players:5d} {longest:10.4g} {margin:10.4g} {at:8.3g} (own gains, "
+              f"{time.perf_counter() - started:.1f} s)", flush=True)  # fmt: skip
         best, choice = gains_for_period(lambda g, s=s: build_closed_loop(s, g), gains,
                                         _Periodic(4.0))  # fmt: skip
         longest_best = margin_best = math.nan
