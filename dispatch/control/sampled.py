@@ -151,14 +151,13 @@ class HeldLoop:
         bare.L, bare.LT = empty, empty
         bare.__dict__.pop("affine_split", None)
         none = bare.affine_split
-        for name in ("G", "C1", "H"):
+        for name in ("G", "C1", "H"):  # H: projections read by other projections
             a, b = getattr(full, name), getattr(none, name)
-            if (a is None) != (b is None):
-                raise GainError(f"the graph enters the split's {name}: cannot hold it",
-                                field="communication")  # fmt: skip
-            if a is None:
+            if a is None and b is None:
                 continue
-            if (a != b).nnz if sp.issparse(a) else not np.array_equal(a, b):
+            if (a is None or b is None) or (
+                (a != b).nnz if sp.issparse(a) else not np.array_equal(a, b)
+            ):
                 raise GainError(f"the graph enters the split's {name}: cannot hold it",
                                 field="communication")  # fmt: skip
         if not (np.array_equal(full.c0, none.c0) and np.array_equal(full.c1, none.c1)):
