@@ -259,12 +259,13 @@ def test_a_loop_unstable_at_the_shortest_period_has_a_largest_stable_period_of_z
     assert largest_stable_period(loop, x_star) == 0.0
 
 
-@pytest.mark.parametrize("case", ["seed", "case39"])
-def test_the_largest_stable_period_matches_simulation_within_ten_percent(case: str) -> None:
-    loop, _, x_star = _loop(case)
-    longest = largest_stable_period(loop, x_star)
-    assert 0.0 < longest < 10.0
-    # a small push of the plants (the conserved sums untouched), periods 10 % either side
+def growth_either_side(loop: Any, x_star: np.ndarray, longest: float) -> dict[float, float]:
+    """How a small push of the plants grows over a run at 0.9× and 1.1× ``longest``.
+
+    The conserved sums are untouched; each run is long enough for the predicted
+    radius to tell, and the growth is the last samples' distance to rest over an
+    early window's.
+    """
     x0 = x_star.copy()
     rng = np.random.default_rng(0)
     x0[loop.layout.plant] += (
@@ -279,8 +280,16 @@ def test_the_largest_stable_period_matches_simulation_within_ten_percent(case: s
         t = np.linspace(0.0, horizon, 201)
         run = integrate_sampled(loop, x0, t, scheme={"mode": "periodic", "period_s": period})
         d = distance_to_rest(loop, run.states, x_star)
-        late, early = d[-20:].max(), d[80:100].max()
-        growth[factor] = late / early
+        growth[factor] = d[-20:].max() / d[80:100].max()
+    return growth
+
+
+@pytest.mark.parametrize("case", ["seed", "case39"])
+def test_the_largest_stable_period_matches_simulation_within_ten_percent(case: str) -> None:
+    loop, _, x_star = _loop(case)
+    longest = largest_stable_period(loop, x_star)
+    assert 0.0 < longest < 10.0
+    growth = growth_either_side(loop, x_star, longest)
     assert growth[0.9] < 0.3, growth
     assert growth[1.1] > 3.0, growth
 

@@ -22,7 +22,7 @@ from dispatch.errors import GainError, ScenarioError
 from dispatch.integrate.sampled import gains_for_period, integrate_sampled
 from dispatch.market.equilibrium import equilibrium_of_game
 from dispatch.simulate import build_closed_loop, resolve_gains
-from tests.test_communication import distance_to_rest
+from tests.test_communication import distance_to_rest, growth_either_side
 
 
 def _x_star(loop: Any) -> np.ndarray:
@@ -106,21 +106,7 @@ def test_a_small_integral_gain_lengthens_the_largest_stable_period_as_simulated(
     x_star = _x_star(loop)
     longest = largest_stable_period(loop, x_star)
     assert longest > 1.3 * largest_stable_period(loop1, _x_star(loop1))
-    x0 = x_star.copy()
-    rng = np.random.default_rng(0)
-    x0[loop.layout.plant] += (
-        1e-3 * criterion_scales(loop.game)[0] * rng.standard_normal(loop.layout.plant.stop)
-    )
-    growth = {}
-    for factor in (0.9, 1.1):
-        period = factor * longest
-        rho = sampled_spectral_radius(loop, x_star, period)
-        n_periods = int(np.ceil(np.log(1e3) / abs(np.log(rho))))
-        horizon = max(n_periods, 50) * period
-        t = np.linspace(0.0, horizon, 201)
-        run = integrate_sampled(loop, x0, t, scheme={"mode": "periodic", "period_s": period})
-        d = distance_to_rest(loop, run.states, x_star)
-        growth[factor] = d[-20:].max() / d[80:100].max()
+    growth = growth_either_side(loop, x_star, longest)
     assert growth[0.9] < 0.3, growth
     assert growth[1.1] > 3.0, growth
 
