@@ -436,10 +436,10 @@ class RunStore:
         """Add what older stores lack (the ``owner``, ``server`` and ``public`` columns; trajectories
         in blocks; the ``servers`` table is made by ``create_all``)."""
         columns = {c["name"] for c in inspect(self.engine).get_columns("runs")}
-        binary = LargeBinary().compile(dialect=self.engine.dialect)
-        for name, kind in (("owner", "VARCHAR(64)"), ("server", "VARCHAR(32)"),
-                           ("public", binary)):  # fmt: skip
+        for name in ("owner", "server", "public"):
             if name not in columns:
+                # the column's type as the table declares it, in this database's words
+                kind = _RUNS.c[name].type.compile(dialect=self.engine.dialect)
                 with self.engine.begin() as conn:
                     conn.execute(text(f"ALTER TABLE runs ADD COLUMN {name} {kind}"))
         with Session(self.engine) as s:
