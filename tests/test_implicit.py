@@ -142,3 +142,17 @@ def test_selection_rule():
         assert choose_method(loop) in ("implicit", "explicit")
         with set_options(implicit_min_rate_per_s=0.0):
             assert choose_method(loop) == "implicit"
+
+
+def test_a_linear_cost_market_with_anchors_against_the_exact_stepper():
+    """Units without curvature carry proximal anchors (the last block of the state): the
+    implicit method's per-block tolerances cover them as every other method's do."""
+    s = dispatch.load_scenario("pglib_opf_case5_pjm").replace(line_limits="ignore")
+    loop = build_closed_loop(s)
+    assert loop.layout.n_anchor > 0 and loop.affine_split.H is None
+    x0 = loop.initial_state()
+    t = np.linspace(0.0, 20.0, 41)
+    exact = integrate(loop, x0, t, method="exact")
+    run = integrate(loop, x0, t, method="implicit", rtol=1e-9)
+    scale = np.maximum(np.abs(exact.states).max(axis=0), 1.0)
+    assert np.max(np.abs(run.states - exact.states) / scale) < 1e-6

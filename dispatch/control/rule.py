@@ -426,6 +426,17 @@ class StateLayout:
     def size(self) -> int:
         return self.anchor.stop
 
+    @property
+    def blocks(self) -> np.ndarray:
+        """Each state's block, shape (size,): its plant state's index for the plant states
+        (one block per kind of plant state, across channels), then one block each for μ,
+        z, η, w, the network's states and the anchors (numbered on from ``n_states``)."""
+        parts = (self.mu, self.z, self.eta, self.w, self.network, self.anchor)
+        return np.concatenate(
+            [np.tile(np.arange(self.n_states), self.n_channels)]
+            + [np.full(s.stop - s.start, self.n_states + j) for j, s in enumerate(parts)]
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class AffineSplit:

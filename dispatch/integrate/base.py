@@ -14,7 +14,15 @@ from threadpoolctl import ThreadpoolController
 
 from dispatch.options import get as option
 
-__all__ = ["Diverged", "Integration", "Progress", "Stop", "blas_threads", "compiled_kernels"]
+__all__ = [
+    "Diverged",
+    "Integration",
+    "Progress",
+    "Stop",
+    "blas_threads",
+    "block_magnitudes",
+    "compiled_kernels",
+]
 
 #: ``stop(t, X)``: index of the first row of ``X`` (states at times ``t``) at which
 #: the run may stop (converged), or None.
@@ -108,3 +116,33 @@ def compiled_kernels() -> Any:
     except ImportError:
         return None
     return compiled
+
+
+def block_magnitudes(x0: np.ndarray, x_ref: np.ndarray | None, blocks: np.ndarray) -> np.ndarray:
+    """Each block's typical magnitude: its largest ``|x0|`` or ``|x_ref|``, at least 1.
+
+    The scale of the per-block absolute tolerances: states that pass through zero
+    are held to their block's size.
+
+    Parameters
+    ----------
+    x0 : numpy.ndarray, shape (size,)
+        The initial state.
+    x_ref : numpy.ndarray or None
+        Typical magnitudes of the states (an equilibrium state), if known.
+    blocks : numpy.ndarray of int, shape (size,)
+        Each state's block (:attr:`dispatch.control.rule.StateLayout.blocks`).
+
+    Returns
+    -------
+    numpy.ndarray, shape (blocks.max() + 1,)
+
+    Examples
+    --------
+    >>> block_magnitudes(np.array([0.5, -3.0, 2.0]), None, np.array([0, 0, 1]))
+    array([3., 2.])
+    """
+    typ = np.abs(x0) if x_ref is None else np.maximum(np.abs(x0), np.abs(x_ref))
+    top = np.zeros(int(blocks.max()) + 1)
+    np.maximum.at(top, blocks, typ)
+    return np.maximum(top, 1.0)

@@ -20,6 +20,7 @@ from dispatch.integrate.base import (
     Progress,
     Stop,
     blas_threads,
+    block_magnitudes,
     compiled_kernels,
 )
 from dispatch.options import get as option
@@ -399,13 +400,10 @@ def _block_atol(
     estimator's error, whose own error accumulates) gets 10⁻⁴: with 10⁻³ its
     error reached ~8e-5 of its scale against a tight solve.
     """
-    typ = np.abs(x0) if x_ref is None else np.maximum(np.abs(x0), np.abs(x_ref))
-    last = int(blocks.max())
-    top = np.zeros(last + 1)
-    np.maximum.at(top, blocks, typ)
-    factor = np.full(last + 1, 1e-3)
-    factor[last] = 1e-4
-    return rtol * (factor * np.maximum(top, 1.0))[blocks]
+    top = block_magnitudes(x0, x_ref, blocks)
+    factor = np.full(top.size, 1e-3)
+    factor[-1] = 1e-4
+    return rtol * (factor * top)[blocks]
 
 
 def integrate_explicit(
@@ -491,14 +489,7 @@ def integrate_explicit(
             return y
 
         form, compiled = "split", False
-        lay = loop.layout
-        blocks = np.concatenate(
-            [np.tile(np.arange(lay.n_states), lay.n_channels)]
-            + [
-                np.full(s.stop - s.start, lay.n_states + j)
-                for j, s in enumerate((lay.mu, lay.z, lay.eta, lay.w, lay.network, lay.anchor))
-            ]
-        )
+        blocks = loop.layout.blocks
     atol_v = _block_atol(y0, yref, rtol, blocks) if atol is None else np.full(y0.size, float(atol))
     states = np.empty((t_eval.size, x0.size))
     limit = option("blow_up") * (1.0 + float(np.max(np.abs(x0))))

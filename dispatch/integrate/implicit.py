@@ -51,7 +51,7 @@ from scipy import optimize
 
 from dispatch.control.rule import ClosedLoop
 from dispatch.errors import DispatchError
-from dispatch.integrate.base import Integration, Progress, Stop, blas_threads
+from dispatch.integrate.base import Integration, Progress, Stop, blas_threads, block_magnitudes
 from dispatch.options import get as option
 
 __all__ = ["GAMMA", "ORDER", "integrate_implicit", "rational_coefficients"]
@@ -246,16 +246,8 @@ def _root(s0: float, ds0: float, s1: float, ds1: float, h: float, side: int, lo:
 
 def _block_scale(loop: ClosedLoop, x0: np.ndarray, x_ref: np.ndarray | None) -> np.ndarray:
     """Each state's typical magnitude: its block's largest (at least 1), for the absolute tolerance."""
-    lay = loop.layout
-    blocks = np.concatenate(
-        [np.tile(np.arange(lay.n_states), lay.n_channels)]
-        + [np.full(s.stop - s.start, lay.n_states + j)
-           for j, s in enumerate((lay.mu, lay.z, lay.eta, lay.w, lay.network))]
-    )  # fmt: skip
-    typ = np.abs(x0) if x_ref is None else np.maximum(np.abs(x0), np.abs(x_ref))
-    top = np.zeros(int(blocks.max()) + 1)
-    np.maximum.at(top, blocks, typ)
-    return np.maximum(top, 1.0)[blocks]
+    blocks = loop.layout.blocks
+    return block_magnitudes(x0, x_ref, blocks)[blocks]
 
 
 def integrate_implicit(
