@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import datetime as dt
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, create_model
 
@@ -23,8 +23,7 @@ from dispatch.model.table import COLUMN_NAMES
 from dispatch.result import PLOT_KINDS
 from dispatch.schema import ControllerSection, MarketSection, ScenarioBody, SimulationOptions
 
-if TYPE_CHECKING:
-    from .store import RunRecord
+from .store import RunRecord
 
 Status = Literal["queued", "running", "succeeded", "failed"]
 PlotKind = Literal[PLOT_KINDS]  # type: ignore[valid-type]
