@@ -87,6 +87,20 @@ def _object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _unique_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """:func:`_object` for text that holds no surrogate (raw or escaped): only a duplicate
+    key is left to refuse, and :func:`_object` words it."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        return _object(pairs)
+    return out
+
+
+# A JSON escape that may give a surrogate (``\udc00``; an escaped backslash before
+# ``udc00`` also matches, which only costs the full check).
+_SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F]")
+
+
 def loads(text: str | bytes) -> Any:
     """JSON as the service reads it: duplicate keys, lone surrogates and NULs in text
     refused (:class:`api.errors.InputError`), not silently kept or taken last.
@@ -100,7 +114,12 @@ def loads(text: str | bytes) -> Any:
     ...
     api.problems.InputError: duplicate key 'p0' in a JSON object: give each key once
     """
-    value = json.loads(text, object_pairs_hook=_object)
+    if isinstance(text, bytes | bytearray):
+        text = text.decode(json.detect_encoding(text), "surrogatepass")  # as json.loads does
+    # Text without a surrogate anywhere needs no check of each string (most of a small
+    # body's decoding): its objects are only checked for duplicate keys.
+    clean = _SURROGATE.search(text) is None and _SURROGATE_ESCAPE.search(text) is None
+    value = json.loads(text, object_pairs_hook=_unique_object if clean else _object)
     if not isinstance(value, dict):
         _refuse_values(value, None)
     return value

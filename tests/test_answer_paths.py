@@ -1,0 +1,52 @@
+"""The quick paths of an equilibrium's answer give what the general paths give."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pytest
+
+import dispatch
+from api.inputs import _object, loads
+from api.problems import InputError
+
+
+def _full(text: str | bytes) -> Any:
+    """JSON decoded with every string and key checked (the general hook)."""
+    value = json.loads(text, object_pairs_hook=_object)
+    assert isinstance(value, dict)
+    return value
+
+
+def _outcome(read: Any, text: str | bytes) -> tuple[str, Any]:
+    try:
+        return "value", read(text)
+    except InputError as exc:
+        return "error", exc.items
+
+
+SEED = json.dumps(dispatch.load_scenario("seed").to_dict())
+
+TEXTS = [
+    SEED,
+    SEED.encode(),
+    '{"name": "x", "name": "y"}',
+    '{"market": {"p0": 1, "p0": 2}}',
+    '{"name": "a\\ud800b"}',
+    '{"na\\udc00me": 1}',
+    '{"name": "x", "name": "\\udc00"}',  # a duplicate after a surrogate: the surrogate first
+    '{"name": "\\udc00", "name": "x"}',
+    '{"name": "x\\\\ud800"}',  # an escaped backslash: no surrogate
+    '{"name": "\\u00e9\\u20ac", "k": ["\\ud83d\\ude00"]}',  # a pair is a character
+    b'{"name": "a\xed\xa0\x80b"}',  # a raw surrogate, as json reads bytes
+    b'{"na\xed\xb0\x80me": 1}',
+    b'\xef\xbb\xbf{"name": "x"}',
+    '{"name": "x"}'.encode("utf-16"),
+    '{"a": [{"b": 1, "b": 2}]}',
+]
+
+
+@pytest.mark.parametrize("text", TEXTS)
+def test_loads_refuses_and_keeps_what_the_full_check_does(text: str | bytes) -> None:
+    assert _outcome(loads, text) == _outcome(_full, text)
