@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+import pandas as pd
 import pytest
 
 import dispatch
@@ -50,3 +51,15 @@ TEXTS = [
 @pytest.mark.parametrize("text", TEXTS)
 def test_loads_refuses_and_keeps_what_the_full_check_does(text: str | bytes) -> None:
     assert _outcome(loads, text) == _outcome(_full, text)
+
+
+@pytest.mark.parametrize("source", ["seed", "seed-text-demand", "case14", "case118"])
+def test_profit_read_first_is_the_accounts_column(source: str) -> None:
+    scenario = dispatch.load_scenario(source)
+    first = dispatch.equilibrium(scenario)
+    profit = first.profit  # before the accounts: computed alone
+    assert profit is not None and first.accounts is not None
+    pd.testing.assert_series_equal(profit, first.accounts["profit_per_h"], check_exact=True)
+    later = dispatch.equilibrium(scenario)
+    assert later.accounts is not None  # the accounts first: the profit is their column
+    pd.testing.assert_series_equal(later.profit, profit, check_exact=True)

@@ -899,6 +899,12 @@ def _accounts(market: Market, y: np.ndarray, index: pd.Index) -> pd.DataFrame:
     return pd.DataFrame(columns, index=index, copy=False)
 
 
+def _profit(market: Market, y: np.ndarray, index: pd.Index) -> pd.Series:
+    """The ``profit_per_h`` column of :func:`_accounts` alone (the JSON answer wants only it)."""
+    profit = market.revenue(y) - market.cost.value(y)
+    return pd.Series(profit, index=index, name="profit_per_h", copy=False)
+
+
 def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
     """:func:`equilibrium` for a :class:`~dispatch.market.game.Game` already built.
 
@@ -954,7 +960,13 @@ def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
             multiplier=float(mu_arr[0]),
             price=float(market.price(float(common["aggregate"][0]))),
             **common,
-            _profit=_OnFirstUse(lambda: result.accounts["profit_per_h"]),
+            _profit=_OnFirstUse(
+                lambda: (
+                    result.accounts["profit_per_h"]
+                    if not isinstance(result._accounts, _OnFirstUse)
+                    else _profit(market, y, index)
+                )
+            ),
             _accounts=accounts,
             _least_cost=least,
         )
