@@ -11,6 +11,7 @@ import pytest
 import dispatch
 from api.inputs import _object, loads
 from api.problems import InputError
+from dispatch.model.table import table_of_records
 
 
 def _full(text: str | bytes) -> Any:
@@ -63,3 +64,18 @@ def test_profit_read_first_is_the_accounts_column(source: str) -> None:
     later = dispatch.equilibrium(scenario)
     assert later.accounts is not None  # the accounts first: the profit is their column
     pd.testing.assert_series_equal(later.profit, profit, check_exact=True)
+
+
+@pytest.mark.parametrize("source", ["seed", "case118"])
+def test_a_clean_table_is_the_frame_of_its_columns(source: str) -> None:
+    rows = dispatch.load_scenario(source).generators.to_dict("records")
+    table = table_of_records(rows)
+    names = [r["name"] for r in rows]
+    by_column = pd.DataFrame(
+        {k: [r[k] for r in rows] for k in rows[0]},
+        index=pd.Index(names, dtype=object, name="generator"),
+    )
+    pd.testing.assert_frame_equal(table, by_column, check_exact=True)
+    assert table["xi"].to_numpy().flags["C_CONTIGUOUS"]
+    table.loc[names[0], "xi"] = -1.0  # a frame of its own: the records and other tables keep theirs
+    assert rows[0]["xi"] != -1.0 and table_of_records(rows)["xi"].iloc[0] == rows[0]["xi"]

@@ -482,9 +482,13 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
 def _clean_frame(names: np.ndarray, present: list[Column], block: np.ndarray) -> pd.DataFrame:
     """The clean table of checked names (an object array) and values (one column per
     ``present`` column)."""
-    columns: dict[str, np.ndarray] = {"name": names}
-    columns.update((c.name, block[:, j]) for j, c in enumerate(present))
-    return pd.DataFrame(columns, index=pd.Index(names, name="generator", copy=False))
+    # The numbers as one block (columns contiguous, as a frame of columns consolidates
+    # them), the names put before them: a third of building the frame column by column.
+    index = pd.Index(names, name="generator", copy=False)
+    values = np.ascontiguousarray(block.T).T
+    frame = pd.DataFrame(values, index=index, columns=[c.name for c in present], copy=False)
+    frame.insert(0, "name", names)
+    return frame
 
 
 _KNOWN = frozenset(ALL_COLUMN_NAMES)
