@@ -64,7 +64,13 @@ from dispatch.market.lines import Transmission, is_monitored
 from dispatch.model.agent import AgentBatch, wrap_table
 from dispatch.model.limits import PlantLimits
 from dispatch.model.network import NetworkBlock, dc_network, single_area
-from dispatch.model.table import ALL_COLUMN_NAMES, read_table, table_of_records, validate_table
+from dispatch.model.table import (
+    ALL_COLUMN_NAMES,
+    float_columns,
+    read_table,
+    table_of_records,
+    validate_table,
+)
 from dispatch.schema import (
     PLANT_OPTIONS,
     CommunicationSection,
@@ -462,7 +468,8 @@ class Scenario:
             return formation_game(f.agents, lap, f.landmarks, f.offsets, f.beta, f.box)
         t = self.generators
         assert t is not None
-        return dispatch_game(self.market_model(), t["p_min"], t["p_max"], t["d"])
+        p_min, p_max, d = float_columns(t, ("p_min", "p_max", "d"))
+        return dispatch_game(self.market_model(), p_min, p_max, d)
 
     def transmission(self) -> Transmission:
         """The DC grid of a grid case (:class:`dispatch.market.lines.Transmission`).

@@ -11,7 +11,7 @@ import pytest
 import dispatch
 from api.inputs import _object, loads
 from api.problems import InputError
-from dispatch.model.table import table_of_records
+from dispatch.model.table import float_columns, table_of_records
 
 
 def _full(text: str | bytes) -> Any:
@@ -79,3 +79,29 @@ def test_a_clean_table_is_the_frame_of_its_columns(source: str) -> None:
     assert table["xi"].to_numpy().flags["C_CONTIGUOUS"]
     table.loc[names[0], "xi"] = -1.0  # a frame of its own: the records and other tables keep theirs
     assert rows[0]["xi"] != -1.0 and table_of_records(rows)["xi"].iloc[0] == rows[0]["xi"]
+
+
+def _tables() -> list[pd.DataFrame]:
+    seed = dispatch.load_scenario("seed").generators
+    mixed = seed.copy()
+    mixed.insert(3, "note", "text")  # text inside the span: read column by column
+    loose = seed.copy()
+    loose["D"] = loose["D"].astype(object)  # numbers as objects
+    loose["H"] = loose["H"].astype(int)
+    return [seed, dispatch.load_scenario("case118").generators, mixed, loose]
+
+
+@pytest.mark.parametrize("table", _tables())
+@pytest.mark.parametrize(
+    "columns", [["p_min", "p_max", "d"], ["xi", "T_m", "D", "H", "xi"], ["P0"], []]
+)
+def test_float_columns_are_the_columns_read_one_by_one(
+    table: pd.DataFrame, columns: list[str]
+) -> None:
+    got = float_columns(table, columns)
+    assert got.shape == (len(columns), len(table))
+    for k, c in enumerate(columns):
+        assert got[k].flags["C_CONTIGUOUS"]
+        assert got[k].tobytes() == table[c].to_numpy(dtype=float).tobytes()
+    with pytest.raises(KeyError):
+        float_columns(table, [*columns, "nonsense"])

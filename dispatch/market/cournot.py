@@ -19,6 +19,7 @@ from pandas.api.types import infer_dtype
 from scipy import optimize
 
 from dispatch.errors import DispatchError
+from dispatch.model.table import float_columns
 
 __all__ = [
     "ConvexCost",
@@ -488,9 +489,8 @@ def market_from_table(table: pd.DataFrame, p0: float = DEFAULT_P0, a: float = DE
     >>> m.n_units
     6
     """
-    cost = QuadraticCost(
-        table["alpha"].to_numpy(float), table["beta"].to_numpy(float), table["xi"].to_numpy(float)
-    )
+    alpha, beta, xi = float_columns(table, ("alpha", "beta", "xi"))
+    cost = QuadraticCost(alpha, beta, xi)
     # A validated table's index already holds str, which astype(str) would keep after
     # a Python call per name (0.1 s for 10^6 units); infer_dtype checks in C.
     index = table.index

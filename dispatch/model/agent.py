@@ -84,6 +84,7 @@ from dispatch.model.plant import (
     plant_columns,
     plant_matrices,
 )
+from dispatch.model.table import float_columns
 
 __all__ = [
     "WRAPPINGS",
@@ -950,8 +951,7 @@ def wrap_table(
         )
         return wrap_batch(batch, input_integrators, names, wrapping)
     columns = plant_columns(table.columns)  # the nine, and the machine base when given
-    # column by column: a take of the frame's columns costs more than the copies
-    values = np.column_stack([table[c].to_numpy(dtype=float) for c in columns])
+    values = float_columns(table, columns)
     key = (family, s_base_mva, w0_rad_s, input_integrators, wrapping, names, columns,
            values.tobytes(), tuple(sorted(opts.items())))  # fmt: skip
     agents = _WRAPPED.get(key)

@@ -13,7 +13,7 @@ import io
 import math
 import re
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ __all__ = [
     "ExtraColumnsWarning",
     "check_name",
     "describe_columns",
+    "float_columns",
     "markdown_table",
     "preview",
     "read_table",
@@ -586,6 +587,53 @@ def table_of_records(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
     if clean is not None:
         return clean
     return validate_table(pd.DataFrame.from_records(rows))
+
+
+def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> np.ndarray:
+    """Columns of a table as one float array, a row per column: ``table[c].to_numpy(float)``
+    of each ``c``, at the cost of one read of the table.
+
+    Each first read of a frame's column builds a Series (tens of microseconds, most
+    of the work on a small table); here the span of columns holding them all is read
+    as one array when it converts to floats, column by column otherwise.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A table holding ``columns``.
+    columns : sequence of str
+        The columns wanted.
+
+    Returns
+    -------
+    numpy.ndarray, shape (len(columns), len(table))
+        A copy; each row is contiguous.
+
+    Raises
+    ------
+    KeyError
+        A column the table lacks.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> float_columns(dispatch.load_scenario().generators, ["p_min", "p_max"])[:, 0].tolist()
+    [10.0, 40.0]
+    """
+    at = {c: j for j, c in enumerate(table.columns)}
+    picks = [at.get(c, -1) for c in columns]
+    if picks and min(picks) >= 0 and len(at) == table.shape[1]:
+        lo, hi = min(picks), max(picks) + 1
+        try:
+            span = table.iloc[:, lo:hi].to_numpy(dtype=float)
+        except (TypeError, ValueError):  # text or missing values in the span: each apart
+            span = None
+        if span is not None:
+            return np.ascontiguousarray(span.T[[j - lo for j in picks]])
+    out = np.empty((len(columns), len(table)))
+    for k, c in enumerate(columns):
+        out[k] = table[c].to_numpy(dtype=float)
+    return out
 
 
 def _valid_block(frame: pd.DataFrame, columns: list[Column]) -> np.ndarray | None:
