@@ -82,6 +82,18 @@ def _keys(model: type[BaseModel]) -> list[str]:
     return keys
 
 
+# A section's keys by model (its fields are fixed when the class is made): a body's
+# sections and each of its generator rows looked them up on every validation.
+_KNOWN_KEYS: dict[type[BaseModel], frozenset[str]] = {}
+
+
+def _known(model: type[BaseModel]) -> frozenset[str]:
+    known = _KNOWN_KEYS.get(model)
+    if known is None:
+        known = _KNOWN_KEYS[model] = frozenset(_keys(model))
+    return known
+
+
 M = TypeVar("M", bound=BaseModel)
 
 
@@ -109,7 +121,7 @@ class _Section(BaseModel):
     @classmethod
     def _known_keys(cls, data: Any) -> Any:
         if isinstance(data, Mapping):
-            known = _keys(cls)
+            known = _known(cls)
             for key in data:
                 if key not in known:
                     raise _error(
@@ -117,7 +129,7 @@ class _Section(BaseModel):
                         "unknown key {key}; known: {known}",
                         (key,),
                         key=repr(key),
-                        known=", ".join(sorted(known)),
+                        known=", ".join(sorted(_keys(cls))),
                     )
         return data
 

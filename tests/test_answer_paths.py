@@ -11,6 +11,7 @@ import pytest
 import dispatch
 from api.inputs import _object, loads
 from api.problems import InputError
+from dispatch import validation
 from dispatch.model.table import float_columns, table_of_records
 
 
@@ -105,3 +106,14 @@ def test_float_columns_are_the_columns_read_one_by_one(
         assert got[k].tobytes() == table[c].to_numpy(dtype=float).tobytes()
     with pytest.raises(KeyError):
         float_columns(table, [*columns, "nonsense"])
+
+
+def _sections(cls: type) -> list[type]:
+    return [cls, *(s for sub in cls.__subclasses__() for s in _sections(sub))]
+
+
+def test_a_sections_known_keys_are_its_fields_and_aliases() -> None:
+    sections = _sections(validation._Section)
+    assert len(sections) > 10
+    for section in sections:
+        assert validation._known(section) == frozenset(validation._keys(section))
