@@ -12,7 +12,7 @@ import dispatch
 from api.inputs import _object, loads
 from api.problems import InputError
 from dispatch import validation
-from dispatch.model.table import float_columns, table_of_records
+from dispatch.model.table import FLOAT_COLUMNS_CELLS, float_columns, table_of_records
 
 
 def _full(text: str | bytes) -> Any:
@@ -89,7 +89,8 @@ def _tables() -> list[pd.DataFrame]:
     loose = seed.copy()
     loose["D"] = loose["D"].astype(object)  # numbers as objects
     loose["H"] = loose["H"].astype(int)
-    return [seed, dispatch.load_scenario("case118").generators, mixed, loose]
+    large = pd.concat([seed] * (FLOAT_COLUMNS_CELLS // seed.size + 1))  # read column by column
+    return [seed, dispatch.load_scenario("case118").generators, mixed, loose, large]
 
 
 @pytest.mark.parametrize("table", _tables())
@@ -117,3 +118,14 @@ def test_a_sections_known_keys_are_its_fields_and_aliases() -> None:
     assert len(sections) > 10
     for section in sections:
         assert validation._known(section) == frozenset(validation._keys(section))
+
+
+def test_float_columns_of_text_fail_as_the_column_does() -> None:
+    table = dispatch.load_scenario("seed").generators.copy()
+    table["D"] = table["D"].astype(object)
+    table.loc["G2", "D"] = "abc"
+    with pytest.raises(ValueError, match="abc"):
+        table["D"].to_numpy(dtype=float)
+    with pytest.raises(ValueError, match="abc"):
+        float_columns(table, ["xi", "D"])
+    assert float_columns(table, ["xi"]).tobytes() == table["xi"].to_numpy(dtype=float).tobytes()

@@ -483,19 +483,18 @@ def validate_table(frame: pd.DataFrame) -> pd.DataFrame:
 def _clean_frame(names: np.ndarray, present: list[Column], block: np.ndarray) -> pd.DataFrame:
     """The clean table of checked names (an object array) and values (one column per
     ``present`` column)."""
-    # The numbers as one block (columns contiguous, as a frame of columns consolidates
-    # them), the names put before them: a third of building the frame column by column.
-    index = pd.Index(names, name="generator", copy=False)
-    values = np.ascontiguousarray(block.T).T
-    frame = pd.DataFrame(values, index=index, columns=[c.name for c in present], copy=False)
-    frame.insert(0, "name", names)
-    return frame
+    columns: dict[str, np.ndarray] = {"name": names}
+    columns.update((c.name, block[:, j]) for j, c in enumerate(present))
+    return pd.DataFrame(columns, index=pd.Index(names, name="generator", copy=False))
 
 
 _KNOWN = frozenset(ALL_COLUMN_NAMES)
 #: Records beyond this many go to the table check as a DataFrame (its name check is
 #: array operations; the loop of :func:`_clean_records` is per name).
 _RECORDS_LOOP_MAX = 1000
+#: Tables of at most this many cells go to :func:`float_columns` as one array of objects
+#: (boxing each cell costs less than a Series per column up to about this size).
+FLOAT_COLUMNS_CELLS = 4096
 
 
 def _clean_records(records: list[Mapping[str, Any]]) -> pd.DataFrame | None:
@@ -591,11 +590,12 @@ def table_of_records(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
 
 def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> np.ndarray:
     """Columns of a table as one float array, a row per column: ``table[c].to_numpy(float)``
-    of each ``c``, at the cost of one read of the table.
+    of each ``c``, at the cost of about one read of a small table.
 
-    Each first read of a frame's column builds a Series (tens of microseconds, most
-    of the work on a small table); here the span of columns holding them all is read
-    as one array when it converts to floats, column by column otherwise.
+    Each first read of a frame's column builds a Series, most of the work of reading
+    a small table; a table of at most :data:`FLOAT_COLUMNS_CELLS` cells is read as one
+    array of objects instead and its columns converted, a larger one (or one whose
+    values do not convert) column by column.
 
     Parameters
     ----------
@@ -620,17 +620,16 @@ def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> np.ndarray:
     >>> float_columns(dispatch.load_scenario().generators, ["p_min", "p_max"])[:, 0].tolist()
     [10.0, 40.0]
     """
-    at = {c: j for j, c in enumerate(table.columns)}
-    picks = [at.get(c, -1) for c in columns]
-    if picks and min(picks) >= 0 and len(at) == table.shape[1]:
-        lo, hi = min(picks), max(picks) + 1
-        try:
-            span = table.iloc[:, lo:hi].to_numpy(dtype=float)
-        except (TypeError, ValueError):  # text or missing values in the span: each apart
-            span = None
-        if span is not None:
-            return np.ascontiguousarray(span.T[[j - lo for j in picks]])
-    out = np.empty((len(columns), len(table)))
+    rows, width = table.shape
+    if rows * width <= FLOAT_COLUMNS_CELLS:
+        at = {c: j for j, c in enumerate(table.columns)}
+        picks = [at.get(c, -1) for c in columns]
+        if len(at) == width and all(j >= 0 for j in picks):
+            try:
+                return table.to_numpy()[:, picks].T.astype(float, order="C")
+            except (TypeError, ValueError):  # a value that is no number: as each column says
+                pass
+    out = np.empty((len(columns), rows))
     for k, c in enumerate(columns):
         out[k] = table[c].to_numpy(dtype=float)
     return out
