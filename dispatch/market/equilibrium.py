@@ -508,17 +508,20 @@ def _sorted_root_on_piece(
     step_jump = np.zeros_like(c) if smooth is None else np.where(smooth, 0.0, lo - hi)
     jump = np.concatenate([step_jump, np.zeros_like(c)], axis=1)
     order = np.argsort(pos, axis=1, kind="stable")
-    pos, dslope, jump = (np.take_along_axis(x, order, axis=1) for x in (pos, dslope, jump))
-    slope_after = np.cumsum(dslope, axis=1)
-    gaps = np.diff(pos, axis=1)
-    before = np.sum(hi, axis=1, keepdims=True) + np.concatenate(
-        [np.zeros((B, 1)), np.cumsum(jump[:, :-1] + slope_after[:, :-1] * gaps, axis=1)], axis=1
+    rows = np.arange(B)
+    # the gathers and reductions of take_along_axis, np.diff and np.sum, without their
+    # Python wrappers (a few microseconds each: most of a small problem's solve)
+    along = rows[:, None], order
+    pos, dslope, jump = pos[along], dslope[along], jump[along]
+    slope_after = dslope.cumsum(axis=1)
+    gaps = pos[:, 1:] - pos[:, :-1]
+    before = hi.sum(axis=1, keepdims=True) + np.concatenate(
+        [np.zeros((B, 1)), (jump[:, :-1] + slope_after[:, :-1] * gaps).cumsum(axis=1)], axis=1
     )
     after = before + jump
     t = target[:, None]
     hit = after <= t
-    k = np.where(hit.any(axis=1), np.argmax(hit, axis=1), 2 * N - 1)
-    rows = np.arange(B)
+    k = np.where(hit.any(axis=1), hit.argmax(axis=1), 2 * N - 1)
     km = np.maximum(k - 1, 0)
     slope = slope_after[rows, km]
     at_point = (k == 0) | (before[rows, k] >= target) | (slope == 0)
