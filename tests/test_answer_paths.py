@@ -101,7 +101,7 @@ def test_float_columns_are_the_columns_read_one_by_one(
     table: pd.DataFrame, columns: list[str]
 ) -> None:
     got = float_columns(table, columns)
-    assert got.shape == (len(columns), len(table))
+    assert len(got) == len(columns)
     for k, c in enumerate(columns):
         assert got[k].flags["C_CONTIGUOUS"]
         assert got[k].tobytes() == table[c].to_numpy(dtype=float).tobytes()
@@ -128,4 +128,4 @@ def test_float_columns_of_text_fail_as_the_column_does() -> None:
         table["D"].to_numpy(dtype=float)
     with pytest.raises(ValueError, match="abc"):
         float_columns(table, ["xi", "D"])
-    assert float_columns(table, ["xi"]).tobytes() == table["xi"].to_numpy(dtype=float).tobytes()
+    assert float_columns(table, ["xi"])[0].tobytes() == table["xi"].to_numpy(dtype=float).tobytes()

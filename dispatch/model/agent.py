@@ -951,9 +951,9 @@ def wrap_table(
         )
         return wrap_batch(batch, input_integrators, names, wrapping)
     columns = plant_columns(table.columns)  # the nine, and the machine base when given
-    values = float_columns(table, columns)
+    values = tuple(v.tobytes() for v in float_columns(table, columns))
     key = (family, s_base_mva, w0_rad_s, input_integrators, wrapping, names, columns,
-           values.tobytes(), tuple(sorted(opts.items())))  # fmt: skip
+           values, tuple(sorted(opts.items())))  # fmt: skip
     agents = _WRAPPED.get(key)
     if agents is not None:
         return agents

@@ -588,9 +588,9 @@ def table_of_records(records: Iterable[Mapping[str, Any]]) -> pd.DataFrame:
     return validate_table(pd.DataFrame.from_records(rows))
 
 
-def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> np.ndarray:
-    """Columns of a table as one float array, a row per column: ``table[c].to_numpy(float)``
-    of each ``c``, at the cost of about one read of a small table.
+def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> list[np.ndarray]:
+    """Columns of a table as float arrays: ``table[c].to_numpy(dtype=float)`` of each ``c``,
+    at the cost of about one read of a small table.
 
     Each first read of a frame's column builds a Series, most of the work of reading
     a small table; a table of at most :data:`FLOAT_COLUMNS_CELLS` cells is read as one
@@ -606,8 +606,9 @@ def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> np.ndarray:
 
     Returns
     -------
-    numpy.ndarray, shape (len(columns), len(table))
-        A copy; each row is contiguous.
+    list of numpy.ndarray
+        One contiguous array per column, of ``len(table)`` values; a large table's may
+        share memory with it (as ``to_numpy`` does): read them, do not write to them.
 
     Raises
     ------
@@ -617,8 +618,9 @@ def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> np.ndarray:
     Examples
     --------
     >>> import dispatch
-    >>> float_columns(dispatch.load_scenario().generators, ["p_min", "p_max"])[:, 0].tolist()
-    [10.0, 40.0]
+    >>> p_min, p_max = float_columns(dispatch.load_scenario().generators, ["p_min", "p_max"])
+    >>> float(p_min[0]), float(p_max[0])
+    (20.0, 30.0)
     """
     rows, width = table.shape
     if rows * width <= FLOAT_COLUMNS_CELLS:
@@ -626,13 +628,10 @@ def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> np.ndarray:
         picks = [at.get(c, -1) for c in columns]
         if len(at) == width and all(j >= 0 for j in picks):
             try:
-                return table.to_numpy()[:, picks].T.astype(float, order="C")
+                return list(table.to_numpy()[:, picks].T.astype(float, order="C"))
             except (TypeError, ValueError):  # a value that is no number: as each column says
                 pass
-    out = np.empty((len(columns), rows))
-    for k, c in enumerate(columns):
-        out[k] = table[c].to_numpy(dtype=float)
-    return out
+    return [table[c].to_numpy(dtype=float) for c in columns]
 
 
 def _valid_block(frame: pd.DataFrame, columns: list[Column]) -> np.ndarray | None:
