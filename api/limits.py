@@ -3,21 +3,31 @@
 The estimate is the run plan's (:func:`dispatch.plan_run`: arithmetic on the
 loaded scenario, nothing computed; :mod:`dispatch.budget`); this module
 compares it with the time and memory a worker may spend and words the
-refusal, naming the setting that raises the limit.
+refusal, naming the setting that raises the limit. It also checks a fresh
+run's event times against its horizon (:func:`check_events`), the other
+check a run passes before it is stored.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from dispatch import plan_run
+from dispatch import DispatchError, plan_run
 from dispatch.budget import Cost, equilibrium_cost
+from dispatch.events import Conditions, schedule
 
 from .inputs import ParsedScenario
-from .problems import InputError, item
+from .problems import InputError, dispatch_error_item, item
 from .settings import Settings, env_name
 
-__all__ = ["check_equilibrium", "check_equilibrium_cost", "check_simulation", "describe"]
+__all__ = [
+    "check_equilibrium",
+    "check_equilibrium_cost",
+    "check_events",
+    "check_simulation",
+    "check_simulation_cost",
+    "describe",
+]
 
 
 def _what(cost: Cost) -> str:
@@ -76,8 +86,49 @@ def check_simulation(
             parsed.scenario, estimator=parsed.estimator, max_horizon_s=settings.max_horizon_s
         )
         cost = plan.cost
-    _check(cost, settings.run_timeout_s, env_name("run_timeout_s"), headroom)
+    check_simulation_cost(cost, settings, headroom)
     return first, cost
+
+
+def check_simulation_cost(cost: Cost, settings: Settings, headroom: int | None) -> None:
+    """:class:`InputError` (422) if a run of this estimate cannot finish (made again for
+    a check kept: a worker's headroom can change)."""
+    _check(cost, settings.run_timeout_s, env_name("run_timeout_s"), headroom)
+
+
+def check_events(parsed: ParsedScenario) -> None:
+    """A fresh run's event times against its horizon (it starts at 0), so that a bad one
+    is a 422 before the run is stored; :class:`InputError` naming the event's field.
+
+    A run continued from another (``initial_run``) is checked against that run's end
+    instead, where the route has it.
+
+    Examples
+    --------
+    >>> import dispatch
+    >>> from dispatch.result import jsonable
+    >>> from api.inputs import RawInput, parse_scenario
+    >>> from api.settings import Settings
+    >>> body = jsonable(dispatch.load_scenario("seed").to_dict())
+    >>> body |= {"simulation": {"horizon_s": 5},
+    ...          "events": [{"time_s": 9, "unit": "G1", "demand_mw": 30}]}
+    >>> parsed = parse_scenario(RawInput("json", json_body=body), Settings(), simulation=True)
+    >>> check_events(parsed)
+    Traceback (most recent call last):
+    ...
+    api.problems.InputError: generator 'G1', field 'events[0].time_s': event 0 at t = 9 s lies outside the run [0, 5) s
+    """
+    scenario = parsed.scenario
+    horizon = scenario.simulation.horizon_s
+    if parsed.initial_run is not None or not scenario.events or horizon is None:
+        return
+    try:
+        schedule(scenario.names, Conditions.of_table(scenario.generators), scenario.events,
+                 scenario.profile, 0.0, horizon)  # fmt: skip
+    except DispatchError as exc:
+        raise InputError(
+            [dispatch_error_item(exc, source=parsed.source, names=parsed.names)]
+        ) from None
 
 
 def describe(cost: Cost) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """The jobs the workers run, and the worker process itself.
 
 Jobs are plain module-level functions of a dict returning a dict: an
-equilibrium, a simulation and a plot. They never raise for bad input: an error
+equilibrium, the check of a run before it is stored, a simulation and a plot. They never raise for bad input: an error
 comes back as ``{"error": {...}}`` with the same items as a 422 response,
 marked ``"kind": "input"`` when the input is to blame.
 
@@ -37,10 +37,10 @@ from typing import Any
 
 from dispatch import DispatchError, equilibrium, load_scenario, simulate
 from dispatch.batch import load_compiled_kernels
-from dispatch.result import WarmStart
+from dispatch.result import WarmStart, jsonable
 
 from .inputs import decode_json, parse_scenario
-from .limits import check_equilibrium
+from .limits import check_equilibrium, check_events, check_simulation
 from .problems import (
     InputError,
     dispatch_error_item,
@@ -57,6 +57,7 @@ __all__ = [
     "JOBS",
     "answer_equilibrium",
     "equilibrium_job",
+    "prepare_simulation",
     "render_plot",
     "run_simulation",
     "serve",
@@ -84,6 +85,15 @@ def _pyplot() -> None:
 def _input_error(exc: DispatchError, job: dict[str, Any]) -> dict[str, Any]:
     detail = dispatch_error_item(exc, source=job.get("source", "json"), names=job.get("names"))
     return {"kind": "input", "message": str(exc), "detail": [detail]}
+
+
+def _items_error(exc: InputError) -> dict[str, Any]:
+    return {"kind": "input", "message": str(exc), "detail": exc.items}
+
+
+def _unlocated_error(exc: DispatchError) -> dict[str, Any]:
+    """A DispatchError's error as the server's handler words it (no source, no names)."""
+    return {"kind": "input", "message": str(exc), "detail": [dispatch_error_item(exc)]}
 
 
 def _numerical_error(exc: BaseException) -> dict[str, Any]:
@@ -187,7 +197,7 @@ def answer_equilibrium(job: dict[str, Any]) -> dict[str, Any]:
                                     simulation=False)  # fmt: skip
             cost = check_equilibrium(parsed, settings, job["headroom"])
     except InputError as exc:
-        return {"error": {"kind": "input", "message": str(exc), "detail": exc.items}}
+        return {"error": _items_error(exc)}
     except Exception as exc:
         if is_numerical(exc):
             return {"error": _numerical_error(exc)}
@@ -199,6 +209,53 @@ def answer_equilibrium(job: dict[str, Any]) -> dict[str, Any]:
     answer = equilibrium_json(outcome["result"], scenario.name, scenario.n_players,
                               parsed.warnings)  # fmt: skip
     return {"answer": answer, "cost": cost}
+
+
+def prepare_simulation(job: dict[str, Any]) -> dict[str, Any]:
+    """``POST /v1/simulations`` of a JSON body, up to the run to store: decoded,
+    validated, its events and its cost checked and its equilibrium solved here, so that
+    the server only reads the body, stores the run and hands the body to a run worker
+    (which parses it again: :func:`run_simulation`).
+
+    ``job``: ``body`` (the bytes), ``settings`` (the server's) and ``headroom`` (what a
+    job may allocate, or None). Returns plain data: ``equilibrium`` (the check's
+    payload), ``costs`` (the estimates of the check and of the run), ``scenario`` (the
+    body stored with the run), ``name``, ``n_units``, ``names`` and ``warnings``; or
+    ``{"initial_run": id}`` for a body that continues a run (checked by the server,
+    which has the store); or ``{"error": {...}}`` (kind ``input`` with the 422 items).
+    """
+    settings = job["settings"]
+    try:
+        with strict_numerics():
+            raw = decode_json(job["body"], simulation=True)
+            if raw.initial_run is not None:
+                return {"initial_run": raw.initial_run}
+            parsed = parse_scenario(raw, settings, simulation=True)
+    except InputError as exc:
+        return {"error": _items_error(exc)}
+    except DispatchError as exc:
+        return {"error": _unlocated_error(exc)}
+    except Exception as exc:
+        if is_numerical(exc):
+            return {"error": _numerical_error(exc)}
+        return {"error": _internal_error(exc, "check of a run")}
+    try:  # as the server checks a run it parsed itself: outside the strict numerics
+        check_events(parsed)
+        costs = check_simulation(parsed, settings, job["headroom"])
+        scenario = parsed.scenario
+        stored = jsonable(scenario.to_dict())
+    except InputError as exc:
+        return {"error": _items_error(exc)}
+    except DispatchError as exc:  # the run's plan can find the input infeasible
+        return {"error": _unlocated_error(exc)}
+    except Exception as exc:
+        return {"error": _internal_error(exc, "check of a run")}
+    outcome = equilibrium_job({"scenario": scenario, "source": "json", "names": parsed.names})
+    if "error" in outcome:
+        return outcome
+    return {"equilibrium": outcome["result"], "costs": costs, "scenario": stored,
+            "name": scenario.name, "n_units": scenario.n_players, "names": parsed.names,
+            "warnings": parsed.warnings}  # fmt: skip
 
 
 #: Stores this process opened for the runs it stored, by address (few: one per server).
@@ -222,7 +279,8 @@ def _attached(address: StoreAddress) -> RunStore:
 def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
     """Simulate one run, and store its outcome when the job says where.
 
-    ``job``: ``scenario`` (a loaded Scenario), ``estimator`` (or None),
+    ``job``: ``scenario`` (a loaded Scenario) or ``body`` (a JSON body's bytes, checked
+    by :func:`prepare_simulation`) with ``settings``, ``estimator`` (or None),
     ``source`` and ``names`` (for error locations), ``max_horizon_s``,
     ``timeout_s``, the settings that raise them (for messages), and
     ``initial`` (the final state of the run to continue, or None).
@@ -252,11 +310,19 @@ def run_simulation(job: dict[str, Any]) -> dict[str, Any]:
     return {"stored": stored, "finished": finished} if stored else {"stored": False}
 
 
+def _scenario(job: dict[str, Any]) -> Any:
+    """The job's scenario: given, or parsed from its JSON body (strict numerics on)."""
+    if "scenario" in job:
+        return job["scenario"]
+    raw = decode_json(job["body"], simulation=True)
+    return parse_scenario(raw, job["settings"], simulation=True).scenario
+
+
 def _simulate(job: dict[str, Any]) -> dict[str, Any]:
     try:
         with strict_numerics():
             initial = job.get("initial")
-            result = simulate(job["scenario"], estimator=job.get("estimator"), progress=_limits(job),
+            result = simulate(_scenario(job), estimator=job.get("estimator"), progress=_limits(job),
                               initial=None if initial is None else WarmStart.from_dict(initial))  # fmt: skip
             payload = simulation_payload(result)
             payload["final_state"] = result.final_state.to_dict()
@@ -265,6 +331,8 @@ def _simulate(job: dict[str, Any]) -> dict[str, Any]:
         return {"result": payload, "trajectories": stored}
     except _Stop as stop:
         return {"error": stop.error}
+    except InputError as exc:  # not for a body its check passed; if so, the run fails with it
+        return {"error": _items_error(exc)}
     except DispatchError as exc:
         return {"error": _input_error(exc, job)}
     except Exception as exc:
@@ -303,7 +371,8 @@ def render_plot(job: dict[str, Any]) -> dict[str, Any]:
 
 
 JOBS = {"equilibrium": equilibrium_job, "answer_equilibrium": answer_equilibrium,
-        "simulation": run_simulation, "plot": render_plot}  # fmt: skip
+        "prepare_simulation": prepare_simulation, "simulation": run_simulation,
+        "plot": render_plot}  # fmt: skip
 
 
 # ------------------------------------------------------------------ worker process

@@ -27,8 +27,14 @@ from dispatch.result import jsonable
 
 from ..deps import Caller, CallerDep, RuntimeDep
 from ..errors import InputError, dispatch_error_item, item
-from ..inputs import RawInput, read_request
-from ..limits import check_simulation, describe
+from ..inputs import RawInput, decode_json, read_request
+from ..limits import (
+    check_equilibrium_cost,
+    check_events,
+    check_simulation,
+    check_simulation_cost,
+    describe,
+)
 from ..openapi import request_body
 from ..results import TrajectoryLayout
 from ..runtime import Runtime, wait_future
@@ -48,7 +54,7 @@ from ..schemas import (
 from ..settings import env_name
 from ..store import RunRecord
 from ..trajectories import Selection, count_rows, csv_pieces, json_pieces
-from .equilibrium import ERRORS, parse, solve_once
+from .equilibrium import ERRORS, job_error, parse, solve_once
 
 router = APIRouter(prefix="/v1/simulations", tags=["simulations"])
 T = TypeVar("T")
@@ -161,28 +167,33 @@ def _initial_state(runtime: Runtime, parsed: Any, caller: Caller) -> dict[str, A
     return final
 
 
-def _check_events(parsed: Any) -> None:
-    """Event times against the run (a fresh run starts at 0), so that a bad one is a 422 now."""
-    scenario = parsed.scenario
-    horizon = scenario.simulation.horizon_s
-    if parsed.initial_run is not None or not scenario.events or horizon is None:
-        return
-    try:
-        schedule(scenario.names, Conditions.of_table(scenario.generators), scenario.events,
-                 scenario.profile, 0.0, horizon)  # fmt: skip
-    except DispatchError as exc:
-        raise InputError(
-            [dispatch_error_item(exc, source=parsed.source, names=parsed.names)]
-        ) from None
+def _run_job(runtime: Runtime, **what: Any) -> dict[str, Any]:
+    """A run worker's job (:func:`api.worker.run_simulation`): ``what`` and the limits."""
+    settings = runtime.settings
+    return {
+        **what,
+        "max_horizon_s": settings.max_horizon_s,
+        "timeout_s": settings.run_timeout_s,
+        "horizon_setting": env_name("max_horizon_s"),
+        "timeout_setting": env_name("run_timeout_s"),
+    }
 
 
 def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord, Any]:
+    if raw.body is not None:
+        prepared = _prepare_json(runtime, raw, caller)
+        if prepared is not None:
+            return prepared
+        # A body that continues a run: decoded and checked here, where the store is.
+        hit = runtime.cache.get(raw.key, "parsed")
+        raw = RawInput("json", key=raw.key, parsed=hit) if hit is not None else decode_json(
+            raw.body, simulation=True, key=raw.key)  # fmt: skip
     settings = runtime.settings
     parsed = parse(raw, runtime, simulation=True)
     # Identical bytes were checked before: their estimate and stored body are kept.
     checked = runtime.cache.get(raw.key, "run")
     if checked is None:
-        _check_events(parsed)
+        check_events(parsed)
     warm = _initial_state(runtime, parsed, caller)
     _, cost = check_simulation(parsed, settings, runtime.memory_headroom_bytes(),
                                None if checked is None else checked[0])  # fmt: skip
@@ -200,17 +211,8 @@ def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord
         "initial_run": parsed.initial_run,
         "initial": warm,
     }
-    job = {
-        "scenario": parsed.scenario,
-        "initial": warm,
-        "estimator": parsed.estimator,
-        "source": parsed.source,
-        "names": parsed.names,
-        "max_horizon_s": settings.max_horizon_s,
-        "timeout_s": settings.run_timeout_s,
-        "horizon_setting": env_name("max_horizon_s"),
-        "timeout_setting": env_name("run_timeout_s"),
-    }
+    job = _run_job(runtime, scenario=parsed.scenario, initial=warm, estimator=parsed.estimator,
+                   source=parsed.source, names=parsed.names)  # fmt: skip
     return runtime.submit_run(
         body,
         options,
@@ -220,6 +222,44 @@ def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord
         job,
         owner=caller.owner,
     )
+
+
+def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord, Any] | None:
+    """A JSON body's run, checked by a request worker (:func:`api.worker.prepare_simulation`
+    decodes, validates, checks and solves it) once for identical bytes, its costs checked
+    every time, and parsed again by the run worker: the server parses nothing. None for a
+    body that continues a run (``initial_run``)."""
+    assert raw.body is not None
+    if b"initial_run" in raw.body:  # the worker would find it too, after a round trip
+        return None
+    settings = runtime.settings
+    headroom = runtime.memory_headroom_bytes()
+    checked = runtime.cache.get(raw.key, "prepared")
+    if checked is None:
+        job = {"body": raw.body, "settings": settings, "headroom": headroom}
+        checked = runtime.compute("prepare_simulation", job, label="check of a run's JSON body")
+        if "error" in checked:
+            raise job_error(checked["error"], runtime, "check of the run")
+        if "initial_run" in checked:  # spelled with escapes: not found in the bytes
+            return None
+        runtime.cache.put(raw.key, "prepared", checked)
+    else:
+        first, cost = checked["costs"]
+        check_equilibrium_cost(first, settings, headroom)
+        check_simulation_cost(cost, settings, headroom)
+    options = {
+        "source": "json",
+        "estimator": None,
+        "warnings": checked["warnings"],
+        "estimate": describe(checked["costs"][1]),
+        "initial_run": None,
+        "initial": None,
+    }
+    job = _run_job(runtime, body=raw.body, settings=settings, initial=None, estimator=None,
+                   source="json", names=checked["names"])  # fmt: skip
+    initial = {"equilibrium": dict(checked["equilibrium"])}
+    return runtime.submit_run(checked["scenario"], options, checked["name"], checked["n_units"],
+                              initial, job, owner=caller.owner)  # fmt: skip
 
 
 # -------------------------------------------------------------------------- routes
@@ -259,7 +299,8 @@ async def create_simulation(request: Request, runtime: RuntimeDep, caller: Calle
             headers={"Retry-After": str(settings.retry_after_s)},
         )
     try:
-        raw = await read_request(request, simulation=True, cache=runtime.cache)
+        # A JSON body is decoded and checked by a request worker: the server reads it.
+        raw = await read_request(request, simulation=True, cache=runtime.cache, decode=False)
         async with runtime.admit():
             record, future = await run_in_threadpool(_prepare, runtime, raw, caller)
     except BaseException:
