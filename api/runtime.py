@@ -214,6 +214,11 @@ class Runtime:
         self.cache = ContentCache()
         #: Decoded trajectory layouts, by the digest of the stored layout.
         self.layouts = ContentCache(size=32, max_body_bytes=4 << 20)
+        #: The settings a worker parses a body with: the server's without its keys and its
+        #: database URL, which a job (on a Dask cluster: another machine) has no use for.
+        self.job_settings = settings.model_copy(
+            update={"api_keys": [], "admin_keys": [], "api_key": None, "database_url": None}
+        )
 
     # -- life cycle -------------------------------------------------------------------
     def open_store(self) -> RunStore:

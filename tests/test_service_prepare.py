@@ -14,6 +14,7 @@ replaced by ones that fail, and a run is still stored and simulated.
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 import tempfile
 import time
@@ -49,18 +50,21 @@ def _post(client: TestClient, body: dict[str, Any] | bytes) -> Any:
 
 
 class Jobs:
-    """The kinds of request-worker jobs the server sent (wrapping its pool's ``call``)."""
+    """The request-worker jobs the server sent, and their kinds (wrapping the pool's
+    ``call``; ``pool="runs"``: the run workers' jobs)."""
 
-    def __init__(self, client: TestClient, monkeypatch: pytest.MonkeyPatch):
+    def __init__(self, client: TestClient, monkeypatch: pytest.MonkeyPatch, pool: str = "requests"):
         self.kinds: list[str] = []
-        pool = client.app.state.runtime.requests
-        call = pool.call
+        self.jobs: list[dict[str, Any]] = []
+        workers = getattr(client.app.state.runtime, pool)
+        call = workers.call
 
         def counted(kind: str, job: dict[str, Any], **kw: Any) -> dict[str, Any]:
             self.kinds.append(kind)
+            self.jobs.append(job)
             return call(kind, job, **kw)
 
-        monkeypatch.setattr(pool, "call", counted)
+        monkeypatch.setattr(workers, "call", counted)
 
 
 def _old_path(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -247,6 +251,25 @@ def test_a_body_that_continues_a_run_is_continued(make_client: Callable[..., Tes
     assert plain.json()["dispatch"] == escaped.json()["dispatch"]
     stored = client.app.state.runtime.store.get(escaped.json()["id"])
     assert stored.options["initial_run"] == run_id
+
+
+def test_jobs_carry_the_servers_limits_not_its_keys(
+    make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    client = make_client(api_keys=["secret-key"], admin_keys=["admin-key"],
+                         max_simulation_units=77, max_events=9)  # fmt: skip
+    checks, runs = Jobs(client, monkeypatch), Jobs(client, monkeypatch, pool="runs")
+    r = client.post("/v1/simulations", content=json.dumps(_seed_run()).encode(),
+                    headers={**JSON, "X-API-Key": "secret-key"})  # fmt: skip
+    assert r.status_code == 201, r.text
+    assert checks.kinds == ["prepare_simulation"] and runs.kinds == ["simulation"]
+    for job in (checks.jobs[0], runs.jobs[0]):
+        sent = job["settings"]
+        assert (sent.max_simulation_units, sent.max_events) == (77, 9)
+        assert not sent.keys() and sent.api_key is None and sent.database_url is None
+    # A run worker may be on another machine: nothing of the keys is in its job's bytes.
+    assert b"secret-key" not in pickle.dumps(runs.jobs[0])
+    assert b"admin-key" not in pickle.dumps(runs.jobs[0])
 
 
 @pytest.fixture(scope="module")

@@ -236,7 +236,7 @@ def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunR
     headroom = runtime.memory_headroom_bytes()
     checked = runtime.cache.get(raw.key, "prepared")
     if checked is None:
-        job = {"body": raw.body, "settings": settings, "headroom": headroom}
+        job = {"body": raw.body, "settings": runtime.job_settings, "headroom": headroom}
         checked = runtime.compute("prepare_simulation", job, label="check of a run's JSON body")
         if "error" in checked:
             raise job_error(checked["error"], runtime, "check of the run")
@@ -255,8 +255,8 @@ def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunR
         "initial_run": None,
         "initial": None,
     }
-    job = _run_job(runtime, body=raw.body, settings=settings, initial=None, estimator=None,
-                   source="json", names=checked["names"])  # fmt: skip
+    job = _run_job(runtime, body=raw.body, settings=runtime.job_settings, initial=None,
+                   estimator=None, source="json", names=checked["names"])  # fmt: skip
     initial = {"equilibrium": dict(checked["equilibrium"])}
     return runtime.submit_run(checked["scenario"], options, checked["name"], checked["n_units"],
                               initial, job, owner=caller.owner)  # fmt: skip
