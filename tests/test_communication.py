@@ -8,7 +8,11 @@ the certificate's largest stable period (simulated just below and just above it)
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -320,13 +324,10 @@ def test_the_delay_margin_matches_simulation() -> None:
     assert growth[1.2] > 3.0, growth
 
 
-@pytest.mark.parametrize("case", ["seed", "case14"])
+@pytest.mark.parametrize("case", ["seed", "case14", "case39"])
 def test_the_period_map_applied_as_an_operator_agrees_with_the_formed_one(case: str) -> None:
     # The large loops' path (expm_multiply and ARPACK, never forming the map) against
     # the dense one (scipy.linalg.expm and every eigenvalue) on loops small enough for both.
-    # Not case39: there the operator's radius is not reproducible from run to run (about
-    # one process in three answers 0.99703 at half the largest stable period, where the
-    # formed map's is 0.998), a known fault of the operator path (docs/certificate.md).
     loop, _, x_star = _loop(case)
     with options.set(sampled_dense_max_states=0):
         assert not _sampled_linearization(loop, x_star).dense
@@ -334,13 +335,53 @@ def test_the_period_map_applied_as_an_operator_agrees_with_the_formed_one(case: 
     at = 0.5 * longest
     checks = [(at, 0.0), (at, 0.3 * at), (at, 1.7 * at), (1.1 * longest, 0.0)]
     dense = [sampled_spectral_radius(loop, x_star, T, tau) for T, tau in checks]
-    margin = delay_margin(loop, x_star, at)
     with options.set(sampled_dense_max_states=0):
         operator = [sampled_spectral_radius(loop, x_star, T, tau) for T, tau in checks]
-        assert largest_stable_period(loop, x_star) == pytest.approx(longest, rel=1e-3)
-        assert delay_margin(loop, x_star, at) == pytest.approx(margin, rel=1e-3)
     assert operator == pytest.approx(dense, rel=1e-6)
     assert dense[-1] > 1.0 > dense[0]
+    if case == "case39":  # its bisections on the operator cost a minute: the radii suffice
+        return
+    margin = delay_margin(loop, x_star, at)
+    with options.set(sampled_dense_max_states=0):
+        assert largest_stable_period(loop, x_star) == pytest.approx(longest, rel=1e-3)
+        assert delay_margin(loop, x_star, at) == pytest.approx(margin, rel=1e-3)
+
+
+# A separate process: the operator path's radius of case39 at a period, ARPACK's restarts
+# seeded by argv[2] (case39 at half its largest stable period drew the top eigenvalue,
+# 0.998039, in about two processes in three from unseeded restarts, and 0.99703 in the
+# third; seeded, the former acceptance of Ritz pairs missed it by 1.1e-6 and 6.5e-6 at
+# seeds 23 and 27).
+_OPERATOR_RADIUS_RUN = """
+import sys, numpy as np, dispatch
+from dispatch import options
+from dispatch.control import operator_radius
+from dispatch.control.sampled import sampled_spectral_radius
+operator_radius._ARPACK_SEED = int(sys.argv[2])
+r = dispatch.simulate(dispatch.load_scenario("case39"), horizon_s=1.0, samples=2)
+x = r.loop.equilibrium_state(r.equilibrium.y, np.atleast_1d(r.equilibrium.multiplier))
+with options.set(sampled_dense_max_states=0):
+    print(repr(sampled_spectral_radius(r.loop, x, float(sys.argv[1]))))
+"""
+
+
+def test_the_operator_radius_of_case39_is_the_formed_ones_in_every_process() -> None:
+    loop, _, x_star = _loop("case39")
+    at = 0.5 * largest_stable_period(loop, x_star)
+    formed = sampled_spectral_radius(loop, x_star, at)
+    root = str(Path(dispatch.__file__).resolve().parents[1])  # this checkout's package
+    runs = []
+    for hash_seed, blas, arpack in (("0", "1", "0"), ("1", "2", "23"), ("2", "1", "27")):
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed, "OPENBLAS_NUM_THREADS": blas,
+               "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+        runs.append(subprocess.Popen([sys.executable, "-c", _OPERATOR_RADIUS_RUN, repr(at), arpack],
+                                     env=env, stdout=subprocess.PIPE, text=True))  # fmt: skip
+    radii = []
+    for run in runs:
+        out, _ = run.communicate()
+        assert run.returncode == 0
+        radii.append(float(out.split()[-1]))
+    assert radii == pytest.approx([formed] * 3, rel=1e-6), (formed, radii)
 
 
 def test_the_conserved_sums_solved_for_sparsely_span_those_of_the_svd() -> None:

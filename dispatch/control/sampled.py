@@ -41,6 +41,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from dispatch.control.normalize import criterion_scales
+from dispatch.control.operator_radius import arpack_seed, operator_radius
 from dispatch.control.rule import AffineSplit, Channels, ClosedLoop, StateLayout
 from dispatch.errors import GainError
 from dispatch.options import get as option
@@ -79,17 +80,8 @@ PERIOD_GAIN_CANDIDATES = {
 PERIOD_GAIN_REFINED = ("epsilon", "consensus_gain", "integral_gain", "multiplier_step")
 PERIOD_GAIN_STEPS = (3.0, 1.7, 1.3)
 
-# The operator path's ARPACK: eigenvalues sought, Krylov vectors, restarts, tolerance.
-_ARPACK_EIGENVALUES = 4
-_ARPACK_VECTORS = 60
-_ARPACK_MAXITER = 100
-_ARPACK_TOL = 1e-6
-# The slow continuous modes the operator's eigenvalues are also sought from, and the
-# steps of the block Krylov space that resolves them.
+# The slow continuous modes the operator's eigenvalues are also sought from.
 _SLOW_MODES = 12
-_REFINE_STEPS = 6
-# A Ritz pair of that space counts when its residual is below this of its value.
-_RITZ_RESIDUAL = 1e-6
 
 # Spectral radii within this of 1 count as unstable (the map's modes near 1 decay in
 # thousands of periods at best).
@@ -459,7 +451,9 @@ def _slow_modes(M: sp.csr_array, deflation: _Deflation) -> np.ndarray:
     R = sp.csc_array(deflation.L @ M @ deflation.Q)
     k = min(deflation.W.shape[1] + _SLOW_MODES, R.shape[0] - 2)
     try:
-        _, U = spla.eigs(R, k=k, sigma=option("arpack_shift"), v0=np.ones(R.shape[0]))
+        _, U = spla.eigs(
+            R, k=k, sigma=option("arpack_shift"), v0=np.ones(R.shape[0]), **arpack_seed()
+        )
     except (spla.ArpackNoConvergence, RuntimeError):  # the ARPACK pass alone then
         return np.zeros((R.shape[0], 0))
     parts = deflation.project(np.hstack([U.real, U.imag]))
@@ -604,58 +598,19 @@ def _radius(lin: _SampledLinearization, period_s: float, delay_s: float) -> floa
 
 
 def _operator_radius(op: spla.LinearOperator, lin: _SampledLinearization, pipeline: int) -> float:
-    """The largest modulus among the period operator's eigenvalues.
+    """The largest modulus among the period operator's eigenvalues (:func:`operator_radius`).
 
-    ARPACK (``which="LM"``, a loose tolerance, its converged pairs kept when it stops
-    short) locates the outer eigenvalues; a block Krylov space started from its Ritz
-    vectors and from the continuous loop's slowest modes (each held copy and message in
-    flight equal to its state, as at rest) then resolves them: a Ritz pair counts only
-    with a residual below ``_RITZ_RESIDUAL`` of its value. The slow modes are there because at
-    short periods their eigenvalues (``exp(λT)``, ``λT`` small) crowd near +1, where
-    ARPACK converges to the crowd's outer, oscillating members and may miss the top one
-    (case118 at 1.7 ms: 0.999584 by ARPACK, 0.999633 the formed map's radius).
+    Its space also starts from the continuous loop's slowest modes (each held copy and
+    message in flight equal to its state, as at rest): at short periods their eigenvalues
+    (``exp(λT)``, ``λT`` small) crowd near +1, where ARPACK converges to the crowd's
+    outer, oscillating members and may miss the top one (case118 at 1.7 ms: 0.999584
+    by ARPACK, 0.999633 the formed map's radius).
     """
-    size = op.shape[0]
-    v0 = np.random.default_rng(0).standard_normal(size)
-    try:
-        vals, vecs = spla.eigs(op, k=min(_ARPACK_EIGENVALUES, size - 2), which="LM", v0=v0,
-                               tol=_ARPACK_TOL, ncv=min(size, _ARPACK_VECTORS),
-                               maxiter=_ARPACK_MAXITER)  # fmt: skip
-    except spla.ArpackNoConvergence as exc:  # its converged pairs still start the space
-        vals, vecs = exc.eigenvalues, exc.eigenvectors
-    if not np.all(np.isfinite(vals)):
-        return math.inf
-    start = [np.real(vecs), np.imag(vecs)]
+    start = None
     if lin.slow is not None and lin.slow.shape[1]:
         sent = (lin.deflation.Q @ lin.slow)[lin.select]
-        start.append(np.vstack([lin.slow, *([sent] * (pipeline + 1))]))  # (x̃, h, p_1 … p_q)
-    basis, images = np.zeros((size, 0)), np.zeros((size, 0))
-    V = np.hstack(start)
-    for _ in range(_REFINE_STEPS):
-        scale = float(np.max(np.linalg.norm(V, axis=0))) if V.size else 0.0
-        V = V - basis @ (basis.T @ V)
-        V = V - basis @ (basis.T @ V)  # twice is enough (Kahan)
-        Qv, rr, _ = scipy.linalg.qr(V, mode="economic", pivoting=True)
-        # what is left of the block against its size before: roundoff is no direction
-        V = Qv[:, np.abs(np.diag(rr)) > 1e-8 * scale] if rr.size else Qv
-        if not V.shape[1]:
-            break
-        V = V - basis @ (basis.T @ V)
-        FV = np.column_stack([op.matvec(c) for c in V.T])
-        basis, images = np.hstack([basis, V]), np.hstack([images, FV])
-        V = FV
-    if not np.all(np.isfinite(images)):
-        return math.inf
-    theta, Y = scipy.linalg.eig(basis.T @ images)
-    X = basis @ Y
-    residual = np.linalg.norm(images @ Y - X * theta, axis=0)
-    good = residual <= _RITZ_RESIDUAL * np.maximum(np.abs(theta), 1e-300) * np.linalg.norm(
-        X, axis=0
-    )
-    if not np.any(good):
-        raise GainError("no eigenvalue of the period map could be resolved",
-                        field="communication")  # fmt: skip
-    return float(np.max(np.abs(theta[good])))
+        start = np.vstack([lin.slow, *([sent] * (pipeline + 1))])  # (x̃, h, p_1 … p_q)
+    return operator_radius(op, start)
 
 
 def _first_unstable(
