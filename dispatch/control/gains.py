@@ -31,6 +31,7 @@ from dispatch.control.normalize import (
     floored_curvatures,
     rule_curvatures,
 )
+from dispatch.control.operator_radius import arpack_seed
 from dispatch.control.rule import Channels, ClosedLoop, Gains
 from dispatch.control.sampled import sampled_rate
 from dispatch.control.stability import (
@@ -340,7 +341,7 @@ def local_decay_rate(loop: ClosedLoop, reference: Any, oscillations: bool = True
         try:
             ev = spla.eigs(
                 sp.csc_array(M), k=k, sigma=option("arpack_shift"), which="LM",
-                return_eigenvectors=False, tol=1e-8, maxiter=50 * k,
+                return_eigenvectors=False, tol=1e-8, maxiter=50 * k, **arpack_seed(),
             )  # fmt: skip
         except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError):
             return None
@@ -391,7 +392,8 @@ def oscillation_abscissa(M: Any) -> float:
     for omega in _OSCILLATION_SHIFTS:
         try:
             ev, vec = spla.eigs(A, k=min(6, n - 2), sigma=1j * omega, which="LM",
-                                ncv=min(n - 1, 40), tol=1e-3, maxiter=300)  # fmt: skip
+                                ncv=min(n - 1, 40), tol=1e-3, maxiter=300,
+                                **arpack_seed())  # fmt: skip
         except (spla.ArpackNoConvergence, spla.ArpackError, RuntimeError):
             continue
         vec = vec / np.linalg.norm(vec, axis=0)

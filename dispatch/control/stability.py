@@ -26,6 +26,7 @@ import scipy.sparse.linalg as spla
 from dispatch.control.estimator import boundary_layer_spectrum
 from dispatch.control.graph import Digraph
 from dispatch.control.normalize import criterion_scales
+from dispatch.control.operator_radius import arpack_seed
 from dispatch.control.rule import ClosedLoop, Gains
 from dispatch.errors import StabilityError
 from dispatch.options import get as option
@@ -483,7 +484,8 @@ def _arpack_attempts(n: int, k: int) -> list[tuple[str, dict[str, Any]]]:
     1/ε. Shift-invert around a small positive ``σ`` makes exactly those dominant
     (the eigenvalues nearest σ, the conserved zeros among them).
     """
-    base = {"k": k, "tol": 1e-10, "maxiter": max(1, n * option("arpack_maxiter_per_state"))}
+    maxiter = max(1, n * option("arpack_maxiter_per_state"))
+    base = {"k": k, "tol": 1e-10, "maxiter": maxiter, **arpack_seed()}  # one start everywhere
     ncv_more = min(n - 1, max(2 * k + 1, 4 * k + option("arpack_extra_vectors")))
     shift = f"ARPACK shift-invert around sigma = {option('arpack_shift'):g} 1/s"
     return [
