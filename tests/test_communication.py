@@ -215,10 +215,10 @@ def test_a_lossy_run_is_reproducible_from_its_seed() -> None:
     assert abs(a.communication["lost"] / n - 0.3) < 5 * np.sqrt(0.3 * 0.7 / n)
 
 
-@pytest.mark.parametrize("case", ["seed", "case14", "case39"])
-def test_event_triggered_runs_keep_a_positive_minimum_interval(case: str) -> None:
-    threshold = 1e-3
-    r = dispatch.simulate(case, horizon_s=10, samples=201, start="table",
+@pytest.mark.parametrize(("case", "horizon_s"), [("seed", 10), ("case14", 10), ("case39", 4)])
+def test_event_triggered_runs_keep_a_positive_minimum_interval(case: str, horizon_s: float) -> None:
+    threshold = 1e-3  # case39 over 4 s: its ten units already broadcast about 6,900 times
+    r = dispatch.simulate(case, horizon_s=horizon_s, samples=201, start="table",
                           communication={"mode": "event", "threshold": threshold})  # fmt: skip
     rec = r.communication
     assert rec["broadcasts"] > r.loop.layout.n_players  # the trigger fired
@@ -371,7 +371,9 @@ def test_the_operator_radius_of_case39_is_the_formed_ones_in_every_process() -> 
     formed = sampled_spectral_radius(loop, x_star, at)
     root = str(Path(dispatch.__file__).resolve().parents[1])  # this checkout's package
     runs = []
-    for hash_seed, blas, arpack in (("0", "1", "0"), ("1", "2", "23"), ("2", "1", "27")):
+    # Restart seeds 23 and 27 are two that the acceptance at ARPACK's own tolerance failed
+    # on; the default start (seed 0, one BLAS thread) is the in-process comparison's.
+    for hash_seed, blas, arpack in (("1", "2", "23"), ("2", "1", "27")):
         env = {**os.environ, "PYTHONHASHSEED": hash_seed, "OPENBLAS_NUM_THREADS": blas,
                "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}  # fmt: skip
         runs.append(subprocess.Popen([sys.executable, "-c", _OPERATOR_RADIUS_RUN, repr(at), arpack],
@@ -381,7 +383,7 @@ def test_the_operator_radius_of_case39_is_the_formed_ones_in_every_process() -> 
         out, _ = run.communicate()
         assert run.returncode == 0
         radii.append(float(out.split()[-1]))
-    assert radii == pytest.approx([formed] * 3, rel=1e-6), (formed, radii)
+    assert radii == pytest.approx([formed] * 2, rel=1e-6), (formed, radii)
 
 
 def test_the_conserved_sums_solved_for_sparsely_span_those_of_the_svd() -> None:
