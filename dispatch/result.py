@@ -983,6 +983,11 @@ def jsonable(value: Any) -> Any:
     >>> jsonable({"y": np.array([1.5, np.inf]), "ok": np.bool_(True)})
     {'y': [1.5, None], 'ok': True}
     """
+    kind = type(value)  # the common leaves first: the abstract Mapping test costs more
+    if kind is float:
+        return value if math.isfinite(value) else None
+    if kind is str:
+        return value
     if isinstance(value, Mapping):
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):

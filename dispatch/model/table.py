@@ -624,9 +624,10 @@ def float_columns(table: pd.DataFrame, columns: Sequence[str]) -> list[np.ndarra
     """
     rows, width = table.shape
     if rows * width <= FLOAT_COLUMNS_CELLS:
-        at = {c: j for j, c in enumerate(table.columns)}
+        # the labels as one list: iterating an Index boxes each label at a cost per label
+        at = dict(zip(table.columns.tolist(), range(width), strict=True))
         picks = [at.get(c, -1) for c in columns]
-        if len(at) == width and all(j >= 0 for j in picks):
+        if len(at) == width and -1 not in picks:
             try:
                 return list(table.to_numpy()[:, picks].T.astype(float, order="C"))
             except (TypeError, ValueError):  # a value that is no number: as each column says
