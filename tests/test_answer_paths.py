@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -12,6 +13,7 @@ import dispatch
 from api.inputs import _object, loads
 from api.problems import InputError
 from dispatch import validation
+from dispatch.market.equilibrium import _slopes, _sorted_root_of_one, _sorted_root_on_piece
 from dispatch.model.table import FLOAT_COLUMNS_CELLS, float_columns, table_of_records
 
 
@@ -129,3 +131,35 @@ def test_float_columns_of_text_fail_as_the_column_does() -> None:
     with pytest.raises(ValueError, match="abc"):
         float_columns(table, ["xi", "D"])
     assert float_columns(table, ["xi"])[0].tobytes() == table["xi"].to_numpy(dtype=float).tobytes()
+
+
+def _root_problems() -> list[tuple[np.ndarray, ...]]:
+    """Small dispatch roots: smooth units, step units (s = 0), tied prices and breakpoints,
+    targets at and between the limits' sums."""
+    rng = np.random.default_rng(7)
+    out = []
+    for k in range(400):
+        n = int(rng.integers(1, 17))
+        c = rng.normal(40.0, 10.0, n)
+        if k % 3 == 0:
+            c = np.round(c / 5.0) * 5.0  # ties
+        s = rng.uniform(0.1, 2.0, n)
+        if k % 4 == 1:
+            s[rng.random(n) < 0.4] = 0.0  # steps
+        lo = rng.uniform(0.0, 20.0, n)
+        hi = lo + rng.uniform(0.0, 30.0, n) * (rng.random(n) < 0.9)
+        share = (0.0, 1.0, 0.5, float(rng.random()))[k % 4]
+        target = float(lo.sum() + share * (hi.sum() - lo.sum()))
+        out.append((c, s, lo, hi, np.float64(target)))
+    return out
+
+
+def test_the_root_of_one_problem_is_the_rows_root_bit_for_bit() -> None:
+    for c, s, lo, hi, target in _root_problems():
+        smooth, inv = _slopes(s)
+        mask = None if smooth is None else smooth[None]
+        rows = _sorted_root_on_piece(
+            c[None], s[None], inv[None], mask, lo[None], hi[None], np.array([target])
+        )
+        one = _sorted_root_of_one(c, s, inv, smooth, lo, hi, float(target))
+        assert np.float64(one).tobytes() == rows[0].tobytes(), (c, s, lo, hi, target)
