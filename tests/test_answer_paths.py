@@ -13,6 +13,8 @@ import dispatch
 from api.inputs import _object, loads
 from api.problems import InputError
 from dispatch import validation
+from dispatch.control.rule import Gains
+from dispatch.control.section import ControllerSection
 from dispatch.market.equilibrium import _slopes, _sorted_root_of_one, _sorted_root_on_piece
 from dispatch.model.table import FLOAT_COLUMNS_CELLS, float_columns, table_of_records
 
@@ -163,3 +165,30 @@ def test_the_root_of_one_problem_is_the_rows_root_bit_for_bit() -> None:
         )
         one = _sorted_root_of_one(c, s, inv, smooth, lo, hi, float(target))
         assert np.float64(one).tobytes() == rows[0].tobytes(), (c, s, lo, hi, target)
+
+
+def _controllers() -> list[Any]:
+    shipped = [dispatch.load_scenario(n).controller for n in dispatch.shipped_scenarios()]
+    given = [c for c in shipped if c is not None]
+    assert given
+    return [
+        *given,
+        {},
+        {"alpha": 2},
+        {"order": 2},
+        {"order": 4, "k": 2.5},
+        {"order": 4, "k": [1, 2, 3], "epsilon": 1},
+        {"k": (2.0, 4.0), "output": "paper", "estimator": "paper", "normalization": "none"},
+        {"wrapping": "set-point", "rule": "off", "integral_gain": 3, "gradient_gain": 0.5},
+    ]
+
+
+@pytest.mark.parametrize("body", _controllers())
+def test_gains_of_a_section_are_the_gains_built_from_its_values(body: Any) -> None:
+    quick = Gains.from_dict(body)
+    general = Gains(**validation.validated(ControllerSection, body).resolved())
+    assert quick == general
+    assert [(type(v), v) for v in vars(quick).values()] == [
+        (type(v), v) for v in vars(general).values()
+    ]
+    assert list(vars(quick)) == list(vars(general))
