@@ -27,6 +27,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import os
+import pickle
 import resource
 import signal
 import sys
@@ -432,8 +433,10 @@ def serve(argv: list[str]) -> None:
     """Main loop of a worker process: ``serve([fd, parent_pid, memory_mb, name])``.
 
     ``fd`` is this end of a socket pair to the server; each message is
-    ``(kind, job)`` with ``kind`` a key of :data:`JOBS`, each answer the job's
-    dict. The first message sent is ``("ready", pid, address_space_bytes)``.
+    ``(kind, job)`` with ``kind`` a key of :data:`JOBS`, or ``(kind, job,
+    settings_pickle)`` for a job whose ``settings`` travel apart (loaded when they
+    differ from the last job's); each answer is the job's dict. The first message
+    sent is ``("ready", pid, address_space_bytes)``.
     The loop ends when the server closes the socket.
     """
     fd, parent, memory_mb = int(argv[0]), int(argv[1]), int(argv[2])
@@ -451,9 +454,11 @@ def serve(argv: list[str]) -> None:
         reason = str(exc).splitlines()[0] if str(exc) else ""
         sys.stderr.write(f"worker {name} could not start: {type(exc).__name__}: {reason}\n")
         os._exit(1)
+    settings: Any = None
+    settings_pickle = None
     while True:
         try:
-            kind, job = conn.recv()
+            message = conn.recv()
         except (EOFError, OSError):
             os._exit(0)
         except MemoryError:
@@ -463,13 +468,18 @@ def serve(argv: list[str]) -> None:
             }  # fmt: skip
             conn.send(outcome)
             continue
+        kind, job = message[0], message[1]
         try:
+            if len(message) > 2:  # the job's settings, loaded again only when they change
+                if message[2] != settings_pickle:
+                    settings, settings_pickle = pickle.loads(message[2]), message[2]
+                job["settings"] = settings
             outcome = JOBS[kind](job)
         except MemoryError as exc:
             outcome = {"error": _numerical_error(exc)}
         except BaseException as exc:  # a job never raises; if it does, the worker lives on
             outcome = {"error": _internal_error(exc, f"{name} {kind}")}
-        del job
+        del job, message
         try:
             conn.send(outcome)
         except MemoryError as exc:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 import queue
 import signal
 import socket
@@ -270,7 +271,7 @@ class ProcessPool:
             try:
                 if not w.ready:
                     self._await_ready(w)
-                w.conn.send((kind, job))
+                w.conn.send(_message(kind, job))
                 finished = _answer(w.conn, timeout_s, cancel)
                 if finished:
                     return dict(w.conn.recv())
@@ -303,6 +304,18 @@ class ProcessPool:
         finally:
             if back is not None and not self._stopping:
                 self._idle.put(back)
+
+
+def _message(kind: str, job: dict[str, Any]) -> tuple[Any, ...]:
+    """``(kind, job)`` as a worker receives it (:func:`api.worker.serve`): a job's
+    ``settings``, the same for every job of a server, travel apart as their pickle, which
+    the worker loads only when it differs from the last one (loading them was most of
+    the cost of receiving a small job)."""
+    settings = job.get("settings")
+    if settings is None:
+        return (kind, job)
+    rest = {key: value for key, value in job.items() if key != "settings"}
+    return (kind, rest, pickle.dumps(settings, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 #: How often a job's wait looks at its cancel event, in s.

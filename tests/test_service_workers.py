@@ -4,12 +4,14 @@
   the other worker keeps its process and the pool keeps answering.
 * An allocation beyond the worker's address-space cap fails the job with a
   message; the worker survives it.
+* A job's settings, sent apart from it, are the ones the job runs with.
 * A run whose pace shows that it cannot finish within its limit stops early
   with a message naming the setting that raises the limit.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 from typing import Any
 
@@ -18,7 +20,8 @@ import pytest
 from conftest import make_random_table as random_table
 
 import dispatch
-from api.worker import run_simulation
+from api.settings import Settings
+from api.worker import answer_equilibrium, run_simulation
 from api.workers import ProcessPool
 
 pytestmark = pytest.mark.slow  # real server or worker processes
@@ -112,3 +115,20 @@ def test_a_run_that_cannot_finish_stops_early() -> None:
     out = run_simulation(simulation_job(LONG, 1.0))
     assert out["error"]["kind"] == "timeout"
     assert out["error"]["message"].endswith("(raise DISPATCH_RUN_TIMEOUT_S)")
+
+
+def test_a_worker_answers_each_job_with_that_jobs_settings(pools: Any) -> None:
+    """The settings travel apart from the job and are loaded again when they change."""
+    pool = pools(1)
+    body = json.dumps(dispatch.load_scenario("seed").to_dict()).encode()
+    default, narrow = Settings(), Settings(max_units=3)
+    answers = []
+    for settings in (default, default, narrow, narrow, default):
+        job = {"body": body, "settings": settings, "headroom": None}
+        answers.append((pool.call("answer_equilibrium", job, timeout_s=120, label="answer"),
+                        answer_equilibrium(job)))  # fmt: skip
+    for got, inline in answers:
+        assert got == inline
+    kinds = ["error" in got for got, _ in answers]
+    assert kinds == [False, False, True, True, False]
+    assert "limit of 3" in answers[2][0]["error"]["message"]

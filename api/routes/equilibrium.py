@@ -122,7 +122,7 @@ def _answer_json(runtime: Runtime, raw: RawInput) -> bytes:
         cost, answer = kept
         check_equilibrium_cost(cost, settings, headroom)
         return bytes(answer)
-    job = {"body": raw.body, "settings": settings, "headroom": headroom}
+    job = {"body": raw.body, "settings": runtime.job_settings, "headroom": headroom}
     outcome = runtime.compute("answer_equilibrium", job, label="equilibrium of a JSON body")
     if "error" in outcome:
         raise job_error(outcome["error"], runtime, "equilibrium")
