@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import io
 import logging
+import shutil
+import tempfile
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -195,3 +197,17 @@ def make_client(
         errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
         assert not errors, [r.getMessage() for r in errors]
     assert not any(r.exc_info for r in caplog.records), "a traceback reached the log"
+
+
+@pytest.fixture(scope="module")
+def workers() -> Iterator[TestClient]:
+    """An app with its worker processes (one per pool), shared by a test module; no
+    internal error afterwards."""
+    data = Path(tempfile.mkdtemp(prefix="dispatch-workers-"))
+    app = create_app(Settings(data_dir=data, executor="process", workers=1, wait_s=60))
+    try:
+        with TestClient(app) as client:
+            yield client
+            assert app.state.runtime.internal_errors == 0
+    finally:
+        shutil.rmtree(data, ignore_errors=True)

@@ -19,7 +19,6 @@ import json
 import shutil
 import tempfile
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,19 +33,6 @@ from api.settings import Settings
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # starlette's notice that it prefers httpx2 over httpx
     from fastapi.testclient import TestClient
-
-
-@pytest.fixture(scope="module")
-def workers() -> Iterator[TestClient]:
-    """An app with its worker processes (one per pool)."""
-    data = Path(tempfile.mkdtemp(prefix="dispatch-failures-"))
-    app = create_app(Settings(data_dir=data, executor="process", workers=1, wait_s=60))
-    try:
-        with TestClient(app) as client:
-            yield client
-            assert app.state.runtime.internal_errors == 0
-    finally:
-        shutil.rmtree(data, ignore_errors=True)
 
 
 @pytest.fixture

@@ -15,11 +15,9 @@ from __future__ import annotations
 
 import json
 import pickle
-import shutil
-import tempfile
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -27,8 +25,6 @@ import pytest
 import api.inputs as inputs
 import api.routes.simulations as simulations
 import dispatch
-from api.main import create_app
-from api.settings import Settings
 from dispatch.result import jsonable
 
 with warnings.catch_warnings():
@@ -270,19 +266,6 @@ def test_jobs_carry_the_servers_limits_not_its_keys(
     # A run worker may be on another machine: nothing of the keys is in its job's bytes.
     assert b"secret-key" not in pickle.dumps(runs.jobs[0])
     assert b"admin-key" not in pickle.dumps(runs.jobs[0])
-
-
-@pytest.fixture(scope="module")
-def workers() -> Iterator[TestClient]:
-    """An app with its worker processes (one per pool)."""
-    data = tempfile.mkdtemp(prefix="dispatch-prepare-")
-    app = create_app(Settings(data_dir=data, executor="process", workers=1, wait_s=60))
-    try:
-        with TestClient(app) as client:
-            yield client
-            assert app.state.runtime.internal_errors == 0
-    finally:
-        shutil.rmtree(data, ignore_errors=True)
 
 
 def test_with_worker_processes_the_server_neither_decodes_nor_parses(
