@@ -23,6 +23,7 @@ only assembles them.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -82,16 +83,11 @@ def _keys(model: type[BaseModel]) -> list[str]:
     return keys
 
 
-# A section's keys by model (its fields are fixed when the class is made): a body's
-# sections and each of its generator rows looked them up on every validation.
-_KNOWN_KEYS: dict[type[BaseModel], frozenset[str]] = {}
-
-
+@functools.cache  # a model's fields are fixed when its class is made
 def _known(model: type[BaseModel]) -> frozenset[str]:
-    known = _KNOWN_KEYS.get(model)
-    if known is None:
-        known = _KNOWN_KEYS[model] = frozenset(_keys(model))
-    return known
+    """:func:`_keys` as a set, kept by model: a body's sections and each generator row
+    look them up on every validation."""
+    return frozenset(_keys(model))
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -129,7 +125,7 @@ class _Section(BaseModel):
                         "unknown key {key}; known: {known}",
                         (key,),
                         key=repr(key),
-                        known=", ".join(sorted(_keys(cls))),
+                        known=", ".join(sorted(known)),
                     )
         return data
 

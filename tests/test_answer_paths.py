@@ -113,17 +113,6 @@ def test_float_columns_are_the_columns_read_one_by_one(
         float_columns(table, [*columns, "nonsense"])
 
 
-def _sections(cls: type) -> list[type]:
-    return [cls, *(s for sub in cls.__subclasses__() for s in _sections(sub))]
-
-
-def test_a_sections_known_keys_are_its_fields_and_aliases() -> None:
-    sections = _sections(validation._Section)
-    assert len(sections) > 10
-    for section in sections:
-        assert validation._known(section) == frozenset(validation._keys(section))
-
-
 def test_float_columns_of_text_fail_as_the_column_does() -> None:
     table = dispatch.load_scenario("seed").generators.copy()
     table["D"] = table["D"].astype(object)
