@@ -5,17 +5,12 @@ from __future__ import annotations
 import json
 from typing import Any
 
-import numpy as np
 import pandas as pd
 import pytest
 
 import dispatch
 from api.inputs import _object, loads
 from api.problems import InputError
-from dispatch import validation
-from dispatch.control.rule import Gains
-from dispatch.control.section import ControllerSection
-from dispatch.market.equilibrium import _slopes, _sorted_root_of_one, _sorted_root_on_piece
 from dispatch.model.table import FLOAT_COLUMNS_CELLS, float_columns, table_of_records
 
 
@@ -122,62 +117,3 @@ def test_float_columns_of_text_fail_as_the_column_does() -> None:
     with pytest.raises(ValueError, match="abc"):
         float_columns(table, ["xi", "D"])
     assert float_columns(table, ["xi"])[0].tobytes() == table["xi"].to_numpy(dtype=float).tobytes()
-
-
-def _root_problems() -> list[tuple[np.ndarray, ...]]:
-    """Small dispatch roots: smooth units, step units (s = 0), tied prices and breakpoints,
-    targets at and between the limits' sums."""
-    rng = np.random.default_rng(7)
-    out = []
-    for k in range(400):
-        n = int(rng.integers(1, 17))
-        c = rng.normal(40.0, 10.0, n)
-        if k % 3 == 0:
-            c = np.round(c / 5.0) * 5.0  # ties
-        s = rng.uniform(0.1, 2.0, n)
-        if k % 4 == 1:
-            s[rng.random(n) < 0.4] = 0.0  # steps
-        lo = rng.uniform(0.0, 20.0, n)
-        hi = lo + rng.uniform(0.0, 30.0, n) * (rng.random(n) < 0.9)
-        share = (0.0, 1.0, 0.5, float(rng.random()))[k % 4]
-        target = float(lo.sum() + share * (hi.sum() - lo.sum()))
-        out.append((c, s, lo, hi, np.float64(target)))
-    return out
-
-
-def test_the_root_of_one_problem_is_the_rows_root_bit_for_bit() -> None:
-    for c, s, lo, hi, target in _root_problems():
-        smooth, inv = _slopes(s)
-        mask = None if smooth is None else smooth[None]
-        rows = _sorted_root_on_piece(
-            c[None], s[None], inv[None], mask, lo[None], hi[None], np.array([target])
-        )
-        one = _sorted_root_of_one(c, s, inv, smooth, lo, hi, float(target))
-        assert np.float64(one).tobytes() == rows[0].tobytes(), (c, s, lo, hi, target)
-
-
-def _controllers() -> list[Any]:
-    shipped = [dispatch.load_scenario(n).controller for n in dispatch.shipped_scenarios()]
-    given = [c for c in shipped if c is not None]
-    assert given
-    return [
-        *given,
-        {},
-        {"alpha": 2},
-        {"order": 2},
-        {"order": 4, "k": 2.5},
-        {"order": 4, "k": [1, 2, 3], "epsilon": 1},
-        {"k": (2.0, 4.0), "output": "paper", "estimator": "paper", "normalization": "none"},
-        {"wrapping": "set-point", "rule": "off", "integral_gain": 3, "gradient_gain": 0.5},
-    ]
-
-
-@pytest.mark.parametrize("body", _controllers())
-def test_gains_of_a_section_are_the_gains_built_from_its_values(body: Any) -> None:
-    quick = Gains.from_dict(body)
-    general = Gains(**validation.validated(ControllerSection, body).resolved())
-    assert quick == general
-    assert [(type(v), v) for v in vars(quick).values()] == [
-        (type(v), v) for v in vars(general).values()
-    ]
-    assert list(vars(quick)) == list(vars(general))

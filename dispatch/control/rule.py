@@ -193,13 +193,7 @@ class Gains:
         GainError
             ``body`` is not a mapping, has an unknown key or a bad value.
         """
-        values = validated(ControllerSection, body, at=("controller",)).resolved()
-        # The section's resolved values are what __post_init__ would validate into again:
-        # set them as they are (a test compares the two ways on the shipped controllers).
-        gains = object.__new__(cls)
-        for name, value in values.items():
-            object.__setattr__(gains, name, value)
-        return gains
+        return cls(**validated(ControllerSection, body, at=("controller",)).resolved())
 
     def to_dict(self) -> dict[str, Any]:
         """The controller body of these gains (inverse of :meth:`from_dict`)."""

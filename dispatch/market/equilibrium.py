@@ -530,40 +530,6 @@ def _sorted_root_on_piece(
     return np.where(at_point, pos[rows, k], on_piece)
 
 
-def _sorted_root_of_one(
-    c: np.ndarray,
-    s: np.ndarray,
-    inv: np.ndarray,
-    smooth: np.ndarray | None,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    target: float,
-) -> float:
-    """:func:`_sorted_root_on_piece` of one problem given as (N,) arrays: the same
-    operations on the same values in the same order, so the same bits, with plain
-    indexing instead of the gathers over rows (most of a handful of units' solve)."""
-    n = c.size
-    pos = np.concatenate([c - s * hi, c - s * lo])
-    dslope = np.concatenate([-inv, inv])
-    step_jump = np.zeros_like(c) if smooth is None else np.where(smooth, 0.0, lo - hi)
-    jump = np.concatenate([step_jump, np.zeros_like(c)])
-    order = np.argsort(pos, kind="stable")
-    pos, dslope, jump = pos[order], dslope[order], jump[order]
-    slope_after = dslope.cumsum()
-    gaps = pos[1:] - pos[:-1]
-    before = hi.sum() + np.concatenate(
-        [np.zeros(1), (jump[:-1] + slope_after[:-1] * gaps).cumsum()]
-    )
-    after = before + jump
-    hit = after <= target
-    k = int(hit.argmax()) if hit.any() else 2 * n - 1
-    km = max(k - 1, 0)
-    slope = slope_after[km]
-    if k == 0 or before[k] >= target or slope == 0:
-        return float(pos[k])
-    return float(pos[km] + (target - after[km]) / slope)
-
-
 def _row_dot(w: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``Σ_n w[b, n]·v[(b,) n]`` per row b of ``w`` (``v`` of shape (N,) or (B, N))."""
     if v.ndim == 1:
@@ -638,7 +604,10 @@ def _clipped_linear_root(
     c, s, lo, hi = (np.asarray(x, dtype=float) for x in (c, s, lo, hi))
     smooth, inv = _slopes(s)
     if c.size <= _FINAL_BREAKPOINTS // 2:  # a handful of units: one small sort is cheaper
-        mu0 = _sorted_root_of_one(c, s, inv, smooth, lo, hi, float(target))
+        mask = None if smooth is None else smooth[None]
+        mu0 = float(_sorted_root_on_piece(
+            c[None], s[None], inv[None], mask, lo[None], hi[None], np.array([float(target)])
+        )[0])  # fmt: skip
     else:
         mu0 = _root_on_piece(c, s, inv, smooth, lo, hi, float(target))
     mu, y = _finish(np.array([mu0]), c, inv, smooth, lo, hi, np.array([float(target)]))
