@@ -97,6 +97,18 @@ def _unlocated_error(exc: DispatchError) -> dict[str, Any]:
     return {"kind": "input", "message": str(exc), "detail": [dispatch_error_item(exc)]}
 
 
+def _refused(exc: Exception, what: str) -> dict[str, Any]:
+    """The error of a job whose checks raised ``exc``: the 422 items of bad input, worded
+    as the server's handlers word them, else an internal error of ``what``."""
+    if isinstance(exc, InputError):
+        return _items_error(exc)
+    if isinstance(exc, DispatchError):
+        return _unlocated_error(exc)
+    if is_numerical(exc):
+        return _numerical_error(exc)
+    return _internal_error(exc, what)
+
+
 def _numerical_error(exc: BaseException) -> dict[str, Any]:
     detail = numerical_item(exc)
     return {"kind": "input", "message": detail["msg"], "detail": [detail]}
@@ -197,12 +209,8 @@ def answer_equilibrium(job: dict[str, Any]) -> dict[str, Any]:
             parsed = parse_scenario(decode_json(job["body"], simulation=False), settings,
                                     simulation=False)  # fmt: skip
             cost = check_equilibrium(parsed, settings, job["headroom"])
-    except InputError as exc:
-        return {"error": _items_error(exc)}
     except Exception as exc:
-        if is_numerical(exc):
-            return {"error": _numerical_error(exc)}
-        return {"error": _internal_error(exc, "equilibrium")}
+        return {"error": _refused(exc, "equilibrium")}
     scenario = parsed.scenario
     outcome = equilibrium_job({"scenario": scenario, "source": "json", "names": parsed.names})
     if "error" in outcome:
@@ -232,25 +240,15 @@ def prepare_simulation(job: dict[str, Any]) -> dict[str, Any]:
             if raw.initial_run is not None:
                 return {"initial_run": raw.initial_run}
             parsed = parse_scenario(raw, settings, simulation=True)
-    except InputError as exc:
-        return {"error": _items_error(exc)}
-    except DispatchError as exc:
-        return {"error": _unlocated_error(exc)}
     except Exception as exc:
-        if is_numerical(exc):
-            return {"error": _numerical_error(exc)}
-        return {"error": _internal_error(exc, "check of a run")}
+        return {"error": _refused(exc, "check of a run")}
     try:  # as the server checks a run it parsed itself: outside the strict numerics
         check_events(parsed)
         costs = check_simulation(parsed, settings, job["headroom"])
         scenario = parsed.scenario
         stored = jsonable(scenario.to_dict())
-    except InputError as exc:
-        return {"error": _items_error(exc)}
-    except DispatchError as exc:  # the run's plan can find the input infeasible
-        return {"error": _unlocated_error(exc)}
-    except Exception as exc:
-        return {"error": _internal_error(exc, "check of a run")}
+    except Exception as exc:  # the run's plan can find the input infeasible (DispatchError)
+        return {"error": _refused(exc, "check of a run")}
     outcome = equilibrium_job({"scenario": scenario, "source": "json", "names": parsed.names})
     if "error" in outcome:
         return outcome
