@@ -179,6 +179,15 @@ def _run_job(runtime: Runtime, **what: Any) -> dict[str, Any]:
     }
 
 
+def _run_options(
+    source: str, estimator: Any, warnings: list[Any], cost: Any, initial_run: str | None,
+    initial: dict[str, Any] | None,
+) -> dict[str, Any]:  # fmt: skip
+    """The options stored with a run (how it was given, its estimate, what it continues)."""
+    return {"source": source, "estimator": estimator, "warnings": warnings,
+            "estimate": describe(cost), "initial_run": initial_run, "initial": initial}  # fmt: skip
+
+
 def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord, Any]:
     if raw.body is not None:
         prepared = _prepare_json(runtime, raw, caller)
@@ -203,14 +212,8 @@ def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord
         checked = (cost, jsonable(parsed.scenario.to_dict()))
         runtime.cache.put(raw.key, "run", checked)
     body = checked[1]
-    options = {
-        "source": parsed.source,
-        "estimator": parsed.estimator,
-        "warnings": parsed.warnings,
-        "estimate": describe(cost),
-        "initial_run": parsed.initial_run,
-        "initial": warm,
-    }
+    options = _run_options(parsed.source, parsed.estimator, parsed.warnings, cost,
+                           parsed.initial_run, warm)  # fmt: skip
     job = _run_job(runtime, scenario=parsed.scenario, initial=warm, estimator=parsed.estimator,
                    source=parsed.source, names=parsed.names)  # fmt: skip
     return runtime.submit_run(
@@ -247,14 +250,7 @@ def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunR
         first, cost = checked["costs"]
         check_equilibrium_cost(first, settings, headroom)
         check_simulation_cost(cost, settings, headroom)
-    options = {
-        "source": "json",
-        "estimator": None,
-        "warnings": checked["warnings"],
-        "estimate": describe(checked["costs"][1]),
-        "initial_run": None,
-        "initial": None,
-    }
+    options = _run_options("json", None, checked["warnings"], checked["costs"][1], None, None)
     job = _run_job(runtime, body=raw.body, settings=runtime.job_settings, initial=None,
                    estimator=None, source="json", names=checked["names"])  # fmt: skip
     initial = {"equilibrium": dict(checked["equilibrium"])}
