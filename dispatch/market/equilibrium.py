@@ -906,8 +906,7 @@ def _accounts(market: Market, y: np.ndarray, index: pd.Index) -> pd.DataFrame:
 
 def _profit(market: Market, y: np.ndarray, index: pd.Index) -> pd.Series:
     """The ``profit_per_h`` column of :func:`_accounts` alone (the JSON answer wants only it)."""
-    profit = market.revenue(y) - market.cost.value(y)
-    return pd.Series(profit, index=index, name="profit_per_h", copy=False)
+    return pd.Series(market.profit(y), index=index, name="profit_per_h", copy=False)
 
 
 def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
