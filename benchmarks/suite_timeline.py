@@ -4,7 +4,8 @@ A pytest plugin. It reads each test report's start and stop (setup, call and
 teardown; under xdist the controller receives every worker's reports) and, at
 the end of the run, prints for each worker the time it spent in tests, when its
 last test ended, and the gap between the first and the last worker to finish
-(the tail a scheduler leaves); then the files that took most test time in all.
+(the tail a scheduler leaves) with the tests that ran on in it; then the files that
+took most test time in all.
 It measures; it changes nothing about how the tests run.
 """
 
@@ -19,6 +20,8 @@ import pytest
 _REPORTS: list[tuple[str, str, float, float]] = []
 #: How many files the summary lists.
 TOP_FILES = 15
+#: How many of the tests that ran on after the first worker was done it lists.
+TOP_TAIL = 5
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
@@ -44,7 +47,14 @@ def pytest_terminal_summary(terminalreporter: Any) -> None:
     terminalreporter.section("suite timeline")
     for worker in sorted(busy):
         write(f"{worker}: {busy[worker]:7.1f} s in tests, last test ended at {last[worker]:7.1f} s")
-    write(f"tail (first worker done to last): {max(last.values()) - min(last.values()):.1f} s")
+    done = min(last.values())
+    write(f"tail (first worker done to last): {max(last.values()) - done:.1f} s")
+    tail: dict[str, float] = defaultdict(float)  # the tests that ran on after it
+    for _, nodeid, start, stop in _REPORTS:
+        if stop - first > done:
+            tail[nodeid] += stop - start
+    for nodeid, seconds in sorted(tail.items(), key=lambda kv: -kv[1])[:TOP_TAIL]:
+        write(f"  {seconds:7.1f} s  {nodeid}")
     write(f"test time in all: {sum(busy.values()):.1f} s; files that took most:")
     for path, seconds in sorted(by_file.items(), key=lambda kv: -kv[1])[:TOP_FILES]:
         write(f"  {seconds:7.1f} s  {path}")
