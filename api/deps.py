@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import APIKeyHeader
@@ -12,7 +12,15 @@ from starlette.concurrency import run_in_threadpool
 from .runtime import Runtime
 from .settings import Settings
 
-__all__ = ["Caller", "CallerDep", "RuntimeDep", "optional_caller", "require_caller"]
+__all__ = [
+    "KEY_SECURITY",
+    "Caller",
+    "CallerDep",
+    "RuntimeDep",
+    "context",
+    "optional_caller",
+    "require_caller",
+]
 
 _api_key_header = APIKeyHeader(
     name="X-API-Key",
@@ -71,6 +79,10 @@ async def require_caller(
     request: Request, key: Annotated[str | None, Depends(_api_key_header)] = None
 ) -> Caller:
     """401 unless the server has no keys or the header carries one of them."""
+    return _required(request, key)
+
+
+def _required(request: Request, key: str | None) -> Caller:
     caller = _identify(request, key)
     if caller is None:
         raise HTTPException(
@@ -80,3 +92,21 @@ async def require_caller(
 
 
 CallerDep = Annotated[Caller, Depends(require_caller)]
+
+#: ``openapi_extra`` of a route that calls :func:`context`: the key it requires, as
+#: FastAPI documents the key header of the routes that declare :data:`CallerDep`.
+KEY_SECURITY: dict[str, Any] = {"security": [{_api_key_header.scheme_name: []}]}
+
+
+async def context(request: Request) -> tuple[Runtime, Caller]:
+    """The runtime and the caller, as :data:`RuntimeDep` and :data:`CallerDep` give them
+    (401 the same way), read by the route itself.
+
+    The routes that carry the service's load (``POST /v1/equilibrium``, ``POST`` and
+    ``GET`` of a run) call this instead of declaring the two dependencies: FastAPI
+    resolves each declared dependency anew per request, which was about a fifth of
+    such a request's time in the server. Such a route declares :data:`KEY_SECURITY`.
+    """
+    runtime = await get_runtime(request)
+    # As APIKeyHeader reads it: an empty header is no key.
+    return runtime, _required(request, request.headers.get(_api_key_header.model.name) or None)

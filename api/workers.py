@@ -112,6 +112,7 @@ class ProcessPool:
         self._spawner = ThreadPoolExecutor(1, thread_name_prefix=f"dispatch-{name}-spawn")
         self.baseline_bytes = 0
         self.restarts = 0
+        self._settings: tuple[Any, bytes] | None = None  # the last job's, pickled (_message)
 
     # -- life cycle -------------------------------------------------------------------
     def start(self, wait: bool = False) -> ProcessPool:
@@ -271,7 +272,8 @@ class ProcessPool:
             try:
                 if not w.ready:
                     self._await_ready(w)
-                w.conn.send(_message(kind, job))
+                message, self._settings = _message(kind, job, self._settings)
+                w.conn.send(message)
                 finished = _answer(w.conn, timeout_s, cancel)
                 if finished:
                     return dict(w.conn.recv())
@@ -306,16 +308,26 @@ class ProcessPool:
                 self._idle.put(back)
 
 
-def _message(kind: str, job: dict[str, Any]) -> tuple[Any, ...]:
-    """``(kind, job)`` as a worker receives it (:func:`api.worker.serve`): a job's
-    ``settings``, the same for every job of a server, travel apart as their pickle, which
-    the worker loads only when it differs from the last one (loading them was most of
-    the cost of receiving a small job)."""
+def _message(
+    kind: str, job: dict[str, Any], known: tuple[Any, bytes] | None = None
+) -> tuple[tuple[Any, ...], tuple[Any, bytes] | None]:
+    """``(kind, job)`` as a worker receives it (:func:`api.worker.serve`), and the
+    settings pickled for it.
+
+    A job's ``settings``, the same object for every job of a server, travel apart as
+    their pickle, which the worker loads only when it differs from the last one
+    (loading them was most of the cost of receiving a small job). ``known`` is the
+    ``(settings, pickle)`` of an earlier message: its pickle is sent again when the job
+    carries that very object (settings are not changed once made), else they are
+    pickled anew.
+    """
     settings = job.get("settings")
     if settings is None:
-        return (kind, job)
+        return (kind, job), known
+    if known is None or known[0] is not settings:
+        known = (settings, pickle.dumps(settings, protocol=pickle.HIGHEST_PROTOCOL))
     rest = {key: value for key, value in job.items() if key != "settings"}
-    return (kind, rest, pickle.dumps(settings, protocol=pickle.HIGHEST_PROTOCOL))
+    return (kind, rest, known[1]), known
 
 
 #: How often a job's wait looks at its cancel event, in s.

@@ -460,7 +460,7 @@ def test_api_keys_and_run_ownership(
                         ("get", "/v1/simulations"), ("get", "/v1/simulations/abc"),
                         ("delete", "/v1/simulations/abc")):  # fmt: skip
         kwargs = {"json": tiny} if method == "post" else {}
-        for headers in ({}, {"X-API-Key": "wrong"}, {"X-API-Key": "alice-key "}):
+        for headers in ({}, {"X-API-Key": ""}, {"X-API-Key": "wrong"}, {"X-API-Key": "alice-key "}):
             r = getattr(c, method)(url, headers=headers, **kwargs)
             assert r.status_code == 401, (method, url, headers)
     assert c.post("/v1/equilibrium", json=seed_body, headers=alice).status_code == 200
@@ -488,6 +488,22 @@ def test_api_keys_and_run_ownership(
     assert c.post("/v1/simulations", json=tiny).status_code == 401
     assert c.post("/v1/simulations", json=tiny, headers={"X-API-Key": "s3cret"}).status_code == 201
     assert c.get("/v1/simulations", headers={"X-API-Key": "s3cret"}).json()["count"] == 2
+
+
+def test_every_route_that_takes_a_key_documents_it(make_client: Callable[..., TestClient]) -> None:
+    # Some routes read the key themselves (api.deps.context), others declare it: the
+    # OpenAPI document says the same of all of them.
+    schema = make_client().get("/openapi.json").json()
+    scheme = schema["components"]["securitySchemes"]["APIKeyHeader"]
+    assert (scheme["type"], scheme["in"], scheme["name"]) == ("apiKey", "header", "X-API-Key")
+    keyed = [(path, method) for path, operations in schema["paths"].items()
+             for method, operation in operations.items() if "security" in operation]  # fmt: skip
+    for path, method in (("/v1/equilibrium", "post"), ("/v1/simulations", "post"),
+                         ("/v1/simulations", "get"), ("/v1/simulations/{run_id}", "get"),
+                         ("/v1/simulations/{run_id}", "delete")):  # fmt: skip
+        assert schema["paths"][path][method]["security"] == [{"APIKeyHeader": []}], (path, method)
+        assert (path, method) in keyed
+    assert "security" not in schema["paths"]["/v1/scenarios"]["get"]
 
 
 def test_cors_only_when_configured(make_client: Callable[..., TestClient]) -> None:

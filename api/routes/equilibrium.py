@@ -11,7 +11,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from ..deps import CallerDep, RuntimeDep
+from ..deps import KEY_SECURITY, context
 from ..errors import InputError, is_numerical, item, numerical_item, strict_numerics
 from ..inputs import ParsedScenario, RawInput, parse_scenario, read_request
 from ..limits import check_equilibrium, check_equilibrium_cost
@@ -140,9 +140,10 @@ def _answer_json(runtime: Runtime, raw: RawInput) -> bytes:
     "A request whose estimated cost exceeds the server's limits is refused with 422 "
     "before any work starts.",
     responses=ERRORS,
-    openapi_extra=request_body(ScenarioCreate, TableUpload),
+    openapi_extra={**request_body(ScenarioCreate, TableUpload), **KEY_SECURITY},
 )
-async def post_equilibrium(request: Request, runtime: RuntimeDep, caller: CallerDep) -> Response:
+async def post_equilibrium(request: Request) -> Response:
+    runtime, _ = await context(request)
     # A JSON body is decoded, parsed and solved by a request worker: the server reads it.
     raw = await read_request(request, simulation=False, cache=runtime.cache, decode=False)
     async with runtime.admit():

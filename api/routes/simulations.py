@@ -25,7 +25,7 @@ from dispatch.events import Conditions, schedule
 from dispatch.model.table import NAME_MAX_LENGTH, preview
 from dispatch.result import jsonable
 
-from ..deps import Caller, CallerDep, RuntimeDep
+from ..deps import KEY_SECURITY, Caller, CallerDep, RuntimeDep, context
 from ..errors import InputError, dispatch_error_item, item
 from ..inputs import RawInput, decode_json, read_request
 from ..limits import (
@@ -280,9 +280,10 @@ def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunR
         404: {"model": Message, "description": "The run was deleted while the request waited."},
         429: {"model": Message, "description": "Too many runs in progress; see Retry-After."},
     },
-    openapi_extra=request_body(ScenarioCreate, SimulationTableUpload),
+    openapi_extra={**request_body(ScenarioCreate, SimulationTableUpload), **KEY_SECURITY},
 )
-async def create_simulation(request: Request, runtime: RuntimeDep, caller: CallerDep) -> Response:
+async def create_simulation(request: Request) -> Response:
+    runtime, caller = await context(request)
     settings = runtime.settings
     retry = {"Retry-After": str(settings.retry_after_s)}
     if runtime.closing.is_set():
@@ -410,11 +411,14 @@ def list_simulations(
     response_model=SimulationPublic,
     summary="A run: status, equilibrium, final dispatch, gains, diagnostics, stability",
     responses={**NOT_FOUND, 401: ERRORS[401], **UNAVAILABLE},
+    openapi_extra=KEY_SECURITY,
 )
-def get_simulation(
-    request: Request, runtime: RuntimeDep, caller: CallerDep, run_id: str
-) -> Response:
-    root = _root(request)
+async def get_simulation(request: Request, run_id: str) -> Response:
+    runtime, caller = await context(request)
+    return await run_in_threadpool(_simulation, runtime, caller, run_id, _root(request))
+
+
+def _simulation(runtime: Runtime, caller: Caller, run_id: str, root: str) -> Response:
     # A finished run is answered with the JSON stored when it finished (under the root
     # path "": another root path encodes it anew).
     found = runtime.require_store().get_public(run_id, caller.sees) if len(run_id) <= 64 else None
