@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import time
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -195,29 +194,32 @@ class BodyLimitMiddleware:
             return
         chunks: list[bytes] = []
         size = 0
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            try:
-                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
-            except TimeoutError:
-                await _send_json(
-                    send,
-                    408,
-                    {"detail": f"the request body did not arrive within {self.timeout_s:g} s "
-                     "(raise DISPATCH_BODY_TIMEOUT_S)"},
-                    {"Connection": "close"},
-                )
-                return
-            if message["type"] == "http.disconnect":
-                return
-            chunk = message.get("body", b"")
-            size += len(chunk)
-            if size > self.max_bytes:
-                await _send_json(send, 413, too_large)
-                return
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
+        # One deadline over the whole body (no task per chunk, as wait_for would make).
+        try:
+            async with asyncio.timeout(self.timeout_s):
+                while True:
+                    message = await receive()
+                    if message["type"] == "http.disconnect":
+                        return
+                    chunk = message.get("body", b"")
+                    size += len(chunk)
+                    if size > self.max_bytes:
+                        break
+                    chunks.append(chunk)
+                    if not message.get("more_body", False):
+                        break
+        except TimeoutError:
+            await _send_json(
+                send,
+                408,
+                {"detail": f"the request body did not arrive within {self.timeout_s:g} s "
+                 "(raise DISPATCH_BODY_TIMEOUT_S)"},
+                {"Connection": "close"},
+            )  # fmt: skip
+            return
+        if size > self.max_bytes:
+            await _send_json(send, 413, too_large)
+            return
         body = b"".join(chunks)
         replayed = False
 
