@@ -131,7 +131,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.runtime = runtime
     app.state.settings = settings
     install_handlers(app)
-    for module in (health, scenarios, equilibrium, simulations, web):
+    # A request is matched against the routers in turn: those of the runs and the
+    # equilibria, which carry the load, first (the document groups routes by tag).
+    for module in (simulations, equilibrium, scenarios, health, web):
         app.include_router(module.router)
     install_openapi(app)
     # Added innermost first: the body limit sees requests before any parsing, CORS
