@@ -3,7 +3,9 @@
 :class:`ProcessPool` keeps a fixed number of worker processes (``python -c
 "… api.worker.serve(…)"``), each connected to the server by its own socket
 pair and running one job at a time. A job is sent to an idle worker and its
-answer awaited with a deadline; so
+answer awaited with a deadline (when callers wait for a worker, the caller that
+frees one sends the first waiting caller's job itself: the worker would otherwise
+stay idle until the woken caller's thread gets the interpreter); so
 
 * a worker that dies (killed, crashed, out of memory) fails only the job it
   held: that worker is replaced, the others carry on;
@@ -24,13 +26,13 @@ from __future__ import annotations
 import logging
 import os
 import pickle
-import queue
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -75,6 +77,19 @@ def _internal(message: str, kind: str = "internal") -> dict[str, Any]:
 
 
 @dataclass(eq=False)
+class _Turn:
+    """A caller waiting for a worker, with its message: the caller that frees a worker
+    sends the message of the first waiting caller itself and hands it the worker (the
+    worker would otherwise wait for the woken caller's thread to get the interpreter)."""
+
+    message: tuple[Any, ...]
+    handed: threading.Event = field(default_factory=threading.Event)
+    worker: _Worker | None = None  # None once handed: the pool stopped
+    sent: bool = False
+    error: OSError | None = None  # the message could not be sent
+
+
+@dataclass(eq=False)
 class _Worker:
     slot: int
     proc: subprocess.Popen[bytes]
@@ -105,7 +120,8 @@ class ProcessPool:
         self.name = name
         self.size = size
         self.memory_mb = memory_mb
-        self._idle: queue.Queue[_Worker | None] = queue.Queue()  # None: the pool stopped
+        self._idle: deque[_Worker] = deque()  # under _lock, as _turns
+        self._turns: deque[_Turn] = deque()  # callers waiting for a worker, first first
         self._workers: dict[int, _Worker] = {}
         self._lock = threading.Lock()
         self._stopping = False
@@ -135,7 +151,7 @@ class ProcessPool:
                         f"worker {self.name}-{w.slot} (pid {w.pid}) {why} before it was ready"
                     ) from None
         for w in workers:
-            self._idle.put(w)
+            self._release(w)
         return self
 
     def _spawn(self, slot: int) -> _Worker:
@@ -185,8 +201,12 @@ class ProcessPool:
                 w.proc.kill()
                 w.proc.wait(timeout=5.0)
         self._spawner.shutdown(wait=True)
-        for _ in range(self.size + 64):  # wake every caller still waiting for a worker
-            self._idle.put(None)
+        with self._lock:
+            waiting = list(self._turns)
+            self._turns.clear()
+            self._idle.clear()
+        for turn in waiting:  # every caller still waiting for a worker: none comes
+            turn.handed.set()
 
     @property
     def pids(self) -> list[int]:
@@ -194,14 +214,43 @@ class ProcessPool:
             return [w.pid for w in self._workers.values()]
 
     # -- jobs -------------------------------------------------------------------------
-    def _acquire(self, wait_s: float | None) -> _Worker | None:
-        try:
-            w = self._idle.get(timeout=wait_s)
-        except queue.Empty:
-            raise PoolBusy(_busy(self.name, wait_s)) from None
-        if w is None:
-            self._idle.put(None)  # for the next caller
-        return w
+    def _acquire(self, message: tuple[Any, ...], wait_s: float | None) -> _Turn:
+        """A free worker for ``message`` (in the turn; None once the pool stopped),
+        perhaps with the message sent already. Raises :class:`PoolBusy` when none is
+        free within ``wait_s``."""
+        turn = _Turn(message)
+        with self._lock:
+            if self._stopping:
+                return turn
+            if self._idle:
+                turn.worker = self._idle.popleft()
+                return turn
+            self._turns.append(turn)
+        if not turn.handed.wait(wait_s):
+            with self._lock:
+                if turn in self._turns:
+                    self._turns.remove(turn)
+                    raise PoolBusy(_busy(self.name, wait_s))
+            turn.handed.wait()  # handed over meanwhile
+        return turn
+
+    def _release(self, w: _Worker) -> None:
+        """``w`` is free: the first waiting caller's (its message sent here), else idle."""
+        with self._lock:
+            if self._stopping:
+                return
+            if not self._turns:
+                self._idle.append(w)
+                return
+            turn = self._turns.popleft()
+        if w.ready:  # else the caller waits for it to start, then sends
+            try:
+                w.conn.send(turn.message)
+                turn.sent = True
+            except OSError as exc:
+                turn.error = exc
+        turn.worker = w
+        turn.handed.set()
 
     def _await_ready(self, w: _Worker) -> None:
         remaining = STARTUP_TIMEOUT_S - (time.monotonic() - w.started)
@@ -264,16 +313,20 @@ class ProcessPool:
         stops the job (its worker is replaced). Raises :class:`PoolBusy` when no worker
         is free within ``wait_s``.
         """
-        w = self._acquire(wait_s)
+        message, self._settings = _message(kind, job, self._settings)
+        turn = self._acquire(message, wait_s)
+        w = turn.worker
         if w is None or self._stopping:
             return _internal("the server stopped before the job started")
         back: _Worker | None = w
         try:
             try:
-                if not w.ready:
-                    self._await_ready(w)
-                message, self._settings = _message(kind, job, self._settings)
-                w.conn.send(message)
+                if turn.error is not None:
+                    raise turn.error
+                if not turn.sent:
+                    if not w.ready:
+                        self._await_ready(w)
+                    w.conn.send(message)
                 finished = _answer(w.conn, timeout_s, cancel)
                 if finished:
                     return dict(w.conn.recv())
@@ -305,7 +358,7 @@ class ProcessPool:
             }
         finally:
             if back is not None and not self._stopping:
-                self._idle.put(back)
+                self._release(back)
 
 
 def _message(

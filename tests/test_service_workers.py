@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from typing import Any
 
 import numpy as np
@@ -22,7 +23,7 @@ from conftest import make_random_table as random_table
 import dispatch
 from api.settings import Settings
 from api.worker import answer_equilibrium, run_simulation
-from api.workers import ProcessPool
+from api.workers import PoolBusy, ProcessPool
 
 pytestmark = pytest.mark.slow  # real server or worker processes
 
@@ -132,3 +133,51 @@ def test_a_worker_answers_each_job_with_that_jobs_settings(pools: Any) -> None:
     kinds = ["error" in got for got, _ in answers]
     assert kinds == [False, False, True, True, False]
     assert "limit of 3" in answers[2][0]["error"]["message"]
+
+
+def _seed_answer_job(p0: float) -> dict[str, Any]:
+    body = dispatch.load_scenario("seed").to_dict()
+    body["market"]["p0"] = p0
+    return {"body": json.dumps(body).encode(), "settings": Settings(), "headroom": None}
+
+
+def _wait_for(condition: Any) -> None:
+    """Until ``condition()`` holds (a state the test waits for, not a time)."""
+    done = threading.Event()
+    for _ in range(60_000):
+        if condition():
+            return
+        done.wait(0.005)
+    raise AssertionError("the pool never reached the state waited for")
+
+
+def test_callers_waiting_for_a_worker_are_each_sent_their_own_job(pools: Any) -> None:
+    """The caller that frees the worker sends the next waiting caller's message itself:
+    each caller still gets the answer to its own job, and one that stopped waiting
+    (PoolBusy) has nothing sent."""
+    pool = pools(1)
+    assert equilibrium_price(pool) == pytest.approx(59.9)
+    held = pool._acquire(("held by the test",), None).worker  # the only worker, taken
+    assert held is not None
+    with pytest.raises(PoolBusy, match=r"no test worker became free within 0\.05 s"):
+        pool.call("answer_equilibrium", _seed_answer_job(1.0), timeout_s=120, label="x",
+                  wait_s=0.05)  # fmt: skip
+    assert not pool._turns  # the caller that gave up left the queue
+    jobs = [_seed_answer_job(100.0 + 10.0 * k) for k in range(8)]
+    answers: dict[int, Any] = {}
+
+    def ask(k: int) -> None:
+        answers[k] = pool.call("answer_equilibrium", jobs[k], timeout_s=120, label=f"job {k}")
+
+    threads = [threading.Thread(target=ask, args=(k,)) for k in range(len(jobs))]
+    for t in threads:
+        t.start()
+    _wait_for(lambda: len(pool._turns) == len(jobs))  # every caller waits for the worker
+    pool._release(held)
+    for t in threads:
+        t.join()
+    for k, job in enumerate(jobs):
+        assert answers[k] == answer_equilibrium(job), k
+    prices = {json.loads(a["answer"])["price"] for a in answers.values()}
+    assert len(prices) == len(jobs)  # eight different answers, each to its own job
+    assert pool.restarts == 0 and not pool._turns and len(pool._idle) == 1
