@@ -280,6 +280,7 @@ def rows(
     """
     alone: dict[tuple[str, bool], LoadResult] = {}
     server_cpu_s: dict[tuple[str, bool], float] = {}
+    client_cpu_s: dict[tuple[str, bool], float] = {}
     steps: dict[bool, dict[str, float]] = {}
     result = None
     with serving(**settings) as (base, pid):
@@ -290,10 +291,11 @@ def rows(
         for fresh in (False, True) if distinct_bodies else (False,):
             for kind, (n_eq, n_sim) in (("equilibrium", (equilibria, 0)),
                                         ("simulation", (0, simulations))):  # fmt: skip
-                before = _cpu_s(pid)
+                before, own = _cpu_s(pid), _own_cpu_s()
                 alone[kind, fresh] = load_test(base, equilibria=n_eq, simulations=n_sim,
                                                distinct_bodies=fresh)  # fmt: skip
                 server_cpu_s[kind, fresh] = _cpu_s(pid) - before
+                client_cpu_s[kind, fresh] = _own_cpu_s() - own
         for fresh in (False, True) if sequential else ():
             steps[fresh] = sequential_cpu(base, pid, sequential, fresh)
         health = health_under_parsing(base, heavy_posts) if heavy_posts else None
@@ -325,6 +327,7 @@ def rows(
         )
         bodies = "a new body each" if fresh else "seed"
         cpu_ms = 1e3 * server_cpu_s[kind, fresh] / max(ok, 1)
+        client_ms = 1e3 * client_cpu_s[kind, fresh] / max(ok, 1)
         out.append(
             {
                 "case": "service-throughput-distinct" if fresh else "service-throughput",
@@ -335,9 +338,11 @@ def rows(
                 "repeats": 1,
                 "p95_s": r.p95(kind),
                 "server_cpu_ms_each": cpu_ms,
+                "client_cpu_ms_each": client_ms,
                 "notes": f"{ok / r.wall_s:.1f}/s: {ok} answered in {r.wall_s:.1f} s; "
                 f"p95 {r.p95(kind):.2f} s; server CPU {cpu_ms:.1f} ms each (with the polls "
-                f"and 429s of the load); 5xx: {r.server_errors}; 429s retried: "
+                f"and 429s of the load), the load generator's own {client_ms:.1f} ms; "
+                f"5xx: {r.server_errors}; 429s retried: "
                 f"{r.count(lambda e, k=kind: e[0] == k and e[1] == 429)}",
             }
         )
@@ -463,6 +468,12 @@ def sequential_cpu(
     return out
 
 
+def _own_cpu_s() -> float:
+    """User plus system CPU time of this process (the load generator) so far (s)."""
+    used = os.times()
+    return used.user + used.system
+
+
 def _cpu_s(pid: int) -> float:
     """User plus system CPU time of one process so far (s), from /proc (Linux)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -497,7 +508,8 @@ def main(argv: list[str] | None = None) -> int:
         if r["case"].startswith("service-throughput") and "equilibrium" in r["method"]:
             bodies = "a new body each" if r["case"].endswith("distinct") else "seed bytes"
             print(f"target p95 <= 1 s, {args.equilibria} concurrent equilibria ({bodies}): "
-                  f"p95 {r['p95_s']:.2f} s, server CPU {r['server_cpu_ms_each']:.1f} ms each")  # fmt: skip
+                  f"p95 {r['p95_s']:.2f} s, server CPU {r['server_cpu_ms_each']:.1f} ms each "
+                  f"(the load generator, on the same cores: {r['client_cpu_ms_each']:.1f} ms)")  # fmt: skip
         if r["case"] == "service-cpu-per-run":
             bodies = "a new body each" if "new body" in r["method"] else "seed bytes"
             print(f"target <= 5 ms, server CPU per seed run ({bodies}): "
