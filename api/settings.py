@@ -39,6 +39,14 @@ def _default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
+def _default_request_workers() -> int:
+    """CPUs, at most 2."""
+    # With one, a burst of equilibria waits for that one worker whenever the server or
+    # its clients hold it off a core (200 concurrent equilibria, a new body each, two
+    # cores: p95 0.76-1.17 s with one, 0.55-0.80 s with two).
+    return max(1, min(2, os.cpu_count() or 1))
+
+
 def _split(value: object) -> object:
     if isinstance(value, str):
         text = value.strip()
@@ -104,7 +112,7 @@ class Settings(BaseSettings):
         description="Worker processes for simulation runs and plots (runs at the same time).",
     )
     request_workers: int = Field(
-        1,
+        default_factory=_default_request_workers,
         ge=1,
         le=64,
         description="Worker processes for equilibria and the checks before a run is stored.",

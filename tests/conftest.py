@@ -204,7 +204,8 @@ def workers() -> Iterator[TestClient]:
     """An app with its worker processes (one per pool), shared by a test module; no
     internal error afterwards."""
     data = Path(tempfile.mkdtemp(prefix="dispatch-workers-"))
-    app = create_app(Settings(data_dir=data, executor="process", workers=1, wait_s=60))
+    app = create_app(Settings(data_dir=data, executor="process", workers=1, request_workers=1,
+                              wait_s=60))  # fmt: skip
     try:
         with TestClient(app) as client:
             yield client

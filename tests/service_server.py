@@ -100,6 +100,9 @@ def settings_env(data_dir: Path, **settings: Any) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("DISPATCH_")}
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     env["DISPATCH_DATA_DIR"] = str(data_dir)
+    # One request worker unless a test asks for more: each worker process costs a few
+    # seconds of CPU to start, and the tests start many servers.
+    settings = {"request_workers": 1, **settings}
     for key, value in settings.items():
         env[f"DISPATCH_{key.upper()}"] = str(value)
     return env
