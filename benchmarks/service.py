@@ -434,8 +434,8 @@ def sequential_cpu(
     counted here), polls every 0.1 s until it is done (none when the POST answered 201),
     ``GET`` of the finished run, and ``GET .../trajectories`` (JSON, every sample).
     ``run_ms`` is the POST, the polls and the result: what a run costs the server;
-    ``trajectories_ms`` the read after it. CPU is read from ``/proc`` in clock ticks
-    (10 ms), so each step's figure is an average over the ``n`` runs.
+    ``trajectories_ms`` the read after it. CPU is read from the process's CPU-time clock
+    (:func:`_cpu_s`) around each request; each step's figure is the mean over the ``n`` runs.
     """
     _, body = seed_bodies()
     spent = {"post_ms": 0.0, "polls_ms": 0.0, "result_ms": 0.0, "trajectories_ms": 0.0}
@@ -475,9 +475,14 @@ def _own_cpu_s() -> float:
 
 
 def _cpu_s(pid: int) -> float:
-    """User plus system CPU time of one process so far (s), from /proc (Linux)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """CPU time of one process so far (s): its CPU-time clock (Linux: every thread's, the
+    ended ones' too, in ns), else user plus system time from /proc in clock ticks (10 ms,
+    too coarse for a request of about a millisecond unless averaged over many)."""
+    try:  # the kernel's clock id of process pid's CPU time: MAKE_PROCESS_CPUCLOCK(pid, SCHED)
+        return time.clock_gettime_ns(((~pid) << 3) | 2) / 1e9
+    except OSError:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main(argv: list[str] | None = None) -> int:

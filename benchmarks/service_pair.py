@@ -6,7 +6,7 @@ Their loads alternate in rounds (the first of each round changes sides), so that
 the rest of the machine's work falls on both alike: seed runs one at a time (``POST
 /v1/simulations``, which waits for the run, then ``GET`` of the run) and 200
 concurrent equilibria with the seed's bytes and with a new body each. Each
-server's CPU is read from ``/proc/<pid>/stat`` around each load, as
+server's CPU is read from its CPU-time clock around each load, as
 :mod:`benchmarks.service` does.
 
 Run: ``python -m benchmarks.service_pair OTHER [--rounds N] [--runs M]``.
