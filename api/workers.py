@@ -3,7 +3,9 @@
 :class:`ProcessPool` keeps a fixed number of worker processes (``python -c
 "… api.worker.serve(…)"``), each connected to the server by its own socket
 pair and running one job at a time. A job is sent to an idle worker and its
-answer awaited with a deadline; so
+answer awaited with a deadline (when callers wait for a worker, the caller that
+frees one sends the first waiting caller's job itself: the worker would otherwise
+stay idle until the woken caller's thread gets the interpreter); so
 
 * a worker that dies (killed, crashed, out of memory) fails only the job it
   held: that worker is replaced, the others carry on;
@@ -24,13 +26,13 @@ from __future__ import annotations
 import logging
 import os
 import pickle
-import queue
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -75,6 +77,19 @@ def _internal(message: str, kind: str = "internal") -> dict[str, Any]:
 
 
 @dataclass(eq=False)
+class _Turn:
+    """A caller waiting for a worker, with its message: the caller that frees a worker
+    sends the message of the first waiting caller itself and hands it the worker (the
+    worker would otherwise wait for the woken caller's thread to get the interpreter)."""
+
+    message: tuple[Any, ...]
+    handed: threading.Event = field(default_factory=threading.Event)
+    worker: _Worker | None = None  # None once handed: the pool stopped
+    sent: bool = False
+    error: OSError | None = None  # the message could not be sent
+
+
+@dataclass(eq=False)
 class _Worker:
     slot: int
     proc: subprocess.Popen[bytes]
@@ -105,13 +120,15 @@ class ProcessPool:
         self.name = name
         self.size = size
         self.memory_mb = memory_mb
-        self._idle: queue.Queue[_Worker | None] = queue.Queue()  # None: the pool stopped
+        self._idle: deque[_Worker] = deque()  # under _lock, as _turns
+        self._turns: deque[_Turn] = deque()  # callers waiting for a worker, first first
         self._workers: dict[int, _Worker] = {}
         self._lock = threading.Lock()
         self._stopping = False
         self._spawner = ThreadPoolExecutor(1, thread_name_prefix=f"dispatch-{name}-spawn")
         self.baseline_bytes = 0
         self.restarts = 0
+        self._settings: tuple[Any, bytes] | None = None  # the last job's, pickled (_message)
 
     # -- life cycle -------------------------------------------------------------------
     def start(self, wait: bool = False) -> ProcessPool:
@@ -134,7 +151,7 @@ class ProcessPool:
                         f"worker {self.name}-{w.slot} (pid {w.pid}) {why} before it was ready"
                     ) from None
         for w in workers:
-            self._idle.put(w)
+            self._release(w)
         return self
 
     def _spawn(self, slot: int) -> _Worker:
@@ -184,8 +201,12 @@ class ProcessPool:
                 w.proc.kill()
                 w.proc.wait(timeout=5.0)
         self._spawner.shutdown(wait=True)
-        for _ in range(self.size + 64):  # wake every caller still waiting for a worker
-            self._idle.put(None)
+        with self._lock:
+            waiting = list(self._turns)
+            self._turns.clear()
+            self._idle.clear()
+        for turn in waiting:  # every caller still waiting for a worker: none comes
+            turn.handed.set()
 
     @property
     def pids(self) -> list[int]:
@@ -193,14 +214,43 @@ class ProcessPool:
             return [w.pid for w in self._workers.values()]
 
     # -- jobs -------------------------------------------------------------------------
-    def _acquire(self, wait_s: float | None) -> _Worker | None:
-        try:
-            w = self._idle.get(timeout=wait_s)
-        except queue.Empty:
-            raise PoolBusy(_busy(self.name, wait_s)) from None
-        if w is None:
-            self._idle.put(None)  # for the next caller
-        return w
+    def _acquire(self, message: tuple[Any, ...], wait_s: float | None) -> _Turn:
+        """A free worker for ``message`` (in the turn; None once the pool stopped),
+        perhaps with the message sent already. Raises :class:`PoolBusy` when none is
+        free within ``wait_s``."""
+        turn = _Turn(message)
+        with self._lock:
+            if self._stopping:
+                return turn
+            if self._idle:
+                turn.worker = self._idle.popleft()
+                return turn
+            self._turns.append(turn)
+        if not turn.handed.wait(wait_s):
+            with self._lock:
+                if turn in self._turns:
+                    self._turns.remove(turn)
+                    raise PoolBusy(_busy(self.name, wait_s))
+            turn.handed.wait()  # handed over meanwhile
+        return turn
+
+    def _release(self, w: _Worker) -> None:
+        """``w`` is free: the first waiting caller's (its message sent here), else idle."""
+        with self._lock:
+            if self._stopping:
+                return
+            if not self._turns:
+                self._idle.append(w)
+                return
+            turn = self._turns.popleft()
+        if w.ready:  # else the caller waits for it to start, then sends
+            try:
+                w.conn.send(turn.message)
+                turn.sent = True
+            except OSError as exc:
+                turn.error = exc
+        turn.worker = w
+        turn.handed.set()
 
     def _await_ready(self, w: _Worker) -> None:
         remaining = STARTUP_TIMEOUT_S - (time.monotonic() - w.started)
@@ -263,15 +313,20 @@ class ProcessPool:
         stops the job (its worker is replaced). Raises :class:`PoolBusy` when no worker
         is free within ``wait_s``.
         """
-        w = self._acquire(wait_s)
+        message, self._settings = _message(kind, job, self._settings)
+        turn = self._acquire(message, wait_s)
+        w = turn.worker
         if w is None or self._stopping:
             return _internal("the server stopped before the job started")
         back: _Worker | None = w
         try:
             try:
-                if not w.ready:
-                    self._await_ready(w)
-                w.conn.send(_message(kind, job))
+                if turn.error is not None:
+                    raise turn.error
+                if not turn.sent:
+                    if not w.ready:
+                        self._await_ready(w)
+                    w.conn.send(message)
                 finished = _answer(w.conn, timeout_s, cancel)
                 if finished:
                     return dict(w.conn.recv())
@@ -303,19 +358,29 @@ class ProcessPool:
             }
         finally:
             if back is not None and not self._stopping:
-                self._idle.put(back)
+                self._release(back)
 
 
-def _message(kind: str, job: dict[str, Any]) -> tuple[Any, ...]:
-    """``(kind, job)`` as a worker receives it (:func:`api.worker.serve`): a job's
-    ``settings``, the same for every job of a server, travel apart as their pickle, which
-    the worker loads only when it differs from the last one (loading them was most of
-    the cost of receiving a small job)."""
+def _message(
+    kind: str, job: dict[str, Any], known: tuple[Any, bytes] | None = None
+) -> tuple[tuple[Any, ...], tuple[Any, bytes] | None]:
+    """``(kind, job)`` as a worker receives it (:func:`api.worker.serve`), and the
+    settings pickled for it.
+
+    A job's ``settings``, the same object for every job of a server, travel apart as
+    their pickle, which the worker loads only when it differs from the last one
+    (loading them was most of the cost of receiving a small job). ``known`` is the
+    ``(settings, pickle)`` of an earlier message: its pickle is sent again when the job
+    carries that very object (settings are not changed once made), else they are
+    pickled anew.
+    """
     settings = job.get("settings")
     if settings is None:
-        return (kind, job)
+        return (kind, job), known
+    if known is None or known[0] is not settings:
+        known = (settings, pickle.dumps(settings, protocol=pickle.HIGHEST_PROTOCOL))
     rest = {key: value for key, value in job.items() if key != "settings"}
-    return (kind, rest, pickle.dumps(settings, protocol=pickle.HIGHEST_PROTOCOL))
+    return (kind, rest, known[1]), known
 
 
 #: How often a job's wait looks at its cancel event, in s.
