@@ -959,22 +959,15 @@ def equilibrium_of_game(game: Game, method: str = "auto") -> EquilibriumResult:
             if isinstance(market.cost, QuadraticCost)
             else None
         )
-        result = EquilibriumResult(
+        return EquilibriumResult(
             dispatch=dispatch,
             multiplier=float(mu_arr[0]),
             price=float(market.price(float(common["aggregate"][0]))),
             **common,
-            _profit=_OnFirstUse(
-                lambda: (
-                    result.accounts["profit_per_h"]
-                    if not isinstance(result._accounts, _OnFirstUse)
-                    else _profit(market, y, index)
-                )
-            ),
+            _profit=_OnFirstUse(lambda: _profit(market, y, index)),
             _accounts=accounts,
             _least_cost=least,
         )
-        return result
     columns = [f"y{k + 1}" for k in range(game.n_strategy)]
     return EquilibriumResult(
         dispatch=pd.DataFrame(y2, index=index, columns=columns),
