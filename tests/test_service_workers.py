@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import make_random_table as random_table
+from service_server import wait_for
 
 import dispatch
 from api.settings import Settings
@@ -141,16 +142,6 @@ def _seed_answer_job(p0: float) -> dict[str, Any]:
     return {"body": json.dumps(body).encode(), "settings": Settings(), "headroom": None}
 
 
-def _wait_for(condition: Any) -> None:
-    """Until ``condition()`` holds (a state the test waits for, not a time)."""
-    done = threading.Event()
-    for _ in range(60_000):
-        if condition():
-            return
-        done.wait(0.005)
-    raise AssertionError("the pool never reached the state waited for")
-
-
 def test_callers_waiting_for_a_worker_are_each_sent_their_own_job(pools: Any) -> None:
     """The caller that frees the worker sends the next waiting caller's message itself:
     each caller still gets the answer to its own job, and one that stopped waiting
@@ -172,7 +163,7 @@ def test_callers_waiting_for_a_worker_are_each_sent_their_own_job(pools: Any) ->
     threads = [threading.Thread(target=ask, args=(k,)) for k in range(len(jobs))]
     for t in threads:
         t.start()
-    _wait_for(lambda: len(pool._turns) == len(jobs))  # every caller waits for the worker
+    assert wait_for(lambda: len(pool._turns) == len(jobs))  # every caller waits for the worker
     pool._release(held)
     for t in threads:
         t.join()
