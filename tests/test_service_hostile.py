@@ -30,7 +30,7 @@ import pandas as pd
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from service_server import ROOT, held, serve, settings_env, wait_status
+from service_server import ROOT, held, serve, settings_env, wait_for, wait_status
 
 import dispatch
 from api import inputs, worker
@@ -432,16 +432,6 @@ def test_connections_whose_headers_are_too_slow_are_closed(tmp_path: Path) -> No
 
 
 # -- 3. plots: one rendering per run and kind, counted, cancelled, cached ----------------
-def _until(condition: Callable[[], bool]) -> None:
-    """Wait (bounded: 60 s) for a condition the server reaches on its own."""
-    done = threading.Event()
-    for _ in range(600):
-        if condition():
-            return
-        done.wait(0.1)
-    raise AssertionError("the condition was not reached in 60 s")
-
-
 def test_plot_requests_share_one_rendering_counted_as_a_run(
     make_client: Callable[..., TestClient],
     seed_body: dict[str, Any],
@@ -468,7 +458,7 @@ def test_plot_requests_share_one_rendering_counted_as_a_run(
     for t in readers:
         t.start()
     try:
-        _until(lambda: sum(r.waiters for r in runtime._renders.values()) == 4)
+        assert wait_for(lambda: sum(r.waiters for r in runtime._renders.values()) == 4)
         # While it renders, it holds the one run slot: no new run, no second plot.
         assert client.post("/v1/simulations", json=seed_body).status_code == 429
         assert client.get(run["links"]["plots"][other]).status_code == 429
@@ -626,7 +616,7 @@ def test_at_sigterm_a_waiting_post_gets_503_not_202(
         )
         with held([server.worker("runs-0")]):
             poster.start()
-            _until(
+            assert wait_for(
                 lambda: any(
                     r["status"] == "running" for r in http.get("/v1/simulations").json()["data"]
                 )
