@@ -31,6 +31,7 @@ import asyncio
 import hashlib
 import logging
 import threading
+import uuid
 from collections import OrderedDict
 from collections.abc import AsyncIterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -47,6 +48,7 @@ from .workers import InlinePool, PoolBusy, ProcessPool
 __all__ = [
     "Busy",
     "ContentCache",
+    "NewRun",
     "PoolBusy",
     "Render",
     "Runtime",
@@ -126,6 +128,22 @@ class ContentCache:
 
 class StartupError(Exception):
     """The service cannot start (its store cannot be opened, read and written)."""
+
+
+@dataclass(frozen=True)
+class NewRun:
+    """A checked run, to store and start (:meth:`Runtime.submit_run`,
+    :meth:`Runtime.start_run`): its stored body (``scenario``) and ``options``, its name
+    and number of units, what is known of its ``initial`` result, its worker ``job`` and
+    its ``owner``."""
+
+    scenario: dict[str, Any]
+    options: dict[str, Any]
+    name: str
+    n_units: int
+    initial: dict[str, Any] | None
+    job: dict[str, Any]
+    owner: str | None = None
 
 
 @dataclass(eq=False)
@@ -492,30 +510,22 @@ class Runtime:
         return pool.call(kind, job, timeout_s=limit, wait_s=limit, label=label,
                          setting=env_name("equilibrium_timeout_s"))  # fmt: skip
 
-    def submit_run(
-        self,
-        scenario: dict[str, Any],
-        options: dict[str, Any],
-        name: str,
-        n_units: int,
-        initial: dict[str, Any] | None,
-        job: dict[str, Any],
-        owner: str | None = None,
-    ) -> tuple[RunRecord, Future[Any]]:
+    def submit_run(self, new: NewRun) -> tuple[RunRecord, Future[Any]]:
         """Store a new run and start it (uses the slot taken by :meth:`reserve`).
 
         A run that a free runner thread takes at once is stored running (one write
         instead of two); the others are stored queued and marked running when a runner
         takes them. Raises :class:`StoreError` when the run cannot be stored (nothing
-        runs then).
+        runs then). The store may make the caller wait: not for an event loop (see
+        :meth:`start_run`).
         """
         store = self.require_store()
         with self._lock:  # runner threads run runs and plots; count those about to start too
-            now = len(self._active) + len(self._renders) + self._starting < self.settings.workers
+            now = self._free_runner()
             self._starting += now
         try:
-            record = store.create(scenario, options, name, n_units, result=initial,
-                                  owner=owner, running=now)  # fmt: skip
+            record = store.create(new.scenario, new.options, new.name, new.n_units,
+                                  result=new.initial, owner=new.owner, running=now)  # fmt: skip
         except BaseException:
             with self._lock:
                 self._starting -= now
@@ -524,10 +534,52 @@ class Runtime:
         with self._lock:
             self._starting -= now
             self._reserved = max(0, self._reserved - 1)
-            future = self._runner.submit(self._execute, record.id, job, now)
+            future = self._runner.submit(self._execute, record.id, new.job, now)
             self._active[record.id] = future
         future.add_done_callback(lambda _f, run_id=record.id: self._forget(run_id))
         return record, future
+
+    def start_run(self, new: NewRun) -> tuple[Future[RunRecord], Future[Any]] | None:
+        """Hand a new run to a free runner thread, which stores it running and runs it
+        (uses the slot taken by :meth:`reserve`); None when no runner is free, or the
+        store is closed (then :meth:`submit_run` it from a thread that may wait).
+
+        The caller does not wait for the store: an event loop hands the run over, and a
+        run then wakes one thread besides the loop instead of two. Returns the future of
+        the run's record, done once it is stored (a failure to store it is its exception,
+        and the run's), and the future of the run, as :meth:`submit_run`'s.
+        """
+        stored: Future[RunRecord] = Future()
+        run_id = uuid.uuid4().hex
+        with self._lock:
+            store = self.store  # None while stopped: the other way starts it again
+            if store is None or not self._free_runner():
+                return None
+            assert self._runner is not None
+            self._reserved = max(0, self._reserved - 1)
+            future = self._runner.submit(self._store_and_execute, store, new, run_id, stored)
+            self._active[run_id] = future
+        future.add_done_callback(lambda _f: self._forget(run_id))
+        return stored, future
+
+    def _free_runner(self) -> bool:
+        """Whether a runner thread is free (call with the lock held): runner threads run
+        runs and plots, and runs about to start count too."""
+        return len(self._active) + len(self._renders) + self._starting < self.settings.workers
+
+    def _store_and_execute(
+        self, store: RunStore, new: NewRun, run_id: str, stored: Future[RunRecord]
+    ) -> FinishedRun | None:
+        """:meth:`start_run`'s work on the runner thread: store the run, then run it."""
+        try:
+            record = store.create(new.scenario, new.options, new.name, new.n_units,
+                                  result=new.initial, owner=new.owner, running=True,
+                                  run_id=run_id)  # fmt: skip
+        except BaseException as exc:
+            stored.set_exception(exc)
+            raise
+        stored.set_result(record)
+        return self._execute(run_id, new.job, running=True)
 
     def _forget(self, run_id: str) -> None:
         with self._lock:

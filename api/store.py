@@ -63,7 +63,7 @@ import os
 import socket
 import sqlite3
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -211,6 +211,47 @@ _RUN = select(*_RECORD).where(_RUNS.c.id == bindparam("run_id"))
 _OWN_RUN = _RUN.where(_RUNS.c.owner == bindparam("owner"))
 _PUBLIC = select(_RUNS.c.public).where(_RUNS.c.id == bindparam("run_id"))
 _OWN_PUBLIC = _PUBLIC.where(_RUNS.c.owner == bindparam("owner"))
+#: The columns a new run is inserted with (all of a record's but its key).
+_NEW_RUN = tuple(c.name for c in _RECORD if c.name != "seq")
+
+
+class _Statement:
+    """A Core statement compiled once for a dialect with a positional paramstyle, to run
+    on the driver's connection: SQLAlchemy's SQL, and its conversions of the values.
+
+    A one-row statement executed through a Core connection spent most of its time around
+    the driver's call (the compiled cache, the processing of its parameters, the result
+    and the connection's events); the two statements of every run on a SQLite store
+    (its insert, the read of its public JSON) go to the driver directly.
+
+    Examples
+    --------
+    >>> from sqlalchemy.dialects import sqlite
+    >>> _Statement(_PUBLIC, sqlite.dialect()).sql
+    'SELECT runs.public \\nFROM runs \\nWHERE runs.id = ?'
+    >>> when = dt.datetime(2026, 1, 2, 3, 4, 5, 6, tzinfo=dt.UTC)
+    >>> insert_run = _Statement(_INSERT_RUN, sqlite.dialect(), ("id", "created_at"))
+    >>> insert_run.parameters({"id": "abc", "created_at": when})
+    ('abc', '2026-01-02 03:04:05.000006')
+    """
+
+    def __init__(self, statement: Any, dialect: Any, keys: Sequence[str] | None = None):
+        compiled = statement.compile(dialect=dialect, column_keys=keys)
+        if compiled.positiontup is None:
+            raise ValueError(f"{dialect.name}'s paramstyle is not positional")
+        self.sql: str = compiled.string
+        self.names: tuple[str, ...] = tuple(compiled.positiontup)
+        self.processors = tuple(
+            compiled.binds[name].type.dialect_impl(dialect).bind_processor(dialect)
+            for name in self.names
+        )
+
+    def parameters(self, values: Mapping[str, Any]) -> tuple[Any, ...]:
+        """The driver's parameters for ``values`` (by bind name), in their order."""
+        return tuple(
+            values[name] if process is None else process(values[name])
+            for name, process in zip(self.names, self.processors, strict=True)
+        )
 
 
 def _pid_gone(pid: int) -> bool:
@@ -350,14 +391,22 @@ def _engine(url: str, create: bool = True) -> Engine:
     return engine
 
 
-def _reader(path: str, url: str) -> Engine:
+def _reader(path: str, url: str, size: int = 4, timeout_s: float = 30) -> Engine:
     """Pooled read-only connections to a SQLite file: reads need no connection of their
     own (writes share one kept connection), and every read first checks that the path
-    still names the file opened (:meth:`RunStore._check_file`)."""
+    still names the file opened (:meth:`RunStore._check_file`). A read waits up to
+    ``timeout_s`` for a lock (0: it fails at once with ``SQLITE_BUSY`` instead)."""
     parsed = make_url(url).set(database=f"file:{path}", query={"mode": "ro", "uri": "true"})
-    return create_engine(parsed, poolclass=QueuePool, pool_size=4, max_overflow=-1,
-                         connect_args={"check_same_thread": False, "timeout": 30},
+    return create_engine(parsed, poolclass=QueuePool, pool_size=size, max_overflow=-1,
+                         connect_args={"check_same_thread": False, "timeout": timeout_s},
                          json_serializer=_json_text, json_deserializer=orjson.loads)  # fmt: skip
+
+
+def _busy(exc: BaseException) -> bool:
+    """Whether SQLite refused ``exc``'s statement because a lock was held."""
+    orig = getattr(exc, "orig", exc)
+    code = getattr(orig, "sqlite_errorcode", None)
+    return code is not None and code & 0xFF in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_LOCKED)
 
 
 class RunStore:
@@ -408,6 +457,14 @@ class RunStore:
                 raise StoreError(_reason(exc)) from None
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._reads = self.engine if self.path is None else _reader(self.path, url)
+        #: Reads that never wait for a lock (see :meth:`public_at_once`).
+        self._at_once = None if self.path is None else _reader(self.path, url, 1, timeout_s=0)
+        dialect = self.engine.dialect
+        # A SQLite file's statements of every run, straight to the driver (_Statement).
+        self._direct = None if self.path is None else (
+            _Statement(_INSERT_RUN, dialect, _NEW_RUN), _Statement(_PUBLIC, dialect),
+            _Statement(_OWN_PUBLIC, dialect),
+        )  # fmt: skip
 
     def address(self) -> StoreAddress | None:
         """How a worker process of this machine opens this store (None for an in-memory
@@ -514,11 +571,28 @@ class RunStore:
         except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
             raise StoreError(_reason(exc)) from None
 
+    @contextmanager
+    def _driver(self, engine: Engine) -> Iterator[Any]:
+        """The driver's connection from ``engine``'s pool, its file checked first; what
+        the block wrote is committed when it ends."""
+        self._check_file()
+        try:
+            dbapi = engine.raw_connection()
+            try:
+                yield dbapi
+                dbapi.commit()
+            finally:
+                dbapi.close()  # back to the pool, which rolls back what was not committed
+        except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
+            raise StoreError(_reason(exc)) from None
+
     def close(self) -> None:
         if self._keeper is not None:
             self._keeper.close()
             self._keeper = None
         self._reads.dispose()
+        if self._at_once is not None:
+            self._at_once.dispose()
         self.engine.dispose()
 
     def ping(self) -> None:
@@ -667,12 +741,13 @@ class RunStore:
         result: dict[str, Any] | None = None,
         owner: str | None = None,
         running: bool = False,
+        run_id: str | None = None,
     ) -> RunRecord:
         """A new queued run, or one already ``running`` (``result`` may hold what is known
-        up front)."""
+        up front), with the id ``run_id`` if given (else a new one)."""
         now = _now()
         values = {
-            "id": uuid.uuid4().hex,
+            "id": uuid.uuid4().hex if run_id is None else run_id,
             "status": "running" if running else "queued",
             "created_at": now,
             "started_at": now if running else None,
@@ -688,8 +763,15 @@ class RunStore:
         }
         # Core statements on the runs table: the ORM's unit of work was most of the
         # server's time per run for these one-row writes.
-        with self._write() as conn:
-            seq = conn.execute(_INSERT_RUN, values).inserted_primary_key[0]
+        if self._direct is not None:
+            statement = self._direct[0]
+            with self._driver(self.engine) as dbapi:
+                cursor = dbapi.cursor()
+                cursor.execute(statement.sql, statement.parameters(values))
+                seq = cursor.lastrowid
+        else:
+            with self._write() as conn:
+                seq = conn.execute(_INSERT_RUN, values).inserted_primary_key[0]
         return RunRecord(seq=int(seq), **values)  # its datetimes are already aware (UTC)
 
     def mark_running(self, run_id: str) -> bool:
@@ -773,12 +855,63 @@ class RunStore:
         >>> store.get_public(record.id), store.get_public("nothing")
         (b'succeeded', None)
         """
+        if self._direct is not None:
+            statement = self._direct[1 if owner is None else 2]
+            with self._driver(self._reads) as dbapi:
+                cursor = dbapi.cursor()
+                cursor.execute(statement.sql, statement.parameters({"run_id": run_id,
+                                                                    "owner": owner}))  # fmt: skip
+                public = cursor.fetchone()
+            if public is None or public[0] is not None:
+                return None if public is None else bytes(public[0])
+            return self.get(run_id, owner)  # finished meanwhile: its record says so
         with self._read() as conn:
             public = conn.execute(*_by_id(_PUBLIC, _OWN_PUBLIC, run_id, owner)).first()
             if public is None or public[0] is not None:
                 return None if public is None else bytes(public[0])
             row = conn.execute(*_by_id(_RUN, _OWN_RUN, run_id, owner)).first()
             return None if row is None else RunRecord.of(row)
+
+    def public_at_once(self, run_id: str, owner: str | None = None) -> bytes | None:
+        """Run ``run_id``'s public JSON, if the store has it and answers without waiting:
+        for an event loop, which must never wait for the database.
+
+        A SQLite file is read on a connection that never waits for a lock (a read in WAL
+        mode hardly ever needs one: not while another connection writes). None when the
+        read would have waited, when the run has not finished (or there is none), and
+        for a server database: then ask :meth:`get_public` from a thread that may wait.
+        Raises :class:`StoreError` as the other reads do.
+
+        Examples
+        --------
+        >>> import tempfile, pathlib
+        >>> store = RunStore(f"sqlite:///{pathlib.Path(tempfile.mkdtemp()) / 'runs.sqlite3'}")
+        >>> record = store.create({}, {}, "seed", 6, running=True)
+        >>> store.public_at_once(record.id) is None
+        True
+        >>> store.finish(record.id, result={}, public=lambda run: run.status.encode())
+        True
+        >>> store.public_at_once(record.id), store.public_at_once(record.id, owner="someone")
+        (b'succeeded', None)
+        """
+        if self._direct is None or self._at_once is None:
+            return None
+        statement = self._direct[1 if owner is None else 2]
+        self._check_file()
+        try:
+            dbapi = self._at_once.raw_connection()
+            try:
+                cursor = dbapi.cursor()
+                cursor.execute(statement.sql, statement.parameters({"run_id": run_id,
+                                                                    "owner": owner}))  # fmt: skip
+                public = cursor.fetchone()
+            finally:
+                dbapi.close()
+        except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
+            if _busy(exc):
+                return None
+            raise StoreError(_reason(exc)) from None
+        return None if public is None or public[0] is None else bytes(public[0])
 
     def page(
         self,

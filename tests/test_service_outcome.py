@@ -22,14 +22,16 @@ from typing import Any
 import numpy as np
 import pytest
 from service_server import alive, held, serve, wait_for, wait_status
+from sqlalchemy import insert
 
 import dispatch
 from api.results import TrajectoryLayout, decode_block
 from api.schemas import run_json
-from api.store import RunStore, StoreError
+from api.store import Run, RunStore, StoreError
 from api.worker import run_simulation
 
 SEED = json.loads(json.dumps(dispatch.load_scenario("seed").to_dict()))
+_RUNS = Run.__table__
 SHORT = {**SEED, "simulation": {"horizon_s": 20.0, "samples": 201}}
 
 
@@ -172,4 +174,30 @@ def test_a_run_started_at_once_is_stored_running(tmp_path: Path) -> None:
     assert store.mark_running(waiting.id)
     assert store.finish(started.id, result={"converged": True})
     assert (store.get(started.id) or waiting).status == "succeeded"
+    store.close()
+
+
+@pytest.mark.parametrize("running", [True, False])
+def test_a_run_inserted_on_the_driver_is_the_row_a_core_insert_writes(
+    tmp_path: Path, running: bool
+) -> None:
+    """A SQLite store inserts a run with SQLAlchemy's compiled SQL and conversions on the
+    driver's connection: the row is the one Core's insert of the same values writes,
+    type for type and byte for byte."""
+    store = _store(tmp_path)
+    result = {"equilibrium": {"price": 11.25, "dispatch": [{"name": "G1", "p_mw": 1e-17}]}}
+    record = store.create(SHORT, {"warnings": [], "initial": None, "estimate": {"s": 1.5}},
+                          "seed ü", 6, result=result if running else None,
+                          owner="key-1" if running else None, running=running)  # fmt: skip
+    twin = {c.name: getattr(record, c.name) for c in _RUNS.c if c.name not in ("seq", "public")}
+    with store.engine.begin() as conn:
+        conn.execute(insert(_RUNS), {**twin, "id": "twin"})
+    columns = [c.name for c in _RUNS.c if c.name not in ("seq", "id")]
+    picked = ", ".join(f"{c}, typeof({c})" for c in columns)
+    raw = sqlite3.connect(tmp_path / "runs.sqlite3")
+    rows = [raw.execute(f"SELECT {picked} FROM runs WHERE id = ?", (run_id,)).fetchone()
+            for run_id in (record.id, "twin")]  # fmt: skip
+    raw.close()
+    assert rows[0] is not None and rows[0] == rows[1]
+    assert store.get(record.id) == record
     store.close()

@@ -66,6 +66,7 @@ class Jobs:
 def _old_path(monkeypatch: pytest.MonkeyPatch) -> None:
     """The server parses and checks the body itself, as before the request worker did."""
     monkeypatch.setattr(simulations, "_prepare_json", lambda *args: None)
+    monkeypatch.setattr(simulations, "_checked_before", lambda *args: None)
 
 
 def _market_holds(run: dict[str, Any], body: dict[str, Any]) -> None:

@@ -13,12 +13,15 @@ older server) are answered by decoding them.
 from __future__ import annotations
 
 import json
+import sqlite3
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
+import api.routes.simulations as simulations
 from api.main import create_app
 from api.schemas import run_json
 from api.settings import Settings
@@ -101,3 +104,62 @@ def test_a_run_in_progress_and_a_missing_one(
     missing = client.get("/v1/simulations/0123456789abcdef")
     assert missing.status_code == 404 and "no simulation run" in missing.json()["detail"]
     store.close()
+
+
+def test_a_finished_run_is_read_on_the_event_loop_unless_that_would_wait(
+    make_client: Callable[..., TestClient], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    client = make_client()
+    posted = client.post("/v1/simulations", json=_short(client))
+    assert posted.status_code == 201, posted.text
+    location = posted.headers["location"]
+    threads: list[str] = []
+    to_thread = simulations.run_in_threadpool
+
+    async def threaded(fn: Callable[..., Any], *args: Any) -> Any:
+        threads.append(fn.__name__)
+        return await to_thread(fn, *args)
+
+    monkeypatch.setattr(simulations, "run_in_threadpool", threaded)
+    got = client.get(location)
+    assert got.status_code == 200 and got.content == posted.content and threads == []
+    # A run not finished, and a read that would wait for a lock, go to a thread.
+    store = _store(tmp_path)
+    queued = store.create(_short(client), {"warnings": []}, "seed", 6)
+    assert json.loads(client.get(f"/v1/simulations/{queued.id}").content)["status"] == "queued"
+    assert threads == ["_simulation"]
+    with monkeypatch.context() as m:
+        m.setattr(RunStore, "public_at_once", lambda *args: None)
+        again = client.get(location)
+    assert again.status_code == 200 and again.content == posted.content
+    assert threads == ["_simulation"] * 2
+    store.close()
+
+
+def test_a_read_at_once_does_not_wait_for_a_lock(tmp_path: Path) -> None:
+    path = tmp_path / "runs.sqlite3"
+    store = RunStore(f"sqlite:///{path}")
+    record = store.create({}, {}, "seed", 6, running=True)
+    assert store.public_at_once(record.id) is None  # not finished
+    assert store.finish(record.id, result={}, public=lambda run: b'{"status": "succeeded"}')
+    assert store.public_at_once(record.id) == b'{"status": "succeeded"}'
+    assert store.public_at_once(record.id, owner="another key") is None
+    assert store.public_at_once("0123456789abcdef") is None
+    address = store.address()
+    assert address is not None
+    store.close()
+    # Another connection holds the database's lock (exclusive locking mode, which a
+    # WAL reader cannot read beside): a read at once answers None while it is held,
+    # where get_public would wait up to the busy timeout.
+    locker = sqlite3.connect(path, isolation_level=None, timeout=0)
+    locker.execute("PRAGMA locking_mode=EXCLUSIVE")
+    locker.execute("BEGIN EXCLUSIVE")
+    locker.execute("UPDATE runs SET n_units = n_units")
+    locker.execute("COMMIT")
+    reader = RunStore.attach(address)
+    try:
+        assert reader.public_at_once(record.id) is None
+    finally:
+        locker.close()
+    assert reader.public_at_once(record.id) == b'{"status": "succeeded"}'
+    reader.close()

@@ -37,7 +37,7 @@ from ..limits import (
 )
 from ..openapi import request_body
 from ..results import TrajectoryLayout
-from ..runtime import Runtime, wait_future
+from ..runtime import NewRun, Runtime, wait_future
 from ..schemas import (
     Message,
     PlotKind,
@@ -216,15 +216,8 @@ def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord
                            parsed.initial_run, warm)  # fmt: skip
     job = _run_job(runtime, scenario=parsed.scenario, initial=warm, estimator=parsed.estimator,
                    source=parsed.source, names=parsed.names)  # fmt: skip
-    return runtime.submit_run(
-        body,
-        options,
-        parsed.scenario.name,
-        parsed.scenario.n_players,
-        initial,
-        job,
-        owner=caller.owner,
-    )
+    return runtime.submit_run(NewRun(body, options, parsed.scenario.name,
+                                     parsed.scenario.n_players, initial, job, caller.owner))  # fmt: skip
 
 
 def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord, Any] | None:
@@ -235,27 +228,44 @@ def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunR
     assert raw.body is not None
     if b"initial_run" in raw.body:  # the worker would find it too, after a round trip
         return None
-    settings = runtime.settings
-    headroom = runtime.memory_headroom_bytes()
-    checked = runtime.cache.get(raw.key, "prepared")
-    if checked is None:
-        job = {"body": raw.body, "settings": runtime.job_settings, "headroom": headroom}
+    new = _checked_before(runtime, raw, caller)
+    if new is None:
+        job = {"body": raw.body, "settings": runtime.job_settings,
+               "headroom": runtime.memory_headroom_bytes()}  # fmt: skip
         checked = runtime.compute("prepare_simulation", job, label="check of a run's JSON body")
         if "error" in checked:
             raise job_error(checked["error"], runtime, "check of the run")
         if "initial_run" in checked:  # spelled with escapes: not found in the bytes
             return None
         runtime.cache.put(raw.key, "prepared", checked)
-    else:
-        first, cost = checked["costs"]
-        check_equilibrium_cost(first, settings, headroom)
-        check_simulation_cost(cost, settings, headroom)
+        new = _json_run(runtime, raw, caller, checked)
+    return runtime.submit_run(new)
+
+
+def _checked_before(runtime: Runtime, raw: RawInput, caller: Caller) -> NewRun | None:
+    """The run of a JSON body whose identical bytes were checked before, its costs checked
+    against the server's limits now; None for any other body. Nothing here waits: the
+    event loop calls it."""
+    if raw.body is None or b"initial_run" in raw.body:
+        return None
+    checked = runtime.cache.get(raw.key, "prepared")
+    if checked is None:
+        return None
+    settings, headroom = runtime.settings, runtime.memory_headroom_bytes()
+    first, cost = checked["costs"]
+    check_equilibrium_cost(first, settings, headroom)
+    check_simulation_cost(cost, settings, headroom)
+    return _json_run(runtime, raw, caller, checked)
+
+
+def _json_run(runtime: Runtime, raw: RawInput, caller: Caller, checked: dict[str, Any]) -> NewRun:
+    """The run of a JSON body as its request worker checked it (``checked``)."""
     options = _run_options("json", None, checked["warnings"], checked["costs"][1], None, None)
     job = _run_job(runtime, body=raw.body, settings=runtime.job_settings, initial=None,
                    estimator=None, source="json", names=checked["names"])  # fmt: skip
     initial = {"equilibrium": dict(checked["equilibrium"])}
-    return runtime.submit_run(checked["scenario"], options, checked["name"], checked["n_units"],
-                              initial, job, owner=caller.owner)  # fmt: skip
+    return NewRun(checked["scenario"], options, checked["name"], checked["n_units"], initial,
+                  job, caller.owner)  # fmt: skip
 
 
 # -------------------------------------------------------------------------- routes
@@ -298,12 +308,27 @@ async def create_simulation(request: Request) -> Response:
     try:
         # A JSON body is decoded and checked by a request worker: the server reads it.
         raw = await read_request(request, simulation=True, cache=runtime.cache, decode=False)
-        async with runtime.admit():
-            record, future = await run_in_threadpool(_prepare, runtime, raw, caller)
+        # Bytes checked before: a free runner thread stores the run and runs it.
+        new = _checked_before(runtime, raw, caller)
+        started = None if new is None else runtime.start_run(new)
+        if started is None and new is not None:
+            record, future = await run_in_threadpool(runtime.submit_run, new)
+        elif started is None:
+            async with runtime.admit():
+                record, future = await run_in_threadpool(_prepare, runtime, raw, caller)
     except BaseException:
         runtime.release()
         raise
-    await wait_future(future, settings.wait_s, runtime.closed())
+    if started is not None:  # the slot is the run's now, stored or not
+        stored, future = started
+        await wait_future(future, settings.wait_s, runtime.closed())
+        if not future.done():
+            await wait_future(stored, None, runtime.closed())
+        if not stored.done():
+            raise HTTPException(503, runtime.stopping_message(), headers=retry)
+        record = stored.result()  # StoreError when it could not be stored: 503
+    else:
+        await wait_future(future, settings.wait_s, runtime.closed())
     if runtime.closing.is_set() and not future.done():
         raise HTTPException(503, runtime.stopping_message(record.id), headers=retry)
     lost = runtime.unstored(record.id)
@@ -415,7 +440,13 @@ def list_simulations(
 )
 async def get_simulation(request: Request, run_id: str) -> Response:
     runtime, caller = await context(request)
-    return await run_in_threadpool(_simulation, runtime, caller, run_id, _root(request))
+    root, store = _root(request), runtime.store
+    if store is not None and not root and len(run_id) <= 64:
+        # A finished run's JSON as stored, read here if the store answers without waiting.
+        public = store.public_at_once(run_id, caller.sees)
+        if public is not None:
+            return _answer(public)
+    return await run_in_threadpool(_simulation, runtime, caller, run_id, root)
 
 
 def _simulation(runtime: Runtime, caller: Caller, run_id: str, root: str) -> Response:
