@@ -33,7 +33,7 @@ import logging
 import threading
 import uuid
 from collections import OrderedDict
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -425,22 +425,46 @@ class Runtime:
     async def admit(self) -> AsyncIterator[None]:
         """Hold one of ``max_concurrent_requests`` places while a request is parsed and
         computed; at most ``max_queued_requests`` wait for one (else :class:`Busy`)."""
+        give_back = await self.take_place()
+        try:
+            yield
+        finally:
+            give_back()
+
+    async def take_place(self) -> Callable[[], None]:
+        """Take a place as :meth:`admit` does, for work that another thread finishes: the
+        function that gives it back (once; from any thread)."""
         if self._admission is None:
             self._admission = asyncio.Semaphore(self.settings.max_concurrent_requests)
-        if self._admission.locked() and self._waiting >= self.settings.max_queued_requests:
+        places = self._admission
+        if places.locked() and self._waiting >= self.settings.max_queued_requests:
             raise Busy(
                 f"{self._waiting} requests are waiting for the workers; retry later "
                 f"(raise {env_name('max_queued_requests')})"
             )
         self._waiting += 1
         try:
-            await self._admission.acquire()
+            await places.acquire()
         finally:
             self._waiting -= 1
-        try:
-            yield
-        finally:
-            self._admission.release()
+        loop, given = asyncio.get_running_loop(), threading.Lock()
+
+        def give_back() -> None:
+            if not given.acquire(blocking=False):
+                return  # given back already
+            try:
+                running = asyncio.get_running_loop()
+            except RuntimeError:
+                running = None
+            if running is loop:
+                places.release()
+                return
+            try:  # an asyncio semaphore is released on its loop
+                loop.call_soon_threadsafe(places.release)
+            except RuntimeError:  # the loop has closed: nobody waits for a place
+                pass
+
+        return give_back
 
     # -- run slots --------------------------------------------------------------------
     @property
@@ -510,8 +534,9 @@ class Runtime:
         return pool.call(kind, job, timeout_s=limit, wait_s=limit, label=label,
                          setting=env_name("equilibrium_timeout_s"))  # fmt: skip
 
-    def submit_run(self, new: NewRun) -> tuple[RunRecord, Future[Any]]:
-        """Store a new run and start it (uses the slot taken by :meth:`reserve`).
+    def submit_run(self, new: NewRun) -> tuple[Future[RunRecord], Future[Any]]:
+        """Store a new run and start it (uses the slot taken by :meth:`reserve`); the
+        future of its record (done) and the future of the run.
 
         A run that a free runner thread takes at once is stored running (one write
         instead of two); the others are stored queued and marked running when a runner
@@ -537,17 +562,22 @@ class Runtime:
             future = self._runner.submit(self._execute, record.id, new.job, now)
             self._active[record.id] = future
         future.add_done_callback(lambda _f, run_id=record.id: self._forget(run_id))
-        return record, future
+        stored: Future[RunRecord] = Future()
+        stored.set_result(record)
+        return stored, future
 
-    def start_run(self, new: NewRun) -> tuple[Future[RunRecord], Future[Any]] | None:
-        """Hand a new run to a free runner thread, which stores it running and runs it
-        (uses the slot taken by :meth:`reserve`); None when no runner is free, or the
-        store is closed (then :meth:`submit_run` it from a thread that may wait).
+    def start_run(
+        self, prepare: Callable[[], NewRun]
+    ) -> tuple[Future[RunRecord], Future[Any]] | None:
+        """Hand a new run to a free runner thread, which checks it (``prepare``), stores
+        it running and runs it (uses the slot taken by :meth:`reserve`); None when no
+        runner is free, or the store is closed (then :meth:`submit_run` it from a thread
+        that may wait).
 
-        The caller does not wait for the store: an event loop hands the run over, and a
-        run then wakes one thread besides the loop instead of two. Returns the future of
-        the run's record, done once it is stored (a failure to store it is its exception,
-        and the run's), and the future of the run, as :meth:`submit_run`'s.
+        The caller does not wait: an event loop hands the run over, and the run then
+        wakes one thread besides the loop instead of two. Returns the future of the
+        run's record, done once it is stored (``prepare``'s exception, or the store's, is
+        its exception and the run's), and the future of the run, as :meth:`submit_run`.
         """
         stored: Future[RunRecord] = Future()
         run_id = uuid.uuid4().hex
@@ -557,7 +587,7 @@ class Runtime:
                 return None
             assert self._runner is not None
             self._reserved = max(0, self._reserved - 1)
-            future = self._runner.submit(self._store_and_execute, store, new, run_id, stored)
+            future = self._runner.submit(self._store_and_execute, store, prepare, run_id, stored)
             self._active[run_id] = future
         future.add_done_callback(lambda _f: self._forget(run_id))
         return stored, future
@@ -568,10 +598,12 @@ class Runtime:
         return len(self._active) + len(self._renders) + self._starting < self.settings.workers
 
     def _store_and_execute(
-        self, store: RunStore, new: NewRun, run_id: str, stored: Future[RunRecord]
-    ) -> FinishedRun | None:
-        """:meth:`start_run`'s work on the runner thread: store the run, then run it."""
+        self, store: RunStore, prepare: Callable[[], NewRun], run_id: str,
+        stored: Future[RunRecord],
+    ) -> FinishedRun | None:  # fmt: skip
+        """:meth:`start_run`'s work on the runner thread: check the run, store it, run it."""
         try:
+            new = prepare()
             record = store.create(new.scenario, new.options, new.name, new.n_units,
                                   result=new.initial, owner=new.owner, running=True,
                                   run_id=run_id)  # fmt: skip

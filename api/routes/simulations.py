@@ -12,6 +12,7 @@ import asyncio
 import base64
 import binascii
 from collections.abc import Awaitable
+from concurrent.futures import Future
 from dataclasses import replace
 from typing import Annotated, Any, Literal, TypeVar
 
@@ -188,7 +189,10 @@ def _run_options(
             "estimate": describe(cost), "initial_run": initial_run, "initial": initial}  # fmt: skip
 
 
-def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord, Any]:
+def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> NewRun:
+    """The run of a request, checked: parsed by the server for an upload or a body that
+    continues a run, by a request worker for any other JSON body (:func:`_prepare_json`).
+    It may wait for a request worker and for the store: not on the event loop."""
     if raw.body is not None:
         prepared = _prepare_json(runtime, raw, caller)
         if prepared is not None:
@@ -216,11 +220,11 @@ def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord
                            parsed.initial_run, warm)  # fmt: skip
     job = _run_job(runtime, scenario=parsed.scenario, initial=warm, estimator=parsed.estimator,
                    source=parsed.source, names=parsed.names)  # fmt: skip
-    return runtime.submit_run(NewRun(body, options, parsed.scenario.name,
-                                     parsed.scenario.n_players, initial, job, caller.owner))  # fmt: skip
+    return NewRun(body, options, parsed.scenario.name, parsed.scenario.n_players, initial, job,
+                  caller.owner)  # fmt: skip
 
 
-def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunRecord, Any] | None:
+def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> NewRun | None:
     """A JSON body's run, checked by a request worker (:func:`api.worker.prepare_simulation`
     decodes, validates, checks and solves it) once for identical bytes, its costs checked
     every time, and parsed again by the run worker: the server parses nothing. None for a
@@ -239,7 +243,7 @@ def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> tuple[RunR
             return None
         runtime.cache.put(raw.key, "prepared", checked)
         new = _json_run(runtime, raw, caller, checked)
-    return runtime.submit_run(new)
+    return new
 
 
 def _checked_before(runtime: Runtime, raw: RawInput, caller: Caller) -> NewRun | None:
@@ -308,27 +312,17 @@ async def create_simulation(request: Request) -> Response:
     try:
         # A JSON body is decoded and checked by a request worker: the server reads it.
         raw = await read_request(request, simulation=True, cache=runtime.cache, decode=False)
-        # Bytes checked before: a free runner thread stores the run and runs it.
-        new = _checked_before(runtime, raw, caller)
-        started = None if new is None else runtime.start_run(new)
-        if started is None and new is not None:
-            record, future = await run_in_threadpool(runtime.submit_run, new)
-        elif started is None:
-            async with runtime.admit():
-                record, future = await run_in_threadpool(_prepare, runtime, raw, caller)
+        stored, future = await _start(runtime, raw, caller)
     except BaseException:
         runtime.release()
         raise
-    if started is not None:  # the slot is the run's now, stored or not
-        stored, future = started
-        await wait_future(future, settings.wait_s, runtime.closed())
-        if not future.done():
-            await wait_future(stored, None, runtime.closed())
-        if not stored.done():
-            raise HTTPException(503, runtime.stopping_message(), headers=retry)
-        record = stored.result()  # StoreError when it could not be stored: 503
-    else:
-        await wait_future(future, settings.wait_s, runtime.closed())
+    # From here the slot is the run's, whether it was stored or not.
+    await wait_future(future, settings.wait_s, runtime.closed())
+    if not future.done():
+        await wait_future(stored, None, runtime.closed())
+    if not stored.done():
+        raise HTTPException(503, runtime.stopping_message(), headers=retry)
+    record = stored.result()  # the check's error (4xx), or the store's (503)
     if runtime.closing.is_set() and not future.done():
         raise HTTPException(503, runtime.stopping_message(record.id), headers=retry)
     lost = runtime.unstored(record.id)
@@ -355,6 +349,38 @@ async def create_simulation(request: Request) -> Response:
     return _answer(run_json(current, _root(request)),
                    201 if current.status in ("succeeded", "failed") else 202,
                    Location=_links(request, current)["self"])  # fmt: skip
+
+
+async def _start(
+    runtime: Runtime, raw: RawInput, caller: Caller
+) -> tuple[Future[RunRecord], Future[Any]]:
+    """Check the run of ``raw``, store it and start it: the future of its record and the
+    future of the run (:meth:`api.runtime.Runtime.start_run`).
+
+    A free runner thread checks, stores and runs it; when none is free, a thread of the
+    pool checks and stores it and the run waits for a runner. The check holds one of
+    the places of requests being parsed and computed, unless the same bytes were
+    checked before (then only their costs are checked, here).
+    """
+    new = _checked_before(runtime, raw, caller)
+    if new is not None:
+        started = runtime.start_run(lambda: new)
+        return started or await run_in_threadpool(runtime.submit_run, new)
+    give_back = await runtime.take_place()
+
+    def checked() -> NewRun:
+        try:
+            return _prepare(runtime, raw, caller)
+        finally:
+            give_back()
+
+    started = runtime.start_run(checked)
+    if started is not None:
+        return started
+    try:
+        return await run_in_threadpool(lambda: runtime.submit_run(_prepare(runtime, raw, caller)))
+    finally:
+        give_back()
 
 
 async def _unless_gone(request: Request, work: Awaitable[T]) -> T | None:
