@@ -107,10 +107,12 @@ BLOCKED = "blocks-v1"
 
 
 class StoreError(Exception):
-    """The run store cannot be read or written; ``reason`` says why, in one line."""
+    """The run store cannot be read or written; ``reason`` says why, in one line, and
+    ``busy`` whether SQLite refused because another connection held a lock."""
 
-    def __init__(self, reason: str):
+    def __init__(self, reason: str, busy: bool = False):
         self.reason = reason
+        self.busy = busy
         super().__init__(reason)
 
 
@@ -252,6 +254,21 @@ class _Statement:
             values[name] if process is None else process(values[name])
             for name, process in zip(self.names, self.processors, strict=True)
         )
+
+
+@dataclass(frozen=True)
+class _Direct:
+    """A SQLite file's statements of every run, run on the driver (:class:`_Statement`):
+    a run's insert and the read of its public JSON (by anyone, by its owner)."""
+
+    insert_run: _Statement
+    public: _Statement
+    own_public: _Statement
+
+    @classmethod
+    def of(cls, dialect: Any) -> _Direct:
+        return cls(_Statement(_INSERT_RUN, dialect, _NEW_RUN), _Statement(_PUBLIC, dialect),
+                   _Statement(_OWN_PUBLIC, dialect))  # fmt: skip
 
 
 def _pid_gone(pid: int) -> bool:
@@ -459,12 +476,7 @@ class RunStore:
         self._reads = self.engine if self.path is None else _reader(self.path, url)
         #: Reads that never wait for a lock (see :meth:`public_at_once`).
         self._at_once = None if self.path is None else _reader(self.path, url, 1, timeout_s=0)
-        dialect = self.engine.dialect
-        # A SQLite file's statements of every run, straight to the driver (_Statement).
-        self._direct = None if self.path is None else (
-            _Statement(_INSERT_RUN, dialect, _NEW_RUN), _Statement(_PUBLIC, dialect),
-            _Statement(_OWN_PUBLIC, dialect),
-        )  # fmt: skip
+        self._direct = None if self.path is None else _Direct.of(self.engine.dialect)
 
     def address(self) -> StoreAddress | None:
         """How a worker process of this machine opens this store (None for an in-memory
@@ -584,7 +596,17 @@ class RunStore:
             finally:
                 dbapi.close()  # back to the pool, which rolls back what was not committed
         except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
-            raise StoreError(_reason(exc)) from None
+            raise StoreError(_reason(exc), busy=_busy(exc)) from None
+
+    def _public_row(self, engine: Engine, run_id: str, owner: str | None) -> Any:
+        """Run ``run_id``'s row ``(public,)`` (of ``owner``, when given), or None: read on
+        the driver's connection of ``engine``, a SQLite file's pool."""
+        assert self._direct is not None
+        statement, values = _by_id(self._direct.public, self._direct.own_public, run_id, owner)
+        with self._driver(engine) as dbapi:
+            cursor = dbapi.cursor()
+            cursor.execute(statement.sql, statement.parameters(values))
+            return cursor.fetchone()
 
     def close(self) -> None:
         if self._keeper is not None:
@@ -764,7 +786,7 @@ class RunStore:
         # Core statements on the runs table: the ORM's unit of work was most of the
         # server's time per run for these one-row writes.
         if self._direct is not None:
-            statement = self._direct[0]
+            statement = self._direct.insert_run
             with self._driver(self.engine) as dbapi:
                 cursor = dbapi.cursor()
                 cursor.execute(statement.sql, statement.parameters(values))
@@ -856,12 +878,7 @@ class RunStore:
         (b'succeeded', None)
         """
         if self._direct is not None:
-            statement = self._direct[1 if owner is None else 2]
-            with self._driver(self._reads) as dbapi:
-                cursor = dbapi.cursor()
-                cursor.execute(statement.sql, statement.parameters({"run_id": run_id,
-                                                                    "owner": owner}))  # fmt: skip
-                public = cursor.fetchone()
+            public = self._public_row(self._reads, run_id, owner)
             if public is None or public[0] is not None:
                 return None if public is None else bytes(public[0])
             return self.get(run_id, owner)  # finished meanwhile: its record says so
@@ -894,23 +911,14 @@ class RunStore:
         >>> store.public_at_once(record.id), store.public_at_once(record.id, owner="someone")
         (b'succeeded', None)
         """
-        if self._direct is None or self._at_once is None:
+        if self._at_once is None:
             return None
-        statement = self._direct[1 if owner is None else 2]
-        self._check_file()
         try:
-            dbapi = self._at_once.raw_connection()
-            try:
-                cursor = dbapi.cursor()
-                cursor.execute(statement.sql, statement.parameters({"run_id": run_id,
-                                                                    "owner": owner}))  # fmt: skip
-                public = cursor.fetchone()
-            finally:
-                dbapi.close()
-        except (SQLAlchemyError, OSError, sqlite3.Error) as exc:
-            if _busy(exc):
+            public = self._public_row(self._at_once, run_id, owner)
+        except StoreError as exc:
+            if exc.busy:
                 return None
-            raise StoreError(_reason(exc)) from None
+            raise
         return None if public is None or public[0] is None else bytes(public[0])
 
     def page(
