@@ -226,31 +226,28 @@ def _prepare(runtime: Runtime, raw: RawInput, caller: Caller) -> NewRun:
 
 def _prepare_json(runtime: Runtime, raw: RawInput, caller: Caller) -> NewRun | None:
     """A JSON body's run, checked by a request worker (:func:`api.worker.prepare_simulation`
-    decodes, validates, checks and solves it) once for identical bytes, its costs checked
-    every time, and parsed again by the run worker: the server parses nothing. None for a
-    body that continues a run (``initial_run``)."""
+    decodes, validates, checks and solves it) once for identical bytes (later copies:
+    :func:`_checked_before`), and parsed again by the run worker: the server parses
+    nothing. None for a body that continues a run (``initial_run``)."""
     assert raw.body is not None
     if b"initial_run" in raw.body:  # the worker would find it too, after a round trip
         return None
-    new = _checked_before(runtime, raw, caller)
-    if new is None:
-        job = {"body": raw.body, "settings": runtime.job_settings,
-               "headroom": runtime.memory_headroom_bytes()}  # fmt: skip
-        checked = runtime.compute("prepare_simulation", job, label="check of a run's JSON body")
-        if "error" in checked:
-            raise job_error(checked["error"], runtime, "check of the run")
-        if "initial_run" in checked:  # spelled with escapes: not found in the bytes
-            return None
-        runtime.cache.put(raw.key, "prepared", checked)
-        new = _json_run(runtime, raw, caller, checked)
-    return new
+    job = {"body": raw.body, "settings": runtime.job_settings,
+           "headroom": runtime.memory_headroom_bytes()}  # fmt: skip
+    checked = runtime.compute("prepare_simulation", job, label="check of a run's JSON body")
+    if "error" in checked:
+        raise job_error(checked["error"], runtime, "check of the run")
+    if "initial_run" in checked:  # spelled with escapes: not found in the bytes
+        return None
+    runtime.cache.put(raw.key, "prepared", checked)
+    return _json_run(runtime, raw, caller, checked)
 
 
 def _checked_before(runtime: Runtime, raw: RawInput, caller: Caller) -> NewRun | None:
     """The run of a JSON body whose identical bytes were checked before, its costs checked
     against the server's limits now; None for any other body. Nothing here waits: the
-    event loop calls it."""
-    if raw.body is None or b"initial_run" in raw.body:
+    event loop calls it. (Only a body that continues no run is kept as checked.)"""
+    if raw.body is None:
         return None
     checked = runtime.cache.get(raw.key, "prepared")
     if checked is None:
