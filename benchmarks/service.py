@@ -218,6 +218,23 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def wait_until_serving(proc: subprocess.Popen[bytes], url: str, within_s: float = 120) -> None:
+    """Return once ``GET url`` answers 200 from the server process ``proc``; RuntimeError
+    if it exits or does not answer within ``within_s``."""
+    deadline = time.monotonic() + within_s
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the server exited with {proc.returncode}")
+        try:
+            if httpx.get(url, timeout=5).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the server did not start within {within_s:g} s")
+        time.sleep(0.2)
+
+
 @contextmanager
 def serving(**settings: Any) -> Iterator[tuple[str, int]]:
     """``dispatch serve`` on a free port of 127.0.0.1 (defaults plus ``settings``), warm:
@@ -233,18 +250,7 @@ def serving(**settings: Any) -> Iterator[tuple[str, int]]:
     proc = subprocess.Popen(SERVE, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"the server exited with {proc.returncode}")
-            try:
-                if httpx.get(f"{base}/health", timeout=5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("the server did not start within 120 s")
-            time.sleep(0.2)
+        wait_until_serving(proc, f"{base}/health")
         # One request of each kind first, so that the workers have started.
         load_test(base, equilibria=1, simulations=1)
         yield base, proc.pid

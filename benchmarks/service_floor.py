@@ -52,16 +52,8 @@ def floor(
     port = service._free_port()
     proc = subprocess.Popen([sys.executable, "-c", _APP, str(port)])
     try:
+        service.wait_until_serving(proc, f"http://127.0.0.1:{port}/ping", within_s=60)
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    client.get("/ping")
-                    break
-                except httpx.TransportError:
-                    if proc.poll() is not None or time.monotonic() > deadline:
-                        raise RuntimeError("the bare app did not start") from None
-                    time.sleep(0.1)
             for _ in range(100):
                 client.get("/ping")
             out = {}
