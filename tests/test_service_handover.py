@@ -113,10 +113,19 @@ def test_with_no_free_runner_the_run_is_stored_queued_first(
     # Every runner taken: the run is checked and stored queued in a thread of the pool,
     # and marked running when a runner takes it; a new body and the same bytes again.
     monkeypatch.setattr(runtime, "_free_runner", lambda: False)
+    marked: list[str] = []
+    mark_running = RunStore.mark_running
+
+    def marking(store: RunStore, run_id: str) -> bool:
+        marked.append(run_id)
+        return mark_running(store, run_id)
+
+    monkeypatch.setattr(RunStore, "mark_running", marking)
     answers = [_post(client), _post(client)]
     assert [r.status_code for r in answers] == [201, 201], [r.text for r in answers]
     assert seen.started == [None, None] and seen.threads == ["<lambda>", "submit_run"]
     assert seen.checks == ["prepare_simulation"]
+    assert marked == [r.json()["id"] for r in answers]  # stored queued, then marked
     for r in answers:
         stored = runtime.store.get(r.json()["id"])
         assert stored is not None and stored.status == "succeeded"
